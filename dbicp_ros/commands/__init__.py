@@ -1,0 +1,1 @@
+"""Subcommands of the `dbicp` command line (see dbicp_ros.cli)."""

@@ -1,0 +1,9 @@
+#!/usr/bin/env bash
+# Run the whole dbicp_ros test suite in the virtual environment made by scripts/setup.sh.
+# Every DDS participant stays on this machine; each ROS test picks its own ROS_DOMAIN_ID.
+# Extra arguments go to pytest (e.g. bash scripts/test.sh -k se3).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+export PYTHONUNBUFFERED=1
+exec .venv/bin/python -m pytest -ra "$@"

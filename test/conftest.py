@@ -1,0 +1,42 @@
+"""Shared fixtures: an isolated ROS 2 environment for each test that talks DDS."""
+from __future__ import annotations
+
+import itertools
+import os
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED_DIR = REPO_ROOT.parent / "shared"
+NUSCENES_DIR = SHARED_DIR / "data" / "nuscenes_lidartop_39"
+FASTDDS_PROFILE = REPO_ROOT / "config" / "fastdds_shm.xml"
+
+# Domain ids 1..100 spread by process id so that two suites on one machine do not meet;
+# each call of the fixture takes the next one.
+_domain_ids = itertools.count((os.getpid() % 50) * 2 + 101)
+
+
+@pytest.fixture
+def ros_env(monkeypatch) -> dict:
+    """Environment for a DDS test: localhost discovery, a test-specific ROS_DOMAIN_ID and
+    the shipped Fast DDS profile (32 MB shared-memory segment for large scans).
+
+    The variables are set in this process (for rclpy.init in the test) and returned as a
+    dict for subprocesses (nodes started as real executables)."""
+    domain_id = str(next(_domain_ids) % 230)
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    monkeypatch.setenv("ROS_DOMAIN_ID", domain_id)
+    monkeypatch.setenv("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+    if FASTDDS_PROFILE.exists():
+        monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", str(FASTDDS_PROFILE))
+        monkeypatch.setenv("FASTDDS_DEFAULT_PROFILES_FILE", str(FASTDDS_PROFILE))
+    return dict(os.environ)
+
+
+@pytest.fixture
+def nuscenes_dir() -> Path:
+    """The shared real nuScenes sequence; the test is skipped where ../shared is absent."""
+    if not NUSCENES_DIR.is_dir():
+        pytest.skip("../shared/data/nuscenes_lidartop_39 is not present")
+    return NUSCENES_DIR
