@@ -1,0 +1,100 @@
+"""The `ros2 run` layout: `colcon build` of the package in a fresh workspace installs the
+executable into lib/dbicp_ros, the ament index marker, package.xml, config, launch and models
+into share/dbicp_ros; the installed covariance_node starts, joins the ROS graph and stops
+cleanly on SIGINT."""
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import REPO_ROOT
+
+PACKAGE = "dbicp_ros"
+# What the package tree consists of; the build sees only these (no .venv, no .git).
+PACKAGE_ENTRIES = ("package.xml", "setup.py", "setup.cfg", "resource", PACKAGE, "config",
+                   "launch", "models")
+
+
+def _colcon() -> str:
+    colcon = Path(sys.executable).with_name("colcon")
+    if not colcon.exists():
+        pytest.skip("colcon is not installed in this environment")
+    return str(colcon)
+
+
+@pytest.fixture(scope="module")
+def colcon_install(tmp_path_factory) -> Path:
+    """Build the package with colcon in a temporary workspace; return its install/ prefix."""
+    workspace = tmp_path_factory.mktemp("colcon_ws")
+    source = workspace / "src" / PACKAGE
+    source.mkdir(parents=True)
+    for entry in PACKAGE_ENTRIES:
+        origin = REPO_ROOT / entry
+        if origin.is_dir():
+            shutil.copytree(origin, source / entry,
+                            ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
+        elif origin.exists():
+            shutil.copy2(origin, source / entry)
+    env = dict(os.environ)
+    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
+    completed = subprocess.run(
+        [_colcon(), "build", "--packages-select", PACKAGE, "--event-handlers", "console_direct-"],
+        cwd=workspace, env=env, capture_output=True, text=True, timeout=240)
+    assert completed.returncode == 0, completed.stdout + completed.stderr
+    return workspace / "install" / PACKAGE
+
+
+def test_installed_tree_has_ros2_run_layout(colcon_install: Path):
+    executable = colcon_install / "lib" / PACKAGE / "covariance_node"
+    assert executable.is_file() and os.access(executable, os.X_OK)
+    assert (colcon_install / "lib" / PACKAGE / "dbicp").is_file()
+    share = colcon_install / "share" / PACKAGE
+    assert (colcon_install / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE).is_file()
+    assert (share / "package.xml").is_file()
+    assert (share / "config" / "covariance_node.yaml").is_file()
+    assert (share / "config" / "fastdds_shm.xml").is_file()
+    assert (share / "launch" / "covariance_node.launch.py").is_file()
+    shipped_models = sorted(p.name for p in (REPO_ROOT / "models").glob("*.*"))
+    assert shipped_models, "models/ ships nothing"
+    assert sorted(p.name for p in (share / "models").iterdir()) == shipped_models
+
+
+def test_installed_covariance_node_starts_and_stops_cleanly(colcon_install: Path, ros_env):
+    import rclpy
+
+    env = dict(ros_env)
+    site = next((colcon_install / "lib").glob("python3*/site-packages"))
+    env["PYTHONPATH"] = f"{site}{os.pathsep}{env.get('PYTHONPATH', '')}"
+    env["AMENT_PREFIX_PATH"] = f"{colcon_install}{os.pathsep}{env.get('AMENT_PREFIX_PATH', '')}"
+    executable = colcon_install / "lib" / PACKAGE / "covariance_node"
+    params = colcon_install / "share" / PACKAGE / "config" / "covariance_node.yaml"
+    process = subprocess.Popen([str(executable), "--ros-args", "--params-file", str(params)],
+                               env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    rclpy.init()
+    observer = rclpy.create_node("colcon_test_observer")
+    try:
+        deadline = time.monotonic() + 30.0
+        seen = False
+        while time.monotonic() < deadline and process.poll() is None:
+            if "covariance_node" in observer.get_node_names():
+                seen = True
+                break
+            rclpy.spin_once(observer, timeout_sec=0.1)
+        assert seen, "installed covariance_node did not join the ROS graph"
+        process.send_signal(signal.SIGINT)
+        output, _ = process.communicate(timeout=20)
+        assert process.returncode == 0, output
+        assert "Traceback" not in output, output
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+        observer.destroy_node()
+        rclpy.shutdown()
