@@ -1,0 +1,519 @@
+"""SE(3) and SO(3) for dbicp_ros: hat/vee, exp/log, adjoint, Jacobians, quaternions and the
+compounding of uncertain poses.
+
+Conventions (docs/architecture.md):
+
+- A pose is a 4x4 homogeneous float64 matrix ``T = [[R, t], [0, 1]]``; ``T_a_b`` maps points of
+  frame b into frame a. Metres and radians.
+- A tangent vector is ``xi = [rho; phi]`` (translation part first, then rotation), and
+  ``hat(xi) = [[hat_so3(phi), rho], [0, 0]]``. ``exp(xi) = expm(hat(xi))``; so ``rho`` is *not*
+  the translation of ``exp(xi)`` (that is ``J_l(phi) rho``).
+- Uncertain poses use the RIGHT perturbation ``T = T_bar exp(xi)``, ``xi ~ N(0, cov)``:
+  the noise lives in the frame the pose maps *from* (for a registration, the frame of scan
+  i+1). ``cov_right_to_left`` / ``cov_left_to_right`` convert to and from the left
+  perturbation ``T = exp(xi_l) T_bar`` of Barfoot and Furgale (2014).
+- Jacobians: ``exp(xi + d) ~= exp(J_l(xi) d) exp(xi) ~= exp(xi) exp(J_r(xi) d)``.
+
+Functions taking vectors or matrices are batched over leading dimensions where they say so
+(``exp``, ``log``, ``exp_so3``, ``log_so3``, ``hat*``/``vee*``, ``inverse``, ``adjoint``,
+the Jacobians, the quaternion conversions). Bad input raises ``ValueError``.
+
+Why our own implementation (numpy only): it sits on the odometry node's hot path, it is
+native in the ``[rho; phi]`` order every covariance in the package uses, and it adds no
+runtime dependency (rosdep has no key for pytransform3d). scipy's ``RigidTransform`` and
+``pytransform3d.uncertainty`` order rotation first; the tests use them, after reordering,
+as independent oracles.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+# Below this angle (rad) the trigonometric coefficients are evaluated by their Taylor series
+# (terms up to theta^10: truncation error < 1e-20 there). Above it the closed forms' loss to
+# cancellation, times the powers of hat(phi) they multiply, stays below ~1e-14 absolute.
+SERIES_ANGLE = 0.1
+# Above pi - NEAR_PI_ANGLE, log_so3 reads the rotation axis from the symmetric part of R.
+NEAR_PI_ANGLE = 1e-2
+# Tolerance on R^T R = I and the bottom row of T when inputs are checked (loose enough for
+# poses stored with 7 significant digits, e.g. KITTI files).
+ORTHONORMAL_TOL = 1e-5
+
+# Taylor coefficients, in powers of theta^2, of the angle functions used below.
+_NTERMS = 6
+# sin(t)/t
+_A_SERIES = [(-1) ** k / math.factorial(2 * k + 1) for k in range(_NTERMS)]
+# (1 - cos t)/t^2
+_B_SERIES = [(-1) ** k / math.factorial(2 * k + 2) for k in range(_NTERMS)]
+# (t - sin t)/t^3
+_C_SERIES = [(-1) ** k / math.factorial(2 * k + 3) for k in range(_NTERMS)]
+# (t^2 + 2 cos t - 2)/(2 t^4)
+_D_SERIES = [(-1) ** k / math.factorial(2 * k + 4) for k in range(_NTERMS)]
+# (2 t - 3 sin t + t cos t)/(2 t^5)
+_E_SERIES = [(-1) ** k * (k + 1) / math.factorial(2 * k + 5) for k in range(_NTERMS)]
+# 1/t^2 - (1 + cos t)/(2 t sin t) = (1 - u cot u)/t^2 with u = t/2 (Bernoulli numbers)
+_F_SERIES = [1 / 12, 1 / 720, 1 / 30240, 1 / 1209600, 1 / 47900160]
+# t/(2 sin t)
+_LOG_SERIES = [1 / 2, 1 / 12, 7 / 720, 31 / 30240, 127 / 1209600]
+
+
+def _series(theta2: np.ndarray, coefficients: Sequence[float]) -> np.ndarray:
+    """Evaluate sum_k c_k theta^(2k) by Horner's rule."""
+    out = np.full_like(theta2, coefficients[-1])
+    for c in reversed(coefficients[:-1]):
+        out = out * theta2 + c
+    return out
+
+
+# ----------------------------------------------------------------------------- validation
+
+def _as_array(x, name: str, trailing: tuple[int, ...]) -> np.ndarray:
+    try:
+        a = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a numeric array, got {type(x).__name__}") from exc
+    if a.ndim < len(trailing) or a.shape[a.ndim - len(trailing):] != trailing:
+        want = "(..., " + ", ".join(map(str, trailing)) + ")"
+        raise ValueError(f"{name} must have shape {want}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains non-finite values (nan or inf)")
+    return a
+
+
+def _check_rotations(R: np.ndarray, name: str) -> None:
+    eye = np.eye(3)
+    err = np.abs(np.swapaxes(R, -1, -2) @ R - eye).max(axis=(-2, -1))
+    if np.any(err > ORTHONORMAL_TOL):
+        raise ValueError(
+            f"{name} is not a rotation: max |R^T R - I| = {float(err.max()):.3g} "
+            f"> {ORTHONORMAL_TOL:g}")
+    if np.any(np.linalg.det(R) < 0.0):
+        raise ValueError(f"{name} is a reflection (det < 0), not a rotation")
+
+
+def _as_rotation(R, name: str = "R") -> np.ndarray:
+    a = _as_array(R, name, (3, 3))
+    _check_rotations(a, name)
+    return a
+
+
+def _as_transform(T, name: str = "T") -> np.ndarray:
+    a = _as_array(T, name, (4, 4))
+    bottom = a[..., 3, :]
+    if np.any(np.abs(bottom - np.array([0.0, 0.0, 0.0, 1.0])) > ORTHONORMAL_TOL):
+        raise ValueError(f"{name} is not homogeneous: its bottom row must be [0, 0, 0, 1]")
+    _check_rotations(a[..., :3, :3], f"{name}[:3, :3]")
+    return a
+
+
+def _as_covariance(cov, name: str) -> np.ndarray:
+    """A single 6x6 covariance: finite, symmetric (then symmetrised), positive semidefinite."""
+    a = _as_array(cov, name, (6, 6))
+    if a.shape != (6, 6):
+        raise ValueError(f"{name} must have shape (6, 6), got {a.shape}")
+    scale = max(float(np.abs(a).max()), np.finfo(float).tiny)
+    if np.abs(a - a.T).max() > 1e-6 * scale:
+        raise ValueError(f"{name} is not symmetric")
+    a = 0.5 * (a + a.T)
+    if np.linalg.eigvalsh(a).min() < -1e-9 * scale:
+        raise ValueError(f"{name} is not positive semidefinite")
+    return a
+
+
+# ----------------------------------------------------------------------------- hat / vee
+
+def hat_so3(phi) -> np.ndarray:
+    """Skew matrix of phi (..., 3) -> (..., 3, 3), ``hat_so3(a) @ b = cross(a, b)``."""
+    phi = _as_array(phi, "phi", (3,))
+    out = np.zeros(phi.shape[:-1] + (3, 3))
+    x, y, z = phi[..., 0], phi[..., 1], phi[..., 2]
+    out[..., 0, 1], out[..., 0, 2] = -z, y
+    out[..., 1, 0], out[..., 1, 2] = z, -x
+    out[..., 2, 0], out[..., 2, 1] = -y, x
+    return out
+
+
+def vee_so3(Phi) -> np.ndarray:
+    """Inverse of hat_so3: (..., 3, 3) -> (..., 3). Reads the antisymmetric part of Phi."""
+    Phi = _as_array(Phi, "Phi", (3, 3))
+    return 0.5 * np.stack([Phi[..., 2, 1] - Phi[..., 1, 2],
+                           Phi[..., 0, 2] - Phi[..., 2, 0],
+                           Phi[..., 1, 0] - Phi[..., 0, 1]], axis=-1)
+
+
+def hat(xi) -> np.ndarray:
+    """se(3) matrix of xi = [rho; phi] (..., 6) -> (..., 4, 4) = [[hat_so3(phi), rho], [0, 0]]."""
+    xi = _as_array(xi, "xi", (6,))
+    out = np.zeros(xi.shape[:-1] + (4, 4))
+    out[..., :3, :3] = hat_so3(xi[..., 3:])
+    out[..., :3, 3] = xi[..., :3]
+    return out
+
+
+def vee(Xi) -> np.ndarray:
+    """Inverse of hat: (..., 4, 4) -> (..., 6) = [rho; phi]."""
+    Xi = _as_array(Xi, "Xi", (4, 4))
+    return np.concatenate([Xi[..., :3, 3], vee_so3(Xi[..., :3, :3])], axis=-1)
+
+
+def small_adjoint(xi) -> np.ndarray:
+    """ad(xi) (..., 6, 6) = [[hat_so3(phi), hat_so3(rho)], [0, hat_so3(phi)]], the matrix of the
+    Lie bracket: ``hat(small_adjoint(x) @ y) = hat(x) hat(y) - hat(y) hat(x)``
+    (Barfoot's 'curly hat')."""
+    xi = _as_array(xi, "xi", (6,))
+    out = np.zeros(xi.shape[:-1] + (6, 6))
+    phi_hat = hat_so3(xi[..., 3:])
+    out[..., :3, :3] = phi_hat
+    out[..., 3:, 3:] = phi_hat
+    out[..., :3, 3:] = hat_so3(xi[..., :3])
+    return out
+
+
+# ----------------------------------------------------------------------------- SO(3)
+
+def _angle_coefficients(phi: np.ndarray, closed_form, series) -> np.ndarray:
+    """closed_form(theta) where theta >= SERIES_ANGLE, the Taylor series below it."""
+    theta2 = np.sum(phi * phi, axis=-1)
+    theta = np.sqrt(theta2)
+    small = theta < SERIES_ANGLE
+    theta_safe = np.where(small, 1.0, theta)
+    return np.where(small, _series(theta2, series), closed_form(theta_safe))
+
+
+def exp_so3(phi) -> np.ndarray:
+    """Rotation matrix of the rotation vector phi (..., 3) [rad] -> R (..., 3, 3) (Rodrigues)."""
+    phi = _as_array(phi, "phi", (3,))
+    a = _angle_coefficients(phi, lambda t: np.sin(t) / t, _A_SERIES)
+    b = _angle_coefficients(phi, lambda t: (1.0 - np.cos(t)) / t ** 2, _B_SERIES)
+    Phi = hat_so3(phi)
+    return np.eye(3) + a[..., None, None] * Phi + b[..., None, None] * (Phi @ Phi)
+
+
+def log_so3(R) -> np.ndarray:
+    """Rotation vector phi (..., 3) with |phi| <= pi of the rotation R (..., 3, 3).
+
+    The angle is atan2(|vee(R - R^T)| / 2, (tr R - 1) / 2), accurate everywhere. Near 0 the
+    scale theta / (2 sin theta) is a Taylor series; above pi - NEAR_PI_ANGLE the axis is read
+    from the symmetric part (R + R^T)/2 = cos(theta) I + (1 - cos(theta)) a a^T and its sign
+    from vee(R - R^T). At exactly pi, phi and -phi are the same rotation; either is returned.
+    """
+    R = _as_rotation(R)
+    w = 2.0 * vee_so3(R)                          # = 2 sin(theta) a
+    sin_theta = 0.5 * np.linalg.norm(w, axis=-1)
+    cos_theta = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    theta = np.arctan2(sin_theta, cos_theta)
+    small = theta < SERIES_ANGLE
+    theta_safe = np.where(small, 1.0, theta)
+    scale = np.where(small, _series(theta * theta, _LOG_SERIES),
+                     theta_safe / (2.0 * np.sin(theta_safe)))
+    phi = scale[..., None] * w
+    near_pi = theta > np.pi - NEAR_PI_ANGLE
+    if np.any(near_pi):
+        Rn, wn, tn = R[near_pi], w[near_pi], theta[near_pi]
+        cn = np.cos(tn)
+        sym = 0.5 * (Rn + np.swapaxes(Rn, -1, -2))
+        aat = (sym - cn[:, None, None] * np.eye(3)) / (1.0 - cn)[:, None, None]
+        j = np.argmax(np.diagonal(aat, axis1=-2, axis2=-1), axis=-1)
+        idx = np.arange(len(j))
+        axis = aat[idx, :, j] / np.sqrt(aat[idx, j, j])[:, None]
+        axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+        flip = np.sum(axis * wn, axis=-1) < 0.0
+        axis[flip] = -axis[flip]
+        phi[near_pi] = tn[:, None] * axis
+    return phi
+
+
+def left_jacobian_so3(phi) -> np.ndarray:
+    """J_l(phi) (..., 3, 3) = I + (1 - cos t)/t^2 Phi + (t - sin t)/t^3 Phi^2, Phi = hat(phi)."""
+    phi = _as_array(phi, "phi", (3,))
+    b = _angle_coefficients(phi, lambda t: (1.0 - np.cos(t)) / t ** 2, _B_SERIES)
+    c = _angle_coefficients(phi, lambda t: (t - np.sin(t)) / t ** 3, _C_SERIES)
+    Phi = hat_so3(phi)
+    return np.eye(3) + b[..., None, None] * Phi + c[..., None, None] * (Phi @ Phi)
+
+
+def right_jacobian_so3(phi) -> np.ndarray:
+    """J_r(phi) = J_l(-phi) = R^T J_l(phi)."""
+    return left_jacobian_so3(-_as_array(phi, "phi", (3,)))
+
+
+def inverse_left_jacobian_so3(phi) -> np.ndarray:
+    """J_l(phi)^-1 = I - Phi/2 + (1/t^2 - cot(t/2)/(2t)) Phi^2; valid for |phi| < 2 pi."""
+    phi = _as_array(phi, "phi", (3,))
+    f = _angle_coefficients(phi, lambda t: 1.0 / t ** 2 - 1.0 / (2.0 * t * np.tan(0.5 * t)),
+                            _F_SERIES)
+    Phi = hat_so3(phi)
+    return np.eye(3) - 0.5 * Phi + f[..., None, None] * (Phi @ Phi)
+
+
+def inverse_right_jacobian_so3(phi) -> np.ndarray:
+    """J_r(phi)^-1 = J_l(-phi)^-1."""
+    return inverse_left_jacobian_so3(-_as_array(phi, "phi", (3,)))
+
+
+# ----------------------------------------------------------------------------- SE(3)
+
+def _q_block(xi: np.ndarray) -> np.ndarray:
+    """Upper-right block Q(rho, phi) of the SE(3) left Jacobian (Barfoot, State Estimation for
+    Robotics, eq. 7.86), i.e. sum_n (n+1)!^-1 sum_k phi^k rho phi^(n-1-k) in hat form."""
+    rho, phi = xi[..., :3], xi[..., 3:]
+    c = _angle_coefficients(phi, lambda t: (t - np.sin(t)) / t ** 3, _C_SERIES)
+    d = _angle_coefficients(phi, lambda t: (t * t + 2.0 * np.cos(t) - 2.0) / (2.0 * t ** 4),
+                            _D_SERIES)
+    e = _angle_coefficients(
+        phi, lambda t: (2.0 * t - 3.0 * np.sin(t) + t * np.cos(t)) / (2.0 * t ** 5), _E_SERIES)
+    P, Rh = hat_so3(phi), hat_so3(rho)
+    PR, RP = P @ Rh, Rh @ P
+    PRP = PR @ P
+    PP = P @ P
+    return (0.5 * Rh
+            + c[..., None, None] * (PR + RP + PRP)
+            + d[..., None, None] * (PP @ Rh + RP @ P - 3.0 * PRP)
+            + e[..., None, None] * (PRP @ P + P @ PRP))
+
+
+def exp(xi) -> np.ndarray:
+    """Pose T = expm(hat(xi)) (..., 4, 4) of xi = [rho; phi] (..., 6) [m, rad]."""
+    xi = _as_array(xi, "xi", (6,))
+    phi = xi[..., 3:]
+    T = np.zeros(xi.shape[:-1] + (4, 4))
+    T[..., :3, :3] = exp_so3(phi)
+    T[..., :3, 3] = np.einsum("...ij,...j->...i", left_jacobian_so3(phi), xi[..., :3])
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def log(T) -> np.ndarray:
+    """xi = [rho; phi] (..., 6) with |phi| <= pi and exp(xi) = T, for poses T (..., 4, 4)."""
+    T = _as_transform(T)
+    phi = log_so3(T[..., :3, :3])
+    rho = np.einsum("...ij,...j->...i", inverse_left_jacobian_so3(phi), T[..., :3, 3])
+    return np.concatenate([rho, phi], axis=-1)
+
+
+def inverse(T) -> np.ndarray:
+    """T^-1 = [[R^T, -R^T t], [0, 1]] for poses T (..., 4, 4)."""
+    return _inverse(_as_transform(T))
+
+
+def _inverse(T: np.ndarray) -> np.ndarray:
+    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
+    out = np.zeros_like(T)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def adjoint(T) -> np.ndarray:
+    """Ad(T) (..., 6, 6) = [[R, hat(t) R], [0, R]], so that T exp(xi) T^-1 = exp(Ad(T) xi)
+    in the [rho; phi] order."""
+    return _adjoint(_as_transform(T))
+
+
+def _adjoint(T: np.ndarray) -> np.ndarray:
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    out = np.zeros(T.shape[:-2] + (6, 6))
+    out[..., :3, :3] = R
+    out[..., 3:, 3:] = R
+    out[..., :3, 3:] = hat_so3(t) @ R
+    return out
+
+
+def left_jacobian(xi) -> np.ndarray:
+    """J_l(xi) (..., 6, 6) = [[J_l(phi), Q], [0, J_l(phi)]]: exp(xi + d) ~= exp(J_l d) exp(xi)."""
+    xi = _as_array(xi, "xi", (6,))
+    J = left_jacobian_so3(xi[..., 3:])
+    out = np.zeros(xi.shape[:-1] + (6, 6))
+    out[..., :3, :3] = J
+    out[..., 3:, 3:] = J
+    out[..., :3, 3:] = _q_block(xi)
+    return out
+
+
+def right_jacobian(xi) -> np.ndarray:
+    """J_r(xi) = J_l(-xi): exp(xi + d) ~= exp(xi) exp(J_r(xi) d)."""
+    return left_jacobian(-_as_array(xi, "xi", (6,)))
+
+
+def inverse_left_jacobian(xi) -> np.ndarray:
+    """J_l(xi)^-1 = [[J^-1, -J^-1 Q J^-1], [0, J^-1]] with J = J_l(phi); valid for |phi| < 2 pi."""
+    xi = _as_array(xi, "xi", (6,))
+    J_inv = inverse_left_jacobian_so3(xi[..., 3:])
+    out = np.zeros(xi.shape[:-1] + (6, 6))
+    out[..., :3, :3] = J_inv
+    out[..., 3:, 3:] = J_inv
+    out[..., :3, 3:] = -J_inv @ _q_block(xi) @ J_inv
+    return out
+
+
+def inverse_right_jacobian(xi) -> np.ndarray:
+    """J_r(xi)^-1 = J_l(-xi)^-1."""
+    return inverse_left_jacobian(-_as_array(xi, "xi", (6,)))
+
+
+def xi_error(T_hat, T) -> np.ndarray:
+    """Registration error xi = log(T_hat^-1 T) (..., 6), [rho; phi]: T = T_hat exp(xi), the
+    right perturbation, in the frame T_hat and T map from."""
+    return log(_inverse(_as_transform(T_hat, "T_hat")) @ _as_transform(T, "T"))
+
+
+# ----------------------------------------------------------------------------- quaternions
+
+def quaternion_to_rotation(q) -> np.ndarray:
+    """Rotation matrix (..., 3, 3) of the quaternion q = (x, y, z, w) (..., 4), ROS order.
+    q is normalised first; a (near) zero quaternion raises ValueError."""
+    q = _as_array(q, "q", (4,))
+    norm = np.linalg.norm(q, axis=-1)
+    if np.any(norm < 1e-12):
+        raise ValueError("quaternion has (near) zero norm; cannot be normalised")
+    x, y, z, w = np.moveaxis(q / norm[..., None], -1, 0)
+    R = np.empty(q.shape[:-1] + (3, 3))
+    R[..., 0, 0] = 1.0 - 2.0 * (y * y + z * z)
+    R[..., 0, 1] = 2.0 * (x * y - z * w)
+    R[..., 0, 2] = 2.0 * (x * z + y * w)
+    R[..., 1, 0] = 2.0 * (x * y + z * w)
+    R[..., 1, 1] = 1.0 - 2.0 * (x * x + z * z)
+    R[..., 1, 2] = 2.0 * (y * z - x * w)
+    R[..., 2, 0] = 2.0 * (x * z - y * w)
+    R[..., 2, 1] = 2.0 * (y * z + x * w)
+    R[..., 2, 2] = 1.0 - 2.0 * (x * x + y * y)
+    return R
+
+
+def rotation_to_quaternion(R) -> np.ndarray:
+    """Unit quaternion (x, y, z, w) (..., 4), ROS order, w >= 0, of the rotation R (..., 3, 3).
+
+    Shepperd's method: of the four expressions 4w^2 = 1 + tr R, 4x^2 = 1 + R00 - R11 - R22, ...
+    the largest is square-rooted and the other components are divided by it, so no division
+    by a small number happens at any angle."""
+    R = _as_rotation(R)
+    r00, r11, r22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    s21, d21 = R[..., 2, 1] + R[..., 1, 2], R[..., 2, 1] - R[..., 1, 2]
+    s02, d02 = R[..., 0, 2] + R[..., 2, 0], R[..., 0, 2] - R[..., 2, 0]
+    s10, d10 = R[..., 1, 0] + R[..., 0, 1], R[..., 1, 0] - R[..., 0, 1]
+    # Rows: candidates (x, y, z, w) scaled by 4 * (pivot component).
+    candidates = np.stack([
+        np.stack([1.0 + r00 - r11 - r22, s10, s02, d21], axis=-1),   # pivot x
+        np.stack([s10, 1.0 - r00 + r11 - r22, s21, d02], axis=-1),   # pivot y
+        np.stack([s02, s21, 1.0 - r00 - r11 + r22, d10], axis=-1),   # pivot z
+        np.stack([d21, d02, d10, 1.0 + r00 + r11 + r22], axis=-1),   # pivot w
+    ], axis=-2)
+    pivot = np.argmax(np.stack([r00, r11, r22, r00 + r11 + r22], axis=-1), axis=-1)
+    q = np.take_along_axis(candidates, pivot[..., None, None], axis=-2)[..., 0, :]
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., 3:4] < 0.0, -q, q)
+
+
+# ----------------------------------------------------------------------------- uncertain poses
+
+def cov_right_to_left(T, cov_right) -> np.ndarray:
+    """Covariance of the left perturbation (T = exp(xi_l) T_bar) equal to the right one
+    (T = T_bar exp(xi_r)): xi_l = Ad(T_bar) xi_r, so cov_l = Ad(T_bar) cov_r Ad(T_bar)^T."""
+    A = _adjoint(_as_transform(T, "T"))
+    cov = _as_covariance(cov_right, "cov_right")
+    return A @ cov @ A.T
+
+
+def cov_left_to_right(T, cov_left) -> np.ndarray:
+    """Inverse of cov_right_to_left: cov_r = Ad(T_bar^-1) cov_l Ad(T_bar^-1)^T."""
+    A = _adjoint(_inverse(_as_transform(T, "T")))
+    cov = _as_covariance(cov_left, "cov_left")
+    return A @ cov @ A.T
+
+
+# Generators of the bracket: small_adjoint(xi) = sum_i xi_i _AD_GENERATORS[i].
+_AD_GENERATORS = np.stack([np.zeros((6, 6))] * 6)
+for _i in range(6):
+    _AD_GENERATORS[_i] = small_adjoint(np.eye(6)[_i])
+del _i
+
+
+def _expected_ad_ad(cov: np.ndarray) -> np.ndarray:
+    """E[ad(x) ad(x)] for x ~ N(0, cov) (Barfoot's <<cov>>): sum_ij cov_ij G_i G_j."""
+    weighted = np.tensordot(cov, _AD_GENERATORS, axes=(0, 0))       # [j] = sum_i cov_ij G_i
+    return np.matmul(weighted, _AD_GENERATORS).sum(axis=0)
+
+
+def _expected_ad_cov_ad(cov_x: np.ndarray, cov_y: np.ndarray) -> np.ndarray:
+    """E[ad(x) y y^T ad(x)^T] for independent x ~ N(0, cov_x), y ~ N(0, cov_y):
+    sum_ij cov_x_ij G_i cov_y G_j^T."""
+    weighted = np.tensordot(cov_x, _AD_GENERATORS @ cov_y, axes=(0, 0))  # [j] = sum_i ...
+    # sum_j weighted_j G_j^T as one (6, 36) @ (36, 6) product.
+    left = weighted.transpose(1, 0, 2).reshape(6, 36)
+    right = _AD_GENERATORS.transpose(0, 2, 1).reshape(36, 6)
+    return left @ right
+
+
+def compose_uncertain(T1, cov1, T2, cov2, order: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Compound two independent uncertain poses: (T1 @ T2, cov), right perturbation.
+
+    Inputs: T1 = T1_bar exp(a), a ~ N(0, cov1); T2 = T2_bar exp(b), b ~ N(0, cov2); covariances
+    6x6 of [rho; phi] [m, rad]. Output: T1 T2 = (T1_bar T2_bar) exp(xi), xi ~ N(0, cov).
+
+    Derivation (Barfoot and Furgale 2014, IEEE T-RO 30(3), converted from their left
+    perturbation to the right one):
+        T1_bar exp(a) T2_bar exp(b) = T1_bar T2_bar [T2_bar^-1 exp(a) T2_bar] exp(b)
+                                    = T1_bar T2_bar exp(x) exp(y),
+        x = Ad(T2_bar^-1) a ~ N(0, Sx = Ad(T2_bar^-1) cov1 Ad(T2_bar^-1)^T),  y = b, Sy = cov2.
+    So xi = log(exp(x) exp(y)) = x + y + ad(x) y / 2 + ad(x)^2 y / 12 + ad(y)^2 x / 12 + ...
+    (Baker-Campbell-Hausdorff). With x, y independent and zero mean, E[xi xi^T] to 4th order
+    in the noise is
+        order 2:  Sx + Sy
+        order 4:  Sx + Sy + (A_x Sy + Sy A_x^T + A_y Sx + Sx A_y^T) / 12 + B / 4,
+        A_x = E[ad(x) ad(x)],  A_y = E[ad(y) ad(y)],  B = E[ad(x) Sy ad(x)^T],
+    the same formula as Barfoot and Furgale's eq. for the left case (their <<.>> operators
+    are these expectations), only with the roles of the factors placed as above. The
+    expectations are evaluated exactly from the generators of ad (no block bookkeeping).
+    """
+    if order not in (2, 4):
+        raise ValueError(f"order must be 2 or 4, got {order!r}")
+    T1 = _as_transform(T1, "T1")
+    T2 = _as_transform(T2, "T2")
+    if T1.shape != (4, 4) or T2.shape != (4, 4):
+        raise ValueError(f"T1 and T2 must be single 4x4 poses, got {T1.shape} and {T2.shape}")
+    cov1 = _as_covariance(cov1, "cov1")
+    cov2 = _as_covariance(cov2, "cov2")
+    A = _adjoint(_inverse(T2))
+    cov_x = A @ cov1 @ A.T
+    cov = cov_x + cov2
+    if order == 4:
+        A_x = _expected_ad_ad(cov_x)
+        A_y = _expected_ad_ad(cov2)
+        fourth = (A_x @ cov2 + cov2 @ A_x.T + A_y @ cov_x + cov_x @ A_y.T) / 12.0 \
+            + _expected_ad_cov_ad(cov_x, cov2) / 4.0
+        cov = cov + fourth
+    return T1 @ T2, 0.5 * (cov + cov.T)
+
+
+def compose_uncertain_chain(poses_and_covs: Sequence[tuple[np.ndarray, np.ndarray]],
+                            order: int = 4) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Accumulate a trajectory of independent uncertain relative poses.
+
+    poses_and_covs: [(T_01, cov_01), (T_12, cov_12), ...], each T_k-1,k (4, 4) with the
+    covariance (6, 6) of its right perturbation. Returns [(T_01, cov_01), (T_02, cov_02), ...]
+    of the same length: T_0k = T_01 ... T_k-1,k and the covariance of its right perturbation
+    (frame k), compounded step by step with compose_uncertain(order). An empty input gives [].
+    """
+    if order not in (2, 4):
+        raise ValueError(f"order must be 2 or 4, got {order!r}")
+    out: list[tuple[np.ndarray, np.ndarray]] = []
+    for k, item in enumerate(poses_and_covs):
+        try:
+            T, cov = item
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"poses_and_covs[{k}] must be a (T, cov) pair") from exc
+        if not out:
+            T = _as_transform(T, f"poses_and_covs[{k}] T")
+            if T.shape != (4, 4):
+                raise ValueError(f"poses_and_covs[{k}] T must be 4x4, got {T.shape}")
+            out.append((T.copy(), _as_covariance(cov, f"poses_and_covs[{k}] cov")))
+            continue
+        T_prev, cov_prev = out[-1]
+        try:
+            out.append(compose_uncertain(T_prev, cov_prev, T, cov, order=order))
+        except ValueError as exc:
+            raise ValueError(f"poses_and_covs[{k}]: {exc}") from exc
+    return out
