@@ -1,0 +1,186 @@
+"""ICPConfig: every setting of the ICP chain (crop, sampling, normals, point-to-plane ICP).
+
+One dataclass read by the node (ROS parameters `icp.*`), the replay tool, training and the
+benchmarks, so that all of them register scans the same way. Defaults follow the paper's
+setup (after Landry et al. 2019): 2048 random points, normals from the 10 nearest points of
+the full cloud, point-to-plane ICP.
+
+YAML shapes accepted by `ICPConfig.from_yaml` (and `from_mapping`):
+
+- flat: ``{min_range: 1.0, num_samples: 2048, ...}``
+- sectioned: ``{icp: {min_range: 1.0, ...}, other_section: ...}`` (only `icp` is read)
+- the node's ROS 2 parameter file:
+  ``covariance_node: {ros__parameters: {icp: {min_range: 1.0, ...}, ...}}``
+  (nested under `icp`, or as dotted names ``icp.min_range`` directly under ros__parameters)
+
+Unknown keys raise ValueError naming the key; `to_dict` gives the flat mapping to write next
+to results.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import yaml
+
+ROS_PARAMETERS_KEY = "ros__parameters"
+SECTION_KEY = "icp"
+
+
+@dataclass(frozen=True)
+class ICPConfig:
+    """Settings of the ICP chain. Units: metres, points, iterations.
+
+    Attributes:
+        min_range: points closer than this to the sensor origin are discarded [m].
+        max_range: points farther than this from the sensor origin are discarded [m].
+        num_samples: points drawn at random, without replacement, from each cropped scan;
+            a scan with fewer keeps them all [points].
+        normal_neighbours: nearest points of the full cropped cloud (the sample itself
+            included) whose covariance gives each sample's normal [points], >= 3.
+        normal_max_radius: neighbours farther than this from the sample are not used for its
+            normal; a sample left with fewer than 3 is dropped [m]. inf (default) keeps all
+            normal_neighbours, as libpointmatcher's default.
+        max_correspondence_distance: a reading point is matched to its nearest reference
+            sample only when closer than this [m].
+        max_iterations: maximum number of Gauss-Newton iterations [-].
+        relative_fitness: ICP has converged when the fitness (matched fraction of the
+            reading) changes by less than this fraction of its previous value [-] ...
+        relative_rmse: ... and the inlier point-to-plane RMSE changes by less than this
+            fraction of its previous value [-] (both must hold).
+        min_correspondences: fewer correspondences than this, at any iteration, make the
+            registration fail with ValueError [correspondences], >= 7 (6 unknowns plus one
+            degree of freedom for the residual variance).
+        sensor_noise_std: isotropic standard deviation of each point, the sensor noise of
+            the Censi covariance [m].
+        seed: seed of the random sampling, for callers that make their generator from the
+            config (`numpy.random.default_rng(config.seed)`) [-].
+    """
+
+    min_range: float = 1.0
+    max_range: float = 100.0
+    num_samples: int = 2048
+    normal_neighbours: int = 10
+    normal_max_radius: float = math.inf
+    max_correspondence_distance: float = 1.0
+    max_iterations: int = 50
+    relative_fitness: float = 1e-6
+    relative_rmse: float = 1e-6
+    min_correspondences: int = 50
+    sensor_noise_std: float = 0.02
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value, integer = getattr(self, f.name), f.type == "int"
+            if (isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real)
+                    or (integer and not (isinstance(value, numbers.Integral) or float(value).is_integer()))):
+                raise ValueError(f"ICPConfig.{f.name} must be {'an integer' if integer else 'a number'}, "
+                                 f"got {value!r}")
+            if integer:
+                object.__setattr__(self, f.name, int(value))
+            else:
+                object.__setattr__(self, f.name, float(value))
+                if math.isnan(getattr(self, f.name)):
+                    raise ValueError(f"ICPConfig.{f.name} is NaN")
+        if not 0.0 <= self.min_range < self.max_range:
+            raise ValueError(f"ICPConfig needs 0 <= min_range < max_range, got "
+                             f"min_range={self.min_range}, max_range={self.max_range}")
+        _at_least(self, "num_samples", 7)
+        _at_least(self, "normal_neighbours", 3)
+        _at_least(self, "max_iterations", 1)
+        _at_least(self, "min_correspondences", 7)
+        _at_least(self, "seed", 0)
+        _at_least(self, "relative_fitness", 0.0)
+        _at_least(self, "relative_rmse", 0.0)
+        for name in ("normal_max_radius", "max_correspondence_distance", "sensor_noise_std"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"ICPConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("max_correspondence_distance", "sensor_noise_std", "max_range"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"ICPConfig.{name} must be finite, got {getattr(self, name)}")
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> "ICPConfig":
+        """An ICPConfig from a flat mapping of field names; missing fields keep their
+        defaults, unknown keys raise ValueError naming them."""
+        if not isinstance(values, Mapping):
+            raise ValueError(f"ICP settings must be a mapping, got {type(values).__name__}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(str(k) for k in values if k not in names)
+        if unknown:
+            raise ValueError(f"unknown ICP setting(s) {unknown}; known: {sorted(names)}")
+        return cls(**dict(values))
+
+    @classmethod
+    def from_mapping(cls, document: Mapping[str, Any]) -> "ICPConfig":
+        """An ICPConfig from a parsed YAML document of any accepted shape (module docstring)."""
+        return cls.from_dict(_icp_section(document))
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> "ICPConfig":
+        """An ICPConfig from a YAML file: flat, with an `icp:` section, or a ROS 2 parameter
+        file whose node has `ros__parameters: {icp: {...}}`."""
+        path = Path(path)
+        try:
+            document = yaml.safe_load(path.read_text())
+        except (OSError, yaml.YAMLError) as error:
+            raise ValueError(f"cannot read ICP settings from {path}: {error}") from error
+        if document is None:
+            document = {}
+        try:
+            return cls.from_mapping(document)
+        except ValueError as error:
+            raise ValueError(f"{path}: {error}") from error
+
+    def to_dict(self) -> dict[str, Any]:
+        """Flat mapping of every field (YAML/JSON-writable; `from_dict` reads it back)."""
+        return dataclasses.asdict(self)
+
+
+def _at_least(config: ICPConfig, name: str, minimum) -> None:
+    if getattr(config, name) < minimum:
+        raise ValueError(f"ICPConfig.{name} must be >= {minimum}, got {getattr(config, name)}")
+
+
+def _icp_section(document: Mapping[str, Any]) -> Mapping[str, Any]:
+    """The flat field mapping inside any accepted document shape."""
+    if not isinstance(document, Mapping):
+        raise ValueError(f"ICP settings must be a mapping, got {type(document).__name__}")
+    if SECTION_KEY in document:
+        return _section(document[SECTION_KEY], SECTION_KEY)
+    nodes = {name: body[ROS_PARAMETERS_KEY] for name, body in document.items()
+             if isinstance(body, Mapping) and ROS_PARAMETERS_KEY in body}
+    if not nodes:
+        return document
+    with_icp = {}
+    for name, parameters in nodes.items():
+        if not isinstance(parameters, Mapping):
+            raise ValueError(f"{name}.{ROS_PARAMETERS_KEY} must be a mapping")
+        dotted = {k[len(SECTION_KEY) + 1:]: v for k, v in parameters.items()
+                  if isinstance(k, str) and k.startswith(SECTION_KEY + ".")}
+        if SECTION_KEY in parameters or dotted:
+            nested = dict(_section(parameters.get(SECTION_KEY, {}), f"{name}.{ROS_PARAMETERS_KEY}.icp"))
+            both = sorted(set(nested) & set(dotted))
+            if both:
+                raise ValueError(f"{name}.{ROS_PARAMETERS_KEY} sets icp setting(s) {both} twice")
+            with_icp[name] = {**nested, **dotted}
+    if len(with_icp) > 1:
+        raise ValueError(f"several nodes have icp parameters: {sorted(with_icp)}")
+    if not with_icp:
+        raise ValueError(f"ROS parameter file has no {SECTION_KEY} parameters "
+                         f"(nodes: {sorted(nodes)})")
+    return next(iter(with_icp.values()))
+
+
+def _section(section: Any, where: str) -> Mapping[str, Any]:
+    if section is None:
+        return {}
+    if not isinstance(section, Mapping):
+        raise ValueError(f"{where} must be a mapping, got {type(section).__name__}")
+    return section

@@ -1,0 +1,366 @@
+"""The ICP chain of dbicp_ros: `prepare_scan` once per scan, `register` per pair.
+
+Paper setup (Deep Bayesian ICP, after Landry et al. 2019): range crop, 2048 random points,
+normals from the 10 nearest points of the full cropped cloud, point-to-plane ICP of the
+reading (scan i+1) to the reference (scan i). The node prepares each scan once and uses it
+as the reading now and as the reference at the next scan.
+
+Conventions (docs/architecture.md): `T_hat` maps reading points into the reference frame;
+the registration error is xi = log(T_hat^-1 T)^vee = [rho; phi], a right perturbation
+(T = T_hat exp(xi)) in the reading frame, metres and radians.
+
+Point-to-plane Gauss-Newton. For a reading point p matched to the reference sample q with
+unit normal n, the residual at T_hat exp(xi) is r = n . (T_hat exp(xi) p - q), and
+
+    dr/dxi at xi = 0:  J = n^T R_hat [I, -hat(p)] = [m^T, (p x m)^T],  m = R_hat^T n.
+
+Each iteration matches every reading point to its nearest reference sample closer than
+max_correspondence_distance, solves (J^T J) delta = -J^T r (pseudo-inverse: directions the
+data do not constrain are left unchanged), sets T_hat <- T_hat exp(delta), and matches
+again. It stops when the fitness and the inlier RMSE both change by less than their
+relative tolerances (converged True), or, with converged False, after max_iterations or
+when the correspondences of two iterations ago recur: the estimate then alternates between
+two nearby solutions (microns to a few millimetres apart) that the tolerances never
+separate, further iterations would only repeat them, and the one with the lower inlier
+RMSE is returned.
+
+Implemented in numpy with scipy's cKDTree; correspondences are re-queried only for the
+reading points whose match could have changed (`_NearestReference`, exact), which saves a
+third of the ICP time. Open3D's legacy point-to-plane ICP reaches the same T_hat (1e-9)
+at a similar speed (2048 + 2048 points: 4-9 ms both, on 2 shared cores) but reports no
+iteration count, updates on the left, and runs a 2-cycle to max_iterations.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from dbicp_ros import se3
+from dbicp_ros.registration import preprocess
+from dbicp_ros.registration.config import ICPConfig
+
+# Gauss-Newton steps ignore the directions whose information is below this fraction of the
+# largest eigenvalue of J^T J (numerically unconstrained: a corridor's axis).
+STEP_RCOND = 1e-12
+# Correspondence queries reach this multiple of max_correspondence_distance, so that points
+# without a match need no new query until they have moved by the difference.
+SEARCH_SLACK = 1.5
+# Tolerance on |normal| = 1 when a PreparedScan is checked.
+UNIT_TOL = 1e-6
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedScan:
+    """A scan ready for ICP, sensor frame, metres.
+
+    Attributes:
+        points: (M, 3) the sampled points.
+        normals: (M, 3) unit normals at the samples, from the normal_neighbours nearest
+            points of the full cropped cloud, oriented towards the sensor origin.
+        indices: (M,) indices of the samples in the input cloud of `prepare_scan`.
+        num_cropped: points left by the range crop (the cloud the normals come from);
+            M < num_samples tells that the scan had fewer points than asked for (or that
+            samples with degenerate neighbourhoods were dropped).
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    indices: np.ndarray
+    num_cropped: int
+
+    def __post_init__(self) -> None:
+        points = np.asarray(self.points, dtype=np.float64)
+        normals = np.asarray(self.normals, dtype=np.float64)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"PreparedScan.points must have shape (M, 3), got {points.shape}")
+        if normals.shape != points.shape:
+            raise ValueError(f"PreparedScan.normals must have the shape of points {points.shape}, "
+                             f"got {normals.shape}")
+        if not (np.isfinite(points).all() and np.isfinite(normals).all()):
+            raise ValueError("PreparedScan points or normals are not finite")
+        if len(normals) and np.abs(np.einsum("ij,ij->i", normals, normals) - 1.0).max() > UNIT_TOL:
+            raise ValueError("PreparedScan.normals must be unit vectors")
+        object.__setattr__(self, "points", points)
+        object.__setattr__(self, "normals", normals)
+        object.__setattr__(self, "indices", np.asarray(self.indices, dtype=np.int64).reshape(-1))
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+@dataclass(frozen=True, eq=False)
+class RegistrationResult:
+    """Result of `register`. Frames: reading = scan i+1, reference = scan i; metres.
+
+    Attributes:
+        T_hat: (4, 4) maps reading points into the reference frame.
+        T_init: (4, 4) the initial guess ICP started from.
+        fitness: fraction of the reading points matched at T_hat [-].
+        inlier_rmse: sqrt(mean r^2) of the point-to-plane residuals at T_hat [m].
+        num_iterations: Gauss-Newton iterations done [-].
+        converged: the tolerances were met before max_iterations.
+        reading_points: (M, 3) the reading's samples (reading frame), exactly as the
+            network reads them.
+        reference_points: (K, 3) the reference's samples (reference frame).
+        reading_inliers: (C, 3) matched reading points at T_hat, reading frame (p).
+        reference_inliers: (C, 3) their reference matches, reference frame (q).
+        reference_inlier_normals: (C, 3) unit normals at q, reference frame (n).
+        information: (6, 6) Gauss-Newton information J^T J of the residuals
+            r = n . (T_hat exp(xi) p - q) w.r.t. xi = [rho; phi] at 0 [1, m; m, m^2].
+        residual_variance: sum r^2 / (C - 6) [m^2].
+    """
+
+    T_hat: np.ndarray
+    T_init: np.ndarray
+    fitness: float
+    inlier_rmse: float
+    num_iterations: int
+    converged: bool
+    reading_points: np.ndarray
+    reference_points: np.ndarray
+    reading_inliers: np.ndarray
+    reference_inliers: np.ndarray
+    reference_inlier_normals: np.ndarray
+    information: np.ndarray
+    residual_variance: float
+
+    @property
+    def num_correspondences(self) -> int:
+        return len(self.reading_inliers)
+
+
+def prepare_scan(points_full: np.ndarray, config: ICPConfig, rng: np.random.Generator | int,
+                 timings: dict | None = None) -> PreparedScan:
+    """Crop, sample and estimate normals of one scan (sensor frame, metres).
+
+    points_full: (N, 3) finite points. rng: the generator of the random sampling (an int
+    seeds a new one). timings: if given, receives the wall time of the stages "crop",
+    "sample" and "normals" in milliseconds. Raises ValueError for a malformed or non-finite
+    cloud, fewer than normal_neighbours points left by the crop, or fewer than
+    min_correspondences samples."""
+    clock = _StageClock(timings)
+    points = np.asarray(points_full, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points_full must have shape (N, 3), got {points.shape}")
+    if not np.isfinite(points).all():
+        raise ValueError(f"points_full has {int((~np.isfinite(points).all(axis=1)).sum())} "
+                         f"non-finite points")
+    rng = _generator(rng)
+    kept = preprocess.crop_indices(points, config.min_range, config.max_range)
+    if len(kept) < config.normal_neighbours:
+        raise ValueError(f"{len(kept)} of {len(points)} points lie in the range "
+                         f"[{config.min_range}, {config.max_range}] m, fewer than "
+                         f"normal_neighbours={config.normal_neighbours}")
+    cloud = np.ascontiguousarray(points.take(kept, axis=0))
+    clock.lap("crop")
+    samples = preprocess.sample_indices(len(cloud), config.num_samples, rng)
+    clock.lap("sample")
+    neighbours, valid = preprocess.neighbourhoods(cloud, samples, config.normal_neighbours,
+                                                  config.normal_max_radius)
+    normals, ok = preprocess.normals_from_neighbourhoods(cloud[neighbours],
+                                                         None if valid.all() else valid)
+    if not ok.all():
+        samples, normals = samples[ok], normals[ok]
+    if len(samples) < config.min_correspondences:
+        raise ValueError(f"only {len(samples)} samples have a normal, fewer than "
+                         f"min_correspondences={config.min_correspondences}")
+    sample_points = cloud[samples]
+    normals = preprocess.orient_towards_origin(sample_points, normals)
+    clock.lap("normals")
+    return PreparedScan(sample_points, normals, kept[samples], len(cloud))
+
+
+def register(reading: PreparedScan, reference: PreparedScan, T_init: np.ndarray,
+             config: ICPConfig) -> RegistrationResult:
+    """Point-to-plane ICP of `reading` (scan i+1) to `reference` (scan i) from `T_init`.
+
+    Returns the RegistrationResult at T_hat (final correspondences, information, residual
+    variance). Raises ValueError when a scan is not a PreparedScan or has fewer points than
+    min_correspondences, T_init is not a finite rigid transform, an iteration has fewer
+    than min_correspondences matches, or the estimate stops being finite."""
+    for name, scan in (("reading", reading), ("reference", reference)):
+        if not isinstance(scan, PreparedScan):
+            raise ValueError(f"{name} must be a PreparedScan, got {type(scan).__name__}")
+        if len(scan) < config.min_correspondences:
+            raise ValueError(f"{name} has {len(scan)} points, fewer than "
+                             f"min_correspondences={config.min_correspondences}")
+    T_init = _rigid(T_init)
+    nearest = _NearestReference(reference.points, config.max_correspondence_distance)
+    T_hat = T_init.copy()
+    match = _match(reading, reference, nearest, T_hat, config, 0)
+    previous = None
+    converged = cycling = False
+    iteration = 0
+    while iteration < config.max_iterations and not (converged or cycling):
+        iteration += 1
+        T_previous, T_hat = T_hat, T_hat @ se3.exp(_gauss_newton_step(match))
+        if not np.isfinite(T_hat).all():
+            raise ValueError(f"ICP diverged: T_hat is not finite after iteration {iteration}")
+        before_previous, previous = previous, match
+        match = _match(reading, reference, nearest, T_hat, config, iteration)
+        converged = (_small_change(match.fitness, previous.fitness, config.relative_fitness)
+                     and _small_change(match.rmse, previous.rmse, config.relative_rmse))
+        cycling = before_previous is not None and _same_pairs(match, before_previous)
+        if cycling and previous.rmse < match.rmse:
+            T_hat, match = T_previous, previous
+    count = len(match.residuals)
+    information = match.jacobian.T @ match.jacobian
+    residual_variance = float(match.residuals @ match.residuals) / (count - 6)
+    if not (np.isfinite(information).all() and np.isfinite(residual_variance)):
+        raise ValueError("ICP information or residual variance is not finite")
+    return RegistrationResult(
+        T_hat=T_hat, T_init=T_init, fitness=match.fitness, inlier_rmse=match.rmse,
+        num_iterations=iteration, converged=converged,
+        reading_points=reading.points, reference_points=reference.points,
+        reading_inliers=reading.points[match.reading_index],
+        reference_inliers=reference.points[match.reference_index],
+        reference_inlier_normals=reference.normals[match.reference_index],
+        information=0.5 * (information + information.T), residual_variance=residual_variance)
+
+
+def point_to_plane_jacobian(T_hat: np.ndarray, reading_inliers: np.ndarray,
+                            reference_normals: np.ndarray) -> np.ndarray:
+    """Rows J_k = n_k^T R_hat [I, -hat(p_k)] = [m_k, p_k x m_k], m_k = R_hat^T n_k (C, 6):
+    d r_k / d xi of r_k = n_k . (T_hat exp(xi) p_k - q_k) at xi = 0."""
+    m = reference_normals @ T_hat[:3, :3]
+    return np.concatenate([m, np.cross(reading_inliers, m)], axis=1)
+
+
+def point_to_plane_residuals(T_hat: np.ndarray, reading_inliers: np.ndarray,
+                             reference_inliers: np.ndarray, reference_normals: np.ndarray) -> np.ndarray:
+    """r_k = n_k . (T_hat p_k - q_k) (C,) [m]."""
+    moved = reading_inliers @ T_hat[:3, :3].T + T_hat[:3, 3]
+    return np.einsum("ij,ij->i", reference_normals, moved - reference_inliers)
+
+
+@dataclass(frozen=True, eq=False)
+class _Match:
+    """Correspondences at one T_hat with their residuals and Jacobian rows."""
+
+    reading_index: np.ndarray
+    reference_index: np.ndarray
+    residuals: np.ndarray
+    jacobian: np.ndarray
+    fitness: float
+    rmse: float
+
+
+class _NearestReference:
+    """Nearest reference sample of each moved reading point, exactly as a fresh k-d tree
+    query would give it, re-querying only the points whose match the motion since their
+    last query could have changed.
+
+    A query (k = 2, out to SEARCH_SLACK x max_correspondence_distance) gives a point's
+    nearest sample at d1 and a lower bound d2 on the distance of every other sample. Moved
+    by s since then, the point is still nearest to the same sample while d1 + 2 s < d2 (the
+    triangle inequality); a point with no sample within the search radius R still has none
+    within max_correspondence_distance while R - s >= max_correspondence_distance. Near
+    convergence the points move by microns and almost no query is repeated."""
+
+    def __init__(self, reference_points: np.ndarray, max_distance: float) -> None:
+        self.tree = cKDTree(reference_points)
+        self.reference_points = reference_points
+        self.max_distance = max_distance
+        self.search_radius = SEARCH_SLACK * max_distance
+        self.queried_at: np.ndarray | None = None
+        self.nearest = self.first = self.others = None
+
+    def match(self, moved: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(reading indices, their reference indices) of the points whose nearest sample is
+        closer than max_distance."""
+        if self.queried_at is None:
+            count = len(moved)
+            self.queried_at = np.empty_like(moved)
+            self.nearest = np.empty(count, dtype=np.int64)
+            self.first, self.others = np.empty(count), np.empty(count)
+            stale = np.arange(count)
+        else:
+            shift = np.sqrt(np.einsum("ij,ij->i", moved - self.queried_at, moved - self.queried_at))
+            found = np.isfinite(self.first)
+            stale = np.flatnonzero(np.where(found, self.first + 2.0 * shift >= self.others,
+                                            self.search_radius - shift < self.max_distance))
+        if len(stale):
+            distances, nearest = self.tree.query(moved[stale], k=2, distance_upper_bound=self.search_radius)
+            self.queried_at[stale] = moved[stale]
+            self.nearest[stale] = nearest[:, 0]
+            self.first[stale] = distances[:, 0]
+            self.others[stale] = np.minimum(distances[:, 1], self.search_radius)
+        found = np.flatnonzero(np.isfinite(self.first))
+        offsets = moved[found] - self.reference_points[self.nearest[found]]
+        close = np.einsum("ij,ij->i", offsets, offsets) < self.max_distance * self.max_distance
+        reading_index = found[close]
+        return reading_index, self.nearest[reading_index]
+
+
+def _match(reading: PreparedScan, reference: PreparedScan, nearest: _NearestReference,
+           T_hat: np.ndarray, config: ICPConfig, iteration: int) -> _Match:
+    moved = reading.points @ T_hat[:3, :3].T + T_hat[:3, 3]
+    reading_index, reference_index = nearest.match(moved)
+    if len(reading_index) < config.min_correspondences:
+        raise ValueError(f"ICP found {len(reading_index)} correspondences closer than "
+                         f"{config.max_correspondence_distance} m at iteration {iteration}, fewer "
+                         f"than min_correspondences={config.min_correspondences}")
+    normals = reference.normals[reference_index]
+    inliers = reading.points[reading_index]
+    residuals = point_to_plane_residuals(T_hat, inliers, reference.points[reference_index], normals)
+    jacobian = point_to_plane_jacobian(T_hat, inliers, normals)
+    return _Match(reading_index, reference_index, residuals, jacobian,
+                  fitness=len(reading_index) / len(reading),
+                  rmse=float(np.sqrt(residuals @ residuals / len(residuals))))
+
+
+def _gauss_newton_step(match: _Match) -> np.ndarray:
+    """delta minimising |r + J delta|^2, by the pseudo-inverse of J^T J (STEP_RCOND)."""
+    J, r = match.jacobian, match.residuals
+    eigenvalues, eigenvectors = np.linalg.eigh(J.T @ J)
+    keep = eigenvalues > STEP_RCOND * eigenvalues[-1]
+    projected = eigenvectors[:, keep].T @ (J.T @ r)
+    return -(eigenvectors[:, keep] @ (projected / eigenvalues[keep]))
+
+
+def _same_pairs(a: _Match, b: _Match) -> bool:
+    return (np.array_equal(a.reading_index, b.reading_index)
+            and np.array_equal(a.reference_index, b.reference_index))
+
+
+def _small_change(new: float, old: float, tolerance: float) -> bool:
+    return abs(new - old) <= tolerance * abs(old)
+
+
+def _rigid(T_init) -> np.ndarray:
+    try:
+        T = np.array(T_init, dtype=np.float64)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"T_init must be a 4x4 numeric array: {error}") from error
+    if T.shape != (4, 4):
+        raise ValueError(f"T_init must have shape (4, 4), got {T.shape}")
+    try:
+        se3.inverse(T)
+    except ValueError as error:
+        raise ValueError(f"T_init is not a rigid transform: {error}") from error
+    return T
+
+
+class _StageClock:
+    """Writes the milliseconds since the previous lap into `timings[stage]` (if any)."""
+
+    def __init__(self, timings: dict | None) -> None:
+        self.timings = timings
+        self.last = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        if self.timings is not None:
+            now = time.perf_counter()
+            self.timings[stage] = 1e3 * (now - self.last)
+            self.last = now
+
+
+def _generator(rng) -> np.random.Generator:
+    if isinstance(rng, np.random.Generator):
+        return rng
+    if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool):
+        return np.random.default_rng(int(rng))
+    raise ValueError(f"rng must be a numpy.random.Generator or an integer seed, got {type(rng).__name__}")
