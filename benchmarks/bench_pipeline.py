@@ -1,0 +1,207 @@
+"""Per-scan latency of covariance_node's pipeline on 120k-point scans, printed as JSON.
+
+The scans are simulated HDL-64E sweeps of a street (dbicp_ros.sim, about 120k returns,
+with motion distortion as a real unrectified sensor gives), encoded once as PointCloud2
+(x, y, z, intensity float32, ring uint16, time float32, like a Velodyne driver). Each scan
+then goes through exactly what the node's callback runs:
+
+    decode         dbicp_ros.pointcloud2.read_xyz
+    crop_sampling  range crop and seeded random sampling   (inside prepare_scan)
+    normals        k-d tree of the cropped cloud, 10-NN, normals at the samples (inside prepare_scan)
+    preprocess     the whole prepare_scan (crop_sampling + normals + copies and checks)
+    icp            register (point-to-plane ICP)
+    covariance     the covariance estimator (--covariance-source)
+    integration    extrinsic, 4th-order compounding, twist
+    publish        Odometry + PoseWithCovarianceStamped built and published with rclpy,
+                   once on topics no one subscribes to (publish_no_subscriber) and once on
+                   topics a subscriber of this process reads (publish, used in the total)
+    total          decode + preprocess + icp + covariance + integration + publish
+
+crop_sampling and normals are measured by timing the preprocess functions that prepare_scan
+calls (the real chain runs; nothing is re-implemented here). Reported per stage: median,
+p99 and mean in milliseconds over the timed scans (after --warmup scans).
+
+    .venv/bin/python benchmarks/bench_pipeline.py [--scans 100] [--covariance-source hessian]
+"""
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import platform
+import time
+
+import numpy as np
+
+TARGET_MEDIAN_MS = 30.0
+
+
+def simulated_scans(count: int, seed: int) -> tuple[list[np.ndarray], list[dict], np.ndarray]:
+    """HDL-64E sweeps of a street: (xyz list, extra-field list, stamps)."""
+    from dbicp_ros.sim import SENSORS, make_trajectory, make_world, simulate_sweep
+
+    world = make_world("street", seed=seed, length=max(200.0, 1.5 * count + 100.0))
+    rng = np.random.default_rng(seed)
+    trajectory = make_trajectory(world, count, rng, speed_range=(5.0, 12.0))
+    xyz, extra = [], []
+    for T, stamp in zip(trajectory.poses, trajectory.stamps):
+        sweep = simulate_sweep(world, SENSORS["hdl64"], T, rng, trajectory.pose_at, stamp)
+        xyz.append(sweep.points)
+        extra.append({"intensity": sweep.intensity, "ring": sweep.ring, "time": sweep.time})
+    return xyz, extra, trajectory.stamps
+
+
+class StageClock:
+    """Accumulates the time spent in wrapped functions, per stage, for the current scan."""
+
+    def __init__(self):
+        self.current: dict[str, float] = {}
+
+    def wrap(self, stage: str, function):
+        @functools.wraps(function)
+        def timed(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return function(*args, **kwargs)
+            finally:
+                self.current[stage] = self.current.get(stage, 0.0) + 1e3 * (time.perf_counter() - start)
+        return timed
+
+
+def instrument_preprocess(clock: StageClock) -> None:
+    """Time the preprocess functions prepare_scan calls (module attributes, so the real
+    prepare_scan runs unchanged through the wrappers)."""
+    from dbicp_ros.registration import preprocess
+
+    for name, stage in (("crop_indices", "crop_sampling"), ("sample_indices", "crop_sampling"),
+                        ("neighbourhoods", "normals"), ("normals_from_neighbourhoods", "normals"),
+                        ("orient_towards_origin", "normals")):
+        setattr(preprocess, name, clock.wrap(stage, getattr(preprocess, name)))
+
+
+def summary(values: list[float]) -> dict:
+    array = np.asarray(values)
+    return {"median": round(float(np.median(array)), 3), "p99": round(float(np.percentile(array, 99)), 3),
+            "mean": round(float(array.mean()), 3)}
+
+
+def run(args) -> dict:
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    import rclpy
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from nav_msgs.msg import Odometry
+    from std_msgs.msg import Header
+
+    from dbicp_ros.covariance.estimators import make_covariance_estimator
+    from dbicp_ros.odometry import LidarOdometry
+    from dbicp_ros.pointcloud2 import create_cloud, read_xyz
+    from dbicp_ros.registration import ICPConfig
+    from dbicp_ros.ros_conversions import (make_odometry_msg, make_pose_with_covariance_stamped,
+                                           seconds_to_stamp)
+
+    count = args.warmup + args.scans + 1
+    xyz, extra, stamps = simulated_scans(count, args.seed)
+    clouds = [create_cloud(Header(stamp=seconds_to_stamp(s), frame_id="velodyne"), p, e)
+              for p, e, s in zip(xyz, extra, stamps)]
+
+    clock = StageClock()
+    instrument_preprocess(clock)
+    config = ICPConfig.from_yaml(args.config) if args.config else ICPConfig()
+    params = {"hessian": {}, "censi": {"sensor_noise_std": config.sensor_noise_std},
+              "constant": {"std": [0.02, 0.02, 0.02, 0.002, 0.002, 0.002]}}[args.covariance_source]
+    odometry = LidarOdometry(config, make_covariance_estimator(args.covariance_source, **params))
+
+    rclpy.init(domain_id=args.domain_id)
+    node = rclpy.create_node("bench_pipeline")
+    publishers = {
+        "quiet": (node.create_publisher(Odometry, "bench/quiet/odom", 10),
+                  node.create_publisher(PoseWithCovarianceStamped, "bench/quiet/pose", 10)),
+        "heard": (node.create_publisher(Odometry, "bench/heard/odom", 10),
+                  node.create_publisher(PoseWithCovarianceStamped, "bench/heard/pose", 10)),
+    }
+    listener = rclpy.create_node("bench_pipeline_listener")
+    received = []
+    listener.create_subscription(Odometry, "bench/heard/odom", received.append, 10)
+    listener.create_subscription(PoseWithCovarianceStamped, "bench/heard/pose", received.append, 10)
+    deadline = time.monotonic() + 10.0
+    while publishers["heard"][0].get_subscription_count() < 1 and time.monotonic() < deadline:
+        rclpy.spin_once(listener, timeout_sec=0.05)
+
+    def publish(which: str, update) -> float:
+        start = time.perf_counter()
+        odom_publisher, pose_publisher = publishers[which]
+        odom_publisher.publish(make_odometry_msg(update.stamp, "odom", "base_link", update.T_odom_base,
+                                                 update.cov_odom_base, update.twist, update.cov_twist))
+        pose_publisher.publish(make_pose_with_covariance_stamped(update.stamp, "odom", update.T_odom_base,
+                                                                 update.cov_odom_base))
+        return 1e3 * (time.perf_counter() - start)
+
+    rows, points, iterations = [], [], []
+    try:
+        for k, cloud in enumerate(clouds):
+            clock.current = {}
+            start = time.perf_counter()
+            scan_points = read_xyz(cloud)
+            decode_ms = 1e3 * (time.perf_counter() - start)
+            update = odometry.process(scan_points, stamps[k])
+            if update is None:
+                if odometry.last_drop_reason is not None:
+                    raise RuntimeError(f"scan {k} dropped: {odometry.last_drop_detail}")
+                continue
+            quiet_ms = publish("quiet", update)
+            heard_ms = publish("heard", update)
+            stages = {"decode": decode_ms, **clock.current,
+                      **{stage: update.timings_ms[stage] for stage in ("preprocess", "covariance", "integration")},
+                      "icp": update.timings_ms["registration"],
+                      "publish_no_subscriber": quiet_ms, "publish": heard_ms}
+            stages["total"] = (decode_ms + update.timings_ms["total"] + heard_ms)
+            for _ in range(4):  # deliver to the subscriber, outside the timed region
+                rclpy.spin_once(listener, timeout_sec=0.0)
+            if k > args.warmup:
+                rows.append(stages)
+                points.append(len(scan_points))
+                iterations.append(update.result.num_iterations)
+    finally:
+        node.destroy_node()
+        listener.destroy_node()
+        rclpy.shutdown()
+
+    stage_names = ["decode", "crop_sampling", "normals", "preprocess", "icp", "covariance",
+                   "integration", "publish_no_subscriber", "publish", "total"]
+    stages_ms = {name: summary([row[name] for row in rows]) for name in stage_names}
+    return {
+        "benchmark": "bench_pipeline",
+        "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
+                    "python": platform.python_version()},
+        "sensor": "hdl64 (simulated street, motion distortion on)",
+        "scans_timed": len(rows), "warmup_scans": args.warmup,
+        "points_per_scan": {"median": int(np.median(points)), "min": int(np.min(points))},
+        "icp_iterations": {"median": float(np.median(iterations)), "max": int(np.max(iterations))},
+        "covariance_source": args.covariance_source,
+        "icp_config": {k: v if not isinstance(v, float) or np.isfinite(v) else str(v)
+                       for k, v in config.to_dict().items()},  # JSON has no Infinity
+        "stages_ms": stages_ms,
+        "target_median_total_ms": TARGET_MEDIAN_MS,
+        "meets_target": stages_ms["total"]["median"] < TARGET_MEDIAN_MS,
+        "subscriber_messages_received": len(received),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scans", type=int, default=100, help="timed scans")
+    parser.add_argument("--warmup", type=int, default=3, help="scans run before timing starts")
+    parser.add_argument("--covariance-source", default="hessian", choices=("hessian", "censi", "constant"))
+    parser.add_argument("--config", default="config/covariance_node.yaml",
+                        help="parameter file whose icp section sets the ICP chain ('' for defaults)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--domain-id", type=int, default=97, help="ROS_DOMAIN_ID of the publishing nodes")
+    args = parser.parse_args()
+    if args.scans < 1 or args.warmup < 0:
+        parser.error("--scans must be >= 1 and --warmup >= 0")
+    print(json.dumps(run(args), indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,57 @@
+# dbicp_ros covariance_node parameters (defaults). Units: metres, radians, seconds.
+#   covariance_node --ros-args --params-file config/covariance_node.yaml
+#   ros2 launch dbicp_ros covariance_node.launch.py
+# The `icp` section is also read by ICPConfig.from_yaml (replay, training, benchmarks), so the
+# node and the offline tools register scans with the same settings.
+covariance_node:
+  ros__parameters:
+    # Topics (`~` = the node's name: /covariance_node/odom).
+    points_topic: points
+    odom_topic: ~/odom
+    pose_topic: ~/pose
+    diagnostics_topic: /diagnostics
+    # Subscription of the scans: best_effort matches every LiDAR driver (sensor-data QoS);
+    # reliable only works with a reliable publisher. depth in messages.
+    points_qos:
+      reliability: best_effort
+      depth: 5
+
+    # Frames (REP 105): odom is the pose of base_frame at the first scan.
+    odom_frame: odom
+    base_frame: base_link
+    # Fixed extrinsic T_base_sensor: the sensor frame's pose in base_frame
+    # (URDF joint origin: xyz [m], rpy [rad], R = Rz(yaw) Ry(pitch) Rx(roll)).
+    base_to_sensor:
+      xyz: [0.0, 0.0, 0.0]
+      rpy: [0.0, 0.0, 0.0]
+
+    # Scans with fewer finite points are dropped.
+    min_points: 100
+    # Pose covariance compounding: 2 or 4 (Barfoot and Furgale 2014, 4th order).
+    compounding_order: 4
+
+    # Covariance of each registration xi = [rho; phi]: hessian | censi | constant
+    # (model: the learned network of a later release).
+    # censi uses icp.sensor_noise_std as the point noise.
+    covariance_source: hessian
+    # constant: standard deviations of [rho; phi] [m, m, m, rad, rad, rad].
+    constant_covariance_std: [0.02, 0.02, 0.02, 0.002, 0.002, 0.002]
+    # model (later release): network file and Monte-Carlo dropout samples.
+    model_path: ""
+    mc_samples: 20
+
+    # The ICP chain (dbicp_ros.registration.ICPConfig): range crop [m], random sampling,
+    # normals from the nearest neighbours of the full cropped cloud, point-to-plane ICP.
+    icp:
+      min_range: 1.0
+      max_range: 100.0
+      num_samples: 2048
+      normal_neighbours: 10
+      normal_max_radius: .inf     # [m] neighbours farther away are not used for a normal
+      max_correspondence_distance: 1.0
+      max_iterations: 50
+      relative_fitness: 1.0e-6
+      relative_rmse: 1.0e-6
+      min_correspondences: 50     # fewer make the registration fail (scan dropped)
+      sensor_noise_std: 0.02      # [m] point noise of the censi covariance
+      seed: 0

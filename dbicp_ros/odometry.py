@@ -1,0 +1,272 @@
+"""ROS-free LiDAR odometry: consecutive-scan ICP with propagated 6x6 covariances.
+
+Frames (REP 105): `odom` is the pose of `base_link` at the first scan; `base_link` is the
+robot; the scans are in the sensor frame, fixed on the robot at `T_base_sensor` (4x4, maps
+sensor points into base_link). Units: metres, radians, seconds.
+
+Per scan i+1 (the reading) against scan i (the reference), see `LidarOdometry.process`:
+
+- `T_hat` (sensor frame, maps scan i+1 into scan i) comes from point-to-plane ICP, started
+  at a constant-velocity guess: the last relative motion scaled by dt / dt_prev through the
+  se(3) log and exp (identity before the first registration).
+- `cov_rel_sensor` is the covariance of `xi = log(T_hat^-1 T)^vee = [rho; phi]` (right
+  perturbation, frame of scan i+1) from the covariance estimator.
+- The base-frame motion is `T_rel_base = T_bs T_hat T_bs^-1`; since
+  `T_bs T_hat exp(xi) T_bs^-1 = T_rel_base exp(Ad(T_bs) xi)`, its covariance is
+  `Ad(T_bs) cov Ad(T_bs)^T` (right perturbation, base frame of scan i+1).
+- The pose `T_odom_base` is compounded, `T_odom_base <- T_odom_base T_rel_base`, with
+  `se3.compose_uncertain` (2nd or 4th order, right perturbation, base frame).
+- The twist, in the child frame (base_link), is the constant body velocity that produces
+  the motion in dt: `twist = vee(log(T_rel_base)) / dt` ([v; w], m/s and rad/s). Since
+  `log(T_rel_base exp(xi)) = log(T_rel_base) + J_r^-1 xi + O(|xi|^2)`, its covariance is
+  `J_r^-1 cov_rel_base J_r^-T / dt^2` (J_r the right Jacobian at log(T_rel_base)); for the
+  small motions between scans J_r^-1 is close to identity and this is about cov / dt^2.
+
+Dropped scans: bad input (too few points, non-finite points or stamp, a stamp not after the
+reference's, a preprocessing or registration step that raises ValueError, a covariance that
+is not symmetric positive definite) is dropped with a reason and counted in `drop_counts`;
+`process` returns None and the state is left as it was (only the sampling generator has
+moved on). In particular the reference scan is KEPT: the next good scan registers across
+the gap to the last good one, with the constant-velocity guess scaled to the longer dt, so
+the pose chain never breaks and odometry resumes at the next good scan. (After stamps jump
+back, e.g. a bag replayed in a loop, every scan is older than the reference: `reset()`.)
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dbicp_ros import se3
+from dbicp_ros.covariance.estimators import CovarianceEstimate, ensure_spd
+from dbicp_ros.registration import ICPConfig, PreparedScan, RegistrationResult, prepare_scan, register
+
+DROP_INVALID_STAMP = "invalid_stamp"
+DROP_STAMP_NOT_INCREASING = "stamp_not_increasing"
+DROP_NON_FINITE_POINTS = "non_finite_points"
+DROP_TOO_FEW_POINTS = "too_few_points"
+DROP_PREPROCESS_FAILED = "preprocess_failed"
+DROP_REGISTRATION_FAILED = "registration_failed"
+DROP_COVARIANCE_INVALID = "covariance_invalid"
+DROP_REASONS = (DROP_INVALID_STAMP, DROP_STAMP_NOT_INCREASING, DROP_NON_FINITE_POINTS,
+                DROP_TOO_FEW_POINTS, DROP_PREPROCESS_FAILED, DROP_REGISTRATION_FAILED,
+                DROP_COVARIANCE_INVALID)
+
+
+@dataclass(frozen=True)
+class OdometryUpdate:
+    """The result of one registered scan (stamp seconds; poses 4x4; covariances 6x6 of the
+    right perturbation [rho; phi] in m and rad; twist [v; w] in m/s and rad/s).
+
+    Attributes:
+        stamp, dt: stamp of the reading scan and time since the reference scan (s).
+        T_rel_sensor, cov_rel_sensor: T_hat (scan i+1 -> scan i, sensor frame) and the
+            covariance of xi (frame of scan i+1).
+        T_rel_base, cov_rel_base: the same motion of base_link (base i+1 -> base i).
+        T_odom_base, cov_odom_base: accumulated pose of base_link in odom, covariance of
+            its right perturbation (base frame).
+        twist, cov_twist: body velocity in base_link (child frame) and its covariance
+            ((m/s)^2, (rad/s)^2).
+        covariance: the estimator's full output for this registration (sensor frame).
+        result: the RegistrationResult (T_init holds the constant-velocity guess).
+        timings_ms: wall time per stage (preprocess, registration, covariance,
+            integration, total), milliseconds.
+    """
+
+    stamp: float
+    dt: float
+    T_rel_sensor: np.ndarray
+    cov_rel_sensor: np.ndarray
+    T_rel_base: np.ndarray
+    cov_rel_base: np.ndarray
+    T_odom_base: np.ndarray
+    cov_odom_base: np.ndarray
+    twist: np.ndarray
+    cov_twist: np.ndarray
+    covariance: CovarianceEstimate
+    result: RegistrationResult
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+class ScanDropped(Exception):
+    """Internal: a scan is dropped for `reason` (one of DROP_REASONS)."""
+
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+def constant_velocity_guess(T_rel_prev: np.ndarray | None, dt_prev: float | None,
+                            dt: float) -> np.ndarray:
+    """Initial guess for the next relative motion: `exp((dt / dt_prev) log(T_rel_prev))`,
+    identity when there is no previous motion."""
+    if T_rel_prev is None or dt_prev is None:
+        return np.eye(4)
+    return se3.exp((dt / dt_prev) * se3.log(T_rel_prev))
+
+
+def twist_from_motion(T_rel_base: np.ndarray, cov_rel_base: np.ndarray,
+                      dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Body twist [v; w] (m/s, rad/s, frame of the later pose) that moves by `T_rel_base`
+    in `dt` seconds, and its covariance `J_r^-1 cov J_r^-T / dt^2` (right perturbation)."""
+    if not dt > 0.0:
+        raise ValueError(f"dt must be > 0 seconds, got {dt}")
+    xi_motion = se3.log(T_rel_base)
+    J_r_inv = se3.inverse_right_jacobian(xi_motion)
+    return xi_motion / dt, J_r_inv @ cov_rel_base @ J_r_inv.T / dt ** 2
+
+
+class LidarOdometry:
+    """Scan-to-scan LiDAR odometry with covariance propagation (see the module docstring).
+
+    Args:
+        icp_config: ICP settings (ICPConfig); its seed seeds the point sampling.
+        covariance_estimator: `estimate(result) -> CovarianceEstimate`, see
+            dbicp_ros.covariance.estimators.make_covariance_estimator.
+        T_base_sensor: fixed extrinsic, 4x4, maps sensor points into base_link.
+        order: compounding order of the pose covariance, 2 or 4 (Barfoot and Furgale 2014).
+        min_points: scans with fewer points (after non-finite check) are dropped.
+    """
+
+    def __init__(self, icp_config: ICPConfig, covariance_estimator,
+                 T_base_sensor: np.ndarray | None = None, order: int = 4, min_points: int = 100):
+        T_base_sensor = np.eye(4) if T_base_sensor is None else np.asarray(T_base_sensor, dtype=float)
+        if T_base_sensor.shape != (4, 4) or not np.isfinite(T_base_sensor).all():
+            raise ValueError(f"T_base_sensor must be a finite 4x4 matrix, got shape {T_base_sensor.shape}")
+        if not np.allclose(T_base_sensor[:3, :3] @ T_base_sensor[:3, :3].T, np.eye(3), atol=1e-6):
+            raise ValueError("T_base_sensor's rotation block is not orthonormal")
+        if order not in (2, 4):
+            raise ValueError(f"compounding order must be 2 or 4, got {order}")
+        if int(min_points) < 1:
+            raise ValueError(f"min_points must be >= 1, got {min_points}")
+        self.config = icp_config
+        self.estimate_covariance = covariance_estimator
+        self.T_base_sensor = T_base_sensor
+        self.order = int(order)
+        self.min_points = int(min_points)
+        self._Ad_base_sensor = se3.adjoint(T_base_sensor)
+        self.drop_counts: Counter[str] = Counter()
+        self.last_drop_reason: str | None = None
+        self.last_drop_detail: str | None = None
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the reference scan, the motion model and the pose: the next scan starts a
+        new odom frame. Drop counters are lifetime diagnostics and survive a reset."""
+        self._rng = np.random.default_rng(self.config.seed)
+        self._reference: PreparedScan | None = None
+        self._reference_stamp: float | None = None
+        self._T_rel_prev: np.ndarray | None = None
+        self._dt_prev: float | None = None
+        self.T_odom_base = np.eye(4)
+        self.cov_odom_base = np.zeros((6, 6))
+
+    @property
+    def dropped_total(self) -> int:
+        """Number of scans dropped since construction."""
+        return int(sum(self.drop_counts.values()))
+
+    def process(self, points: np.ndarray, stamp: float) -> OdometryUpdate | None:
+        """Register a scan (N, 3) in the sensor frame, stamped `stamp` seconds, to the
+        previous one. Returns None for the first scan and for a dropped scan (then
+        `last_drop_reason` says why); raises ValueError only for a wrong array shape."""
+        points = np.asarray(points, dtype=float)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"points must be an (N, 3) array, got shape {points.shape}")
+        self.last_drop_reason = self.last_drop_detail = None
+        try:
+            return self._process(points, float(stamp))
+        except ScanDropped as drop:
+            self.drop_counts[drop.reason] += 1
+            self.last_drop_reason, self.last_drop_detail = drop.reason, drop.detail
+            return None
+
+    def _process(self, points: np.ndarray, stamp: float) -> OdometryUpdate | None:
+        timer = _StageTimer()
+        dt = self._check_input(points, stamp)
+        scan = _dropping_value_errors(DROP_PREPROCESS_FAILED, prepare_scan, points, self.config, self._rng)
+        timer.lap("preprocess")
+        if self._reference is None:
+            self._set_reference(scan, stamp)
+            return None
+        T_init = constant_velocity_guess(self._T_rel_prev, self._dt_prev, dt)
+        result = _dropping_value_errors(DROP_REGISTRATION_FAILED, register, scan, self._reference, T_init,
+                                        self.config)
+        timer.lap("registration")
+        estimate = _dropping_value_errors(DROP_COVARIANCE_INVALID, self.estimate_covariance, result)
+        timer.lap("covariance")
+        update = _dropping_value_errors(DROP_COVARIANCE_INVALID, self._integrate, result, estimate, stamp, dt)
+        timer.lap("integration")
+        self._commit(scan, update)
+        return dataclasses.replace(update, timings_ms=timer.finish())
+
+    def _check_input(self, points: np.ndarray, stamp: float) -> float | None:
+        if not np.isfinite(stamp):
+            raise ScanDropped(DROP_INVALID_STAMP, f"stamp {stamp} is not finite")
+        dt = None
+        if self._reference_stamp is not None:
+            dt = stamp - self._reference_stamp
+            if not dt > 0.0:
+                raise ScanDropped(DROP_STAMP_NOT_INCREASING,
+                                  f"stamp {stamp:.9f} s is not after the reference scan's "
+                                  f"{self._reference_stamp:.9f} s")
+        finite = np.isfinite(points).all(axis=1)
+        if not finite.all():
+            raise ScanDropped(DROP_NON_FINITE_POINTS,
+                              f"{int((~finite).sum())} of {len(points)} points are not finite")
+        if len(points) < self.min_points:
+            raise ScanDropped(DROP_TOO_FEW_POINTS, f"{len(points)} points, need at least {self.min_points}")
+        return dt
+
+    def _integrate(self, result: RegistrationResult, estimate: CovarianceEstimate,
+                   stamp: float, dt: float) -> OdometryUpdate:
+        T_bs, Ad_bs = self.T_base_sensor, self._Ad_base_sensor
+        T_rel_base = T_bs @ result.T_hat @ se3.inverse(T_bs)
+        cov_rel_base = ensure_spd(Ad_bs @ estimate.cov @ Ad_bs.T, "base-frame registration covariance")
+        T_odom_base, cov_odom_base = se3.compose_uncertain(self.T_odom_base, self.cov_odom_base,
+                                                           T_rel_base, cov_rel_base, order=self.order)
+        twist, cov_twist = twist_from_motion(T_rel_base, cov_rel_base, dt)
+        return OdometryUpdate(
+            stamp=stamp, dt=dt,
+            T_rel_sensor=result.T_hat, cov_rel_sensor=estimate.cov,
+            T_rel_base=T_rel_base, cov_rel_base=cov_rel_base,
+            T_odom_base=T_odom_base, cov_odom_base=ensure_spd(cov_odom_base, "pose covariance"),
+            twist=twist, cov_twist=ensure_spd(cov_twist, "twist covariance"),
+            covariance=estimate, result=result)
+
+    def _set_reference(self, scan: PreparedScan, stamp: float) -> None:
+        self._reference, self._reference_stamp = scan, stamp
+
+    def _commit(self, scan: PreparedScan, update: OdometryUpdate) -> None:
+        self._set_reference(scan, update.stamp)
+        self._T_rel_prev, self._dt_prev = update.T_rel_sensor, update.dt
+        self.T_odom_base, self.cov_odom_base = update.T_odom_base, update.cov_odom_base
+
+
+def _dropping_value_errors(reason: str, function, *args):
+    """`function(*args)`, with a ValueError turned into a drop for `reason`."""
+    try:
+        return function(*args)
+    except ValueError as error:
+        raise ScanDropped(reason, str(error)) from error
+
+
+class _StageTimer:
+    """Wall-clock laps in milliseconds."""
+
+    def __init__(self):
+        self._start = self._last = time.perf_counter()
+        self.laps_ms: dict[str, float] = {}
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.laps_ms[stage] = 1e3 * (now - self._last)
+        self._last = now
+
+    def finish(self) -> dict[str, float]:
+        self.laps_ms["total"] = 1e3 * (time.perf_counter() - self._start)
+        return dict(self.laps_ms)
