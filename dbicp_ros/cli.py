@@ -13,6 +13,8 @@ import sys
 # Subcommand modules, in the order `dbicp --help` lists them.
 COMMANDS = (
     "info",
+    "sim",
+    "dataset",
 )
 
 

@@ -1,0 +1,440 @@
+"""Build the ICP-error data set: registrations of consecutive scans from drawn initial guesses.
+
+For every consecutive pair (i, i+1) of every source, with ground truth
+`T_gt = inv(T_i) T_{i+1}` (maps scan i+1, the reading, into scan i, the reference), the
+builder draws K initial guesses (dataset.initial_guess), runs the project's ICP chain
+(registration.prepare_scan on both scans, registration.register from each guess) and stores
+per registration what the network reads and learns (dataset.shards): the filtered pair,
+T_hat, T_gt, T_init, xi = se3.xi_error(T_hat, T_gt) = log(T_hat^-1 T_gt) in [rho; phi], the
+ICP diagnostics and the Hessian and Censi covariances.
+
+Random sampling: the clouds are re-sampled for every guess (`resample="guess"`, default):
+each registration draws its own sampling of both scans, so the stored errors carry the
+"intrinsic randomness" of the sampling the paper lists as an error source, and the network
+sees the very points ICP used. With `resample="pair"` the K guesses of a pair share one
+sampling (only the guess varies). Either way each registration stores its `sampling_seed`:
+`rng = default_rng(sampling_seed)`, `reference = prepare_scan(scan_i, config, rng)`, then
+`reading = prepare_scan(scan_i+1, config, rng)`, reproduce it exactly. ICPConfig.seed is not
+used (it seeds the node's sampling); the data set's `seed` rules here.
+
+Determinism: shard s draws everything from `default_rng(SeedSequence(seed, spawn_key=(s,)))`
+in a fixed order (per pair: the K guesses, then the sampling seeds), so a shard's content
+depends only on the settings and s, not on the worker, the job split or what was built
+before. Work items are whole shards; a shard holds `pairs_per_shard` consecutive pairs of
+one source (K registrations each), the last shard of a source fewer.
+
+Resuming: a shard whose file exists and whose sha256 matches the manifest is kept; shards
+are written atomically (temporary file + rename) and the manifest is rewritten after each
+one, so an interrupted build continues where it stopped.
+
+Registrations that cannot be stored are skipped and listed in their shard's manifest entry
+with the reason (`skipped`): a scan with fewer than `num_samples` points after cropping
+(the network needs exactly num_samples points per cloud) or a ValueError from the ICP chain
+or a covariance.
+"""
+from __future__ import annotations
+
+import contextlib
+import logging
+import multiprocessing
+import os
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+import dbicp_ros
+from dbicp_ros import se3
+from dbicp_ros.covariance.analytic import censi_covariance, hessian_covariance
+from dbicp_ros.dataset import manifest as manifest_io
+from dbicp_ros.dataset.initial_guess import PairMotion, strategy_from_dict
+from dbicp_ros.dataset.shards import SHARD_FIELDS, file_sha256, shard_file_name, write_shard
+from dbicp_ros.dataset.sources import source_from_dict
+from dbicp_ros.datasets import relative_motion
+from dbicp_ros.registration import ICPConfig, prepare_scan, register
+
+LOGGER = logging.getLogger(__name__)
+
+RESAMPLE_POLICIES = ("guess", "pair")
+_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@dataclass(frozen=True)
+class BuildSettings:
+    """Everything that determines the data set's content (manifest `settings`).
+
+    icp_config:      ICP configuration of every registration.
+    strategy:        initial-guess strategy (dataset.initial_guess).
+    sources:         SequenceSource / SimulatedSource descriptions.
+    guesses:         K, guesses per pair.
+    pairs_per_shard: consecutive pairs per shard.
+    resample:        "guess" (new sampling per registration) or "pair" (one per pair).
+    seed:            base seed of every random draw.
+    """
+
+    icp_config: ICPConfig
+    strategy: object
+    sources: tuple
+    guesses: int = 2
+    pairs_per_shard: int = 64
+    resample: str = "guess"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.sources:
+            raise ValueError("a data set needs at least one source")
+        for name in ("guesses", "pairs_per_shard"):
+            value = getattr(self, name)
+            if int(value) != value or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value}")
+        if self.resample not in RESAMPLE_POLICIES:
+            raise ValueError(f"resample must be one of {RESAMPLE_POLICIES}, got {self.resample!r}")
+        if int(self.seed) != self.seed or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed}")
+        object.__setattr__(self, "sources", tuple(self.sources))
+
+    def to_dict(self) -> dict:
+        return {
+            "icp_config": self.icp_config.to_dict(),
+            "strategy": self.strategy.to_dict(),
+            "guesses": int(self.guesses),
+            "pairs_per_shard": int(self.pairs_per_shard),
+            "resample": self.resample,
+            "seed": int(self.seed),
+            "seed_derivation": manifest_io.SEED_DERIVATION,
+            "sources": [source.to_dict() for source in self.sources],
+        }
+
+    @classmethod
+    def from_dict(cls, spec: dict) -> "BuildSettings":
+        return cls(icp_config=ICPConfig.from_dict(spec["icp_config"]),
+                   strategy=strategy_from_dict(spec["strategy"]),
+                   sources=tuple(source_from_dict(s) for s in spec["sources"]),
+                   guesses=spec["guesses"], pairs_per_shard=spec["pairs_per_shard"],
+                   resample=spec["resample"], seed=spec["seed"])
+
+
+@dataclass
+class BuildReport:
+    """What `build_dataset` did: the manifest written, shards built now and shards kept."""
+
+    manifest: dict
+    manifest_path: Path
+    built: list[int]
+    reused: list[int]
+
+    @property
+    def complete(self) -> bool:
+        """True when every planned shard is built (always true for a job i/n's own shards)."""
+        return len(self.manifest["shards"]) == len(self.job_plan)
+
+    @property
+    def job_plan(self) -> list[dict]:
+        job = self.manifest["job"]
+        return [e for e in self.manifest["plan"]["shards"] if e["index"] % job["count"] == job["index"]]
+
+
+def plan_shards(num_pairs: list[int], guesses: int, pairs_per_shard: int) -> list[dict]:
+    """The shard plan: per source, its pairs in chunks of pairs_per_shard, indexed globally.
+
+    num_pairs[s] is the number of consecutive pairs of source s (len(seq) - 1)."""
+    plan = []
+    for source_index, count in enumerate(num_pairs):
+        for first in range(0, int(count), int(pairs_per_shard)):
+            pairs = min(int(pairs_per_shard), int(count) - first)
+            index = len(plan)
+            plan.append({"index": index, "file": shard_file_name(index), "source_index": source_index,
+                         "first_pair": first, "num_pairs": pairs,
+                         "num_registrations": pairs * int(guesses)})
+    return plan
+
+
+def shard_rng(seed: int, shard_index: int) -> np.random.Generator:
+    """The generator of shard `shard_index`: SeedSequence(seed, spawn_key=(shard_index,))."""
+    return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(int(shard_index),)))
+
+
+def pair_motion(seq, pair: int) -> PairMotion:
+    """Ground truth of pair (pair, pair+1), the previous pair's and the stamps' intervals."""
+    stamps = seq.stamps
+    dt = float(stamps[pair + 1] - stamps[pair])
+    if pair == 0:
+        return PairMotion(T_gt=relative_motion(seq, pair, pair + 1), dt=dt)
+    return PairMotion(T_gt=relative_motion(seq, pair, pair + 1),
+                      T_prev=relative_motion(seq, pair - 1, pair), dt=dt,
+                      dt_prev=float(stamps[pair] - stamps[pair - 1]))
+
+
+def prepare_pair(reference_full: np.ndarray, reading_full: np.ndarray, config: ICPConfig,
+                 sampling_seed: int) -> tuple:
+    """(reference, reading) PreparedScans of scan i (N,3) and scan i+1 (N',3), sensor frames,
+    sampled with default_rng(sampling_seed): the reference first, then the reading."""
+    rng = np.random.default_rng(int(sampling_seed))
+    return prepare_scan(reference_full, config, rng), prepare_scan(reading_full, config, rng)
+
+
+def _registration_record(reference, reading, T_init, T_gt, config, censi_noise_std) -> dict:
+    """ICP of the prepared pair from T_init and the stored fields of the registration."""
+    result = register(reading, reference, T_init, config)
+    for name in ("reading_points", "reference_points"):
+        count = len(getattr(result, name))
+        if count != config.num_samples:
+            raise ValueError(f"{name} holds {count} points, the data set needs exactly "
+                             f"num_samples = {config.num_samples}")
+    return {
+        "reading_points": np.asarray(result.reading_points, dtype=np.float32),
+        "reference_points": np.asarray(result.reference_points, dtype=np.float32),
+        "T_hat": np.asarray(result.T_hat, dtype=np.float64),
+        "T_gt": np.asarray(T_gt, dtype=np.float64),
+        "T_init": np.asarray(T_init, dtype=np.float64),
+        "xi": se3.xi_error(result.T_hat, T_gt),
+        "fitness": float(result.fitness),
+        "inlier_rmse": float(result.inlier_rmse),
+        "num_iterations": int(result.num_iterations),
+        "converged": bool(result.converged),
+        "cov_hessian": hessian_covariance(result),
+        "cov_censi": censi_covariance(result, censi_noise_std),
+    }
+
+
+# -- one shard (runs in a worker process or in the caller) ----------------------------------
+
+_OPEN_SOURCES: dict[str, object] = {}
+_PROGRESS_QUEUE = None
+
+
+def _open_source(source) -> object:
+    """The opened sequence of a source, cached per process (one at a time)."""
+    key = repr(source.to_dict())
+    if key not in _OPEN_SOURCES:
+        _OPEN_SOURCES.clear()
+        _OPEN_SOURCES[key] = source.open()
+    return _OPEN_SOURCES[key]
+
+
+def build_shard(settings: BuildSettings, entry: dict, output: str | os.PathLike,
+                on_registration: Callable[[], None] | None = None) -> dict:
+    """Build shard `entry` (a plan entry) into `output`; returns the entry with its sha256,
+    the number of registrations stored and the skipped ones."""
+    source = settings.sources[entry["source_index"]]
+    seq = _open_source(source)
+    config = settings.icp_config
+    censi_noise_std = config.sensor_noise_std if source.censi_noise_std is None else source.censi_noise_std
+    K = int(settings.guesses)
+    rng = shard_rng(settings.seed, entry["index"])
+    records: list[dict] = []
+    skipped: list[dict] = []
+    next_scan = None
+    for pair in range(entry["first_pair"], entry["first_pair"] + entry["num_pairs"]):
+        motion = pair_motion(seq, pair)
+        draw = settings.strategy.sample(motion, K, rng)
+        if settings.resample == "guess":
+            seeds = rng.integers(0, np.iinfo(np.uint64).max, size=K, dtype=np.uint64, endpoint=True)
+        else:
+            seeds = np.repeat(rng.integers(0, np.iinfo(np.uint64).max, dtype=np.uint64, endpoint=True), K)
+        reference_scan = next_scan if next_scan is not None and next_scan.index == pair else seq[pair]
+        reading_scan = seq[pair + 1]
+        next_scan = reading_scan
+        prepared = None
+        for k in range(K):
+            label = {"source_index": entry["source_index"], "pair_index": pair, "guess_index": k,
+                     "environment": source.environment, "guess_strategy": draw.strategy[k],
+                     "sampling_seed": seeds[k], "stamp_reference": reference_scan.stamp,
+                     "stamp_reading": reading_scan.stamp}
+            try:
+                if settings.resample == "guess" or prepared is None:
+                    prepared = prepare_pair(reference_scan.points, reading_scan.points, config, int(seeds[k]))
+                record = _registration_record(*prepared, draw.T_init[k], motion.T_gt, config,
+                                              censi_noise_std)
+                records.append({**record, **label})
+            except ValueError as error:
+                skipped.append({"pair_index": pair, "guess_index": k, "reason": str(error)})
+                LOGGER.warning("%s pair %d guess %d skipped: %s", source.name, pair, k, error)
+            if on_registration is not None:
+                on_registration()
+    digest = write_shard(Path(output) / entry["file"], _stack(records, config.num_samples))
+    return {**entry, "num_registrations": len(records), "sha256": digest, "skipped": skipped}
+
+
+def _stack(records: list[dict], num_samples: int) -> dict[str, np.ndarray]:
+    arrays = {}
+    for name, (dtype, trailing) in SHARD_FIELDS.items():
+        shape = tuple(num_samples if size == "M" else size for size in trailing)
+        if records:
+            values = [record[name] for record in records]
+            arrays[name] = np.array(values, dtype=str) if dtype == "unicode" else np.stack(
+                [np.asarray(v, dtype=dtype) for v in values])
+        else:
+            arrays[name] = np.zeros((0,) + shape, dtype=str if dtype == "unicode" else dtype)
+    return arrays
+
+
+def _worker_init(queue) -> None:
+    global _PROGRESS_QUEUE
+    _PROGRESS_QUEUE = queue
+
+
+def _worker_build(task: tuple[dict, dict, str]) -> dict:
+    settings_dict, entry, output = task
+    queue = _PROGRESS_QUEUE
+    return build_shard(BuildSettings.from_dict(settings_dict), entry, output,
+                       on_registration=(lambda: queue.put(1)) if queue is not None else None)
+
+
+# -- the whole build -------------------------------------------------------------------------
+
+def build_dataset(output: str | os.PathLike, settings: BuildSettings, *, workers: int = 1,
+                  job: tuple[int, int] = (0, 1), progress: bool = True,
+                  overwrite: bool = False) -> BuildReport:
+    """Build (or resume) the data set in folder `output`.
+
+    workers: processes building shards in parallel ('spawn' context; 1 builds in this
+        process). job: (i, n) builds only the shards with index % n == i and writes
+        manifest-i-of-n.json (merge the parts with merge_dataset); (0, 1) writes
+        manifest.json. overwrite: start afresh when the folder holds a data set with other
+        settings (else ValueError).
+    """
+    if int(workers) != workers or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers}")
+    job_index, job_count = int(job[0]), int(job[1])
+    if job_count < 1 or not 0 <= job_index < job_count:
+        raise ValueError(f"job must be (i, n) with 0 <= i < n, got {job}")
+    output = Path(output)
+    output.mkdir(parents=True, exist_ok=True)
+    settings_dict = settings.to_dict()
+    num_pairs = [len(source.open()) - 1 for source in settings.sources]
+    for source, count in zip(settings.sources, num_pairs):
+        if count < 1:
+            raise ValueError(f"source {source.name} has fewer than two scans")
+    plan = plan_shards(num_pairs, settings.guesses, settings.pairs_per_shard)
+    manifest_path = output / manifest_io.manifest_name(job_index, job_count)
+    manifest = _resume_or_new(manifest_path, settings_dict, plan, job_index, job_count, overwrite)
+    _OPEN_SOURCES.clear()
+
+    mine = [entry for entry in plan if entry["index"] % job_count == job_index]
+    known = {entry["index"]: entry for entry in manifest["shards"]}
+    reused, todo = [], []
+    for entry in mine:
+        path = output / entry["file"]
+        for stale in output.glob(f".{entry['file']}.tmp-*"):  # left by a killed worker of this job
+            stale.unlink()
+        recorded = known.get(entry["index"])
+        if recorded is not None and path.is_file() and file_sha256(path) == recorded["sha256"]:
+            reused.append(entry["index"])
+        else:
+            todo.append(entry)
+    manifest_io.save_manifest(manifest, manifest_path)
+
+    total = sum(entry["num_registrations"] for entry in todo)
+    bar = _progress_bar(total, progress, f"dataset {output.name}")
+    built: list[int] = []
+
+    def finished(entry: dict) -> None:
+        manifest_io.record_shard(manifest, entry)
+        manifest_io.save_manifest(manifest, manifest_path)
+        built.append(entry["index"])
+
+    try:
+        if workers == 1 or len(todo) <= 1:
+            for entry in todo:
+                finished(build_shard(settings, entry, output, on_registration=lambda: bar.update(1)))
+        else:
+            _build_parallel(todo, settings_dict, output, int(workers), bar, finished)
+    finally:
+        bar.close()
+        _OPEN_SOURCES.clear()
+    return BuildReport(manifest=manifest, manifest_path=manifest_path, built=sorted(built),
+                       reused=reused)
+
+
+def _resume_or_new(manifest_path: Path, settings_dict: dict, plan: list[dict], job_index: int,
+                   job_count: int, overwrite: bool) -> dict:
+    if manifest_path.is_file() and not overwrite:
+        manifest = manifest_io.load_manifest(manifest_path)
+        differing = manifest_io.settings_mismatch(manifest["settings"], settings_dict)
+        if differing or manifest["plan"]["shards"] != plan:
+            what = ", ".join(differing) if differing else "the shard plan (source lengths)"
+            raise ValueError(f"{manifest_path} describes a data set built with other settings "
+                             f"({what}); use another output folder or overwrite=True (--overwrite)")
+        return manifest
+    return manifest_io.new_manifest(settings_dict, plan, dbicp_ros.__version__, job_index, job_count)
+
+
+def _build_parallel(todo, settings_dict, output, workers, bar, finished) -> None:
+    context = multiprocessing.get_context("spawn")
+    queue = context.Queue()
+
+    def drain() -> None:
+        while queue.get() is not None:
+            bar.update(1)
+
+    reader = threading.Thread(target=drain, daemon=True)
+    reader.start()
+    tasks = [(settings_dict, entry, str(output)) for entry in todo]
+    try:
+        with _single_threaded_children(), context.Pool(min(workers, len(todo)), initializer=_worker_init,
+                                                       initargs=(queue,)) as pool:
+            for entry in pool.imap_unordered(_worker_build, tasks):
+                finished(entry)
+    finally:
+        queue.put(None)
+        reader.join(timeout=5.0)
+
+
+@contextlib.contextmanager
+def _single_threaded_children():
+    """Spawned workers inherit OMP/BLAS thread limits of 1 (unless the user set them), so N
+    workers use N cores instead of N times every core."""
+    previous = {name: os.environ.get(name) for name in _THREAD_VARIABLES}
+    for name in _THREAD_VARIABLES:
+        os.environ.setdefault(name, "1")
+    try:
+        yield
+    finally:
+        for name, value in previous.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
+class _NoBar:
+    def update(self, n: int = 1) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _progress_bar(total: int, enabled: bool, description: str):
+    if not enabled:
+        return _NoBar()
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="reg", desc=description, dynamic_ncols=True)
+
+
+def merge_dataset(output: str | os.PathLike, parts: list[str | os.PathLike] | None = None,
+                  verify: bool = True) -> dict:
+    """Merge the manifests of a split build (`--shard i/n` jobs) into output/manifest.json.
+
+    parts: manifest files (default: every manifest-i-of-n.json in `output`). verify: check
+    that each shard file is in `output` with the recorded sha256 (ValueError listing the
+    ones that are not). Returns the merged manifest."""
+    output = Path(output)
+    paths = [Path(p) for p in parts] if parts else manifest_io.part_manifests(output)
+    if not paths:
+        raise ValueError(f"{output}: no manifest-i-of-n.json files to merge")
+    merged = manifest_io.merge_manifests([manifest_io.load_manifest(p) for p in paths],
+                                         dbicp_ros.__version__)
+    if verify:
+        bad = [entry["file"] for entry in merged["shards"]
+               if not (output / entry["file"]).is_file()
+               or file_sha256(output / entry["file"]) != entry["sha256"]]
+        if bad:
+            raise ValueError(f"{output}: {len(bad)} shard files are missing or differ from their "
+                             f"manifest checksums: {', '.join(bad[:10])}")
+    manifest_io.save_manifest(merged, output / manifest_io.MANIFEST_NAME)
+    return merged

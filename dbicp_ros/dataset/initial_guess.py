@@ -1,0 +1,285 @@
+"""Initial guesses for the ICP-error data set: where ICP starts for each training pair.
+
+Every strategy draws, for one consecutive pair (i, i+1) with ground truth `T_gt` (maps scan
+i+1 into scan i), K initial transforms `T_init` (K,4,4). Perturbations are right
+perturbations in se(3), `T_init = T_ref exp(delta^)`, `delta = [rho; phi]` in metres and
+radians, expressed in the frame of scan i+1 (the project's convention, docs/architecture.md).
+Sensor axes are REP 103: x forward, y left, z up.
+
+Strategies (`make_strategy(name, **params)`; every one round-trips through `to_dict()`):
+
+- `paper` (PaperGuess): the paper's guesses "from a non-zero mean normal distribution
+  N(N(T, a T), b T), a = 0.25, b = 0.2" (De Maio and Lacroix, Sec. V-A). Read as: let
+  `xi_T = log(T_gt)` be the motion in se(3) and `s = max(|xi_T|, floor)` its per-component
+  magnitude, with a floor of 0.05 m on each translation component and 0.005 rad (0.29 deg)
+  on each rotation component. Once per pair a bias `m ~ N(0, diag((a s)^2))` is drawn (the
+  inner N(T, a T): a mean guess around T whose spread is a times the motion); then each of
+  the K guesses draws `delta_k ~ N(m, diag((b s)^2))` (the outer N(., b T)) and
+  `T_init_k = T_gt exp(delta_k)`. Hence `log(T_gt^-1 T_init)` has, over pairs with the same
+  motion, mean 0 and per-component std `sqrt(a^2 + b^2) s`; within one pair its mean is the
+  non-zero bias m and its std `b s`.
+  Why this reading: "a T" has to be a spread of the same unit as the motion, so it is a
+  standard deviation proportional to the motion, applied in the Lie algebra (adding noise to
+  the matrix entries would leave SE(3)); per component, because "a T" scales T itself, not
+  its norm (a 1 m forward step should not get 25 cm of vertical noise). A bias drawn per
+  pair and shared by its K guesses is what makes the nested normal differ from a single
+  normal; drawn per guess it would collapse to N(T, (a^2 + b^2) T^2). The floor keeps a
+  zero motion component (a standing vehicle, no roll) from getting an exact guess, which no
+  real prior delivers; its size is below the KITTI ICP error spread (about 2 cm, 0.1 deg).
+- `constant-velocity` (ConstantVelocityGuess): the node's own prior, the previous relative
+  motion `T_{i-1,i}` replayed over the next interval, `T_prior = exp(r log(T_{i-1,i}))` with
+  the time ratio `r = dt / dt_prev` (dt = t_{i+1} - t_i, dt_prev = t_i - t_{i-1}); identity
+  for the first pair of a sequence, as the node starts from rest. The previous motion is the
+  source's ground truth, so the accelerations and turns the source really has are in the
+  guess error already. On top of it, `T_init = T_prior exp(delta)`,
+  `delta ~ N(0, diag(sigma^2))` with, per component,
+  `sigma^2 = (accel_std * dt_mid * dt)^2 + estimate_std^2`, `dt_mid = (dt_prev + dt) / 2`:
+    * an unmodelled change of velocity between the two intervals, a = accel_std
+      (m/s^2 along x, y, z; rad/s^2 about x, y, z), shifts the displacement over dt by
+      a * dt_mid * dt (the interval midpoints are dt_mid apart). Defaults 1.0, 0.5, 0.5 m/s^2
+      (braking/acceleration of a car, lateral slip, suspension bumps) and 0.5, 0.5, 0.5
+      rad/s^2 (roll and pitch from bumps and braking, yaw-rate changes entering and leaving
+      turns): at 10 Hz 1.0, 0.5, 0.5 cm and 0.29 deg on each axis. They cover sources whose
+      trajectories are smoother than real driving (the simulator);
+    * the node replays its previous *estimate* T_hat, not the ground truth, so the previous
+      ICP error enters too: estimate_std defaults to 2, 1, 1 cm and 0.002, 0.001, 0.001 rad,
+      the ICP error spread on KITTI street scans (issue 3: 2.2, 1.0, 0.8 cm, 0.10, 0.05,
+      0.06 deg).
+- `mixture` (MixtureGuess): each guess independently comes from `paper` with probability
+  `paper_fraction`, otherwise from `constant-velocity`. Both parts are always drawn, so the
+  random stream does not depend on which one is kept.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from dbicp_ros import se3
+from dbicp_ros.odometry import constant_velocity_guess
+
+STRATEGIES = ("paper", "constant-velocity", "mixture")
+
+
+@dataclass(frozen=True)
+class PairMotion:
+    """What a strategy may know about the pair (i, i+1).
+
+    T_gt:    (4,4) ground truth, maps scan i+1 into scan i.
+    T_prev:  (4,4) ground truth of the previous pair, maps scan i into scan i-1; None for
+             the first pair of a sequence.
+    dt:      t_{i+1} - t_i, seconds.
+    dt_prev: t_i - t_{i-1}, seconds; None for the first pair.
+    """
+
+    T_gt: np.ndarray
+    T_prev: np.ndarray | None = None
+    dt: float = 0.1
+    dt_prev: float | None = None
+
+    def __post_init__(self) -> None:
+        _check_pose(self.T_gt, "T_gt")
+        if (self.T_prev is None) != (self.dt_prev is None):
+            raise ValueError("PairMotion: T_prev and dt_prev must be given together")
+        if self.T_prev is not None:
+            _check_pose(self.T_prev, "T_prev")
+        for name in ("dt", "dt_prev"):
+            value = getattr(self, name)
+            if value is not None and not (np.isfinite(value) and value > 0.0):
+                raise ValueError(f"PairMotion: {name} must be a positive number of seconds, got {value}")
+
+
+@dataclass(frozen=True)
+class GuessDraw:
+    """K initial guesses of one pair: T_init (K,4,4) and the strategy each came from (K,)."""
+
+    T_init: np.ndarray
+    strategy: tuple[str, ...]
+
+
+class GuessStrategy(Protocol):
+    name: str
+
+    def sample(self, motion: PairMotion, num_guesses: int, rng: np.random.Generator) -> GuessDraw: ...
+
+    def to_dict(self) -> dict: ...
+
+
+def _check_pose(T: np.ndarray, what: str) -> None:
+    T = np.asarray(T)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"{what} must be a finite 4x4 pose, got shape {T.shape}")
+
+
+def _check_count(num_guesses: int) -> int:
+    if int(num_guesses) != num_guesses or num_guesses < 1:
+        raise ValueError(f"num_guesses must be a positive integer, got {num_guesses}")
+    return int(num_guesses)
+
+
+def _vector6(values, what: str) -> tuple[float, ...]:
+    array = np.asarray(values, dtype=float).reshape(-1)
+    if array.size == 1:
+        array = np.repeat(array, 6)
+    if array.size != 6 or not np.all(np.isfinite(array)) or np.any(array < 0.0):
+        raise ValueError(f"{what} must be one or six finite non-negative numbers, got {values}")
+    return tuple(float(v) for v in array)
+
+
+def _triple(values, what: str) -> tuple[float, float, float]:
+    array = np.asarray(values, dtype=float).reshape(-1)
+    if array.size == 1:
+        array = np.repeat(array, 3)
+    if array.size != 3 or not np.all(np.isfinite(array)) or np.any(array < 0.0):
+        raise ValueError(f"{what} must be one or three finite non-negative numbers, got {values}")
+    return tuple(float(v) for v in array)
+
+
+@dataclass(frozen=True)
+class PaperGuess:
+    """The paper's guess N(N(T, a T), b T) (see the module docstring for the reading).
+
+    a, b:      bias and per-guess spreads as fractions of the motion (paper: 0.25, 0.2).
+    floor_rho: smallest motion magnitude per translation component, metres.
+    floor_phi: smallest motion magnitude per rotation component, radians.
+    """
+
+    a: float = 0.25
+    b: float = 0.2
+    floor_rho: float = 0.05
+    floor_phi: float = 0.005
+    name: str = field(default="paper", init=False)
+
+    def __post_init__(self) -> None:
+        for attr in ("a", "b", "floor_rho", "floor_phi"):
+            value = getattr(self, attr)
+            if not (np.isfinite(value) and value >= 0.0):
+                raise ValueError(f"paper strategy: {attr} must be a finite number >= 0, got {value}")
+
+    def scale(self, T_gt: np.ndarray) -> np.ndarray:
+        """Per-component motion magnitude s = max(|log T_gt|, floor), (6,) [m, m, m, rad, rad, rad]."""
+        _check_pose(T_gt, "T_gt")
+        floor = np.array([self.floor_rho] * 3 + [self.floor_phi] * 3)
+        return np.maximum(np.abs(se3.log(np.asarray(T_gt, dtype=float))), floor)
+
+    def sample(self, motion: PairMotion, num_guesses: int, rng: np.random.Generator) -> GuessDraw:
+        """K guesses T_gt exp(delta_k), delta_k ~ N(m, (b s)^2), m ~ N(0, (a s)^2) drawn once."""
+        count = _check_count(num_guesses)
+        s = self.scale(motion.T_gt)
+        bias = rng.normal(0.0, self.a * s)
+        delta = bias + rng.normal(0.0, 1.0, (count, 6)) * (self.b * s)
+        T_init = np.asarray(motion.T_gt, dtype=float) @ se3.exp(delta)
+        return GuessDraw(T_init=T_init, strategy=(self.name,) * count)
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "a": self.a, "b": self.b,
+                "floor_rho": self.floor_rho, "floor_phi": self.floor_phi}
+
+
+@dataclass(frozen=True)
+class ConstantVelocityGuess:
+    """The node's constant-velocity prior with the errors it makes in practice.
+
+    accel_std:         unmodelled linear acceleration, m/s^2, along sensor x, y, z.
+    angular_accel_std: unmodelled angular acceleration, rad/s^2, about sensor x, y, z.
+    estimate_std:      error of the previous estimate the node replays, (6,) [m x3, rad x3].
+    """
+
+    accel_std: tuple[float, float, float] = (1.0, 0.5, 0.5)
+    angular_accel_std: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    estimate_std: tuple[float, ...] = (0.02, 0.01, 0.01, 0.002, 0.001, 0.001)
+    name: str = field(default="constant-velocity", init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "accel_std", _triple(self.accel_std, "constant-velocity accel_std"))
+        object.__setattr__(self, "angular_accel_std",
+                           _triple(self.angular_accel_std, "constant-velocity angular_accel_std"))
+        object.__setattr__(self, "estimate_std", _vector6(self.estimate_std, "constant-velocity estimate_std"))
+
+    def prior(self, motion: PairMotion) -> np.ndarray:
+        """The node's guess (odometry.constant_velocity_guess): exp((dt / dt_prev) log
+        T_prev), identity for the first pair (4,4)."""
+        return constant_velocity_guess(motion.T_prev, motion.dt_prev, motion.dt)
+
+    def perturbation_std(self, motion: PairMotion) -> np.ndarray:
+        """Per-component std of delta (6,), metres and radians (see the module docstring)."""
+        dt_prev = motion.dt if motion.dt_prev is None else motion.dt_prev
+        lever = 0.5 * (dt_prev + motion.dt) * motion.dt
+        accel = np.array(self.accel_std + self.angular_accel_std)
+        return np.sqrt((accel * lever) ** 2 + np.asarray(self.estimate_std) ** 2)
+
+    def sample(self, motion: PairMotion, num_guesses: int, rng: np.random.Generator) -> GuessDraw:
+        """K guesses T_prior exp(delta_k), delta_k ~ N(0, diag(perturbation_std^2))."""
+        count = _check_count(num_guesses)
+        delta = rng.normal(0.0, 1.0, (count, 6)) * self.perturbation_std(motion)
+        T_init = self.prior(motion) @ se3.exp(delta)
+        return GuessDraw(T_init=T_init, strategy=(self.name,) * count)
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "accel_std": list(self.accel_std),
+                "angular_accel_std": list(self.angular_accel_std),
+                "estimate_std": list(self.estimate_std)}
+
+
+@dataclass(frozen=True)
+class MixtureGuess:
+    """Each guess from `paper` with probability paper_fraction, else `constant-velocity`."""
+
+    paper_fraction: float = 0.5
+    paper: PaperGuess = field(default_factory=PaperGuess)
+    constant_velocity: ConstantVelocityGuess = field(default_factory=ConstantVelocityGuess)
+    name: str = field(default="mixture", init=False)
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.paper_fraction) and 0.0 <= self.paper_fraction <= 1.0):
+            raise ValueError(f"mixture strategy: paper_fraction must lie in [0, 1], got {self.paper_fraction}")
+
+    def sample(self, motion: PairMotion, num_guesses: int, rng: np.random.Generator) -> GuessDraw:
+        count = _check_count(num_guesses)
+        use_paper = rng.random(count) < self.paper_fraction
+        from_paper = self.paper.sample(motion, count, rng)
+        from_prior = self.constant_velocity.sample(motion, count, rng)
+        T_init = np.where(use_paper[:, None, None], from_paper.T_init, from_prior.T_init)
+        labels = tuple(self.paper.name if p else self.constant_velocity.name for p in use_paper)
+        return GuessDraw(T_init=T_init, strategy=labels)
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "paper_fraction": self.paper_fraction,
+                "paper": self.paper.to_dict(), "constant_velocity": self.constant_velocity.to_dict()}
+
+
+def make_strategy(name: str, **params) -> PaperGuess | ConstantVelocityGuess | MixtureGuess:
+    """The strategy `name` (one of STRATEGIES) with its parameters.
+
+    `paper`: a, b, floor_rho, floor_phi. `constant-velocity`: accel_std, angular_accel_std,
+    estimate_std. `mixture`: paper_fraction, and `paper` / `constant_velocity` dicts of the
+    parts' parameters. Unknown names or parameters raise ValueError."""
+    try:
+        if name == "paper":
+            return PaperGuess(**params)
+        if name == "constant-velocity":
+            return ConstantVelocityGuess(**params)
+        if name == "mixture":
+            params = dict(params)
+            paper = PaperGuess(**_without_name(params.pop("paper", {})))
+            prior = ConstantVelocityGuess(**_without_name(params.pop("constant_velocity", {})))
+            return MixtureGuess(paper=paper, constant_velocity=prior, **params)
+    except TypeError as error:
+        raise ValueError(f"strategy {name!r}: bad parameters {sorted(params)}: {error}") from None
+    raise ValueError(f"unknown initial-guess strategy {name!r}; known: {', '.join(STRATEGIES)}")
+
+
+def strategy_from_dict(spec: dict) -> PaperGuess | ConstantVelocityGuess | MixtureGuess:
+    """Inverse of `to_dict()` (as stored in a manifest)."""
+    if not isinstance(spec, dict) or "name" not in spec:
+        raise ValueError(f"a strategy description needs a 'name', got {spec!r}")
+    return make_strategy(spec["name"], **_without_name(spec))
+
+
+def _without_name(spec: dict) -> dict:
+    return {key: value for key, value in spec.items() if key != "name"}
+
+
+__all__ = ["STRATEGIES", "PairMotion", "GuessDraw", "PaperGuess", "ConstantVelocityGuess",
+           "MixtureGuess", "make_strategy", "strategy_from_dict"]

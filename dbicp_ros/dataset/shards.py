@@ -1,0 +1,168 @@
+"""Shard files of the ICP-error data set: one .npz per shard, readable with numpy alone.
+
+A shard holds `n` registrations, each array's first axis indexing them (pair-major, guess-
+minor). Fields (SHARD_FIELDS), units metres and radians, frames as in docs/architecture.md:
+
+    reading_points    (n,M,3) float32  filtered scan i+1 exactly as ICP and the network
+                                       read it (RegistrationResult.reading_points), frame of
+                                       scan i+1
+    reference_points  (n,M,3) float32  filtered scan i (RegistrationResult.reference_points),
+                                       frame of scan i
+    T_hat, T_gt, T_init (n,4,4) float64  ICP estimate, ground truth, initial guess; all map
+                                       scan i+1 into scan i
+    xi                (n,6) float64    log(T_hat^-1 T_gt) = [rho; phi] (se3.xi_error)
+    fitness, inlier_rmse (n,) float64  ICP diagnostics (inlier fraction, metres)
+    num_iterations    (n,) int32
+    converged         (n,) bool
+    cov_hessian, cov_censi (n,6,6) float64  analytic covariances of xi
+    source_index      (n,) int32       position of the source in the manifest's `sources`
+    pair_index        (n,) int32       i of the pair (i, i+1) in that source's sequence
+    guess_index       (n,) int32       k of the K guesses of the pair
+    environment       (n,) unicode     environment label (e.g. "street", "kitti")
+    guess_strategy    (n,) unicode     strategy that drew T_init ("paper", "constant-velocity")
+    sampling_seed     (n,) uint64      seed of the random sampling: rng = default_rng(seed);
+                                       prepare_scan(scan i, rng) then prepare_scan(scan i+1, rng)
+    stamp_reference, stamp_reading (n,) float64  stamps of scans i and i+1, seconds
+
+Why .npz: one file per shard makes the atomic write (temporary file + rename) and the
+sha256 in the manifest trivial, and `numpy.load` reads it with no other dependency and no
+pickle (text fields are fixed-width unicode arrays). Members are stored uncompressed
+(float32 point coordinates barely compress) and with a fixed zip timestamp, so the same
+arrays give byte-identical files and identical checksums across builds.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+# name -> (dtype, shape after the registration axis; "M" is the number of sampled points)
+SHARD_FIELDS: dict[str, tuple[str, tuple]] = {
+    "reading_points": ("float32", ("M", 3)),
+    "reference_points": ("float32", ("M", 3)),
+    "T_hat": ("float64", (4, 4)),
+    "T_gt": ("float64", (4, 4)),
+    "T_init": ("float64", (4, 4)),
+    "xi": ("float64", (6,)),
+    "fitness": ("float64", ()),
+    "inlier_rmse": ("float64", ()),
+    "num_iterations": ("int32", ()),
+    "converged": ("bool", ()),
+    "cov_hessian": ("float64", (6, 6)),
+    "cov_censi": ("float64", (6, 6)),
+    "source_index": ("int32", ()),
+    "pair_index": ("int32", ()),
+    "guess_index": ("int32", ()),
+    "environment": ("unicode", ()),
+    "guess_strategy": ("unicode", ()),
+    "sampling_seed": ("uint64", ()),
+    "stamp_reference": ("float64", ()),
+    "stamp_reading": ("float64", ()),
+}
+
+_ZIP_DATE = (1980, 1, 1, 0, 0, 0)
+_CHUNK = 1 << 20
+
+
+def shard_file_name(index: int) -> str:
+    """File name of shard `index` (e.g. shard-000012.npz)."""
+    if int(index) != index or index < 0:
+        raise ValueError(f"shard index must be a non-negative integer, got {index}")
+    return f"shard-{int(index):06d}.npz"
+
+
+def check_shard_arrays(arrays: dict[str, np.ndarray], what: str = "shard") -> dict[str, np.ndarray]:
+    """The shard arrays cast to their dtypes, in SHARD_FIELDS order; ValueError on a missing
+    or extra field, a wrong shape, or registration counts that disagree."""
+    missing = [name for name in SHARD_FIELDS if name not in arrays]
+    extra = [name for name in arrays if name not in SHARD_FIELDS]
+    if missing or extra:
+        raise ValueError(f"{what}: missing fields {missing}, unknown fields {extra}")
+    count = None
+    num_points = None
+    checked = {}
+    for name, (dtype, trailing) in SHARD_FIELDS.items():
+        array = np.asarray(arrays[name])
+        if dtype == "unicode":
+            if array.dtype.kind not in "UO":
+                raise ValueError(f"{what}: field {name!r} must hold strings, got dtype {array.dtype}")
+            array = array.astype(str)
+        else:
+            if dtype == "bool" and array.dtype != bool:
+                raise ValueError(f"{what}: field {name!r} must be boolean, got dtype {array.dtype}")
+            array = array.astype(dtype, copy=False)
+        if array.ndim != 1 + len(trailing):
+            raise ValueError(f"{what}: field {name!r} has shape {array.shape}, expected (n, {trailing})")
+        expected = []
+        for size in trailing:
+            if size == "M":
+                num_points = array.shape[1] if num_points is None else num_points
+                size = num_points
+            expected.append(size)
+        if tuple(array.shape[1:]) != tuple(expected):
+            raise ValueError(f"{what}: field {name!r} has shape {array.shape}, expected (n, {tuple(expected)})")
+        count = array.shape[0] if count is None else count
+        if array.shape[0] != count:
+            raise ValueError(f"{what}: field {name!r} holds {array.shape[0]} registrations, others {count}")
+        checked[name] = np.ascontiguousarray(array)
+    return checked
+
+
+def write_shard(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> str:
+    """Write a shard atomically (temporary file in the same folder, then rename).
+
+    The file is a standard .npz (uncompressed zip of .npy members) with fixed member
+    timestamps, so equal arrays give equal bytes. Returns the file's sha256 (hex)."""
+    path = Path(path)
+    checked = check_shard_arrays(arrays, what=str(path))
+    temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with zipfile.ZipFile(temporary, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as archive:
+            for name, array in checked.items():
+                info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_DATE)
+                info.external_attr = 0o644 << 16
+                with archive.open(info, "w", force_zip64=True) as member:
+                    np.lib.format.write_array(member, array, allow_pickle=False)
+        digest = file_sha256(temporary)
+        os.replace(temporary, path)
+    finally:
+        if temporary.exists():
+            temporary.unlink()
+    return digest
+
+
+def read_shard(path: str | os.PathLike, fields: list[str] | tuple[str, ...] | None = None
+               ) -> dict[str, np.ndarray]:
+    """The arrays of a shard (all fields, or only `fields`), loaded into memory.
+
+    Raises FileNotFoundError for a missing file and ValueError for an unreadable one or a
+    field it does not hold."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"shard {path} does not exist")
+    wanted = list(SHARD_FIELDS) if fields is None else list(fields)
+    unknown = [name for name in wanted if name not in SHARD_FIELDS]
+    if unknown:
+        raise ValueError(f"unknown shard fields {unknown}; known: {', '.join(SHARD_FIELDS)}")
+    if not zipfile.is_zipfile(path):
+        raise ValueError(f"shard {path} is not a readable .npz file (not a zip archive)")
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            absent = [name for name in wanted if name not in archive.files]
+            if absent:
+                raise ValueError(f"shard {path} lacks fields {absent}")
+            return {name: archive[name] for name in wanted}
+    except (zipfile.BadZipFile, OSError, EOFError) as error:
+        raise ValueError(f"shard {path} is not a readable .npz file: {error}") from None
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """sha256 of a file's bytes, hex."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(_CHUNK), b""):
+            digest.update(block)
+    return digest.hexdigest()

@@ -1,0 +1,166 @@
+"""Where the scans of an ICP-error data set come from: recorded sequences or the simulator.
+
+A source description is a small JSON-able object, written into the manifest, that any
+process can re-open by itself (the builder's workers open their own copy):
+
+- SequenceSource: anything `dbicp_ros.datasets.open_sequence(path, **options)` reads (KITTI
+  folder, PCD folder such as the shared nuScenes layout, rosbag2 / ROS 1 bag) with ground
+  truth.
+- SimulatedSource: a sequence generated on the fly by dbicp_ros.sim, from (world kind,
+  seed, sensor, number of scans) alone, built exactly as `dbicp sim --world W --seed S
+  --sensor X --scans N --max-speed V` builds it (world make_world(W, S, length) with
+  length = max(300, 1.1 N V / 10 + 50) m, trajectory make_trajectory(world, N,
+  default_rng([S, 1])) at 10 Hz, mount height 1.73 m): the data set of a simulated source
+  and the sequence that command writes to disk are the same scans. Scans are simulated
+  lazily by dbicp_ros.sim.sequence.SimulatedSequence (scan j from default_rng([S, j])),
+  so a scan is the same whichever worker simulates it, in whatever order.
+
+Both carry `environment` (the label stored with every registration) and
+`censi_noise_std` (metres, the sensor noise std given to the Censi covariance): for the
+simulator the sensor model's range noise, for a recorded sequence None unless given, which
+means ICPConfig.sensor_noise_std (what the node uses).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dbicp_ros.datasets import ScanSequence, open_sequence
+from dbicp_ros.sim import SENSORS, WORLD_KINDS, get_sensor, make_trajectory, make_world
+from dbicp_ros.sim.sequence import SimulatedSequence
+
+SIM_RATE_HZ = 10.0
+SIM_MOUNT_HEIGHT_M = 1.73
+
+
+@dataclass(frozen=True)
+class SequenceSource:
+    """A recorded sequence opened with dbicp_ros.datasets.open_sequence.
+
+    path:            file or folder (made absolute).
+    options:         keyword options of open_sequence (JSON values).
+    environment:     label stored with every registration (default: the path's name).
+    censi_noise_std: sensor noise std for the Censi covariance, metres; None: the ICP
+                     configuration's sensor_noise_std.
+    """
+
+    path: str
+    options: dict = field(default_factory=dict)
+    environment: str = ""
+    censi_noise_std: float | None = None
+    kind: str = field(default="sequence", init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "path", str(Path(self.path).expanduser().resolve()))
+        object.__setattr__(self, "options", dict(self.options))
+        if not self.environment:
+            object.__setattr__(self, "environment", Path(self.path).stem or "sequence")
+        _check_noise(self.censi_noise_std)
+
+    @property
+    def name(self) -> str:
+        return Path(self.path).name
+
+    def open(self) -> ScanSequence:
+        seq = open_sequence(self.path, **self.options)
+        if seq.gt_poses is None:
+            raise ValueError(f"{self.path}: the sequence has no ground truth; the data set needs "
+                             "it (give a gt_file or a ground-truth topic in the options)")
+        return seq
+
+    def to_dict(self) -> dict:
+        return {"kind": self.kind, "path": self.path, "options": self.options,
+                "environment": self.environment, "censi_noise_std": self.censi_noise_std}
+
+
+@dataclass(frozen=True)
+class SimulatedSource:
+    """A simulated sequence (see the module docstring for how it is generated).
+
+    world:       world kind (dbicp_ros.sim.WORLD_KINDS).
+    sensor:      sensor name (dbicp_ros.sim.SENSORS).
+    num_scans:   scans in the sequence (>= 2).
+    seed:        world, trajectory and sensor-noise seed.
+    speed_range: (min, max) target speeds of the vehicle, m/s.
+    motion_distortion: cast each column from the pose at its firing time.
+    """
+
+    world: str
+    sensor: str = "hdl64"
+    num_scans: int = 100
+    seed: int = 0
+    speed_range: tuple[float, float] = (0.0, 15.0)
+    motion_distortion: bool = True
+    environment: str = ""
+    censi_noise_std: float | None = None
+    kind: str = field(default="sim", init=False)
+
+    def __post_init__(self) -> None:
+        if self.world not in WORLD_KINDS:
+            raise ValueError(f"unknown simulated world {self.world!r}; known: {', '.join(WORLD_KINDS)}")
+        get_sensor(self.sensor)
+        if int(self.num_scans) != self.num_scans or self.num_scans < 2:
+            raise ValueError(f"a simulated source needs num_scans >= 2, got {self.num_scans}")
+        if int(self.seed) != self.seed or self.seed < 0:
+            raise ValueError(f"simulator seed must be a non-negative integer, got {self.seed}")
+        object.__setattr__(self, "num_scans", int(self.num_scans))
+        object.__setattr__(self, "seed", int(self.seed))
+        speeds = tuple(float(v) for v in self.speed_range)
+        if len(speeds) != 2 or not 0.0 <= speeds[0] <= speeds[1] or not np.isfinite(speeds[1]):
+            raise ValueError(f"speed_range must be (min, max) m/s with 0 <= min <= max, got {self.speed_range}")
+        object.__setattr__(self, "speed_range", speeds)
+        if not self.environment:
+            object.__setattr__(self, "environment", self.world)
+        if self.censi_noise_std is None:
+            object.__setattr__(self, "censi_noise_std", float(SENSORS[self.sensor].range_noise_std))
+        _check_noise(self.censi_noise_std)
+
+    @property
+    def name(self) -> str:
+        return f"sim-{self.world}-{self.sensor}-seed{self.seed}"
+
+    def open(self) -> SimulatedSequence:
+        return open_simulated(self)
+
+    def to_dict(self) -> dict:
+        return {"kind": self.kind, "world": self.world, "sensor": self.sensor,
+                "num_scans": self.num_scans, "seed": self.seed,
+                "speed_range": list(self.speed_range), "motion_distortion": self.motion_distortion,
+                "environment": self.environment, "censi_noise_std": self.censi_noise_std}
+
+
+def open_simulated(source: SimulatedSource) -> SimulatedSequence:
+    """The lazily simulated sequence of `source` (the construction of `dbicp sim`)."""
+    sensor = get_sensor(source.sensor).replace(sweep_period=1.0 / SIM_RATE_HZ)
+    length = max(300.0, 1.1 * source.num_scans * source.speed_range[1] / SIM_RATE_HZ + 50.0)
+    world = make_world(source.world, source.seed, length=length)
+    trajectory = make_trajectory(world, source.num_scans, np.random.default_rng([source.seed, 1]),
+                                 rate=SIM_RATE_HZ, speed_range=source.speed_range,
+                                 mount_height=SIM_MOUNT_HEIGHT_M)
+    return SimulatedSequence(world, sensor, trajectory, seed=source.seed,
+                             motion_distortion=source.motion_distortion)
+
+
+def source_from_dict(spec: dict) -> SequenceSource | SimulatedSource:
+    """Inverse of `to_dict()` (as stored in a manifest)."""
+    if not isinstance(spec, dict):
+        raise ValueError(f"a source description must be a dict, got {spec!r}")
+    fields = {key: value for key, value in spec.items() if key != "kind"}
+    kind = spec.get("kind")
+    try:
+        if kind == "sequence":
+            return SequenceSource(**fields)
+        if kind == "sim":
+            return SimulatedSource(**fields)
+    except TypeError as error:
+        raise ValueError(f"bad {kind} source description {spec!r}: {error}") from None
+    raise ValueError(f"unknown source kind {kind!r} (expected 'sequence' or 'sim')")
+
+
+def _check_noise(value) -> None:
+    if value is None:
+        return
+    if not (np.isfinite(value) and value > 0.0):
+        raise ValueError(f"censi_noise_std must be a positive number of metres, got {value}")

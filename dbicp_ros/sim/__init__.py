@@ -1,0 +1,26 @@
+"""LiDAR simulator: procedural worlds, sensor models, trajectories, ray casting, writers.
+
+    import numpy as np
+    from dbicp_ros.sim import SENSORS, make_trajectory, make_world, simulate_scan
+
+    world = make_world("street", seed=3)              # corridor, plain, street, forest
+    sensor = SENSORS["hdl64"]                          # hdl64, hdl32, vlp16, os1_64
+    trajectory = make_trajectory(world, 50, np.random.default_rng(3))
+    rng = np.random.default_rng(0)
+    points = simulate_scan(world, sensor, trajectory.poses[0], rng)          # static sweep
+    points = simulate_scan(world, sensor, trajectory.poses[0], rng,          # motion-distorted
+                           pose_at=trajectory.pose_at, stamp=trajectory.stamps[0])
+
+`dbicp_ros.sim.sequence.SimulatedSequence` wraps world, sensor and trajectory as a
+`dbicp_ros.datasets.scan.ScanSequence`; `dbicp_ros.sim.writers` writes KITTI folders and
+rosbag2; `dbicp sim` is the command line.
+"""
+from dbicp_ros.sim.raycast import Scan, simulate_scan, simulate_sweep
+from dbicp_ros.sim.sensors import SENSORS, LidarSensor, get_sensor
+from dbicp_ros.sim.trajectory import Trajectory, make_trajectory
+from dbicp_ros.sim.worlds import WORLD_KINDS, World, make_world
+
+__all__ = [
+    "SENSORS", "WORLD_KINDS", "LidarSensor", "Scan", "Trajectory", "World", "get_sensor",
+    "make_trajectory", "make_world", "simulate_scan", "simulate_sweep",
+]

@@ -1,0 +1,149 @@
+"""Simulate one LiDAR sweep by ray casting a `World` with open3d's RaycastingScene.
+
+A sweep fires `sensor.azimuth_steps` columns of `sensor.num_beams` rays. Without motion,
+every ray starts at the reference pose `T_world_sensor`. With `pose_at`, each column is
+cast from the sensor pose at its own firing time (`stamp + sensor.column_times()`), and,
+as in a real sensor without de-skewing, each return is reported in the sensor frame of
+its own firing instant but stacked as if all were taken at the reference pose: this is
+motion distortion. A column's reported point is `range * nominal direction`, so ranges
+carry the noise, and beam jitter and elevation bias move points off the surface, as in
+a real device. Per-laser calibration errors (`LidarSensor.beam_errors`) are fixed for
+the unit and drawn from no generator.
+
+Random effects, drawn from `rng` in a fixed order whatever their magnitudes (so that two
+sensors differing only in one effect see the same draws of the others): elevation jitter,
+azimuth jitter, range noise, dropout.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from dbicp_ros.sim.sensors import LidarSensor
+from dbicp_ros.sim.worlds import World
+
+
+@dataclass
+class Scan:
+    """One simulated sweep.
+
+    Attributes:
+        points: (N, 3) float64, metres, in the sensor frame at the reference time (distorted
+            by the motion during the sweep when it was simulated with a pose function).
+        intensity: (N,) float32 in [0, 1]: material reflectivity times |cos(incidence)|.
+        ring: (N,) uint16 beam index into `sensor.elevations_deg`.
+        time: (N,) float32 seconds of each return relative to `stamp`, in
+            [-sweep_period / 2, +sweep_period / 2].
+        stamp: the reference time, seconds.
+        T_world_sensor: (4, 4) the exact sensor pose at `stamp` (ground truth).
+    """
+
+    points: np.ndarray
+    intensity: np.ndarray
+    ring: np.ndarray
+    time: np.ndarray
+    stamp: float
+    T_world_sensor: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def simulate_sweep(world: World, sensor: LidarSensor, T_world_sensor: np.ndarray,
+                   rng: np.random.Generator,
+                   pose_at: Callable[[np.ndarray], np.ndarray] | None = None,
+                   stamp: float = 0.0) -> Scan:
+    """Simulate one sweep of `sensor` in `world`.
+
+    Args:
+        world: the world to cast into.
+        sensor: beam layout and measurement effects.
+        T_world_sensor: (4, 4) sensor pose at the reference time `stamp` (maps sensor
+            points into the world frame).
+        rng: source of every random effect.
+        pose_at: optional motion: maps absolute times (K,) seconds to sensor poses
+            (K, 4, 4) in the world frame; enables motion distortion within the sweep. It
+            must return T_world_sensor at `stamp`.
+        stamp: the reference time of the sweep, seconds.
+
+    Returns:
+        the Scan, returns ordered by firing (column by column, beams within a column).
+    """
+    T_world_sensor = _check_pose(T_world_sensor, "T_world_sensor")
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError("rng must be a numpy.random.Generator")
+    beams, columns = sensor.num_beams, sensor.azimuth_steps
+    elevation = sensor.elevations()[None, :]
+    azimuth = sensor.column_azimuths()[:, None]
+    jitter = np.deg2rad(sensor.beam_jitter_std_deg)
+    elevation_error, range_offset = sensor.beam_errors()
+    elevation_fired = (elevation + elevation_error[None, :]
+                       + jitter * rng.standard_normal((columns, beams)))
+    azimuth_fired = azimuth + jitter * rng.standard_normal((columns, beams))
+    range_noise = sensor.range_noise_std * rng.standard_normal((columns, beams))
+    keep_draw = rng.random((columns, beams))
+
+    directions_fired = _unit_directions(elevation_fired, azimuth_fired)  # (C, B, 3)
+    column_times = sensor.column_times()
+    if pose_at is None:
+        poses = np.broadcast_to(T_world_sensor, (columns, 4, 4))
+    else:
+        poses = np.asarray(pose_at(stamp + column_times), dtype=float)
+        if poses.shape != (columns, 4, 4) or not np.all(np.isfinite(poses)):
+            raise ValueError(f"pose_at must return finite poses of shape ({columns}, 4, 4), "
+                             f"got {poses.shape}")
+    directions_world = np.einsum("cij,cbj->cbi", poses[:, :3, :3], directions_fired)
+    origins = np.broadcast_to(poses[:, None, :3, 3], (columns, beams, 3))
+    rays = np.concatenate([origins, directions_world], axis=-1).reshape(-1, 6).astype(np.float32)
+
+    import open3d as o3d
+
+    hits = world.scene().cast_rays(o3d.core.Tensor(rays))
+    true_range = hits["t_hit"].numpy().reshape(columns, beams).astype(np.float64)
+    measured = true_range + range_offset[None, :] + range_noise
+    hit = np.isfinite(true_range)
+    relative_range = np.where(hit, true_range, sensor.max_range) / sensor.max_range
+    drop = sensor.dropout_prob + sensor.range_dropout_prob * relative_range ** 2
+    valid = (hit & (true_range <= sensor.max_range)
+             & (measured >= sensor.min_range) & (measured <= sensor.max_range)
+             & (keep_draw >= drop))
+
+    normals = hits["primitive_normals"].numpy().reshape(columns, beams, 3)[valid].astype(np.float64)
+    incidence = np.abs(np.einsum("ni,ni->n", normals, directions_world[valid]))
+    reflectivity = world.reflectivity(hits["geometry_ids"].numpy().reshape(columns, beams)[valid])
+
+    nominal = _unit_directions(np.broadcast_to(elevation, (columns, beams)),
+                               np.broadcast_to(azimuth, (columns, beams)))
+    points = nominal[valid] * measured[valid][:, None]
+    ring = np.broadcast_to(np.arange(beams, dtype=np.uint16)[None, :], (columns, beams))[valid]
+    time = np.broadcast_to(column_times[:, None], (columns, beams))[valid]
+    return Scan(points=points,
+                intensity=np.clip(reflectivity * incidence, 0.0, 1.0).astype(np.float32),
+                ring=ring.astype(np.uint16), time=time.astype(np.float32),
+                stamp=float(stamp), T_world_sensor=T_world_sensor.copy())
+
+
+def simulate_scan(world: World, sensor: LidarSensor, T_world_sensor: np.ndarray,
+                  rng: np.random.Generator,
+                  pose_at: Callable[[np.ndarray], np.ndarray] | None = None,
+                  stamp: float = 0.0) -> np.ndarray:
+    """Points (N, 3) float64, metres, in the sensor frame, of one simulated sweep; see
+    `simulate_sweep` for the arguments."""
+    return simulate_sweep(world, sensor, T_world_sensor, rng, pose_at, stamp).points
+
+
+def _unit_directions(elevation: np.ndarray, azimuth: np.ndarray) -> np.ndarray:
+    cos_elevation = np.cos(elevation)
+    return np.stack([cos_elevation * np.cos(azimuth), cos_elevation * np.sin(azimuth),
+                     np.sin(elevation)], axis=-1)
+
+
+def _check_pose(T, name: str) -> np.ndarray:
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"{name} must be a finite (4, 4) homogeneous transform, got shape {T.shape}")
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6):
+        raise ValueError(f"{name} must be a rigid transform (orthonormal rotation, last row 0 0 0 1)")
+    return T

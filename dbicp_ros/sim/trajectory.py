@@ -1,0 +1,193 @@
+"""Vehicle trajectories through a world: continuous in time, sampled at the sensor rate.
+
+The vehicle follows the world's drivable path with a smooth sideways wander, a random
+speed profile (new target speeds every 2-6 s, acceleration limited, slowing for turns),
+sits on the terrain (pitch and roll from the ground slope) and sways a little (pitch from
+longitudinal and roll from lateral acceleration, plus small oscillations). The motion is
+first computed on a 200 Hz grid and `pose_at` interpolates it (linear position, spherical
+linear rotation). That interpolant *is* the trajectory: the simulator casts each column
+from it and the ground-truth pose of a scan is `pose_at(stamp)`, exact by construction.
+
+Poses are T_world_sensor (sensor points into the world frame "map"), 4x4 float64; the
+sensor sits `mount_height` metres above the vehicle's ground contact point (base_link),
+axes aligned with the vehicle (x forward, y left, z up).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from dbicp_ros import se3
+from dbicp_ros.sim.terrain import path_arc_length
+from dbicp_ros.sim.worlds import World
+
+_FINE_RATE = 200.0  # Hz, integration grid of the motion
+_GUARD = 0.25  # s of trajectory before the first and after the last stamp (sweep margin)
+
+
+@dataclass
+class Trajectory:
+    """A trajectory and its scan stamps.
+
+    Attributes:
+        stamps: (n,) scan reference times, seconds.
+        poses: (n, 4, 4) exact T_world_sensor at each stamp.
+        speeds: (n,) forward speed at each stamp, m/s.
+        fine_times: (M,) the dense grid the motion was generated on, seconds.
+        fine_positions: (M, 3) sensor positions on that grid, metres.
+        fine_quaternions: (M, 4) sensor orientations (x, y, z, w) on that grid.
+    """
+
+    stamps: np.ndarray
+    poses: np.ndarray
+    speeds: np.ndarray
+    fine_times: np.ndarray
+    fine_positions: np.ndarray
+    fine_quaternions: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.stamps)
+
+    def pose_at(self, times) -> np.ndarray:
+        """T_world_sensor (K, 4, 4) at the given times (K,) seconds (scalar -> (4, 4))."""
+        times = np.asarray(times, dtype=float)
+        scalar = times.ndim == 0
+        times = np.atleast_1d(times)
+        if np.any(times < self.fine_times[0]) or np.any(times > self.fine_times[-1]):
+            raise ValueError(f"times outside the trajectory's span [{self.fine_times[0]:.3f}, "
+                             f"{self.fine_times[-1]:.3f}] s")
+        slerp = Slerp(self.fine_times, Rotation.from_quat(self.fine_quaternions))
+        T = np.tile(np.eye(4), (len(times), 1, 1))
+        T[:, :3, :3] = slerp(times).as_matrix()
+        for axis in range(3):
+            T[:, axis, 3] = np.interp(times, self.fine_times, self.fine_positions[:, axis])
+        return T[0] if scalar else T
+
+    def relative_poses(self) -> np.ndarray:
+        """(n-1, 4, 4) ground-truth T mapping scan i+1 into the frame of scan i
+        (T_i^-1 T_{i+1}), the registration target of each consecutive pair."""
+        return se3.inverse(self.poses[:-1]) @ self.poses[1:]
+
+    def twist_at(self, times, half_step: float = 0.005) -> np.ndarray:
+        """Body-frame velocity (K, 6) [v; omega] of the sensor at `times` (K,) seconds, m/s
+        and rad/s in the sensor frame: log(T(t - h)^-1 T(t + h)) / 2h (central difference,
+        clamped to the trajectory's span)."""
+        times = np.atleast_1d(np.asarray(times, dtype=float))
+        before = np.clip(times - half_step, self.fine_times[0], self.fine_times[-1])
+        after = np.clip(times + half_step, self.fine_times[0], self.fine_times[-1])
+        delta = se3.inverse(self.pose_at(before)) @ self.pose_at(after)
+        return se3.log(delta) / (after - before)[:, None]
+
+
+def make_trajectory(world: World, num_scans: int, rng: np.random.Generator, *,
+                    rate: float = 10.0, speed_range: tuple[float, float] = (0.0, 15.0),
+                    mount_height: float = 1.73, start_time: float = 0.0,
+                    max_acceleration: float = 2.0, max_lateral_acceleration: float = 3.0,
+                    sway_deg: float = 0.3) -> Trajectory:
+    """A random trajectory of `num_scans` stamps at `rate` Hz along `world.path`.
+
+    Args:
+        world: the world whose path the vehicle follows.
+        num_scans: number of scan stamps (>= 1).
+        rng: source of the speed profile, sideways wander and sway.
+        rate: sensor rate, Hz.
+        speed_range: (min, max) target speeds, m/s, 0 <= min <= max.
+        mount_height: sensor height above the ground contact point, metres.
+        start_time: time of the first stamp, seconds.
+        max_acceleration: longitudinal acceleration limit, m/s^2.
+        max_lateral_acceleration: sets the speed limit in turns (v^2 kappa <= this), m/s^2.
+        sway_deg: amplitude scale of the pitch and roll oscillations, degrees.
+
+    Raises ValueError for bad arguments, and when the trajectory would run past the end of
+    the world's path (make the world longer or lower the speed).
+    """
+    num_scans = int(num_scans)
+    lo, hi = (float(v) for v in speed_range)
+    if num_scans < 1:
+        raise ValueError(f"num_scans must be >= 1, got {num_scans}")
+    if not rate > 0:
+        raise ValueError(f"rate must be positive (Hz), got {rate}")
+    if not 0.0 <= lo <= hi:
+        raise ValueError(f"speed_range must satisfy 0 <= min <= max (m/s), got {speed_range}")
+    if not (max_acceleration > 0 and max_lateral_acceleration > 0):
+        raise ValueError("max_acceleration and max_lateral_acceleration must be positive")
+
+    dt = 1.0 / _FINE_RATE
+    t0 = start_time - _GUARD
+    times = t0 + dt * np.arange(int(np.ceil(((num_scans - 1) / rate + 2 * _GUARD) / dt)) + 1)
+    path_s = path_arc_length(world.path)
+    heading = np.unwrap(np.arctan2(*np.gradient(world.path, axis=0).T[::-1]))
+    curvature = np.gradient(heading, path_s)
+    v_allowed = _speed_limit(path_s, curvature, hi, max_lateral_acceleration, max_acceleration)
+
+    # Speed and arc length on the fine grid.
+    target_times = np.cumsum(rng.uniform(2.0, 6.0, size=int((times[-1] - t0) / 2.0) + 2)) + t0
+    targets = rng.uniform(lo, hi, size=len(target_times) + 1)
+    speed = np.empty(len(times))
+    s = np.empty(len(times))
+    speed[0] = min(rng.uniform(lo, hi), np.interp(0.0, path_s, v_allowed))
+    s[0] = 0.0
+    for k in range(1, len(times)):
+        target = targets[np.searchsorted(target_times, times[k])]
+        dv = np.clip((target - speed[k - 1]) / 1.5, -max_acceleration, max_acceleration) * dt
+        limit = np.interp(s[k - 1], path_s, v_allowed)
+        speed[k] = max(0.0, min(speed[k - 1] + dv, limit))
+        s[k] = s[k - 1] + 0.5 * (speed[k] + speed[k - 1]) * dt
+    if s[-1] > path_s[-1] - 1.0:
+        raise ValueError(f"the trajectory needs {s[-1]:.0f} m but the {world.kind} world's path is "
+                         f"{path_s[-1]:.0f} m long: build the world with a larger length")
+
+    # Position: path point plus a smooth sideways offset.
+    centre = np.column_stack([np.interp(s, path_s, world.path[:, i]) for i in range(2)])
+    path_heading = np.interp(s, path_s, heading)
+    left = np.stack([-np.sin(path_heading), np.cos(path_heading)], axis=1)
+    wavelengths = rng.uniform(30.0, 150.0, size=2)
+    phases = rng.uniform(0.0, 2.0 * np.pi, size=2)
+    amplitude = world.lane_half_width / 2.0
+    offset = sum(amplitude * np.sin(2 * np.pi * s / w + p) for w, p in zip(wavelengths, phases))
+    d_offset = sum(amplitude * 2 * np.pi / w * np.cos(2 * np.pi * s / w + p) for w, p in zip(wavelengths, phases))
+    xy = centre + offset[:, None] * left
+    yaw = path_heading + np.arctan(d_offset)
+
+    # Attitude: terrain slope, acceleration sway and small oscillations.
+    gx, gy = world.terrain.gradient(xy[:, 0], xy[:, 1])
+    slope_forward = gx * np.cos(yaw) + gy * np.sin(yaw)
+    slope_left = -gx * np.sin(yaw) + gy * np.cos(yaw)
+    acceleration = np.gradient(speed, dt)
+    lateral_acceleration = speed ** 2 * np.interp(s, path_s, curvature)
+    sway = np.deg2rad(sway_deg)
+    pitch = (-np.arctan(slope_forward) - np.deg2rad(0.4) * acceleration / max_acceleration
+             + sway * _oscillation(rng, times))
+    roll = (np.arctan(slope_left) - np.deg2rad(0.5) * lateral_acceleration / max_lateral_acceleration
+            + sway * _oscillation(rng, times))
+    rotation = Rotation.from_euler("ZYX", np.column_stack([yaw, pitch, roll]))
+    ground = world.terrain.height(xy[:, 0], xy[:, 1])
+    # The sensor sits mount_height above the ground contact point along the body z axis.
+    positions = np.column_stack([xy, ground]) + rotation.apply([0.0, 0.0, mount_height])
+
+    stamps = start_time + np.arange(num_scans) / rate
+    trajectory = Trajectory(stamps=stamps, poses=np.zeros((num_scans, 4, 4)),
+                            speeds=np.interp(stamps, times, speed), fine_times=times,
+                            fine_positions=positions, fine_quaternions=rotation.as_quat())
+    trajectory.poses = trajectory.pose_at(stamps)
+    return trajectory
+
+
+def _speed_limit(path_s, curvature, v_max, lateral_acceleration, acceleration) -> np.ndarray:
+    """Largest speed at each path point that respects the turn limit there and can brake
+    (at `acceleration`) in time for every turn ahead."""
+    limit = np.minimum(v_max, np.sqrt(lateral_acceleration / np.maximum(np.abs(curvature), 1e-9)))
+    for k in range(len(limit) - 2, -1, -1):
+        ds = path_s[k + 1] - path_s[k]
+        limit[k] = min(limit[k], np.sqrt(limit[k + 1] ** 2 + 2.0 * acceleration * ds))
+    return limit
+
+
+def _oscillation(rng, times) -> np.ndarray:
+    """Sum of three sinusoids of 0.3-2 Hz with unit total amplitude."""
+    frequencies = rng.uniform(0.3, 2.0, size=3)
+    weights = rng.uniform(0.2, 1.0, size=3)
+    phases = rng.uniform(0.0, 2.0 * np.pi, size=3)
+    return sum(w * np.sin(2 * np.pi * f * times + p) for w, f, p in zip(weights, frequencies, phases)) / weights.sum()
