@@ -9,7 +9,7 @@ convert and publish. Topics (names are parameters; `~` is the node's namespace):
   base_frame, stamped with the scan's stamp), `~/pose` (PoseWithCovarianceStamped of the
   same pose) and `/diagnostics` (diagnostic_msgs/DiagnosticArray, one status per scan).
 
-Covariance conventions of the messages: see dbicp_ros/ros_conversions.py and docs/node.md.
+Covariance conventions of the messages: see dbicp_ros/ros_conversions.py and README.md ("Covariance in the ROS messages").
 Every parameter is declared below with its description and units; config/covariance_node.yaml
 holds the defaults in the standard `covariance_node: {ros__parameters: {...}}` form.
 """
