@@ -1,0 +1,274 @@
+"""TorchScript export of a CovarianceNet with its metadata, and verified loading.
+
+An export writes three things:
+
+- `<name>.pt`: the `torch.jit.script` module (eval mode). Its `forward(reading_points (N,3),
+  reference_points (M,3), T_hat (4,4), num_samples=20, seed=-1)` returns `(mean_xi (6,),
+  cov_aleatoric (6,6), cov_epistemic (6,6))` in metres and radians, dropout on (MC dropout),
+  all input and output scaling inside; `sample` and `predict_scaled` are exported too.
+- `<name>.json`: the metadata (format version `METADATA_FORMAT_VERSION`): network config,
+  input and output conventions and scaling, dropout, parameter count, versions, and what
+  the caller supplies: ICP settings, initial-guess strategy, training data manifest,
+  metrics (null until training fills them).
+- an entry in the models manifest (`models/manifest.json` for shipped models):
+  `{"format_version": 1, "models": {"<name>.pt": {"sha256", "metadata", "metadata_sha256",
+  "config", "exported_utc"}}}`, keys relative to the manifest's folder.
+
+`load_model` checks the metadata format version, the sha256 recorded in the metadata and,
+where a manifest exists, the sha256 of both files against it; any mismatch raises
+`ModelIntegrityError` naming the file.
+"""
+from __future__ import annotations
+
+import datetime
+import hashlib
+import json
+import os
+import tempfile
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Tuple
+
+import numpy as np
+import torch
+
+from dbicp_ros import __version__ as DBICP_VERSION
+from dbicp_ros.model.network import STAGES, CovarianceNet, build_model, count_parameters
+
+METADATA_FORMAT_VERSION = 1
+MANIFEST_FORMAT_VERSION = 1
+DEFAULT_MANIFEST_NAME = "manifest.json"
+
+
+class ModelIntegrityError(ValueError):
+    """A model file does not match the sha256 its metadata or the manifest records."""
+
+
+@dataclass(frozen=True)
+class ExportedModel:
+    """Where an export went: model and metadata paths, the model's sha256, the metadata."""
+
+    model_path: Path
+    metadata_path: Path
+    sha256: str
+    metadata: dict
+
+
+def sha256_file(path) -> str:
+    """Hex sha256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def metadata_path_for(model_path) -> Path:
+    """The metadata file next to a model file: `<name>.pt` -> `<name>.json`."""
+    return Path(model_path).with_suffix(".json")
+
+
+def export_model(model: CovarianceNet, model_path, *, icp_config: Any = None,
+                 initial_guess_strategy: Any = None, training_manifest: Any = None,
+                 metrics: Any = None, manifest_path=None, notes: Any = None) -> ExportedModel:
+    """Script `model`, save it to `model_path` (`.pt`) with `<name>.json` metadata beside it,
+    and record both sha256 in the manifest at `manifest_path` (created or updated; None
+    skips the manifest).
+
+    icp_config (a dict or anything with `to_dict()`, e.g. ICPConfig), initial_guess_strategy,
+    training_manifest, metrics and notes are stored as given (JSON-serialisable; numpy
+    scalars and arrays are converted); None is stored as null.
+    """
+    if not isinstance(model, CovarianceNet):
+        raise ValueError(f"export_model takes a CovarianceNet, got {type(model).__name__}")
+    model_path = Path(model_path)
+    if model_path.suffix != ".pt":
+        raise ValueError(f"model_path must end in .pt, got {model_path}")
+    model_path.parent.mkdir(parents=True, exist_ok=True)
+
+    was_training = model.training
+    model.eval()
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*torch.jit.script.*deprecated.*")
+            scripted = torch.jit.script(model)
+    finally:
+        model.train(was_training)
+    _atomic_write(model_path, lambda tmp: torch.jit.save(scripted, str(tmp)))
+    digest = sha256_file(model_path)
+
+    config = model.config
+    metadata = {
+        "format_version": METADATA_FORMAT_VERSION,
+        "model_file": model_path.name,
+        "model_sha256": digest,
+        "config_name": config.name,
+        "network_config": config.to_dict(),
+        "num_parameters": count_parameters(model),
+        "interface": ("forward(reading_points (N,3), reference_points (M,3), T_hat (4,4), "
+                      "num_samples=20, seed=-1) -> (mean_xi (6,), cov_aleatoric (6,6), "
+                      "cov_epistemic (6,6)); cov_total = cov_aleatoric + cov_epistemic"),
+        "input": {
+            "reading_points": "filtered reading cloud (scan i+1), its sensor frame, metres",
+            "reference_points": "filtered reference cloud (scan i), its sensor frame, metres",
+            "T_hat": "ICP estimate mapping reading points into the reference frame",
+            "network_frame": "reading sensor frame; reference mapped by T_hat^-1",
+            "position_scale_m": config.position_scale,
+            "offset_scale": "per layer: its radius in metres",
+            "min_points": config.min_points,
+            "max_points": config.max_points,
+        },
+        "output": {
+            "xi": "log(T_hat^-1 T)^vee, [rho; phi], right perturbation, metres and radians",
+            "xi_scale": list(config.xi_scale),
+            "log_d_range_scaled": [config.log_d_min, config.log_d_max],
+            "combination": "cov_epistemic = 1/N sum (mu_n - mean)(mu_n - mean)^T, "
+                           "cov_aleatoric = 1/N sum Sigma_n",
+        },
+        "dropout": {"p": config.dropout_p, "start": config.dropout_start,
+                    "stochastic_stages": list(STAGES[STAGES.index(config.dropout_start):])},
+        "icp_config": _to_jsonable(icp_config.to_dict() if hasattr(icp_config, "to_dict") else icp_config),
+        "initial_guess_strategy": _to_jsonable(initial_guess_strategy),
+        "training_data_manifest": _to_jsonable(training_manifest),
+        "metrics": _to_jsonable(metrics),
+        "notes": _to_jsonable(notes),
+        "torch_version": torch.__version__,
+        "dbicp_ros_version": DBICP_VERSION,
+        "exported_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
+    metadata_path = metadata_path_for(model_path)
+    text = json.dumps(metadata, indent=2) + "\n"
+    _atomic_write(metadata_path, lambda tmp: Path(tmp).write_text(text))
+    if manifest_path is not None:
+        update_manifest(manifest_path, model_path, metadata_path, config.name,
+                        metadata["exported_utc"])
+    return ExportedModel(model_path, metadata_path, digest, metadata)
+
+
+def update_manifest(manifest_path, model_path, metadata_path, config_name: str,
+                    exported_utc: str) -> dict:
+    """Add or replace the entry of `model_path` in the manifest (created if absent)."""
+    manifest_path = Path(manifest_path)
+    manifest = _read_manifest(manifest_path) if manifest_path.exists() else {
+        "format_version": MANIFEST_FORMAT_VERSION, "models": {}}
+    key = _manifest_key(manifest_path, model_path)
+    manifest["models"][key] = {
+        "sha256": sha256_file(model_path),
+        "metadata": _manifest_key(manifest_path, metadata_path),
+        "metadata_sha256": sha256_file(metadata_path),
+        "config": config_name,
+        "exported_utc": exported_utc,
+    }
+    manifest["models"] = dict(sorted(manifest["models"].items()))
+    manifest_path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(manifest, indent=2) + "\n"
+    _atomic_write(manifest_path, lambda tmp: Path(tmp).write_text(text))
+    return manifest
+
+
+def load_model(model_path, manifest_path=None) -> Tuple[torch.jit.ScriptModule, dict]:
+    """Load an exported model: (TorchScript module in eval mode, metadata dict).
+
+    manifest_path: the manifest to verify against; None uses `manifest.json` in the model's
+    folder when it exists. With a manifest, the model must be listed and both files must
+    match its sha256; the model must always match the sha256 in its metadata.
+
+    Raises:
+        FileNotFoundError: model or metadata file missing.
+        ModelIntegrityError: a sha256 mismatch, or a manifest that does not list the model.
+        ValueError: unsupported metadata or manifest format version.
+    """
+    model_path = Path(model_path)
+    if not model_path.is_file():
+        raise FileNotFoundError(f"model file not found: {model_path}")
+    metadata_path = metadata_path_for(model_path)
+    if not metadata_path.is_file():
+        raise FileNotFoundError(f"metadata file of {model_path} not found: {metadata_path}")
+    metadata = json.loads(metadata_path.read_text())
+    version = metadata.get("format_version")
+    if version != METADATA_FORMAT_VERSION:
+        raise ValueError(f"{metadata_path}: unsupported metadata format_version {version!r} "
+                         f"(this dbicp_ros reads {METADATA_FORMAT_VERSION})")
+    digest = sha256_file(model_path)
+    if digest != metadata.get("model_sha256"):
+        raise ModelIntegrityError(f"{model_path}: sha256 {digest} does not match the metadata's "
+                                  f"{metadata.get('model_sha256')} ({metadata_path})")
+    if manifest_path is None and (model_path.parent / DEFAULT_MANIFEST_NAME).is_file():
+        manifest_path = model_path.parent / DEFAULT_MANIFEST_NAME
+    if manifest_path is not None:
+        _verify_against_manifest(Path(manifest_path), model_path, metadata_path, digest)
+    module = torch.jit.load(str(model_path), map_location="cpu")
+    module.eval()
+    return module, metadata
+
+
+def load_eager_model(model_path, manifest_path=None) -> Tuple[CovarianceNet, dict]:
+    """An exported model as a trainable CovarianceNet (for fine-tuning): the network rebuilt
+    from the metadata's config with the exported weights, and the metadata."""
+    module, metadata = load_model(model_path, manifest_path)
+    model = build_model(metadata["network_config"])
+    model.load_state_dict(module.state_dict())
+    return model, metadata
+
+
+def _verify_against_manifest(manifest_path: Path, model_path: Path, metadata_path: Path,
+                             digest: str) -> None:
+    if not manifest_path.is_file():
+        raise FileNotFoundError(f"manifest not found: {manifest_path}")
+    manifest = _read_manifest(manifest_path)
+    key = _manifest_key(manifest_path, model_path)
+    entry = manifest["models"].get(key)
+    if entry is None:
+        raise ModelIntegrityError(f"{model_path} is not listed in {manifest_path} (as {key!r}); "
+                                  "export it with a manifest or pass the right manifest_path")
+    if entry.get("sha256") != digest:
+        raise ModelIntegrityError(f"{model_path}: sha256 {digest} does not match {manifest_path} "
+                                  f"({entry.get('sha256')}); the file was modified or replaced")
+    metadata_digest = sha256_file(metadata_path)
+    if entry.get("metadata_sha256") != metadata_digest:
+        raise ModelIntegrityError(f"{metadata_path}: sha256 {metadata_digest} does not match "
+                                  f"{manifest_path} ({entry.get('metadata_sha256')})")
+
+
+def _read_manifest(manifest_path: Path) -> dict:
+    manifest = json.loads(manifest_path.read_text())
+    if manifest.get("format_version") != MANIFEST_FORMAT_VERSION or not isinstance(manifest.get("models"), dict):
+        raise ValueError(f"{manifest_path}: not a models manifest of format_version "
+                         f"{MANIFEST_FORMAT_VERSION} (got {manifest.get('format_version')!r})")
+    return manifest
+
+
+def _manifest_key(manifest_path: Path, file_path) -> str:
+    return Path(os.path.relpath(Path(file_path).resolve(), Path(manifest_path).resolve().parent)).as_posix()
+
+
+def _atomic_write(path: Path, write) -> None:
+    """Write through a temporary file in the same folder, then rename over `path`."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; shipped models must be world-readable
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def _to_jsonable(value: Any) -> Any:
+    """Round-trip through JSON, converting numpy scalars and arrays; raises ValueError on
+    anything else that JSON cannot hold."""
+    def default(obj):
+        if isinstance(obj, np.ndarray):
+            return obj.tolist()
+        if isinstance(obj, np.generic):
+            return obj.item()
+        if isinstance(obj, Path):
+            return str(obj)
+        raise TypeError(f"{type(obj).__name__} is not JSON-serialisable")
+    try:
+        return json.loads(json.dumps(value, default=default))
+    except TypeError as exc:
+        raise ValueError(f"export metadata must be JSON-serialisable: {exc}") from exc

@@ -1,0 +1,282 @@
+"""Building blocks of the FlowNet3D-style network: always-on dropout, shared MLPs, set conv
+(also the flow embedding), set upconv, feature propagation.
+
+Tensors are channels-last: point features (B, N, C), grouped features (B, S, K, C) for S
+centres with K neighbours each. Positions are metres; a block divides neighbour offsets
+`x_j - x_i` by its `offset_scale` (its radius) so that the MLP sees numbers of order one.
+
+Every MLP layer is Linear -> BatchNorm (optional) -> ReLU -> MCDropout, the paper's
+"Linear-BatchNorm-ReLU stacked with Dropout". `MCDropout` is active in train() and eval()
+alike (Monte-Carlo dropout). On grouped tensors its mask is drawn per centre and channel and
+shared by the K neighbours (one mask per point); the mask of a group's last layer is applied
+after max pooling, which is the same thing (a non-negative per-channel factor shared over K
+commutes with the max) at 1/K of the cost.
+
+Neighbour indices come from `neighbours.py`; these modules only gather and compute.
+"""
+from __future__ import annotations
+
+from typing import List, Optional, Sequence, Tuple
+
+import torch
+from torch import Tensor, nn
+
+from dbicp_ros.model.neighbours import gather
+
+
+class MCDropout(nn.Module):
+    """Dropout with probability p that stays on regardless of train()/eval().
+
+    forward(x, shared_dim): when shared_dim >= 0 the Bernoulli mask has size 1 along that
+    dimension (shared by its entries). Kept activations are scaled by 1/(1-p). p = 0 is
+    the identity (a layer before the network's dropout start point)."""
+
+    def __init__(self, p: float):
+        super().__init__()
+        if not 0.0 <= p < 1.0:
+            raise ValueError(f"dropout probability must be in [0, 1), got {p}")
+        self.p = float(p)
+
+    def forward(self, x: Tensor, shared_dim: int = -1) -> Tensor:
+        if self.p == 0.0:
+            return x
+        shape = list(x.shape)
+        if shared_dim >= 0:
+            shape[shared_dim] = 1
+        keep = 1.0 - self.p
+        # rand < keep is a Bernoulli(keep) mask; cheaper on a CPU than bernoulli_.
+        mask = torch.rand(shape, dtype=x.dtype, device=x.device) < keep
+        return x * mask.to(x.dtype) * (1.0 / keep)
+
+
+class NormReLUDropout(nn.Module):
+    """BatchNorm over the last (channel) dimension (optional), ReLU, MCDropout."""
+
+    def __init__(self, channels: int, batch_norm: bool, dropout_p: float):
+        super().__init__()
+        self.norm = nn.BatchNorm1d(channels) if batch_norm else None
+        self.dropout = MCDropout(dropout_p)
+
+    def forward(self, x: Tensor, shared_dim: int = -1) -> Tensor:
+        norm = self.norm
+        if norm is not None:
+            shape = x.shape
+            x = norm(x.reshape(-1, shape[-1])).view(shape)
+        return self.dropout(torch.relu(x), shared_dim)
+
+
+class LinearBlock(nn.Module):
+    """One MLP layer: Linear -> BatchNorm (optional) -> ReLU -> MCDropout."""
+
+    def __init__(self, c_in: int, c_out: int, batch_norm: bool, dropout_p: float):
+        super().__init__()
+        self.linear = nn.Linear(c_in, c_out)
+        self.act = NormReLUDropout(c_out, batch_norm, dropout_p)
+
+    def forward(self, x: Tensor, shared_dim: int = -1) -> Tensor:
+        return self.act(self.linear(x), shared_dim)
+
+
+class PointMLP(nn.Module):
+    """A stack of LinearBlocks applied to every point (B, N, C_in) -> (B, N, mlp[-1]),
+    dropout masks per point and channel."""
+
+    def __init__(self, c_in: int, mlp: Sequence[int], batch_norm: bool, dropout_p: float):
+        super().__init__()
+        if len(mlp) == 0:
+            raise ValueError("PointMLP needs at least one layer")
+        sizes = [c_in] + list(mlp)
+        self.blocks = nn.ModuleList(
+            [LinearBlock(sizes[i], sizes[i + 1], batch_norm, dropout_p) for i in range(len(mlp))])
+        self.out_channels = sizes[-1]
+
+    def forward(self, x: Tensor) -> Tensor:
+        for block in self.blocks:
+            x = block(x)
+        return x
+
+
+class SetConv(nn.Module):
+    """FlowNet3D's set conv (PointNet++ set abstraction), also its flow embedding.
+
+    For centre i with neighbours j (indices from a ball query or kNN), the shared MLP reads
+    [f_j, (x_j - x_i) / offset_scale, g_i] (source feature, scaled offset, optional centre
+    feature) and the result is max-pooled over j: (B, S, mlp[-1]).
+
+    The first layer is linear, so it is evaluated as (W_f f_j + W_x x_j/s + b) gathered,
+    minus (W_x x_i/s - W_g g_i) per centre: the same function as concatenating first, with
+    the large matmul done once per point instead of once per (centre, neighbour).
+
+    With partition=True the same layer groups differently: every source point belongs to
+    its nearest centre only and each centre max-pools over its members (no nsample cap,
+    each point read once, about 4 x fewer MLP rows than 16-neighbour balls)."""
+
+    def __init__(self, c_src: int, c_centre: int, mlp: Sequence[int], offset_scale: float,
+                 batch_norm: bool, dropout_p: float, partition: bool = False):
+        super().__init__()
+        if len(mlp) == 0:
+            raise ValueError("SetConv needs at least one MLP layer")
+        if partition and c_centre > 0:
+            raise ValueError("partition grouping takes no centre features")
+        self.partition = bool(partition)
+        if offset_scale <= 0.0:
+            raise ValueError(f"offset_scale must be positive, got {offset_scale}")
+        self.c_src = int(c_src)
+        self.c_centre = int(c_centre)
+        self.inv_scale = 1.0 / float(offset_scale)
+        self.first = nn.Linear(c_src + 3 + c_centre, mlp[0])
+        # The last layer's dropout is applied after pooling (see the module docstring).
+        self.first_act = NormReLUDropout(mlp[0], batch_norm, dropout_p if len(mlp) > 1 else 0.0)
+        sizes = list(mlp)
+        self.rest = nn.ModuleList([
+            LinearBlock(sizes[i], sizes[i + 1], batch_norm,
+                        dropout_p if i + 2 < len(sizes) else 0.0)
+            for i in range(len(sizes) - 1)])
+        self.pool_dropout = MCDropout(dropout_p)
+        self.out_channels = sizes[-1]
+
+    def forward(self, src_xyz: Tensor, src_features: Tensor, centre_xyz: Tensor,
+                centre_features: Optional[Tensor], grouping: Tensor) -> Tensor:
+        """src_xyz (B, N, 3), src_features (B, N, c_src), centre_xyz (B, S, 3),
+        centre_features (B, S, c_centre) or None -> (B, S, C). grouping: neighbour indices
+        (B, S, K) into src (ball query / kNN), or with partition=True the nearest-centre
+        assignment (B, N) of every source point."""
+        if self.partition:
+            return self._forward_partition(src_xyz, src_features, centre_xyz, grouping)
+        return self._forward_grouped(src_xyz, src_features, centre_xyz, centre_features, grouping)
+
+    def _forward_grouped(self, src_xyz: Tensor, src_features: Tensor, centre_xyz: Tensor,
+                         centre_features: Optional[Tensor], indices: Tensor) -> Tensor:
+        point_term, centre_term = self._first_layer_terms(src_xyz, src_features, centre_xyz,
+                                                          centre_features)
+        x = gather(point_term, indices) - centre_term.unsqueeze(2)
+        x = self.first_act(x, 2)
+        for block in self.rest:
+            x = block(x, 2)
+        return self.pool_dropout(x.amax(dim=2))
+
+    def _forward_partition(self, src_xyz: Tensor, src_features: Tensor, centre_xyz: Tensor,
+                           assignment: Tensor) -> Tensor:
+        """Partition grouping: each source point belongs to one centre,
+        assignment (B, N) int64 (its nearest centre), and every centre max-pools over its
+        members -> (B, S, C). Every source point is read exactly once. Dropout masks of the
+        inner layers are drawn per source point; the last layer's, per centre after pooling.
+        A centre without members (only possible with duplicate centres) gets zeros."""
+        point_term, centre_term = self._first_layer_terms(src_xyz, src_features, centre_xyz, None)
+        x = point_term - gather(centre_term, assignment)
+        x = self.first_act(x)
+        for block in self.rest:
+            x = block(x)
+        batch, num_centres, channels = centre_xyz.shape[0], centre_xyz.shape[1], x.shape[2]
+        offsets = torch.arange(batch, device=assignment.device).unsqueeze(1) * num_centres
+        target = (assignment + offsets).reshape(-1, 1).expand(-1, channels)
+        pooled = torch.zeros(batch * num_centres, channels, dtype=x.dtype, device=x.device)
+        pooled = pooled.scatter_reduce(0, target, x.reshape(-1, channels), reduce="amax",
+                                       include_self=False)
+        return self.pool_dropout(pooled.view(batch, num_centres, channels))
+
+    def _first_layer_terms(self, src_xyz: Tensor, src_features: Tensor, centre_xyz: Tensor,
+                           centre_features: Optional[Tensor]) -> Tuple[Tensor, Tensor]:
+        """(W_f f_j + W_x x_j/s + b) per source point, (W_x x_i/s - W_g g_i) per centre."""
+        c_src = self.c_src
+        weight = self.first.weight
+        w_xyz = weight[:, c_src:c_src + 3] * self.inv_scale
+        point_term = torch.addmm(self.first.bias, src_features.reshape(-1, c_src),
+                                 weight[:, :c_src].t())
+        point_term = point_term.view(src_xyz.shape[0], src_xyz.shape[1], -1) + src_xyz @ w_xyz.t()
+        centre_term = centre_xyz @ w_xyz.t()
+        if centre_features is not None:
+            centre_term = centre_term - centre_features @ weight[:, c_src + 3:].t()
+        return point_term, centre_term
+
+
+class SetUpConv(nn.Module):
+    """FlowNet3D's set upconv: features of a sparse level propagated to a dense level.
+
+    Each dense point groups sparse neighbours (indices (B, S_dense, K) into the sparse
+    level), a set conv MLP (`mlp`, or plain max pooling of [f_j, scaled offset] when `mlp` is
+    empty, as in FlowNet3D's first upconv) pools them, the result is concatenated with the
+    dense level's skip features and passed through the per-point `mlp2`."""
+
+    def __init__(self, c_sparse: int, c_skip: int, mlp: Sequence[int], mlp2: Sequence[int],
+                 offset_scale: float, batch_norm: bool, dropout_p: float):
+        super().__init__()
+        if len(mlp) > 0:
+            self.group: Optional[SetConv] = SetConv(c_sparse, 0, mlp, offset_scale, batch_norm,
+                                                    dropout_p)
+            c_pooled = mlp[-1]
+        else:
+            self.group = None
+            c_pooled = c_sparse + 3
+        self.inv_scale = 1.0 / float(offset_scale)
+        self.post = PointMLP(c_pooled + c_skip, mlp2, batch_norm, dropout_p)
+        self.out_channels = self.post.out_channels
+
+    def forward(self, sparse_xyz: Tensor, sparse_features: Tensor, dense_xyz: Tensor,
+                skip_features: Tensor, indices: Tensor) -> Tensor:
+        """-> (B, S_dense, mlp2[-1])."""
+        group = self.group
+        if group is not None:
+            pooled = group(sparse_xyz, sparse_features, dense_xyz, None, indices)
+        else:
+            offsets = (gather(sparse_xyz, indices) - dense_xyz.unsqueeze(2)) * self.inv_scale
+            grouped = torch.cat([gather(sparse_features, indices), offsets], dim=-1)
+            pooled = grouped.amax(dim=2)
+        return self.post(torch.cat([pooled, skip_features], dim=-1))
+
+
+class FeaturePropagation(nn.Module):
+    """PointNet++ feature propagation: inverse-distance interpolation of sparse features at
+    dense points (indices and weights (B, S_dense, k)), concatenated with the dense skip
+    features, through a per-point MLP."""
+
+    def __init__(self, c_sparse: int, c_skip: int, mlp: Sequence[int], batch_norm: bool,
+                 dropout_p: float):
+        super().__init__()
+        self.post = PointMLP(c_sparse + c_skip, mlp, batch_norm, dropout_p)
+        self.out_channels = self.post.out_channels
+
+    def forward(self, sparse_features: Tensor, skip_features: Tensor, indices: Tensor,
+                weights: Tensor) -> Tensor:
+        interpolated = (gather(sparse_features, indices) * weights.unsqueeze(-1)).sum(dim=2)
+        return self.post(torch.cat([interpolated, skip_features], dim=-1))
+
+
+class FlowRegression(nn.Module):
+    """FlowNet3D's regression layer: per-point MLP then a linear map to a 3-vector."""
+
+    def __init__(self, c_in: int, mlp: Sequence[int], batch_norm: bool, dropout_p: float):
+        super().__init__()
+        self.mlp = PointMLP(c_in, mlp, batch_norm, dropout_p)
+        self.out = nn.Linear(self.mlp.out_channels, 3)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.out(self.mlp(x))
+
+
+class GaussianHead(nn.Module):
+    """The final MLP: per-point MLP over the regression output (and the point's position),
+    max pooling over the points, fully connected layers (Linear -> ReLU -> MCDropout, no
+    BatchNorm on the pooled vector) and a linear map to `num_outputs` numbers.
+
+    The output layer starts small (weights x 0.01, zero bias) so that an untrained head
+    predicts a zero mean and a unit covariance in the network's scaled units."""
+
+    def __init__(self, c_in: int, point_mlp: Sequence[int], fc: Sequence[int],
+                 num_outputs: int, batch_norm: bool, dropout_p: float):
+        super().__init__()
+        self.point_mlp = PointMLP(c_in, point_mlp, batch_norm, dropout_p)
+        sizes: List[int] = [self.point_mlp.out_channels] + list(fc)
+        self.fc = nn.ModuleList([LinearBlock(sizes[i], sizes[i + 1], False, dropout_p)
+                                 for i in range(len(fc))])
+        self.out = nn.Linear(sizes[-1], num_outputs)
+        with torch.no_grad():
+            self.out.weight.mul_(0.01)
+            self.out.bias.zero_()
+
+    def forward(self, x: Tensor) -> Tensor:
+        """x (B, N, c_in) -> (B, num_outputs)."""
+        pooled = self.point_mlp(x).amax(dim=1)
+        for block in self.fc:
+            pooled = block(pooled)
+        return self.out(pooled)

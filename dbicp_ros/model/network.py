@@ -1,0 +1,507 @@
+"""The Deep Bayesian ICP covariance network (FlowNet3D-style), configs `paper` and `realtime`.
+
+What the network reads. The filtered pair exactly as the ICP chain outputs it
+(`RegistrationResult.reading_points`, `.reference_points`, each in its own sensor frame,
+metres) and `T_hat`. The reference cloud is mapped into the *reading* frame by `T_hat^-1`;
+the reading cloud stays where it is. If `T = T_hat exp(xi^)` is the true transform, a point
+p of the reading cloud appears in the mapped reference cloud at `T_hat^-1 T p = exp(xi^) p`:
+the residual misalignment the network sees is exactly `xi`, in the frame `xi` is expressed in
+(scan i+1), so no adjoint has to be learned. Positions stay in metres for the ball queries
+(radii in metres); as features, absolute positions are divided by `position_scale` and
+neighbour offsets by the layer's radius.
+
+What it predicts. One stochastic pass gives 27 numbers in scaled units: the mean of
+`xi / xi_scale` (6), the 15 strictly-lower entries of a unit lower-triangular L and the 6
+log-diagonal entries of D, `Sigma_scaled = L D L^T` (`gaussian.py`). The log-diagonal is
+soft-clamped to (log_d_min, log_d_max) = (-12, 10) by default: standard deviations from
+exp(-6) to exp(5) times xi_scale (25 um to 1.5 m, 1e-4 to 7 degrees), which keeps D's
+condition number below exp(22). Physical units: `mu = xi_scale * mu_scaled`,
+`Sigma = S Sigma_scaled S` with `S = diag(xi_scale)` (metres, radians), computed in float64.
+`xi_scale` is a buffer, so exported modules return metres and radians. Training on scaled targets
+`xi / xi_scale` with `gaussian_nll_ldl` gives the physical NLL minus sum(log xi_scale).
+
+Topology (FlowNet3D with the paper's Table of layers; stage names in brackets): two set
+convs shared by both clouds [sa1, sa2], a flow embedding from reading to reference at the
+sa2 level [flow_embedding], two set convs on the reading cloud [sa3, sa4], set upconvs back
+to level 3, 2 and optionally 1 [up3, up2, up1], optional feature propagation to the input
+points [fp0], FlowNet3D's regression layer to a 3-vector per point [regression], and the
+final MLP [head]: per-point MLP over [regression output, position / position_scale,
+optionally the upsampled features], max pooling over the points (a permutation-invariant
+stand-in for the paper's flattened R^{3 x n}, which would tie the network to one point
+order and count), fully connected layers, 27 outputs.
+
+Sampling and grouping (`neighbours.py`): fixed-seed random subsampling instead of farthest
+point sampling; ball query (nearest `nsample` within the radius) or, per set conv, the
+cheaper "partition" grouping (each point joins its nearest centre).
+
+MC dropout. Every MLP layer from the stage `dropout_start` on carries an `MCDropout` with
+probability `dropout_p`, active in train() and eval(). Sampling and neighbour indices and
+every stage before `dropout_start` are deterministic: `sample` computes them once and runs
+only the stochastic stages N times, one pass per sample.
+
+Configs. `paper`: the paper's network, dropout from sa1 on (about 0.3 s a pass on 2 cores).
+`realtime`: the same topology sized for the node (see its comment and
+benchmarks/bench_model.py).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Dict, List, Optional, Tuple
+
+import torch
+from torch import Tensor, nn
+
+from dbicp_ros.model.gaussian import NUM_GAUSSIAN_PARAMS, ldl_to_covariance, soft_clamp
+from dbicp_ros.model.inference import combine_mc_samples
+from dbicp_ros.model.layers import (FeaturePropagation, FlowRegression, GaussianHead, SetConv,
+                                    SetUpConv)
+from dbicp_ros.model.neighbours import (ball_query, fixed_permutation, inverse_distance_weights,
+                                        inverse_transform_points, knn, nearest_centre,
+                                        sample_order)
+
+STAGES = ("sa1", "sa2", "flow_embedding", "sa3", "sa4", "up3", "up2", "up1", "fp0",
+          "regression", "head")
+_SA1, _SA2, _FE, _SA3, _SA4, _UP3, _UP2, _UP1, _FP0, _REG, _HEAD = range(len(STAGES))
+_NUM_STAGES = len(STAGES)
+
+
+GROUPINGS = ("ball", "partition")
+
+
+@dataclass(frozen=True)
+class SetConvSpec:
+    """A set conv: ball `radius` (m), sampling `ratio` of the previous level's points,
+    `nsample` neighbours at most, MLP channel sizes. grouping "ball": the nsample nearest
+    points within the radius (FlowNet3D); "partition": every point joins its nearest centre
+    only (no cap, each point read once, radius only scales the offsets; 4 x cheaper at
+    sa1, see benchmarks/bench_model.py)."""
+
+    radius: float
+    ratio: float
+    nsample: int
+    mlp: Tuple[int, ...]
+    grouping: str = "ball"
+
+
+@dataclass(frozen=True)
+class FlowEmbeddingSpec:
+    """The flow embedding: `nsample` nearest reference points of each reading point (kNN),
+    offsets divided by `offset_scale` (m), MLP channel sizes."""
+
+    nsample: int
+    offset_scale: float
+    mlp: Tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class UpConvSpec:
+    """A set upconv: ball `radius` (m) into the sparse level, `nsample` neighbours, the
+    grouping MLP `mlp` (may be empty) and the per-point MLP `mlp2` after the skip concat."""
+
+    radius: float
+    nsample: int
+    mlp: Tuple[int, ...]
+    mlp2: Tuple[int, ...]
+
+
+_DEFAULT_XI_SCALE = (0.01, 0.01, 0.01) + (math.radians(0.05),) * 3
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """Every hyper-parameter of a CovarianceNet (JSON-serialisable with `to_dict`).
+
+    set_convs: (sa1, sa2, sa3, sa4); flow_embedding after sa2; upconvs onto levels 3, 2 and
+    optionally 1 (2 or 3 entries); feature_propagation: MLP of the interpolation onto the
+    input points (needs 3 upconvs; empty for none). dropout_start: a name in `STAGES`.
+    xi_scale: per-component scale of xi (m, m, m, rad, rad, rad). log_d_min/log_d_max:
+    bounds of the scaled log-variances. max_points: largest cloud accepted (size of the
+    sampling permutation); min_points: smallest.
+    """
+
+    name: str
+    set_convs: Tuple[SetConvSpec, SetConvSpec, SetConvSpec, SetConvSpec]
+    flow_embedding: FlowEmbeddingSpec
+    upconvs: Tuple[UpConvSpec, ...]
+    feature_propagation: Tuple[int, ...]
+    regression_mlp: Tuple[int, ...]
+    head_point_mlp: Tuple[int, ...]
+    head_fc: Tuple[int, ...]
+    head_reads_features: bool = False
+    dropout_p: float = 0.1
+    dropout_start: str = "sa1"
+    batch_norm: bool = True
+    position_scale: float = 20.0
+    xi_scale: Tuple[float, ...] = _DEFAULT_XI_SCALE
+    log_d_min: float = -12.0
+    log_d_max: float = 10.0
+    max_points: int = 16384
+    min_points: int = 32
+    sampling_seed: int = 0
+
+    def __post_init__(self):
+        if len(self.set_convs) != 4:
+            raise ValueError(f"set_convs needs 4 entries (sa1..sa4), got {len(self.set_convs)}")
+        if len(self.upconvs) not in (2, 3):
+            raise ValueError(f"upconvs needs 2 or 3 entries, got {len(self.upconvs)}")
+        if self.feature_propagation and len(self.upconvs) != 3:
+            raise ValueError("feature_propagation needs 3 upconvs (up3, up2, up1)")
+        if self.dropout_start not in STAGES:
+            raise ValueError(f"dropout_start must be one of {STAGES}, got {self.dropout_start!r}")
+        if not 0.0 <= self.dropout_p < 1.0:
+            raise ValueError(f"dropout_p must be in [0, 1), got {self.dropout_p}")
+        if len(self.xi_scale) != 6 or min(self.xi_scale) <= 0.0:
+            raise ValueError(f"xi_scale needs 6 positive entries, got {self.xi_scale}")
+        if not self.log_d_max > self.log_d_min:
+            raise ValueError("log_d_max must exceed log_d_min")
+        for spec in self.set_convs:
+            if not 0.0 < spec.ratio <= 1.0 or spec.radius <= 0.0 or spec.nsample < 1 or not spec.mlp:
+                raise ValueError(f"invalid set conv {spec}")
+            if spec.grouping not in GROUPINGS:
+                raise ValueError(f"set conv grouping must be one of {GROUPINGS}, got {spec.grouping!r}")
+        if self.position_scale <= 0.0 or self.min_points < 1 or self.max_points < self.min_points:
+            raise ValueError("position_scale, min_points and max_points must be positive and ordered")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "NetworkConfig":
+        """Inverse of `to_dict` (lists from JSON become tuples)."""
+        d = dict(d)
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown NetworkConfig fields: {sorted(unknown)}")
+        d["set_convs"] = tuple(SetConvSpec(s["radius"], s["ratio"], s["nsample"], tuple(s["mlp"]),
+                                           s.get("grouping", "ball"))
+                               for s in d["set_convs"])
+        fe = d["flow_embedding"]
+        d["flow_embedding"] = FlowEmbeddingSpec(fe["nsample"], fe["offset_scale"], tuple(fe["mlp"]))
+        d["upconvs"] = tuple(UpConvSpec(u["radius"], u["nsample"], tuple(u["mlp"]), tuple(u["mlp2"]))
+                             for u in d["upconvs"])
+        for key in ("feature_propagation", "regression_mlp", "head_point_mlp", "head_fc", "xi_scale"):
+            if key in d:
+                d[key] = tuple(d[key])
+        return cls(**d)
+
+    def replace(self, **changes) -> "NetworkConfig":
+        return dataclasses.replace(self, **changes)
+
+
+# The paper's Table of layers; set upconvs, feature propagation and regression as in
+# FlowNet3D's updated version (upconv radii 1.2 x the target level's set conv radius).
+PAPER_CONFIG = NetworkConfig(
+    name="paper",
+    set_convs=(SetConvSpec(2.0, 1.0, 16, (32, 32, 64)),
+               SetConvSpec(4.0, 0.25, 16, (64, 64, 128)),
+               SetConvSpec(8.0, 0.25, 8, (128, 128, 256)),
+               SetConvSpec(16.0, 0.125, 8, (256, 256, 512))),
+    flow_embedding=FlowEmbeddingSpec(32, 4.0, (128, 128, 128)),
+    upconvs=(UpConvSpec(9.6, 8, (), (256, 256)),
+             UpConvSpec(4.8, 8, (128, 128, 256), (256,)),
+             UpConvSpec(2.4, 8, (128, 128, 256), (256,))),
+    feature_propagation=(256, 256),
+    regression_mlp=(128,),
+    head_point_mlp=(64, 128, 256),
+    head_fc=(256, 128),
+    head_reads_features=False,
+    dropout_p=0.1,
+    dropout_start="sa1",
+)
+
+# Sized for the node: 20 MC samples of a 2048-point pair in 19 ms median on 2 CPU cores
+# (benchmarks/bench_model.py, quiet machine; N=1: 9 ms). The paper's topology and radii with
+# 512 / 128 / 32 / 8 points per level, partition grouping at sa1 (the ball query over 2048
+# points cost more than the rest of the backbone), kNN 16 in the flow embedding, upsampling
+# back to the sa2 level only, and the head also reading the upsampled features. Dropout
+# from the regression layer on; measured N=20 medians for other dropout starts:
+# head 18 ms, regression 20, up2 42, up3 53, sa4 56, sa3 69, flow_embedding 104.
+REALTIME_CONFIG = NetworkConfig(
+    name="realtime",
+    set_convs=(SetConvSpec(2.0, 0.25, 16, (32, 32, 64), grouping="partition"),
+               SetConvSpec(4.0, 0.25, 16, (64, 64, 128)),
+               SetConvSpec(8.0, 0.25, 8, (128, 128, 256)),
+               SetConvSpec(16.0, 0.25, 8, (256, 256)),
+               ),
+    flow_embedding=FlowEmbeddingSpec(16, 4.0, (128, 128, 128)),
+    upconvs=(UpConvSpec(9.6, 8, (), (256,)),
+             UpConvSpec(4.8, 8, (128, 128), (128,))),
+    feature_propagation=(),
+    regression_mlp=(64,),
+    head_point_mlp=(64, 128),
+    head_fc=(128, 64),
+    head_reads_features=True,
+    dropout_p=0.1,
+    dropout_start="regression",
+)
+
+CONFIGS = {"paper": PAPER_CONFIG, "realtime": REALTIME_CONFIG}
+
+
+def network_config(name: str) -> NetworkConfig:
+    """The shipped config called `name` ('paper' or 'realtime')."""
+    if name not in CONFIGS:
+        raise ValueError(f"unknown network config {name!r}; choose one of {sorted(CONFIGS)}")
+    return CONFIGS[name]
+
+
+def build_model(config) -> "CovarianceNet":
+    """A freshly initialised CovarianceNet from a NetworkConfig, its dict or a config name."""
+    if isinstance(config, str):
+        config = network_config(config)
+    elif isinstance(config, dict):
+        config = NetworkConfig.from_dict(config)
+    elif not isinstance(config, NetworkConfig):
+        raise ValueError(f"config must be a NetworkConfig, a dict or a name, got {type(config).__name__}")
+    return CovarianceNet(config)
+
+
+def _count(n: int, ratio: float) -> int:
+    return max(1, int(round(n * ratio)))
+
+
+class CovarianceNet(nn.Module):
+    """Predicts the Gaussian of the ICP error xi of one registered pair (see module doc).
+
+    Methods (all TorchScript-exported):
+      forward(reading (N,3), reference (M,3), T_hat (4,4), num_samples=20, seed=-1)
+          -> (mean_xi (6,), cov_aleatoric (6,6), cov_epistemic (6,6)), metres and radians,
+          float64, the paper's MC-dropout combination of `num_samples` passes, no autograd.
+      sample(reading, reference, T_hat, num_samples, seed=-1) -> (mu (S,6), cov (S,6,6))
+          the individual passes, physical units, float64.
+      predict_scaled(reading (B,N,3), reference (B,M,3), T_hat (B,4,4))
+          -> (mu_scaled (B,6), l_lower (B,15), log_d (B,6)) one stochastic pass in scaled
+          units, differentiable: what training fits with `gaussian_nll_ldl`.
+    `seed >= 0` seeds torch's global generator first (same seed, same masks).
+    """
+
+    def __init__(self, config: NetworkConfig):
+        super().__init__()
+        self.config = config
+        sa1, sa2, sa3, sa4 = config.set_convs
+        fe = config.flow_embedding
+        start = STAGES.index(config.dropout_start)
+        self.dropout_stage = start
+        self.num_stages = _NUM_STAGES
+        bn = config.batch_norm
+
+        def p(stage: int) -> float:
+            return config.dropout_p if stage >= start else 0.0
+
+        # Scalars read inside TorchScript methods.
+        self.ratios = [float(s.ratio) for s in config.set_convs]
+        self.radii = [float(s.radius) for s in config.set_convs]
+        self.nsamples = [int(s.nsample) for s in config.set_convs]
+        self.partition = [s.grouping == "partition" for s in config.set_convs]
+        self.fe_nsample = int(fe.nsample)
+        self.up_radii = [float(u.radius) for u in config.upconvs]
+        self.up_nsamples = [int(u.nsample) for u in config.upconvs]
+        self.num_upconvs = len(config.upconvs)
+        self.use_fp0 = len(config.feature_propagation) > 0
+        self.head_reads_features = bool(config.head_reads_features)
+        self.inv_position_scale = 1.0 / float(config.position_scale)
+        self.log_d_min = float(config.log_d_min)
+        self.log_d_max = float(config.log_d_max)
+        self.min_points = int(config.min_points)
+        self.max_points = int(config.max_points)
+
+        self.register_buffer("xi_scale", torch.tensor(config.xi_scale, dtype=torch.float32))
+        self.register_buffer("permutation", fixed_permutation(config.max_points, config.sampling_seed))
+
+        part = [s.grouping == "partition" for s in config.set_convs]
+        self.sa1 = SetConv(3, 0, sa1.mlp, sa1.radius, bn, p(_SA1), part[0])
+        self.sa2 = SetConv(sa1.mlp[-1], 0, sa2.mlp, sa2.radius, bn, p(_SA2), part[1])
+        c2 = sa2.mlp[-1]
+        self.flow_embedding = SetConv(c2, c2, fe.mlp, fe.offset_scale, bn, p(_FE))
+        self.sa3 = SetConv(fe.mlp[-1], 0, sa3.mlp, sa3.radius, bn, p(_SA3), part[2])
+        self.sa4 = SetConv(sa3.mlp[-1], 0, sa4.mlp, sa4.radius, bn, p(_SA4), part[3])
+        u3, u2 = config.upconvs[0], config.upconvs[1]
+        self.up3 = SetUpConv(sa4.mlp[-1], sa3.mlp[-1], u3.mlp, u3.mlp2, u3.radius, bn, p(_UP3))
+        self.up2 = SetUpConv(self.up3.out_channels, c2 + fe.mlp[-1], u2.mlp, u2.mlp2, u2.radius,
+                             bn, p(_UP2))
+        channels = self.up2.out_channels
+        if self.num_upconvs == 3:
+            u1 = config.upconvs[2]
+            self.up1: Optional[SetUpConv] = SetUpConv(channels, sa1.mlp[-1], u1.mlp, u1.mlp2,
+                                                      u1.radius, bn, p(_UP1))
+            channels = self.up1.out_channels
+        else:
+            self.up1 = None
+        if self.use_fp0:
+            self.fp0: Optional[FeaturePropagation] = FeaturePropagation(
+                channels, 3, config.feature_propagation, bn, p(_FP0))
+            channels = self.fp0.out_channels
+        else:
+            self.fp0 = None
+        self.regression = FlowRegression(channels, config.regression_mlp, bn, p(_REG))
+        head_in = 6 + (channels if config.head_reads_features else 0)
+        self.head = GaussianHead(head_in, config.head_point_mlp, config.head_fc,
+                                 NUM_GAUSSIAN_PARAMS, bn, p(_HEAD))
+
+    # ------------------------------------------------------------------ public methods
+    def forward(self, reading_points: Tensor, reference_points: Tensor, T_hat: Tensor,
+                num_samples: int = 20, seed: int = -1) -> Tuple[Tensor, Tensor, Tensor]:
+        """MC-dropout prediction for one pair: (mean_xi, cov_aleatoric, cov_epistemic)."""
+        with torch.no_grad():
+            mu, cov = self.sample(reading_points, reference_points, T_hat, num_samples, seed)
+            return combine_mc_samples(mu, cov)
+
+    @torch.jit.export
+    def sample(self, reading_points: Tensor, reference_points: Tensor, T_hat: Tensor,
+               num_samples: int, seed: int = -1) -> Tuple[Tensor, Tensor]:
+        """`num_samples` stochastic passes for one pair: mu (S, 6) and cov (S, 6, 6) of xi,
+        metres and radians. The deterministic stages run once."""
+        if num_samples < 1:
+            raise ValueError("num_samples must be >= 1, got " + str(num_samples))
+        self._check_pair(reading_points, reference_points, T_hat)
+        if seed >= 0:
+            torch.manual_seed(seed)
+        geometry = self._geometry(reading_points.unsqueeze(0), reference_points.unsqueeze(0),
+                                  T_hat.unsqueeze(0))
+        cached = self._run_stages(geometry, self._input_features(geometry), 0, self.dropout_stage)
+        # One pass per sample: on 2 cores this beats one batched pass over all samples.
+        outputs: List[Tensor] = []
+        for _ in range(num_samples):
+            features = self._run_stages(geometry, cached, self.dropout_stage, self.num_stages)
+            outputs.append(features["out"])
+        mu_scaled, l_lower, log_d = self._split(torch.cat(outputs, dim=0))
+        return self.to_physical(mu_scaled, l_lower, log_d)
+
+    @torch.jit.export
+    def predict_scaled(self, reading_points: Tensor, reference_points: Tensor,
+                       T_hat: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        """One stochastic pass over a batch: (mu_scaled (B,6), l_lower (B,15), log_d (B,6))."""
+        if reading_points.dim() != 3 or reference_points.dim() != 3 or T_hat.dim() != 3:
+            raise ValueError("predict_scaled takes batches (B,N,3), (B,M,3), (B,4,4)")
+        for b in range(reading_points.shape[0]):
+            self._check_pair(reading_points[b], reference_points[b], T_hat[b])
+        geometry = self._geometry(reading_points, reference_points, T_hat)
+        features = self._run_stages(geometry, self._input_features(geometry), 0, self.num_stages)
+        return self._split(features["out"])
+
+    @torch.jit.export
+    def to_physical(self, mu_scaled: Tensor, l_lower: Tensor, log_d: Tensor) -> Tuple[Tensor, Tensor]:
+        """Scaled outputs -> (mu (..,6), Sigma (..,6,6)) in metres and radians, float64
+        (L D L^T of a float32 L would lose positive definiteness at high condition numbers)."""
+        scale = self.xi_scale.to(torch.float64)
+        cov_scaled = ldl_to_covariance(l_lower.to(torch.float64), log_d.to(torch.float64))
+        return mu_scaled.to(torch.float64) * scale, cov_scaled * scale.unsqueeze(-1) * scale
+
+    @torch.jit.export
+    def scale_xi(self, xi: Tensor) -> Tensor:
+        """Training target: xi (.., 6) in metres and radians -> xi / xi_scale."""
+        return xi / self.xi_scale
+
+    # ------------------------------------------------------------------ internals
+    def _check_pair(self, reading: Tensor, reference: Tensor, T_hat: Tensor) -> None:
+        for cloud, name in [(reading, "reading_points"), (reference, "reference_points")]:
+            if cloud.dim() != 2 or cloud.shape[1] != 3:
+                raise ValueError(name + " must have shape (N, 3), got " + str(cloud.shape))
+            n = cloud.shape[0]
+            if n < self.min_points or n > self.max_points:
+                raise ValueError(name + " has " + str(n) + " points; the model takes "
+                                 + str(self.min_points) + " to " + str(self.max_points))
+        if T_hat.dim() != 2 or T_hat.shape[0] != 4 or T_hat.shape[1] != 4:
+            raise ValueError("T_hat must have shape (4, 4), got " + str(T_hat.shape))
+
+    def _split(self, out: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        mu_scaled = out[:, 0:6]
+        l_lower = out[:, 6:21]
+        log_d = soft_clamp(out[:, 21:27], self.log_d_min, self.log_d_max)
+        return mu_scaled, l_lower, log_d
+
+    def _geometry(self, reading: Tensor, reference: Tensor, T_hat: Tensor) -> Dict[str, Tensor]:
+        """Sampled levels and neighbour indices of a batch of pairs (metres, reading frame)."""
+        reading = reading.to(torch.float32)
+        reference = inverse_transform_points(reference.to(torch.float64),
+                                             T_hat.to(torch.float64)).to(torch.float32)
+        g: Dict[str, Tensor] = {"xyz0_1": reading, "xyz0_2": reference}
+        for c in ["1", "2"]:
+            xyz0 = g["xyz0_" + c]
+            order = sample_order(self.permutation, xyz0.shape[1])
+            m1 = _count(xyz0.shape[1], self.ratios[0])
+            xyz1 = xyz0.index_select(1, order[:m1])
+            xyz2 = xyz1[:, :_count(m1, self.ratios[1])]
+            g["xyz1_" + c] = xyz1
+            g["xyz2_" + c] = xyz2
+            g["idx_sa1_" + c] = self._grouping(0, xyz1, xyz0)
+            g["idx_sa2_" + c] = self._grouping(1, xyz2, xyz1)
+        xyz1, xyz2 = g["xyz1_1"], g["xyz2_1"]
+        xyz3 = xyz2[:, :_count(xyz2.shape[1], self.ratios[2])]
+        xyz4 = xyz3[:, :_count(xyz3.shape[1], self.ratios[3])]
+        g["xyz3"] = xyz3
+        g["xyz4"] = xyz4
+        g["idx_fe"] = knn(xyz2, g["xyz2_2"], self.fe_nsample)[0]
+        g["idx_sa3"] = self._grouping(2, xyz3, xyz2)
+        g["idx_sa4"] = self._grouping(3, xyz4, xyz3)
+        g["idx_up3"] = ball_query(xyz3, xyz4, self.up_radii[0], self.up_nsamples[0])
+        g["idx_up2"] = ball_query(xyz2, xyz3, self.up_radii[1], self.up_nsamples[1])
+        if self.num_upconvs == 3:
+            g["idx_up1"] = ball_query(xyz1, xyz2, self.up_radii[2], self.up_nsamples[2])
+        if self.use_fp0:
+            idx, weights = inverse_distance_weights(g["xyz0_1"], xyz1, 3)
+            g["idx_fp0"] = idx
+            g["w_fp0"] = weights
+        return g
+
+    def _grouping(self, level: int, centres: Tensor, points: Tensor) -> Tensor:
+        """Ball-query indices (B, S, K) or the partition assignment (B, N) of set conv `level`."""
+        if self.partition[level]:
+            return nearest_centre(points, centres)
+        return ball_query(centres, points, self.radii[level], self.nsamples[level])
+
+    def _input_features(self, g: Dict[str, Tensor]) -> Dict[str, Tensor]:
+        return {"f0_1": g["xyz0_1"] * self.inv_position_scale,
+                "f0_2": g["xyz0_2"] * self.inv_position_scale}
+
+    def _run_stages(self, g: Dict[str, Tensor], features: Dict[str, Tensor], first: int,
+                    last: int) -> Dict[str, Tensor]:
+        """Run stages first..last-1 on a copy of `features` (names: f<level>_<cloud>,
+        e2 flow embedding, f3, f4, u<level> upsampled, flow, out)."""
+        # Stage numbers are literals (TorchScript cannot read module globals): the index of
+        # each stage in STAGES.
+        f = features.copy()
+        if first <= 0 < last:
+            f["f1_1"] = self.sa1(g["xyz0_1"], f["f0_1"], g["xyz1_1"], None, g["idx_sa1_1"])
+            f["f1_2"] = self.sa1(g["xyz0_2"], f["f0_2"], g["xyz1_2"], None, g["idx_sa1_2"])
+        if first <= 1 < last:
+            f["f2_1"] = self.sa2(g["xyz1_1"], f["f1_1"], g["xyz2_1"], None, g["idx_sa2_1"])
+            f["f2_2"] = self.sa2(g["xyz1_2"], f["f1_2"], g["xyz2_2"], None, g["idx_sa2_2"])
+        if first <= 2 < last:
+            f["e2"] = self.flow_embedding(g["xyz2_2"], f["f2_2"], g["xyz2_1"], f["f2_1"], g["idx_fe"])
+        if first <= 3 < last:
+            f["f3"] = self.sa3(g["xyz2_1"], f["e2"], g["xyz3"], None, g["idx_sa3"])
+        if first <= 4 < last:
+            f["f4"] = self.sa4(g["xyz3"], f["f3"], g["xyz4"], None, g["idx_sa4"])
+        if first <= 5 < last:
+            f["u3"] = self.up3(g["xyz4"], f["f4"], g["xyz3"], f["f3"], g["idx_up3"])
+        if first <= 6 < last:
+            skip = torch.cat([f["f2_1"], f["e2"]], dim=-1)
+            f["u2"] = self.up2(g["xyz3"], f["u3"], g["xyz2_1"], skip, g["idx_up2"])
+            f["top"] = f["u2"]
+            f["top_xyz"] = g["xyz2_1"]
+        up1 = self.up1
+        if up1 is not None and first <= 7 < last:
+            f["u1"] = up1(g["xyz2_1"], f["u2"], g["xyz1_1"], f["f1_1"], g["idx_up1"])
+            f["top"] = f["u1"]
+            f["top_xyz"] = g["xyz1_1"]
+        fp0 = self.fp0
+        if fp0 is not None and first <= 8 < last:
+            f["u0"] = fp0(f["u1"], f["f0_1"], g["idx_fp0"], g["w_fp0"])
+            f["top"] = f["u0"]
+            f["top_xyz"] = g["xyz0_1"]
+        if first <= 9 < last:
+            f["flow"] = self.regression(f["top"])
+        if first <= 10 < last:
+            parts = [f["flow"], f["top_xyz"] * self.inv_position_scale]
+            if self.head_reads_features:
+                parts.append(f["top"])
+            f["out"] = self.head(torch.cat(parts, dim=-1))
+        return f
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
