@@ -15,6 +15,9 @@ COMMANDS = (
     "info",
     "sim",
     "dataset",
+    "train",
+    "export",
+    "evaluate",
 )
 
 

@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from dbicp_ros import se3
+
 
 @dataclass(frozen=True)
 class Rectangle:
@@ -145,11 +147,13 @@ def pose(x: float = 0.0, y: float = 0.0, z: float = 0.0, yaw: float = 0.0,
 
 def scan_from_pose(scene: Scene, T_world_sensor: np.ndarray, num_points: int,
                    noise_std: float, rng: np.random.Generator) -> np.ndarray:
-    """Fresh surface samples with isotropic noise (std metres), in the sensor frame (N, 3)."""
+    """Fresh surface samples with isotropic noise (std metres), in the sensor frame (N, 3),
+    ordered by azimuth about the sensor's z axis as a spinning LiDAR delivers its returns."""
     points_world = scene.sample(num_points, rng)
     points_world = points_world + rng.normal(0.0, noise_std, points_world.shape)
-    T_sensor_world = np.linalg.inv(T_world_sensor)
-    return points_world @ T_sensor_world[:3, :3].T + T_sensor_world[:3, 3]
+    T_sensor_world = se3.inverse(T_world_sensor)
+    points = points_world @ T_sensor_world[:3, :3].T + T_sensor_world[:3, 3]
+    return points[np.argsort(np.arctan2(points[:, 1], points[:, 0]), kind="stable")]
 
 
 def scan_pair(scene: Scene, T_world_sensor_i: np.ndarray, T_world_sensor_j: np.ndarray,
@@ -160,4 +164,4 @@ def scan_pair(scene: Scene, T_world_sensor_i: np.ndarray, T_world_sensor_j: np.n
     rng = np.random.default_rng(seed)
     points_i = scan_from_pose(scene, T_world_sensor_i, num_points, noise_std, rng)
     points_j = scan_from_pose(scene, T_world_sensor_j, num_points, noise_std, rng)
-    return points_i, points_j, np.linalg.inv(T_world_sensor_i) @ T_world_sensor_j
+    return points_i, points_j, se3.inverse(T_world_sensor_i) @ T_world_sensor_j

@@ -151,6 +151,24 @@ def test_normals_at_samples_equal_open3d_on_the_full_cloud(room_pair):
     assert np.all(np.einsum("ij,ij->i", scan.normals, scan.points) <= 0.0)
 
 
+@pytest.mark.parametrize("max_radius", [np.inf, 0.08])
+def test_full_cloud_neighbourhoods_are_the_exact_nearest(room_pair, max_radius):
+    """The float32 pykdtree search finds the same k nearest points as scipy's float64
+    cKDTree, radius cap included."""
+    from scipy.spatial import cKDTree
+
+    cloud = room_pair[0]
+    query = np.random.default_rng(4).choice(len(cloud), 500, replace=False)
+    indices, valid = preprocess.neighbourhoods(cloud, query, 10, max_radius)
+    distances, expected = cKDTree(cloud).query(cloud[query], k=10, distance_upper_bound=max_radius)
+    expected_valid = np.isfinite(distances)
+    np.testing.assert_array_equal(valid.sum(axis=1), expected_valid.sum(axis=1))
+    for row in range(len(query)):
+        assert set(indices[row][valid[row]]) == set(expected[row][expected_valid[row]])
+    if np.isfinite(max_radius):
+        assert not valid.all(), "the cap should drop some neighbours in this scene"
+
+
 def test_normal_radius_cap_drops_isolated_samples():
     rng = np.random.default_rng(2)
     plane = np.column_stack([rng.uniform(-5, 5, 3000), rng.uniform(-5, 5, 3000), np.full(3000, -1.5)])
@@ -239,21 +257,22 @@ def test_iteration_limit_reports_not_converged(room_registration):
     assert limited.num_iterations == 1 and not limited.converged
 
 
-def test_two_cycle_stops_early_at_the_better_state():
-    """A case (found by search) where the correspondences alternate between two sets from
-    iteration 3 on: register stops when a set recurs instead of running to max_iterations,
-    and returns the state with the lower inlier RMSE (here the 4th, not the 5th)."""
-    points_i, points_j, T = scan_pair(structured_scene(), pose(z=1.8), pose(x=1.0, z=1.8, yaw=np.radians(3.0)),
-                                      120_000, 0.01, seed=2)
+def test_limit_cycle_stops_early_at_its_best_state():
+    """A case (found by search) where the correspondences circle through four sets from
+    iteration 4 on: register stops when a set recurs (iteration 8) instead of running to
+    max_iterations, and returns the cycle's state with the lowest inlier RMSE (the 7th)."""
+    points_i, points_j, T = scan_pair(room_scene(), T_WORLD_I, T_WORLD_J, 40_000, 0.01, seed=15)
     config = ICPConfig()
-    reference, reading = prepare_scan(points_i, config, 2), prepare_scan(points_j, config, 3)
-    T_init = T @ se3.exp(np.array([0.1, 0.0, 0.0, 0.0, 0.0, np.radians(0.5)]))
+    reference, reading = prepare_scan(points_i, config, 1), prepare_scan(points_j, config, 2)
+    T_init = T @ se3.exp(GUESS_ERROR)
     result = register(reading, reference, T_init, config)
-    assert not result.converged and result.num_iterations == 5
-    after = {k: register(reading, reference, T_init, dataclasses.replace(config, max_iterations=k)) for k in (3, 4)}
-    np.testing.assert_array_equal(result.T_hat, after[4].T_hat)
-    np.testing.assert_array_equal(result.reading_inliers, after[4].reading_inliers)
-    assert result.inlier_rmse < after[3].inlier_rmse
+    assert not result.converged and result.num_iterations == 8
+    cycle = {k: register(reading, reference, T_init, dataclasses.replace(config, max_iterations=k))
+             for k in range(4, 8)}
+    assert not any(state.converged for state in cycle.values())
+    np.testing.assert_array_equal(result.T_hat, cycle[7].T_hat)
+    np.testing.assert_array_equal(result.reading_inliers, cycle[7].reading_inliers)
+    assert result.inlier_rmse == min(state.inlier_rmse for state in cycle.values())
 
 
 def test_same_inputs_give_the_same_result(room_pair):

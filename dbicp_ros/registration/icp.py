@@ -19,10 +19,10 @@ max_correspondence_distance, solves (J^T J) delta = -J^T r (pseudo-inverse: dire
 data do not constrain are left unchanged), sets T_hat <- T_hat exp(delta), and matches
 again. It stops when the fitness and the inlier RMSE both change by less than their
 relative tolerances (converged True), or, with converged False, after max_iterations or
-when the correspondences of two iterations ago recur: the estimate then alternates between
-two nearby solutions (microns to a few millimetres apart) that the tolerances never
-separate, further iterations would only repeat them, and the one with the lower inlier
-RMSE is returned.
+on a limit cycle: when a set of correspondences seen before recurs after a different one,
+the estimate is circling through a few nearby solutions (2- and 4-cycles seen, microns to
+a few millimetres apart) that the tolerances never separate and further iterations would
+only repeat; the state of the cycle with the lowest inlier RMSE is returned.
 
 Implemented in numpy with scipy's cKDTree; correspondences are re-queried only for the
 reading points whose match could have changed (`_NearestReference`, exact), which saves a
@@ -191,21 +191,26 @@ def register(reading: PreparedScan, reference: PreparedScan, T_init: np.ndarray,
     nearest = _NearestReference(reference.points, config.max_correspondence_distance)
     T_hat = T_init.copy()
     match = _match(reading, reference, nearest, T_hat, config, 0)
-    previous = None
-    converged = cycling = False
+    history = [(T_hat, match)]
+    first_seen = {_pairs_key(match): 0}
+    converged = False
     iteration = 0
-    while iteration < config.max_iterations and not (converged or cycling):
+    while iteration < config.max_iterations and not converged:
         iteration += 1
-        T_previous, T_hat = T_hat, T_hat @ se3.exp(_gauss_newton_step(match))
+        T_hat = T_hat @ se3.exp(_gauss_newton_step(match))
         if not np.isfinite(T_hat).all():
             raise ValueError(f"ICP diverged: T_hat is not finite after iteration {iteration}")
-        before_previous, previous = previous, match
-        match = _match(reading, reference, nearest, T_hat, config, iteration)
+        previous, match = match, _match(reading, reference, nearest, T_hat, config, iteration)
+        history.append((T_hat, match))
         converged = (_small_change(match.fitness, previous.fitness, config.relative_fitness)
                      and _small_change(match.rmse, previous.rmse, config.relative_rmse))
-        cycling = before_previous is not None and _same_pairs(match, before_previous)
-        if cycling and previous.rmse < match.rmse:
-            T_hat, match = T_previous, previous
+        key = _pairs_key(match)
+        start = first_seen.setdefault(key, iteration)
+        if not converged and start < iteration and not _same_pairs(match, previous) \
+                and _same_pairs(match, history[start][1]):
+            # A limit cycle: these correspondences recur after others; keep its best state.
+            T_hat, match = min(history[start:], key=lambda state: state[1].rmse)
+            break
     count = len(match.residuals)
     information = match.jacobian.T @ match.jacobian
     residual_variance = float(match.residuals @ match.residuals) / (count - 6)
@@ -319,6 +324,10 @@ def _gauss_newton_step(match: _Match) -> np.ndarray:
     keep = eigenvalues > STEP_RCOND * eigenvalues[-1]
     projected = eigenvectors[:, keep].T @ (J.T @ r)
     return -(eigenvectors[:, keep] @ (projected / eigenvalues[keep]))
+
+
+def _pairs_key(match: _Match) -> int:
+    return hash((match.reading_index.tobytes(), match.reference_index.tobytes()))
 
 
 def _same_pairs(a: _Match, b: _Match) -> bool:

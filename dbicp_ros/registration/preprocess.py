@@ -5,22 +5,20 @@ nearest neighbours in the FULL cropped cloud (paper: "normals ... using the 10 n
 points before subsampling"), but are computed only at the samples: the result is the one
 of estimating normals everywhere and then sampling, for a small part of the work.
 
-Speed (benchmarks/bench_registration.py, 120k-point scans, 2 cores): the k-d tree over the
-full cloud is the expensive part (about 12-15 ms to build and 3 ms to query the 2048
-samples on an idle core). scipy's cKDTree built without median balancing and without node
-shrinking (`balanced_tree=False, compact_nodes=False`, 32-point leaves) was the fastest
-exact option measured: open3d's KDTreeFlann (42 ms to build) and open3d.core.nns (45 ms
-with its query; its hybrid radius index 40 ms) are slower, and so was a voxel-hash
-pre-selection of the cloud around the samples followed by a tree on the selection
-(33-57 ms): the blocks of voxels that certify an exact 10-NN cover half of a uniformly
-sampled scene, so selecting costs more than it saves; even ideal balls of 1.5 times each
-sample's 10-NN radius hold a quarter of a ray-cast 128k-point scan. Building two trees in
-two threads gained nothing on the shared cores.
+Speed (120k-point ray-cast HDL-64E scans, 2 cores): the k-d tree over the full cloud is
+the expensive part. pykdtree (C, OpenMP queries) built on float32 coordinates with 32-point
+leaves takes about 11 ms to build and query the 2048 samples; scipy's cKDTree (unbalanced,
+uncompacted, the fastest scipy option) took 18-21 ms, open3d's KDTreeFlann 42 ms to build,
+open3d.core.nns 45 ms, and a voxel-hash pre-selection of the cloud around the samples 33-57
+ms (the blocks of voxels that certify an exact 10-NN cover a quarter to a half of a scan, so
+selecting costs more than it saves). The search is exact: test_registration.py checks it
+against scipy's cKDTree in float64. float32 coordinates are exact to about 4 micrometres at
+100 m, far below the neighbour spacing.
 """
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
+from pykdtree.kdtree import KDTree
 
 # A sample's normal is dropped when its neighbourhood is (nearly) collinear or a single point:
 # the middle eigenvalue of its covariance is below this fraction of the largest (a
@@ -36,8 +34,7 @@ def crop_indices(points: np.ndarray, min_range: float, max_range: float) -> np.n
     [min_range, max_range] (metres), in their original order.
 
     points: (N, 3) float64, sensor frame."""
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    range2 = x * x + y * y + z * z
+    range2 = np.square(points) @ np.ones(3)
     return np.flatnonzero((range2 >= min_range * min_range) & (range2 <= max_range * max_range))
 
 
@@ -56,10 +53,12 @@ def neighbourhoods(cloud: np.ndarray, query_indices: np.ndarray, k: int,
 
     Returns (indices (M, k) into cloud, valid (M, k) bool): a neighbour farther than
     `max_radius` (metres) is invalid and its index is set to the query itself."""
-    tree = cKDTree(cloud, leafsize=KDTREE_LEAFSIZE, balanced_tree=False, compact_nodes=False,
-                   copy_data=False)
-    distances, indices = tree.query(cloud[query_indices], k=k, distance_upper_bound=max_radius)
-    valid = np.isfinite(distances)
+    cloud32 = np.ascontiguousarray(cloud, dtype=np.float32)
+    tree = KDTree(cloud32, leafsize=KDTREE_LEAFSIZE)
+    upper = None if not np.isfinite(max_radius) else float(max_radius)
+    distances, indices = tree.query(cloud32[query_indices], k=k, distance_upper_bound=upper)
+    indices = indices.astype(np.int64, copy=False)
+    valid = np.isfinite(distances) & (indices < len(cloud))
     if not valid.all():
         indices = np.where(valid, indices, query_indices[:, None])
     return indices, valid

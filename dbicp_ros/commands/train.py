@@ -1,0 +1,153 @@
+"""`dbicp train`: train or fine-tune the covariance network (see dbicp_ros.training.trainer).
+
+Examples:
+
+    # the shipped realtime model, in chunks of at most 50 minutes (same command every time)
+    dbicp train --data data/train --val data/val --config realtime --out runs/realtime \\
+        --epochs 30 --batch-size 8 --lr 1e-3 --max-minutes 50 --resume
+
+    # fine-tune on another data set (the paper's KITTI-to-ETH step)
+    dbicp train --data data/nuscenes_train --val data/nuscenes_val --out runs/nuscenes \\
+        --init-from models/realtime.pt --epochs 10 --lr 2e-4
+
+    # two processes (DistributedDataParallel, gloo on CPU, NCCL on GPUs)
+    dbicp train ... --nproc 2
+    torchrun --nproc_per_node 2 -m dbicp_ros.commands.train ...
+
+Exit codes: 0 all epochs done, 3 stopped at the --max-minutes budget after writing the
+checkpoint (run the same command with --resume to continue), 2 bad arguments, 1 a failure
+during training.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import traceback
+from pathlib import Path
+
+EXIT_STOPPED = 3
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    data = parser.add_argument_group("data")
+    data.add_argument("--data", action="append", required=True, metavar="DIR",
+                      help="training data set folder (dbicp dataset output); repeatable")
+    data.add_argument("--val", required=True, metavar="DIR", help="validation data set folder")
+    data.add_argument("--val-max-pairs", type=int, default=None, metavar="N",
+                      help="validate on N evenly spaced pairs of the validation set (default: all)")
+    data.add_argument("--val-mc-samples", type=int, default=8, metavar="N",
+                      help="MC-dropout samples per validation pair")
+    model = parser.add_argument_group("network and optimiser")
+    model.add_argument("--config", default=None, metavar="NAME_OR_JSON",
+                       help="network config: realtime, paper or a NetworkConfig .json file "
+                            "(default: realtime; with --init-from, the parent's)")
+    model.add_argument("--init-from", default=None, metavar="PATH",
+                       help="start from the weights of a checkpoint (RUN_DIR/best.pt) or an exported "
+                            "model (models/NAME.pt): fine-tuning")
+    model.add_argument("--epochs", type=int, default=30, help="epochs in total")
+    model.add_argument("--batch-size", type=int, default=8, help="registrations per step and process")
+    model.add_argument("--lr", type=float, default=1e-3, help="AdamW learning rate")
+    model.add_argument("--lr-decay", type=float, default=1.0, metavar="GAMMA",
+                       help="learning rate factor applied after every epoch")
+    model.add_argument("--weight-decay", type=float, default=0.0, help="AdamW weight decay")
+    model.add_argument("--dropout", type=float, default=None, metavar="P",
+                       help="dropout probability (default: the config's)")
+    model.add_argument("--grad-clip", type=float, default=10.0, metavar="NORM",
+                       help="clip the gradient norm (0: off)")
+    model.add_argument("--seed", type=int, default=0, help="seed of weights, order and dropout masks")
+    model.add_argument("--best-metric", choices=("nll", "nll_mean_corrected"), default="nll",
+                       help="validation metric that selects best.pt")
+    run = parser.add_argument_group("run")
+    run.add_argument("--out", required=True, metavar="RUN_DIR",
+                     help="run folder: last.pt, best.pt, metrics.jsonl, loss_curve.png, summary.json")
+    run.add_argument("--resume", action="store_true",
+                     help="continue the run in --out from last.pt (starts it if there is none)")
+    run.add_argument("--max-minutes", type=float, default=None, metavar="M",
+                     help="stop after a checkpoint once M minutes have passed (exit code 3)")
+    run.add_argument("--checkpoint-minutes", type=float, default=10.0, metavar="M",
+                     help="write last.pt every M minutes within an epoch")
+    run.add_argument("--nproc", type=int, default=1,
+                     help="training processes to spawn on this machine (DistributedDataParallel)")
+    run.add_argument("--backend", choices=("auto", "gloo", "nccl"), default="auto",
+                     help="torch.distributed backend (auto: nccl on CUDA, else gloo)")
+    run.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu")
+    run.add_argument("--threads", type=int, default=None,
+                     help="torch threads per process (default: cores / processes)")
+    run.add_argument("--log-every", type=int, default=20, metavar="STEPS",
+                     help="a step record in metrics.jsonl every STEPS steps")
+    run.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "train", help="train or fine-tune the covariance network",
+        description="Train the Deep Bayesian ICP covariance network on ICP-error data sets: "
+                    "Gaussian NLL with the LDL covariance, MC-dropout validation each epoch, "
+                    "best and resumable checkpoints, loss curve, time budget, fine-tuning, "
+                    "multi-process torch.distributed.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    add_arguments(parser)
+    parser.set_defaults(func=run)
+
+
+def settings_from_args(args: argparse.Namespace):
+    from dbicp_ros.training.trainer import TrainSettings
+
+    return TrainSettings(
+        data=tuple(args.data), val=args.val, out=args.out, config=args.config, epochs=args.epochs,
+        batch_size=args.batch_size, lr=args.lr, lr_decay=args.lr_decay,
+        weight_decay=args.weight_decay, dropout=args.dropout, grad_clip=args.grad_clip,
+        seed=args.seed, init_from=args.init_from, resume=args.resume, max_minutes=args.max_minutes,
+        checkpoint_minutes=args.checkpoint_minutes, val_mc_samples=args.val_mc_samples,
+        val_max_pairs=args.val_max_pairs, best_metric=args.best_metric, device=args.device,
+        backend=args.backend, threads=args.threads, progress=not args.no_progress,
+        log_every=args.log_every)
+
+
+def run(args: argparse.Namespace) -> int:
+    from dbicp_ros.training import distributed
+    from dbicp_ros.training.runlog import SUMMARY_NAME
+    from dbicp_ros.training.trainer import STATE_FINISHED, prepare_run, run_spawned, train
+
+    try:
+        settings = settings_from_args(args)
+        launched = distributed.context_from_env()
+        if launched is not None and args.nproc != 1:
+            raise ValueError("--nproc spawns processes itself; do not combine it with torchrun")
+        if args.nproc < 1:
+            raise ValueError(f"--nproc must be >= 1, got {args.nproc}")
+        world = launched.world_size if launched is not None else args.nproc
+        plan = prepare_run(settings, world)
+        del plan
+    except (ValueError, FileNotFoundError) as error:
+        print(f"dbicp train: error: {error}", file=sys.stderr)
+        return 2
+    try:
+        if launched is not None:
+            summary = train(settings, launched)
+            if not launched.is_main:
+                return 0 if summary["state"] == STATE_FINISHED else EXIT_STOPPED
+        elif args.nproc > 1:
+            distributed.spawn(args.nproc, run_spawned, (settings,), args.backend)
+            summary = json.loads((Path(settings.out) / SUMMARY_NAME).read_text())
+        else:
+            summary = train(settings)
+    except Exception as error:  # noqa: BLE001 - report any training failure with exit code 1
+        traceback.print_exc()
+        print(f"dbicp train: training failed: {type(error).__name__}: {error}", file=sys.stderr)
+        return 1
+    print(json.dumps(summary, indent=2))
+    return 0 if summary["state"] == STATE_FINISHED else EXIT_STOPPED
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m dbicp_ros.commands.train` (what torchrun runs on every rank)."""
+    parser = argparse.ArgumentParser(prog="dbicp train", description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

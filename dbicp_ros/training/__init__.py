@@ -1,0 +1,12 @@
+"""Training, fine-tuning and evaluation tooling of the covariance network.
+
+    data.py        PairDataset: registrations of ICP-error data sets as torch tensors
+    trainer.py     TrainSettings, prepare_run, train (loop, validation, checkpoints, resume)
+    distributed.py torch.distributed set-up (torchrun or spawned processes), collectives
+    checkpoint.py  the checkpoint file (save / load)
+    weights.py     load_network: a network from a checkpoint or an exported model
+    predict.py     MC-dropout predictions over many pairs (validation, dbicp evaluate)
+    report.py      the per-method evaluation table of `dbicp evaluate`
+    runlog.py      metrics.jsonl, loss_curve.png, summary.json
+    progress.py    progress bars
+"""

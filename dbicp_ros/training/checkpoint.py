@@ -1,0 +1,85 @@
+"""Training checkpoints: one file holding everything a run needs to continue exactly.
+
+A checkpoint (`RUN_DIR/last.pt`, `RUN_DIR/best.pt`) is a `torch.save`d dict of tensors and
+plain Python values only, so it loads with `torch.load(weights_only=True)`:
+
+    format, format_version     "dbicp-training-checkpoint", 1
+    network_config             NetworkConfig.to_dict() of the network
+    model_state                CovarianceNet.state_dict()
+    optimizer_state            the AdamW state_dict
+    epoch                      the epoch in progress (0-based); batch_in_epoch batches of it
+    batch_in_epoch             are done (0 and epoch = E: E epochs completed)
+    global_step                optimizer steps done since the run began
+    world_size                 training processes of the run
+    rank_states                per rank: torch (and CUDA) generator state, the running sum
+                               and count of the epoch's training loss
+    best                       {"metric", "value", "epoch"} of the best validation so far
+    history                    one record per completed epoch (train and validation metrics)
+    settings                   the run settings that must not change on --resume
+    training_data              data set references (training.data.dataset_reference)
+    icp_config, initial_guess_strategy   of the training data
+    parent_model               what --init-from loaded (fine-tuning), or None
+    elapsed_seconds            wall time spent training, summed over sessions
+    sessions                   number of sessions (--resume runs) so far
+    package_version, torch_version, saved_utc
+"""
+from __future__ import annotations
+
+import datetime
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+FORMAT = "dbicp-training-checkpoint"
+FORMAT_VERSION = 1
+LAST_NAME = "last.pt"
+BEST_NAME = "best.pt"
+
+
+def utc_now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+def save_checkpoint(state: dict, path: str | os.PathLike) -> Path:
+    """Write `state` atomically (temporary file in the same folder, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"format": FORMAT, "format_version": FORMAT_VERSION, **state, "saved_utc": utc_now()}
+    fd, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(payload, temporary)
+        os.replace(temporary, path)
+    finally:
+        if os.path.exists(temporary):
+            os.remove(temporary)
+    return path
+
+
+def is_checkpoint(path: str | os.PathLike) -> bool:
+    """True when `path` is a training checkpoint (not an exported TorchScript model)."""
+    try:
+        load_checkpoint(path)
+    except (ValueError, FileNotFoundError):
+        return False
+    return True
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict:
+    """Read a checkpoint; FileNotFoundError or ValueError naming the file and the problem."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # torch raises many types for a file that is not a checkpoint
+        raise ValueError(f"{path} is not a dbicp training checkpoint ({type(error).__name__}: "
+                         f"{str(error).splitlines()[0] if str(error) else ''})") from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a dbicp training checkpoint")
+    if state.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path}: checkpoint format_version {state.get('format_version')!r} is not "
+                         f"the supported {FORMAT_VERSION}")
+    return state

@@ -1,0 +1,121 @@
+"""Training data: the registrations of ICP-error data sets as a torch Dataset.
+
+An item is what the network reads and learns, exactly as the data set stores it and as the
+exported model receives it in the node: the filtered pair `reading_points` (M, 3) (scan
+i+1, its sensor frame) and `reference_points` (M, 3) (scan i, its sensor frame), float32
+metres, `T_hat` (4, 4) float64 (maps the reading into the reference frame) and the target
+`xi` (6,) float64 = log(T_hat^-1 T_gt) in [rho; phi], metres and radians. Nothing is
+normalised here: the network maps the reference into the reading frame, scales positions
+and offsets inside `CovarianceNet.predict_scaled`, and `CovarianceNet.scale_xi` gives the
+scaled target, so training and the exported model share one input preparation.
+
+No augmentation: every registration is used as stored (its sampling randomness is already
+drawn per registration by the data set builder).
+
+The arrays of every data set are loaded into memory once (about 49 kB a registration for
+2048-point clouds: 10 000 registrations take 0.5 GB; each training process holds its own
+copy).
+"""
+from __future__ import annotations
+
+import os
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from dbicp_ros.dataset import IcpErrorDataset, load_dataset
+from dbicp_ros.dataset.shards import file_sha256
+from dbicp_ros.dataset.manifest import MANIFEST_NAME
+
+PAIR_FIELDS = ("reading_points", "reference_points", "T_hat", "xi")
+# ICPConfig fields that do not change what a registration stores: `seed` seeds the node's
+# sampling only (the data set builder draws its own sampling seeds).
+ICP_FIELDS_IGNORED = ("seed",)
+
+
+def open_datasets(paths: Sequence[str | os.PathLike]) -> list[IcpErrorDataset]:
+    """Load the complete data sets at `paths`; FileNotFoundError / ValueError name the one
+    that is missing or incomplete."""
+    if not paths:
+        raise ValueError("no data set given")
+    return [load_dataset(path) for path in paths]
+
+
+def icp_mismatch(a: dict, b: dict) -> list[str]:
+    """ICPConfig fields (flat dicts, ICPConfig.to_dict()) whose values differ, ignoring
+    ICP_FIELDS_IGNORED."""
+    keys = (set(a) | set(b)) - set(ICP_FIELDS_IGNORED)
+    return sorted(key for key in keys if a.get(key) != b.get(key))
+
+
+def check_same_icp_config(datasets: Sequence[IcpErrorDataset]) -> dict:
+    """The ICP configuration (dict) shared by every data set; ValueError naming the data
+    sets and the fields when they were built with different ICP settings (a network learns
+    the errors of one ICP chain, and a batch needs one cloud size)."""
+    reference = datasets[0].icp_config.to_dict()
+    for dataset in datasets[1:]:
+        differing = icp_mismatch(reference, dataset.icp_config.to_dict())
+        if differing:
+            raise ValueError(f"{dataset.root} was built with other ICP settings than {datasets[0].root} "
+                             f"(differing: {', '.join(differing)}); train on data of one ICP chain")
+    return reference
+
+
+def dataset_reference(dataset: IcpErrorDataset) -> dict:
+    """What a trained model records about a data set: its folder, the sha256 of its
+    manifest.json, size, build settings and the sha256 of every shard."""
+    manifest_path = dataset.root / MANIFEST_NAME
+    return {
+        "path": str(dataset.root.resolve()),
+        "manifest_sha256": file_sha256(manifest_path),
+        "num_registrations": len(dataset),
+        "settings": dataset.settings,
+        "shards": [{"file": entry["file"], "sha256": entry["sha256"]} for entry in dataset.shards],
+    }
+
+
+class PairDataset(torch.utils.data.Dataset):
+    """The registrations of one or more data sets, concatenated in the order given.
+
+    `dataset[i]` -> (reading_points (M,3) float32, reference_points (M,3) float32,
+    T_hat (4,4) float64, xi (6,) float64), torch tensors; `collate_pairs` stacks a batch.
+    All data sets must share the ICP configuration (check_same_icp_config)."""
+
+    def __init__(self, datasets: Sequence[IcpErrorDataset]):
+        if not datasets:
+            raise ValueError("PairDataset needs at least one data set")
+        check_same_icp_config(datasets)
+        parts = [dataset.arrays(PAIR_FIELDS) for dataset in datasets]
+        self.reading_points = np.concatenate([p["reading_points"] for p in parts]).astype(np.float32, copy=False)
+        self.reference_points = np.concatenate([p["reference_points"] for p in parts]).astype(np.float32, copy=False)
+        self.T_hat = np.concatenate([p["T_hat"] for p in parts]).astype(np.float64, copy=False)
+        self.xi = np.concatenate([p["xi"] for p in parts]).astype(np.float64, copy=False)
+        if len(self.xi) == 0:
+            raise ValueError("the training data sets hold no registrations")
+        for name in PAIR_FIELDS:
+            if not np.all(np.isfinite(getattr(self, name))):
+                raise ValueError(f"the data sets contain non-finite {name}")
+
+    def __len__(self) -> int:
+        return int(self.xi.shape[0])
+
+    def __getitem__(self, index: int):
+        return (torch.from_numpy(self.reading_points[index]), torch.from_numpy(self.reference_points[index]),
+                torch.from_numpy(self.T_hat[index]), torch.from_numpy(self.xi[index]))
+
+
+def collate_pairs(items):
+    """Stack a list of PairDataset items into batched tensors (B, M, 3), (B, M, 3),
+    (B, 4, 4), (B, 6)."""
+    return tuple(torch.stack([item[k] for item in items]) for k in range(4))
+
+
+def evenly_spaced(count: int, limit: int | None) -> np.ndarray:
+    """Indices 0..count-1, or `limit` of them evenly spread over the range when
+    limit < count (the fixed validation subset)."""
+    if limit is None or limit >= count:
+        return np.arange(count)
+    if limit < 1:
+        raise ValueError(f"the validation subset needs at least one pair, got {limit}")
+    return np.unique(np.linspace(0, count - 1, int(limit)).round().astype(np.int64))
