@@ -29,7 +29,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
@@ -364,18 +364,31 @@ def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
 
 def main(args: list[str] | None = None) -> int:
     """Entry point of the `covariance_node` executable; returns the exit code (0 after
-    SIGINT or SIGTERM, 2 when the parameters are invalid)."""
+    SIGINT or SIGTERM, 2 when the parameters are invalid).
+
+    rclpy's signal handlers shut the context down on SIGINT/SIGTERM. A signal can arrive at
+    any point of the start-up (while the node is being built, before the executor exists),
+    so the executor is made first and any error raised once the context has been shut down
+    counts as the requested stop, not as a failure."""
     rclpy.init(args=args)
+    executor = SingleThreadedExecutor()
     node = None
     try:
         node = CovarianceNode()
-        rclpy.spin(node)
+        executor.add_node(node)
+        executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ValueError as error:
+        if not rclpy.ok():
+            return 0
         rclpy.logging.get_logger(NODE_NAME).fatal(f"invalid configuration: {error}")
         return 2
+    except Exception:
+        if rclpy.ok():
+            raise
     finally:
+        executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

@@ -314,6 +314,24 @@ def test_node_exits_cleanly_on_sigterm(ros_env, tmp_path):
     assert "Traceback" not in (tmp_path / "node.log").read_text()
 
 
+@pytest.mark.ros
+@pytest.mark.parametrize("stop_signal", [signal.SIGTERM, signal.SIGINT])
+def test_node_exits_cleanly_when_stopped_during_start_up(ros_env, tmp_path, stop_signal):
+    """A stop signal that lands while the node is still being built (its participant is in
+    the graph, its executor may not exist yet) is a clean stop, not a traceback."""
+    process = start_node(ros_env, tmp_path / "node.log")
+    probe = Probe("startup_probe")
+    try:
+        probe.spin_until(lambda: "covariance_node" in probe.node.get_node_names(),
+                         DISCOVERY_TIMEOUT_S, process, "the node in the graph")
+        process.send_signal(stop_signal)
+        assert process.wait(timeout=15) == 0
+    finally:
+        stop(process)
+        probe.close()
+    assert "Traceback" not in (tmp_path / "node.log").read_text()
+
+
 def test_node_refuses_the_model_source_until_it_exists(ros_env, tmp_path):
     process = start_node(ros_env, tmp_path / "node.log", "covariance_source:=model")
     try:

@@ -99,9 +99,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from dbicp_ros.sim.preview import save_preview
-    from dbicp_ros.sim.sequence import SimulatedSequence
-    from dbicp_ros.sim.trajectory import make_trajectory
-    from dbicp_ros.sim.worlds import make_world
+    from dbicp_ros.sim.sequence import make_simulated_sequence
     from dbicp_ros.sim.writers import KITTI_TR, KittiWriter, Rosbag2Writer
 
     if args.scans < 1:
@@ -112,15 +110,13 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"dbicp sim: --preview-scan must lie in [0, {args.scans - 1}]")
     try:
         sensor = sensor_from_args(args)
-        length = args.world_length or max(300.0, 1.1 * args.scans * args.max_speed / args.rate + 50.0)
-        world = make_world(args.world, args.seed, length=length)
-        trajectory = make_trajectory(world, args.scans, np.random.default_rng([args.seed, 1]),
-                                     rate=args.rate, speed_range=(args.min_speed, args.max_speed),
-                                     mount_height=args.mount_height)
+        sequence = make_simulated_sequence(
+            args.world, sensor, args.scans, args.seed, rate=args.rate,
+            speed_range=(args.min_speed, args.max_speed), mount_height=args.mount_height,
+            motion_distortion=not args.no_motion_distortion, world_length=args.world_length)
     except ValueError as error:
         raise SystemExit(f"dbicp sim: {error}") from None
-    sequence = SimulatedSequence(world, sensor, trajectory, seed=args.seed,
-                                 motion_distortion=not args.no_motion_distortion)
+    trajectory = sequence.trajectory
     twists = trajectory.twist_at(trajectory.stamps)
 
     args.out.mkdir(parents=True, exist_ok=True)

@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from dbicp_ros.datasets import ScanSequence, open_sequence
-from dbicp_ros.sim import SENSORS, WORLD_KINDS, get_sensor, make_trajectory, make_world
-from dbicp_ros.sim.sequence import SimulatedSequence
+from dbicp_ros.sim import SENSORS, WORLD_KINDS, get_sensor
+from dbicp_ros.sim.sequence import SimulatedSequence, make_simulated_sequence
 
 SIM_RATE_HZ = 10.0
 SIM_MOUNT_HEIGHT_M = 1.73
@@ -133,14 +133,10 @@ class SimulatedSource:
 
 def open_simulated(source: SimulatedSource) -> SimulatedSequence:
     """The lazily simulated sequence of `source` (the construction of `dbicp sim`)."""
-    sensor = get_sensor(source.sensor).replace(sweep_period=1.0 / SIM_RATE_HZ)
-    length = max(300.0, 1.1 * source.num_scans * source.speed_range[1] / SIM_RATE_HZ + 50.0)
-    world = make_world(source.world, source.seed, length=length)
-    trajectory = make_trajectory(world, source.num_scans, np.random.default_rng([source.seed, 1]),
-                                 rate=SIM_RATE_HZ, speed_range=source.speed_range,
-                                 mount_height=SIM_MOUNT_HEIGHT_M)
-    return SimulatedSequence(world, sensor, trajectory, seed=source.seed,
-                             motion_distortion=source.motion_distortion)
+    return make_simulated_sequence(source.world, get_sensor(source.sensor), source.num_scans,
+                                   source.seed, rate=SIM_RATE_HZ, speed_range=source.speed_range,
+                                   mount_height=SIM_MOUNT_HEIGHT_M,
+                                   motion_distortion=source.motion_distortion)
 
 
 def source_from_dict(spec: dict) -> SequenceSource | SimulatedSource:

@@ -52,3 +52,31 @@ class SimulatedSequence(ScanSequence):
         extra = {"intensity": scan.intensity.astype(np.float64), "ring": scan.ring,
                  "time": scan.time.astype(np.float64)}
         return scan.points, extra
+
+
+def world_length_for(num_scans: int, max_speed: float, rate: float) -> float:
+    """World length (metres) that holds a trajectory of `num_scans` sweeps at up to
+    `max_speed` (m/s) and `rate` (Hz), with margin: at least 300 m."""
+    return max(300.0, 1.1 * num_scans * max_speed / rate + 50.0)
+
+
+def make_simulated_sequence(world_kind: str, sensor: LidarSensor, num_scans: int, seed: int, *,
+                            rate: float = 10.0, speed_range: tuple[float, float] = (0.0, 15.0),
+                            mount_height: float = 1.73, motion_distortion: bool = True,
+                            world_length: float | None = None) -> SimulatedSequence:
+    """The one construction of a simulated sequence, shared by `dbicp sim` and the data set
+    builder so that both give the same scans for the same settings.
+
+    The world is make_world(world_kind, seed) long enough for the trajectory (or
+    `world_length` metres); the trajectory is drawn with default_rng([seed, 1]) at `rate` Hz,
+    speeds in `speed_range` (m/s), the sensor `mount_height` metres above the ground; the
+    sensor's sweep period is set to 1 / rate."""
+    from dbicp_ros.sim.trajectory import make_trajectory
+    from dbicp_ros.sim.worlds import make_world
+
+    length = world_length or world_length_for(num_scans, speed_range[1], rate)
+    world = make_world(world_kind, seed, length=length)
+    trajectory = make_trajectory(world, num_scans, np.random.default_rng([seed, 1]), rate=rate,
+                                 speed_range=speed_range, mount_height=mount_height)
+    return SimulatedSequence(world, sensor.replace(sweep_period=1.0 / rate), trajectory,
+                             seed=seed, motion_distortion=motion_distortion)
