@@ -99,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from dbicp_ros.sim.preview import save_preview
-    from dbicp_ros.sim.sequence import make_simulated_sequence
+    from dbicp_ros.sim.sequence import make_simulated_sequence, world_length_for
     from dbicp_ros.sim.writers import KITTI_TR, KittiWriter, Rosbag2Writer
 
     if args.scans < 1:
@@ -110,10 +110,11 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"dbicp sim: --preview-scan must lie in [0, {args.scans - 1}]")
     try:
         sensor = sensor_from_args(args)
+        length = args.world_length or world_length_for(args.scans, args.max_speed, args.rate)
         sequence = make_simulated_sequence(
             args.world, sensor, args.scans, args.seed, rate=args.rate,
             speed_range=(args.min_speed, args.max_speed), mount_height=args.mount_height,
-            motion_distortion=not args.no_motion_distortion, world_length=args.world_length)
+            motion_distortion=not args.no_motion_distortion, world_length=length)
     except ValueError as error:
         raise SystemExit(f"dbicp sim: {error}") from None
     trajectory = sequence.trajectory
@@ -148,8 +149,8 @@ def run(args: argparse.Namespace) -> int:
         kitti.close()
 
     metadata = {
-        "world": {"kind": world.kind, "seed": world.seed, "length_m": length,
-                  "triangles": world.num_triangles},
+        "world": {"kind": sequence.world.kind, "seed": sequence.world.seed,
+                  "length_m": length, "triangles": sequence.world.num_triangles},
         "sensor": dataclasses.asdict(sensor),
         "trajectory": {"scans": args.scans, "rate_hz": args.rate, "speed_range_mps": [args.min_speed, args.max_speed],
                        "mount_height_m": args.mount_height, "seed": [args.seed, 1],
