@@ -35,13 +35,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="training data set folder (dbicp dataset output); repeatable")
     data.add_argument("--val", required=True, metavar="DIR", help="validation data set folder")
     data.add_argument("--val-max-pairs", type=int, default=None, metavar="N",
-                      help="validate on N evenly spaced pairs of the validation set (default: all)")
+                      help="validate on N evenly spaced pairs of the validation set; None: all")
     data.add_argument("--val-mc-samples", type=int, default=8, metavar="N",
                       help="MC-dropout samples per validation pair")
     model = parser.add_argument_group("network and optimiser")
     model.add_argument("--config", default=None, metavar="NAME_OR_JSON",
                        help="network config: realtime, paper or a NetworkConfig .json file "
-                            "(default: realtime; with --init-from, the parent's)")
+                            "(None: realtime; with --init-from, the parent's)")
     model.add_argument("--init-from", default=None, metavar="PATH",
                        help="start from the weights of a checkpoint (RUN_DIR/best.pt) or an exported "
                             "model (models/NAME.pt): fine-tuning")
@@ -52,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="learning rate factor applied after every epoch")
     model.add_argument("--weight-decay", type=float, default=0.0, help="AdamW weight decay")
     model.add_argument("--dropout", type=float, default=None, metavar="P",
-                       help="dropout probability (default: the config's)")
+                       help="dropout probability (None: the config's)")
     model.add_argument("--grad-clip", type=float, default=10.0, metavar="NORM",
                        help="clip the gradient norm (0: off)")
     model.add_argument("--seed", type=int, default=0, help="seed of weights, order and dropout masks")
@@ -73,7 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="torch.distributed backend (auto: nccl on CUDA, else gloo)")
     run.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu")
     run.add_argument("--threads", type=int, default=None,
-                     help="torch threads per process (default: cores / processes)")
+                     help="torch threads per process (None: cores / processes; 1 is far faster on a busy machine)")
     run.add_argument("--log-every", type=int, default=20, metavar="STEPS",
                      help="a step record in metrics.jsonl every STEPS steps")
     run.add_argument("--no-progress", action="store_true", help="no progress bars")

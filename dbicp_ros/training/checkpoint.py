@@ -58,15 +58,6 @@ def save_checkpoint(state: dict, path: str | os.PathLike) -> Path:
     return path
 
 
-def is_checkpoint(path: str | os.PathLike) -> bool:
-    """True when `path` is a training checkpoint (not an exported TorchScript model)."""
-    try:
-        load_checkpoint(path)
-    except (ValueError, FileNotFoundError):
-        return False
-    return True
-
-
 def load_checkpoint(path: str | os.PathLike) -> dict:
     """Read a checkpoint; FileNotFoundError or ValueError naming the file and the problem."""
     path = Path(path)
@@ -75,8 +66,10 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many types for a file that is not a checkpoint
-        raise ValueError(f"{path} is not a dbicp training checkpoint ({type(error).__name__}: "
-                         f"{str(error).splitlines()[0] if str(error) else ''})") from None
+        lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+        detail = next((line for line in lines if "error" in line.lower()), lines[0] if lines else "")
+        raise ValueError(f"{path} is not a readable dbicp training checkpoint "
+                         f"({type(error).__name__}: {detail})") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise ValueError(f"{path} is not a dbicp training checkpoint")
     if state.get("format_version") != FORMAT_VERSION:

@@ -109,22 +109,29 @@ def _spawned_entry(rank: int, world_size: int, port: int, backend: str, target, 
 
 # -- collectives (identity for a single process) --------------------------------------------
 
+def _collective_device() -> torch.device:
+    """NCCL reduces CUDA tensors only; gloo CPU tensors."""
+    if dist.get_backend() == "nccl":
+        return torch.device("cuda", torch.cuda.current_device())
+    return torch.device("cpu")
+
+
 def all_sum(context: DistContext, values: list[float]) -> list[float]:
     """Element-wise sum of `values` over the ranks (float64)."""
     if not context.distributed:
         return [float(v) for v in values]
-    tensor = torch.tensor(values, dtype=torch.float64)
+    tensor = torch.tensor(values, dtype=torch.float64, device=_collective_device())
     dist.all_reduce(tensor, op=dist.ReduceOp.SUM)
-    return tensor.tolist()
+    return tensor.cpu().tolist()
 
 
 def any_rank(context: DistContext, flags: list[bool]) -> list[bool]:
     """Element-wise OR of `flags` over the ranks, so every rank takes the same decision."""
     if not context.distributed:
         return [bool(f) for f in flags]
-    tensor = torch.tensor([int(bool(f)) for f in flags], dtype=torch.int64)
+    tensor = torch.tensor([int(bool(f)) for f in flags], dtype=torch.int64, device=_collective_device())
     dist.all_reduce(tensor, op=dist.ReduceOp.MAX)
-    return [bool(v) for v in tensor.tolist()]
+    return [bool(v) for v in tensor.cpu().tolist()]
 
 
 def gather_objects(context: DistContext, value: Any) -> list:

@@ -54,7 +54,7 @@ from dbicp_ros.evaluation.metrics import evaluate
 from dbicp_ros.model import NetworkConfig, build_model, gaussian_nll_ldl, network_config
 from dbicp_ros.training import distributed as dist_utils
 from dbicp_ros.training import runlog
-from dbicp_ros.training.checkpoint import BEST_NAME, LAST_NAME, load_checkpoint, save_checkpoint
+from dbicp_ros.training.checkpoint import BEST_NAME, LAST_NAME, load_checkpoint, save_checkpoint, utc_now
 from dbicp_ros.training.data import (PAIR_FIELDS, PairDataset, check_same_icp_config, collate_pairs,
                                      dataset_reference, evenly_spaced, open_datasets)
 from dbicp_ros.training.distributed import SINGLE, DistContext
@@ -413,7 +413,7 @@ class _Run:
                 "device": str(self.device), "threads": torch.get_num_threads(),
                 "num_train": len(self.train_data), "num_val": len(self.val["xi"]),
                 "network_config": plan.network_config.name, "parent_model": self.parent_model,
-                "utc": _utc()})
+                "utc": utc_now()})
         dist_utils.barrier(context)
 
     # ---------------------------------------------------------------- helpers
@@ -445,7 +445,7 @@ class _Run:
             "training_data": self.training_data, "icp_config": self.plan.icp_config,
             "initial_guess_strategy": self.strategy, "parent_model": self.parent_model,
             "elapsed_seconds": self.elapsed_before + self._elapsed(), "sessions": self.sessions,
-            "package_version": dbicp_ros.__version__, "torch_version": torch.__version__,
+            "package_version": str(dbicp_ros.__version__), "torch_version": str(torch.__version__),
         }
         save_checkpoint(state, self.run_dir / LAST_NAME)
         if best:
@@ -602,16 +602,10 @@ class _Run:
         if self.main:
             runlog.append_record(self.run_dir, {"type": "session", "event": "stop", "state": state,
                                                 "global_step": self.global_step, "epoch": self.epoch,
-                                                "utc": _utc()})
+                                                "utc": utc_now()})
             runlog.write_summary(self.run_dir, summary)
         dist_utils.barrier(self.context)
         return summary
-
-
-def _utc() -> str:
-    from dbicp_ros.training.checkpoint import utc_now
-
-    return utc_now()
 
 
 def run_spawned(settings: TrainSettings, context: DistContext, backend: str) -> None:

@@ -1,0 +1,181 @@
+"""The evaluation table of `dbicp evaluate`: every covariance method over one data set,
+scored with dbicp_ros.evaluation.metrics (one `evaluate` row per method).
+
+Methods (covariances of xi = log(T_hat^-1 T_gt), metres and radians):
+
+    hessian               the stored Hessian covariance (cov_hessian)
+    censi                 the stored Censi covariance (cov_censi)
+    constant-fit          metrics.fit_constant_covariance fitted on this data set itself: the
+                          best constant covariance, the reference a per-pair estimate must beat
+    model                 the network's combined MC-dropout covariance
+                          cov_aleatoric + cov_epistemic, zero mean (what the node publishes)
+    model-aleatoric       its aleatoric part alone
+    model-mean-corrected  the combined covariance of the residual xi - mean_xi (T_hat
+                          corrected by the predicted mean)
+
+The per-environment breakdown scores the same covariances on the registrations of each
+environment label (constant-fit stays the one constant fitted on the whole set).
+
+Trajectories: for every source, the registrations of one guess index in pair order form a
+chain of consecutive relative poses (split where a pair is missing); per method,
+metrics.trajectory_mahalanobis compounds them (4th order). Reported per chain: the RMS over
+its steps of the single-sample D_M (t, r, full), the D_M of the last step and the final
+position error (metres) of the composed estimate; pooled: the RMS over all steps of all
+chains and the mean final position error.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from dbicp_ros import se3
+from dbicp_ros.evaluation.metrics import evaluate, fit_constant_covariance, trajectory_mahalanobis
+
+ANALYTIC_METHODS = ("hessian", "censi", "constant-fit")
+MODEL_METHODS = ("model", "model-aleatoric", "model-mean-corrected")
+METHODS = ANALYTIC_METHODS + MODEL_METHODS
+TABLE_COLUMNS = (("D_M t", "dm_t"), ("D_M r", "dm_r"), ("D_M full", "dm_full"),
+                 ("cov95", "coverage95_full"), ("NNE t", "nne_t"), ("NNE r", "nne_r"),
+                 ("NLL", "nll"), ("n", "n"))
+TRAJECTORY_COLUMNS = (("D_M t", "dm_t"), ("D_M r", "dm_r"), ("D_M full", "dm_full"),
+                      ("final err m", "final_position_error_m"), ("steps", "steps"))
+
+
+def method_estimates(arrays: dict, methods, prediction: dict | None = None) -> dict:
+    """{method: (cov (n,6,6) or (6,6), mean (n,6) or None)} of the requested methods.
+
+    arrays: data set fields (xi, cov_hessian, cov_censi); prediction: mc_predictions output
+    (mean_xi, cov_aleatoric, cov_epistemic), needed by the model methods."""
+    estimates = {}
+    for method in methods:
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+        if method in MODEL_METHODS and prediction is None:
+            raise ValueError(f"method {method!r} needs a model (--model)")
+        if method == "hessian":
+            estimates[method] = (arrays["cov_hessian"], None)
+        elif method == "censi":
+            estimates[method] = (arrays["cov_censi"], None)
+        elif method == "constant-fit":
+            estimates[method] = (fit_constant_covariance(arrays["xi"]), None)
+        elif method == "model":
+            estimates[method] = (prediction["cov_aleatoric"] + prediction["cov_epistemic"], None)
+        elif method == "model-aleatoric":
+            estimates[method] = (prediction["cov_aleatoric"], None)
+        else:
+            estimates[method] = (prediction["cov_aleatoric"] + prediction["cov_epistemic"],
+                                 prediction["mean_xi"])
+    return estimates
+
+
+def _rows(cov, mean, rows):
+    cov = cov if cov.ndim == 2 else cov[rows]
+    return cov, (None if mean is None else mean[rows])
+
+
+def evaluate_methods(xi: np.ndarray, estimates: dict, rows=None) -> dict:
+    """{method: metrics.evaluate row} over all registrations or the index array `rows`."""
+    select = np.arange(len(xi)) if rows is None else np.asarray(rows)
+    table = {}
+    for method, (cov, mean) in estimates.items():
+        cov_rows, mean_rows = _rows(cov, mean, select)
+        table[method] = evaluate(xi[select], cov_rows, mean=mean_rows)
+    return table
+
+
+def environment_rows(environment: np.ndarray) -> dict:
+    """{label: row indices} of every environment label, in sorted label order."""
+    return {str(label): np.flatnonzero(environment == label) for label in sorted(set(environment.tolist()))}
+
+
+def trajectory_chains(source_index: np.ndarray, pair_index: np.ndarray, guess_index: np.ndarray,
+                      guess: int = 0) -> list[np.ndarray]:
+    """Row indices of each chain of consecutive pairs (one source, guess index `guess`,
+    pairs in order; a missing pair starts a new chain). Chains shorter than 2 are dropped."""
+    chains = []
+    for source in sorted(set(source_index.tolist())):
+        rows = np.flatnonzero((source_index == source) & (guess_index == guess))
+        rows = rows[np.argsort(pair_index[rows], kind="stable")]
+        if rows.size == 0:
+            continue
+        breaks = np.flatnonzero(np.diff(pair_index[rows]) != 1) + 1
+        chains.extend(chain for chain in np.split(rows, breaks) if chain.size >= 2)
+    return chains
+
+
+def _final_position_error(T_hats: np.ndarray, T_gts: np.ndarray) -> float:
+    T_hat_total, T_gt_total = np.eye(4), np.eye(4)
+    for T_hat, T_gt in zip(T_hats, T_gts):
+        T_hat_total = T_hat_total @ T_hat
+        T_gt_total = T_gt_total @ T_gt
+    return float(np.linalg.norm(T_hat_total[:3, 3] - T_gt_total[:3, 3]))
+
+
+def evaluate_trajectories(arrays: dict, estimates: dict, guess: int = 0) -> dict:
+    """Trajectory D_M per chain and pooled (see the module docstring). For a method with a
+    mean (model-mean-corrected) each T_hat is first corrected to T_hat exp(mean_xi).
+
+    Returns {"guess_index", "chains": [{source_index, environment, first_pair, steps,
+    methods: {method: {...}}}], "pooled": {method: {dm_t, dm_r, dm_full,
+    final_position_error_m, steps}}}."""
+    chains = trajectory_chains(arrays["source_index"], arrays["pair_index"], arrays["guess_index"], guess)
+    if not chains:
+        raise ValueError(f"no chain of two or more consecutive pairs with guess index {guess}")
+    out_chains = []
+    pooled: dict[str, dict[str, list]] = {m: {"t": [], "r": [], "full": [], "final": []} for m in estimates}
+    for rows in chains:
+        entry = {"source_index": int(arrays["source_index"][rows[0]]),
+                 "environment": str(arrays["environment"][rows[0]]),
+                 "first_pair": int(arrays["pair_index"][rows[0]]), "steps": int(rows.size), "methods": {}}
+        T_gts = arrays["T_gt"][rows]
+        for method, (cov, mean) in estimates.items():
+            T_hats = arrays["T_hat"][rows]
+            if mean is not None:
+                T_hats = T_hats @ se3.exp(mean[rows])
+            covs = [cov] * rows.size if cov.ndim == 2 else list(cov[rows])
+            result = trajectory_mahalanobis(list(T_hats), covs, list(T_gts))
+            final_error = _final_position_error(T_hats, T_gts)
+            entry["methods"][method] = {
+                "dm_t": _rms(result["translation"]), "dm_r": _rms(result["rotation"]),
+                "dm_full": _rms(result["full"]), "dm_t_last": float(result["translation"][-1]),
+                "dm_r_last": float(result["rotation"][-1]), "dm_full_last": float(result["full"][-1]),
+                "final_position_error_m": final_error}
+            pooled[method]["t"].append(result["translation"])
+            pooled[method]["r"].append(result["rotation"])
+            pooled[method]["full"].append(result["full"])
+            pooled[method]["final"].append(final_error)
+        out_chains.append(entry)
+    summary = {method: {"dm_t": _rms(np.concatenate(p["t"])), "dm_r": _rms(np.concatenate(p["r"])),
+                        "dm_full": _rms(np.concatenate(p["full"])),
+                        "final_position_error_m": float(np.mean(p["final"])),
+                        "steps": int(sum(len(x) for x in p["t"]))}
+               for method, p in pooled.items()}
+    return {"guess_index": int(guess), "chains": out_chains, "pooled": summary}
+
+
+def _rms(values: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(values))))
+
+
+def format_table(rows: dict, columns=TABLE_COLUMNS, title: str | None = None,
+                 row_label: str = "method") -> str:
+    """A plain-text table: one line per entry of `rows`, the given (header, key) columns."""
+    name_width = max([len(row_label)] + [len(name) for name in rows])
+    widths = [max(11, len(label)) + 1 for label, _ in columns]
+    header = row_label.ljust(name_width) + "".join(f"{label:>{w}}" for (label, _), w in zip(columns, widths))
+    lines = ([title] if title else []) + [header, "-" * len(header)]
+    for name, row in rows.items():
+        cells = []
+        for (_, key), width in zip(columns, widths):
+            value = row.get(key)
+            if value is None:
+                cells.append(f"{'-':>{width}}")
+            elif isinstance(value, (int, np.integer)):
+                cells.append(f"{int(value):>{width}d}")
+            elif not math.isfinite(value) or abs(value) >= 1e4 or (value != 0 and abs(value) < 1e-3):
+                cells.append(f"{value:>{width}.3g}")
+            else:
+                cells.append(f"{value:>{width}.3f}")
+        lines.append(name.ljust(name_width) + "".join(cells))
+    return "\n".join(lines)

@@ -1,0 +1,177 @@
+"""`dbicp evaluate`: the table of every method, its JSON against evaluation.metrics computed
+directly (the model rows through the model package's mc_dropout_predict), per-environment
+rows, trajectories, the ICP-settings check and bad arguments."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dbicp_ros import cli
+from dbicp_ros.dataset import BuildSettings, SimulatedSource, build_dataset, load_dataset, make_strategy
+from dbicp_ros.evaluation.metrics import evaluate, fit_constant_covariance, trajectory_mahalanobis
+from dbicp_ros.model import build_model, export_model, load_model, mc_dropout_predict
+from dbicp_ros.model.network import FlowEmbeddingSpec, NetworkConfig, SetConvSpec, UpConvSpec
+from dbicp_ros.registration import ICPConfig
+
+pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
+
+TINY = NetworkConfig(
+    name="tiny",
+    set_convs=(SetConvSpec(2.0, 0.5, 8, (8, 16)), SetConvSpec(4.0, 0.5, 8, (16, 16)),
+               SetConvSpec(8.0, 0.5, 8, (16,)), SetConvSpec(16.0, 0.5, 4, (32,))),
+    flow_embedding=FlowEmbeddingSpec(8, 4.0, (16, 16)),
+    upconvs=(UpConvSpec(9.6, 4, (), (16,)), UpConvSpec(4.8, 4, (16,), (16,))),
+    feature_propagation=(), regression_mlp=(16,), head_point_mlp=(16,), head_fc=(16,),
+    dropout_p=0.2, dropout_start="regression", min_points=16, max_points=1024)
+ICP = ICPConfig(num_samples=256)
+MC = 3
+ALL_METHODS = ("hessian", "censi", "constant-fit", "model", "model-aleatoric", "model-mean-corrected")
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """A two-environment data set, a tiny model exported with its ICP settings, and one
+    exported with other ICP settings."""
+    root = tmp_path_factory.mktemp("evaluate")
+    settings = BuildSettings(
+        icp_config=ICP, strategy=make_strategy("constant-velocity"), guesses=2, pairs_per_shard=3, seed=5,
+        sources=(SimulatedSource(world="street", sensor="vlp16", num_scans=6, seed=3),
+                 SimulatedSource(world="corridor", sensor="vlp16", num_scans=6, seed=4)))
+    build_dataset(root / "data", settings, progress=False)
+    torch.manual_seed(0)
+    model = build_model(TINY)
+    export_model(model, root / "models" / "tiny.pt", icp_config=ICP.to_dict(),
+                 manifest_path=root / "models" / "manifest.json")
+    export_model(model, root / "other" / "tiny.pt", icp_config=ICPConfig(num_samples=512).to_dict(),
+                 manifest_path=root / "other" / "manifest.json")
+    return {"root": root, "data": root / "data", "model": root / "models" / "tiny.pt",
+            "other": root / "other" / "tiny.pt"}
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def run_evaluate(files, *extra: str, json_name: str = "out.json"):
+    out = files["root"] / json_name
+    code = cli.main(["evaluate", "--data", str(files["data"]), "--threads", "1", "--no-progress",
+                     "--json", str(out), *extra])
+    return code, (json.loads(out.read_text()) if code == 0 else None)
+
+
+def assert_row(actual: dict, expected: dict) -> None:
+    assert actual.keys() == expected.keys()
+    for key, value in expected.items():
+        assert actual[key] == pytest.approx(value, rel=1e-9, abs=1e-12), key
+
+
+@pytest.fixture(scope="module")
+def direct(files):
+    """The model's prediction of every pair with the model package's mc_dropout_predict
+    (pair i, seed i) and the data set arrays."""
+    arrays = load_dataset(files["data"]).arrays()
+    module, _ = load_model(files["model"])
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    predictions = [mc_dropout_predict(module, arrays["reading_points"][i], arrays["reference_points"][i],
+                                      arrays["T_hat"][i], num_samples=MC, seed=i) for i in range(len(arrays["xi"]))]
+    torch.set_num_threads(threads)
+    arrays["mean_xi"] = np.stack([p.mean_xi for p in predictions])
+    arrays["cov_total"] = np.stack([p.cov_total for p in predictions])
+    arrays["cov_aleatoric"] = np.stack([p.cov_aleatoric for p in predictions])
+    arrays["cov_epistemic"] = np.stack([p.cov_epistemic for p in predictions])
+    return arrays
+
+
+def test_table_has_every_method_and_json_matches_metrics(files, direct, capsys):
+    code, result = run_evaluate(files, "--model", str(files["model"]), "--mc-samples", str(MC),
+                                "--mean-corrected")
+    assert code == 0
+    text = capsys.readouterr().out
+    for method in ALL_METHODS:
+        assert any(line.startswith(method + " ") for line in text.splitlines()), method
+    for header in ("D_M t", "D_M r", "D_M full", "cov95", "NNE t", "NNE r", "NLL"):
+        assert header in text
+    xi = direct["xi"]
+    constant = fit_constant_covariance(xi)
+    expected = {
+        "hessian": evaluate(xi, direct["cov_hessian"]),
+        "censi": evaluate(xi, direct["cov_censi"]),
+        "constant-fit": evaluate(xi, constant),
+        "model": evaluate(xi, direct["cov_total"]),
+        "model-aleatoric": evaluate(xi, direct["cov_aleatoric"]),
+        "model-mean-corrected": evaluate(xi, direct["cov_total"], mean=direct["mean_xi"]),
+    }
+    assert list(result["methods"]) == list(ALL_METHODS)
+    for method, row in expected.items():
+        assert_row(result["methods"][method], row)
+    assert set(result["by_environment"]) == {"corridor", "street"}
+    for label, table in result["by_environment"].items():
+        rows = direct["environment"] == label
+        assert_row(table["hessian"], evaluate(xi[rows], direct["cov_hessian"][rows]))
+        assert_row(table["constant-fit"], evaluate(xi[rows], constant))
+        assert_row(table["model-mean-corrected"],
+                   evaluate(xi[rows], direct["cov_total"][rows], mean=direct["mean_xi"][rows]))
+        assert f"environment {label}" in text
+    parts = result["model"]["covariance_parts"]["all"]
+    assert parts["trace_epistemic_t"] == pytest.approx(
+        np.trace(direct["cov_epistemic"][:, :3, :3], axis1=1, axis2=2).mean(), rel=1e-9)
+    assert parts["trace_epistemic_t"] > 0.0  # dropout on: the passes differ
+    assert result["model"]["mc_samples"] == MC and result["model"]["kind"] == "exported"
+
+
+def test_analytic_methods_by_default_and_trajectories(files, direct, capsys):
+    code, result = run_evaluate(files, "--trajectories")
+    assert code == 0
+    assert list(result["methods"]) == ["hessian", "censi", "constant-fit"]
+    assert "model" not in result and "trajectories (guess 0" in capsys.readouterr().out
+    chains = result["trajectories"]["chains"]
+    assert [c["environment"] for c in chains] == ["street", "corridor"]
+    # The first chain recomputed: source 0, guess 0, pairs in order.
+    rows = np.flatnonzero((direct["source_index"] == 0) & (direct["guess_index"] == 0))
+    rows = rows[np.argsort(direct["pair_index"][rows])]
+    assert chains[0]["steps"] == rows.size == 5
+    dm = trajectory_mahalanobis(list(direct["T_hat"][rows]), list(direct["cov_hessian"][rows]),
+                                list(direct["T_gt"][rows]))
+    assert chains[0]["methods"]["hessian"]["dm_t"] == pytest.approx(np.sqrt(np.mean(dm["translation"] ** 2)))
+    assert chains[0]["methods"]["hessian"]["dm_full_last"] == pytest.approx(dm["full"][-1])
+
+
+def test_model_trained_with_other_icp_settings_is_refused(files, capsys):
+    code, _ = run_evaluate(files, "--model", str(files["other"]), "--mc-samples", "1")
+    assert code == 2
+    assert "num_samples" in capsys.readouterr().err
+    code, result = run_evaluate(files, "--model", str(files["other"]), "--mc-samples", "1",
+                                "--allow-icp-mismatch")
+    assert code == 0
+    assert "warning" in capsys.readouterr().err and "num_samples" in result["warnings"][0]
+
+
+def test_bad_arguments_exit_2(files, capsys):
+    assert cli.main(["evaluate", "--data", str(files["root"] / "missing")]) == 2
+    assert "missing" in capsys.readouterr().err
+    assert cli.main(["evaluate", "--data", str(files["data"]), "--methods", "model"]) == 2
+    assert "--model" in capsys.readouterr().err
+    assert cli.main(["evaluate", "--data", str(files["data"]), "--model", str(files["model"]),
+                     "--mc-samples", "0"]) == 2
+    assert cli.main(["evaluate", "--data", str(files["data"]), "--model", str(files["root"] / "no.pt")]) == 2
+    tampered = files["root"] / "tampered"
+    tampered.mkdir()
+    for name in ("tiny.pt", "tiny.json", "manifest.json"):
+        (tampered / name).write_bytes((Path(files["model"]).parent / name).read_bytes())
+    data = bytearray((tampered / "tiny.pt").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (tampered / "tiny.pt").write_bytes(bytes(data))
+    assert cli.main(["evaluate", "--data", str(files["data"]), "--model", str(tampered / "tiny.pt")]) == 2
+    assert "sha256" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:  # argparse rejects an unknown method
+        cli.main(["evaluate", "--data", str(files["data"]), "--methods", "oracle"])
+    assert exit_info.value.code == 2

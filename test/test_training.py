@@ -1,0 +1,258 @@
+"""`dbicp train` and `dbicp export`: NLL training, validation with the project's metrics,
+exact resume, time budget, fine-tuning, two gloo processes, export round trip, bad
+arguments. Tiny simulated data sets (the project's builder) and a tiny network config."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dbicp_ros import cli
+from dbicp_ros.dataset import BuildSettings, SimulatedSource, build_dataset, load_dataset, make_strategy
+from dbicp_ros.dataset.shards import file_sha256
+from dbicp_ros.evaluation.metrics import evaluate
+from dbicp_ros.model import build_model, load_model, sha256_file
+from dbicp_ros.model.network import FlowEmbeddingSpec, NetworkConfig, SetConvSpec, UpConvSpec
+from dbicp_ros.registration import ICPConfig
+from dbicp_ros.training.checkpoint import load_checkpoint
+from dbicp_ros.training.predict import mc_predictions
+from dbicp_ros.training.weights import load_network
+
+pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
+
+NUM_POINTS = 256
+TINY = NetworkConfig(
+    name="tiny",
+    set_convs=(SetConvSpec(2.0, 0.5, 8, (8, 16)), SetConvSpec(4.0, 0.5, 8, (16, 16)),
+               SetConvSpec(8.0, 0.5, 8, (16,)), SetConvSpec(16.0, 0.5, 4, (32,))),
+    flow_embedding=FlowEmbeddingSpec(8, 4.0, (16, 16)),
+    upconvs=(UpConvSpec(9.6, 4, (), (16,)), UpConvSpec(4.8, 4, (16,), (16,))),
+    feature_propagation=(), regression_mlp=(16,), head_point_mlp=(16,), head_fc=(16,),
+    dropout_p=0.1, dropout_start="regression", min_points=16, max_points=1024)
+VAL_MC = 3
+
+
+def build(folder: Path, sources, guesses: int, num_samples: int = NUM_POINTS, seed: int = 1) -> Path:
+    settings = BuildSettings(icp_config=ICPConfig(num_samples=num_samples),
+                             strategy=make_strategy("constant-velocity"), sources=tuple(sources),
+                             guesses=guesses, pairs_per_shard=3, seed=seed)
+    build_dataset(folder, settings, progress=False)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """Training and validation data sets, one built with other ICP settings, the tiny config."""
+    root = tmp_path_factory.mktemp("training")
+    train = build(root / "train", [SimulatedSource(world="street", sensor="vlp16", num_scans=6, seed=3),
+                                   SimulatedSource(world="corridor", sensor="vlp16", num_scans=6, seed=4)], 4)
+    val = build(root / "val", [SimulatedSource(world="street", sensor="vlp16", num_scans=5, seed=8)], 2, seed=2)
+    other = build(root / "other_icp", [SimulatedSource(world="street", sensor="vlp16", num_scans=3, seed=3)], 1,
+                  num_samples=200)
+    config = root / "tiny.json"
+    config.write_text(json.dumps(TINY.to_dict()))
+    return {"root": root, "train": train, "val": val, "other": other, "config": config}
+
+
+@pytest.fixture(autouse=True)
+def keep_torch_threads():
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
+def train_args(files, out: Path, *extra: str, epochs: int = 3) -> list[str]:
+    return ["train", "--data", str(files["train"]), "--val", str(files["val"]), "--config", str(files["config"]),
+            "--out", str(out), "--epochs", str(epochs), "--batch-size", "4", "--lr", "3e-3",
+            "--val-mc-samples", str(VAL_MC), "--threads", "1", "--log-every", "1", "--no-progress", *extra]
+
+
+def records(run_dir: Path, kind: str) -> list[dict]:
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    return [r for r in map(json.loads, lines) if r["type"] == kind]
+
+
+def summary(run_dir: Path) -> dict:
+    return json.loads((run_dir / "summary.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def reference_run(files):
+    """Three uninterrupted epochs."""
+    out = files["root"] / "reference"
+    assert cli.main(train_args(files, out)) == 0
+    return out
+
+
+def test_training_reduces_nll_and_writes_the_run(files, reference_run):
+    epochs = records(reference_run, "epoch")
+    assert [r["epoch"] for r in epochs] == [0, 1, 2]
+    assert epochs[-1]["train_nll"] < epochs[0]["train_nll"] - 50.0
+    assert epochs[-1]["val"]["nll"] < epochs[0]["val"]["nll"] - 50.0
+    steps = records(reference_run, "step")
+    assert np.mean([s["nll"] for s in steps[-5:]]) < np.mean([s["nll"] for s in steps[:5]])
+    assert (reference_run / "loss_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    run = summary(reference_run)
+    assert run["state"] == "finished" and run["epochs_done"] == 3
+    assert run["global_step"] == len(steps) == 3 * 10  # 39 registrations, batches of 4
+    best = min(epochs, key=lambda r: r["val"]["nll"])
+    assert run["best"]["epoch"] == best["epoch"]
+    assert load_checkpoint(reference_run / "best.pt")["best"]["epoch"] == best["epoch"]
+
+
+def test_validation_is_metrics_evaluate_of_the_mc_dropout_prediction(files, reference_run):
+    """The recorded validation row is evaluation.metrics.evaluate of the combined MC-dropout
+    covariance of best.pt's network (pair i seeded with i), recomputed here."""
+    state = load_checkpoint(reference_run / "best.pt")
+    recorded = next(r for r in state["history"] if r["epoch"] == state["best"]["epoch"])
+    network = load_network(reference_run / "best.pt")
+    val = load_dataset(files["val"]).arrays(["reading_points", "reference_points", "T_hat", "xi"])
+    torch.set_num_threads(1)
+    prediction = mc_predictions(network.model, val["reading_points"], val["reference_points"], val["T_hat"], VAL_MC)
+    cov = prediction["cov_aleatoric"] + prediction["cov_epistemic"]
+    expected = evaluate(val["xi"], cov)
+    assert recorded["val"].keys() == expected.keys()
+    for key, value in expected.items():
+        assert recorded["val"][key] == pytest.approx(value, rel=1e-9), key
+    assert recorded["val_mean_corrected"]["nll"] == pytest.approx(
+        evaluate(val["xi"], cov, mean=prediction["mean_xi"])["nll"], rel=1e-9)
+
+
+def test_resume_continues_exactly(files, reference_run):
+    """One epoch, then one step past a zero time budget (exit 3), then the rest: the same
+    steps, losses and final weights as the uninterrupted run."""
+    out = files["root"] / "chunked"
+    assert cli.main(train_args(files, out, epochs=1)) == 0
+    assert cli.main(train_args(files, out, "--resume", "--max-minutes", "0")) == 3
+    stopped = summary(out)
+    assert stopped["state"] == "stopped" and stopped["global_step"] == 11
+    checkpoint = load_checkpoint(out / "last.pt")
+    assert (checkpoint["epoch"], checkpoint["batch_in_epoch"], checkpoint["global_step"]) == (1, 1, 11)
+    assert cli.main(train_args(files, out, "--resume")) == 0
+    final = summary(out)
+    reference = summary(reference_run)
+    assert final["global_step"] == reference["global_step"] and final["sessions"] == 3
+    assert final["rank_state_sha256"] == reference["rank_state_sha256"]
+    assert [s["nll"] for s in records(out, "step")] == [s["nll"] for s in records(reference_run, "step")]
+    assert ([r["val"]["nll"] for r in records(out, "epoch")]
+            == [r["val"]["nll"] for r in records(reference_run, "epoch")])
+
+
+def test_finetuning_starts_from_the_given_weights(files, reference_run):
+    """--init-from an exported model and a checkpoint: after one Adam step every parameter is
+    within lr of the parent's (Adam's first step moves each by at most lr), far from a fresh
+    initialisation; the export records the parent."""
+    parent = files["root"] / "models" / "parent.pt"
+    assert cli.main(["export", "--checkpoint", str(reference_run / "best.pt"), "--out", str(parent)]) == 0
+    lr = 1e-4
+    for source, kind in ((parent, "exported"), (reference_run / "best.pt", "checkpoint")):
+        out = files["root"] / f"finetune-{kind}"
+        args = train_args(files, out, "--init-from", str(source), "--max-minutes", "0")
+        args[args.index("--lr") + 1] = str(lr)
+        args.remove("--config")
+        args.remove(str(files["config"]))
+        assert cli.main(args) == 3
+        tuned = load_checkpoint(out / "last.pt")
+        assert tuned["parent_model"]["kind"] == kind
+        assert tuned["parent_model"]["sha256"] == sha256_file(source)
+        parent_state = load_checkpoint(reference_run / "best.pt")["model_state"]
+        torch.manual_seed(0)
+        fresh = build_model(TINY).state_dict()
+        names = [name for name, _ in build_model(TINY).named_parameters()]
+        step = max(float((tuned["model_state"][n] - parent_state[n]).abs().max()) for n in names)
+        distance = max(float((fresh[n] - parent_state[n]).abs().max()) for n in names)
+        assert 0.0 < step <= lr * 1.001
+        assert distance > 100 * lr
+    exported = files["root"] / "models" / "tuned.pt"
+    assert cli.main(["export", "--checkpoint", str(out / "last.pt"), "--out", str(exported)]) == 0
+    metadata = json.loads(exported.with_suffix(".json").read_text())
+    assert metadata["notes"]["training"]["parent_model"]["sha256"] == sha256_file(reference_run / "best.pt")
+    assert metadata["notes"]["training"]["parent_model"]["training_data"]["train"][0]["path"] == str(files["train"])
+
+
+def test_two_gloo_processes_end_with_identical_weights(files):
+    out = files["root"] / "ddp"
+    args = train_args(files, out, "--nproc", "2", "--backend", "gloo", epochs=1)
+    assert cli.main(args) == 0
+    run = summary(out)
+    assert run["world_size"] == 2 and run["state"] == "finished"
+    assert len(run["rank_state_sha256"]) == 2 and len(set(run["rank_state_sha256"])) == 1
+    checkpoint = load_checkpoint(out / "last.pt")
+    assert checkpoint["world_size"] == 2 and len(checkpoint["rank_states"]) == 2
+    assert checkpoint["global_step"] == 5  # 39 registrations over 2 ranks, batches of 4
+    assert (out / "loss_curve.png").is_file() and (out / "best.pt").is_file()
+    network = load_network(out / "last.pt")
+    from dbicp_ros.training.trainer import state_digest
+
+    assert state_digest(network.model) == run["rank_state_sha256"][0]
+
+
+def test_torchrun_launch(files):
+    """The documented launcher: torchrun runs dbicp_ros.commands.train on every rank."""
+    out = files["root"] / "torchrun"
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+               "-m", "dbicp_ros.commands.train", *train_args(files, out, epochs=1)[1:]]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=120,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert result.returncode == 0, result.stderr[-2000:]
+    run = summary(out)
+    assert run["world_size"] == 2 and len(set(run["rank_state_sha256"])) == 1
+    assert json.loads(result.stdout)["global_step"] == 5
+
+
+def test_export_round_trip_and_metadata(files, reference_run):
+    out = files["root"] / "models" / "tiny.pt"
+    assert cli.main(["export", "--checkpoint", str(reference_run / "best.pt"), "--out", str(out)]) == 0
+    module, metadata = load_model(out)
+    eager = load_network(reference_run / "best.pt").model.eval()
+    dataset = load_dataset(files["val"])
+    pair = dataset[0]
+    inputs = (torch.from_numpy(pair["reading_points"]), torch.from_numpy(pair["reference_points"]),
+              torch.from_numpy(pair["T_hat"]))
+    for a, b in zip(module(*inputs, 5, 7), eager(*inputs, 5, 7)):
+        assert torch.equal(a, b)
+    train = load_dataset(files["train"])
+    assert metadata["icp_config"] == train.icp_config.to_dict()
+    assert metadata["initial_guess_strategy"] == train.settings["strategy"]
+    reference = metadata["training_data_manifest"]["train"][0]
+    assert reference["manifest_sha256"] == file_sha256(files["train"] / "manifest.json")
+    assert [s["sha256"] for s in reference["shards"]] == [s["sha256"] for s in train.shards]
+    state = load_checkpoint(reference_run / "best.pt")
+    assert metadata["metrics"]["val"]["nll"] == pytest.approx(state["best"]["value"])
+    assert metadata["notes"]["training"]["training_seconds"] > 0.0
+    assert metadata["notes"]["training"]["run_total"]["epochs"] == 3
+    manifest = json.loads((out.parent / "manifest.json").read_text())
+    assert manifest["models"]["tiny.pt"]["sha256"] == sha256_file(out)
+    # dbicp evaluate reads the checkpoint and the exported model alike.
+    rows = []
+    for model in (reference_run / "best.pt", out):
+        json_path = files["root"] / f"eval-{model.name}.json"
+        assert cli.main(["evaluate", "--data", str(files["val"]), "--model", str(model), "--mc-samples", "2",
+                         "--threads", "1", "--no-progress", "--json", str(json_path)]) == 0
+        rows.append(json.loads(json_path.read_text())["methods"]["model"])
+    assert rows[0] == rows[1]
+
+
+def test_bad_arguments_exit_2(files, reference_run, capsys):
+    missing = files["root"] / "nowhere"
+    assert cli.main(train_args(files, files["root"] / "x", "--val", str(missing))) == 2
+    assert "nowhere" in capsys.readouterr().err
+    mismatch = train_args(files, files["root"] / "y")
+    mismatch[mismatch.index("--val") + 1] = str(files["other"])
+    assert cli.main(mismatch) == 2
+    assert "num_samples" in capsys.readouterr().err
+    assert cli.main(train_args(files, reference_run)) == 2  # existing run without --resume
+    assert "--resume" in capsys.readouterr().err
+    changed = train_args(files, reference_run, "--resume")
+    changed[changed.index("--lr") + 1] = "1e-2"
+    assert cli.main(changed) == 2
+    assert "lr" in capsys.readouterr().err
+    assert cli.main(train_args(files, files["root"] / "z", "--config", "huge")) == 2
+    assert cli.main(["export", "--checkpoint", str(files["config"]), "--out", str(files["root"] / "m.pt")]) == 2
+    assert "checkpoint" in capsys.readouterr().err
