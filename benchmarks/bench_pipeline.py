@@ -11,6 +11,7 @@ then goes through exactly what the node's callback runs:
     preprocess     the whole prepare_scan (crop_sampling + normals + copies and checks)
     icp            register (point-to-plane ICP)
     covariance     the covariance estimator (--covariance-source)
+    model_inference  (model only) the MC-dropout passes of the network, inside covariance
     integration    extrinsic, 4th-order compounding, twist
     publish        Odometry + PoseWithCovarianceStamped built and published with rclpy,
                    once on topics no one subscribes to (publish_no_subscriber) and once on
@@ -21,7 +22,15 @@ crop_sampling and normals are measured by timing the preprocess functions that p
 calls (the real chain runs; nothing is re-implemented here). Reported per stage: median,
 p99 and mean in milliseconds over the timed scans (after --warmup scans).
 
+With `--covariance-source model --model PATH` the learned covariance runs (the node's
+estimator: make_covariance_estimator("model", ...), verified against the manifest beside
+PATH, warmed up at load, torch threads --model-threads); `--mc-samples 1 10 20` times the
+same scans once per N and reports one entry of "runs" per N. The machine's load average
+is reported with every run (the CPU may be shared).
+
     .venv/bin/python benchmarks/bench_pipeline.py [--scans 100] [--covariance-source hessian]
+    .venv/bin/python benchmarks/bench_pipeline.py --covariance-source model \
+        --model models/realtime.pt --mc-samples 1 10 20
 """
 from __future__ import annotations
 
@@ -86,6 +95,17 @@ def summary(values: list[float]) -> dict:
             "mean": round(float(array.mean()), 3)}
 
 
+def make_estimator(args, config, mc_samples: int | None):
+    """The covariance estimator of --covariance-source (the node's factory)."""
+    from dbicp_ros.covariance.estimators import make_covariance_estimator
+
+    params = {"hessian": {}, "censi": {"sensor_noise_std": config.sensor_noise_std},
+              "constant": {"std": [0.02, 0.02, 0.02, 0.002, 0.002, 0.002]},
+              "model": {"model_path": args.model, "icp_config": config, "mc_samples": mc_samples,
+                        "seed": config.seed, "num_threads": args.model_threads}}[args.covariance_source]
+    return make_covariance_estimator(args.covariance_source, **params)
+
+
 def run(args) -> dict:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     import rclpy
@@ -93,7 +113,6 @@ def run(args) -> dict:
     from nav_msgs.msg import Odometry
     from std_msgs.msg import Header
 
-    from dbicp_ros.covariance.estimators import make_covariance_estimator
     from dbicp_ros.odometry import LidarOdometry
     from dbicp_ros.pointcloud2 import create_cloud, read_xyz
     from dbicp_ros.registration import ICPConfig
@@ -108,9 +127,8 @@ def run(args) -> dict:
     clock = StageClock()
     instrument_preprocess(clock)
     config = ICPConfig.from_yaml(args.config) if args.config else ICPConfig()
-    params = {"hessian": {}, "censi": {"sensor_noise_std": config.sensor_noise_std},
-              "constant": {"std": [0.02, 0.02, 0.02, 0.002, 0.002, 0.002]}}[args.covariance_source]
-    odometry = LidarOdometry(config, make_covariance_estimator(args.covariance_source, **params))
+    learned = args.covariance_source == "model"
+    sample_counts = args.mc_samples if learned else [None]
 
     rclpy.init(domain_id=args.domain_id)
     node = rclpy.create_node("bench_pipeline")
@@ -137,8 +155,8 @@ def run(args) -> dict:
                                                                  update.cov_odom_base))
         return 1e3 * (time.perf_counter() - start)
 
-    rows, points, iterations = [], [], []
-    try:
+    def time_scans(odometry) -> tuple[list[dict], list[int], list[int]]:
+        rows, points, iterations = [], [], []
         for k, cloud in enumerate(clouds):
             clock.current = {}
             start = time.perf_counter()
@@ -153,6 +171,7 @@ def run(args) -> dict:
             heard_ms = publish("heard", update)
             stages = {"decode": decode_ms, **clock.current,
                       **{stage: update.timings_ms[stage] for stage in ("preprocess", "covariance", "integration")},
+                      **update.covariance.timings_ms,
                       "icp": update.timings_ms["registration"],
                       "publish_no_subscriber": quiet_ms, "publish": heard_ms}
             stages["total"] = (decode_ms + update.timings_ms["total"] + heard_ms)
@@ -162,37 +181,61 @@ def run(args) -> dict:
                 rows.append(stages)
                 points.append(len(scan_points))
                 iterations.append(update.result.num_iterations)
+        return rows, points, iterations
+
+    stage_names = ["decode", "crop_sampling", "normals", "preprocess", "icp", "covariance",
+                   *(["model_inference"] if learned else []),
+                   "integration", "publish_no_subscriber", "publish", "total"]
+    runs, model = [], None
+    try:
+        for mc_samples in sample_counts:
+            estimator = make_estimator(args, config, mc_samples)
+            if estimator.learned is not None:
+                model = {k: v for k, v in estimator.learned.describe().items() if k != "mc_samples"}
+            rows, points, iterations = time_scans(LidarOdometry(config, estimator))
+            stages_ms = {name: summary([row[name] for row in rows]) for name in stage_names}
+            runs.append({"mc_samples": mc_samples, "scans_timed": len(rows),
+                         "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()],
+                         "stages_ms": stages_ms,
+                         "meets_target": stages_ms["total"]["median"] < TARGET_MEDIAN_MS})
     finally:
         node.destroy_node()
         listener.destroy_node()
         rclpy.shutdown()
 
-    stage_names = ["decode", "crop_sampling", "normals", "preprocess", "icp", "covariance",
-                   "integration", "publish_no_subscriber", "publish", "total"]
-    stages_ms = {name: summary([row[name] for row in rows]) for name in stage_names}
-    return {
+    report = {
         "benchmark": "bench_pipeline",
         "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                     "python": platform.python_version()},
         "sensor": "hdl64 (simulated street, motion distortion on)",
-        "scans_timed": len(rows), "warmup_scans": args.warmup,
+        "scans_timed": runs[0]["scans_timed"], "warmup_scans": args.warmup,
         "points_per_scan": {"median": int(np.median(points)), "min": int(np.min(points))},
         "icp_iterations": {"median": float(np.median(iterations)), "max": int(np.max(iterations))},
         "covariance_source": args.covariance_source,
         "icp_config": {k: v if not isinstance(v, float) or np.isfinite(v) else str(v)
                        for k, v in config.to_dict().items()},  # JSON has no Infinity
-        "stages_ms": stages_ms,
         "target_median_total_ms": TARGET_MEDIAN_MS,
-        "meets_target": stages_ms["total"]["median"] < TARGET_MEDIAN_MS,
         "subscriber_messages_received": len(received),
     }
+    if learned:
+        report.update({"model": model, "model_threads": args.model_threads,
+                       "runs": [{k: v for k, v in r.items() if k != "scans_timed"} for r in runs]})
+    else:
+        report.update({"load_average_1_5_15": runs[0]["load_average_1_5_15"],
+                       "stages_ms": runs[0]["stages_ms"], "meets_target": runs[0]["meets_target"]})
+    return report
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scans", type=int, default=100, help="timed scans")
     parser.add_argument("--warmup", type=int, default=3, help="scans run before timing starts")
-    parser.add_argument("--covariance-source", default="hessian", choices=("hessian", "censi", "constant"))
+    parser.add_argument("--covariance-source", default="hessian", choices=("hessian", "censi", "constant", "model"))
+    parser.add_argument("--model", default=None, metavar="PATH",
+                        help="exported model for --covariance-source model (relative: the package's models/)")
+    parser.add_argument("--mc-samples", type=int, nargs="+", default=[20], metavar="N",
+                        help="MC-dropout samples of the model; several values time one run each")
+    parser.add_argument("--model-threads", type=int, default=1, help="torch threads of the model")
     parser.add_argument("--config", default="config/covariance_node.yaml",
                         help="parameter file whose icp section sets the ICP chain ('' for defaults)")
     parser.add_argument("--seed", type=int, default=0)
@@ -200,6 +243,10 @@ def main() -> None:
     args = parser.parse_args()
     if args.scans < 1 or args.warmup < 0:
         parser.error("--scans must be >= 1 and --warmup >= 0")
+    if (args.covariance_source == "model") != (args.model is not None):
+        parser.error("--model PATH goes with --covariance-source model, and only with it")
+    if min(args.mc_samples) < 1 or args.model_threads < 1:
+        parser.error("--mc-samples and --model-threads must be >= 1")
     print(json.dumps(run(args), indent=2))
 
 

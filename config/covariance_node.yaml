@@ -30,15 +30,22 @@ covariance_node:
     # Pose covariance compounding: 2 or 4 (Barfoot and Furgale 2014, 4th order).
     compounding_order: 4
 
-    # Covariance of each registration xi = [rho; phi]: hessian | censi | constant
-    # (model: the learned network of a later release).
+    # Covariance of each registration xi = [rho; phi]: auto | model | hessian | censi | constant.
+    # auto (resolved at start, reported in /diagnostics): model when the file named by
+    # model_path exists, else hessian. model: the learned network, verified against the
+    # sha256 in manifest.json beside it; its ICP settings must equal the icp section below.
     # censi uses icp.sensor_noise_std as the point noise.
-    covariance_source: hessian
+    covariance_source: auto
     # constant: standard deviations of [rho; phi] [m, m, m, rad, rad, rad].
     constant_covariance_std: [0.02, 0.02, 0.02, 0.002, 0.002, 0.002]
-    # model (later release): network file and Monte-Carlo dropout samples.
-    model_path: ""
+    # model: exported network file (relative: share/dbicp_ros/models of the installed
+    # package, else the source tree's models/), Monte-Carlo dropout passes per scan
+    # (covariance = cov(mu_1..N) + mean(Sigma_1..N)), torch CPU threads, and the optional
+    # correction T_hat exp(predicted mean of xi) (beyond the paper; off by default).
+    model_path: realtime.pt
     mc_samples: 20
+    model_threads: 1
+    model_mean_correction: false
 
     # The ICP chain (dbicp_ros.registration.ICPConfig): range crop [m], random sampling,
     # normals from the nearest neighbours of the full cropped cloud, point-to-plane ICP.

@@ -10,6 +10,11 @@ convert and publish. Topics (names are parameters; `~` is the node's namespace):
   same pose) and `/diagnostics` (diagnostic_msgs/DiagnosticArray, one status per scan).
 
 Covariance conventions of the messages: see dbicp_ros/ros_conversions.py and README.md ("Covariance in the ROS messages").
+Covariance source: `covariance_source` auto (default) resolves at start to model when the
+model file named by `model_path` exists, else to hessian (`resolve_node_estimator`); the
+learned model is verified (sha256 against the manifest beside it) and checked against the
+icp.* parameters, and runs `mc_samples` MC-dropout passes per scan
+(dbicp_ros/covariance/learned.py).
 Every parameter is declared below with its description and units; config/covariance_node.yaml
 holds the defaults in the standard `covariance_node: {ros__parameters: {...}}` form.
 """
@@ -34,7 +39,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 
-from dbicp_ros.covariance.estimators import SOURCES, make_covariance_estimator
+from dbicp_ros.covariance.estimators import SOURCE_CHOICES, make_covariance_estimator, resolve_covariance_source
 from dbicp_ros.odometry import DROP_REASONS, LidarOdometry, OdometryUpdate
 from dbicp_ros.pointcloud2 import read_xyz
 from dbicp_ros.registration import ICPConfig
@@ -77,20 +82,28 @@ NODE_PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("min_points", 100, "Scans with fewer finite points are dropped [points], >= 1."),
     ParameterSpec("compounding_order", 4,
                   "Order of the pose covariance compounding, 2 or 4 (Barfoot and Furgale 2014) [-]."),
-    ParameterSpec("covariance_source", "hessian",
-                  "Covariance of each registration: hessian (residual variance x inverse "
-                  "Gauss-Newton information), censi (Censi 2007 closed form, sensor noise "
-                  "icp.sensor_noise_std), constant (constant_covariance_std), or model (learned "
-                  "network; not available yet)."),
+    ParameterSpec("covariance_source", "auto",
+                  "Covariance of each registration: auto (model when the file named by model_path "
+                  "exists, else hessian; resolved at start), model (learned network, MC dropout), "
+                  "hessian (residual variance x inverse Gauss-Newton information), censi (Censi "
+                  "2007 closed form, sensor noise icp.sensor_noise_std), constant "
+                  "(constant_covariance_std)."),
     ParameterSpec("constant_covariance_std", [0.02, 0.02, 0.02, 0.002, 0.002, 0.002],
                   "Standard deviations of xi = [rho; phi] for covariance_source constant "
                   "[m, m, m, rad, rad, rad], all > 0."),
-    ParameterSpec("model_path", "",
-                  "Learned covariance model file for covariance_source model (a later release); "
-                  "ignored by the analytic sources."),
+    ParameterSpec("model_path", "realtime.pt",
+                  "Exported covariance model (NAME.pt with NAME.json and manifest.json beside it) "
+                  "for covariance_source model or auto; a relative path is looked up in the "
+                  "installed share/dbicp_ros/models (ament index), else the source tree's models/."),
     ParameterSpec("mc_samples", 20,
-                  "Monte-Carlo dropout samples of the learned model for covariance_source model "
-                  "(a later release) [samples], >= 1."),
+                  "Monte-Carlo dropout passes of the learned model per scan [samples], >= 1; "
+                  "covariance = cov(mu_1..N) + mean(Sigma_1..N)."),
+    ParameterSpec("model_threads", 1,
+                  "torch CPU threads for the learned model, set at start [threads], >= 1 (1 is "
+                  "robust on a shared CPU: 2 threads next to a busy core were 10-15x slower)."),
+    ParameterSpec("model_mean_correction", False,
+                  "Correct T_hat by the learned model's predicted mean of xi, T_hat exp(mean), "
+                  "before the extrinsic and compounding (beyond the paper; needs the model)."),
 )
 
 # One description per ICPConfig field, under the `icp.` prefix (test_node_e2e checks that
@@ -107,7 +120,7 @@ ICP_DESCRIPTIONS: dict[str, str] = {
     "relative_rmse": "Convergence: relative change of the inlier RMSE below this [-] (and fitness).",
     "min_correspondences": "Fewer ICP correspondences make the registration fail (dropped scan) [-], >= 7.",
     "sensor_noise_std": "Isotropic point noise standard deviation, used by covariance_source censi [m].",
-    "seed": "Seed of the random point sampling [-].",
+    "seed": "Seed of the random point sampling and of the learned model's dropout masks [-].",
 }
 
 
@@ -140,10 +153,12 @@ class NodeSettings:
     T_base_sensor: np.ndarray
     min_points: int
     compounding_order: int
-    covariance_source: str
-    covariance_params: dict
+    covariance_source: str          # as requested: auto or a source (resolve_node_estimator)
+    constant_covariance_std: list[float]
     model_path: str
     mc_samples: int
+    model_threads: int
+    model_mean_correction: bool
     icp_config: ICPConfig
 
 
@@ -155,8 +170,8 @@ def settings_from_parameters(values: Mapping[str, Any]) -> NodeSettings:
         raise ValueError(f"parameter points_qos.reliability must be one of {sorted(RELIABILITY)}, "
                          f"got {reliability!r}")
     source = _string(values, "covariance_source")
-    if source not in SOURCES:
-        raise ValueError(f"parameter covariance_source must be one of {SOURCES}, got {source!r}")
+    if source not in SOURCE_CHOICES:
+        raise ValueError(f"parameter covariance_source must be one of {SOURCE_CHOICES}, got {source!r}")
     order = _integer(values, "compounding_order", minimum=2)
     if order not in (2, 4):
         raise ValueError(f"parameter compounding_order must be 2 or 4, got {order}")
@@ -165,14 +180,6 @@ def settings_from_parameters(values: Mapping[str, Any]) -> NodeSettings:
         icp_config = ICPConfig.from_dict(icp_values)
     except (TypeError, ValueError) as error:
         raise ValueError(f"icp parameters: {error}") from error
-    model_path = _string(values, "model_path")
-    mc_samples = _integer(values, "mc_samples", 1)
-    covariance_params = {
-        "hessian": {},
-        "censi": {"sensor_noise_std": icp_config.sensor_noise_std},
-        "constant": {"std": _numbers(values, "constant_covariance_std", 6, positive=True)},
-        "model": {"model_path": model_path, "mc_samples": mc_samples},
-    }[source]
     return NodeSettings(
         points_topic=_string(values, "points_topic", non_empty=True),
         odom_topic=_string(values, "odom_topic", non_empty=True),
@@ -187,11 +194,42 @@ def settings_from_parameters(values: Mapping[str, Any]) -> NodeSettings:
         min_points=_integer(values, "min_points", 1),
         compounding_order=order,
         covariance_source=source,
-        covariance_params=covariance_params,
-        model_path=model_path,
-        mc_samples=mc_samples,
+        constant_covariance_std=_numbers(values, "constant_covariance_std", 6, positive=True),
+        model_path=_string(values, "model_path"),
+        mc_samples=_integer(values, "mc_samples", 1),
+        model_threads=_integer(values, "model_threads", 1),
+        model_mean_correction=_boolean(values, "model_mean_correction"),
         icp_config=icp_config,
     )
+
+
+@dataclass(frozen=True)
+class ResolvedCovariance:
+    """The covariance source the node runs: `source` (never auto), `reason` (why: auto's
+    choice), `estimator` (make_covariance_estimator's callable)."""
+
+    source: str
+    reason: str
+    estimator: Any
+
+
+def resolve_node_estimator(settings: NodeSettings) -> ResolvedCovariance:
+    """Resolve covariance_source (auto -> model or hessian) and build its estimator; raises
+    ValueError for a missing or unverifiable model, a model whose ICP settings differ from
+    the icp.* parameters, or model_mean_correction without the model."""
+    source, reason = resolve_covariance_source(settings.covariance_source, settings.model_path)
+    if settings.model_mean_correction and source != "model":
+        raise ValueError(f"parameter model_mean_correction needs the learned model, but the covariance "
+                         f"source is {source} ({reason})")
+    params = {
+        "hessian": {},
+        "censi": {"sensor_noise_std": settings.icp_config.sensor_noise_std},
+        "constant": {"std": settings.constant_covariance_std},
+        "model": {"model_path": settings.model_path, "icp_config": settings.icp_config,
+                  "mc_samples": settings.mc_samples, "seed": settings.icp_config.seed,
+                  "num_threads": settings.model_threads},
+    }[source]
+    return ResolvedCovariance(source, reason, make_covariance_estimator(source, **params))
 
 
 def _string(values, name: str, non_empty: bool = False) -> str:
@@ -199,6 +237,13 @@ def _string(values, name: str, non_empty: bool = False) -> str:
     if not isinstance(value, str) or (non_empty and not value):
         raise ValueError(f"parameter {name} must be a{' non-empty' if non_empty else ''} string, got {value!r}")
     return value
+
+
+def _boolean(values, name: str) -> bool:
+    value = values[name]
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"parameter {name} must be true or false, got {value!r}")
+    return bool(value)
 
 
 def _integer(values, name: str, minimum: int | None) -> int:
@@ -237,9 +282,11 @@ class CovarianceNode(Node):
         self.settings = settings_from_parameters(
             {spec.name: self.get_parameter(spec.name).value for spec in all_parameters()})
         s = self.settings
-        estimator = make_covariance_estimator(s.covariance_source, **s.covariance_params)
-        self.odometry = LidarOdometry(s.icp_config, estimator, s.T_base_sensor,
-                                      order=s.compounding_order, min_points=s.min_points)
+        self.covariance = resolve_node_estimator(s)
+        self.odometry = LidarOdometry(s.icp_config, self.covariance.estimator, s.T_base_sensor,
+                                      order=s.compounding_order, min_points=s.min_points,
+                                      mean_correction=s.model_mean_correction)
+        self._covariance_values = self._covariance_diagnostics()
         self.node_drop_counts: Counter[str] = Counter()
         self._last_drop_warning: dict[str, float] = {}
         self.scans_received = 0
@@ -252,9 +299,17 @@ class CovarianceNode(Node):
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, s.diagnostics_topic, 10)
         self.points_subscription = self.create_subscription(PointCloud2, s.points_topic, self.on_points,
                                                             points_qos)
+        self.get_logger().info(f"covariance source {self.covariance.source} ({self.covariance.reason})")
+        learned = self.covariance.estimator.learned
+        if learned is not None:
+            self.get_logger().info(
+                f"learned covariance model {learned.path} (config {learned.config_name}, sha256 "
+                f"{learned.sha256}, verified against its manifest), {learned.mc_samples} MC-dropout "
+                f"samples, {s.model_threads} torch thread(s), mean correction "
+                f"{'on' if s.model_mean_correction else 'off'}")
         self.get_logger().info(
             f"registering {self.points_subscription.topic_name} ({s.points_reliability}, depth "
-            f"{s.points_depth}), covariance {s.covariance_source}, publishing "
+            f"{s.points_depth}), covariance {self.covariance.source}, publishing "
             f"{self.odom_publisher.topic_name} in {s.odom_frame} -> {s.base_frame}")
 
     def on_points(self, msg: PointCloud2) -> None:
@@ -288,6 +343,7 @@ class CovarianceNode(Node):
                 self._warn_drop(reason, self.odometry.last_drop_detail)
             return latency_ms, None, reason
         latency_ms.update({k: v for k, v in update.timings_ms.items() if k != "total"})
+        latency_ms.update(update.covariance.timings_ms)  # e.g. model_inference, inside covariance
         start = time.perf_counter()
         self._publish(update)
         latency_ms["publish"] = 1e3 * (time.perf_counter() - start)
@@ -314,11 +370,25 @@ class CovarianceNode(Node):
         counts = self.node_drop_counts + self.odometry.drop_counts
         return {reason: int(counts.get(reason, 0)) for reason in NODE_DROP_REASONS}
 
+    def _covariance_diagnostics(self) -> dict[str, Any]:
+        """The diagnostics values of the covariance source that do not change per scan."""
+        values: dict[str, Any] = {"covariance_source": self.covariance.source,
+                                  "covariance_source_requested": self.settings.covariance_source,
+                                  "covariance_source_reason": self.covariance.reason}
+        learned = self.covariance.estimator.learned
+        if learned is not None:
+            values.update({"model.name": learned.name, "model.path": str(learned.path),
+                           "model.config": learned.config_name, "model.sha256": learned.sha256,
+                           "model.mc_samples": learned.mc_samples,
+                           "model.threads": self.settings.model_threads,
+                           "model.mean_correction": self.settings.model_mean_correction})
+        return values
+
     def _diagnostics(self, msg: PointCloud2, update: OdometryUpdate | None, drop_reason: str | None,
                      latency_ms: dict[str, float]) -> DiagnosticArray:
         drops = self.drop_counts()
         values = {
-            "covariance_source": self.settings.covariance_source,
+            **self._covariance_values,
             "scans_received": self.scans_received,
             "odometry_published": self.updates_published,
             "last_drop_reason": drop_reason or "",
@@ -338,6 +408,7 @@ class CovarianceNode(Node):
                 "pose_cov_trace_translation_m2": f"{np.trace(cov_pose[:3, :3]):.6g}",
                 "pose_cov_trace_rotation_rad2": f"{np.trace(cov_pose[3:, 3:]):.6g}",
             })
+            values.update(_learned_diagnostics(update))
         status = DiagnosticStatus()
         status.name = f"{self.get_name()}: lidar odometry"
         status.hardware_id = self.settings.base_frame
@@ -352,6 +423,20 @@ class CovarianceNode(Node):
         array.header = make_header(stamp_to_seconds(msg.header.stamp), self.settings.base_frame)
         array.status = [status]
         return array
+
+
+def _learned_diagnostics(update: OdometryUpdate) -> dict[str, str]:
+    """Traces of the aleatoric and epistemic parts (m^2, rad^2) and the predicted mean of xi
+    of an estimate that separates them (the learned model); empty otherwise."""
+    estimate = update.covariance
+    values = {}
+    for part, cov in (("aleatoric", estimate.cov_aleatoric), ("epistemic", estimate.cov_epistemic)):
+        if cov is not None:
+            values[f"{part}_cov_trace_translation_m2"] = f"{np.trace(cov[:3, :3]):.6g}"
+            values[f"{part}_cov_trace_rotation_rad2"] = f"{np.trace(cov[3:, 3:]):.6g}"
+    if estimate.mean is not None:
+        values["model_mean_xi"] = " ".join(f"{v:.6g}" for v in estimate.mean)
+    return values
 
 
 def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:

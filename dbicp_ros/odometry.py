@@ -11,6 +11,14 @@ Per scan i+1 (the reading) against scan i (the reference), see `LidarOdometry.pr
   se(3) log and exp (identity before the first registration).
 - `cov_rel_sensor` is the covariance of `xi = log(T_hat^-1 T)^vee = [rho; phi]` (right
   perturbation, frame of scan i+1) from the covariance estimator.
+- Mean correction (optional, `mean_correction=True`, beyond the paper; needs an estimator
+  that predicts the mean of xi, the learned model): since `T = T_hat exp(xi)`, the
+  estimate `T_hat exp(E[xi])` replaces `T_hat` before everything below
+  (`mean_corrected_transform`). Its covariance is kept the same combined covariance:
+  the error about the corrected estimate is `log(exp(-m) exp(xi)) = J_r(m) (xi - m) +
+  O(|xi - m|^2)` for the mean m, and J_r(m) = I + O(|m|) with |m| of a few centimetres and
+  hundredths of a degree, so `cov(mu) + mean(Sigma)` is used unchanged. The corrected
+  motion is also what the constant-velocity guess of the next scan extrapolates.
 - The base-frame motion is `T_rel_base = T_bs T_hat T_bs^-1`; since
   `T_bs T_hat exp(xi) T_bs^-1 = T_rel_base exp(Ad(T_bs) xi)`, its covariance is
   `Ad(T_bs) cov Ad(T_bs)^T` (right perturbation, base frame of scan i+1).
@@ -63,8 +71,9 @@ class OdometryUpdate:
 
     Attributes:
         stamp, dt: stamp of the reading scan and time since the reference scan (s).
-        T_rel_sensor, cov_rel_sensor: T_hat (scan i+1 -> scan i, sensor frame) and the
-            covariance of xi (frame of scan i+1).
+        T_rel_sensor, cov_rel_sensor: T_hat (scan i+1 -> scan i, sensor frame; with mean
+            correction T_hat exp(mean), while result.T_hat stays ICP's) and the covariance
+            of xi (frame of scan i+1).
         T_rel_base, cov_rel_base: the same motion of base_link (base i+1 -> base i).
         T_odom_base, cov_odom_base: accumulated pose of base_link in odom, covariance of
             its right perturbation (base frame).
@@ -109,6 +118,15 @@ def constant_velocity_guess(T_rel_prev: np.ndarray | None, dt_prev: float | None
     return se3.exp((dt / dt_prev) * se3.log(T_rel_prev))
 
 
+def mean_corrected_transform(T_hat: np.ndarray, mean_xi: np.ndarray) -> np.ndarray:
+    """`T_hat exp(mean_xi^)`: the registration corrected by the predicted mean of its error
+    xi = log(T_hat^-1 T)^vee ([rho; phi], m and rad, right perturbation)."""
+    mean_xi = np.asarray(mean_xi, dtype=float)
+    if mean_xi.shape != (6,) or not np.isfinite(mean_xi).all():
+        raise ValueError(f"mean of xi must be 6 finite numbers, got {mean_xi.tolist()}")
+    return np.asarray(T_hat, dtype=float) @ se3.exp(mean_xi)
+
+
 def twist_from_motion(T_rel_base: np.ndarray, cov_rel_base: np.ndarray,
                       dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Body twist [v; w] (m/s, rad/s, frame of the later pose) that moves by `T_rel_base`
@@ -130,10 +148,13 @@ class LidarOdometry:
         T_base_sensor: fixed extrinsic, 4x4, maps sensor points into base_link.
         order: compounding order of the pose covariance, 2 or 4 (Barfoot and Furgale 2014).
         min_points: scans with fewer points (after non-finite check) are dropped.
+        mean_correction: replace T_hat by `T_hat exp(estimate.mean)` (module docstring);
+            needs an estimator with `predicts_mean` True (ValueError otherwise).
     """
 
     def __init__(self, icp_config: ICPConfig, covariance_estimator,
-                 T_base_sensor: np.ndarray | None = None, order: int = 4, min_points: int = 100):
+                 T_base_sensor: np.ndarray | None = None, order: int = 4, min_points: int = 100,
+                 mean_correction: bool = False):
         T_base_sensor = np.eye(4) if T_base_sensor is None else np.asarray(T_base_sensor, dtype=float)
         if T_base_sensor.shape != (4, 4) or not np.isfinite(T_base_sensor).all():
             raise ValueError(f"T_base_sensor must be a finite 4x4 matrix, got shape {T_base_sensor.shape}")
@@ -143,11 +164,16 @@ class LidarOdometry:
             raise ValueError(f"compounding order must be 2 or 4, got {order}")
         if int(min_points) < 1:
             raise ValueError(f"min_points must be >= 1, got {min_points}")
+        if mean_correction and not getattr(covariance_estimator, "predicts_mean", False):
+            raise ValueError("mean_correction needs a covariance estimator that predicts the mean of xi "
+                             f"(the learned model); {getattr(covariance_estimator, 'source', 'this one')} "
+                             "does not")
         self.config = icp_config
         self.estimate_covariance = covariance_estimator
         self.T_base_sensor = T_base_sensor
         self.order = int(order)
         self.min_points = int(min_points)
+        self.mean_correction = bool(mean_correction)
         self._Ad_base_sensor = se3.adjoint(T_base_sensor)
         self.drop_counts: Counter[str] = Counter()
         self.last_drop_reason: str | None = None
@@ -225,14 +251,19 @@ class LidarOdometry:
     def _integrate(self, result: RegistrationResult, estimate: CovarianceEstimate,
                    stamp: float, dt: float) -> OdometryUpdate:
         T_bs, Ad_bs = self.T_base_sensor, self._Ad_base_sensor
-        T_rel_base = T_bs @ result.T_hat @ se3.inverse(T_bs)
+        T_rel_sensor = result.T_hat
+        if self.mean_correction:
+            if estimate.mean is None:
+                raise ValueError("mean_correction is on but the covariance estimate has no mean")
+            T_rel_sensor = mean_corrected_transform(result.T_hat, estimate.mean)
+        T_rel_base = T_bs @ T_rel_sensor @ se3.inverse(T_bs)
         cov_rel_base = ensure_spd(Ad_bs @ estimate.cov @ Ad_bs.T, "base-frame registration covariance")
         T_odom_base, cov_odom_base = se3.compose_uncertain(self.T_odom_base, self.cov_odom_base,
                                                            T_rel_base, cov_rel_base, order=self.order)
         twist, cov_twist = twist_from_motion(T_rel_base, cov_rel_base, dt)
         return OdometryUpdate(
             stamp=stamp, dt=dt,
-            T_rel_sensor=result.T_hat, cov_rel_sensor=estimate.cov,
+            T_rel_sensor=T_rel_sensor, cov_rel_sensor=estimate.cov,
             T_rel_base=T_rel_base, cov_rel_base=cov_rel_base,
             T_odom_base=T_odom_base, cov_odom_base=ensure_spd(cov_odom_base, "pose covariance"),
             twist=twist, cov_twist=ensure_spd(cov_twist, "twist covariance"),

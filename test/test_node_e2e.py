@@ -5,6 +5,8 @@ config/covariance_node.yaml` plus overrides); this test process holds a publishe
 sends simulated scans of a street (dbicp_ros.sim, Ouster OS1-64, about 58k points) seen from a
 sensor mounted on a moving base with a non-trivial extrinsic, and subscribers for the
 odometry, the pose and /diagnostics. Every DDS participant uses the `ros_env` fixture.
+The learned covariance runs with a tiny network exported by the model package into
+tmp_path (random weights: what is checked is the plumbing, not the covariance's accuracy).
 """
 from __future__ import annotations
 
@@ -69,7 +71,9 @@ def test_config_file_declares_exactly_the_node_parameters():
         assert len(spec.description) > 20, spec.name
     settings = settings_from_parameters(values)
     assert settings.icp_config == ICPConfig.from_yaml(CONFIG)
-    assert settings.points_reliability == "best_effort" and settings.covariance_source == "hessian"
+    assert settings.points_reliability == "best_effort" and settings.covariance_source == "auto"
+    assert (settings.model_path, settings.mc_samples, settings.model_threads) == ("realtime.pt", 20, 1)
+    assert settings.model_mean_correction is False
     np.testing.assert_allclose(settings.T_base_sensor, np.eye(4))
 
 
@@ -79,7 +83,8 @@ def test_settings_reject_bad_values_by_name():
     values = flatten(yaml.safe_load(CONFIG.read_text())["covariance_node"]["ros__parameters"])
     for name, bad in [("points_qos.reliability", "sometimes"), ("points_qos.depth", 0),
                       ("covariance_source", "guess"), ("compounding_order", 3),
-                      ("base_to_sensor.xyz", [0.0, 1.0]), ("mc_samples", 0),
+                      ("base_to_sensor.xyz", [0.0, 1.0]), ("mc_samples", 0), ("model_threads", 0),
+                      ("model_mean_correction", 1),
                       ("constant_covariance_std", [0.1] * 5), ("icp.sensor_noise_std", -1.0),
                       ("icp.max_iterations", 2.5)]:
         with pytest.raises(ValueError, match=name.split(".")[-1]):
@@ -285,9 +290,13 @@ def check_pose_messages(poses, odom) -> None:
 
 
 def check_diagnostics(diagnostics) -> None:
+    from dbicp_ros.covariance.estimators import resolve_covariance_source
+
     assert len(diagnostics) == NUM_SCANS + 2
     last = diagnostics[-1]
-    assert last["covariance_source"] == "hessian"
+    # The default `auto`: the shipped model when models/realtime.pt is present, else hessian.
+    assert last["covariance_source_requested"] == "auto"
+    assert last["covariance_source"] == resolve_covariance_source("auto", "realtime.pt")[0]
     assert last["dropped_scans.decode_failed"] == "1"
     assert last["dropped_scans.too_few_points"] == "1"
     assert last["dropped_scans_total"] == "2"
@@ -332,11 +341,90 @@ def test_node_exits_cleanly_when_stopped_during_start_up(ros_env, tmp_path, stop
     assert "Traceback" not in (tmp_path / "node.log").read_text()
 
 
-def test_node_refuses_the_model_source_until_it_exists(ros_env, tmp_path):
-    process = start_node(ros_env, tmp_path / "node.log", "covariance_source:=model")
+# ----------------------------------------------------------------------------- learned covariance
+
+MODEL_SCANS = 5
+MODEL_MC_SAMPLES = 4
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory) -> Path:
+    """A tiny network (random weights) exported with the node's ICP settings and a manifest."""
+    import torch
+
+    from dbicp_ros.model import build_model, export_model
+    from dbicp_ros.model.network import FlowEmbeddingSpec, NetworkConfig, SetConvSpec, UpConvSpec
+
+    config = NetworkConfig(
+        name="tiny",
+        set_convs=(SetConvSpec(2.0, 0.25, 8, (8, 16), grouping="partition"), SetConvSpec(4.0, 0.5, 8, (16, 16)),
+                   SetConvSpec(8.0, 0.5, 8, (16,)), SetConvSpec(16.0, 0.5, 4, (32,))),
+        flow_embedding=FlowEmbeddingSpec(8, 4.0, (16, 16)),
+        upconvs=(UpConvSpec(9.6, 4, (), (16,)), UpConvSpec(4.8, 4, (16,), (16,))),
+        feature_propagation=(), regression_mlp=(16,), head_point_mlp=(16,), head_fc=(16,),
+        dropout_p=0.2, dropout_start="regression", min_points=16, max_points=4096)
+    folder = tmp_path_factory.mktemp("models")
+    torch.manual_seed(0)
+    return export_model(build_model(config), folder / "tiny.pt", icp_config=ICPConfig.from_yaml(CONFIG),
+                        manifest_path=folder / "manifest.json").model_path
+
+
+@pytest.mark.ros
+@pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
+def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_model):
+    from dbicp_ros.model import sha256_file
+
+    stamps, scans, _ = drive
+    process = start_node(ros_env, tmp_path / "node.log", "points_qos.reliability:=reliable",
+                         "points_qos.depth:=50", "covariance_source:=model", f"model_path:={tiny_model}",
+                         f"mc_samples:={MODEL_MC_SAMPLES}", "model_mean_correction:=true")
+    probe = Probe("model_probe")
+    try:
+        probe.spin_until(probe.discovered, DISCOVERY_TIMEOUT_S, process, "discovery")
+        for k in range(MODEL_SCANS):
+            probe.points.publish(cloud(scans[k], stamps[k]))
+            probe.spin_until(lambda: len(probe.diagnostics) > k, SCAN_TIMEOUT_S, process, f"diagnostics of scan {k}")
+        probe.spin_until(lambda: len(probe.odom) >= MODEL_SCANS - 1, SCAN_TIMEOUT_S, process, "the last odometry")
+        process.send_signal(signal.SIGINT)
+        assert process.wait(timeout=15) == 0
+    finally:
+        stop(process)
+        probe.close()
+
+    assert len(probe.odom) == MODEL_SCANS - 1
+    for msg in probe.odom:
+        for flat in (msg.pose.covariance, msg.twist.covariance):
+            cov = np.reshape(np.asarray(flat), (6, 6))
+            np.testing.assert_array_equal(cov, cov.T)
+            np.linalg.cholesky(cov)  # positive definite, else LinAlgError
+    first, last = probe.diagnostics[0], probe.diagnostics[-1]
+    for values in (first, last):  # the model's identity is in every status, the first scan's too
+        assert values["covariance_source"] == "model" and values["covariance_source_requested"] == "model"
+        assert values["model.sha256"] == sha256_file(tiny_model) and values["model.name"] == "tiny"
+        assert values["model.mc_samples"] == str(MODEL_MC_SAMPLES) and values["model.threads"] == "1"
+        assert values["model.mean_correction"] == "True"
+    assert last["dropped_scans_total"] == "0" and int(last["odometry_published"]) == MODEL_SCANS - 1
+    aleatoric = float(last["aleatoric_cov_trace_translation_m2"]), float(last["aleatoric_cov_trace_rotation_rad2"])
+    epistemic = float(last["epistemic_cov_trace_translation_m2"]), float(last["epistemic_cov_trace_rotation_rad2"])
+    assert min(aleatoric) > 0.0 and min(epistemic) > 0.0  # dropout on: the samples differ
+    np.testing.assert_allclose(aleatoric[0] + epistemic[0], float(last["registration_cov_trace_translation_m2"]),
+                               rtol=1e-4)
+    assert len(last["model_mean_xi"].split()) == 6
+    assert 0.0 < float(last["latency_ms.model_inference"]) <= float(last["latency_ms.covariance"])
+    log = (tmp_path / "node.log").read_text()
+    assert "Traceback" not in log and "verified against its manifest" in log
+
+
+@pytest.mark.parametrize("override, message", [
+    ("model_path:=/nonexistent/absent.pt", "covariance_source 'model' needs an exported model file"),
+    ("icp.num_samples:=1024", "icp.num_samples: node 1024, model 2048"),
+], ids=["missing_file", "icp_mismatch"])
+def test_node_refuses_a_model_it_cannot_use(ros_env, tmp_path, tiny_model, override, message):
+    process = start_node(ros_env, tmp_path / "node.log", "covariance_source:=model",
+                         f"model_path:={tiny_model}", override)
     try:
         assert process.wait(timeout=30) == 2
     finally:
         stop(process)
     log = (tmp_path / "node.log").read_text()
-    assert "covariance_source 'model' needs" in log and "Traceback" not in log
+    assert "invalid configuration" in log and message in log and "Traceback" not in log

@@ -1,0 +1,209 @@
+"""The learned covariance source: an exported Deep Bayesian ICP network run with MC dropout.
+
+What the network reads (dbicp_ros/model/network.py): the filtered pair exactly as the ICP
+chain outputs it, `RegistrationResult.reading_points` (scan i+1) and `.reference_points`
+(scan i), each in its own sensor frame in metres, and `T_hat`. Inside the module the
+reference cloud is mapped into the reading frame by `T_hat^-1`, so the misalignment it sees
+is the registration error `xi = log(T_hat^-1 T)^vee = [rho; phi]` itself (right
+perturbation, frame of scan i+1, metres and radians); all input and output scaling is
+inside the exported module.
+
+What it returns: N = `mc_samples` stochastic passes with dropout on give means mu_1..N and
+covariances Sigma_1..N of xi, combined as in the paper by the model package
+(`dbicp_ros.model.mc_dropout_predict`, which calls `combine_mc_samples`):
+
+    mean           = 1/N sum mu_n
+    cov_epistemic  = 1/N sum (mu_n - mean)(mu_n - mean)^T        (cov(mu_1..N))
+    cov_aleatoric  = 1/N sum Sigma_n                             (mean(Sigma_1..N))
+    cov            = cov_epistemic + cov_aleatoric
+
+Checks when a model is loaded (each failure is a ValueError naming the file):
+- integrity: `dbicp_ros.model.load_model` compares the file's sha256 with its metadata and
+  with `manifest.json` beside it, which must exist (`dbicp export` writes it);
+- ICP settings: the metadata's `icp_config` (the registrations the model was trained on)
+  must equal the given ICPConfig in every field that shapes the registration error or the
+  network's input; `seed` (a random draw, not a distribution) and `sensor_noise_std` (read
+  only by the Censi covariance) are not compared;
+- size: `icp_config.num_samples` must not exceed the model's `max_points`.
+
+Dropout masks: each call draws a fresh seed from a numpy generator seeded with `seed`, so a
+replay of the same scans gives the same covariances while every scan gets new masks
+(`last_seed` holds the seed of the last call). The module seeds torch's global generator
+with it (dbicp_ros.model.CovarianceNet.sample).
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+
+from dbicp_ros.covariance.estimators import CovarianceEstimate
+from dbicp_ros.model import load_model, mc_dropout_predict
+from dbicp_ros.model.export import DEFAULT_MANIFEST_NAME
+from dbicp_ros.registration import ICPConfig
+
+# ICPConfig fields that do not change what a model learned (see the module docstring).
+ICP_FIELDS_NOT_CHECKED = ("seed", "sensor_noise_std")
+# TorchScript's profiling executor optimises a module during its first two calls (about
+# 0.6 s each for the realtime network here); running them at load keeps them off the scans.
+WARMUP_PASSES = 2
+WARMUP_SEED = 0
+WARMUP_HALF_WIDTH_M = 20.0
+
+
+def icp_mismatches(model_icp: Mapping[str, Any], icp_config: ICPConfig) -> list[str]:
+    """Human-readable differences `icp.<field>: node X, model Y` between the ICP settings a
+    model was trained with (a flat mapping as ICPConfig.to_dict writes; missing fields take
+    ICPConfig's defaults) and `icp_config`, ignoring ICP_FIELDS_NOT_CHECKED. Raises
+    ValueError when the model's settings are not a valid ICPConfig."""
+    if not isinstance(model_icp, Mapping):
+        raise ValueError(f"the model's ICP settings must be a mapping, got {type(model_icp).__name__}")
+    trained = ICPConfig.from_dict(model_icp)
+    differences = []
+    for f in dataclasses.fields(ICPConfig):
+        if f.name in ICP_FIELDS_NOT_CHECKED:
+            continue
+        node_value, model_value = getattr(icp_config, f.name), getattr(trained, f.name)
+        if node_value != model_value:
+            differences.append(f"icp.{f.name}: node {node_value}, model {model_value}")
+    return differences
+
+
+class LearnedCovariance:
+    """An exported covariance model, verified and ready: `estimate(result) -> CovarianceEstimate`.
+
+    Args:
+        model_path: the model file (`NAME.pt`, with `NAME.json` and `manifest.json` beside it).
+        icp_config: the ICPConfig of the registrations this will be asked about.
+        mc_samples: N >= 1 Monte-Carlo dropout passes per registration.
+        seed: seed of the per-call dropout seeds (int >= 0), or None for torch's unseeded
+            global generator.
+        num_threads: when given (>= 1), `torch.set_num_threads(num_threads)` for this
+            process (one thread is the robust choice on a shared CPU).
+        warmup: run WARMUP_PASSES passes on a synthetic pair now (see WARMUP_PASSES).
+
+    Attributes: path, name (file stem), sha256, config_name, num_parameters, metadata,
+    mc_samples, last_seed, module (the TorchScript module).
+
+    Raises ValueError (naming the file) when the model cannot be loaded or verified, when
+    its ICP settings differ from `icp_config`, or on bad arguments. Estimates are returned
+    as the model gives them; make_covariance_estimator("model", ...) wraps this in the
+    SPD check.
+    """
+
+    predicts_mean = True
+
+    def __init__(self, model_path, icp_config: ICPConfig, mc_samples: int = 20, seed: int | None = 0,
+                 num_threads: int | None = None, warmup: bool = True):
+        if not isinstance(icp_config, ICPConfig):
+            raise ValueError(f"icp_config must be an ICPConfig, got {type(icp_config).__name__}")
+        if not _is_integer(mc_samples, minimum=1):
+            raise ValueError(f"mc_samples must be an integer >= 1, got {mc_samples!r}")
+        if seed is not None and not _is_integer(seed, minimum=0):
+            raise ValueError(f"seed must be an integer >= 0 or None, got {seed!r}")
+        if num_threads is not None and not _is_integer(num_threads, minimum=1):
+            raise ValueError(f"num_threads must be an integer >= 1 or None, got {num_threads!r}")
+        self.path = Path(model_path)
+        self.name = self.path.stem
+        self.module, self.metadata = _load_verified(self.path)
+        self.sha256 = str(self.metadata["model_sha256"])
+        self.config_name = str(self.metadata.get("config_name"))
+        self.num_parameters = self.metadata.get("num_parameters")
+        self._check_compatible(icp_config)
+        if num_threads is not None:
+            torch.set_num_threads(int(num_threads))
+        self.mc_samples = int(mc_samples)
+        self._seeds = None if seed is None else np.random.default_rng(int(seed))
+        self.last_seed: int | None = None
+        if warmup:
+            self._warm_up(icp_config)
+
+    def __call__(self, result) -> CovarianceEstimate:
+        """The estimate for a RegistrationResult: its filtered pair and T_hat."""
+        seed = None if self._seeds is None else int(self._seeds.integers(0, 2 ** 31 - 1))
+        self.last_seed = seed
+        return self.predict(result.reading_points, result.reference_points, result.T_hat, seed)
+
+    def predict(self, reading_points: np.ndarray, reference_points: np.ndarray, T_hat: np.ndarray,
+                seed: int | None = None) -> CovarianceEstimate:
+        """`mc_samples` MC-dropout passes on one pair (reading (N,3) and reference (M,3) in
+        their sensor frames [m], T_hat (4,4) reading -> reference) with dropout seed `seed`:
+        cov = cov_aleatoric + cov_epistemic, mean of xi, timings_ms["model_inference"].
+        A pair the module refuses (e.g. fewer points than it takes) raises ValueError."""
+        start = time.perf_counter()
+        try:
+            prediction = mc_dropout_predict(self.module, reading_points, reference_points, T_hat,
+                                            self.mc_samples, seed)
+        except (torch.jit.Error, RuntimeError) as error:
+            raise ValueError(f"model {self.path.name} failed on this pair: {_last_line(error)}") from None
+        inference_ms = 1e3 * (time.perf_counter() - start)
+        return CovarianceEstimate(cov=prediction.cov_total, cov_aleatoric=prediction.cov_aleatoric,
+                                  cov_epistemic=prediction.cov_epistemic, mean=prediction.mean_xi,
+                                  timings_ms={"model_inference": inference_ms})
+
+    def describe(self) -> dict[str, Any]:
+        """What identifies this model and its use (for logs and diagnostics)."""
+        return {"name": self.name, "path": str(self.path), "sha256": self.sha256,
+                "config": self.config_name, "num_parameters": self.num_parameters,
+                "mc_samples": self.mc_samples}
+
+    def _check_compatible(self, icp_config: ICPConfig) -> None:
+        model_icp = self.metadata.get("icp_config")
+        if model_icp is None:
+            raise ValueError(f"model {self.path} records no ICP settings (metadata icp_config is null), "
+                             "so it cannot be checked against the node's icp.* parameters; export it "
+                             "with `dbicp export` from a training checkpoint")
+        try:
+            differences = icp_mismatches(model_icp, icp_config)
+        except ValueError as error:
+            raise ValueError(f"model {self.path}: invalid ICP settings in its metadata: {error}") from None
+        if differences:
+            raise ValueError(
+                f"model {self.path} was trained on registrations with other ICP settings than the "
+                f"node's icp.* parameters ({'; '.join(differences)}); set the icp.* parameters to the "
+                "model's, use a model trained with these settings, or choose covariance_source "
+                "hessian, censi or constant")
+        max_points = (self.metadata.get("input") or {}).get("max_points")
+        if max_points is not None and icp_config.num_samples > int(max_points):
+            raise ValueError(f"model {self.path} takes at most {max_points} points per cloud, but "
+                             f"icp.num_samples is {icp_config.num_samples}")
+
+    def _warm_up(self, icp_config: ICPConfig) -> None:
+        inputs = self.metadata.get("input") or {}
+        count = int(np.clip(icp_config.num_samples, inputs.get("min_points", 1),
+                            inputs.get("max_points", icp_config.num_samples)))
+        rng = np.random.default_rng(WARMUP_SEED)
+        for _ in range(WARMUP_PASSES):
+            reading = rng.uniform(-WARMUP_HALF_WIDTH_M, WARMUP_HALF_WIDTH_M, size=(count, 3))
+            reference = rng.uniform(-WARMUP_HALF_WIDTH_M, WARMUP_HALF_WIDTH_M, size=(count, 3))
+            self.predict(reading, reference, np.eye(4), WARMUP_SEED)
+
+
+def _load_verified(path: Path):
+    """load_model with the manifest beside the file required; errors as ValueError."""
+    manifest = path.parent / DEFAULT_MANIFEST_NAME
+    if not path.is_file():
+        raise ValueError(f"model file not found: {path}")
+    if not manifest.is_file():
+        raise ValueError(f"model {path} has no {DEFAULT_MANIFEST_NAME} beside it, so its sha256 "
+                         "cannot be verified; export it with `dbicp export` (which writes the manifest)")
+    try:
+        return load_model(path, manifest)
+    except FileNotFoundError as error:
+        raise ValueError(str(error)) from None
+    except (torch.jit.Error, RuntimeError) as error:
+        raise ValueError(f"model {path} cannot be loaded: {_last_line(error)}") from None
+
+
+def _is_integer(value, minimum: int) -> bool:
+    return not isinstance(value, bool) and isinstance(value, (int, np.integer)) and value >= minimum
+
+
+def _last_line(error: BaseException) -> str:
+    """The message of a TorchScript error without its serialized-code traceback."""
+    lines = [line.strip() for line in str(error).strip().splitlines() if line.strip()]
+    return lines[-1] if lines else type(error).__name__

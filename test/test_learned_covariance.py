@@ -1,0 +1,311 @@
+"""The learned covariance source (dbicp_ros/covariance/learned.py) and its use by the node's
+core: a tiny network built and exported with the model package (a real TorchScript file, its
+metadata and the sha256 manifest in tmp_path), real registrations of a structured scene.
+
+Checked: the estimate is the paper's combination of the module's own MC-dropout samples for
+the same seed; aleatoric and epistemic parts; SPD; the ICP-settings, integrity and size
+checks; 'auto' resolution (the file, the share directory of an installed package); the
+mean correction moves T_rel by exp(mean) exactly; a non-finite output is a counted drop."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from dbicp_ros import se3
+from dbicp_ros.covariance.estimators import (models_directory, make_covariance_estimator,
+                                             resolve_covariance_source, resolve_model_path)
+from dbicp_ros.model import build_model, combine_mc_samples, export_model, load_model, sha256_file
+from dbicp_ros.model.network import FlowEmbeddingSpec, NetworkConfig, SetConvSpec, UpConvSpec
+from dbicp_ros.odometry import DROP_COVARIANCE_INVALID, LidarOdometry
+from dbicp_ros.registration import ICPConfig, prepare_scan, register
+from dbicp_ros.ros_conversions import transform_from_xyz_rpy
+from structured_scene import pose, scan_from_pose, structured_scene
+
+pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+CONFIG = REPO_ROOT / "config" / "covariance_node.yaml"
+T_BASE_SENSOR = transform_from_xyz_rpy((0.4, -0.1, 1.73), (0.0, 0.02, 0.15))
+ICP = ICPConfig()
+MC_SAMPLES = 5
+# A tiny network of the paper's topology (set convs, flow embedding, upconvs, head; dropout
+# from the regression layer on) that takes the node's 2048-point clouds.
+TINY = NetworkConfig(
+    name="tiny",
+    set_convs=(SetConvSpec(2.0, 0.25, 8, (8, 16), grouping="partition"), SetConvSpec(4.0, 0.5, 8, (16, 16)),
+               SetConvSpec(8.0, 0.5, 8, (16,)), SetConvSpec(16.0, 0.5, 4, (32,))),
+    flow_embedding=FlowEmbeddingSpec(8, 4.0, (16, 16)),
+    upconvs=(UpConvSpec(9.6, 4, (), (16,)), UpConvSpec(4.8, 4, (16,), (16,))),
+    feature_propagation=(), regression_mlp=(16,), head_point_mlp=(16,), head_fc=(16,),
+    dropout_p=0.2, dropout_start="regression", min_points=16, max_points=4096)
+
+
+def export_tiny(folder: Path, name: str = "tiny", icp_config=ICP, weight_seed: int = 0,
+                non_finite: bool = False) -> Path:
+    """A freshly initialised tiny network exported to folder/NAME.pt with the manifest."""
+    torch.manual_seed(weight_seed)
+    model = build_model(TINY)
+    if non_finite:
+        with torch.no_grad():
+            for parameter in model.head.parameters():
+                parameter.fill_(float("nan"))
+    exported = export_model(model, folder / f"{name}.pt", icp_config=icp_config,
+                            initial_guess_strategy={"name": "constant-velocity"},
+                            manifest_path=folder / "manifest.json")
+    return exported.model_path
+
+
+@pytest.fixture(autouse=True)
+def keep_torch_threads():
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory) -> dict[str, Path]:
+    folder = tmp_path_factory.mktemp("models")
+    return {"tiny": export_tiny(folder),
+            "other_icp": export_tiny(folder, "other_icp", ICPConfig(num_samples=1024, max_iterations=30)),
+            "no_icp": export_tiny(folder, "no_icp", icp_config=None),
+            "5000_points": export_tiny(folder, "5000_points", ICPConfig(num_samples=5000)),
+            "nan": export_tiny(folder, "nan", non_finite=True)}
+
+
+@pytest.fixture(scope="module")
+def scans() -> list[np.ndarray]:
+    """Four scans of a walled yard, 0.4 m apart along x with a small yaw (sensor frame)."""
+    scene, rng = structured_scene(), np.random.default_rng(7)
+    return [scan_from_pose(scene, pose(x=0.4 * k, z=1.5, yaw=0.01 * k), 20000, 0.01, rng) for k in range(4)]
+
+
+@pytest.fixture(scope="module")
+def result(scans):
+    reference = prepare_scan(scans[0], ICP, np.random.default_rng(0))
+    reading = prepare_scan(scans[1], ICP, np.random.default_rng(1))
+    return register(reading, reference, np.eye(4), ICP)
+
+
+def model_estimator(path, mc_samples=MC_SAMPLES, **options):
+    return make_covariance_estimator("model", model_path=str(path), icp_config=options.pop("icp_config", ICP),
+                                     mc_samples=mc_samples, warmup=options.pop("warmup", False), **options)
+
+
+# ----------------------------------------------------------------------------- the estimate
+
+def test_estimate_is_the_papers_combination_of_the_modules_own_samples(models, result):
+    estimator = model_estimator(models["tiny"], seed=3)
+    estimate = estimator(result)
+    seed = estimator.learned.last_seed
+    assert seed is not None
+
+    module, _ = load_model(models["tiny"])  # a second, independent load of the same file
+    with torch.no_grad():
+        mu, cov = module.sample(torch.from_numpy(result.reading_points.astype(np.float32)),
+                                torch.from_numpy(result.reference_points.astype(np.float32)),
+                                torch.from_numpy(result.T_hat), MC_SAMPLES, seed)
+    mean, aleatoric, epistemic = (t.numpy() for t in combine_mc_samples(mu, cov))
+    np.testing.assert_allclose(estimate.cov, aleatoric + epistemic, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(estimate.cov_aleatoric, aleatoric, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(estimate.cov_epistemic, epistemic, rtol=1e-12, atol=1e-300)
+    np.testing.assert_allclose(estimate.mean, mean, rtol=1e-12, atol=0)
+    # ... which is cov(mu_1..N) (1/N) + mean(Sigma_1..N), written out here once more.
+    mu_np, cov_np = mu.numpy(), cov.numpy()
+    deviation = mu_np - mu_np.mean(axis=0)
+    np.testing.assert_allclose(estimate.cov, deviation.T @ deviation / MC_SAMPLES + cov_np.mean(axis=0),
+                               rtol=1e-9, atol=0)
+    assert np.ptp(mu_np, axis=0).max() > 0.0  # the samples differ: dropout is on
+    assert estimate.timings_ms["model_inference"] > 0.0
+
+    # A new scan gets new masks; the same seed replays the same sequence of estimates.
+    second = estimator(result)
+    assert estimator.learned.last_seed != seed and not np.array_equal(second.cov, estimate.cov)
+    replay = model_estimator(models["tiny"], seed=3)
+    np.testing.assert_array_equal(replay(result).cov, estimate.cov)
+    np.testing.assert_array_equal(replay(result).cov, second.cov)
+
+
+def test_parts_are_reported_and_the_covariance_is_spd(models, result):
+    estimate = model_estimator(models["tiny"])(result)
+    for cov in (estimate.cov, estimate.cov_aleatoric):
+        np.testing.assert_array_equal(cov, cov.T)
+        np.linalg.cholesky(cov)
+    assert np.linalg.eigvalsh(estimate.cov_epistemic).min() > -1e-18
+    assert np.trace(estimate.cov_epistemic) > 0.0 and np.trace(estimate.cov_aleatoric) > 0.0
+    np.testing.assert_allclose(estimate.cov, estimate.cov_aleatoric + estimate.cov_epistemic, rtol=1e-12)
+    assert estimate.mean.shape == (6,) and np.isfinite(estimate.mean).all()
+
+    single = model_estimator(models["tiny"], mc_samples=1)(result)  # one pass: no epistemic part
+    np.testing.assert_array_equal(single.cov_epistemic, np.zeros((6, 6)))
+    np.testing.assert_array_equal(single.cov, single.cov_aleatoric)
+
+
+def test_warm_up_and_threads_do_not_change_the_estimate(models, result):
+    cold = model_estimator(models["tiny"], seed=11)
+    warm = model_estimator(models["tiny"], seed=11, warmup=True, num_threads=1)
+    assert torch.get_num_threads() == 1
+    np.testing.assert_array_equal(warm(result).cov, cold(result).cov)
+    info = warm.learned.describe()
+    assert info["sha256"] == sha256_file(models["tiny"]) and info["name"] == "tiny"
+    assert info["config"] == "tiny" and info["mc_samples"] == MC_SAMPLES
+
+
+def test_a_pair_the_model_cannot_take_is_a_value_error(models, result):
+    estimator = model_estimator(models["tiny"])
+    with pytest.raises(ValueError, match="reading_points has 5 points"):
+        estimator.learned.predict(result.reading_points[:5], result.reference_points, result.T_hat, 0)
+
+
+def test_a_non_finite_model_output_is_a_counted_drop_never_published(models, scans):
+    odometry = LidarOdometry(ICP, model_estimator(models["nan"]), T_BASE_SENSOR)
+    assert odometry.process(scans[0], 0.0) is None
+    assert odometry.process(scans[1], 0.1) is None
+    assert odometry.drop_counts[DROP_COVARIANCE_INVALID] == 1
+    assert "non-finite" in odometry.last_drop_detail
+    np.testing.assert_array_equal(odometry.T_odom_base, np.eye(4))
+
+
+# ----------------------------------------------------------------------------- load-time checks
+
+def test_icp_settings_must_match_the_models(models):
+    differences = r"icp.num_samples: node 2048, model 1024; icp.max_iterations: node 50, model 30\)"
+    with pytest.raises(ValueError, match=differences):
+        model_estimator(models["other_icp"])
+    with pytest.raises(ValueError, match="records no ICP settings"):
+        model_estimator(models["no_icp"])
+    # The sampling seed and the Censi noise do not change what the model learned.
+    model_estimator(models["tiny"], icp_config=ICPConfig(seed=9, sensor_noise_std=0.05))
+    # A model that takes fewer points than the registrations sample is refused.
+    with pytest.raises(ValueError, match="takes at most 4096 points per cloud, but icp.num_samples is 5000"):
+        model_estimator(models["5000_points"], icp_config=ICPConfig(num_samples=5000))
+
+
+def test_tampered_or_unlisted_files_are_refused(models, tmp_path):
+    folder = tmp_path / "copy"
+    shutil.copytree(models["tiny"].parent, folder)
+    model_estimator(folder / "tiny.pt")  # an intact copy loads
+
+    with open(folder / "tiny.pt", "ab") as f:
+        f.write(b"\0")
+    with pytest.raises(ValueError, match="sha256"):
+        model_estimator(folder / "tiny.pt")
+
+    shutil.copy2(models["tiny"], folder / "tiny.pt")
+    metadata = json.loads((folder / "tiny.json").read_text())
+    metadata["icp_config"]["num_samples"] = 1024  # edited to pass the ICP check
+    (folder / "tiny.json").write_text(json.dumps(metadata))
+    with pytest.raises(ValueError, match="tiny.json: sha256"):
+        model_estimator(folder / "tiny.pt")
+
+    shutil.copy2(models["tiny"].with_suffix(".json"), folder / "tiny.json")
+    (folder / "manifest.json").unlink()
+    with pytest.raises(ValueError, match="no manifest.json beside it"):
+        model_estimator(folder / "tiny.pt")
+
+
+def test_missing_file_and_unknown_parameters(models, tmp_path):
+    with pytest.raises(ValueError, match="covariance_source 'model' needs.*does not exist"):
+        model_estimator(tmp_path / "absent.pt")
+    with pytest.raises(ValueError, match="model_path is empty"):
+        make_covariance_estimator("model", model_path="", icp_config=ICP)
+    with pytest.raises(ValueError, match="needs the parameter 'icp_config'"):
+        make_covariance_estimator("model", model_path=str(models["tiny"]))
+    with pytest.raises(ValueError, match="no parameter"):
+        model_estimator(models["tiny"], dropout=0.5)
+    with pytest.raises(ValueError, match="mc_samples"):
+        model_estimator(models["tiny"], mc_samples=0)
+
+
+# ----------------------------------------------------------------------------- auto and paths
+
+def test_auto_resolves_to_the_model_when_its_file_is_present(models, tmp_path):
+    assert resolve_covariance_source("auto", str(models["tiny"]))[0] == "model"
+    source, reason = resolve_covariance_source("auto", str(tmp_path / "absent.pt"))
+    assert source == "hessian" and "not found" in reason
+    assert resolve_covariance_source("auto", "")[0] == "hessian"
+    assert resolve_covariance_source("censi", str(models["tiny"]))[0] == "censi"
+    with pytest.raises(ValueError, match="unknown covariance source"):
+        resolve_covariance_source("guess", "")
+
+
+def test_relative_model_paths_resolve_in_the_installed_share_directory(models, tmp_path, monkeypatch):
+    monkeypatch.delenv("AMENT_PREFIX_PATH", raising=False)
+    assert models_directory() == REPO_ROOT / "models"
+    assert resolve_model_path("realtime.pt") == REPO_ROOT / "models" / "realtime.pt"
+    assert resolve_model_path(str(models["tiny"])) == models["tiny"]
+
+    prefix = tmp_path / "install"  # an ament prefix that knows dbicp_ros
+    (prefix / "share" / "ament_index" / "resource_index" / "packages").mkdir(parents=True)
+    (prefix / "share" / "ament_index" / "resource_index" / "packages" / "dbicp_ros").write_text("")
+    shutil.copytree(models["tiny"].parent, prefix / "share" / "dbicp_ros" / "models")
+    monkeypatch.setenv("AMENT_PREFIX_PATH", str(prefix))
+    assert models_directory() == prefix / "share" / "dbicp_ros" / "models"
+    assert resolve_covariance_source("auto", "tiny.pt") == (
+        "model", f"auto: model file {prefix / 'share' / 'dbicp_ros' / 'models' / 'tiny.pt'} is present")
+    estimator = make_covariance_estimator("model", model_path="tiny.pt", icp_config=ICP, warmup=False)
+    assert estimator.learned.path == prefix / "share" / "dbicp_ros" / "models" / "tiny.pt"
+
+
+def node_settings(**overrides):
+    from dbicp_ros.covariance_node import settings_from_parameters
+
+    def flatten(parameters, prefix=""):
+        flat = {}
+        for key, value in parameters.items():
+            flat.update(flatten(value, f"{prefix}{key}.") if isinstance(value, dict) else {f"{prefix}{key}": value})
+        return flat
+
+    values = flatten(yaml.safe_load(CONFIG.read_text())["covariance_node"]["ros__parameters"])
+    return settings_from_parameters({**values, **overrides})
+
+
+def test_node_resolution_of_the_covariance_source(models, tmp_path):
+    from dbicp_ros.covariance_node import resolve_node_estimator
+
+    resolved = resolve_node_estimator(node_settings(model_path=str(models["tiny"]), mc_samples=3))
+    assert resolved.source == "model" and resolved.estimator.learned.mc_samples == 3
+    assert torch.get_num_threads() == 1  # model_threads default
+
+    resolved = resolve_node_estimator(node_settings(model_path=str(tmp_path / "absent.pt")))
+    assert resolved.source == "hessian" and resolved.estimator.learned is None
+    with pytest.raises(ValueError, match="does not exist"):
+        resolve_node_estimator(node_settings(covariance_source="model", model_path=str(tmp_path / "absent.pt")))
+    with pytest.raises(ValueError, match="icp.num_samples: node 2048, model 1024"):
+        resolve_node_estimator(node_settings(covariance_source="model", model_path=str(models["other_icp"])))
+    with pytest.raises(ValueError, match="model_mean_correction needs the learned model"):
+        resolve_node_estimator(node_settings(model_path=str(tmp_path / "absent.pt"), model_mean_correction=True))
+    for name, bad in [("model_threads", 0), ("model_mean_correction", "yes")]:
+        with pytest.raises(ValueError, match=name):
+            node_settings(**{name: bad})
+
+
+# ----------------------------------------------------------------------------- mean correction
+
+def test_mean_correction_moves_the_relative_motion_by_exp_of_the_mean(models, scans):
+    plain = LidarOdometry(ICP, model_estimator(models["tiny"], seed=5), T_BASE_SENSOR)
+    corrected = LidarOdometry(ICP, model_estimator(models["tiny"], seed=5), T_BASE_SENSOR,
+                              mean_correction=True)
+    for odometry in (plain, corrected):
+        assert odometry.process(scans[0], 0.0) is None
+    off, on = plain.process(scans[1], 0.1), corrected.process(scans[1], 0.1)
+
+    np.testing.assert_array_equal(on.result.T_hat, off.result.T_hat)  # same registration
+    np.testing.assert_array_equal(on.covariance.mean, off.covariance.mean)
+    np.testing.assert_array_equal(off.T_rel_sensor, off.result.T_hat)
+    np.testing.assert_allclose(on.T_rel_sensor, on.result.T_hat @ se3.exp(on.covariance.mean), rtol=0, atol=1e-14)
+    assert np.abs(on.T_rel_sensor - on.result.T_hat).max() > 1e-8  # the mean is not zero
+    np.testing.assert_allclose(on.T_rel_base, T_BASE_SENSOR @ on.T_rel_sensor @ se3.inverse(T_BASE_SENSOR),
+                               rtol=0, atol=1e-14)
+    np.testing.assert_allclose(on.T_odom_base, on.T_rel_base, rtol=0, atol=1e-14)
+    # The covariance about the corrected estimate is the same combined covariance.
+    np.testing.assert_array_equal(on.cov_rel_sensor, on.covariance.cov)
+    np.testing.assert_array_equal(on.cov_rel_sensor, off.cov_rel_sensor)
+
+    with pytest.raises(ValueError, match="mean_correction needs"):
+        LidarOdometry(ICP, make_covariance_estimator("hessian"), mean_correction=True)
