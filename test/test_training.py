@@ -256,3 +256,33 @@ def test_bad_arguments_exit_2(files, reference_run, capsys):
     assert cli.main(train_args(files, files["root"] / "z", "--config", "huge")) == 2
     assert cli.main(["export", "--checkpoint", str(files["config"]), "--out", str(files["root"] / "m.pt")]) == 2
     assert "checkpoint" in capsys.readouterr().err
+
+
+def test_excluded_environments_leave_the_training_set(files):
+    from dbicp_ros.training.data import PairDataset
+
+    data = load_dataset(files["train"])
+    environment = data.arrays(("environment",))["environment"].astype(str)
+    assert set(environment) == {"street", "corridor"}
+    every = PairDataset([data])
+    without_corridor = PairDataset([data], exclude_environments=("corridor",))
+    assert len(every) == len(environment)
+    assert len(without_corridor) == int((environment == "street").sum())
+    street_rows = np.flatnonzero(environment == "street")
+    np.testing.assert_array_equal(without_corridor.xi, every.xi[street_rows])
+
+
+def test_resume_of_a_run_saved_before_a_setting_existed(files, reference_run, tmp_path):
+    """A checkpoint that does not record exclude_environments resumes as if it were ()."""
+    import shutil
+
+    from dbicp_ros.training.checkpoint import save_checkpoint
+
+    run = tmp_path / "old_run"
+    shutil.copytree(reference_run, run)
+    state = load_checkpoint(run / "last.pt")
+    del state["settings"]["exclude_environments"]
+    save_checkpoint(state, run / "last.pt")
+    assert cli.main(train_args(files, run, "--resume", epochs=4)) == 0
+    assert cli.main(train_args(files, tmp_path / "old_run", "--resume", "--exclude-environment",
+                               "corridor", epochs=5)) == 2

@@ -34,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     data.add_argument("--data", action="append", required=True, metavar="DIR",
                       help="training data set folder (dbicp dataset output); repeatable")
     data.add_argument("--val", required=True, metavar="DIR", help="validation data set folder")
+    data.add_argument("--exclude-environment", action="append", default=[], metavar="LABEL",
+                      help="leave the training registrations of this environment label out "
+                           "(e.g. plain: the epistemic-uncertainty experiment); repeatable")
     data.add_argument("--val-max-pairs", type=int, default=None, metavar="N",
                       help="validate on N evenly spaced pairs of the validation set; None: all")
     data.add_argument("--val-mc-samples", type=int, default=8, metavar="N",
@@ -102,7 +105,7 @@ def settings_from_args(args: argparse.Namespace):
         checkpoint_minutes=args.checkpoint_minutes, val_mc_samples=args.val_mc_samples,
         val_max_pairs=args.val_max_pairs, best_metric=args.best_metric, device=args.device,
         backend=args.backend, threads=args.threads, progress=not args.no_progress,
-        log_every=args.log_every)
+        log_every=args.log_every, exclude_environments=tuple(args.exclude_environment))
 
 
 def run(args: argparse.Namespace) -> int:

@@ -80,13 +80,20 @@ class PairDataset(torch.utils.data.Dataset):
 
     `dataset[i]` -> (reading_points (M,3) float32, reference_points (M,3) float32,
     T_hat (4,4) float64, xi (6,) float64), torch tensors; `collate_pairs` stacks a batch.
-    All data sets must share the ICP configuration (check_same_icp_config)."""
+    All data sets must share the ICP configuration (check_same_icp_config). Registrations
+    whose environment label is in `exclude_environments` are left out (a model trained
+    without one environment, to measure what its epistemic part sees there)."""
 
-    def __init__(self, datasets: Sequence[IcpErrorDataset]):
+    def __init__(self, datasets: Sequence[IcpErrorDataset], exclude_environments: Sequence[str] = ()):
         if not datasets:
             raise ValueError("PairDataset needs at least one data set")
         check_same_icp_config(datasets)
-        parts = [dataset.arrays(PAIR_FIELDS) for dataset in datasets]
+        excluded = set(exclude_environments)
+        parts = []
+        for dataset in datasets:
+            arrays = dataset.arrays(PAIR_FIELDS + ("environment",))
+            keep = ~np.isin(arrays["environment"].astype(str), sorted(excluded))
+            parts.append({name: arrays[name][keep] for name in PAIR_FIELDS})
         self.reading_points = np.concatenate([p["reading_points"] for p in parts]).astype(np.float32, copy=False)
         self.reference_points = np.concatenate([p["reference_points"] for p in parts]).astype(np.float32, copy=False)
         self.T_hat = np.concatenate([p["T_hat"] for p in parts]).astype(np.float64, copy=False)

@@ -89,6 +89,7 @@ class TrainSettings:
     checkpoint_minutes: write last.pt this often within an epoch.
     val_mc_samples: N of the MC-dropout validation.
     val_max_pairs:  validate on this many evenly spaced pairs (None: all).
+    exclude_environments: environment labels whose training registrations are left out.
     best_metric:    'nll' (combined covariance, zero mean) or 'nll_mean_corrected'.
     device:         'cpu', 'cuda' or 'auto'; backend: torch.distributed backend.
     threads:        torch threads per process (None: cores / local processes).
@@ -119,11 +120,12 @@ class TrainSettings:
     threads: int | None = None
     progress: bool = True
     log_every: int = 20
+    exclude_environments: tuple = ()
 
     # Settings a --resume must not change (the rest may: epochs, budget, device, logging).
     FIXED_ON_RESUME = ("data", "val", "batch_size", "lr", "lr_decay", "weight_decay", "dropout",
                        "grad_clip", "seed", "init_from", "val_mc_samples", "val_max_pairs",
-                       "best_metric")
+                       "best_metric", "exclude_environments")
 
     def __post_init__(self) -> None:
         data = (self.data,) if isinstance(self.data, (str, os.PathLike)) else tuple(self.data)
@@ -131,6 +133,7 @@ class TrainSettings:
             raise ValueError("give at least one training data set (--data DIR)")
         object.__setattr__(self, "data", tuple(str(Path(p).resolve()) for p in data))
         object.__setattr__(self, "val", str(Path(self.val).resolve()))
+        object.__setattr__(self, "exclude_environments", tuple(sorted(map(str, self.exclude_environments))))
         object.__setattr__(self, "out", str(Path(self.out).resolve()))
         if self.init_from is not None:
             object.__setattr__(self, "init_from", str(Path(self.init_from).resolve()))
@@ -226,8 +229,10 @@ def prepare_run(settings: TrainSettings, world_size: int = 1) -> RunPlan:
     if settings.resume and last.is_file():
         state = load_checkpoint(last)
         saved = state["settings"]
-        differing = sorted(key for key, value in settings.fixed().items()
-                           if json.loads(json.dumps(value)) != saved.get(key))
+        defaults = {f.name: f.default for f in dataclasses.fields(TrainSettings)}
+        differing = sorted(  # a setting older runs did not record counts as its default
+            key for key, value in settings.fixed().items()
+            if json.loads(json.dumps(value)) != json.loads(json.dumps(saved.get(key, defaults[key]))))
         if differing:
             raise ValueError(f"--resume: {', '.join(differing)} differ from the run in {run_dir} "
                              f"(saved: {', '.join(f'{k}={saved.get(k)!r}' for k in differing)})")
@@ -347,7 +352,8 @@ class _Run:
         self.training_data = {"train": [dataset_reference(d) for d in train_sets],
                               "val": dataset_reference(val_set)}
         self.strategy = train_sets[0].settings["strategy"]
-        self.train_data = PairDataset(train_sets)
+        self.train_data = PairDataset(train_sets, settings.exclude_environments)
+        self.training_data["excluded_environments"] = list(settings.exclude_environments)
         rows = evenly_spaced(len(val_set), settings.val_max_pairs)
         arrays = val_set.arrays(PAIR_FIELDS)
         self.val = {name: arrays[name][rows] for name in PAIR_FIELDS}
