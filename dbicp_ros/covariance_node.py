@@ -21,6 +21,8 @@ holds the defaults in the standard `covariance_node: {ros__parameters: {...}}` f
 from __future__ import annotations
 
 import dataclasses
+import faulthandler
+import os
 import sys
 import time
 import traceback
@@ -455,6 +457,7 @@ def main(args: list[str] | None = None) -> int:
     any point of the start-up (while the node is being built, before the executor exists),
     so the executor is made first and any error raised once the context has been shut down
     counts as the requested stop, not as a failure."""
+    faulthandler.enable()  # a native crash prints every thread's Python stack to stderr
     rclpy.init(args=args)
     executor = SingleThreadedExecutor()
     node = None
@@ -480,5 +483,20 @@ def main(args: list[str] | None = None) -> int:
     return 0
 
 
+def entry_point() -> None:
+    """The `covariance_node` console script: run `main`, then leave the process at once.
+
+    By then the node, its executor and the rclpy context have been torn down cleanly (the
+    graph has seen the node leave). Python's own interpreter finalisation, which would run
+    next, destroys the native runtimes this process holds (Fast DDS, OpenMP, numpy/scipy) in
+    no defined order, and rclpy processes are known to crash there now and then (exit code
+    -11 after Ctrl-C); nothing is left to clean up, so the process exits with main's code
+    without it, after flushing its output."""
+    code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry_point()

@@ -106,7 +106,14 @@ def start_node(env: dict, log_path: Path, *overrides: str) -> subprocess.Popen:
     for override in overrides:
         command += ["-p", override]
     log = open(log_path, "w")
-    return subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=REPO_ROOT)
+    process = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=REPO_ROOT)
+    process.log_path = log_path
+    return process
+
+
+def node_log(process: subprocess.Popen) -> str:
+    """The node's log, for assertion messages."""
+    return Path(process.log_path).read_text(errors="replace")[-4000:]
 
 
 def stop(process: subprocess.Popen) -> None:
@@ -239,7 +246,7 @@ def test_node_publishes_odometry_that_follows_the_motion(ros_env, tmp_path, driv
         check_diagnostics(probe.diagnostics)
 
         process.send_signal(signal.SIGINT)
-        assert process.wait(timeout=15) == 0
+        assert process.wait(timeout=15) == 0, node_log(process)
     finally:
         stop(process)
         probe.close()
@@ -316,7 +323,7 @@ def test_node_exits_cleanly_on_sigterm(ros_env, tmp_path):
     try:
         probe.spin_until(probe.discovered, DISCOVERY_TIMEOUT_S, process, "discovery")
         process.send_signal(signal.SIGTERM)
-        assert process.wait(timeout=15) == 0
+        assert process.wait(timeout=15) == 0, node_log(process)
     finally:
         stop(process)
         probe.close()
@@ -334,7 +341,7 @@ def test_node_exits_cleanly_when_stopped_during_start_up(ros_env, tmp_path, stop
         probe.spin_until(lambda: "covariance_node" in probe.node.get_node_names(),
                          DISCOVERY_TIMEOUT_S, process, "the node in the graph")
         process.send_signal(stop_signal)
-        assert process.wait(timeout=15) == 0
+        assert process.wait(timeout=15) == 0, node_log(process)
     finally:
         stop(process)
         probe.close()
@@ -386,7 +393,7 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
             probe.spin_until(lambda: len(probe.diagnostics) > k, SCAN_TIMEOUT_S, process, f"diagnostics of scan {k}")
         probe.spin_until(lambda: len(probe.odom) >= MODEL_SCANS - 1, SCAN_TIMEOUT_S, process, "the last odometry")
         process.send_signal(signal.SIGINT)
-        assert process.wait(timeout=15) == 0
+        assert process.wait(timeout=15) == 0, node_log(process)
     finally:
         stop(process)
         probe.close()
