@@ -286,3 +286,16 @@ def test_resume_of_a_run_saved_before_a_setting_existed(files, reference_run, tm
     assert cli.main(train_args(files, run, "--resume", epochs=4)) == 0
     assert cli.main(train_args(files, tmp_path / "old_run", "--resume", "--exclude-environment",
                                "corridor", epochs=5)) == 2
+
+
+def test_resume_follows_the_data_content_not_its_folder(files, reference_run, tmp_path):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(reference_run, run)
+    moved = dict(files, train=tmp_path / "train_copy", val=tmp_path / "val_copy")
+    shutil.copytree(files["train"], moved["train"])
+    shutil.copytree(files["val"], moved["val"])
+    assert cli.main(train_args(moved, run, "--resume", epochs=4)) == 0
+    other = dict(files, train=files["val"])
+    assert cli.main(train_args(other, run, "--resume", epochs=5)) == 2

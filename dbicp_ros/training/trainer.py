@@ -123,7 +123,9 @@ class TrainSettings:
     exclude_environments: tuple = ()
 
     # Settings a --resume must not change (the rest may: epochs, budget, device, logging).
-    FIXED_ON_RESUME = ("data", "val", "batch_size", "lr", "lr_decay", "weight_decay", "dropout",
+    # The data sets themselves are compared by content (shard sha256), not by folder, so a
+    # run resumes on a rebuilt copy of its data elsewhere.
+    FIXED_ON_RESUME = ("batch_size", "lr", "lr_decay", "weight_decay", "dropout",
                        "grad_clip", "seed", "init_from", "val_mc_samples", "val_max_pairs",
                        "best_metric", "exclude_environments")
 
@@ -215,6 +217,12 @@ def _without(config: dict, *keys: str) -> dict:
     return {key: value for key, value in json.loads(json.dumps(config)).items() if key not in keys}
 
 
+def _shard_hashes(training_data: dict) -> dict:
+    """The shard sha256 lists of a run's training and validation data (its content)."""
+    return {"train": [[shard["sha256"] for shard in ref["shards"]] for ref in training_data["train"]],
+            "val": [shard["sha256"] for shard in training_data["val"]["shards"]]}
+
+
 def prepare_run(settings: TrainSettings, world_size: int = 1) -> RunPlan:
     """Check the settings against the data, the run folder and --init-from / --resume;
     ValueError or FileNotFoundError naming the problem."""
@@ -233,6 +241,9 @@ def prepare_run(settings: TrainSettings, world_size: int = 1) -> RunPlan:
         differing = sorted(  # a setting older runs did not record counts as its default
             key for key, value in settings.fixed().items()
             if json.loads(json.dumps(value)) != json.loads(json.dumps(saved.get(key, defaults[key]))))
+        if _shard_hashes(state["training_data"]) != _shard_hashes(
+                {"train": [dataset_reference(d) for d in train_sets], "val": dataset_reference(val_set)}):
+            differing.append("data or val (shard contents)")
         if differing:
             raise ValueError(f"--resume: {', '.join(differing)} differ from the run in {run_dir} "
                              f"(saved: {', '.join(f'{k}={saved.get(k)!r}' for k in differing)})")
