@@ -16,8 +16,8 @@ from dbicp_ros.dataset import (BuildSettings, ConstantVelocityGuess, PairMotion,
                                make_strategy, merge_dataset, read_shard, strategy_from_dict)
 from dbicp_ros.dataset.builder import pair_motion, shard_rng
 from dbicp_ros.dataset.shards import SHARD_FIELDS, file_sha256, write_shard
-from dbicp_ros.datasets import relative_motion
-from dbicp_ros.datasets.pose_files import write_kitti_poses
+from dbicp_ros.readers import relative_motion
+from dbicp_ros.readers.pose_files import write_kitti_poses
 from dbicp_ros.odometry import constant_velocity_guess
 from dbicp_ros.registration import ICPConfig, prepare_scan, register
 

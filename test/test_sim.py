@@ -245,7 +245,7 @@ def small_sequence(street, street_trajectory):
 
 
 def test_simulated_sequence_is_a_scan_sequence(small_sequence):
-    from dbicp_ros.datasets.scan import relative_motion
+    from dbicp_ros.readers.scan import relative_motion
 
     assert len(small_sequence) == 30
     later = small_sequence[4]
@@ -283,7 +283,7 @@ def test_kitti_folder_round_trip(tmp_path, small_sequence):
     times = np.loadtxt(tmp_path / "times.txt")
     np.testing.assert_allclose(times, np.arange(5) * 0.1, atol=1e-9)
     # The project's KITTI reader sees the same scans and poses.
-    from dbicp_ros.datasets.kitti import KittiSequence
+    from dbicp_ros.readers.kitti import KittiSequence
 
     read = KittiSequence(tmp_path)
     assert len(read) == 5

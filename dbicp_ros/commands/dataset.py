@@ -7,7 +7,7 @@ Examples:
         --sim-sensor hdl64 --sim-scans 100 --sim-sequences 2 --sim-seed 3 \\
         --strategy mixture --paper-fraction 0.3 --guesses 4 --workers 2
 
-    # a recorded sequence (any layout dbicp_ros.datasets reads)
+    # a recorded sequence (any layout dbicp_ros.readers reads)
     dbicp dataset --output data/kitti00 --source /data/kitti/sequences/00 --environment kitti
 
     # split over 4 cluster jobs, then merge

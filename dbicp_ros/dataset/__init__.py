@@ -2,7 +2,7 @@
 stored in shards with a manifest, for training and evaluating covariance models.
 
 - initial_guess: the `paper`, `constant-velocity` and `mixture` guess strategies.
-- sources:       recorded sequences (dbicp_ros.datasets readers) and simulated ones.
+- sources:       recorded sequences (dbicp_ros.readers readers) and simulated ones.
 - shards:        the shard file format (.npz) and its fields.
 - manifest:      manifest.json (settings, plan, checksums) and the merge of split builds.
 - builder:       build_dataset (deterministic, resumable, parallel, split in jobs).

@@ -52,7 +52,7 @@ from dbicp_ros.dataset import manifest as manifest_io
 from dbicp_ros.dataset.initial_guess import PairMotion, strategy_from_dict
 from dbicp_ros.dataset.shards import SHARD_FIELDS, file_sha256, shard_file_name, write_shard
 from dbicp_ros.dataset.sources import source_from_dict
-from dbicp_ros.datasets import relative_motion
+from dbicp_ros.readers import relative_motion
 from dbicp_ros.registration import ICPConfig, prepare_scan, register
 
 LOGGER = logging.getLogger(__name__)

@@ -3,7 +3,7 @@
 A source description is a small JSON-able object, written into the manifest, that any
 process can re-open by itself (the builder's workers open their own copy):
 
-- SequenceSource: anything `dbicp_ros.datasets.open_sequence(path, **options)` reads (KITTI
+- SequenceSource: anything `dbicp_ros.readers.open_sequence(path, **options)` reads (KITTI
   folder, PCD folder such as the shared nuScenes layout, rosbag2 / ROS 1 bag) with ground
   truth.
 - SimulatedSource: a sequence generated on the fly by dbicp_ros.sim, from (world kind,
@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dbicp_ros.datasets import ScanSequence, open_sequence
+from dbicp_ros.readers import ScanSequence, open_sequence
 from dbicp_ros.sim import SENSORS, WORLD_KINDS, get_sensor
 from dbicp_ros.sim.sequence import SimulatedSequence, make_simulated_sequence
 
@@ -37,7 +37,7 @@ SIM_MOUNT_HEIGHT_M = 1.73
 
 @dataclass(frozen=True)
 class SequenceSource:
-    """A recorded sequence opened with dbicp_ros.datasets.open_sequence.
+    """A recorded sequence opened with dbicp_ros.readers.open_sequence.
 
     path:            file or folder (made absolute).
     options:         keyword options of open_sequence (JSON values).

@@ -12,7 +12,7 @@
                            pose_at=trajectory.pose_at, stamp=trajectory.stamps[0])
 
 `dbicp_ros.sim.sequence.SimulatedSequence` wraps world, sensor and trajectory as a
-`dbicp_ros.datasets.scan.ScanSequence`; `dbicp_ros.sim.writers` writes KITTI folders and
+`dbicp_ros.readers.scan.ScanSequence`; `dbicp_ros.sim.writers` writes KITTI folders and
 rosbag2; `dbicp sim` is the command line.
 """
 from dbicp_ros.sim.raycast import Scan, simulate_scan, simulate_sweep

@@ -1,6 +1,6 @@
 """A simulated sequence: world + sensor + trajectory, scans made on demand.
 
-`SimulatedSequence` is a `dbicp_ros.datasets.scan.ScanSequence`, so the dataset builder,
+`SimulatedSequence` is a `dbicp_ros.readers.scan.ScanSequence`, so the dataset builder,
 replay and training read simulated data exactly as they read KITTI or a bag. Scan i is
 simulated from the generator `numpy.random.default_rng([seed, i])`: the same scan comes
 back whatever order the scans are read in, in any process.
@@ -11,7 +11,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from dbicp_ros.datasets.scan import ScanSequence
+from dbicp_ros.readers.scan import ScanSequence
 from dbicp_ros.sim.raycast import Scan, simulate_sweep
 from dbicp_ros.sim.sensors import LidarSensor
 from dbicp_ros.sim.trajectory import Trajectory

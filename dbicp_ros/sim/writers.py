@@ -1,6 +1,6 @@
 """Write simulated sweeps as a KITTI odometry sequence folder or as a rosbag2.
 
-KITTI folder (readable by `dbicp_ros.datasets.kitti.KittiSequence`):
+KITTI folder (readable by `dbicp_ros.readers.kitti.KittiSequence`):
 
     velodyne/NNNNNN.bin   float32 x, y, z, intensity per point, LiDAR frame, metres
     calib.txt             P0..P3 (KITTI-like camera projections) and Tr = T_cam0_lidar
@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from dbicp_ros import se3
-from dbicp_ros.datasets.pose_files import write_kitti_poses
+from dbicp_ros.readers.pose_files import write_kitti_poses
 from dbicp_ros.pointcloud2 import create_cloud_rosbags
 from dbicp_ros.sim.raycast import Scan
 

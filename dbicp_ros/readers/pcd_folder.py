@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from dbicp_ros.datasets.files import read_stamps, sorted_frames
-from dbicp_ros.datasets.ground_truth import attach_per_scan_poses
-from dbicp_ros.datasets.pcd import read_pcd
-from dbicp_ros.datasets.pose_files import pose_from_12
-from dbicp_ros.datasets.scan import ScanSequence
+from dbicp_ros.readers.files import read_stamps, sorted_frames
+from dbicp_ros.readers.ground_truth import attach_per_scan_poses
+from dbicp_ros.readers.pcd import read_pcd
+from dbicp_ros.readers.pose_files import pose_from_12
+from dbicp_ros.readers.scan import ScanSequence
 
 NUSCENES_KEYFRAME_RATE_HZ = 2.0
 

@@ -3,7 +3,7 @@
 Scans come from one sensor_msgs/PointCloud2 topic, decoded by dbicp_ros.pointcloud2;
 ground truth, optionally, from a nav_msgs/Odometry, geometry_msgs/PoseStamped or
 geometry_msgs/PoseWithCovarianceStamped topic, interpolated to the scan stamps (linear in
-translation, slerp in rotation) by dbicp_ros.datasets.ground_truth.
+translation, slerp in rotation) by dbicp_ros.readers.ground_truth.
 
 Types: rosbag2 messages are read with the definitions stored in the bag, or with the ROS 2
 Jazzy typestore when the bag stores none (old bags); ROS 1 messages with the bag's own
@@ -33,10 +33,10 @@ from pathlib import Path
 import numpy as np
 
 from dbicp_ros import pointcloud2
-from dbicp_ros.datasets.ground_truth import (OUT_OF_RANGE_POLICIES, attach_stamped_poses,
+from dbicp_ros.readers.ground_truth import (OUT_OF_RANGE_POLICIES, attach_stamped_poses,
                                              check_transform)
-from dbicp_ros.datasets.pose_files import pose_from_quaternion
-from dbicp_ros.datasets.scan import ScanSequence
+from dbicp_ros.readers.pose_files import pose_from_quaternion
+from dbicp_ros.readers.scan import ScanSequence
 
 LOGGER = logging.getLogger(__name__)
 

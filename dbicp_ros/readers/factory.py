@@ -4,11 +4,11 @@ from __future__ import annotations
 import inspect
 from pathlib import Path
 
-from dbicp_ros.datasets.ground_truth import attach_pose_file
-from dbicp_ros.datasets.kitti import KittiSequence, is_kitti_sequence
-from dbicp_ros.datasets.pcd_folder import PcdFolderSequence, cloud_folder
-from dbicp_ros.datasets.rosbag import RosbagSequence, is_bag
-from dbicp_ros.datasets.scan import ScanSequence
+from dbicp_ros.readers.ground_truth import attach_pose_file
+from dbicp_ros.readers.kitti import KittiSequence, is_kitti_sequence
+from dbicp_ros.readers.pcd_folder import PcdFolderSequence, cloud_folder
+from dbicp_ros.readers.rosbag import RosbagSequence, is_bag
+from dbicp_ros.readers.scan import ScanSequence
 
 READERS: dict[str, type[ScanSequence]] = {
     "kitti": KittiSequence,

@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from dbicp_ros.datasets.interpolation import interpolate_poses, sorted_stamped_poses
-from dbicp_ros.datasets.pose_files import read_kitti_poses, read_tum_poses
-from dbicp_ros.datasets.scan import ScanSequence
+from dbicp_ros.readers.interpolation import interpolate_poses, sorted_stamped_poses
+from dbicp_ros.readers.pose_files import read_kitti_poses, read_tum_poses
+from dbicp_ros.readers.scan import ScanSequence
 
 LOGGER = logging.getLogger(__name__)
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from dbicp_ros import se3
-from dbicp_ros.datasets import (KittiSequence, PcdFolderSequence, RosbagSequence,
+from dbicp_ros.readers import (KittiSequence, PcdFolderSequence, RosbagSequence,
                                 detect_layout, interpolate_poses, open_sequence, read_kitti_poses,
                                 read_pcd, read_tum_poses, relative_motion, write_kitti_poses,
                                 write_tum_poses)
