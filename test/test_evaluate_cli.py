@@ -14,19 +14,13 @@ from dbicp_ros import cli
 from dbicp_ros.dataset import BuildSettings, SimulatedSource, build_dataset, load_dataset, make_strategy
 from dbicp_ros.evaluation.metrics import evaluate, fit_constant_covariance, trajectory_mahalanobis
 from dbicp_ros.model import build_model, export_model, load_model, mc_dropout_predict
-from dbicp_ros.model.network import FlowEmbeddingSpec, NetworkConfig, SetConvSpec, UpConvSpec
 from dbicp_ros.registration import ICPConfig
+
+import tiny_network
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
 
-TINY = NetworkConfig(
-    name="tiny",
-    set_convs=(SetConvSpec(2.0, 0.5, 8, (8, 16)), SetConvSpec(4.0, 0.5, 8, (16, 16)),
-               SetConvSpec(8.0, 0.5, 8, (16,)), SetConvSpec(16.0, 0.5, 4, (32,))),
-    flow_embedding=FlowEmbeddingSpec(8, 4.0, (16, 16)),
-    upconvs=(UpConvSpec(9.6, 4, (), (16,)), UpConvSpec(4.8, 4, (16,), (16,))),
-    feature_propagation=(), regression_mlp=(16,), head_point_mlp=(16,), head_fc=(16,),
-    dropout_p=0.2, dropout_start="regression", min_points=16, max_points=1024)
+TINY = tiny_network.TINY
 ICP = ICPConfig(num_samples=256)
 MC = 3
 ALL_METHODS = ("hessian", "censi", "constant-fit", "model", "model-aleatoric", "model-mean-corrected")

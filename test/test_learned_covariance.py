@@ -21,10 +21,11 @@ from dbicp_ros import se3
 from dbicp_ros.covariance.estimators import (models_directory, make_covariance_estimator,
                                              resolve_covariance_source, resolve_model_path)
 from dbicp_ros.model import build_model, combine_mc_samples, export_model, load_model, sha256_file
-from dbicp_ros.model.network import FlowEmbeddingSpec, NetworkConfig, SetConvSpec, UpConvSpec
 from dbicp_ros.odometry import DROP_COVARIANCE_INVALID, LidarOdometry
 from dbicp_ros.registration import ICPConfig, prepare_scan, register
 from dbicp_ros.ros_conversions import transform_from_xyz_rpy
+
+import tiny_network
 from structured_scene import pose, scan_from_pose, structured_scene
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
@@ -36,14 +37,7 @@ ICP = ICPConfig()
 MC_SAMPLES = 5
 # A tiny network of the paper's topology (set convs, flow embedding, upconvs, head; dropout
 # from the regression layer on) that takes the node's 2048-point clouds.
-TINY = NetworkConfig(
-    name="tiny",
-    set_convs=(SetConvSpec(2.0, 0.25, 8, (8, 16), grouping="partition"), SetConvSpec(4.0, 0.5, 8, (16, 16)),
-               SetConvSpec(8.0, 0.5, 8, (16,)), SetConvSpec(16.0, 0.5, 4, (32,))),
-    flow_embedding=FlowEmbeddingSpec(8, 4.0, (16, 16)),
-    upconvs=(UpConvSpec(9.6, 4, (), (16,)), UpConvSpec(4.8, 4, (16,), (16,))),
-    feature_propagation=(), regression_mlp=(16,), head_point_mlp=(16,), head_fc=(16,),
-    dropout_p=0.2, dropout_start="regression", min_points=16, max_points=4096)
+TINY = tiny_network.TINY_2048
 
 
 def export_tiny(folder: Path, name: str = "tiny", icp_config=ICP, weight_seed: int = 0,

@@ -20,23 +20,11 @@ from dbicp_ros.model.network import (PAPER_CONFIG, REALTIME_CONFIG, FlowEmbeddin
                                      NetworkConfig, SetConvSpec, UpConvSpec, build_model,
                                      network_config)
 
+import tiny_network
+
 warnings.filterwarnings("ignore", message=".*torch.jit.*deprecated.*")
 
-TINY = NetworkConfig(
-    name="tiny",
-    set_convs=(SetConvSpec(2.0, 0.5, 8, (8, 16)), SetConvSpec(4.0, 0.5, 8, (16, 16)),
-               SetConvSpec(8.0, 0.5, 8, (16,)), SetConvSpec(16.0, 0.5, 4, (32,))),
-    flow_embedding=FlowEmbeddingSpec(8, 4.0, (16, 16)),
-    upconvs=(UpConvSpec(9.6, 4, (), (16,)), UpConvSpec(4.8, 4, (16,), (16,))),
-    feature_propagation=(),
-    regression_mlp=(16,),
-    head_point_mlp=(16,),
-    head_fc=(16,),
-    dropout_p=0.2,
-    dropout_start="sa1",
-    min_points=16,
-    max_points=1024,
-)
+TINY = tiny_network.TINY.replace(dropout_start="sa1")
 # Every optional path: partition grouping, three upconvs, feature propagation, head
 # reading features, a late dropout start.
 TINY_FULL = TINY.replace(

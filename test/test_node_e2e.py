@@ -360,16 +360,9 @@ def tiny_model(tmp_path_factory) -> Path:
     import torch
 
     from dbicp_ros.model import build_model, export_model
-    from dbicp_ros.model.network import FlowEmbeddingSpec, NetworkConfig, SetConvSpec, UpConvSpec
+    import tiny_network
 
-    config = NetworkConfig(
-        name="tiny",
-        set_convs=(SetConvSpec(2.0, 0.25, 8, (8, 16), grouping="partition"), SetConvSpec(4.0, 0.5, 8, (16, 16)),
-                   SetConvSpec(8.0, 0.5, 8, (16,)), SetConvSpec(16.0, 0.5, 4, (32,))),
-        flow_embedding=FlowEmbeddingSpec(8, 4.0, (16, 16)),
-        upconvs=(UpConvSpec(9.6, 4, (), (16,)), UpConvSpec(4.8, 4, (16,), (16,))),
-        feature_propagation=(), regression_mlp=(16,), head_point_mlp=(16,), head_fc=(16,),
-        dropout_p=0.2, dropout_start="regression", min_points=16, max_points=4096)
+    config = tiny_network.TINY_2048
     folder = tmp_path_factory.mktemp("models")
     torch.manual_seed(0)
     return export_model(build_model(config), folder / "tiny.pt", icp_config=ICPConfig.from_yaml(CONFIG),

@@ -18,23 +18,17 @@ from dbicp_ros.dataset import BuildSettings, SimulatedSource, build_dataset, loa
 from dbicp_ros.dataset.shards import file_sha256
 from dbicp_ros.evaluation.metrics import evaluate
 from dbicp_ros.model import build_model, load_model, sha256_file
-from dbicp_ros.model.network import FlowEmbeddingSpec, NetworkConfig, SetConvSpec, UpConvSpec
 from dbicp_ros.registration import ICPConfig
 from dbicp_ros.training.checkpoint import load_checkpoint
 from dbicp_ros.training.predict import mc_predictions
 from dbicp_ros.training.weights import load_network
 
+import tiny_network
+
 pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
 
 NUM_POINTS = 256
-TINY = NetworkConfig(
-    name="tiny",
-    set_convs=(SetConvSpec(2.0, 0.5, 8, (8, 16)), SetConvSpec(4.0, 0.5, 8, (16, 16)),
-               SetConvSpec(8.0, 0.5, 8, (16,)), SetConvSpec(16.0, 0.5, 4, (32,))),
-    flow_embedding=FlowEmbeddingSpec(8, 4.0, (16, 16)),
-    upconvs=(UpConvSpec(9.6, 4, (), (16,)), UpConvSpec(4.8, 4, (16,), (16,))),
-    feature_propagation=(), regression_mlp=(16,), head_point_mlp=(16,), head_fc=(16,),
-    dropout_p=0.1, dropout_start="regression", min_points=16, max_points=1024)
+TINY = tiny_network.TINY.replace(dropout_p=0.1)
 VAL_MC = 3
 
 
