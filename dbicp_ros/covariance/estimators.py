@@ -62,20 +62,26 @@ class CovarianceEstimate:
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
-def ensure_spd(cov: np.ndarray, what: str = "covariance") -> np.ndarray:
-    """`cov` as a symmetric (6,6) float64 matrix, or ValueError if it is not finite,
-    not symmetric up to round-off, or not positive definite (Cholesky fails)."""
+def _symmetric_6x6(cov: np.ndarray, what: str) -> tuple[np.ndarray, float]:
+    """(`cov` symmetrised as float64, its largest absolute entry), or ValueError if it is
+    not 6x6, not finite, or not symmetric up to round-off."""
     cov = np.asarray(cov, dtype=float)
     if cov.shape != (6, 6):
         raise ValueError(f"{what} must be 6x6, got shape {cov.shape}")
     if not np.isfinite(cov).all():
         raise ValueError(f"{what} has non-finite entries")
     scale = float(np.max(np.abs(cov)))
+    if float(np.max(np.abs(cov - cov.T))) > _SYMMETRY_RTOL * max(scale, np.finfo(float).tiny):
+        raise ValueError(f"{what} is not symmetric (max |C - C^T| = {np.max(np.abs(cov - cov.T)):.3g})")
+    return 0.5 * (cov + cov.T), scale
+
+
+def ensure_spd(cov: np.ndarray, what: str = "covariance") -> np.ndarray:
+    """`cov` as a symmetric (6,6) float64 matrix, or ValueError if it is not finite,
+    not symmetric up to round-off, or not positive definite (Cholesky fails)."""
+    cov, scale = _symmetric_6x6(cov, what)
     if scale == 0.0:
         raise ValueError(f"{what} is zero")
-    if float(np.max(np.abs(cov - cov.T))) > _SYMMETRY_RTOL * scale:
-        raise ValueError(f"{what} is not symmetric (max |C - C^T| = {np.max(np.abs(cov - cov.T)):.3g})")
-    cov = 0.5 * (cov + cov.T)
     try:
         np.linalg.cholesky(cov)
     except np.linalg.LinAlgError:
@@ -88,15 +94,7 @@ def ensure_psd(cov: np.ndarray, what: str = "covariance") -> np.ndarray:
     """`cov` as a symmetric (6,6) float64 matrix that may be singular (an epistemic part
     from few samples, zero for one), or ValueError if it is not finite, not symmetric up to
     round-off, or has an eigenvalue below -1e-9 times its largest entry."""
-    cov = np.asarray(cov, dtype=float)
-    if cov.shape != (6, 6):
-        raise ValueError(f"{what} must be 6x6, got shape {cov.shape}")
-    if not np.isfinite(cov).all():
-        raise ValueError(f"{what} has non-finite entries")
-    scale = float(np.max(np.abs(cov)))
-    if float(np.max(np.abs(cov - cov.T))) > _SYMMETRY_RTOL * max(scale, np.finfo(float).tiny):
-        raise ValueError(f"{what} is not symmetric (max |C - C^T| = {np.max(np.abs(cov - cov.T)):.3g})")
-    cov = 0.5 * (cov + cov.T)
+    cov, scale = _symmetric_6x6(cov, what)
     if scale > 0.0 and float(np.linalg.eigvalsh(cov)[0]) < -1e-9 * scale:
         raise ValueError(f"{what} is not positive semi-definite (eigenvalues "
                          f"{np.linalg.eigvalsh(cov).tolist()})")
