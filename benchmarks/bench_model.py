@@ -12,6 +12,10 @@ too: the cores are shared, and a busy neighbour inflates the numbers.
     .venv/bin/python benchmarks/bench_model.py --configs realtime --repeats 50
     .venv/bin/python benchmarks/bench_model.py --configs realtime \
         --override '{"dropout_start": "sa4"}'        # what moving the dropout start costs
+    .venv/bin/python benchmarks/bench_model.py --model models/realtime.pt   # the shipped file
+
+--model times exported model files (verified against their manifest, as the node loads
+them) instead of freshly built configs.
 """
 from __future__ import annotations
 
@@ -77,6 +81,8 @@ def main(argv=None) -> int:
     parser.add_argument("--override", type=json.loads, default={},
                         help="JSON dict of NetworkConfig fields applied to every config")
     parser.add_argument("--eager", action="store_true", help="time the eager module, not TorchScript")
+    parser.add_argument("--model", nargs="+", default=None, metavar="PT",
+                        help="exported model files to time instead of --configs")
     args = parser.parse_args(argv)
 
     torch.set_num_threads(args.threads)
@@ -86,7 +92,17 @@ def main(argv=None) -> int:
     report = {"torch": torch.__version__, "threads": torch.get_num_threads(),
               "num_points": int(pair[0].shape[0]), "scripted": not args.eager,
               "loadavg_before": [round(v, 2) for v in os.getloadavg()], "configs": {}}
-    for name in args.configs:
+    for path in args.model or []:
+        from dbicp_ros.model import load_model
+
+        module, metadata = load_model(path)
+        entry = {"file": str(path), "sha256": metadata["model_sha256"], "config": metadata["config_name"],
+                 "parameters": metadata["num_parameters"], "dropout_start": metadata["dropout"]["start"],
+                 "dropout_p": metadata["dropout"]["p"]}
+        for n in args.samples:
+            entry[f"N={n}"] = time_forward(module, pair, n, args.repeats, warmup=5)
+        report["configs"][str(path)] = entry
+    for name in [] if args.model else args.configs:
         config = network_config(name).replace(**args.override) if args.override else network_config(name)
         model = build_model(config).eval()
         module = model if args.eager else torch.jit.script(model)

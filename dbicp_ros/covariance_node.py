@@ -229,7 +229,8 @@ def resolve_node_estimator(settings: NodeSettings) -> ResolvedCovariance:
         "constant": {"std": settings.constant_covariance_std},
         "model": {"model_path": settings.model_path, "icp_config": settings.icp_config,
                   "mc_samples": settings.mc_samples, "seed": settings.icp_config.seed,
-                  "num_threads": settings.model_threads},
+                  "num_threads": settings.model_threads,
+                  "mean_correction": settings.model_mean_correction},
     }[source]
     return ResolvedCovariance(source, reason, make_covariance_estimator(source, **params))
 

@@ -14,10 +14,12 @@ Per scan i+1 (the reading) against scan i (the reference), see `LidarOdometry.pr
 - Mean correction (optional, `mean_correction=True`, beyond the paper; needs an estimator
   that predicts the mean of xi, the learned model): since `T = T_hat exp(xi)`, the
   estimate `T_hat exp(E[xi])` replaces `T_hat` before everything below
-  (`mean_corrected_transform`). Its covariance is kept the same combined covariance:
-  the error about the corrected estimate is `log(exp(-m) exp(xi)) = J_r(m) (xi - m) +
-  O(|xi - m|^2)` for the mean m, and J_r(m) = I + O(|m|) with |m| of a few centimetres and
-  hundredths of a degree, so `cov(mu) + mean(Sigma)` is used unchanged. The corrected
+  (`mean_corrected_transform`). Its covariance is the estimator's covariance of the
+  residual xi - m (the model's mean-corrected calibration: build the estimator with
+  mean_correction=True too, which is checked here): the error about the corrected
+  estimate is `log(exp(-m) exp(xi)) = J_r(m) (xi - m) + O(|xi - m|^2)` for the mean m,
+  and J_r(m) = I + O(|m|) with |m| of a few centimetres and hundredths of a degree, so no
+  Jacobian is applied. The corrected
   motion is also what the constant-velocity guess of the next scan extrapolates.
 - The base-frame motion is `T_rel_base = T_bs T_hat T_bs^-1`; since
   `T_bs T_hat exp(xi) T_bs^-1 = T_rel_base exp(Ad(T_bs) xi)`, its covariance is
@@ -168,6 +170,11 @@ class LidarOdometry:
             raise ValueError("mean_correction needs a covariance estimator that predicts the mean of xi "
                              f"(the learned model); {getattr(covariance_estimator, 'source', 'this one')} "
                              "does not")
+        learned = getattr(covariance_estimator, "learned", None)
+        if learned is not None and bool(mean_correction) != bool(getattr(learned, "mean_correction", False)):
+            raise ValueError(f"mean_correction is {'on' if mean_correction else 'off'} here but "
+                             f"{'off' if mean_correction else 'on'} in the model estimator, whose "
+                             "covariance calibration must match it; pass the same mean_correction to both")
         self.config = icp_config
         self.estimate_covariance = covariance_estimator
         self.T_base_sensor = T_base_sensor

@@ -122,6 +122,23 @@ def test_table_has_every_method_and_json_matches_metrics(files, direct, capsys):
     assert result["model"]["mc_samples"] == MC and result["model"]["kind"] == "exported"
 
 
+def test_epistemic_ratio_of_an_environment(files, direct, capsys):
+    code, result = run_evaluate(files, "--model", str(files["model"]), "--mc-samples", str(MC),
+                                "--ood-environment", "corridor", json_name="ratio.json")
+    assert code == 0
+    assert "epistemic ratio, corridor over the mean of street" in capsys.readouterr().out
+    ratio = result["model"]["epistemic_ratio"]
+    for name, block in (("translation", slice(0, 3)), ("rotation", slice(3, 6))):
+        traces = np.trace(direct["cov_epistemic"][:, block, block], axis1=1, axis2=2)
+        expected = traces[direct["environment"] == "corridor"].mean() / traces[direct["environment"] == "street"].mean()
+        assert ratio[name] == pytest.approx(expected, rel=1e-9)
+    assert ratio["reference_environments"] == ["street"]
+    assert run_evaluate(files, "--model", str(files["model"]), "--mc-samples", str(MC),
+                        "--ood-environment", "desert", json_name="bad.json")[0] == 2
+    assert "desert" in capsys.readouterr().err
+    assert run_evaluate(files, "--ood-environment", "corridor", json_name="bad.json")[0] == 2
+
+
 def test_analytic_methods_by_default_and_trajectories(files, direct, capsys):
     code, result = run_evaluate(files, "--trajectories")
     assert code == 0

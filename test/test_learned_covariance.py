@@ -40,11 +40,15 @@ MC_SAMPLES = 5
 TINY = tiny_network.TINY_2048
 
 
+CALIBRATION = (1.4,) * 3 + (0.9,) * 3
+CALIBRATION_MEAN_CORRECTED = (1.1,) * 3 + (0.8,) * 3
+
+
 def export_tiny(folder: Path, name: str = "tiny", icp_config=ICP, weight_seed: int = 0,
-                non_finite: bool = False) -> Path:
+                non_finite: bool = False, config=TINY) -> Path:
     """A freshly initialised tiny network exported to folder/NAME.pt with the manifest."""
     torch.manual_seed(weight_seed)
-    model = build_model(TINY)
+    model = build_model(config)
     if non_finite:
         with torch.no_grad():
             for parameter in model.head.parameters():
@@ -69,7 +73,10 @@ def models(tmp_path_factory) -> dict[str, Path]:
             "other_icp": export_tiny(folder, "other_icp", ICPConfig(num_samples=1024, max_iterations=30)),
             "no_icp": export_tiny(folder, "no_icp", icp_config=None),
             "5000_points": export_tiny(folder, "5000_points", ICPConfig(num_samples=5000)),
-            "nan": export_tiny(folder, "nan", non_finite=True)}
+            "nan": export_tiny(folder, "nan", non_finite=True),
+            "calibrated": export_tiny(folder, "calibrated", config=TINY.replace(
+                calibration_std_scale=CALIBRATION,
+                calibration_std_scale_mean_corrected=CALIBRATION_MEAN_CORRECTED))}
 
 
 @pytest.fixture(scope="module")
@@ -283,7 +290,7 @@ def test_node_resolution_of_the_covariance_source(models, tmp_path):
 
 def test_mean_correction_moves_the_relative_motion_by_exp_of_the_mean(models, scans):
     plain = LidarOdometry(ICP, model_estimator(models["tiny"], seed=5), T_BASE_SENSOR)
-    corrected = LidarOdometry(ICP, model_estimator(models["tiny"], seed=5), T_BASE_SENSOR,
+    corrected = LidarOdometry(ICP, model_estimator(models["tiny"], seed=5, mean_correction=True), T_BASE_SENSOR,
                               mean_correction=True)
     for odometry in (plain, corrected):
         assert odometry.process(scans[0], 0.0) is None
@@ -297,9 +304,28 @@ def test_mean_correction_moves_the_relative_motion_by_exp_of_the_mean(models, sc
     np.testing.assert_allclose(on.T_rel_base, T_BASE_SENSOR @ on.T_rel_sensor @ se3.inverse(T_BASE_SENSOR),
                                rtol=0, atol=1e-14)
     np.testing.assert_allclose(on.T_odom_base, on.T_rel_base, rtol=0, atol=1e-14)
-    # The covariance about the corrected estimate is the same combined covariance.
+    # The covariance about the corrected estimate is the same combined covariance (this
+    # model is uncalibrated: its mean-corrected calibration is ones).
     np.testing.assert_array_equal(on.cov_rel_sensor, on.covariance.cov)
     np.testing.assert_array_equal(on.cov_rel_sensor, off.cov_rel_sensor)
 
     with pytest.raises(ValueError, match="mean_correction needs"):
         LidarOdometry(ICP, make_covariance_estimator("hessian"), mean_correction=True)
+    for odometry_flag in (True, False):  # the estimator's calibration must match
+        with pytest.raises(ValueError, match="calibration must match"):
+            LidarOdometry(ICP, model_estimator(models["tiny"], mean_correction=not odometry_flag),
+                          mean_correction=odometry_flag)
+
+
+def test_mean_correction_uses_the_calibration_fitted_for_the_residual(models, result):
+    """A calibrated model: the estimate is the combination times s s^T; with mean correction
+    on, the parts are rescaled to the mean-corrected calibration (r = s_mc / s)."""
+    uncalibrated = model_estimator(models["tiny"], seed=5)(result)
+    off = model_estimator(models["calibrated"], seed=5)(result)
+    on = model_estimator(models["calibrated"], seed=5, mean_correction=True)(result)
+    s, s_mc = np.array(CALIBRATION), np.array(CALIBRATION_MEAN_CORRECTED)
+    np.testing.assert_allclose(off.cov_aleatoric, uncalibrated.cov_aleatoric * np.outer(s, s), rtol=1e-12)
+    np.testing.assert_allclose(off.cov_epistemic, uncalibrated.cov_epistemic * np.outer(s, s), rtol=1e-12, atol=1e-300)
+    np.testing.assert_array_equal(on.mean, off.mean)
+    np.testing.assert_allclose(on.cov, uncalibrated.cov * np.outer(s_mc, s_mc), rtol=1e-12)
+    np.testing.assert_allclose(on.cov, on.cov_aleatoric + on.cov_epistemic, rtol=1e-15)

@@ -426,3 +426,39 @@ def test_tiny_model_learns_input_dependent_covariance():
     assert final < best_constant - 2.0
     variance_ratio = np.exp(log_d[which == 1].mean().item() - log_d[which == 0].mean().item())
     assert variance_ratio > 10.0  # the truth is 100
+
+
+def test_calibration_scales_both_covariance_parts_in_the_exported_module(tmp_path):
+    """forward multiplies both parts by s s^T and leaves the mean alone; the exported module
+    and the eager rebuild keep the calibration; mean_corrected_rescale is the ratio."""
+    scale = (1.5, 1.5, 1.5, 0.8, 0.8, 0.8)
+    scale_mean_corrected = (1.2, 1.2, 1.2, 0.9, 0.9, 0.9)
+    plain = build_model(TINY_FULL).eval()
+    calibrated = build_model(TINY_FULL.replace(calibration_std_scale=scale,
+                                               calibration_std_scale_mean_corrected=scale_mean_corrected)).eval()
+    calibrated.load_state_dict(plain.state_dict())
+    pair = make_pair()
+    outer = torch.tensor(scale, dtype=torch.float64).outer(torch.tensor(scale, dtype=torch.float64))
+    mean_a, aleatoric_a, epistemic_a = plain(*pair, 5, 3)
+    mean_b, aleatoric_b, epistemic_b = calibrated(*pair, 5, 3)
+    assert torch.equal(mean_a, mean_b)
+    torch.testing.assert_close(aleatoric_b, aleatoric_a * outer, rtol=1e-12, atol=0.0)
+    torch.testing.assert_close(epistemic_b, epistemic_a * outer, rtol=1e-12, atol=0.0)
+    np.testing.assert_allclose(calibrated.mean_corrected_rescale().numpy(),
+                               np.array(scale_mean_corrected) / np.array(scale))
+    np.testing.assert_array_equal(plain.mean_corrected_rescale().numpy(), np.ones(6))
+    record = export_model(calibrated, tmp_path / "calibrated.pt", manifest_path=tmp_path / "manifest.json")
+    assert record.metadata["output"]["calibration_std_scale"] == list(scale)
+    module, _ = load_model(record.model_path)
+    for x, y in zip(module(*pair, 5, 3), calibrated(*pair, 5, 3)):
+        assert torch.equal(x, y)
+    torch.testing.assert_close(module.mean_corrected_rescale(), calibrated.mean_corrected_rescale())
+    eager, _ = load_eager_model(record.model_path)
+    for x, y in zip(eager.eval()(*pair, 5, 3), calibrated(*pair, 5, 3)):
+        assert torch.equal(x, y)
+
+
+@pytest.mark.parametrize("bad", [(1.0,) * 5, (1.0,) * 5 + (0.0,), (1.0,) * 5 + (float("nan"),)])
+def test_calibration_factors_must_be_six_positive_numbers(bad):
+    with pytest.raises(ValueError, match="calibration_std_scale"):
+        TINY.replace(calibration_std_scale=bad)

@@ -293,3 +293,54 @@ def test_resume_follows_the_data_content_not_its_folder(files, reference_run, tm
     assert cli.main(train_args(moved, run, "--resume", epochs=4)) == 0
     other = dict(files, train=files["val"])
     assert cli.main(train_args(other, run, "--resume", epochs=5)) == 2
+
+
+def test_export_calibrated_on_validation_data(files, reference_run, capsys):
+    """--calibrate-on: the factors are fit_block_std_scale of the uncalibrated MC-dropout
+    prediction on that data (recomputed here), the exported module applies them, the fit
+    lowers the NLL on its own data, `dbicp evaluate` scores the mean-corrected row with the
+    mean-corrected factors, and fine-tuning from it starts uncalibrated."""
+    from dbicp_ros.evaluation.calibration import apply_std_scale, fit_block_std_scale
+
+    out = files["root"] / "models" / "calibrated.pt"
+    assert cli.main(["export", "--checkpoint", str(reference_run / "best.pt"), "--out", str(out),
+                     "--calibrate-on", str(files["val"]), "--calibration-mc-samples", "4",
+                     "--threads", "1"]) == 0
+    summary_printed = json.loads(capsys.readouterr().out)
+    module, metadata = load_model(out)
+    calibration = metadata["metrics"]["calibration"]
+    torch.set_num_threads(1)
+    val = load_dataset(files["val"]).arrays(["reading_points", "reference_points", "T_hat", "xi"])
+    raw = mc_predictions(load_network(reference_run / "best.pt").model, val["reading_points"],
+                         val["reference_points"], val["T_hat"], 4)
+    cov = raw["cov_aleatoric"] + raw["cov_epistemic"]
+    scale = fit_block_std_scale(val["xi"], cov)
+    scale_mean_corrected = fit_block_std_scale(val["xi"], cov, raw["mean_xi"])
+    np.testing.assert_allclose(calibration["std_scale"], scale, rtol=1e-9)
+    np.testing.assert_allclose(calibration["std_scale_mean_corrected"], scale_mean_corrected, rtol=1e-9)
+    assert summary_printed["calibration_std_scale"] == calibration["std_scale"]
+    assert metadata["network_config"]["calibration_std_scale"] == calibration["std_scale"]
+    assert calibration["data"]["num_pairs"] == len(val["xi"])
+    assert calibration["metrics_after"]["model"]["nll"] <= calibration["metrics_before"]["model"]["nll"]
+    # At the likelihood optimum the two stationarity conditions add up to mean D^2 = 6.
+    assert calibration["metrics_after"]["model"]["dm_full"] == pytest.approx(1.0, abs=1e-4)
+    calibrated = mc_predictions(module, val["reading_points"], val["reference_points"], val["T_hat"], 4)
+    np.testing.assert_allclose(calibrated["cov_aleatoric"], apply_std_scale(raw["cov_aleatoric"], scale), rtol=1e-9)
+    np.testing.assert_allclose(calibrated["mean_corrected_rescale"], scale_mean_corrected / scale, rtol=1e-9)
+    json_path = files["root"] / "eval-calibrated.json"
+    assert cli.main(["evaluate", "--data", str(files["val"]), "--model", str(out), "--mc-samples", "4",
+                     "--mean-corrected", "--threads", "1", "--no-progress", "--json", str(json_path)]) == 0
+    rows = json.loads(json_path.read_text())["methods"]
+    expected = evaluate(val["xi"], apply_std_scale(cov, scale_mean_corrected), mean=raw["mean_xi"])
+    assert rows["model-mean-corrected"]["nll"] == pytest.approx(expected["nll"], rel=1e-9)
+    assert rows["model"]["nll"] == pytest.approx(evaluate(val["xi"], apply_std_scale(cov, scale))["nll"], rel=1e-9)
+    tuned = files["root"] / "finetune-calibrated"
+    args = train_args(files, tuned, "--init-from", str(out), "--max-minutes", "0")
+    args.remove("--config")
+    args.remove(str(files["config"]))
+    assert cli.main(args) == 3
+    assert list(load_checkpoint(tuned / "last.pt")["network_config"]["calibration_std_scale"]) == [1.0] * 6
+    # Calibrating on data of other ICP settings, or an already calibrated network, is refused.
+    assert cli.main(["export", "--checkpoint", str(reference_run / "best.pt"), "--out",
+                     str(files["root"] / "models" / "bad.pt"), "--calibrate-on", str(files["other"])]) == 2
+    assert "ICP settings" in capsys.readouterr().err

@@ -8,8 +8,9 @@ Rows: hessian, censi, constant-fit (the best constant covariance fitted on this 
 itself) and, with --model, model (combined MC-dropout covariance), model-aleatoric and
 optionally model-mean-corrected; columns D_M t / r / full, 95% coverage, NNE t / r, NLL, n,
 every row from dbicp_ros.evaluation.metrics.evaluate (see dbicp_ros.training.report). Then
-the same per environment label, the model's aleatoric and epistemic mean traces, and with
---trajectories the trajectory D_M per method.
+the same per environment label, the model's aleatoric and epistemic mean traces (with
+--ood-environment LABEL also the epistemic ratio of that environment to the others, see
+report.epistemic_ratio), and with --trajectories the trajectory D_M per method.
 
 A model trained on data of other ICP settings than the data set's (ICPConfig, ignoring its
 `seed`) is refused (exit code 2): its covariances describe another ICP chain's errors.
@@ -51,6 +52,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         help="trajectory D_M per source over consecutive pairs of one guess index")
     parser.add_argument("--trajectory-guess", type=int, default=0, metavar="K",
                         help="guess index whose registrations form the trajectories")
+    parser.add_argument("--ood-environment", default=None, metavar="LABEL",
+                        help="environment the model never trained on: report its mean epistemic "
+                             "trace over the mean of the other environments' (the paper's Fig. 3 check)")
     parser.add_argument("--json", default=None, metavar="OUT", help="write every number as JSON")
     parser.add_argument("--allow-icp-mismatch", action="store_true",
                         help="evaluate a model trained with other ICP settings (warning only)")
@@ -113,6 +117,8 @@ def evaluate_dataset(args: argparse.Namespace) -> tuple[dict, str]:
         raise FileNotFoundError(f"--data {args.data}: no such data set folder")
     dataset = load_dataset(args.data)
     methods = resolve_methods(args.methods, args.model is not None, args.mean_corrected)
+    if args.ood_environment is not None and args.model is None:
+        raise ValueError("--ood-environment needs --model")
     warnings = []
     network = None
     if args.model is not None:
@@ -172,6 +178,12 @@ def evaluate_dataset(args: argparse.Namespace) -> tuple[dict, str]:
                    ("tr ep r rad2", "trace_epistemic_r"), ("ep share r", "epistemic_share_r"))
         lines += ["", report.format_table(parts, columns, row_label="environment",
                                           title=f"model covariance parts (mean traces, N = {args.mc_samples})")]
+        if args.ood_environment is not None:
+            ratio = report.epistemic_ratio(parts, args.ood_environment)
+            result["model"]["epistemic_ratio"] = ratio
+            lines += ["", f"epistemic ratio, {args.ood_environment} over the mean of "
+                          f"{', '.join(ratio['reference_environments'])}: translation "
+                          f"{ratio['translation']:.3g}, rotation {ratio['rotation']:.3g}"]
     if args.trajectories:
         trajectories = report.evaluate_trajectories(arrays, estimates, args.trajectory_guess)
         result["trajectories"] = trajectories

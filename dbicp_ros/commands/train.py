@@ -56,6 +56,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     model.add_argument("--weight-decay", type=float, default=0.0, help="AdamW weight decay")
     model.add_argument("--dropout", type=float, default=None, metavar="P",
                        help="dropout probability (None: the config's)")
+    model.add_argument("--dropout-start", default=None, metavar="STAGE",
+                       help="first stage with MC dropout (sa1, sa2, flow_embedding, sa3, sa4, up3, "
+                            "up2, up1, fp0, regression, head; None: the config's)")
     model.add_argument("--grad-clip", type=float, default=10.0, metavar="NORM",
                        help="clip the gradient norm (0: off)")
     model.add_argument("--seed", type=int, default=0, help="seed of weights, order and dropout masks")
@@ -100,7 +103,8 @@ def settings_from_args(args: argparse.Namespace):
     return TrainSettings(
         data=tuple(args.data), val=args.val, out=args.out, config=args.config, epochs=args.epochs,
         batch_size=args.batch_size, lr=args.lr, lr_decay=args.lr_decay,
-        weight_decay=args.weight_decay, dropout=args.dropout, grad_clip=args.grad_clip,
+        weight_decay=args.weight_decay, dropout=args.dropout, dropout_start=args.dropout_start,
+        grad_clip=args.grad_clip,
         seed=args.seed, init_from=args.init_from, resume=args.resume, max_minutes=args.max_minutes,
         checkpoint_minutes=args.checkpoint_minutes, val_mc_samples=args.val_mc_samples,
         val_max_pairs=args.val_max_pairs, best_metric=args.best_metric, device=args.device,

@@ -36,7 +36,7 @@ AUTO_FALLBACK = "hessian"            # what "auto" resolves to without a model f
 PACKAGE_NAME = "dbicp_ros"
 SOURCE_TREE_MODELS = Path(__file__).resolve().parents[2] / "models"
 
-_LEARNED_OPTIONS = ("mc_samples", "seed", "num_threads", "warmup")  # optional params of "model"
+_LEARNED_OPTIONS = ("mc_samples", "seed", "num_threads", "warmup", "mean_correction")  # optional params of "model"
 
 # Relative asymmetry max|C - C^T| / max|C| accepted (and symmetrised away) as round-off.
 _SYMMETRY_RTOL = 1e-8

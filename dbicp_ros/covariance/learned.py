@@ -17,6 +17,11 @@ covariances Sigma_1..N of xi, combined as in the paper by the model package
     cov_aleatoric  = 1/N sum Sigma_n                             (mean(Sigma_1..N))
     cov            = cov_epistemic + cov_aleatoric
 
+both parts multiplied inside the module by the calibration fitted at export (the model's
+`calibration_std_scale`, metadata output.calibration_std_scale). With `mean_correction` on
+(the caller corrects T_hat by the mean), both parts are rescaled by r r^T with
+r = `module.mean_corrected_rescale()`, the calibration fitted for the residual xi - mean.
+
 Checks when a model is loaded (each failure is a ValueError naming the file):
 - integrity: `dbicp_ros.model.load_model` compares the file's sha256 with its metadata and
   with `manifest.json` beside it, which must exist (`dbicp export` writes it);
@@ -85,6 +90,8 @@ class LearnedCovariance:
         num_threads: when given (>= 1), `torch.set_num_threads(num_threads)` for this
             process (one thread is the robust choice on a shared CPU).
         warmup: run WARMUP_PASSES passes on a synthetic pair now (see WARMUP_PASSES).
+        mean_correction: the caller corrects T_hat by the predicted mean, so return the
+            covariance of the residual xi - mean (its own calibration, see the module doc).
 
     Attributes: path, name (file stem), sha256, config_name, num_parameters, metadata,
     mc_samples, last_seed, module (the TorchScript module).
@@ -98,7 +105,7 @@ class LearnedCovariance:
     predicts_mean = True
 
     def __init__(self, model_path, icp_config: ICPConfig, mc_samples: int = 20, seed: int | None = 0,
-                 num_threads: int | None = None, warmup: bool = True):
+                 num_threads: int | None = None, warmup: bool = True, mean_correction: bool = False):
         if not isinstance(icp_config, ICPConfig):
             raise ValueError(f"icp_config must be an ICPConfig, got {type(icp_config).__name__}")
         if not _is_integer(mc_samples, minimum=1):
@@ -114,6 +121,10 @@ class LearnedCovariance:
         self.config_name = str(self.metadata.get("config_name"))
         self.num_parameters = self.metadata.get("num_parameters")
         self._check_compatible(icp_config)
+        self.mean_correction = bool(mean_correction)
+        self._rescale = np.ones(6)
+        if self.mean_correction:
+            self._rescale = self._mean_corrected_rescale()
         if num_threads is not None:
             torch.set_num_threads(int(num_threads))
         self.mc_samples = int(mc_samples)
@@ -141,15 +152,30 @@ class LearnedCovariance:
         except (torch.jit.Error, RuntimeError) as error:
             raise ValueError(f"model {self.path.name} failed on this pair: {_last_line(error)}") from None
         inference_ms = 1e3 * (time.perf_counter() - start)
-        return CovarianceEstimate(cov=prediction.cov_total, cov_aleatoric=prediction.cov_aleatoric,
-                                  cov_epistemic=prediction.cov_epistemic, mean=prediction.mean_xi,
+        outer = self._rescale[:, None] * self._rescale[None, :]
+        cov_aleatoric = prediction.cov_aleatoric * outer
+        cov_epistemic = prediction.cov_epistemic * outer
+        return CovarianceEstimate(cov=cov_aleatoric + cov_epistemic, cov_aleatoric=cov_aleatoric,
+                                  cov_epistemic=cov_epistemic, mean=prediction.mean_xi,
                                   timings_ms={"model_inference": inference_ms})
 
     def describe(self) -> dict[str, Any]:
         """What identifies this model and its use (for logs and diagnostics)."""
+        output = self.metadata.get("output") or {}
         return {"name": self.name, "path": str(self.path), "sha256": self.sha256,
                 "config": self.config_name, "num_parameters": self.num_parameters,
-                "mc_samples": self.mc_samples}
+                "mc_samples": self.mc_samples, "mean_correction": self.mean_correction,
+                "calibration_std_scale": output.get("calibration_std_scale")}
+
+    def _mean_corrected_rescale(self) -> np.ndarray:
+        """The module's mean_corrected_rescale() (ones for a module exported before it)."""
+        if not hasattr(self.module, "mean_corrected_rescale"):
+            return np.ones(6)
+        rescale = self.module.mean_corrected_rescale().double().cpu().numpy()
+        if rescale.shape != (6,) or not np.all(np.isfinite(rescale)) or np.any(rescale <= 0.0):
+            raise ValueError(f"model {self.path}: mean_corrected_rescale() returned {rescale}, "
+                             "not 6 positive factors")
+        return rescale
 
     def _check_compatible(self, icp_config: ICPConfig) -> None:
         model_icp = self.metadata.get("icp_config")

@@ -5,7 +5,8 @@ An export writes three things:
 - `<name>.pt`: the `torch.jit.script` module (eval mode). Its `forward(reading_points (N,3),
   reference_points (M,3), T_hat (4,4), num_samples=20, seed=-1)` returns `(mean_xi (6,),
   cov_aleatoric (6,6), cov_epistemic (6,6))` in metres and radians, dropout on (MC dropout),
-  all input and output scaling inside; `sample` and `predict_scaled` are exported too.
+  all input and output scaling and the covariance calibration inside; `sample`,
+  `predict_scaled` and `mean_corrected_rescale` are exported too.
 - `<name>.json`: the metadata (format version `METADATA_FORMAT_VERSION`): network config,
   input and output conventions and scaling, dropout, parameter count, versions, and what
   the caller supplies: ICP settings, initial-guess strategy, training data manifest,
@@ -124,7 +125,10 @@ def export_model(model: CovarianceNet, model_path, *, icp_config: Any = None,
             "xi_scale": list(config.xi_scale),
             "log_d_range_scaled": [config.log_d_min, config.log_d_max],
             "combination": "cov_epistemic = 1/N sum (mu_n - mean)(mu_n - mean)^T, "
-                           "cov_aleatoric = 1/N sum Sigma_n",
+                           "cov_aleatoric = 1/N sum Sigma_n, both times s s^T (s = calibration_std_scale)",
+            "calibration_std_scale": list(config.calibration_std_scale),
+            "calibration_std_scale_mean_corrected": list(config.calibration_std_scale_mean_corrected),
+            "mean_corrected": "cov of xi - mean_xi = forward's cov * r r^T, r = mean_corrected_rescale()",
         },
         "dropout": {"p": config.dropout_p, "start": config.dropout_start,
                     "stochastic_stages": list(STAGES[STAGES.index(config.dropout_start):])},
@@ -208,7 +212,10 @@ def load_eager_model(model_path, manifest_path=None) -> Tuple[CovarianceNet, dic
     from the metadata's config with the exported weights, and the metadata."""
     module, metadata = load_model(model_path, manifest_path)
     model = build_model(metadata["network_config"])
-    model.load_state_dict(module.state_dict())
+    # A scripted module's state dict also lists the non-persistent buffers (the calibration,
+    # which the rebuilt network takes from the metadata's config).
+    expected = model.state_dict().keys()
+    model.load_state_dict({key: value for key, value in module.state_dict().items() if key in expected})
     return model, metadata
 
 

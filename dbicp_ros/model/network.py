@@ -119,6 +119,12 @@ class NetworkConfig:
     xi_scale: per-component scale of xi (m, m, m, rad, rad, rad). log_d_min/log_d_max:
     bounds of the scaled log-variances. max_points: largest cloud accepted (size of the
     sampling permutation); min_points: smallest.
+    calibration_std_scale: per-component factors on the standard deviations of xi that
+    `forward` applies to both covariance parts (cov * s s^T), fitted after training on
+    validation data by `dbicp export --calibrate-on` (dbicp_ros/evaluation/calibration.py);
+    ones = uncalibrated. calibration_std_scale_mean_corrected: the same, fitted for the
+    covariance of the residual xi - mean_xi (a node with mean correction on). Neither
+    touches the weights or `predict_scaled`, so training never sees them.
     """
 
     name: str
@@ -140,6 +146,8 @@ class NetworkConfig:
     max_points: int = 16384
     min_points: int = 32
     sampling_seed: int = 0
+    calibration_std_scale: Tuple[float, ...] = (1.0,) * 6
+    calibration_std_scale_mean_corrected: Tuple[float, ...] = (1.0,) * 6
 
     def __post_init__(self):
         if len(self.set_convs) != 4:
@@ -156,6 +164,10 @@ class NetworkConfig:
             raise ValueError(f"xi_scale needs 6 positive entries, got {self.xi_scale}")
         if not self.log_d_max > self.log_d_min:
             raise ValueError("log_d_max must exceed log_d_min")
+        for name in ("calibration_std_scale", "calibration_std_scale_mean_corrected"):
+            value = getattr(self, name)
+            if len(value) != 6 or not all(math.isfinite(v) and v > 0.0 for v in value):
+                raise ValueError(f"{name} needs 6 positive finite entries, got {value}")
         for spec in self.set_convs:
             if not 0.0 < spec.ratio <= 1.0 or spec.radius <= 0.0 or spec.nsample < 1 or not spec.mlp:
                 raise ValueError(f"invalid set conv {spec}")
@@ -181,7 +193,8 @@ class NetworkConfig:
         d["flow_embedding"] = FlowEmbeddingSpec(fe["nsample"], fe["offset_scale"], tuple(fe["mlp"]))
         d["upconvs"] = tuple(UpConvSpec(u["radius"], u["nsample"], tuple(u["mlp"]), tuple(u["mlp2"]))
                              for u in d["upconvs"])
-        for key in ("feature_propagation", "regression_mlp", "head_point_mlp", "head_fc", "xi_scale"):
+        for key in ("feature_propagation", "regression_mlp", "head_point_mlp", "head_fc", "xi_scale",
+                    "calibration_std_scale", "calibration_std_scale_mean_corrected"):
             if key in d:
                 d[key] = tuple(d[key])
         return cls(**d)
@@ -268,9 +281,12 @@ class CovarianceNet(nn.Module):
     Methods (all TorchScript-exported):
       forward(reading (N,3), reference (M,3), T_hat (4,4), num_samples=20, seed=-1)
           -> (mean_xi (6,), cov_aleatoric (6,6), cov_epistemic (6,6)), metres and radians,
-          float64, the paper's MC-dropout combination of `num_samples` passes, no autograd.
+          float64, the paper's MC-dropout combination of `num_samples` passes times the
+          calibration (config.calibration_std_scale), no autograd.
+      mean_corrected_rescale() -> (6,) factors turning forward's covariances into those of
+          the mean-corrected residual.
       sample(reading, reference, T_hat, num_samples, seed=-1) -> (mu (S,6), cov (S,6,6))
-          the individual passes, physical units, float64.
+          the individual passes, physical units, float64, uncalibrated.
       predict_scaled(reading (B,N,3), reference (B,M,3), T_hat (B,4,4))
           -> (mu_scaled (B,6), l_lower (B,15), log_d (B,6)) one stochastic pass in scaled
           units, differentiable: what training fits with `gaussian_nll_ldl`.
@@ -308,6 +324,14 @@ class CovarianceNet(nn.Module):
         self.max_points = int(config.max_points)
 
         self.register_buffer("xi_scale", torch.tensor(config.xi_scale, dtype=torch.float32))
+        # From the config, not the state dict (persistent=False): checkpoints stay loadable
+        # whatever calibration the config carries.
+        self.register_buffer("calibration_std_scale",
+                             torch.tensor(config.calibration_std_scale, dtype=torch.float64),
+                             persistent=False)
+        self.register_buffer("calibration_std_scale_mean_corrected",
+                             torch.tensor(config.calibration_std_scale_mean_corrected, dtype=torch.float64),
+                             persistent=False)
         self.register_buffer("permutation", fixed_permutation(config.max_points, config.sampling_seed))
 
         part = [s.grouping == "partition" for s in config.set_convs]
@@ -343,10 +367,20 @@ class CovarianceNet(nn.Module):
     # ------------------------------------------------------------------ public methods
     def forward(self, reading_points: Tensor, reference_points: Tensor, T_hat: Tensor,
                 num_samples: int = 20, seed: int = -1) -> Tuple[Tensor, Tensor, Tensor]:
-        """MC-dropout prediction for one pair: (mean_xi, cov_aleatoric, cov_epistemic)."""
+        """MC-dropout prediction for one pair: (mean_xi, cov_aleatoric, cov_epistemic), both
+        covariances multiplied by s s^T with s = calibration_std_scale."""
         with torch.no_grad():
             mu, cov = self.sample(reading_points, reference_points, T_hat, num_samples, seed)
-            return combine_mc_samples(mu, cov)
+            mean_xi, cov_aleatoric, cov_epistemic = combine_mc_samples(mu, cov)
+            outer = self.calibration_std_scale.unsqueeze(1) * self.calibration_std_scale.unsqueeze(0)
+            return mean_xi, cov_aleatoric * outer, cov_epistemic * outer
+
+    @torch.jit.export
+    def mean_corrected_rescale(self) -> Tensor:
+        """(6,) float64 factors r with cov_mean_corrected = cov * r r^T for a `forward` output
+        `cov`: calibration_std_scale_mean_corrected / calibration_std_scale (ones when
+        uncalibrated). What a caller that corrects T_hat by mean_xi applies."""
+        return self.calibration_std_scale_mean_corrected / self.calibration_std_scale
 
     @torch.jit.export
     def sample(self, reading_points: Tensor, reference_points: Tensor, T_hat: Tensor,

@@ -11,7 +11,8 @@ Methods (covariances of xi = log(T_hat^-1 T_gt), metres and radians):
                           cov_aleatoric + cov_epistemic, zero mean (what the node publishes)
     model-aleatoric       its aleatoric part alone
     model-mean-corrected  the combined covariance of the residual xi - mean_xi (T_hat
-                          corrected by the predicted mean)
+                          corrected by the predicted mean), with the network's calibration
+                          for that residual (cov * r r^T, r = mean_corrected_rescale)
 
 The per-environment breakdown scores the same covariances on the registrations of each
 environment label (constant-fit stays the one constant fitted on the whole set).
@@ -64,8 +65,9 @@ def method_estimates(arrays: dict, methods, prediction: dict | None = None) -> d
         elif method == "model-aleatoric":
             estimates[method] = (prediction["cov_aleatoric"], None)
         else:
-            estimates[method] = (prediction["cov_aleatoric"] + prediction["cov_epistemic"],
-                                 prediction["mean_xi"])
+            rescale = np.asarray(prediction.get("mean_corrected_rescale", np.ones(6)), dtype=np.float64)
+            estimates[method] = ((prediction["cov_aleatoric"] + prediction["cov_epistemic"])
+                                 * (rescale[:, None] * rescale[None, :]), prediction["mean_xi"])
     return estimates
 
 
@@ -152,6 +154,25 @@ def evaluate_trajectories(arrays: dict, estimates: dict, guess: int = 0) -> dict
                         "steps": int(sum(len(x) for x in p["t"]))}
                for method, p in pooled.items()}
     return {"guess_index": int(guess), "chains": out_chains, "pooled": summary}
+
+
+def epistemic_ratio(parts: dict, environment: str) -> dict:
+    """The paper's Fig. 3 check: the mean epistemic trace on `environment` (one the model
+    never trained on) over the mean of the other environments' mean epistemic traces, for
+    translation and rotation; > 1 when the epistemic part grows out of distribution.
+
+    parts: {label: training.predict.covariance_parts_summary}, with "all" ignored.
+    ValueError when `environment` is missing or there is no other environment."""
+    labels = [label for label in parts if label != "all"]
+    if environment not in labels:
+        raise ValueError(f"environment {environment!r} is not in the data set (labels: {', '.join(labels)})")
+    others = [label for label in labels if label != environment]
+    if not others:
+        raise ValueError(f"the data set holds no environment besides {environment!r} to compare with")
+    out = {"environment": environment, "reference_environments": others}
+    for name, key in (("translation", "trace_epistemic_t"), ("rotation", "trace_epistemic_r")):
+        out[name] = float(parts[environment][key] / np.mean([parts[label][key] for label in others]))
+    return out
 
 
 def _rms(values: np.ndarray) -> float:

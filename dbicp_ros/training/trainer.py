@@ -51,7 +51,7 @@ from torch import nn
 import dbicp_ros
 from dbicp_ros.dataset import load_dataset
 from dbicp_ros.evaluation.metrics import evaluate
-from dbicp_ros.model import NetworkConfig, build_model, gaussian_nll_ldl, network_config
+from dbicp_ros.model import STAGES, NetworkConfig, build_model, gaussian_nll_ldl, network_config
 from dbicp_ros.training import distributed as dist_utils
 from dbicp_ros.training import runlog
 from dbicp_ros.training.checkpoint import BEST_NAME, LAST_NAME, load_checkpoint, save_checkpoint, utc_now
@@ -81,6 +81,8 @@ class TrainSettings:
     lr, lr_decay:   AdamW learning rate, multiplied by lr_decay after every epoch.
     weight_decay:   AdamW decoupled weight decay.
     dropout:        dropout probability replacing the config's (None: keep it).
+    dropout_start:  first stochastic stage (a name in STAGES) replacing the config's (None:
+                    keep it); dropout carries no weights, so a fine-tuning may move it.
     grad_clip:      clip the gradient norm to this (0: no clipping).
     seed:           seed of the initial weights, the epoch orders and the dropout masks.
     init_from:      checkpoint or exported model whose weights start the run (fine-tuning).
@@ -106,6 +108,7 @@ class TrainSettings:
     lr_decay: float = 1.0
     weight_decay: float = 0.0
     dropout: float | None = None
+    dropout_start: str | None = None
     grad_clip: float = 10.0
     seed: int = 0
     init_from: str | None = None
@@ -125,7 +128,7 @@ class TrainSettings:
     # Settings a --resume must not change (the rest may: epochs, budget, device, logging).
     # The data sets themselves are compared by content (shard sha256), not by folder, so a
     # run resumes on a rebuilt copy of its data elsewhere.
-    FIXED_ON_RESUME = ("batch_size", "lr", "lr_decay", "weight_decay", "dropout",
+    FIXED_ON_RESUME = ("batch_size", "lr", "lr_decay", "weight_decay", "dropout", "dropout_start",
                        "grad_clip", "seed", "init_from", "val_mc_samples", "val_max_pairs",
                        "best_metric", "exclude_environments")
 
@@ -159,6 +162,8 @@ class TrainSettings:
                 raise ValueError(f"{name} must be a non-negative number, got {value}")
         if self.dropout is not None and not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        if self.dropout_start is not None and self.dropout_start not in STAGES:
+            raise ValueError(f"dropout_start must be one of {', '.join(STAGES)}, got {self.dropout_start!r}")
         if self.max_minutes is not None and not self.max_minutes >= 0.0:
             raise ValueError(f"max_minutes must be >= 0, got {self.max_minutes}")
         if self.best_metric not in BEST_METRICS:
@@ -213,6 +218,21 @@ def resolve_config(spec: str | None) -> NetworkConfig:
         raise ValueError(f"{path}: not a NetworkConfig JSON file ({error})") from None
 
 
+# NetworkConfig fields that hold no weights: a fine-tuning may start from a network that
+# differs in them.
+WEIGHTLESS_FIELDS = ("dropout_p", "dropout_start", "calibration_std_scale",
+                     "calibration_std_scale_mean_corrected")
+
+
+def _with_dropout(config: NetworkConfig, settings: "TrainSettings") -> NetworkConfig:
+    """`config` with the dropout probability and start stage the settings override."""
+    if settings.dropout is not None:
+        config = config.replace(dropout_p=settings.dropout)
+    if settings.dropout_start is not None:
+        config = config.replace(dropout_start=settings.dropout_start)
+    return config
+
+
 def _without(config: dict, *keys: str) -> dict:
     return {key: value for key, value in json.loads(json.dumps(config)).items() if key not in keys}
 
@@ -250,8 +270,7 @@ def prepare_run(settings: TrainSettings, world_size: int = 1) -> RunPlan:
         config = NetworkConfig.from_dict(state["network_config"])
         if settings.config is not None:
             wanted = resolve_config(settings.config)
-            if settings.dropout is not None:
-                wanted = wanted.replace(dropout_p=settings.dropout)
+            wanted = _with_dropout(wanted, settings)
             if wanted.to_dict() != config.to_dict():
                 raise ValueError(f"--resume: --config {settings.config} is not the network of the run "
                                  f"in {run_dir} ({config.name})")
@@ -262,16 +281,18 @@ def prepare_run(settings: TrainSettings, world_size: int = 1) -> RunPlan:
     parent = None
     if settings.init_from is not None:
         parent = load_network(settings.init_from, eager=True)
-        config = NetworkConfig.from_dict(parent.network_config)
+        # A calibration belongs to one set of weights: fine-tuning starts uncalibrated
+        # (`dbicp export --calibrate-on` fits the new one).
+        config = NetworkConfig.from_dict(parent.network_config).replace(
+            calibration_std_scale=(1.0,) * 6, calibration_std_scale_mean_corrected=(1.0,) * 6)
         if settings.config is not None:
             wanted = resolve_config(settings.config)
-            if _without(wanted.to_dict(), "dropout_p") != _without(config.to_dict(), "dropout_p"):
+            if _without(wanted.to_dict(), *WEIGHTLESS_FIELDS) != _without(config.to_dict(), *WEIGHTLESS_FIELDS):
                 raise ValueError(f"--config {settings.config} is not the network of --init-from "
                                  f"{settings.init_from} ({config.name}); omit --config when fine-tuning")
     else:
         config = resolve_config(settings.config)
-    if settings.dropout is not None:
-        config = config.replace(dropout_p=settings.dropout)
+    config = _with_dropout(config, settings)
     return RunPlan(network_config=config, resume_state=None, parent=parent, icp_config=icp_config)
 
 
@@ -493,7 +514,8 @@ class _Run:
                                     pair_ids=mine, progress=self.main and self.settings.progress,
                                     description="validation")
         parts = dist_utils.gather_objects(context, (mine, prediction))
-        full = {key: np.empty((count,) + value.shape[1:]) for key, value in prediction.items()}
+        per_pair = ("mean_xi", "cov_aleatoric", "cov_epistemic")
+        full = {key: np.empty((count,) + prediction[key].shape[1:]) for key in per_pair}
         for rows, part in parts:
             for key in full:
                 full[key][rows] = part[key]

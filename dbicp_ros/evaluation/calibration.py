@@ -1,0 +1,85 @@
+"""Post-hoc calibration of predicted covariances: one factor for the translation block and
+one for the rotation block, fitted on validation data by maximum likelihood.
+
+A network trained by Gaussian NLL is calibrated on its training data but can be
+over-confident on worlds it never saw (the validation set's). Variance scaling (the
+regression analogue of temperature scaling) corrects that without touching the weights:
+
+    cov' = D cov D,   D = diag(s_t, s_t, s_t, s_r, s_r, s_r)
+
+with the two standard-deviation factors s_t, s_r chosen to minimise the mean Gaussian NLL of
+the validation residuals r = xi - mean (mean = 0 for the covariance about T_hat, which is
+what the node publishes by default). With q = r^T cov^-1 r split into its blocks
+q_tt + 2 q_tr + q_rr, the NLL of the scaled covariance is, up to a constant,
+
+    1/2 (q_tt / a + 2 q_tr / sqrt(a b) + q_rr / b) + 3/2 log a + 3/2 log b,   a = s_t^2, b = s_r^2
+
+a smooth function of (log a, log b) minimised numerically. One block at a time (no cross
+term) the optimum is a = mean(q_tt) / 3: the D_M of that block becomes exactly 1 on the
+fitting data. Units: covariances of xi = [rho; phi] in metres and radians; the factors have
+no unit.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import minimize
+
+# Calibration factors outside this range mean the covariances are not a scaled version of
+# the truth (wrong data set, broken model): refuse rather than ship them.
+MIN_STD_SCALE = 1e-2
+MAX_STD_SCALE = 1e2
+
+
+def _residual_quadratic_blocks(xi: np.ndarray, cov: np.ndarray, mean: np.ndarray | None):
+    xi = np.asarray(xi, dtype=np.float64)
+    cov = np.asarray(cov, dtype=np.float64)
+    if xi.ndim != 2 or xi.shape[1] != 6 or len(xi) < 1:
+        raise ValueError(f"xi must have shape (n, 6) with n >= 1, got {xi.shape}")
+    if cov.shape != (len(xi), 6, 6):
+        raise ValueError(f"cov must have shape ({len(xi)}, 6, 6), got {cov.shape}")
+    residual = xi if mean is None else xi - np.asarray(mean, dtype=np.float64)
+    if residual.shape != xi.shape:
+        raise ValueError(f"mean must have shape {xi.shape}, got {np.shape(mean)}")
+    if not (np.all(np.isfinite(residual)) and np.all(np.isfinite(cov))):
+        raise ValueError("xi, mean and cov must be finite")
+    try:
+        precision = np.linalg.inv(cov)
+    except np.linalg.LinAlgError:
+        raise ValueError("a covariance to calibrate is singular") from None
+    rt, rr = residual[:, :3], residual[:, 3:]
+    q_tt = np.einsum("ni,nij,nj->n", rt, precision[:, :3, :3], rt)
+    q_tr = np.einsum("ni,nij,nj->n", rt, precision[:, :3, 3:], rr)
+    q_rr = np.einsum("ni,nij,nj->n", rr, precision[:, 3:, 3:], rr)
+    return q_tt.mean(), q_tr.mean(), q_rr.mean()
+
+
+def fit_block_std_scale(xi: np.ndarray, cov: np.ndarray, mean: np.ndarray | None = None) -> np.ndarray:
+    """The (6,) standard-deviation factors [s_t]*3 + [s_r]*3 that minimise the mean Gaussian
+    NLL of `xi - mean` (n, 6) under `cov` (n, 6, 6) scaled as in the module docstring.
+
+    Raises ValueError on bad shapes, non-finite or singular input, or factors outside
+    [MIN_STD_SCALE, MAX_STD_SCALE]."""
+    q_tt, q_tr, q_rr = _residual_quadratic_blocks(xi, cov, mean)
+
+    def nll(log_ab: np.ndarray) -> float:
+        log_a, log_b = log_ab
+        return float(0.5 * (np.exp(-log_a) * q_tt + 2.0 * np.exp(-0.5 * (log_a + log_b)) * q_tr
+                            + np.exp(-log_b) * q_rr) + 1.5 * (log_a + log_b))
+
+    start = np.log([max(q_tt / 3.0, 1e-12), max(q_rr / 3.0, 1e-12)])
+    fit = minimize(nll, start, method="Nelder-Mead", options={"xatol": 1e-8, "fatol": 1e-12, "maxiter": 2000})
+    s_t, s_r = np.exp(0.5 * fit.x)
+    for name, value in (("translation", s_t), ("rotation", s_r)):
+        if not (np.isfinite(value) and MIN_STD_SCALE <= value <= MAX_STD_SCALE):
+            raise ValueError(f"the fitted {name} standard-deviation factor {value:.4g} lies outside "
+                             f"[{MIN_STD_SCALE}, {MAX_STD_SCALE}]: the covariances do not describe "
+                             "these errors (wrong data set or model?)")
+    return np.array([s_t] * 3 + [s_r] * 3)
+
+
+def apply_std_scale(cov: np.ndarray, std_scale) -> np.ndarray:
+    """cov (.., 6, 6) multiplied by s s^T (s: (6,) standard-deviation factors)."""
+    s = np.asarray(std_scale, dtype=np.float64)
+    if s.shape != (6,) or not np.all(np.isfinite(s)) or np.any(s <= 0.0):
+        raise ValueError(f"std_scale must be 6 positive finite numbers, got {std_scale}")
+    return np.asarray(cov, dtype=np.float64) * (s[:, None] * s[None, :])

@@ -1,0 +1,56 @@
+#!/usr/bin/env bash
+# The real-data check of a model on the shared nuScenes sequence (../shared/data/
+# nuscenes_lidartop_39, 39 keyframes, not part of this repository), directly and after
+# fine-tuning on its first part. Usage:
+#   bash scripts/nuscenes_finetune.sh [MODEL] [WORK_DIR] [NUSCENES_DIR]
+# defaults: models/realtime.pt, data_local/nuscenes, ../shared/data/nuscenes_lidartop_39.
+# Split (scan indices; each set registers its consecutive pairs, 8 initial guesses each,
+# the mixture strategy of the training data):
+#   fttrain  scans 0-20   (20 pairs, 160 registrations)  fine-tuning
+#   ftval    scans 20-25  ( 5 pairs,  40 registrations)  checkpoint choice and calibration
+#   heldout  scans 26-38  (12 pairs,  96 registrations)  every reported number
+# The folders hold symbolic links to the shared files, never copies. Writes WORK_DIR/
+# eval_direct.{txt,json} and eval_finetuned.{txt,json}; the fine-tuned model stays in
+# WORK_DIR/model (nuScenes is CC BY-NC-SA: derived weights are not shipped).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+MODEL="${1:-models/realtime.pt}"
+WORK="${2:-data_local/nuscenes}"
+NUSCENES="${3:-../shared/data/nuscenes_lidartop_39}"
+if [ ! -d "$NUSCENES/clouds" ]; then
+  echo "nuscenes_finetune.sh: $NUSCENES/clouds not found (the shared nuScenes set is absent)" >&2
+  exit 2
+fi
+NUSCENES="$(cd "$NUSCENES" && pwd)"
+mkdir -p "$WORK"
+split() {  # name first last
+  local dir="$WORK/raw_$1"
+  mkdir -p "$dir/clouds" "$dir/poses"
+  for i in $(seq "$2" "$3"); do
+    ln -sf "$NUSCENES/clouds/$i.pcd" "$dir/clouds/$i.pcd"
+    ln -sf "$NUSCENES/poses/$i.txt" "$dir/poses/$i.txt"
+  done
+}
+split fttrain 0 20
+split ftval 20 25
+split heldout 26 38
+COMMON=(--strategy mixture --paper-fraction 0.3 --guesses 8 --config config/covariance_node.yaml
+        --environment nuscenes --workers 1 --no-progress)
+seed=12
+for name in fttrain ftval heldout; do
+  .venv/bin/dbicp dataset -o "$WORK/$name" --source "$WORK/raw_$name" "${COMMON[@]}" --seed "$seed" > /dev/null
+  seed=$((seed + 1))
+done
+EVAL=(--mc-samples 20 --mean-corrected --trajectories --threads 1 --no-progress)
+.venv/bin/dbicp evaluate --data "$WORK/heldout" --model "$MODEL" "${EVAL[@]}" \
+  --json "$WORK/eval_direct.json" | tee "$WORK/eval_direct.txt"
+rm -rf "$WORK/run"
+status=0
+.venv/bin/dbicp train --data "$WORK/fttrain" --val "$WORK/ftval" --init-from "$MODEL" --out "$WORK/run" \
+  --epochs 8 --batch-size 8 --lr 2e-4 --val-mc-samples 8 --threads 1 --no-progress > "$WORK/train.json" || status=$?
+if [ "$status" -ne 0 ]; then echo "fine-tuning failed ($status)" >&2; exit "$status"; fi
+mkdir -p "$WORK/model"
+.venv/bin/dbicp export --checkpoint "$WORK/run/best.pt" --out "$WORK/model/realtime_nuscenes.pt" \
+  --calibrate-on "$WORK/ftval" --threads 1 > "$WORK/export.json"
+.venv/bin/dbicp evaluate --data "$WORK/heldout" --model "$WORK/model/realtime_nuscenes.pt" "${EVAL[@]}" \
+  --json "$WORK/eval_finetuned.json" | tee "$WORK/eval_finetuned.txt"
