@@ -156,6 +156,19 @@ def test_analytic_methods_by_default_and_trajectories(files, direct, capsys):
     assert chains[0]["methods"]["hessian"]["dm_full_last"] == pytest.approx(dm["full"][-1])
 
 
+def test_registrations_beyond_a_rotation_error_are_left_out(files, direct, capsys):
+    angles = np.degrees(np.linalg.norm(direct["xi"][:, 3:], axis=1))
+    threshold = float(np.median(angles))
+    code, result = run_evaluate(files, "--max-rotation-error-deg", str(threshold), json_name="kept.json")
+    assert code == 0
+    keep = angles <= threshold
+    assert 0 < keep.sum() < len(keep)
+    assert result["num_registrations"] == keep.sum() and result["num_left_out"] == (~keep).sum()
+    assert f"{(~keep).sum()} of {len(keep)} left out" in capsys.readouterr().out
+    assert_row(result["methods"]["hessian"], evaluate(direct["xi"][keep], direct["cov_hessian"][keep]))
+    assert run_evaluate(files, "--max-rotation-error-deg", "0", json_name="bad.json")[0] == 2
+
+
 def test_model_trained_with_other_icp_settings_is_refused(files, capsys):
     code, _ = run_evaluate(files, "--model", str(files["other"]), "--mc-samples", "1")
     assert code == 2

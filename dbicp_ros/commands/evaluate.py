@@ -55,6 +55,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--ood-environment", default=None, metavar="LABEL",
                         help="environment the model never trained on: report its mean epistemic "
                              "trace over the mean of the other environments' (the paper's Fig. 3 check)")
+    parser.add_argument("--max-rotation-error-deg", type=float, default=None, metavar="DEG",
+                        help="score only registrations whose true rotation error |phi| is at most "
+                             "DEG degrees (ICP converged), reporting how many were left out")
     parser.add_argument("--json", default=None, metavar="OUT", help="write every number as JSON")
     parser.add_argument("--allow-icp-mismatch", action="store_true",
                         help="evaluate a model trained with other ICP settings (warning only)")
@@ -97,6 +100,7 @@ def resolve_methods(requested, with_model: bool, mean_corrected: bool) -> list[s
 
 def evaluate_dataset(args: argparse.Namespace) -> tuple[dict, str]:
     """Compute the evaluation (JSON-able dict) and its printed text."""
+    import numpy as np
     import torch
 
     from dbicp_ros.dataset import load_dataset
@@ -149,6 +153,14 @@ def evaluate_dataset(args: argparse.Namespace) -> tuple[dict, str]:
     if args.trajectories:
         fields += ["T_gt", "source_index", "pair_index", "guess_index"]
     arrays = dataset.arrays(fields)
+    total = len(arrays["xi"])
+    if args.max_rotation_error_deg is not None:
+        if not args.max_rotation_error_deg > 0.0:
+            raise ValueError(f"--max-rotation-error-deg must be > 0, got {args.max_rotation_error_deg}")
+        keep = np.linalg.norm(arrays["xi"][:, 3:], axis=1) <= np.radians(args.max_rotation_error_deg)
+        if not keep.any():
+            raise ValueError(f"no registration has a rotation error within {args.max_rotation_error_deg} deg")
+        arrays = {key: value[keep] for key, value in arrays.items()}
     xi = arrays["xi"]
 
     prediction = None
@@ -162,9 +174,14 @@ def evaluate_dataset(args: argparse.Namespace) -> tuple[dict, str]:
     by_environment = {label: report.evaluate_methods(xi, estimates, rows) for label, rows in environments.items()}
 
     result = {"data": str(Path(args.data).resolve()), "num_registrations": int(len(xi)),
+              "num_left_out": int(total - len(xi)), "max_rotation_error_deg": args.max_rotation_error_deg,
               "icp_config": dataset.icp_config.to_dict(), "methods": table,
               "by_environment": by_environment, "warnings": warnings}
-    lines = [f"{args.data}: {len(xi)} registrations", report.format_table(table)]
+    heading = f"{args.data}: {len(xi)} registrations"
+    if args.max_rotation_error_deg is not None:
+        heading += (f" ({total - len(xi)} of {total} left out: true rotation error above "
+                    f"{args.max_rotation_error_deg:g} deg)")
+    lines = [heading, report.format_table(table)]
     if len(environments) > 1:
         for label, rows in by_environment.items():
             lines += ["", report.format_table(rows, title=f"environment {label}")]
