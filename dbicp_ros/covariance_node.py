@@ -384,7 +384,9 @@ class CovarianceNode(Node):
                            "model.config": learned.config_name, "model.sha256": learned.sha256,
                            "model.mc_samples": learned.mc_samples,
                            "model.threads": self.settings.model_threads,
-                           "model.mean_correction": self.settings.model_mean_correction})
+                           "model.mean_correction": self.settings.model_mean_correction,
+                           "model.calibration_std_scale": " ".join(
+                               f"{v:.4g}" for v in learned.describe()["calibration_std_scale"] or [])})
         return values
 
     def _diagnostics(self, msg: PointCloud2, update: OdometryUpdate | None, drop_reason: str | None,

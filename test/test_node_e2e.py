@@ -403,6 +403,7 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
         assert values["model.sha256"] == sha256_file(tiny_model) and values["model.name"] == "tiny"
         assert values["model.mc_samples"] == str(MODEL_MC_SAMPLES) and values["model.threads"] == "1"
         assert values["model.mean_correction"] == "True"
+        assert values["model.calibration_std_scale"] == " ".join(["1"] * 6)  # exported uncalibrated
     assert last["dropped_scans_total"] == "0" and int(last["odometry_published"]) == MODEL_SCANS - 1
     aleatoric = float(last["aleatoric_cov_trace_translation_m2"]), float(last["aleatoric_cov_trace_rotation_rad2"])
     epistemic = float(last["epistemic_cov_trace_translation_m2"]), float(last["epistemic_cov_trace_rotation_rad2"])
