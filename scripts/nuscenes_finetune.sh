@@ -10,7 +10,9 @@
 #   ftval    scans 20-25  ( 5 pairs,  40 registrations)  checkpoint choice and calibration
 #   heldout  scans 26-38  (12 pairs,  96 registrations)  every reported number
 # The folders hold symbolic links to the shared files, never copies. Writes WORK_DIR/
-# eval_direct.{txt,json} and eval_finetuned.{txt,json}; the fine-tuned model stays in
+# eval_direct.{txt,json} and eval_finetuned.{txt,json}, and the same over the registrations
+# where ICP converged (true rotation error at most 2 degrees: *_converged.*, which also say
+# how many diverged); the fine-tuned model stays in
 # WORK_DIR/model (nuScenes is CC BY-NC-SA: derived weights are not shipped).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -42,8 +44,13 @@ for name in fttrain ftval heldout; do
   seed=$((seed + 1))
 done
 EVAL=(--mc-samples 20 --mean-corrected --trajectories --threads 1 --no-progress)
-.venv/bin/dbicp evaluate --data "$WORK/heldout" --model "$MODEL" "${EVAL[@]}" \
-  --json "$WORK/eval_direct.json" | tee "$WORK/eval_direct.txt"
+evaluate() {  # model name
+  .venv/bin/dbicp evaluate --data "$WORK/heldout" --model "$1" "${EVAL[@]}" \
+    --json "$WORK/eval_$2.json" | tee "$WORK/eval_$2.txt"
+  .venv/bin/dbicp evaluate --data "$WORK/heldout" --model "$1" "${EVAL[@]}" --max-rotation-error-deg 2 \
+    --json "$WORK/eval_$2_converged.json" | tee "$WORK/eval_$2_converged.txt"
+}
+evaluate "$MODEL" direct
 rm -rf "$WORK/run"
 status=0
 .venv/bin/dbicp train --data "$WORK/fttrain" --val "$WORK/ftval" --init-from "$MODEL" --out "$WORK/run" \
@@ -52,5 +59,4 @@ if [ "$status" -ne 0 ]; then echo "fine-tuning failed ($status)" >&2; exit "$sta
 mkdir -p "$WORK/model"
 .venv/bin/dbicp export --checkpoint "$WORK/run/best.pt" --out "$WORK/model/realtime_nuscenes.pt" \
   --calibrate-on "$WORK/ftval" --threads 1 > "$WORK/export.json"
-.venv/bin/dbicp evaluate --data "$WORK/heldout" --model "$WORK/model/realtime_nuscenes.pt" "${EVAL[@]}" \
-  --json "$WORK/eval_finetuned.json" | tee "$WORK/eval_finetuned.txt"
+evaluate "$WORK/model/realtime_nuscenes.pt" finetuned
