@@ -40,3 +40,16 @@ def nuscenes_dir() -> Path:
     if not NUSCENES_DIR.is_dir():
         pytest.skip("../shared/data/nuscenes_lidartop_39 is not present")
     return NUSCENES_DIR
+
+
+@pytest.fixture
+def one_torch_thread():
+    """One torch thread for the test (the tensors of the tests are tiny: one thread is faster
+    and immune to a busy second core); the previous count is restored afterwards, also when
+    the test changed it. Modules opt in with pytest.mark.usefixtures("one_torch_thread")."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -18,7 +18,8 @@ from dbicp_ros.registration import ICPConfig
 
 import tiny_network
 
-pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
+pytestmark = [pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning"),
+              pytest.mark.usefixtures("one_torch_thread")]
 
 TINY = tiny_network.TINY
 ICP = ICPConfig(num_samples=256)
@@ -44,14 +45,6 @@ def files(tmp_path_factory):
                  manifest_path=root / "other" / "manifest.json")
     return {"root": root, "data": root / "data", "model": root / "models" / "tiny.pt",
             "other": root / "other" / "tiny.pt"}
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def run_evaluate(files, *extra: str, json_name: str = "out.json"):

@@ -28,7 +28,8 @@ from dbicp_ros.ros_conversions import transform_from_xyz_rpy
 import tiny_network
 from structured_scene import pose, scan_from_pose, structured_scene
 
-pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
+pytestmark = [pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning"),
+              pytest.mark.usefixtures("one_torch_thread")]
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CONFIG = REPO_ROOT / "config" / "covariance_node.yaml"
@@ -57,13 +58,6 @@ def export_tiny(folder: Path, name: str = "tiny", icp_config=ICP, weight_seed: i
                             initial_guess_strategy={"name": "constant-velocity"},
                             manifest_path=folder / "manifest.json")
     return exported.model_path
-
-
-@pytest.fixture(autouse=True)
-def keep_torch_threads():
-    threads = torch.get_num_threads()
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")

@@ -23,6 +23,7 @@ from dbicp_ros.model.network import (PAPER_CONFIG, REALTIME_CONFIG, FlowEmbeddin
 import tiny_network
 
 warnings.filterwarnings("ignore", message=".*torch.jit.*deprecated.*")
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 TINY = tiny_network.TINY.replace(dropout_start="sa1")
 # Every optional path: partition grouping, three upconvs, feature propagation, head
@@ -35,15 +36,6 @@ TINY_FULL = TINY.replace(
     head_reads_features=True,
     dropout_start="up2",
 )
-
-
-@pytest.fixture(autouse=True)
-def single_torch_thread():
-    """These tensors are tiny: one thread is faster, and immune to a busy second core."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def make_pair(num_points=96, seed=0, extent=20.0):

@@ -25,7 +25,8 @@ from dbicp_ros.training.weights import load_network
 
 import tiny_network
 
-pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
+pytestmark = [pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning"),
+              pytest.mark.usefixtures("one_torch_thread")]
 
 NUM_POINTS = 256
 TINY = tiny_network.TINY.replace(dropout_p=0.1)
@@ -52,13 +53,6 @@ def files(tmp_path_factory):
     config = root / "tiny.json"
     config.write_text(json.dumps(TINY.to_dict()))
     return {"root": root, "train": train, "val": val, "other": other, "config": config}
-
-
-@pytest.fixture(autouse=True)
-def keep_torch_threads():
-    threads = torch.get_num_threads()
-    yield
-    torch.set_num_threads(threads)
 
 
 def train_args(files, out: Path, *extra: str, epochs: int = 3) -> list[str]:
