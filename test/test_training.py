@@ -334,6 +334,12 @@ def test_export_calibrated_on_validation_data(files, reference_run, capsys):
     args.remove(str(files["config"]))
     assert cli.main(args) == 3
     assert list(load_checkpoint(tuned / "last.pt")["network_config"]["calibration_std_scale"]) == [1.0] * 6
+    subset = files["root"] / "models" / "calibrated_subset.pt"
+    assert cli.main(["export", "--checkpoint", str(reference_run / "best.pt"), "--out", str(subset),
+                     "--calibrate-on", str(files["val"]), "--calibration-mc-samples", "2",
+                     "--calibration-max-pairs", "3", "--threads", "1"]) == 0
+    capsys.readouterr()
+    assert json.loads(subset.with_suffix(".json").read_text())["metrics"]["calibration"]["data"]["num_pairs"] == 3
     # Calibrating on data of other ICP settings, or an already calibrated network, is refused.
     assert cli.main(["export", "--checkpoint", str(reference_run / "best.pt"), "--out",
                      str(files["root"] / "models" / "bad.pt"), "--calibrate-on", str(files["other"])]) == 2

@@ -112,12 +112,10 @@ def fit_calibration(model, data_dir, icp_config: dict | None, mc_samples: int = 
     manifest sha256, pairs used), "mc_samples", "metrics_before", "metrics_after" (each with
     rows "model" and "model-mean-corrected", dbicp_ros.evaluation.metrics.evaluate)}.
     ValueError when the data set was built with other ICP settings than `icp_config`."""
-    import numpy as np
-
     from dbicp_ros.dataset import load_dataset
     from dbicp_ros.evaluation.calibration import apply_std_scale, fit_block_std_scale
     from dbicp_ros.evaluation.metrics import evaluate
-    from dbicp_ros.training.data import dataset_reference, icp_mismatch
+    from dbicp_ros.training.data import dataset_reference, evenly_spaced, icp_mismatch
     from dbicp_ros.training.predict import mc_predictions
 
     if int(mc_samples) != mc_samples or mc_samples < 1:
@@ -131,12 +129,7 @@ def fit_calibration(model, data_dir, icp_config: dict | None, mc_samples: int = 
             raise ValueError(f"--calibrate-on {data_dir} was built with other ICP settings than the "
                              f"model's training data (differing: {', '.join(differing)})")
     arrays = dataset.arrays(["xi", "T_hat", "reading_points", "reference_points"])
-    count = len(arrays["xi"])
-    rows = np.arange(count)
-    if max_pairs is not None:
-        if max_pairs < 1:
-            raise ValueError(f"calibration max pairs must be >= 1, got {max_pairs}")
-        rows = np.unique(np.linspace(0, count - 1, min(int(max_pairs), count)).round().astype(np.int64))
+    rows = evenly_spaced(len(arrays["xi"]), max_pairs)
     prediction = mc_predictions(model, arrays["reading_points"][rows], arrays["reference_points"][rows],
                                 arrays["T_hat"][rows], int(mc_samples), seed=seed)
     xi = arrays["xi"][rows]

@@ -120,9 +120,9 @@ def collate_pairs(items):
 
 def evenly_spaced(count: int, limit: int | None) -> np.ndarray:
     """Indices 0..count-1, or `limit` of them evenly spread over the range when
-    limit < count (the fixed validation subset)."""
+    limit < count (the fixed validation subset, the calibration subset)."""
     if limit is None or limit >= count:
         return np.arange(count)
     if limit < 1:
-        raise ValueError(f"the validation subset needs at least one pair, got {limit}")
+        raise ValueError(f"an evenly spaced subset needs at least one pair, got {limit}")
     return np.unique(np.linspace(0, count - 1, int(limit)).round().astype(np.int64))
