@@ -47,6 +47,7 @@ import numpy as np
 import torch
 
 from dbicp_ros.covariance.estimators import CovarianceEstimate
+from dbicp_ros.evaluation.calibration import apply_std_scale
 from dbicp_ros.model import load_model, mc_dropout_predict
 from dbicp_ros.model.export import DEFAULT_MANIFEST_NAME
 from dbicp_ros.registration import ICPConfig
@@ -122,9 +123,8 @@ class LearnedCovariance:
         self.num_parameters = self.metadata.get("num_parameters")
         self._check_compatible(icp_config)
         self.mean_correction = bool(mean_correction)
-        self._rescale = np.ones(6)
-        if self.mean_correction:
-            self._rescale = self._mean_corrected_rescale()
+        self._rescale = (self.module.mean_corrected_rescale().double().numpy()
+                         if self.mean_correction else np.ones(6))
         if num_threads is not None:
             torch.set_num_threads(int(num_threads))
         self.mc_samples = int(mc_samples)
@@ -152,9 +152,8 @@ class LearnedCovariance:
         except (torch.jit.Error, RuntimeError) as error:
             raise ValueError(f"model {self.path.name} failed on this pair: {_last_line(error)}") from None
         inference_ms = 1e3 * (time.perf_counter() - start)
-        outer = self._rescale[:, None] * self._rescale[None, :]
-        cov_aleatoric = prediction.cov_aleatoric * outer
-        cov_epistemic = prediction.cov_epistemic * outer
+        cov_aleatoric = apply_std_scale(prediction.cov_aleatoric, self._rescale)
+        cov_epistemic = apply_std_scale(prediction.cov_epistemic, self._rescale)
         return CovarianceEstimate(cov=cov_aleatoric + cov_epistemic, cov_aleatoric=cov_aleatoric,
                                   cov_epistemic=cov_epistemic, mean=prediction.mean_xi,
                                   timings_ms={"model_inference": inference_ms})
@@ -166,16 +165,6 @@ class LearnedCovariance:
                 "config": self.config_name, "num_parameters": self.num_parameters,
                 "mc_samples": self.mc_samples, "mean_correction": self.mean_correction,
                 "calibration_std_scale": output.get("calibration_std_scale")}
-
-    def _mean_corrected_rescale(self) -> np.ndarray:
-        """The module's mean_corrected_rescale() (ones for a module exported before it)."""
-        if not hasattr(self.module, "mean_corrected_rescale"):
-            return np.ones(6)
-        rescale = self.module.mean_corrected_rescale().double().cpu().numpy()
-        if rescale.shape != (6,) or not np.all(np.isfinite(rescale)) or np.any(rescale <= 0.0):
-            raise ValueError(f"model {self.path}: mean_corrected_rescale() returned {rescale}, "
-                             "not 6 positive factors")
-        return rescale
 
     def _check_compatible(self, icp_config: ICPConfig) -> None:
         model_icp = self.metadata.get("icp_config")

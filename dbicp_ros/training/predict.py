@@ -35,8 +35,7 @@ def mc_predictions(model: torch.nn.Module, reading_points: np.ndarray, reference
     Returns float64 arrays: mean_xi (n, 6), cov_aleatoric (n, 6, 6), cov_epistemic
     (n, 6, 6) of xi (metres, radians, [rho; phi]; calibrated as the network's forward
     returns them); the combined covariance is their sum. mean_corrected_rescale (6,): the
-    network's factors r for the covariance of xi - mean_xi (cov * r r^T; ones when it has
-    none)."""
+    network's factors r for the covariance of xi - mean_xi (cov * r r^T)."""
     if isinstance(num_samples, bool) or int(num_samples) != num_samples or num_samples < 1:
         raise ValueError(f"num_samples must be an integer >= 1, got {num_samples!r}")
     if int(seed) != seed or seed < 0:
@@ -71,11 +70,8 @@ def mc_predictions(model: torch.nn.Module, reading_points: np.ndarray, reference
         finally:
             model.train(was_training)
             bar.close()
-    rescale = np.ones(6)
-    if hasattr(model, "mean_corrected_rescale"):
-        rescale = model.mean_corrected_rescale().double().cpu().numpy()
     return {"mean_xi": mean_xi, "cov_aleatoric": cov_aleatoric, "cov_epistemic": cov_epistemic,
-            "mean_corrected_rescale": rescale}
+            "mean_corrected_rescale": model.mean_corrected_rescale().double().cpu().numpy()}
 
 
 def covariance_parts_summary(prediction: dict[str, np.ndarray], rows: np.ndarray | None = None) -> dict:

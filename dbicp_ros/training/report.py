@@ -31,6 +31,7 @@ import math
 import numpy as np
 
 from dbicp_ros import se3
+from dbicp_ros.evaluation.calibration import apply_std_scale
 from dbicp_ros.evaluation.metrics import evaluate, fit_constant_covariance, trajectory_mahalanobis
 
 ANALYTIC_METHODS = ("hessian", "censi", "constant-fit")
@@ -65,9 +66,8 @@ def method_estimates(arrays: dict, methods, prediction: dict | None = None) -> d
         elif method == "model-aleatoric":
             estimates[method] = (prediction["cov_aleatoric"], None)
         else:
-            rescale = np.asarray(prediction.get("mean_corrected_rescale", np.ones(6)), dtype=np.float64)
-            estimates[method] = ((prediction["cov_aleatoric"] + prediction["cov_epistemic"])
-                                 * (rescale[:, None] * rescale[None, :]), prediction["mean_xi"])
+            estimates[method] = (apply_std_scale(prediction["cov_aleatoric"] + prediction["cov_epistemic"],
+                                                 prediction["mean_corrected_rescale"]), prediction["mean_xi"])
     return estimates
 
 
