@@ -162,6 +162,11 @@ def evaluate_dataset(args: argparse.Namespace) -> tuple[dict, str]:
             raise ValueError(f"no registration has a rotation error within {args.max_rotation_error_deg} deg")
         arrays = {key: value[keep] for key, value in arrays.items()}
     xi = arrays["xi"]
+    labels = sorted(set(arrays["environment"].tolist()))
+    if args.ood_environment is not None and args.ood_environment not in labels:
+        # Checked before the (long) prediction; report.epistemic_ratio checks it again.
+        raise ValueError(f"--ood-environment {args.ood_environment!r} is not in the data set "
+                         f"(labels: {', '.join(labels)})")
 
     prediction = None
     if network is not None:
