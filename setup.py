@@ -29,7 +29,7 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "covariance_node = dbicp_ros.covariance_node:entry_point",
+            "covariance_node = dbicp_ros.ros.node:entry_point",
             "dbicp = dbicp_ros.cli:main",
         ],
     },

@@ -116,7 +116,7 @@ def run(args) -> dict:
     from dbicp_ros.odometry import LidarOdometry
     from dbicp_ros.pointcloud2 import create_cloud, read_xyz
     from dbicp_ros.registration import ICPConfig
-    from dbicp_ros.ros_conversions import (make_odometry_msg, make_pose_with_covariance_stamped,
+    from dbicp_ros.ros.conversions import (make_odometry_msg, make_pose_with_covariance_stamped,
                                            seconds_to_stamp)
 
     count = args.warmup + args.scans + 1

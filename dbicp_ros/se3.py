@@ -517,3 +517,24 @@ def compose_uncertain_chain(poses_and_covs: Sequence[tuple[np.ndarray, np.ndarra
         except ValueError as exc:
             raise ValueError(f"poses_and_covs[{k}]: {exc}") from exc
     return out
+
+
+def transform_from_xyz_rpy(xyz: Sequence[float], rpy: Sequence[float]) -> np.ndarray:
+    """A 4x4 transform from a translation (m) and roll, pitch, yaw (rad), URDF convention:
+    `R = Rz(yaw) Ry(pitch) Rx(roll)` (rotations about the fixed X, Y, Z axes, in that order).
+    Used for the fixed extrinsic T_base_sensor (parameters base_to_sensor.xyz / .rpy).
+    Raises ValueError unless both have 3 finite values."""
+    # scipy's Euler conversion, imported here so that the rest of se3 stays numpy-only; it
+    # gives the same rotation, to the last bit, as the node has always used.
+    from scipy.spatial.transform import Rotation
+
+    xyz = np.asarray(xyz, dtype=float)
+    rpy = np.asarray(rpy, dtype=float)
+    if xyz.shape != (3,) or rpy.shape != (3,):
+        raise ValueError(f"xyz and rpy need 3 values each, got shapes {xyz.shape} and {rpy.shape}")
+    if not (np.isfinite(xyz).all() and np.isfinite(rpy).all()):
+        raise ValueError(f"xyz {xyz.tolist()} and rpy {rpy.tolist()} must be finite")
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", rpy).as_matrix()
+    T[:3, 3] = xyz
+    return T

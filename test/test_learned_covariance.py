@@ -23,7 +23,6 @@ from dbicp_ros.covariance.estimators import (models_directory, make_covariance_e
 from dbicp_ros.model import build_model, combine_mc_samples, export_model, load_model, sha256_file
 from dbicp_ros.odometry import DROP_COVARIANCE_INVALID, LidarOdometry
 from dbicp_ros.registration import ICPConfig, prepare_scan, register
-from dbicp_ros.ros_conversions import transform_from_xyz_rpy
 
 import tiny_network
 from structured_scene import pose, scan_from_pose, structured_scene
@@ -33,7 +32,7 @@ pytestmark = [pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:Depreca
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CONFIG = REPO_ROOT / "config" / "covariance_node.yaml"
-T_BASE_SENSOR = transform_from_xyz_rpy((0.4, -0.1, 1.73), (0.0, 0.02, 0.15))
+T_BASE_SENSOR = se3.transform_from_xyz_rpy((0.4, -0.1, 1.73), (0.0, 0.02, 0.15))
 ICP = ICPConfig()
 MC_SAMPLES = 5
 # A tiny network of the paper's topology (set convs, flow embedding, upconvs, head; dropout
@@ -248,7 +247,7 @@ def test_relative_model_paths_resolve_in_the_installed_share_directory(models, t
 
 
 def node_settings(**overrides):
-    from dbicp_ros.covariance_node import settings_from_parameters
+    from dbicp_ros.ros.node import settings_from_parameters
 
     def flatten(parameters, prefix=""):
         flat = {}
@@ -261,7 +260,7 @@ def node_settings(**overrides):
 
 
 def test_node_resolution_of_the_covariance_source(models, tmp_path):
-    from dbicp_ros.covariance_node import resolve_node_estimator
+    from dbicp_ros.ros.node import resolve_node_estimator
 
     resolved = resolve_node_estimator(node_settings(model_path=str(models["tiny"]), mc_samples=3))
     assert resolved.source == "model" and resolved.estimator.learned.mc_samples == 3

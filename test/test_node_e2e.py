@@ -22,7 +22,6 @@ import yaml
 
 from dbicp_ros import se3
 from dbicp_ros.registration import ICPConfig
-from dbicp_ros.ros_conversions import transform_from_xyz_rpy
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 EXECUTABLE = REPO_ROOT / ".venv" / "bin" / "covariance_node"
@@ -60,7 +59,7 @@ def flatten(parameters: dict, prefix: str = "") -> dict:
 # ----------------------------------------------------------------------------- configuration
 
 def test_config_file_declares_exactly_the_node_parameters():
-    from dbicp_ros.covariance_node import ICP_DESCRIPTIONS, all_parameters, settings_from_parameters
+    from dbicp_ros.ros.node import ICP_DESCRIPTIONS, all_parameters, settings_from_parameters
 
     document = yaml.safe_load(CONFIG.read_text())
     values = flatten(document["covariance_node"]["ros__parameters"])
@@ -78,7 +77,7 @@ def test_config_file_declares_exactly_the_node_parameters():
 
 
 def test_settings_reject_bad_values_by_name():
-    from dbicp_ros.covariance_node import settings_from_parameters
+    from dbicp_ros.ros.node import settings_from_parameters
 
     values = flatten(yaml.safe_load(CONFIG.read_text())["covariance_node"]["ros__parameters"])
     for name, bad in [("points_qos.reliability", "sometimes"), ("points_qos.depth", 0),
@@ -177,7 +176,7 @@ def cloud(points: np.ndarray, stamp: float, frame_id: str = "velodyne"):
     from std_msgs.msg import Header
 
     from dbicp_ros.pointcloud2 import create_cloud
-    from dbicp_ros.ros_conversions import seconds_to_stamp
+    from dbicp_ros.ros.conversions import seconds_to_stamp
 
     return create_cloud(Header(stamp=seconds_to_stamp(stamp), frame_id=frame_id), points,
                         {"intensity": np.linspace(0.0, 1.0, len(points), dtype=np.float32)})
@@ -188,7 +187,7 @@ def cloud_without_z(stamp: float):
     from sensor_msgs.msg import PointCloud2, PointField
     from std_msgs.msg import Header
 
-    from dbicp_ros.ros_conversions import seconds_to_stamp
+    from dbicp_ros.ros.conversions import seconds_to_stamp
 
     msg = PointCloud2(header=Header(stamp=seconds_to_stamp(stamp), frame_id="velodyne"),
                       height=1, width=4, point_step=8, row_step=32, is_dense=True)
@@ -206,7 +205,7 @@ def drive():
     world = make_world("street", seed=4, length=120.0)
     rng = np.random.default_rng(4)
     trajectory = make_trajectory(world, NUM_SCANS, rng, speed_range=(3.0, 6.0), start_time=100.0)
-    T_base_sensor = transform_from_xyz_rpy(MOUNT_XYZ, MOUNT_RPY)
+    T_base_sensor = se3.transform_from_xyz_rpy(MOUNT_XYZ, MOUNT_RPY)
     T_world_base = trajectory.poses @ se3.inverse(T_base_sensor)
     scans = [simulate_scan(world, SENSORS["os1_64"], T, rng) for T in trajectory.poses]
     T_odom_base = se3.inverse(T_world_base[0]) @ T_world_base
@@ -256,7 +255,7 @@ def test_node_publishes_odometry_that_follows_the_motion(ros_env, tmp_path, driv
 
 
 def check_odometry(odom, stamps, T_odom_base_true) -> None:
-    from dbicp_ros.ros_conversions import msg_to_pose, stamp_to_seconds
+    from dbicp_ros.ros.conversions import msg_to_pose, stamp_to_seconds
 
     assert len(odom) == len(stamps) - 1
     previous_trace, distance, T_previous = 0.0, 0.0, np.eye(4)

@@ -17,9 +17,8 @@ from dbicp_ros.odometry import (DROP_COVARIANCE_INVALID, DROP_INVALID_STAMP, DRO
                                 DROP_STAMP_NOT_INCREASING, DROP_TOO_FEW_POINTS, LidarOdometry,
                                 constant_velocity_guess)
 from dbicp_ros.registration import ICPConfig
-from dbicp_ros.ros_conversions import transform_from_xyz_rpy
 
-T_BASE_SENSOR = transform_from_xyz_rpy((0.4, -0.1, 1.73), (0.0, 0.02, 0.15))
+T_BASE_SENSOR = se3.transform_from_xyz_rpy((0.4, -0.1, 1.73), (0.0, 0.02, 0.15))
 NUM_SCANS = 12
 # Scan-to-scan ICP with 2048 samples on this drive (about 5 m in 11 registrations): each
 # registration is off by at most 2 cm and 0.14 degree, the accumulated pose by at most 9 cm

@@ -8,10 +8,10 @@ from nav_msgs.msg import Odometry
 
 from dbicp_ros import se3
 from dbicp_ros.odometry import twist_from_motion
-from dbicp_ros.ros_conversions import (covariance_to_ros_pose, covariance_to_ros_twist,
+from dbicp_ros.ros.conversions import (covariance_to_ros_pose, covariance_to_ros_twist,
                                        make_odometry_msg, make_pose_with_covariance_stamped,
                                        msg_to_pose, pose_to_msg, ros_pose_to_covariance,
-                                       seconds_to_stamp, stamp_to_seconds, transform_from_xyz_rpy)
+                                       seconds_to_stamp, stamp_to_seconds)
 
 
 def random_pose(rng: np.random.Generator, angle: float = 2.5) -> np.ndarray:
@@ -62,18 +62,6 @@ def test_stamp_round_trip():
     assert seconds_to_stamp(2.9999999999).sec == 3
     with pytest.raises(ValueError, match="stamp"):
         seconds_to_stamp(-1.0)
-
-
-def test_xyz_rpy_follows_urdf_convention():
-    roll, pitch, yaw = 0.1, -0.2, 0.3
-    T = transform_from_xyz_rpy([1.0, 2.0, 3.0], [roll, pitch, yaw])
-    Rz = se3.exp_so3(np.array([0.0, 0.0, yaw]))
-    Ry = se3.exp_so3(np.array([0.0, pitch, 0.0]))
-    Rx = se3.exp_so3(np.array([roll, 0.0, 0.0]))
-    np.testing.assert_allclose(T[:3, :3], Rz @ Ry @ Rx, atol=1e-12)
-    np.testing.assert_allclose(T[:3, 3], [1.0, 2.0, 3.0])
-    with pytest.raises(ValueError):
-        transform_from_xyz_rpy([0.0, 0.0], [0.0, 0.0, 0.0])
 
 
 def test_pose_covariance_round_trip():

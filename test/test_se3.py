@@ -431,3 +431,15 @@ def test_bad_input_raises_value_error():
         se3.compose_uncertain_chain([(good_T, good_cov), (good_T, np.eye(5))])
     with pytest.raises(ValueError, match="pair"):
         se3.compose_uncertain_chain([good_T])
+
+
+def test_xyz_rpy_follows_urdf_convention():
+    roll, pitch, yaw = 0.1, -0.2, 0.3
+    T = se3.transform_from_xyz_rpy([1.0, 2.0, 3.0], [roll, pitch, yaw])
+    Rz = se3.exp_so3(np.array([0.0, 0.0, yaw]))
+    Ry = se3.exp_so3(np.array([0.0, pitch, 0.0]))
+    Rx = se3.exp_so3(np.array([roll, 0.0, 0.0]))
+    np.testing.assert_allclose(T[:3, :3], Rz @ Ry @ Rx, atol=1e-12)
+    np.testing.assert_allclose(T[:3, 3], [1.0, 2.0, 3.0])
+    with pytest.raises(ValueError):
+        se3.transform_from_xyz_rpy([0.0, 0.0], [0.0, 0.0, 0.0])

@@ -9,7 +9,7 @@ convert and publish. Topics (names are parameters; `~` is the node's namespace):
   base_frame, stamped with the scan's stamp), `~/pose` (PoseWithCovarianceStamped of the
   same pose) and `/diagnostics` (diagnostic_msgs/DiagnosticArray, one status per scan).
 
-Covariance conventions of the messages: see dbicp_ros/ros_conversions.py and README.md ("Covariance in the ROS messages").
+Covariance conventions of the messages: see dbicp_ros/ros/conversions.py and README.md ("Covariance in the ROS messages").
 Covariance source: `covariance_source` auto (default) resolves at start to model when the
 model file named by `model_path` exists, else to hessian (`resolve_node_estimator`); the
 learned model is verified (sha256 against the manifest beside it) and checked against the
@@ -41,12 +41,13 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 
+from dbicp_ros import se3
 from dbicp_ros.covariance.estimators import SOURCE_CHOICES, make_covariance_estimator, resolve_covariance_source
 from dbicp_ros.odometry import DROP_REASONS, LidarOdometry, OdometryUpdate
 from dbicp_ros.pointcloud2 import read_xyz
 from dbicp_ros.registration import ICPConfig
-from dbicp_ros.ros_conversions import (make_header, make_odometry_msg, make_pose_with_covariance_stamped,
-                                       stamp_to_seconds, transform_from_xyz_rpy)
+from dbicp_ros.ros.conversions import (make_header, make_odometry_msg, make_pose_with_covariance_stamped,
+                                       stamp_to_seconds)
 
 NODE_NAME = "covariance_node"
 DROP_DECODE_FAILED = "decode_failed"
@@ -191,7 +192,7 @@ def settings_from_parameters(values: Mapping[str, Any]) -> NodeSettings:
         points_depth=_integer(values, "points_qos.depth", 1),
         odom_frame=_string(values, "odom_frame", non_empty=True),
         base_frame=_string(values, "base_frame", non_empty=True),
-        T_base_sensor=transform_from_xyz_rpy(_numbers(values, "base_to_sensor.xyz", 3),
+        T_base_sensor=se3.transform_from_xyz_rpy(_numbers(values, "base_to_sensor.xyz", 3),
                                              _numbers(values, "base_to_sensor.rpy", 3)),
         min_points=_integer(values, "min_points", 1),
         compounding_order=order,

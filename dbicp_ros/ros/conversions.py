@@ -31,7 +31,6 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Pose, PoseWithCovarianceStamped, Twist
 from nav_msgs.msg import Odometry
-from scipy.spatial.transform import Rotation
 from std_msgs.msg import Header
 
 from dbicp_ros import se3
@@ -51,21 +50,6 @@ def seconds_to_stamp(seconds: float) -> Time:
         raise ValueError(f"a ROS stamp needs finite seconds >= 0, got {seconds}")
     total_ns = int(round(seconds * _NANOSECONDS))
     return Time(sec=total_ns // _NANOSECONDS, nanosec=total_ns % _NANOSECONDS)
-
-
-def transform_from_xyz_rpy(xyz: Sequence[float], rpy: Sequence[float]) -> np.ndarray:
-    """A 4x4 transform from a translation (m) and roll, pitch, yaw (rad), URDF convention:
-    `R = Rz(yaw) Ry(pitch) Rx(roll)` (rotations about the fixed X, Y, Z axes, in that order)."""
-    xyz = np.asarray(xyz, dtype=float)
-    rpy = np.asarray(rpy, dtype=float)
-    if xyz.shape != (3,) or rpy.shape != (3,):
-        raise ValueError(f"xyz and rpy need 3 values each, got shapes {xyz.shape} and {rpy.shape}")
-    if not (np.isfinite(xyz).all() and np.isfinite(rpy).all()):
-        raise ValueError(f"xyz {xyz.tolist()} and rpy {rpy.tolist()} must be finite")
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler("xyz", rpy).as_matrix()
-    T[:3, 3] = xyz
-    return T
 
 
 def _check_pose(T: np.ndarray, what: str = "pose") -> np.ndarray:
