@@ -1,8 +1,11 @@
 # dbicp_ros covariance_node parameters (defaults). Units: metres, radians, seconds.
 #   covariance_node --ros-args --params-file config/covariance_node.yaml
 #   ros2 launch dbicp_ros covariance_node.launch.py
-# The `icp` section is also read by ICPConfig.from_yaml (replay, training, benchmarks), so the
-# node and the offline tools register scans with the same settings.
+# Every parameter, its unit, bounds and meaning: docs/node.md (generated from
+# dbicp_ros/settings.py, which declares them; test/test_settings.py checks that this file
+# holds exactly those parameters with their defaults). Offline tools read this file with
+# dbicp_ros.settings.load_settings, and its `icp` section with ICPConfig.from_yaml, so the
+# node and the tools register scans with the same settings.
 covariance_node:
   ros__parameters:
     # Topics (`~` = the node's name: /covariance_node/odom).

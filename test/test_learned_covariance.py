@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import yaml
 
 from dbicp_ros import se3
 from dbicp_ros.covariance.estimators import (models_directory, make_covariance_estimator,
@@ -247,16 +246,9 @@ def test_relative_model_paths_resolve_in_the_installed_share_directory(models, t
 
 
 def node_settings(**overrides):
-    from dbicp_ros.ros.node import settings_from_parameters
+    from dbicp_ros.settings import load_settings
 
-    def flatten(parameters, prefix=""):
-        flat = {}
-        for key, value in parameters.items():
-            flat.update(flatten(value, f"{prefix}{key}.") if isinstance(value, dict) else {f"{prefix}{key}": value})
-        return flat
-
-    values = flatten(yaml.safe_load(CONFIG.read_text())["covariance_node"]["ros__parameters"])
-    return settings_from_parameters({**values, **overrides})
+    return load_settings(CONFIG, overrides)
 
 
 def test_node_resolution_of_the_covariance_source(models, tmp_path):

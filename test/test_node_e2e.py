@@ -10,7 +10,6 @@ tmp_path (random weights: what is checked is the plumbing, not the covariance's 
 """
 from __future__ import annotations
 
-import dataclasses
 import signal
 import subprocess
 import time
@@ -18,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from dbicp_ros import se3
 from dbicp_ros.registration import ICPConfig
@@ -44,51 +42,7 @@ DISCOVERY_TIMEOUT_S = 30.0
 SCAN_TIMEOUT_S = 10.0
 
 
-def flatten(parameters: dict, prefix: str = "") -> dict:
-    """Nested YAML parameters as ROS's dotted names."""
-    flat = {}
-    for key, value in parameters.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, dict):
-            flat.update(flatten(value, f"{name}."))
-        else:
-            flat[name] = value
-    return flat
-
-
-# ----------------------------------------------------------------------------- configuration
-
-def test_config_file_declares_exactly_the_node_parameters():
-    from dbicp_ros.ros.node import ICP_DESCRIPTIONS, all_parameters, settings_from_parameters
-
-    document = yaml.safe_load(CONFIG.read_text())
-    values = flatten(document["covariance_node"]["ros__parameters"])
-    specs = {spec.name: spec for spec in all_parameters()}
-    assert set(values) == set(specs)
-    assert set(ICP_DESCRIPTIONS) == {f.name for f in dataclasses.fields(ICPConfig)}
-    for spec in specs.values():
-        assert len(spec.description) > 20, spec.name
-    settings = settings_from_parameters(values)
-    assert settings.icp_config == ICPConfig.from_yaml(CONFIG)
-    assert settings.points_reliability == "best_effort" and settings.covariance_source == "auto"
-    assert (settings.model_path, settings.mc_samples, settings.model_threads) == ("realtime.pt", 20, 1)
-    assert settings.model_mean_correction is False
-    np.testing.assert_allclose(settings.T_base_sensor, np.eye(4))
-
-
-def test_settings_reject_bad_values_by_name():
-    from dbicp_ros.ros.node import settings_from_parameters
-
-    values = flatten(yaml.safe_load(CONFIG.read_text())["covariance_node"]["ros__parameters"])
-    for name, bad in [("points_qos.reliability", "sometimes"), ("points_qos.depth", 0),
-                      ("covariance_source", "guess"), ("compounding_order", 3),
-                      ("base_to_sensor.xyz", [0.0, 1.0]), ("mc_samples", 0), ("model_threads", 0),
-                      ("model_mean_correction", 1),
-                      ("constant_covariance_std", [0.1] * 5), ("icp.sensor_noise_std", -1.0),
-                      ("icp.max_iterations", 2.5)]:
-        with pytest.raises(ValueError, match=name.split(".")[-1]):
-            settings_from_parameters({**values, name: bad})
-
+# ----------------------------------------------------------------------------- launch file
 
 def test_launch_file_compiles():
     import py_compile
@@ -315,12 +269,34 @@ def check_diagnostics(diagnostics) -> None:
     assert [d["last_drop_reason"] for d in malformed] == ["decode_failed", "too_few_points"]
 
 
+def describe_node_parameters(probe: Probe, process: subprocess.Popen, names: list[str]) -> list:
+    """The node's ParameterDescriptors of `names`, through its describe_parameters service."""
+    from rcl_interfaces.srv import DescribeParameters
+
+    client = probe.node.create_client(DescribeParameters, "/covariance_node/describe_parameters")
+    probe.spin_until(client.service_is_ready, DISCOVERY_TIMEOUT_S, process, "describe_parameters")
+    future = client.call_async(DescribeParameters.Request(names=names))
+    probe.spin_until(future.done, SCAN_TIMEOUT_S, process, "the parameter descriptors")
+    return list(future.result().descriptors)
+
+
 @pytest.mark.ros
 def test_node_exits_cleanly_on_sigterm(ros_env, tmp_path):
+    """The installed node declares every parameter of dbicp_ros.settings with its metadata
+    (read over DDS), and SIGTERM stops it with exit code 0."""
+    from dbicp_ros.settings import parameter_specs
+
     process = start_node(ros_env, tmp_path / "node.log")
     probe = Probe("sigterm_probe")
     try:
         probe.spin_until(probe.discovered, DISCOVERY_TIMEOUT_S, process, "discovery")
+        specs = parameter_specs()
+        descriptors = describe_node_parameters(probe, process, [spec.name for spec in specs])
+        assert [d.name for d in descriptors] == [spec.name for spec in specs]
+        for spec, descriptor in zip(specs, descriptors):
+            assert descriptor.description.startswith(spec.description), spec.name
+            assert spec.unit in descriptor.description and descriptor.read_only, spec.name
+            assert descriptor.additional_constraints == spec.bounds, spec.name
         process.send_signal(signal.SIGTERM)
         assert process.wait(timeout=15) == 0, node_log(process)
     finally:

@@ -20,13 +20,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import numbers
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, ClassVar, Mapping
 
-import numpy as np
 import yaml
+
+from dbicp_ros.errors import ConfigError
+from dbicp_ros.parameters import check_fields, parameter
 
 ROS_PARAMETERS_KEY = "ros__parameters"
 SECTION_KEY = "icp"
@@ -34,76 +35,58 @@ SECTION_KEY = "icp"
 
 @dataclass(frozen=True)
 class ICPConfig:
-    """Settings of the ICP chain. Units: metres, points, iterations.
+    """Settings of the ICP chain, the `icp` section of the configuration (ROS parameters
+    `icp.<field>`). Each field's unit, meaning and bounds are its `parameter(...)` metadata
+    below (dbicp_ros.parameters), the one description the node's parameters, the docs'
+    parameter table and config/covariance_node.yaml are checked against. Invalid values
+    raise dbicp_ros.errors.ConfigError naming the parameter (`icp.<field>`)."""
 
-    Attributes:
-        min_range: points closer than this to the sensor origin are discarded [m].
-        max_range: points farther than this from the sensor origin are discarded [m].
-        num_samples: points drawn at random, without replacement, from each cropped scan;
-            a scan with fewer keeps them all [points].
-        normal_neighbours: nearest points of the full cropped cloud (the sample itself
-            included) whose covariance gives each sample's normal [points], >= 3.
-        normal_max_radius: neighbours farther than this from the sample are not used for its
-            normal; a sample left with fewer than 3 is dropped [m]. inf (default) keeps all
-            normal_neighbours, as libpointmatcher's default.
-        max_correspondence_distance: a reading point is matched to its nearest reference
-            sample only when closer than this [m].
-        max_iterations: maximum number of Gauss-Newton iterations [-].
-        relative_fitness: ICP has converged when the fitness (matched fraction of the
-            reading) changes by less than this fraction of its previous value [-] ...
-        relative_rmse: ... and the inlier point-to-plane RMSE changes by less than this
-            fraction of its previous value [-] (both must hold).
-        min_correspondences: fewer correspondences than this, at any iteration, make the
-            registration fail with ValueError [correspondences], >= 7 (6 unknowns plus one
-            degree of freedom for the residual variance).
-        sensor_noise_std: isotropic standard deviation of each point, the sensor noise of
-            the Censi covariance [m].
-        seed: seed of the random sampling, for callers that make their generator from the
-            config (`numpy.random.default_rng(config.seed)`) [-].
-    """
+    PARAMETER_PREFIX: ClassVar[str] = "icp."
 
-    min_range: float = 1.0
-    max_range: float = 100.0
-    num_samples: int = 2048
-    normal_neighbours: int = 10
-    normal_max_radius: float = math.inf
-    max_correspondence_distance: float = 1.0
-    max_iterations: int = 50
-    relative_fitness: float = 1e-6
-    relative_rmse: float = 1e-6
-    min_correspondences: int = 50
-    sensor_noise_std: float = 0.02
-    seed: int = 0
+    min_range: float = parameter(
+        1.0, "m", "Points closer to the sensor origin are cropped before sampling.", minimum=0.0)
+    max_range: float = parameter(
+        100.0, "m", "Points farther from the sensor origin are cropped before sampling; "
+        "> min_range.", minimum=0.0, minimum_exclusive=True)
+    num_samples: int = parameter(
+        2048, "points", "Points drawn at random, without replacement, from each cropped scan "
+        "(seeded); a scan with fewer keeps them all.", minimum=7)
+    normal_neighbours: int = parameter(
+        10, "points", "Nearest points of the full cropped cloud (the sample itself included) "
+        "whose covariance gives each sample's normal.", minimum=3)
+    normal_max_radius: float = parameter(
+        math.inf, "m", "Neighbours farther than this from the sample are not used for its "
+        "normal; a sample left with fewer than 3 is dropped. .inf keeps all normal_neighbours "
+        "(libpointmatcher's default).", minimum=0.0, minimum_exclusive=True, allow_inf=True)
+    max_correspondence_distance: float = parameter(
+        1.0, "m", "A reading point is matched to its nearest reference sample only when closer "
+        "than this.", minimum=0.0, minimum_exclusive=True)
+    max_iterations: int = parameter(
+        50, "iterations", "Maximum number of point-to-plane Gauss-Newton iterations.", minimum=1)
+    relative_fitness: float = parameter(
+        1e-6, "", "Convergence: the fitness (matched fraction of the reading) changes by less "
+        "than this fraction of its previous value (and the RMSE by less than relative_rmse).",
+        minimum=0.0)
+    relative_rmse: float = parameter(
+        1e-6, "", "Convergence: the inlier point-to-plane RMSE changes by less than this "
+        "fraction of its previous value (and the fitness by less than relative_fitness).",
+        minimum=0.0)
+    min_correspondences: int = parameter(
+        50, "correspondences", "Fewer correspondences, at any iteration, make the registration "
+        "fail (the scan is dropped as registration_failed); 6 unknowns plus one degree of "
+        "freedom for the residual variance need at least 7.", minimum=7)
+    sensor_noise_std: float = parameter(
+        0.02, "m", "Isotropic standard deviation of each point, the sensor noise of the Censi "
+        "covariance (covariance_source censi).", minimum=0.0, minimum_exclusive=True)
+    seed: int = parameter(
+        0, "", "Seed of the random point sampling (numpy.random.default_rng(seed)) and of the "
+        "learned model's dropout masks.", minimum=0)
 
     def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            value, integer = getattr(self, f.name), f.type == "int"
-            if (isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real)
-                    or (integer and not (isinstance(value, numbers.Integral) or float(value).is_integer()))):
-                raise ValueError(f"ICPConfig.{f.name} must be {'an integer' if integer else 'a number'}, "
-                                 f"got {value!r}")
-            if integer:
-                object.__setattr__(self, f.name, int(value))
-            else:
-                object.__setattr__(self, f.name, float(value))
-                if math.isnan(getattr(self, f.name)):
-                    raise ValueError(f"ICPConfig.{f.name} is NaN")
-        if not 0.0 <= self.min_range < self.max_range:
-            raise ValueError(f"ICPConfig needs 0 <= min_range < max_range, got "
-                             f"min_range={self.min_range}, max_range={self.max_range}")
-        _at_least(self, "num_samples", 7)
-        _at_least(self, "normal_neighbours", 3)
-        _at_least(self, "max_iterations", 1)
-        _at_least(self, "min_correspondences", 7)
-        _at_least(self, "seed", 0)
-        _at_least(self, "relative_fitness", 0.0)
-        _at_least(self, "relative_rmse", 0.0)
-        for name in ("normal_max_radius", "max_correspondence_distance", "sensor_noise_std"):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"ICPConfig.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("max_correspondence_distance", "sensor_noise_std", "max_range"):
-            if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"ICPConfig.{name} must be finite, got {getattr(self, name)}")
+        check_fields(self)
+        if not self.min_range < self.max_range:
+            raise ConfigError(f"ICPConfig needs 0 <= min_range < max_range, got "
+                              f"min_range={self.min_range}, max_range={self.max_range}")
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> "ICPConfig":
@@ -141,11 +124,6 @@ class ICPConfig:
     def to_dict(self) -> dict[str, Any]:
         """Flat mapping of every field (YAML/JSON-writable; `from_dict` reads it back)."""
         return dataclasses.asdict(self)
-
-
-def _at_least(config: ICPConfig, name: str, minimum) -> None:
-    if getattr(config, name) < minimum:
-        raise ValueError(f"ICPConfig.{name} must be >= {minimum}, got {getattr(config, name)}")
 
 
 def _icp_section(document: Mapping[str, Any]) -> Mapping[str, Any]:
