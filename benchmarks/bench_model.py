@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from dbicp_ros.model.network import build_model, count_parameters, network_config
+from provenance import recorded_path  # benchmarks/provenance.py, beside this script
 
 
 def synthetic_pair(num_points: int = 2048, seed: int = 0):
@@ -96,12 +97,12 @@ def main(argv=None) -> int:
         from dbicp_ros.model import load_model
 
         module, metadata = load_model(path)
-        entry = {"file": str(path), "sha256": metadata["model_sha256"], "config": metadata["config_name"],
+        entry = {"file": recorded_path(path), "sha256": metadata["model_sha256"], "config": metadata["config_name"],
                  "parameters": metadata["num_parameters"], "dropout_start": metadata["dropout"]["start"],
                  "dropout_p": metadata["dropout"]["p"]}
         for n in args.samples:
             entry[f"N={n}"] = time_forward(module, pair, n, args.repeats, warmup=5)
-        report["configs"][str(path)] = entry
+        report["configs"][recorded_path(path)] = entry
     for name in [] if args.model else args.configs:
         config = network_config(name).replace(**args.override) if args.override else network_config(name)
         model = build_model(config).eval()

@@ -43,6 +43,8 @@ import time
 
 import numpy as np
 
+from provenance import recorded_path  # benchmarks/provenance.py, beside this script
+
 TARGET_MEDIAN_MS = 30.0
 
 
@@ -192,6 +194,7 @@ def run(args) -> dict:
             estimator = make_estimator(args, config, mc_samples)
             if estimator.learned is not None:
                 model = {k: v for k, v in estimator.learned.describe().items() if k != "mc_samples"}
+                model["path"] = recorded_path(model["path"])  # identified by its sha256 beside it
             rows, points, iterations = time_scans(LidarOdometry(config, estimator))
             stages_ms = {name: summary([row[name] for row in rows]) for name in stage_names}
             runs.append({"mc_samples": mc_samples, "scans_timed": len(rows),
