@@ -43,7 +43,7 @@ covariance_node:
     constant_covariance_std: [0.02, 0.02, 0.02, 0.002, 0.002, 0.002]
     # model: exported network file (relative: share/dbicp_ros/models of the installed
     # package, else the source tree's models/), Monte-Carlo dropout passes per scan
-    # (covariance = cov(mu_1..N) + mean(Sigma_1..N)), torch CPU threads, and the optional
+    # (combined as in docs/architecture.md, "MC-dropout covariance"), torch CPU threads, and the optional
     # correction T_hat exp(predicted mean of xi) (beyond the paper; off by default).
     model_path: realtime.pt
     mc_samples: 20

@@ -224,13 +224,13 @@ PAPER_CONFIG = NetworkConfig(
     dropout_start="sa1",
 )
 
-# Sized for the node: 20 MC samples of a 2048-point pair in 19 ms median on 2 CPU cores
-# (benchmarks/bench_model.py, quiet machine; N=1: 9 ms). The paper's topology and radii with
-# 512 / 128 / 32 / 8 points per level, partition grouping at sa1 (the ball query over 2048
-# points cost more than the rest of the backbone), kNN 16 in the flow embedding, upsampling
-# back to the sa2 level only, and the head also reading the upsampled features. Dropout
-# from the regression layer on; measured N=20 medians for other dropout starts:
-# head 18 ms, regression 20, up2 42, up3 53, sa4 56, sa3 69, flow_embedding 104.
+# Sized for the node's time budget (20 MC samples per scan; measured times per N and per
+# dropout start in docs/benchmarks.md, by benchmarks/bench_model.py). The paper's topology
+# and radii with 512 / 128 / 32 / 8 points per level, partition grouping at sa1 (the ball
+# query over 2048 points cost more than the rest of the backbone), kNN 16 in the flow
+# embedding, upsampling back to the sa2 level only, and the head also reading the upsampled
+# features. Dropout from the regression layer on: the later dropout starts, the cheaper N
+# passes are, since the layers before it run once.
 REALTIME_CONFIG = NetworkConfig(
     name="realtime",
     set_convs=(SetConvSpec(2.0, 0.25, 16, (32, 32, 64), grouping="partition"),

@@ -27,8 +27,8 @@ only repeat; the state of the cycle with the lowest inlier RMSE is returned.
 Implemented in numpy with scipy's cKDTree; correspondences are re-queried only for the
 reading points whose match could have changed (`_NearestReference`, exact), which saves a
 third of the ICP time. Open3D's legacy point-to-plane ICP reaches the same T_hat (1e-9)
-at a similar speed (2048 + 2048 points: 4-9 ms both, on 2 shared cores) but reports no
-iteration count, updates on the left, and runs a 2-cycle to max_iterations.
+at a similar speed (docs/benchmarks.md) but reports no iteration count, updates on the
+left, and runs a 2-cycle to max_iterations.
 """
 from __future__ import annotations
 

@@ -5,13 +5,12 @@ nearest neighbours in the FULL cropped cloud (paper: "normals ... using the 10 n
 points before subsampling"), but are computed only at the samples: the result is the one
 of estimating normals everywhere and then sampling, for a small part of the work.
 
-Speed (120k-point ray-cast HDL-64E scans, 2 cores): the k-d tree over the full cloud is
-the expensive part. pykdtree (C, OpenMP queries) built on float32 coordinates with 32-point
-leaves takes about 11 ms to build and query the 2048 samples; scipy's cKDTree (unbalanced,
-uncompacted, the fastest scipy option) took 18-21 ms, open3d's KDTreeFlann 42 ms to build,
-open3d.core.nns 45 ms, and a voxel-hash pre-selection of the cloud around the samples 33-57
-ms (the blocks of voxels that certify an exact 10-NN cover a quarter to a half of a scan, so
-selecting costs more than it saves). The search is exact: test_registration.py checks it
+Speed: the k-d tree over the full cloud is the expensive part. pykdtree (C, OpenMP
+queries) built on float32 coordinates with 32-point leaves was the fastest exact search
+measured, ahead of scipy's cKDTree, open3d's KDTreeFlann and open3d.core.nns, and of a
+voxel-hash pre-selection of the cloud around the samples (the blocks of voxels that certify
+an exact 10-NN cover a quarter to a half of a scan, so selecting costs more than it saves);
+the figures are in docs/benchmarks.md. The search is exact: test_registration.py checks it
 against scipy's cKDTree in float64. float32 coordinates are exact to about 4 micrometres at
 100 m, far below the neighbour spacing.
 """
