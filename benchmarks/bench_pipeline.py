@@ -98,10 +98,11 @@ def summary(values: list[float]) -> dict:
 def make_estimator(args, config, mc_samples: int | None):
     """The covariance estimator of --covariance-source (the node's factory)."""
     from dbicp_ros.covariance.estimators import make_covariance_estimator
+    from dbicp_ros.model_files import existing_model_file
 
     params = {"hessian": {}, "censi": {"sensor_noise_std": config.sensor_noise_std},
               "constant": {"std": [0.02, 0.02, 0.02, 0.002, 0.002, 0.002]},
-              "model": {"model_path": args.model, "icp_config": config, "mc_samples": mc_samples,
+              "model": {"model_path": existing_model_file(args.model) if args.covariance_source == "model" else None, "icp_config": config, "mc_samples": mc_samples,
                         "seed": config.seed, "num_threads": args.model_threads}}[args.covariance_source]
     return make_covariance_estimator(args.covariance_source, **params)
 
@@ -190,8 +191,8 @@ def run(args) -> dict:
     try:
         for mc_samples in sample_counts:
             estimator = make_estimator(args, config, mc_samples)
-            if estimator.learned is not None:
-                model = {k: v for k, v in estimator.learned.describe().items() if k != "mc_samples"}
+            if estimator.source == "model":
+                model = {k: v for k, v in estimator.describe().items() if k != "mc_samples"}
             rows, points, iterations = time_scans(LidarOdometry(config, estimator))
             stages_ms = {name: summary([row[name] for row in rows]) for name in stage_names}
             runs.append({"mc_samples": mc_samples, "scans_timed": len(rows),

@@ -41,7 +41,9 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 
-from dbicp_ros.covariance.estimators import SOURCE_CHOICES, make_covariance_estimator, resolve_covariance_source
+from dbicp_ros.covariance.estimators import CovarianceEstimator, make_covariance_estimator
+from dbicp_ros.errors import ConfigError
+from dbicp_ros.model_files import SOURCE_CHOICES, existing_model_file, resolve_covariance_source
 from dbicp_ros.odometry import DROP_REASONS, LidarOdometry, OdometryUpdate
 from dbicp_ros.pointcloud2 import read_xyz
 from dbicp_ros.registration import ICPConfig
@@ -208,26 +210,28 @@ def settings_from_parameters(values: Mapping[str, Any]) -> NodeSettings:
 @dataclass(frozen=True)
 class ResolvedCovariance:
     """The covariance source the node runs: `source` (never auto), `reason` (why: auto's
-    choice), `estimator` (make_covariance_estimator's callable)."""
+    choice), `estimator` (make_covariance_estimator's CovarianceEstimator)."""
 
     source: str
     reason: str
-    estimator: Any
+    estimator: CovarianceEstimator
 
 
 def resolve_node_estimator(settings: NodeSettings) -> ResolvedCovariance:
-    """Resolve covariance_source (auto -> model or hessian) and build its estimator; raises
-    ValueError for a missing or unverifiable model, a model whose ICP settings differ from
-    the icp.* parameters, or model_mean_correction without the model."""
+    """Resolve covariance_source (auto -> model or hessian) and the model file, and build
+    the estimator; raises ConfigError for a missing model or model_mean_correction without
+    the model, ModelError for an unverifiable model or one whose ICP settings differ from
+    the icp.* parameters."""
     source, reason = resolve_covariance_source(settings.covariance_source, settings.model_path)
     if settings.model_mean_correction and source != "model":
-        raise ValueError(f"parameter model_mean_correction needs the learned model, but the covariance "
+        raise ConfigError(f"parameter model_mean_correction needs the learned model, but the covariance "
                          f"source is {source} ({reason})")
     params = {
         "hessian": {},
         "censi": {"sensor_noise_std": settings.icp_config.sensor_noise_std},
         "constant": {"std": settings.constant_covariance_std},
-        "model": {"model_path": settings.model_path, "icp_config": settings.icp_config,
+        "model": {"model_path": existing_model_file(settings.model_path) if source == "model" else None,
+                  "icp_config": settings.icp_config,
                   "mc_samples": settings.mc_samples, "seed": settings.icp_config.seed,
                   "num_threads": settings.model_threads,
                   "mean_correction": settings.model_mean_correction},
@@ -282,8 +286,11 @@ class CovarianceNode(Node):
         super().__init__(NODE_NAME, **node_kwargs)
         for spec in all_parameters():
             self.declare_parameter(spec.name, spec.default, _descriptor(spec))
-        self.settings = settings_from_parameters(
-            {spec.name: self.get_parameter(spec.name).value for spec in all_parameters()})
+        try:
+            self.settings = settings_from_parameters(
+                {spec.name: self.get_parameter(spec.name).value for spec in all_parameters()})
+        except ValueError as error:  # parameter validation only: every such error is a bad value
+            raise ConfigError(str(error)) from error
         s = self.settings
         self.covariance = resolve_node_estimator(s)
         self.odometry = LidarOdometry(s.icp_config, self.covariance.estimator, s.T_base_sensor,
@@ -303,8 +310,8 @@ class CovarianceNode(Node):
         self.points_subscription = self.create_subscription(PointCloud2, s.points_topic, self.on_points,
                                                             points_qos)
         self.get_logger().info(f"covariance source {self.covariance.source} ({self.covariance.reason})")
-        learned = self.covariance.estimator.learned
-        if learned is not None:
+        if self.covariance.source == "model":
+            learned = self.covariance.estimator
             self.get_logger().info(
                 f"learned covariance model {learned.path} (config {learned.config_name}, sha256 "
                 f"{learned.sha256}, verified against its manifest), {learned.mc_samples} MC-dropout "
@@ -378,8 +385,8 @@ class CovarianceNode(Node):
         values: dict[str, Any] = {"covariance_source": self.covariance.source,
                                   "covariance_source_requested": self.settings.covariance_source,
                                   "covariance_source_reason": self.covariance.reason}
-        learned = self.covariance.estimator.learned
-        if learned is not None:
+        if self.covariance.source == "model":
+            learned = self.covariance.estimator
             values.update({"model.name": learned.name, "model.path": str(learned.path),
                            "model.config": learned.config_name, "model.sha256": learned.sha256,
                            "model.mc_samples": learned.mc_samples,
@@ -470,7 +477,7 @@ def main(args: list[str] | None = None) -> int:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except ValueError as error:
+    except ConfigError as error:
         if not rclpy.ok():
             return 0
         rclpy.logging.get_logger(NODE_NAME).fatal(f"invalid configuration: {error}")

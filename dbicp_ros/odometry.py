@@ -33,13 +33,15 @@ Per scan i+1 (the reading) against scan i (the reference), see `LidarOdometry.pr
   small motions between scans J_r^-1 is close to identity and this is about cov / dt^2.
 
 Dropped scans: bad input (too few points, non-finite points or stamp, a stamp not after the
-reference's, a preprocessing or registration step that raises ValueError, a covariance that
-is not symmetric positive definite) is dropped with a reason and counted in `drop_counts`;
+reference's), a preprocessing or registration step that raises RegistrationFailed, or a
+covariance that raises CovarianceInvalid (not symmetric positive definite, or a model that
+refuses the pair) is dropped with a reason and counted in `drop_counts`;
 `process` returns None and the state is left as it was (only the sampling generator has
 moved on). In particular the reference scan is KEPT: the next good scan registers across
 the gap to the last good one, with the constant-velocity guess scaled to the longer dt, so
 the pose chain never breaks and odometry resumes at the next good scan. (After stamps jump
 back, e.g. a bag replayed in a loop, every scan is older than the reference: `reset()`.)
+Any other exception (a ValueError or TypeError of no such type) is a bug and propagates.
 """
 from __future__ import annotations
 
@@ -51,7 +53,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dbicp_ros import se3
-from dbicp_ros.covariance.estimators import CovarianceEstimate, ensure_spd
+from dbicp_ros.covariance.estimate import CovarianceEstimate, ensure_spd
+from dbicp_ros.covariance.estimators import CovarianceEstimator
+from dbicp_ros.errors import ConfigError, CovarianceInvalid, RegistrationFailed
 from dbicp_ros.registration import ICPConfig, PreparedScan, RegistrationResult, prepare_scan, register
 
 DROP_INVALID_STAMP = "invalid_stamp"
@@ -145,36 +149,38 @@ class LidarOdometry:
 
     Args:
         icp_config: ICP settings (ICPConfig); its seed seeds the point sampling.
-        covariance_estimator: `estimate(result) -> CovarianceEstimate`, see
-            dbicp_ros.covariance.estimators.make_covariance_estimator.
+        covariance_estimator: a CovarianceEstimator (dbicp_ros.covariance.estimators),
+            `estimator(result) -> CovarianceEstimate` with `source`, `predicts_mean` and
+            `mean_correction`.
         T_base_sensor: fixed extrinsic, 4x4, maps sensor points into base_link.
         order: compounding order of the pose covariance, 2 or 4 (Barfoot and Furgale 2014).
         min_points: scans with fewer points (after non-finite check) are dropped.
         mean_correction: replace T_hat by `T_hat exp(estimate.mean)` (module docstring);
-            needs an estimator with `predicts_mean` True (ValueError otherwise).
+            needs an estimator with `predicts_mean` True and the same `mean_correction`.
+
+    Invalid arguments raise ConfigError.
     """
 
-    def __init__(self, icp_config: ICPConfig, covariance_estimator,
+    def __init__(self, icp_config: ICPConfig, covariance_estimator: CovarianceEstimator,
                  T_base_sensor: np.ndarray | None = None, order: int = 4, min_points: int = 100,
                  mean_correction: bool = False):
-        T_base_sensor = np.eye(4) if T_base_sensor is None else np.asarray(T_base_sensor, dtype=float)
-        if T_base_sensor.shape != (4, 4) or not np.isfinite(T_base_sensor).all():
-            raise ValueError(f"T_base_sensor must be a finite 4x4 matrix, got shape {T_base_sensor.shape}")
-        if not np.allclose(T_base_sensor[:3, :3] @ T_base_sensor[:3, :3].T, np.eye(3), atol=1e-6):
-            raise ValueError("T_base_sensor's rotation block is not orthonormal")
+        T_base_sensor = np.eye(4) if T_base_sensor is None else T_base_sensor
+        try:
+            T_base_sensor = se3.check_transform(T_base_sensor, "T_base_sensor")
+        except ValueError as error:
+            raise ConfigError(str(error)) from None
         if order not in (2, 4):
-            raise ValueError(f"compounding order must be 2 or 4, got {order}")
+            raise ConfigError(f"compounding order must be 2 or 4, got {order}")
         if int(min_points) < 1:
-            raise ValueError(f"min_points must be >= 1, got {min_points}")
-        if mean_correction and not getattr(covariance_estimator, "predicts_mean", False):
-            raise ValueError("mean_correction needs a covariance estimator that predicts the mean of xi "
-                             f"(the learned model); {getattr(covariance_estimator, 'source', 'this one')} "
-                             "does not")
-        learned = getattr(covariance_estimator, "learned", None)
-        if learned is not None and bool(mean_correction) != bool(getattr(learned, "mean_correction", False)):
-            raise ValueError(f"mean_correction is {'on' if mean_correction else 'off'} here but "
-                             f"{'off' if mean_correction else 'on'} in the model estimator, whose "
-                             "covariance calibration must match it; pass the same mean_correction to both")
+            raise ConfigError(f"min_points must be >= 1, got {min_points}")
+        if mean_correction and not covariance_estimator.predicts_mean:
+            raise ConfigError("mean_correction needs a covariance estimator that predicts the mean of xi "
+                              f"(the learned model); {covariance_estimator.source} does not")
+        if covariance_estimator.predicts_mean and bool(mean_correction) != bool(covariance_estimator.mean_correction):
+            raise ConfigError(f"mean_correction is {'on' if mean_correction else 'off'} here but "
+                              f"{'off' if mean_correction else 'on'} in the {covariance_estimator.source} "
+                              "estimator, whose covariance calibration must match it; pass the same "
+                              "mean_correction to both")
         self.config = icp_config
         self.estimate_covariance = covariance_estimator
         self.T_base_sensor = T_base_sensor
@@ -206,7 +212,8 @@ class LidarOdometry:
     def process(self, points: np.ndarray, stamp: float) -> OdometryUpdate | None:
         """Register a scan (N, 3) in the sensor frame, stamped `stamp` seconds, to the
         previous one. Returns None for the first scan and for a dropped scan (then
-        `last_drop_reason` says why); raises ValueError only for a wrong array shape."""
+        `last_drop_reason` says why); raises ValueError for a wrong array shape, and lets
+        any error other than RegistrationFailed / CovarianceInvalid (a bug) propagate."""
         points = np.asarray(points, dtype=float)
         if points.ndim != 2 or points.shape[1] != 3:
             raise ValueError(f"points must be an (N, 3) array, got shape {points.shape}")
@@ -221,18 +228,19 @@ class LidarOdometry:
     def _process(self, points: np.ndarray, stamp: float) -> OdometryUpdate | None:
         timer = _StageTimer()
         dt = self._check_input(points, stamp)
-        scan = _dropping_value_errors(DROP_PREPROCESS_FAILED, prepare_scan, points, self.config, self._rng)
+        scan = _dropping(RegistrationFailed, DROP_PREPROCESS_FAILED, prepare_scan, points, self.config, self._rng)
         timer.lap("preprocess")
         if self._reference is None:
             self._set_reference(scan, stamp)
             return None
         T_init = constant_velocity_guess(self._T_rel_prev, self._dt_prev, dt)
-        result = _dropping_value_errors(DROP_REGISTRATION_FAILED, register, scan, self._reference, T_init,
-                                        self.config)
+        result = _dropping(RegistrationFailed, DROP_REGISTRATION_FAILED, register, scan, self._reference,
+                           T_init, self.config)
         timer.lap("registration")
-        estimate = _dropping_value_errors(DROP_COVARIANCE_INVALID, self.estimate_covariance, result)
+        estimate = _dropping(CovarianceInvalid, DROP_COVARIANCE_INVALID, self.estimate_covariance, result)
         timer.lap("covariance")
-        update = _dropping_value_errors(DROP_COVARIANCE_INVALID, self._integrate, result, estimate, stamp, dt)
+        update = _dropping(CovarianceInvalid, DROP_COVARIANCE_INVALID, self._integrate, result, estimate,
+                           stamp, dt)
         timer.lap("integration")
         self._commit(scan, update)
         return dataclasses.replace(update, timings_ms=timer.finish())
@@ -261,7 +269,7 @@ class LidarOdometry:
         T_rel_sensor = result.T_hat
         if self.mean_correction:
             if estimate.mean is None:
-                raise ValueError("mean_correction is on but the covariance estimate has no mean")
+                raise CovarianceInvalid("mean_correction is on but the covariance estimate has no mean")
             T_rel_sensor = mean_corrected_transform(result.T_hat, estimate.mean)
         T_rel_base = T_bs @ T_rel_sensor @ se3.inverse(T_bs)
         cov_rel_base = ensure_spd(Ad_bs @ estimate.cov @ Ad_bs.T, "base-frame registration covariance")
@@ -285,11 +293,12 @@ class LidarOdometry:
         self.T_odom_base, self.cov_odom_base = update.T_odom_base, update.cov_odom_base
 
 
-def _dropping_value_errors(reason: str, function, *args):
-    """`function(*args)`, with a ValueError turned into a drop for `reason`."""
+def _dropping(error_type: type[Exception], reason: str, function, *args):
+    """`function(*args)`, with an `error_type` turned into a drop for `reason`; any other
+    error propagates."""
     try:
         return function(*args)
-    except ValueError as error:
+    except error_type as error:
         raise ScanDropped(reason, str(error)) from error
 
 

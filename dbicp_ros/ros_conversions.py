@@ -69,9 +69,9 @@ def transform_from_xyz_rpy(xyz: Sequence[float], rpy: Sequence[float]) -> np.nda
 
 
 def _check_pose(T: np.ndarray, what: str = "pose") -> np.ndarray:
-    T = np.asarray(T, dtype=float)
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise ValueError(f"{what} must be a finite 4x4 matrix, got shape {T.shape}")
+    T = se3.check_transform(T, what)
+    if T.shape != (4, 4):
+        raise ValueError(f"{what} must be one 4x4 pose, got shape {T.shape}")
     return T
 
 
@@ -97,14 +97,9 @@ def pose_to_msg(T: np.ndarray) -> Pose:
 def msg_to_pose(msg: Pose) -> np.ndarray:
     """4x4 transform of a `geometry_msgs/Pose`; q and -q give the same rotation. The
     quaternion is normalised; a zero or non-finite quaternion raises ValueError."""
-    q = np.array([msg.orientation.x, msg.orientation.y, msg.orientation.z, msg.orientation.w])
-    norm = np.linalg.norm(q)
-    if not np.isfinite(q).all() or norm < 1e-9:
-        raise ValueError(f"pose orientation {q.tolist()} is not a valid quaternion")
-    T = np.eye(4)
-    T[:3, :3] = se3.quaternion_to_rotation(tuple(q / norm))
-    T[:3, 3] = (msg.position.x, msg.position.y, msg.position.z)
-    return T
+    return se3.pose_from_quaternion(
+        (msg.position.x, msg.position.y, msg.position.z),
+        (msg.orientation.x, msg.orientation.y, msg.orientation.z, msg.orientation.w), "pose message")
 
 
 def _header_frame_rotation(T: np.ndarray) -> np.ndarray:

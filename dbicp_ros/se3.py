@@ -18,6 +18,12 @@ Functions taking vectors or matrices are batched over leading dimensions where t
 (``exp``, ``log``, ``exp_so3``, ``log_so3``, ``hat*``/``vee*``, ``inverse``, ``adjoint``,
 the Jacobians, the quaternion conversions). Bad input raises ``ValueError``.
 
+Pose checks: ``check_transform`` / ``check_rotation`` are the package's one pose check
+(one tolerance, ``ORTHONORMAL_TOL``), used wherever a pose is taken in. Poses read from
+files or messages carry a few significant digits (KITTI: 6-7), so readers pass them
+through ``nearest_rotation`` / ``orthonormalised`` first, which also keeps the round-off of
+long compounded chains far below the tolerance.
+
 Why our own implementation (numpy only): it sits on the odometry node's hot path, it is
 native in the ``[rho; phi]`` order every covariance in the package uses, and it adds no
 runtime dependency (rosdep has no key for pytransform3d). scipy's ``RigidTransform`` and
@@ -37,8 +43,10 @@ import numpy as np
 SERIES_ANGLE = 0.1
 # Above pi - NEAR_PI_ANGLE, log_so3 reads the rotation axis from the symmetric part of R.
 NEAR_PI_ANGLE = 1e-2
-# Tolerance on R^T R = I and the bottom row of T when inputs are checked (loose enough for
-# poses stored with 7 significant digits, e.g. KITTI files).
+# Tolerance on R^T R = I and on the bottom row of T when inputs are checked: round-off of
+# compounded float64 poses. Not meant for rotations read from text with 6-7 significant
+# digits (they miss it after a few compositions): readers re-orthonormalise those
+# (`nearest_rotation`).
 ORTHONORMAL_TOL = 1e-5
 
 # Taylor coefficients, in powers of theta^2, of the angle functions used below.
@@ -87,7 +95,7 @@ def _check_rotations(R: np.ndarray, name: str) -> None:
     err = np.abs(np.swapaxes(R, -1, -2) @ R - eye).max(axis=(-2, -1))
     if np.any(err > ORTHONORMAL_TOL):
         raise ValueError(
-            f"{name} is not a rotation: max |R^T R - I| = {float(err.max()):.3g} "
+            f"{name} is not a rotation (not orthonormal): max |R^T R - I| = {float(err.max()):.3g} "
             f"> {ORTHONORMAL_TOL:g}")
     if np.any(np.linalg.det(R) < 0.0):
         raise ValueError(f"{name} is a reflection (det < 0), not a rotation")
@@ -106,6 +114,52 @@ def _as_transform(T, name: str = "T") -> np.ndarray:
         raise ValueError(f"{name} is not homogeneous: its bottom row must be [0, 0, 0, 1]")
     _check_rotations(a[..., :3, :3], f"{name}[:3, :3]")
     return a
+
+
+def check_rotation(R, what: str = "R") -> np.ndarray:
+    """R (..., 3, 3) as float64 rotation matrices: finite, R^T R = I within ORTHONORMAL_TOL,
+    det > 0; ValueError naming `what` otherwise."""
+    return _as_rotation(R, what)
+
+
+def check_transform(T, what: str = "T") -> np.ndarray:
+    """T (..., 4, 4) as float64 rigid transforms [[R, t], [0, 1]]: finite, bottom row
+    [0, 0, 0, 1] and R a rotation within ORTHONORMAL_TOL; ValueError naming `what`
+    otherwise. The package's one pose check."""
+    return _as_transform(T, what)
+
+
+def nearest_rotation(M) -> np.ndarray:
+    """The rotation (..., 3, 3) nearest to M (..., 3, 3) in the Frobenius norm, U V^T of
+    the SVD M = U S V^T with the sign of the last singular direction flipped where that
+    would be a reflection: re-orthonormalises a rotation stored with a few significant
+    digits (for which it moves each entry by about the rounding). ValueError when M is
+    not finite or far from a rotation (max |M^T M - I| > 1e-2: not a rounded rotation)."""
+    M = _as_array(M, "M", (3, 3))
+    err = np.abs(np.swapaxes(M, -1, -2) @ M - np.eye(3)).max(axis=(-2, -1))
+    if np.any(err > 1e-2) or np.any(np.linalg.det(M) <= 0.0):
+        raise ValueError(f"matrix is not a (rounded) rotation: max |M^T M - I| = {float(np.max(err)):.3g}"
+                         " or det <= 0")
+    U, _, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vt))
+    U = U.copy()
+    U[..., :, 2] *= d[..., None]
+    return U @ Vt
+
+
+def orthonormalised(T, what: str = "T") -> np.ndarray:
+    """A copy of the poses T (..., 4, 4) with the rotation block replaced by its
+    nearest_rotation and the bottom row set to [0, 0, 0, 1] exactly (it must be within
+    ORTHONORMAL_TOL of it); ValueError naming `what` for non-finite or non-rigid input."""
+    T = _as_array(T, what, (4, 4)).copy()
+    if np.any(np.abs(T[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])) > ORTHONORMAL_TOL):
+        raise ValueError(f"{what} is not homogeneous: its bottom row must be [0, 0, 0, 1]")
+    try:
+        T[..., :3, :3] = nearest_rotation(T[..., :3, :3])
+    except ValueError as error:
+        raise ValueError(f"{what}[:3, :3]: {error}") from None
+    T[..., 3, :] = (0.0, 0.0, 0.0, 1.0)
+    return T
 
 
 def _as_covariance(cov, name: str) -> np.ndarray:
@@ -381,6 +435,31 @@ def quaternion_to_rotation(q) -> np.ndarray:
     R[..., 2, 1] = 2.0 * (y * z + x * w)
     R[..., 2, 2] = 1.0 - 2.0 * (x * x + y * y)
     return R
+
+
+def pose_from_quaternion(translation, quaternion_xyzw, what: str = "pose",
+                         unit_tolerance: float | None = None) -> np.ndarray:
+    """4x4 pose [[R(q), t], [0, 1]] of a translation t (3,) [m] and a quaternion
+    q = (x, y, z, w) (ROS order), normalised first, so R is orthonormal to round-off.
+
+    ValueError naming `what` for non-finite numbers, a (near) zero quaternion, or, with
+    `unit_tolerance` given, a norm farther than that from 1 (for files, where a non-unit
+    quaternion means a broken line rather than a rounded one)."""
+    q = np.asarray(quaternion_xyzw, dtype=np.float64).reshape(-1)
+    t = np.asarray(translation, dtype=np.float64).reshape(-1)
+    if q.shape != (4,) or t.shape != (3,):
+        raise ValueError(f"{what}: needs a translation of 3 and a quaternion of 4 numbers, got "
+                         f"{t.size} and {q.size}")
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(t))):
+        raise ValueError(f"{what}: pose contains non-finite numbers")
+    norm = float(np.linalg.norm(q))
+    if norm < 1e-9 or (unit_tolerance is not None and abs(norm - 1.0) > unit_tolerance):
+        raise ValueError(f"{what}: quaternion (x, y, z, w) = {q.tolist()} has norm {norm:.6g}, "
+                         "expected a unit quaternion")
+    T = np.eye(4)
+    T[:3, :3] = quaternion_to_rotation(q / norm)
+    T[:3, 3] = t
+    return T
 
 
 def rotation_to_quaternion(R) -> np.ndarray:

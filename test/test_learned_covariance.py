@@ -18,8 +18,8 @@ import torch
 import yaml
 
 from dbicp_ros import se3
-from dbicp_ros.covariance.estimators import (models_directory, make_covariance_estimator,
-                                             resolve_covariance_source, resolve_model_path)
+from dbicp_ros.covariance.estimators import make_covariance_estimator
+from dbicp_ros.model_files import models_directory, resolve_covariance_source, resolve_model_path
 from dbicp_ros.model import build_model, combine_mc_samples, export_model, load_model, sha256_file
 from dbicp_ros.odometry import DROP_COVARIANCE_INVALID, LidarOdometry
 from dbicp_ros.registration import ICPConfig, prepare_scan, register
@@ -97,7 +97,7 @@ def model_estimator(path, mc_samples=MC_SAMPLES, **options):
 def test_estimate_is_the_papers_combination_of_the_modules_own_samples(models, result):
     estimator = model_estimator(models["tiny"], seed=3)
     estimate = estimator(result)
-    seed = estimator.learned.last_seed
+    seed = estimator.last_seed
     assert seed is not None
 
     module, _ = load_model(models["tiny"])  # a second, independent load of the same file
@@ -120,7 +120,7 @@ def test_estimate_is_the_papers_combination_of_the_modules_own_samples(models, r
 
     # A new scan gets new masks; the same seed replays the same sequence of estimates.
     second = estimator(result)
-    assert estimator.learned.last_seed != seed and not np.array_equal(second.cov, estimate.cov)
+    assert estimator.last_seed != seed and not np.array_equal(second.cov, estimate.cov)
     replay = model_estimator(models["tiny"], seed=3)
     np.testing.assert_array_equal(replay(result).cov, estimate.cov)
     np.testing.assert_array_equal(replay(result).cov, second.cov)
@@ -146,7 +146,7 @@ def test_warm_up_and_threads_do_not_change_the_estimate(models, result):
     warm = model_estimator(models["tiny"], seed=11, warmup=True, num_threads=1)
     assert torch.get_num_threads() == 1
     np.testing.assert_array_equal(warm(result).cov, cold(result).cov)
-    info = warm.learned.describe()
+    info = warm.describe()
     assert info["sha256"] == sha256_file(models["tiny"]) and info["name"] == "tiny"
     assert info["config"] == "tiny" and info["mc_samples"] == MC_SAMPLES
 
@@ -154,7 +154,7 @@ def test_warm_up_and_threads_do_not_change_the_estimate(models, result):
 def test_a_pair_the_model_cannot_take_is_a_value_error(models, result):
     estimator = model_estimator(models["tiny"])
     with pytest.raises(ValueError, match="reading_points has 5 points"):
-        estimator.learned.predict(result.reading_points[:5], result.reference_points, result.T_hat, 0)
+        estimator.predict(result.reading_points[:5], result.reference_points, result.T_hat, 0)
 
 
 def test_a_non_finite_model_output_is_a_counted_drop_never_published(models, scans):
@@ -243,8 +243,9 @@ def test_relative_model_paths_resolve_in_the_installed_share_directory(models, t
     assert models_directory() == prefix / "share" / "dbicp_ros" / "models"
     assert resolve_covariance_source("auto", "tiny.pt") == (
         "model", f"auto: model file {prefix / 'share' / 'dbicp_ros' / 'models' / 'tiny.pt'} is present")
-    estimator = make_covariance_estimator("model", model_path="tiny.pt", icp_config=ICP, warmup=False)
-    assert estimator.learned.path == prefix / "share" / "dbicp_ros" / "models" / "tiny.pt"
+    estimator = make_covariance_estimator("model", model_path=resolve_model_path("tiny.pt"), icp_config=ICP,
+                                          warmup=False)
+    assert estimator.path == prefix / "share" / "dbicp_ros" / "models" / "tiny.pt"
 
 
 def node_settings(**overrides):
@@ -264,11 +265,11 @@ def test_node_resolution_of_the_covariance_source(models, tmp_path):
     from dbicp_ros.covariance_node import resolve_node_estimator
 
     resolved = resolve_node_estimator(node_settings(model_path=str(models["tiny"]), mc_samples=3))
-    assert resolved.source == "model" and resolved.estimator.learned.mc_samples == 3
+    assert resolved.source == "model" and resolved.estimator.mc_samples == 3
     assert torch.get_num_threads() == 1  # model_threads default
 
     resolved = resolve_node_estimator(node_settings(model_path=str(tmp_path / "absent.pt")))
-    assert resolved.source == "hessian" and resolved.estimator.learned is None
+    assert resolved.source == "hessian" and resolved.estimator.source == "hessian"
     with pytest.raises(ValueError, match="does not exist"):
         resolve_node_estimator(node_settings(covariance_source="model", model_path=str(tmp_path / "absent.pt")))
     with pytest.raises(ValueError, match="icp.num_samples: node 2048, model 1024"):

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from dbicp_ros import se3
-from dbicp_ros.covariance.estimators import CovarianceEstimate, ensure_spd, make_covariance_estimator
+from dbicp_ros.covariance.estimate import CovarianceEstimate, ensure_spd
+from dbicp_ros.covariance.estimators import make_covariance_estimator
 from dbicp_ros.odometry import (DROP_COVARIANCE_INVALID, DROP_INVALID_STAMP, DROP_NON_FINITE_POINTS,
                                 DROP_PREPROCESS_FAILED, DROP_REGISTRATION_FAILED,
                                 DROP_STAMP_NOT_INCREASING, DROP_TOO_FEW_POINTS, LidarOdometry,
@@ -171,11 +172,14 @@ def test_a_non_spd_covariance_is_dropped_never_returned(drive):
     stamps, scans, _ = drive
     calls = []
 
-    def indefinite(result):
-        calls.append(result)
-        return CovarianceEstimate(np.diag([1e-4, 1e-4, 1e-4, 1e-6, 1e-6, -1e-6]))
+    class Indefinite:  # a CovarianceEstimator that skips the estimate check
+        source, predicts_mean, mean_correction = "indefinite", False, False
 
-    odometry = LidarOdometry(ICPConfig(), indefinite, T_BASE_SENSOR)
+        def __call__(self, result):
+            calls.append(result)
+            return CovarianceEstimate(np.diag([1e-4, 1e-4, 1e-4, 1e-6, 1e-6, -1e-6]))
+
+    odometry = LidarOdometry(ICPConfig(), Indefinite(), T_BASE_SENSOR)
     odometry.process(scans[0], stamps[0])
     assert odometry.process(scans[1], stamps[1]) is None
     assert odometry.last_drop_reason == DROP_COVARIANCE_INVALID and len(calls) == 1

@@ -22,13 +22,13 @@ both parts multiplied inside the module by the calibration fitted at export (the
 (the caller corrects T_hat by the mean), both parts are rescaled by r r^T with
 r = `module.mean_corrected_rescale()`, the calibration fitted for the residual xi - mean.
 
-Checks when a model is loaded (each failure is a ValueError naming the file):
+Checks when a model is loaded (each failure is a ModelError naming the file):
 - integrity: `dbicp_ros.model.load_model` compares the file's sha256 with its metadata and
   with `manifest.json` beside it, which must exist (`dbicp export` writes it);
 - ICP settings: the metadata's `icp_config` (the registrations the model was trained on)
   must equal the given ICPConfig in every field that shapes the registration error or the
-  network's input; `seed` (a random draw, not a distribution) and `sensor_noise_std` (read
-  only by the Censi covariance) are not compared;
+  network's input, i.e. in all but dbicp_ros.registration.config.FIELDS_NOT_LEARNED
+  (`ICPConfig.differences`, the rule `dbicp export --calibrate-on` applies too);
 - size: `icp_config.num_samples` must not exceed the model's `max_points`.
 
 Dropout masks: each call draws a fresh seed from a numpy generator seeded with `seed`, so a
@@ -38,7 +38,6 @@ with it (dbicp_ros.model.CovarianceNet.sample).
 """
 from __future__ import annotations
 
-import dataclasses
 import time
 from pathlib import Path
 from typing import Any, Mapping
@@ -46,14 +45,13 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-from dbicp_ros.covariance.estimators import CovarianceEstimate
-from dbicp_ros.evaluation.calibration import apply_std_scale
+from dbicp_ros.covariance.estimate import CovarianceEstimate, check_estimate
+from dbicp_ros.errors import ConfigError, CovarianceInvalid, ModelError
 from dbicp_ros.model import load_model, mc_dropout_predict
+from dbicp_ros.model.calibration import apply_std_scale
 from dbicp_ros.model.export import DEFAULT_MANIFEST_NAME
 from dbicp_ros.registration import ICPConfig
-
-# ICPConfig fields that do not change what a model learned (see the module docstring).
-ICP_FIELDS_NOT_CHECKED = ("seed", "sensor_noise_std")
+from dbicp_ros.registration.config import FIELDS_NOT_LEARNED
 # TorchScript's profiling executor optimises a module during its first two calls (about
 # 0.6 s each for the realtime network here); running them at load keeps them off the scans.
 WARMUP_PASSES = 2
@@ -64,23 +62,18 @@ WARMUP_HALF_WIDTH_M = 20.0
 def icp_mismatches(model_icp: Mapping[str, Any], icp_config: ICPConfig) -> list[str]:
     """Human-readable differences `icp.<field>: node X, model Y` between the ICP settings a
     model was trained with (a flat mapping as ICPConfig.to_dict writes; missing fields take
-    ICPConfig's defaults) and `icp_config`, ignoring ICP_FIELDS_NOT_CHECKED. Raises
+    ICPConfig's defaults) and `icp_config`, ignoring FIELDS_NOT_LEARNED. Raises
     ValueError when the model's settings are not a valid ICPConfig."""
     if not isinstance(model_icp, Mapping):
         raise ValueError(f"the model's ICP settings must be a mapping, got {type(model_icp).__name__}")
-    trained = ICPConfig.from_dict(model_icp)
-    differences = []
-    for f in dataclasses.fields(ICPConfig):
-        if f.name in ICP_FIELDS_NOT_CHECKED:
-            continue
-        node_value, model_value = getattr(icp_config, f.name), getattr(trained, f.name)
-        if node_value != model_value:
-            differences.append(f"icp.{f.name}: node {node_value}, model {model_value}")
-    return differences
+    differences = icp_config.differences(ICPConfig.from_dict(model_icp), ignore=FIELDS_NOT_LEARNED)
+    return [f"icp.{name}: node {node_value}, model {model_value}"
+            for name, (node_value, model_value) in differences.items()]
 
 
 class LearnedCovariance:
-    """An exported covariance model, verified and ready: `estimate(result) -> CovarianceEstimate`.
+    """An exported covariance model, verified and ready: a CovarianceEstimator
+    (dbicp_ros/covariance/estimators.py), `estimator(result) -> CovarianceEstimate`.
 
     Args:
         model_path: the model file (`NAME.pt`, with `NAME.json` and `manifest.json` beside it).
@@ -94,27 +87,29 @@ class LearnedCovariance:
         mean_correction: the caller corrects T_hat by the predicted mean, so return the
             covariance of the residual xi - mean (its own calibration, see the module doc).
 
-    Attributes: path, name (file stem), sha256, config_name, num_parameters, metadata,
-    mc_samples, last_seed, module (the TorchScript module).
+    Attributes: source ("model"), predicts_mean (True), mean_correction, path, name (file
+    stem), sha256, config_name, num_parameters, metadata, mc_samples, last_seed, module
+    (the TorchScript module).
 
-    Raises ValueError (naming the file) when the model cannot be loaded or verified, when
-    its ICP settings differ from `icp_config`, or on bad arguments. Estimates are returned
-    as the model gives them; make_covariance_estimator("model", ...) wraps this in the
-    SPD check.
+    Raises ModelError (naming the file) when the model cannot be loaded or verified or its
+    ICP settings differ from `icp_config`, ConfigError on bad arguments. Calling it returns
+    the checked estimate (CovarianceInvalid for a non-finite or non-SPD output, or a pair
+    the module refuses); `predict` returns the model's output unchecked.
     """
 
+    source = "model"
     predicts_mean = True
 
     def __init__(self, model_path, icp_config: ICPConfig, mc_samples: int = 20, seed: int | None = 0,
                  num_threads: int | None = None, warmup: bool = True, mean_correction: bool = False):
         if not isinstance(icp_config, ICPConfig):
-            raise ValueError(f"icp_config must be an ICPConfig, got {type(icp_config).__name__}")
+            raise ConfigError(f"icp_config must be an ICPConfig, got {type(icp_config).__name__}")
         if not _is_integer(mc_samples, minimum=1):
-            raise ValueError(f"mc_samples must be an integer >= 1, got {mc_samples!r}")
+            raise ConfigError(f"mc_samples must be an integer >= 1, got {mc_samples!r}")
         if seed is not None and not _is_integer(seed, minimum=0):
-            raise ValueError(f"seed must be an integer >= 0 or None, got {seed!r}")
+            raise ConfigError(f"seed must be an integer >= 0 or None, got {seed!r}")
         if num_threads is not None and not _is_integer(num_threads, minimum=1):
-            raise ValueError(f"num_threads must be an integer >= 1 or None, got {num_threads!r}")
+            raise ConfigError(f"num_threads must be an integer >= 1 or None, got {num_threads!r}")
         self.path = Path(model_path)
         self.name = self.path.stem
         self.module, self.metadata = _load_verified(self.path)
@@ -134,23 +129,25 @@ class LearnedCovariance:
             self._warm_up(icp_config)
 
     def __call__(self, result) -> CovarianceEstimate:
-        """The estimate for a RegistrationResult: its filtered pair and T_hat."""
+        """The checked estimate for a RegistrationResult: its filtered pair and T_hat."""
         seed = None if self._seeds is None else int(self._seeds.integers(0, 2 ** 31 - 1))
         self.last_seed = seed
-        return self.predict(result.reading_points, result.reference_points, result.T_hat, seed)
+        estimate = self.predict(result.reading_points, result.reference_points, result.T_hat, seed)
+        return check_estimate(estimate, self.source)
 
     def predict(self, reading_points: np.ndarray, reference_points: np.ndarray, T_hat: np.ndarray,
                 seed: int | None = None) -> CovarianceEstimate:
         """`mc_samples` MC-dropout passes on one pair (reading (N,3) and reference (M,3) in
         their sensor frames [m], T_hat (4,4) reading -> reference) with dropout seed `seed`:
         cov = cov_aleatoric + cov_epistemic, mean of xi, timings_ms["model_inference"].
-        A pair the module refuses (e.g. fewer points than it takes) raises ValueError."""
+        A pair the module refuses (e.g. fewer points than it takes) raises
+        CovarianceInvalid: there is no covariance for it."""
         start = time.perf_counter()
         try:
             prediction = mc_dropout_predict(self.module, reading_points, reference_points, T_hat,
                                             self.mc_samples, seed)
         except (torch.jit.Error, RuntimeError) as error:
-            raise ValueError(f"model {self.path.name} failed on this pair: {_last_line(error)}") from None
+            raise CovarianceInvalid(f"model {self.path.name} failed on this pair: {_last_line(error)}") from None
         inference_ms = 1e3 * (time.perf_counter() - start)
         cov_aleatoric = apply_std_scale(prediction.cov_aleatoric, self._rescale)
         cov_epistemic = apply_std_scale(prediction.cov_epistemic, self._rescale)
@@ -169,22 +166,22 @@ class LearnedCovariance:
     def _check_compatible(self, icp_config: ICPConfig) -> None:
         model_icp = self.metadata.get("icp_config")
         if model_icp is None:
-            raise ValueError(f"model {self.path} records no ICP settings (metadata icp_config is null), "
+            raise ModelError(f"model {self.path} records no ICP settings (metadata icp_config is null), "
                              "so it cannot be checked against the node's icp.* parameters; export it "
                              "with `dbicp export` from a training checkpoint")
         try:
             differences = icp_mismatches(model_icp, icp_config)
         except ValueError as error:
-            raise ValueError(f"model {self.path}: invalid ICP settings in its metadata: {error}") from None
+            raise ModelError(f"model {self.path}: invalid ICP settings in its metadata: {error}") from None
         if differences:
-            raise ValueError(
+            raise ModelError(
                 f"model {self.path} was trained on registrations with other ICP settings than the "
                 f"node's icp.* parameters ({'; '.join(differences)}); set the icp.* parameters to the "
                 "model's, use a model trained with these settings, or choose covariance_source "
                 "hessian, censi or constant")
         max_points = (self.metadata.get("input") or {}).get("max_points")
         if max_points is not None and icp_config.num_samples > int(max_points):
-            raise ValueError(f"model {self.path} takes at most {max_points} points per cloud, but "
+            raise ModelError(f"model {self.path} takes at most {max_points} points per cloud, but "
                              f"icp.num_samples is {icp_config.num_samples}")
 
     def _warm_up(self, icp_config: ICPConfig) -> None:
@@ -199,19 +196,19 @@ class LearnedCovariance:
 
 
 def _load_verified(path: Path):
-    """load_model with the manifest beside the file required; errors as ValueError."""
+    """load_model with the manifest beside the file required; errors as ModelError."""
     manifest = path.parent / DEFAULT_MANIFEST_NAME
     if not path.is_file():
-        raise ValueError(f"model file not found: {path}")
+        raise ModelError(f"model file not found: {path}")
     if not manifest.is_file():
-        raise ValueError(f"model {path} has no {DEFAULT_MANIFEST_NAME} beside it, so its sha256 "
+        raise ModelError(f"model {path} has no {DEFAULT_MANIFEST_NAME} beside it, so its sha256 "
                          "cannot be verified; export it with `dbicp export` (which writes the manifest)")
     try:
         return load_model(path, manifest)
-    except FileNotFoundError as error:
-        raise ValueError(str(error)) from None
+    except (FileNotFoundError, ValueError) as error:  # ModelIntegrityError, format versions
+        raise ModelError(str(error)) from None
     except (torch.jit.Error, RuntimeError) as error:
-        raise ValueError(f"model {path} cannot be loaded: {_last_line(error)}") from None
+        raise ModelError(f"model {path} cannot be loaded: {_last_line(error)}") from None
 
 
 def _is_integer(value, minimum: int) -> bool:

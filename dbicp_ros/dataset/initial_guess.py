@@ -107,9 +107,8 @@ class GuessStrategy(Protocol):
 
 
 def _check_pose(T: np.ndarray, what: str) -> None:
-    T = np.asarray(T)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise ValueError(f"{what} must be a finite 4x4 pose, got shape {T.shape}")
+    if se3.check_transform(T, what).shape != (4, 4):
+        raise ValueError(f"{what} must be a finite 4x4 pose, got shape {np.shape(T)}")
 
 
 def _check_count(num_guesses: int) -> int:

@@ -17,12 +17,14 @@ q_tt + 2 q_tr + q_rr, the NLL of the scaled covariance is, up to a constant,
 a smooth function of (log a, log b) minimised numerically. One block at a time (no cross
 term) the optimum is a = mean(q_tt) / 3: the D_M of that block becomes exactly 1 on the
 fitting data. Units: covariances of xi = [rho; phi] in metres and radians; the factors have
-no unit.
+no unit. Applying the factors (`apply_std_scale`) is dbicp_ros/model/calibration.py's job.
 """
 from __future__ import annotations
 
 import numpy as np
 from scipy.optimize import minimize
+
+from dbicp_ros.model.calibration import apply_std_scale  # noqa: F401 (the arithmetic, next to the model)
 
 # Calibration factors outside this range mean the covariances are not a scaled version of
 # the truth (wrong data set, broken model): refuse rather than ship them.
@@ -75,11 +77,3 @@ def fit_block_std_scale(xi: np.ndarray, cov: np.ndarray, mean: np.ndarray | None
                              f"[{MIN_STD_SCALE}, {MAX_STD_SCALE}]: the covariances do not describe "
                              "these errors (wrong data set or model?)")
     return np.array([s_t] * 3 + [s_r] * 3)
-
-
-def apply_std_scale(cov: np.ndarray, std_scale) -> np.ndarray:
-    """cov (.., 6, 6) multiplied by s s^T (s: (6,) standard-deviation factors)."""
-    s = np.asarray(std_scale, dtype=np.float64)
-    if s.shape != (6,) or not np.all(np.isfinite(s)) or np.any(s <= 0.0):
-        raise ValueError(f"std_scale must be 6 positive finite numbers, got {std_scale}")
-    return np.asarray(cov, dtype=np.float64) * (s[:, None] * s[None, :])

@@ -21,6 +21,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from dbicp_ros import se3
+
 
 def combine_mc_samples(mu: Tensor, cov: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
     """(mean_xi (6,), cov_aleatoric (6, 6), cov_epistemic (6, 6)) from the N sampled means
@@ -114,14 +116,7 @@ def _as_cloud(points, name: str) -> np.ndarray:
 def _as_transform(T_hat) -> np.ndarray:
     if isinstance(T_hat, torch.Tensor):
         T_hat = T_hat.detach().cpu().numpy()
-    T = np.asarray(T_hat, dtype=np.float64)
+    T = se3.check_transform(T_hat, "T_hat")
     if T.shape != (4, 4):
         raise ValueError(f"T_hat must have shape (4, 4), got {T.shape}")
-    if not np.all(np.isfinite(T)):
-        raise ValueError("T_hat contains non-finite entries")
-    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
-        raise ValueError(f"T_hat's last row must be [0, 0, 0, 1], got {T[3]}")
-    R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-5) or np.linalg.det(R) <= 0.0:
-        raise ValueError("T_hat's rotation block is not a rotation matrix")
     return np.ascontiguousarray(T)

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dbicp_ros import se3
 from dbicp_ros.readers.interpolation import interpolate_poses, sorted_stamped_poses
 from dbicp_ros.readers.pose_files import read_kitti_poses, read_tum_poses
 from dbicp_ros.readers.scan import ScanSequence
@@ -28,17 +29,11 @@ GT_FORMATS = ("tum", "kitti")
 
 
 def check_transform(T, name: str) -> np.ndarray:
-    """T as a (4,4) float64 rigid transform; ValueError naming `name` otherwise."""
-    T = np.asarray(T, dtype=np.float64)
+    """T as one (4,4) float64 rigid transform (se3.check_transform); ValueError naming
+    `name` otherwise."""
+    T = se3.check_transform(T, name)
     if T.shape != (4, 4):
         raise ValueError(f"{name} must be a 4x4 homogeneous transform, got shape {T.shape}")
-    if not np.all(np.isfinite(T)):
-        raise ValueError(f"{name} contains non-finite values")
-    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]):
-        raise ValueError(f"{name}: last row must be [0, 0, 0, 1], got {T[3].tolist()}")
-    R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) <= 0.0:
-        raise ValueError(f"{name}: the 3x3 block is not a rotation matrix")
     return T
 
 

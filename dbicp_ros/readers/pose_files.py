@@ -1,8 +1,10 @@
 """Pose files: KITTI (12 numbers per line) and TUM (stamp tx ty tz qx qy qz qw per line).
 
 KITTI: each line is the row-major 3x4 [R|t] of a pose T_world_body, one line per scan, no
-stamps. TUM: `timestamp tx ty tz qx qy qz qw` (seconds, metres, Hamilton unit quaternion,
-scalar last), lines starting with '#' and blank lines are ignored. Both give 4x4 float64
+stamps; files carry 6-7 significant digits, so each rotation is re-orthonormalised as it is
+read (se3.orthonormalised: the nearest rotation, entries moved by about the rounding). TUM: `timestamp tx ty tz qx qy qz qw` (seconds, metres, Hamilton unit quaternion,
+scalar last), lines starting with '#' and blank lines are ignored; quaternions within
+QUATERNION_NORM_TOLERANCE of unit norm are normalised (se3.pose_from_quaternion). Both give 4x4 float64
 poses T_world_body; which body (camera, base_link, LiDAR) is the caller's business.
 """
 from __future__ import annotations
@@ -17,7 +19,8 @@ QUATERNION_NORM_TOLERANCE = 1e-3
 
 
 def pose_from_12(values, where: str) -> np.ndarray:
-    """4x4 pose from 12 numbers (row-major 3x4 [R|t]); `where` names the source in errors."""
+    """4x4 pose from 12 numbers (row-major 3x4 [R|t]), its rotation re-orthonormalised
+    (se3.orthonormalised); `where` names the source in errors."""
     values = np.asarray(values, dtype=np.float64).reshape(-1)
     if values.size != 12:
         raise ValueError(f"{where}: expected 12 numbers (row-major 3x4 pose), got {values.size}")
@@ -25,26 +28,14 @@ def pose_from_12(values, where: str) -> np.ndarray:
         raise ValueError(f"{where}: pose contains non-finite numbers")
     T = np.eye(4)
     T[:3, :4] = values.reshape(3, 4)
-    return T
+    return se3.orthonormalised(T, where)
 
 
 def pose_from_quaternion(translation, quaternion_xyzw, where: str) -> np.ndarray:
-    """4x4 pose from a translation and an (x, y, z, w) quaternion.
-
-    Quaternions within QUATERNION_NORM_TOLERANCE of unit norm are normalised; others raise
-    ValueError (a zero or garbage quaternion is a broken file, not a rotation)."""
-    q = np.asarray(quaternion_xyzw, dtype=np.float64).reshape(4)
-    t = np.asarray(translation, dtype=np.float64).reshape(3)
-    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(t))):
-        raise ValueError(f"{where}: pose contains non-finite numbers")
-    norm = float(np.linalg.norm(q))
-    if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-        raise ValueError(f"{where}: quaternion (x, y, z, w) = {q.tolist()} has norm {norm:.6g}, "
-                         "expected a unit quaternion")
-    T = np.eye(4)
-    T[:3, :3] = se3.quaternion_to_rotation(tuple(q / norm))
-    T[:3, 3] = t
-    return T
+    """4x4 pose from a translation and an (x, y, z, w) quaternion of a file (TUM, bag
+    messages): se3.pose_from_quaternion with this module's QUATERNION_NORM_TOLERANCE (a zero
+    or garbage quaternion is a broken file, not a rotation)."""
+    return se3.pose_from_quaternion(translation, quaternion_xyzw, where, QUATERNION_NORM_TOLERANCE)
 
 
 def _numeric_lines(path: Path):

@@ -30,6 +30,11 @@ import yaml
 
 ROS_PARAMETERS_KEY = "ros__parameters"
 SECTION_KEY = "icp"
+# The fields that do not change what a covariance model learns from the registrations of a
+# chain: `seed` (one random draw of the sampling, not its distribution; data set builders
+# draw their own) and `sensor_noise_std` (read only by the Censi covariance). A model, its
+# training data and its calibration data are compatible when they differ in these alone.
+FIELDS_NOT_LEARNED = ("seed", "sensor_noise_std")
 
 
 @dataclass(frozen=True)
@@ -137,6 +142,19 @@ class ICPConfig:
             return cls.from_mapping(document)
         except ValueError as error:
             raise ValueError(f"{path}: {error}") from error
+
+    def differences(self, other: "ICPConfig", ignore: tuple[str, ...] = ()) -> dict[str, tuple[Any, Any]]:
+        """{field: (value here, value in `other`)} of every field whose values differ, in
+        field order, leaving out the names in `ignore` (e.g. FIELDS_NOT_LEARNED). Raises
+        ValueError for a field name in `ignore` that ICPConfig does not have."""
+        if not isinstance(other, ICPConfig):
+            raise TypeError(f"ICPConfig.differences compares with an ICPConfig, got {type(other).__name__}")
+        names = [f.name for f in dataclasses.fields(self)]
+        unknown = sorted(set(ignore) - set(names))
+        if unknown:
+            raise ValueError(f"unknown ICP setting(s) to ignore {unknown}; known: {sorted(names)}")
+        return {name: (getattr(self, name), getattr(other, name)) for name in names
+                if name not in ignore and getattr(self, name) != getattr(other, name)}
 
     def to_dict(self) -> dict[str, Any]:
         """Flat mapping of every field (YAML/JSON-writable; `from_dict` reads it back)."""

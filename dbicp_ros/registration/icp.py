@@ -39,6 +39,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from dbicp_ros import se3
+from dbicp_ros.errors import RegistrationFailed
 from dbicp_ros.registration import preprocess
 from dbicp_ros.registration.config import ICPConfig
 
@@ -139,8 +140,8 @@ def prepare_scan(points_full: np.ndarray, config: ICPConfig, rng: np.random.Gene
     points_full: (N, 3) finite points. rng: the generator of the random sampling (an int
     seeds a new one). timings: if given, receives the wall time of the stages "crop",
     "sample" and "normals" in milliseconds. Raises ValueError for a malformed or non-finite
-    cloud, fewer than normal_neighbours points left by the crop, or fewer than
-    min_correspondences samples."""
+    cloud (the caller's checks), RegistrationFailed for fewer than normal_neighbours points
+    left by the crop or fewer than min_correspondences samples with a normal."""
     clock = _StageClock(timings)
     points = np.asarray(points_full, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
@@ -151,7 +152,7 @@ def prepare_scan(points_full: np.ndarray, config: ICPConfig, rng: np.random.Gene
     rng = _generator(rng)
     kept = preprocess.crop_indices(points, config.min_range, config.max_range)
     if len(kept) < config.normal_neighbours:
-        raise ValueError(f"{len(kept)} of {len(points)} points lie in the range "
+        raise RegistrationFailed(f"{len(kept)} of {len(points)} points lie in the range "
                          f"[{config.min_range}, {config.max_range}] m, fewer than "
                          f"normal_neighbours={config.normal_neighbours}")
     cloud = np.ascontiguousarray(points.take(kept, axis=0))
@@ -165,7 +166,7 @@ def prepare_scan(points_full: np.ndarray, config: ICPConfig, rng: np.random.Gene
     if not ok.all():
         samples, normals = samples[ok], normals[ok]
     if len(samples) < config.min_correspondences:
-        raise ValueError(f"only {len(samples)} samples have a normal, fewer than "
+        raise RegistrationFailed(f"only {len(samples)} samples have a normal, fewer than "
                          f"min_correspondences={config.min_correspondences}")
     sample_points = cloud[samples]
     normals = preprocess.orient_towards_origin(sample_points, normals)
@@ -178,14 +179,15 @@ def register(reading: PreparedScan, reference: PreparedScan, T_init: np.ndarray,
     """Point-to-plane ICP of `reading` (scan i+1) to `reference` (scan i) from `T_init`.
 
     Returns the RegistrationResult at T_hat (final correspondences, information, residual
-    variance). Raises ValueError when a scan is not a PreparedScan or has fewer points than
-    min_correspondences, T_init is not a finite rigid transform, an iteration has fewer
-    than min_correspondences matches, or the estimate stops being finite."""
+    variance). Raises ValueError when a scan is not a PreparedScan or T_init is not a finite
+    rigid transform (the caller's bugs); RegistrationFailed when a scan has fewer points
+    than min_correspondences, an iteration has fewer than min_correspondences matches, or
+    the estimate stops being finite."""
     for name, scan in (("reading", reading), ("reference", reference)):
         if not isinstance(scan, PreparedScan):
             raise ValueError(f"{name} must be a PreparedScan, got {type(scan).__name__}")
         if len(scan) < config.min_correspondences:
-            raise ValueError(f"{name} has {len(scan)} points, fewer than "
+            raise RegistrationFailed(f"{name} has {len(scan)} points, fewer than "
                              f"min_correspondences={config.min_correspondences}")
     T_init = _rigid(T_init)
     nearest = _NearestReference(reference.points, config.max_correspondence_distance)
@@ -199,7 +201,7 @@ def register(reading: PreparedScan, reference: PreparedScan, T_init: np.ndarray,
         iteration += 1
         T_hat = T_hat @ se3.exp(_gauss_newton_step(match))
         if not np.isfinite(T_hat).all():
-            raise ValueError(f"ICP diverged: T_hat is not finite after iteration {iteration}")
+            raise RegistrationFailed(f"ICP diverged: T_hat is not finite after iteration {iteration}")
         previous, match = match, _match(reading, reference, nearest, T_hat, config, iteration)
         history.append((T_hat, match))
         converged = (_small_change(match.fitness, previous.fitness, config.relative_fitness)
@@ -215,7 +217,7 @@ def register(reading: PreparedScan, reference: PreparedScan, T_init: np.ndarray,
     information = match.jacobian.T @ match.jacobian
     residual_variance = float(match.residuals @ match.residuals) / (count - 6)
     if not (np.isfinite(information).all() and np.isfinite(residual_variance)):
-        raise ValueError("ICP information or residual variance is not finite")
+        raise RegistrationFailed("ICP information or residual variance is not finite")
     return RegistrationResult(
         T_hat=T_hat, T_init=T_init, fitness=match.fitness, inlier_rmse=match.rmse,
         num_iterations=iteration, converged=converged,
@@ -305,7 +307,7 @@ def _match(reading: PreparedScan, reference: PreparedScan, nearest: _NearestRefe
     moved = reading.points @ T_hat[:3, :3].T + T_hat[:3, 3]
     reading_index, reference_index = nearest.match(moved)
     if len(reading_index) < config.min_correspondences:
-        raise ValueError(f"ICP found {len(reading_index)} correspondences closer than "
+        raise RegistrationFailed(f"ICP found {len(reading_index)} correspondences closer than "
                          f"{config.max_correspondence_distance} m at iteration {iteration}, fewer "
                          f"than min_correspondences={config.min_correspondences}")
     normals = reference.normals[reference_index]

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dbicp_ros import se3
 from dbicp_ros.sim.sensors import LidarSensor
 from dbicp_ros.sim.worlds import World
 
@@ -141,9 +142,7 @@ def _unit_directions(elevation: np.ndarray, azimuth: np.ndarray) -> np.ndarray:
 
 
 def _check_pose(T, name: str) -> np.ndarray:
-    T = np.asarray(T, dtype=float)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+    T = se3.check_transform(T, name)
+    if T.shape != (4, 4):
         raise ValueError(f"{name} must be a finite (4, 4) homogeneous transform, got shape {T.shape}")
-    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6):
-        raise ValueError(f"{name} must be a rigid transform (orthonormal rotation, last row 0 0 0 1)")
     return T

@@ -27,11 +27,9 @@ import torch
 from dbicp_ros.dataset import IcpErrorDataset, load_dataset
 from dbicp_ros.dataset.shards import file_sha256
 from dbicp_ros.dataset.manifest import MANIFEST_NAME
+from dbicp_ros.registration.config import FIELDS_NOT_LEARNED, ICPConfig
 
 PAIR_FIELDS = ("reading_points", "reference_points", "T_hat", "xi")
-# ICPConfig fields that do not change what a registration stores: `seed` seeds the node's
-# sampling only (the data set builder draws its own sampling seeds).
-ICP_FIELDS_IGNORED = ("seed",)
 
 
 def open_datasets(paths: Sequence[str | os.PathLike]) -> list[IcpErrorDataset]:
@@ -43,10 +41,10 @@ def open_datasets(paths: Sequence[str | os.PathLike]) -> list[IcpErrorDataset]:
 
 
 def icp_mismatch(a: dict, b: dict) -> list[str]:
-    """ICPConfig fields (flat dicts, ICPConfig.to_dict()) whose values differ, ignoring
-    ICP_FIELDS_IGNORED."""
-    keys = (set(a) | set(b)) - set(ICP_FIELDS_IGNORED)
-    return sorted(key for key in keys if a.get(key) != b.get(key))
+    """Names of the ICPConfig fields (flat dicts, ICPConfig.to_dict(); missing fields take
+    the defaults) whose values differ, sorted, ignoring FIELDS_NOT_LEARNED: the rule the
+    node applies to a model (ICPConfig.differences). ValueError for an invalid mapping."""
+    return sorted(ICPConfig.from_dict(a).differences(ICPConfig.from_dict(b), ignore=FIELDS_NOT_LEARNED))
 
 
 def check_same_icp_config(datasets: Sequence[IcpErrorDataset]) -> dict:

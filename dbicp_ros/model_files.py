@@ -1,0 +1,79 @@
+"""Where exported covariance models are found, and what `covariance_source auto` becomes.
+
+Used at the edge only (the node, the `dbicp` commands): a covariance estimator receives a
+resolved, existing model file and never looks anything up itself.
+
+Model files (`resolve_model_path`): an absolute path is used as given; a relative one is
+looked up in the package's models folder, `share/dbicp_ros/models` of the installed package
+(ament_index_python's `get_package_share_directory("dbicp_ros")`) when the ament index
+knows the package, else `models/` of the source tree this module was imported from.
+
+`covariance_source auto` (`resolve_covariance_source`) is not a source but a choice made at
+start: "model" when the model file exists, else "hessian". Importing this module imports
+neither torch nor the model package.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from dbicp_ros.covariance.estimators import SOURCES
+from dbicp_ros.errors import ConfigError
+
+AUTO = "auto"
+SOURCE_CHOICES = (AUTO,) + SOURCES  # what the node's covariance_source parameter accepts
+AUTO_FALLBACK = "hessian"            # what "auto" resolves to without a model file
+PACKAGE_NAME = "dbicp_ros"
+SOURCE_TREE_MODELS = Path(__file__).resolve().parents[1] / "models"
+
+
+def models_directory() -> Path:
+    """The folder relative model paths resolve against: `<share>/dbicp_ros/models` of the
+    installed package when the ament index knows it (AMENT_PREFIX_PATH), else `models/` of
+    this source tree."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        return Path(get_package_share_directory(PACKAGE_NAME)) / "models"
+    except (ImportError, LookupError, OSError, ValueError):
+        return SOURCE_TREE_MODELS
+
+
+def resolve_model_path(model_path: str | Path) -> Path | None:
+    """The model file `model_path` names: None for "", the path itself when absolute,
+    `models_directory() / model_path` when relative (see the module docstring). The file
+    need not exist (see `existing_model_file`)."""
+    if not isinstance(model_path, (str, Path)):
+        raise ConfigError(f"model_path must be a string or a path, got {model_path!r}")
+    if str(model_path) == "":
+        return None
+    path = Path(model_path).expanduser()
+    return path if path.is_absolute() else models_directory() / path
+
+
+def existing_model_file(model_path: str | Path) -> Path:
+    """The resolved model file for covariance_source "model"; ConfigError when model_path
+    is empty or names no existing file."""
+    path = resolve_model_path(model_path)
+    if path is None:
+        raise ConfigError("covariance_source 'model' needs an exported model file, but model_path is empty")
+    if not path.is_file():
+        raise ConfigError(f"covariance_source 'model' needs an exported model file: model_path "
+                          f"{str(model_path)!r} resolves to {path}, which does not exist "
+                          f"(relative paths are looked up in {models_directory()})")
+    return path
+
+
+def resolve_covariance_source(source: str, model_path: str | Path) -> tuple[str, str]:
+    """(the covariance source to build, why): "auto" becomes "model" when the file named
+    by `model_path` (resolved by `resolve_model_path`) exists, else "hessian"; any other
+    source of SOURCES is returned as is. Raises ConfigError for an unknown source."""
+    if source not in SOURCE_CHOICES:
+        raise ConfigError(f"unknown covariance source {source!r}; expected one of {SOURCE_CHOICES}")
+    if source != AUTO:
+        return source, f"covariance_source {source} requested"
+    path = resolve_model_path(model_path)
+    if path is None:
+        return AUTO_FALLBACK, f"auto: no model_path set, using {AUTO_FALLBACK}"
+    if path.is_file():
+        return "model", f"auto: model file {path} is present"
+    return AUTO_FALLBACK, f"auto: model file {path} not found, using {AUTO_FALLBACK}"
