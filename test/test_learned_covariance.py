@@ -324,3 +324,59 @@ def test_mean_correction_uses_the_calibration_fitted_for_the_residual(models, re
     np.testing.assert_array_equal(on.mean, off.mean)
     np.testing.assert_allclose(on.cov, uncalibrated.cov * np.outer(s_mc, s_mc), rtol=1e-12)
     np.testing.assert_allclose(on.cov, on.cov_aleatoric + on.cov_epistemic, rtol=1e-15)
+
+
+# ----------------------------------------------------------------------------- layering
+
+def test_the_nodes_runtime_path_imports_neither_evaluation_nor_scipy_optimize(models):
+    """Building the node's odometry with the learned estimator (and importing the node
+    module) must not pull in the offline evaluation code or scipy.optimize."""
+    import subprocess
+    import sys
+
+    script = (
+        "import sys\n"
+        "from pathlib import Path\n"
+        "import dbicp_ros.covariance_node\n"
+        "from dbicp_ros.covariance.estimators import make_covariance_estimator\n"
+        "from dbicp_ros.model_files import existing_model_file\n"
+        "from dbicp_ros.odometry import LidarOdometry\n"
+        "from dbicp_ros.registration import ICPConfig\n"
+        "estimator = make_covariance_estimator('model', model_path=existing_model_file(sys.argv[1]),\n"
+        "                                      icp_config=ICPConfig(), mc_samples=2, warmup=False)\n"
+        "LidarOdometry(ICPConfig(), estimator)\n"
+        "loaded = sorted(m for m in sys.modules if m.startswith(('dbicp_ros.evaluation', 'scipy.optimize')))\n"
+        "print('LOADED', loaded)\n")
+    done = subprocess.run([sys.executable, "-c", script, str(models["tiny"])], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "LOADED []" in done.stdout, done.stdout
+
+
+def test_every_source_is_a_covariance_estimator(models):
+    from dbicp_ros.covariance.estimators import CovarianceEstimator
+
+    learned = model_estimator(models["tiny"], mean_correction=True)
+    assert isinstance(learned, CovarianceEstimator)
+    assert (learned.source, learned.predicts_mean, learned.mean_correction) == ("model", True, True)
+    for source, params in (("hessian", {}), ("censi", {"sensor_noise_std": 0.02}),
+                           ("constant", {"std": [0.1] * 6})):
+        estimator = make_covariance_estimator(source, **params)
+        assert isinstance(estimator, CovarianceEstimator)
+        assert (estimator.source, estimator.predicts_mean, estimator.mean_correction) == (source, False, False)
+
+
+def test_load_time_failures_are_typed(models, tmp_path):
+    from dbicp_ros.errors import ConfigError, ModelError
+    from dbicp_ros.model_files import existing_model_file
+
+    with pytest.raises(ModelError, match="icp.num_samples"):
+        model_estimator(models["other_icp"])
+    with pytest.raises(ModelError, match="records no ICP settings"):
+        model_estimator(models["no_icp"])
+    with pytest.raises(ConfigError, match="mc_samples"):
+        model_estimator(models["tiny"], mc_samples=0)
+    with pytest.raises(ConfigError, match="resolves to .*absent.pt, which does not exist"):
+        existing_model_file(tmp_path / "absent.pt")
+    with pytest.raises(ConfigError, match="model_path is empty"):
+        existing_model_file("")

@@ -268,3 +268,48 @@ def test_ensure_spd_rejects_what_cannot_be_published():
                          (nan, "non-finite"), (np.zeros((6, 6)), "zero"), (np.eye(5), "6x6")):
         with pytest.raises(ValueError, match=message):
             ensure_spd(cov)
+
+
+def test_a_bug_in_an_estimator_propagates_instead_of_becoming_a_drop(drive):
+    """Only RegistrationFailed and CovarianceInvalid are drops: a plain ValueError or
+    TypeError (a programming error) leaves LidarOdometry.process."""
+    from dbicp_ros.errors import CovarianceInvalid
+
+    stamps, scans, _ = drive
+
+    class Raising:
+        source, predicts_mean, mean_correction = "raising", False, False
+
+        def __init__(self, error):
+            self.error = error
+
+        def __call__(self, result):
+            raise self.error
+
+    for error in (ValueError("a bug"), TypeError("another bug")):
+        odometry = LidarOdometry(ICPConfig(), Raising(error), T_BASE_SENSOR)
+        odometry.process(scans[0], stamps[0])
+        with pytest.raises(type(error), match="bug"):
+            odometry.process(scans[1], stamps[1])
+        assert odometry.dropped_total == 0
+    odometry = LidarOdometry(ICPConfig(), Raising(CovarianceInvalid("no covariance")), T_BASE_SENSOR)
+    odometry.process(scans[0], stamps[0])
+    assert odometry.process(scans[1], stamps[1]) is None
+    assert odometry.drop_counts == {DROP_COVARIANCE_INVALID: 1}
+
+
+def test_registration_failures_are_typed(drive):
+    from dbicp_ros.errors import RegistrationFailed
+    from dbicp_ros.registration import prepare_scan, register
+
+    stamps, scans, _ = drive
+    config = ICPConfig()
+    with pytest.raises(RegistrationFailed, match="normal_neighbours"):
+        prepare_scan(np.full((200, 3), 0.1), config, 0)  # every point closer than min_range
+    reference = prepare_scan(scans[0], config, 0)
+    far = prepare_scan(scans[1] + np.array([50.0, 0.0, 0.0]), config, 1)
+    with pytest.raises(RegistrationFailed, match="correspondences"):
+        register(far, reference, np.eye(4), config)
+    with pytest.raises(ValueError, match="rigid") as raised:  # a caller's bug, not a failed pair
+        register(far, reference, np.diag([2.0, 1.0, 1.0, 1.0]), config)
+    assert not isinstance(raised.value, RegistrationFailed)

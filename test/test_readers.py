@@ -604,3 +604,65 @@ def test_shared_nuscenes_sequence(nuscenes_dir):
         counts.append(len(scan.points))
     assert 34_000 < min(counts) and max(counts) < 35_500            # README: about 34,700
     assert np.median(np.linalg.norm(seq[10].points, axis=1)) < 100.0
+
+
+def kitti_file_with_six_significant_digits(path: Path, num_poses: int = 120) -> np.ndarray:
+    """A curving drive (yaw, pitch and roll rates, 1 m a step) written as KITTI lines with 6
+    significant digits (as real KITTI files); returns the exact poses."""
+    step = se3.exp(np.array([1.0, 0.02, 0.01, 0.004, 0.003, 0.05]))
+    poses = [np.eye(4)]
+    for _ in range(num_poses - 1):
+        poses.append(poses[-1] @ step)
+    path.write_text("".join(" ".join(f"{v:.6g}" for v in T[:3, :4].reshape(-1)) + "\n" for T in poses))
+    return np.stack(poses)
+
+
+def test_kitti_poses_of_six_significant_digits_compound_like_dbicp_evaluate(tmp_path):
+    """Regression (`dbicp evaluate --trajectories` on a real KITTI sequence stopped with
+    'poses_and_covs[17]: T1[:3, :3] is not a rotation'): poses read from a KITTI file are
+    re-orthonormalised, so relative poses compound through se3.compose_uncertain_chain and
+    evaluation.metrics.trajectory_mahalanobis however long the chain."""
+    from dbicp_ros.evaluation.metrics import trajectory_mahalanobis
+
+    exact = kitti_file_with_six_significant_digits(tmp_path / "00.txt")
+    poses = read_kitti_poses(tmp_path / "00.txt")
+    np.testing.assert_allclose(poses, exact, rtol=0, atol=2e-3)  # the rounding of 6 digits at 100 m
+    rotations = poses[:, :3, :3]
+    assert np.abs(np.swapaxes(rotations, 1, 2) @ rotations - np.eye(3)).max() < 1e-14
+    relative = [se3.inverse(a) @ b for a, b in zip(poses[:-1], poses[1:])]
+    covs = [np.diag([1e-4] * 3 + [1e-6] * 3)] * len(relative)
+    chain = se3.compose_uncertain_chain(list(zip(relative, covs)))
+    np.testing.assert_allclose(chain[-1][0], se3.inverse(poses[0]) @ poses[-1], atol=1e-9)
+    result = trajectory_mahalanobis(relative, covs, relative)
+    np.testing.assert_allclose(result["xi"], 0.0, atol=1e-9)
+    # The same file read as written (no re-orthonormalisation) fails the one pose check
+    # after a few steps: the bug this guards against.
+    written = np.loadtxt(tmp_path / "00.txt").reshape(-1, 3, 4)
+    raw = np.tile(np.eye(4), (len(written), 1, 1))
+    raw[:, :3, :4] = written
+    raw_relative = [se3.inverse(a) @ b for a, b in zip(raw[:-1], raw[1:])]
+    with pytest.raises(ValueError, match="is not a rotation"):
+        se3.compose_uncertain_chain(list(zip(raw_relative, covs)))
+
+
+def test_nearest_rotation_and_orthonormalised():
+    rng = np.random.default_rng(0)
+    R = se3.exp_so3(rng.normal(size=(5, 3)))
+    noisy = R + rng.uniform(-5e-7, 5e-7, size=R.shape)
+    fixed = se3.nearest_rotation(noisy)
+    np.testing.assert_allclose(np.swapaxes(fixed, 1, 2) @ fixed, np.broadcast_to(np.eye(3), (5, 3, 3)),
+                               atol=1e-14)
+    assert np.all(np.linalg.det(fixed) > 0.0)
+    np.testing.assert_allclose(fixed, R, atol=2e-6)
+    np.testing.assert_allclose(se3.nearest_rotation(R), R, atol=1e-15)  # a rotation stays put
+    T = np.eye(4)
+    T[:3, :3] = noisy[0]
+    T[:3, 3] = (1.0, 2.0, 3.0)
+    out = se3.orthonormalised(T, "pose")
+    np.testing.assert_array_equal(out[:3, 3], T[:3, 3])
+    np.testing.assert_allclose(out[:3, :3], fixed[0], atol=1e-15)
+    for bad, message in ((np.diag([1.0, 1.0, -1.0]), "rotation"), (2.0 * np.eye(3), "rotation")):
+        with pytest.raises(ValueError, match=message):
+            se3.nearest_rotation(bad)
+    with pytest.raises(ValueError, match="homogeneous"):
+        se3.orthonormalised(np.diag([1.0, 1.0, 1.0, 2.0]))

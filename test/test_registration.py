@@ -370,3 +370,23 @@ def test_prepared_scan_validates_its_arrays():
         PreparedScan(np.full((10, 3), np.inf), normals, np.arange(10), 10)
     with pytest.raises(ValueError, match="shape"):
         PreparedScan(points, normals[:5], np.arange(10), 10)
+
+
+def test_icp_config_differences_and_the_one_rule_of_what_a_model_learns():
+    from dbicp_ros.registration.config import FIELDS_NOT_LEARNED
+    from dbicp_ros.training.data import icp_mismatch
+
+    base = ICPConfig()
+    other = ICPConfig(num_samples=1024, seed=7, sensor_noise_std=0.05)
+    assert base.differences(base) == {}
+    assert base.differences(other) == {"num_samples": (2048, 1024), "sensor_noise_std": (0.02, 0.05),
+                                       "seed": (0, 7)}  # field order
+    assert base.differences(other, ignore=FIELDS_NOT_LEARNED) == {"num_samples": (2048, 1024)}
+    assert set(FIELDS_NOT_LEARNED) == {"seed", "sensor_noise_std"}
+    with pytest.raises(ValueError, match="unknown ICP setting"):
+        base.differences(other, ignore=("sede",))
+    # Training data and calibration data follow the node's rule: a data set that differs
+    # in the seed or the Censi noise only is accepted (`dbicp export --calibrate-on`).
+    noise_only = ICPConfig(seed=3, sensor_noise_std=0.1).to_dict()
+    assert icp_mismatch(base.to_dict(), noise_only) == []
+    assert icp_mismatch(base.to_dict(), other.to_dict()) == ["num_samples"]
