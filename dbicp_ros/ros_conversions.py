@@ -69,10 +69,9 @@ def transform_from_xyz_rpy(xyz: Sequence[float], rpy: Sequence[float]) -> np.nda
 
 
 def _check_pose(T: np.ndarray, what: str = "pose") -> np.ndarray:
-    T = se3.check_transform(T, what)
-    if T.shape != (4, 4):
-        raise ValueError(f"{what} must be one 4x4 pose, got shape {T.shape}")
-    return T
+    if np.shape(T) != (4, 4):
+        raise ValueError(f"{what} must be a finite 4x4 matrix, got shape {np.shape(T)}")
+    return se3.check_transform(T, what)
 
 
 def _check_covariance(cov: np.ndarray, what: str) -> np.ndarray:

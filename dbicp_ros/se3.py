@@ -111,7 +111,7 @@ def _as_transform(T, name: str = "T") -> np.ndarray:
     a = _as_array(T, name, (4, 4))
     bottom = a[..., 3, :]
     if np.any(np.abs(bottom - np.array([0.0, 0.0, 0.0, 1.0])) > ORTHONORMAL_TOL):
-        raise ValueError(f"{name} is not homogeneous: its bottom row must be [0, 0, 0, 1]")
+        raise ValueError(f"{name} is not homogeneous: its last row (the bottom row) must be [0, 0, 0, 1]")
     _check_rotations(a[..., :3, :3], f"{name}[:3, :3]")
     return a
 
@@ -153,7 +153,7 @@ def orthonormalised(T, what: str = "T") -> np.ndarray:
     ORTHONORMAL_TOL of it); ValueError naming `what` for non-finite or non-rigid input."""
     T = _as_array(T, what, (4, 4)).copy()
     if np.any(np.abs(T[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])) > ORTHONORMAL_TOL):
-        raise ValueError(f"{what} is not homogeneous: its bottom row must be [0, 0, 0, 1]")
+        raise ValueError(f"{what} is not homogeneous: its last row (the bottom row) must be [0, 0, 0, 1]")
     try:
         T[..., :3, :3] = nearest_rotation(T[..., :3, :3])
     except ValueError as error:

@@ -15,7 +15,8 @@ from dbicp_ros.dataset import (BuildSettings, ConstantVelocityGuess, PairMotion,
                                SequenceSource, SimulatedSource, build_dataset, load_dataset,
                                make_strategy, merge_dataset, read_shard, strategy_from_dict)
 from dbicp_ros.dataset.builder import pair_motion, shard_rng
-from dbicp_ros.dataset.shards import SHARD_FIELDS, file_sha256, write_shard
+from dbicp_ros.dataset.shards import SHARD_FIELDS, write_shard
+from dbicp_ros.files import file_sha256
 from dbicp_ros.readers import relative_motion
 from dbicp_ros.readers.pose_files import write_kitti_poses
 from dbicp_ros.odometry import constant_velocity_guess

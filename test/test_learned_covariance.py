@@ -20,7 +20,8 @@ import yaml
 from dbicp_ros import se3
 from dbicp_ros.covariance.estimators import make_covariance_estimator
 from dbicp_ros.model_files import models_directory, resolve_covariance_source, resolve_model_path
-from dbicp_ros.model import build_model, combine_mc_samples, export_model, load_model, sha256_file
+from dbicp_ros.files import file_sha256
+from dbicp_ros.model import build_model, combine_mc_samples, export_model, load_model
 from dbicp_ros.odometry import DROP_COVARIANCE_INVALID, LidarOdometry
 from dbicp_ros.registration import ICPConfig, prepare_scan, register
 from dbicp_ros.ros_conversions import transform_from_xyz_rpy
@@ -147,7 +148,7 @@ def test_warm_up_and_threads_do_not_change_the_estimate(models, result):
     assert torch.get_num_threads() == 1
     np.testing.assert_array_equal(warm(result).cov, cold(result).cov)
     info = warm.describe()
-    assert info["sha256"] == sha256_file(models["tiny"]) and info["name"] == "tiny"
+    assert info["sha256"] == file_sha256(models["tiny"]) and info["name"] == "tiny"
     assert info["config"] == "tiny" and info["mc_samples"] == MC_SAMPLES
 
 

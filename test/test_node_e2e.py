@@ -372,7 +372,7 @@ def tiny_model(tmp_path_factory) -> Path:
 @pytest.mark.ros
 @pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
 def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_model):
-    from dbicp_ros.model import sha256_file
+    from dbicp_ros.files import file_sha256
 
     stamps, scans, _ = drive
     process = start_node(ros_env, tmp_path / "node.log", "points_qos.reliability:=reliable",
@@ -400,7 +400,7 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
     first, last = probe.diagnostics[0], probe.diagnostics[-1]
     for values in (first, last):  # the model's identity is in every status, the first scan's too
         assert values["covariance_source"] == "model" and values["covariance_source_requested"] == "model"
-        assert values["model.sha256"] == sha256_file(tiny_model) and values["model.name"] == "tiny"
+        assert values["model.sha256"] == file_sha256(tiny_model) and values["model.name"] == "tiny"
         assert values["model.mc_samples"] == str(MODEL_MC_SAMPLES) and values["model.threads"] == "1"
         assert values["model.mean_correction"] == "True"
         assert values["model.calibration_std_scale"] == " ".join(["1"] * 6)  # exported uncalibrated

@@ -15,9 +15,9 @@ import torch
 
 from dbicp_ros import cli
 from dbicp_ros.dataset import BuildSettings, SimulatedSource, build_dataset, load_dataset, make_strategy
-from dbicp_ros.dataset.shards import file_sha256
+from dbicp_ros.files import file_sha256
 from dbicp_ros.evaluation.metrics import evaluate
-from dbicp_ros.model import build_model, load_model, sha256_file
+from dbicp_ros.model import build_model, load_model
 from dbicp_ros.registration import ICPConfig
 from dbicp_ros.training.checkpoint import load_checkpoint
 from dbicp_ros.training.predict import mc_predictions
@@ -148,7 +148,7 @@ def test_finetuning_starts_from_the_given_weights(files, reference_run):
         assert cli.main(args) == 3
         tuned = load_checkpoint(out / "last.pt")
         assert tuned["parent_model"]["kind"] == kind
-        assert tuned["parent_model"]["sha256"] == sha256_file(source)
+        assert tuned["parent_model"]["sha256"] == file_sha256(source)
         parent_state = load_checkpoint(reference_run / "best.pt")["model_state"]
         torch.manual_seed(0)
         fresh = build_model(TINY).state_dict()
@@ -160,7 +160,7 @@ def test_finetuning_starts_from_the_given_weights(files, reference_run):
     exported = files["root"] / "models" / "tuned.pt"
     assert cli.main(["export", "--checkpoint", str(out / "last.pt"), "--out", str(exported)]) == 0
     metadata = json.loads(exported.with_suffix(".json").read_text())
-    assert metadata["notes"]["training"]["parent_model"]["sha256"] == sha256_file(reference_run / "best.pt")
+    assert metadata["notes"]["training"]["parent_model"]["sha256"] == file_sha256(reference_run / "best.pt")
     assert metadata["notes"]["training"]["parent_model"]["training_data"]["train"][0]["path"] == str(files["train"])
 
 
@@ -216,7 +216,7 @@ def test_export_round_trip_and_metadata(files, reference_run):
     assert metadata["notes"]["training"]["training_seconds"] > 0.0
     assert metadata["notes"]["training"]["run_total"]["epochs"] == 3
     manifest = json.loads((out.parent / "manifest.json").read_text())
-    assert manifest["models"]["tiny.pt"]["sha256"] == sha256_file(out)
+    assert manifest["models"]["tiny.pt"]["sha256"] == file_sha256(out)
     # dbicp evaluate reads the checkpoint and the exported model alike.
     rows = []
     for model in (reference_run / "best.pt", out):

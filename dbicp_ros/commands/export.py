@@ -159,7 +159,7 @@ def export_checkpoint(checkpoint, out, manifest_path=None, note: str | None = No
     """Export the network of `checkpoint` to `out` (.pt) via dbicp_ros.model.export_model,
     calibrated on `calibrate_on` when given (see the module docstring); returns a summary
     (paths, sha256, calibration factors)."""
-    from dbicp_ros.model import NetworkConfig, build_model, export_model
+    from dbicp_ros.model import NetworkConfig, export_model, network_from_weights
     from dbicp_ros.training.checkpoint import load_checkpoint
 
     checkpoint = Path(checkpoint)
@@ -168,17 +168,15 @@ def export_checkpoint(checkpoint, out, manifest_path=None, note: str | None = No
     if config.calibration_std_scale != (1.0,) * 6 or config.calibration_std_scale_mean_corrected != (1.0,) * 6:
         raise ValueError(f"{checkpoint}: its network carries a calibration already; export the "
                          "uncalibrated training checkpoint")
-    model = build_model(config)
-    model.load_state_dict(state["model_state"])
+    model = network_from_weights(config, state["model_state"])
     calibration = None
     if calibrate_on is not None:
         calibration = fit_calibration(model, calibrate_on, state["icp_config"], calibration_mc_samples,
                                       calibration_max_pairs)
-        calibrated = build_model(config.replace(
+        model = network_from_weights(config.replace(
             calibration_std_scale=tuple(calibration["std_scale"]),
-            calibration_std_scale_mean_corrected=tuple(calibration["std_scale_mean_corrected"])))
-        calibrated.load_state_dict(model.state_dict())
-        model = calibrated
+            calibration_std_scale_mean_corrected=tuple(calibration["std_scale_mean_corrected"])),
+            model.state_dict())
     best_epoch = state["best"].get("epoch")
     record = next((r for r in state["history"] if r["epoch"] == best_epoch), None)
     if record is None and state["history"]:

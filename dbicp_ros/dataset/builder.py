@@ -50,7 +50,8 @@ from dbicp_ros import se3
 from dbicp_ros.covariance.analytic import censi_covariance, hessian_covariance
 from dbicp_ros.dataset import manifest as manifest_io
 from dbicp_ros.dataset.initial_guess import PairMotion, strategy_from_dict
-from dbicp_ros.dataset.shards import SHARD_FIELDS, file_sha256, shard_file_name, write_shard
+from dbicp_ros.dataset.shards import SHARD_FIELDS, shard_file_name, write_shard
+from dbicp_ros.files import file_sha256, temporary_pattern
 from dbicp_ros.dataset.sources import source_from_dict
 from dbicp_ros.readers import relative_motion
 from dbicp_ros.registration import ICPConfig, prepare_scan, register
@@ -318,7 +319,7 @@ def build_dataset(output: str | os.PathLike, settings: BuildSettings, *, workers
     reused, todo = [], []
     for entry in mine:
         path = output / entry["file"]
-        for stale in output.glob(f".{entry['file']}.tmp-*"):  # left by a killed worker of this job
+        for stale in output.glob(temporary_pattern(entry["file"])):  # left by a killed worker of this job
             stale.unlink()
         recorded = known.get(entry["index"])
         if recorded is not None and path.is_file() and file_sha256(path) == recorded["sha256"]:

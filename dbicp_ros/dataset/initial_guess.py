@@ -107,8 +107,9 @@ class GuessStrategy(Protocol):
 
 
 def _check_pose(T: np.ndarray, what: str) -> None:
-    if se3.check_transform(T, what).shape != (4, 4):
+    if np.shape(T) != (4, 4):
         raise ValueError(f"{what} must be a finite 4x4 pose, got shape {np.shape(T)}")
+    se3.check_transform(T, what)
 
 
 def _check_count(num_guesses: int) -> int:

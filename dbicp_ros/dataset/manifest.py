@@ -28,22 +28,18 @@ A `--shard i/n` job writes `manifest-i-of-n.json`; `merge_manifests` joins the p
 """
 from __future__ import annotations
 
-import datetime
 import json
 import os
 import re
 from pathlib import Path
+
+from dbicp_ros.files import atomic_write_text, utc_now
 
 FORMAT = "dbicp-icp-error-dataset"
 FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
 SEED_DERIVATION = "numpy.random.SeedSequence(entropy=seed, spawn_key=(shard_index,))"
 _PART_PATTERN = re.compile(r"^manifest-(\d+)-of-(\d+)\.json$")
-
-
-def utc_now() -> str:
-    """The current time, ISO 8601 UTC with seconds."""
-    return datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0).isoformat()
 
 
 def manifest_name(job_index: int = 0, job_count: int = 1) -> str:
@@ -94,9 +90,7 @@ def record_shard(manifest: dict, entry: dict) -> None:
 def save_manifest(manifest: dict, path: str | os.PathLike) -> None:
     """Write the manifest atomically (temporary file, then rename)."""
     path = Path(path)
-    temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    temporary.write_text(json.dumps(manifest, indent=2, sort_keys=False) + "\n")
-    os.replace(temporary, path)
+    atomic_write_text(path, json.dumps(manifest, indent=2, sort_keys=False) + "\n")
 
 
 def load_manifest(path: str | os.PathLike) -> dict:

@@ -32,12 +32,13 @@ arrays give byte-identical files and identical checksums across builds.
 """
 from __future__ import annotations
 
-import hashlib
 import os
 import zipfile
 from pathlib import Path
 
 import numpy as np
+
+from dbicp_ros.files import atomic_write, file_sha256
 
 # name -> (dtype, shape after the registration axis; "M" is the number of sampled points)
 SHARD_FIELDS: dict[str, tuple[str, tuple]] = {
@@ -64,7 +65,6 @@ SHARD_FIELDS: dict[str, tuple[str, tuple]] = {
 }
 
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
-_CHUNK = 1 << 20
 
 
 def shard_file_name(index: int) -> str:
@@ -118,20 +118,17 @@ def write_shard(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> str:
     timestamps, so equal arrays give equal bytes. Returns the file's sha256 (hex)."""
     path = Path(path)
     checked = check_shard_arrays(arrays, what=str(path))
-    temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
+
+    def write(temporary: Path) -> str:
         with zipfile.ZipFile(temporary, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as archive:
             for name, array in checked.items():
                 info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_DATE)
                 info.external_attr = 0o644 << 16
                 with archive.open(info, "w", force_zip64=True) as member:
                     np.lib.format.write_array(member, array, allow_pickle=False)
-        digest = file_sha256(temporary)
-        os.replace(temporary, path)
-    finally:
-        if temporary.exists():
-            temporary.unlink()
-    return digest
+        return file_sha256(temporary)
+
+    return atomic_write(path, write)
 
 
 def read_shard(path: str | os.PathLike, fields: list[str] | tuple[str, ...] | None = None
@@ -159,10 +156,4 @@ def read_shard(path: str | os.PathLike, fields: list[str] | tuple[str, ...] | No
         raise ValueError(f"shard {path} is not a readable .npz file: {error}") from None
 
 
-def file_sha256(path: str | os.PathLike) -> str:
-    """sha256 of a file's bytes, hex."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as stream:
-        for block in iter(lambda: stream.read(_CHUNK), b""):
-            digest.update(block)
-    return digest.hexdigest()
+

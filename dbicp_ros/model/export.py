@@ -21,11 +21,8 @@ where a manifest exists, the sha256 of both files against it; any mismatch raise
 """
 from __future__ import annotations
 
-import datetime
-import hashlib
 import json
 import os
-import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +32,8 @@ import numpy as np
 import torch
 
 from dbicp_ros import __version__ as DBICP_VERSION
-from dbicp_ros.model.network import STAGES, CovarianceNet, build_model, count_parameters
+from dbicp_ros.files import atomic_write, atomic_write_text, file_sha256, utc_now
+from dbicp_ros.model.network import STAGES, CovarianceNet, count_parameters, network_from_weights
 
 METADATA_FORMAT_VERSION = 1
 MANIFEST_FORMAT_VERSION = 1
@@ -54,15 +52,6 @@ class ExportedModel:
     metadata_path: Path
     sha256: str
     metadata: dict
-
-
-def sha256_file(path) -> str:
-    """Hex sha256 of a file's bytes."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def metadata_path_for(model_path) -> Path:
@@ -96,8 +85,8 @@ def export_model(model: CovarianceNet, model_path, *, icp_config: Any = None,
             scripted = torch.jit.script(model)
     finally:
         model.train(was_training)
-    _atomic_write(model_path, lambda tmp: torch.jit.save(scripted, str(tmp)))
-    digest = sha256_file(model_path)
+    atomic_write(model_path, lambda tmp: torch.jit.save(scripted, str(tmp)))
+    digest = file_sha256(model_path)
 
     config = model.config
     metadata = {
@@ -139,11 +128,10 @@ def export_model(model: CovarianceNet, model_path, *, icp_config: Any = None,
         "notes": _to_jsonable(notes),
         "torch_version": torch.__version__,
         "dbicp_ros_version": DBICP_VERSION,
-        "exported_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "exported_utc": utc_now(),
     }
     metadata_path = metadata_path_for(model_path)
-    text = json.dumps(metadata, indent=2) + "\n"
-    _atomic_write(metadata_path, lambda tmp: Path(tmp).write_text(text))
+    atomic_write_text(metadata_path, json.dumps(metadata, indent=2) + "\n")
     if manifest_path is not None:
         update_manifest(manifest_path, model_path, metadata_path, config.name,
                         metadata["exported_utc"])
@@ -158,16 +146,15 @@ def update_manifest(manifest_path, model_path, metadata_path, config_name: str,
         "format_version": MANIFEST_FORMAT_VERSION, "models": {}}
     key = _manifest_key(manifest_path, model_path)
     manifest["models"][key] = {
-        "sha256": sha256_file(model_path),
+        "sha256": file_sha256(model_path),
         "metadata": _manifest_key(manifest_path, metadata_path),
-        "metadata_sha256": sha256_file(metadata_path),
+        "metadata_sha256": file_sha256(metadata_path),
         "config": config_name,
         "exported_utc": exported_utc,
     }
     manifest["models"] = dict(sorted(manifest["models"].items()))
     manifest_path.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(manifest, indent=2) + "\n"
-    _atomic_write(manifest_path, lambda tmp: Path(tmp).write_text(text))
+    atomic_write_text(manifest_path, json.dumps(manifest, indent=2) + "\n")
     return manifest
 
 
@@ -194,7 +181,7 @@ def load_model(model_path, manifest_path=None) -> Tuple[torch.jit.ScriptModule, 
     if version != METADATA_FORMAT_VERSION:
         raise ValueError(f"{metadata_path}: unsupported metadata format_version {version!r} "
                          f"(this dbicp_ros reads {METADATA_FORMAT_VERSION})")
-    digest = sha256_file(model_path)
+    digest = file_sha256(model_path)
     if digest != metadata.get("model_sha256"):
         raise ModelIntegrityError(f"{model_path}: sha256 {digest} does not match the metadata's "
                                   f"{metadata.get('model_sha256')} ({metadata_path})")
@@ -211,12 +198,7 @@ def load_eager_model(model_path, manifest_path=None) -> Tuple[CovarianceNet, dic
     """An exported model as a trainable CovarianceNet (for fine-tuning): the network rebuilt
     from the metadata's config with the exported weights, and the metadata."""
     module, metadata = load_model(model_path, manifest_path)
-    model = build_model(metadata["network_config"])
-    # A scripted module's state dict also lists the non-persistent buffers (the calibration,
-    # which the rebuilt network takes from the metadata's config).
-    expected = model.state_dict().keys()
-    model.load_state_dict({key: value for key, value in module.state_dict().items() if key in expected})
-    return model, metadata
+    return network_from_weights(metadata["network_config"], module.state_dict(), only_known_keys=True), metadata
 
 
 def _verify_against_manifest(manifest_path: Path, model_path: Path, metadata_path: Path,
@@ -232,7 +214,7 @@ def _verify_against_manifest(manifest_path: Path, model_path: Path, metadata_pat
     if entry.get("sha256") != digest:
         raise ModelIntegrityError(f"{model_path}: sha256 {digest} does not match {manifest_path} "
                                   f"({entry.get('sha256')}); the file was modified or replaced")
-    metadata_digest = sha256_file(metadata_path)
+    metadata_digest = file_sha256(metadata_path)
     if entry.get("metadata_sha256") != metadata_digest:
         raise ModelIntegrityError(f"{metadata_path}: sha256 {metadata_digest} does not match "
                                   f"{manifest_path} ({entry.get('metadata_sha256')})")
@@ -248,20 +230,6 @@ def _read_manifest(manifest_path: Path) -> dict:
 
 def _manifest_key(manifest_path: Path, file_path) -> str:
     return Path(os.path.relpath(Path(file_path).resolve(), Path(manifest_path).resolve().parent)).as_posix()
-
-
-def _atomic_write(path: Path, write) -> None:
-    """Write through a temporary file in the same folder, then rename over `path`."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; shipped models must be world-readable
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
 
 
 def _to_jsonable(value: Any) -> Any:

@@ -116,7 +116,6 @@ def _as_cloud(points, name: str) -> np.ndarray:
 def _as_transform(T_hat) -> np.ndarray:
     if isinstance(T_hat, torch.Tensor):
         T_hat = T_hat.detach().cpu().numpy()
-    T = se3.check_transform(T_hat, "T_hat")
-    if T.shape != (4, 4):
-        raise ValueError(f"T_hat must have shape (4, 4), got {T.shape}")
-    return np.ascontiguousarray(T)
+    if np.shape(T_hat) != (4, 4):
+        raise ValueError(f"T_hat must have shape (4, 4), got {np.shape(T_hat)}")
+    return np.ascontiguousarray(se3.check_transform(T_hat, "T_hat"))

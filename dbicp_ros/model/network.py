@@ -271,6 +271,27 @@ def build_model(config) -> "CovarianceNet":
     return CovarianceNet(config)
 
 
+def network_from_weights(config, model_state, only_known_keys: bool = False) -> "CovarianceNet":
+    """The CovarianceNet of `config` (as build_model takes it) with the weights of the state
+    dict `model_state` (a training checkpoint's model_state, another network's
+    state_dict()): the one way a stored network is rebuilt. only_known_keys: drop entries
+    the network does not hold as state (a TorchScript module's state dict also lists its
+    non-persistent buffers, the calibration, which the rebuilt network takes from its
+    config). ModelError when the weights do not fit the network."""
+    from dbicp_ros.errors import ModelError
+
+    model = build_model(config)
+    if only_known_keys:
+        expected = model.state_dict().keys()
+        model_state = {key: value for key, value in model_state.items() if key in expected}
+    try:
+        model.load_state_dict(model_state)
+    except RuntimeError as error:
+        raise ModelError(f"the stored weights do not fit the {model.config.name} network: "
+                         f"{str(error).splitlines()[0]}") from None
+    return model
+
+
 def _count(n: int, ratio: float) -> int:
     return max(1, int(round(n * ratio)))
 

@@ -31,10 +31,9 @@ GT_FORMATS = ("tum", "kitti")
 def check_transform(T, name: str) -> np.ndarray:
     """T as one (4,4) float64 rigid transform (se3.check_transform); ValueError naming
     `name` otherwise."""
-    T = se3.check_transform(T, name)
-    if T.shape != (4, 4):
-        raise ValueError(f"{name} must be a 4x4 homogeneous transform, got shape {T.shape}")
-    return T
+    if np.shape(T) != (4, 4):
+        raise ValueError(f"{name} must be a 4x4 homogeneous transform, got shape {np.shape(T)}")
+    return se3.check_transform(T, name)
 
 
 def _check_policy(out_of_range: str) -> None:

@@ -142,7 +142,6 @@ def _unit_directions(elevation: np.ndarray, azimuth: np.ndarray) -> np.ndarray:
 
 
 def _check_pose(T, name: str) -> np.ndarray:
-    T = se3.check_transform(T, name)
-    if T.shape != (4, 4):
-        raise ValueError(f"{name} must be a finite (4, 4) homogeneous transform, got shape {T.shape}")
-    return T
+    if np.shape(T) != (4, 4):
+        raise ValueError(f"{name} must be a finite (4, 4) homogeneous transform, got shape {np.shape(T)}")
+    return se3.check_transform(T, name)

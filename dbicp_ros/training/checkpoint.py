@@ -25,12 +25,12 @@ plain Python values only, so it loads with `torch.load(weights_only=True)`:
 """
 from __future__ import annotations
 
-import datetime
 import os
-import tempfile
 from pathlib import Path
 
 import torch
+
+from dbicp_ros.files import atomic_write, utc_now
 
 FORMAT = "dbicp-training-checkpoint"
 FORMAT_VERSION = 1
@@ -38,23 +38,12 @@ LAST_NAME = "last.pt"
 BEST_NAME = "best.pt"
 
 
-def utc_now() -> str:
-    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-
-
 def save_checkpoint(state: dict, path: str | os.PathLike) -> Path:
     """Write `state` atomically (temporary file in the same folder, then rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"format": FORMAT, "format_version": FORMAT_VERSION, **state, "saved_utc": utc_now()}
-    fd, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(payload, temporary)
-        os.replace(temporary, path)
-    finally:
-        if os.path.exists(temporary):
-            os.remove(temporary)
+    atomic_write(path, lambda temporary: torch.save(payload, temporary))
     return path
 
 

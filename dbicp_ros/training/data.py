@@ -25,8 +25,8 @@ import numpy as np
 import torch
 
 from dbicp_ros.dataset import IcpErrorDataset, load_dataset
-from dbicp_ros.dataset.shards import file_sha256
 from dbicp_ros.dataset.manifest import MANIFEST_NAME
+from dbicp_ros.files import file_sha256
 from dbicp_ros.registration.config import FIELDS_NOT_LEARNED, ICPConfig
 
 PAIR_FIELDS = ("reading_points", "reference_points", "T_hat", "xi")

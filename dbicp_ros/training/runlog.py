@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
+
+from dbicp_ros.files import atomic_write, atomic_write_text
 
 METRICS_NAME = "metrics.jsonl"
 CURVE_NAME = "loss_curve.png"
@@ -50,17 +51,12 @@ def truncate_records(run_dir: Path, global_step: int) -> None:
     if not path.is_file():
         return
     kept = [record for record in read_records(run_dir) if record.get("global_step", 0) <= global_step]
-    temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    temporary.write_text("".join(json.dumps(record) + "\n" for record in kept))
-    os.replace(temporary, path)
+    atomic_write_text(path, "".join(json.dumps(record) + "\n" for record in kept))
 
 
 def write_summary(run_dir: Path, summary: dict) -> Path:
     path = Path(run_dir) / SUMMARY_NAME
-    temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    temporary.write_text(json.dumps(_jsonable(summary), indent=2) + "\n")
-    os.replace(temporary, path)
-    return path
+    return atomic_write_text(path, json.dumps(_jsonable(summary), indent=2) + "\n")
 
 
 def write_loss_curve(run_dir: Path, history: list[dict], best_epoch: int | None) -> Path:
@@ -95,8 +91,8 @@ def write_loss_curve(run_dir: Path, history: list[dict], best_epoch: int | None)
     axis.legend(fontsize=8)
     figure.tight_layout()
     path = Path(run_dir) / CURVE_NAME
-    temporary = path.with_name(f".tmp-{os.getpid()}-{path.name}")
-    figure.savefig(temporary, format="png")
-    plt.close(figure)
-    os.replace(temporary, path)
+    try:
+        atomic_write(path, lambda temporary: figure.savefig(temporary, format="png"))
+    finally:
+        plt.close(figure)
     return path

@@ -51,10 +51,12 @@ from torch import nn
 import dbicp_ros
 from dbicp_ros.dataset import load_dataset
 from dbicp_ros.evaluation.metrics import evaluate
-from dbicp_ros.model import STAGES, NetworkConfig, build_model, gaussian_nll_ldl, network_config
+from dbicp_ros.model import (STAGES, NetworkConfig, build_model, gaussian_nll_ldl, network_config,
+                             network_from_weights)
 from dbicp_ros.training import distributed as dist_utils
 from dbicp_ros.training import runlog
-from dbicp_ros.training.checkpoint import BEST_NAME, LAST_NAME, load_checkpoint, save_checkpoint, utc_now
+from dbicp_ros.files import utc_now
+from dbicp_ros.training.checkpoint import BEST_NAME, LAST_NAME, load_checkpoint, save_checkpoint
 from dbicp_ros.training.data import (PAIR_FIELDS, PairDataset, check_same_icp_config, collate_pairs,
                                      dataset_reference, evenly_spaced, open_datasets)
 from dbicp_ros.training.distributed import SINGLE, DistContext
@@ -391,15 +393,15 @@ class _Run:
         self.val = {name: arrays[name][rows] for name in PAIR_FIELDS}
 
         torch.manual_seed(settings.seed)  # identical initial weights on every rank
-        self.model = build_model(plan.network_config)
         state = plan.resume_state
         if state is not None:
-            self.model.load_state_dict(state["model_state"])
+            self.model = network_from_weights(plan.network_config, state["model_state"])
             self.parent_model = state["parent_model"]
         elif plan.parent is not None:
-            self.model.load_state_dict(plan.parent.model.state_dict())
+            self.model = network_from_weights(plan.network_config, plan.parent.model.state_dict())
             self.parent_model = plan.parent.describe()
         else:
+            self.model = build_model(plan.network_config)
             self.parent_model = None
         self.model.to(self.device)
         self.log_scale = float(torch.log(self.model.xi_scale.double()).sum())

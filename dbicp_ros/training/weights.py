@@ -19,7 +19,8 @@ from pathlib import Path
 
 import torch
 
-from dbicp_ros.model import build_model, load_eager_model, load_model, sha256_file
+from dbicp_ros.files import file_sha256
+from dbicp_ros.model import load_eager_model, load_model, network_from_weights
 from dbicp_ros.model.export import metadata_path_for
 from dbicp_ros.training.checkpoint import load_checkpoint
 
@@ -86,11 +87,10 @@ def load_network(path: str | os.PathLike, eager: bool = True, manifest_path=None
                              training_data=metadata.get("training_data_manifest"),
                              parent_model=training.get("parent_model"), metrics=metadata.get("metrics"))
     state = load_checkpoint(path)
-    model = build_model(state["network_config"])
-    model.load_state_dict(state["model_state"])
+    model = network_from_weights(state["network_config"], state["model_state"])
     best_epoch = state["best"].get("epoch")
     metrics = next((record for record in state["history"] if record["epoch"] == best_epoch), None)
-    return LoadedNetwork(model=model, kind="checkpoint", path=path, sha256=sha256_file(path),
+    return LoadedNetwork(model=model, kind="checkpoint", path=path, sha256=file_sha256(path),
                          network_config=state["network_config"], icp_config=state["icp_config"],
                          training_data=state["training_data"], parent_model=state["parent_model"],
                          metrics=metrics)
