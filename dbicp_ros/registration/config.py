@@ -13,8 +13,8 @@ YAML shapes accepted by `ICPConfig.from_yaml` (and `from_mapping`):
   ``covariance_node: {ros__parameters: {icp: {min_range: 1.0, ...}, ...}}``
   (nested under `icp`, or as dotted names ``icp.min_range`` directly under ros__parameters)
 
-Unknown keys raise ValueError naming the key; `to_dict` gives the flat mapping to write next
-to results.
+Invalid values and unknown keys raise ConfigError (a ValueError) naming the key; `to_dict`
+gives the flat mapping to write next to results.
 """
 from __future__ import annotations
 
@@ -27,6 +27,8 @@ from typing import Any, Mapping
 
 import numpy as np
 import yaml
+
+from dbicp_ros.errors import ConfigError
 
 ROS_PARAMETERS_KEY = "ros__parameters"
 SECTION_KEY = "icp"
@@ -59,7 +61,7 @@ class ICPConfig:
         relative_rmse: ... and the inlier point-to-plane RMSE changes by less than this
             fraction of its previous value [-] (both must hold).
         min_correspondences: fewer correspondences than this, at any iteration, make the
-            registration fail with ValueError [correspondences], >= 7 (6 unknowns plus one
+            registration fail with RegistrationFailed [correspondences], >= 7 (6 unknowns plus one
             degree of freedom for the residual variance).
         sensor_noise_std: isotropic standard deviation of each point, the sensor noise of
             the Censi covariance [m].
@@ -85,16 +87,16 @@ class ICPConfig:
             value, integer = getattr(self, f.name), f.type == "int"
             if (isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real)
                     or (integer and not (isinstance(value, numbers.Integral) or float(value).is_integer()))):
-                raise ValueError(f"ICPConfig.{f.name} must be {'an integer' if integer else 'a number'}, "
+                raise ConfigError(f"ICPConfig.{f.name} must be {'an integer' if integer else 'a number'}, "
                                  f"got {value!r}")
             if integer:
                 object.__setattr__(self, f.name, int(value))
             else:
                 object.__setattr__(self, f.name, float(value))
                 if math.isnan(getattr(self, f.name)):
-                    raise ValueError(f"ICPConfig.{f.name} is NaN")
+                    raise ConfigError(f"ICPConfig.{f.name} is NaN")
         if not 0.0 <= self.min_range < self.max_range:
-            raise ValueError(f"ICPConfig needs 0 <= min_range < max_range, got "
+            raise ConfigError(f"ICPConfig needs 0 <= min_range < max_range, got "
                              f"min_range={self.min_range}, max_range={self.max_range}")
         _at_least(self, "num_samples", 7)
         _at_least(self, "normal_neighbours", 3)
@@ -105,21 +107,21 @@ class ICPConfig:
         _at_least(self, "relative_rmse", 0.0)
         for name in ("normal_max_radius", "max_correspondence_distance", "sensor_noise_std"):
             if not getattr(self, name) > 0.0:
-                raise ValueError(f"ICPConfig.{name} must be > 0, got {getattr(self, name)}")
+                raise ConfigError(f"ICPConfig.{name} must be > 0, got {getattr(self, name)}")
         for name in ("max_correspondence_distance", "sensor_noise_std", "max_range"):
             if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"ICPConfig.{name} must be finite, got {getattr(self, name)}")
+                raise ConfigError(f"ICPConfig.{name} must be finite, got {getattr(self, name)}")
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> "ICPConfig":
         """An ICPConfig from a flat mapping of field names; missing fields keep their
-        defaults, unknown keys raise ValueError naming them."""
+        defaults, unknown keys raise ConfigError naming them."""
         if not isinstance(values, Mapping):
-            raise ValueError(f"ICP settings must be a mapping, got {type(values).__name__}")
+            raise ConfigError(f"ICP settings must be a mapping, got {type(values).__name__}")
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(str(k) for k in values if k not in names)
         if unknown:
-            raise ValueError(f"unknown ICP setting(s) {unknown}; known: {sorted(names)}")
+            raise ConfigError(f"unknown ICP setting(s) {unknown}; known: {sorted(names)}")
         return cls(**dict(values))
 
     @classmethod
@@ -135,13 +137,13 @@ class ICPConfig:
         try:
             document = yaml.safe_load(path.read_text())
         except (OSError, yaml.YAMLError) as error:
-            raise ValueError(f"cannot read ICP settings from {path}: {error}") from error
+            raise ConfigError(f"cannot read ICP settings from {path}: {error}") from error
         if document is None:
             document = {}
         try:
             return cls.from_mapping(document)
         except ValueError as error:
-            raise ValueError(f"{path}: {error}") from error
+            raise ConfigError(f"{path}: {error}") from error
 
     def differences(self, other: "ICPConfig", ignore: tuple[str, ...] = ()) -> dict[str, tuple[Any, Any]]:
         """{field: (value here, value in `other`)} of every field whose values differ, in
@@ -163,13 +165,13 @@ class ICPConfig:
 
 def _at_least(config: ICPConfig, name: str, minimum) -> None:
     if getattr(config, name) < minimum:
-        raise ValueError(f"ICPConfig.{name} must be >= {minimum}, got {getattr(config, name)}")
+        raise ConfigError(f"ICPConfig.{name} must be >= {minimum}, got {getattr(config, name)}")
 
 
 def _icp_section(document: Mapping[str, Any]) -> Mapping[str, Any]:
     """The flat field mapping inside any accepted document shape."""
     if not isinstance(document, Mapping):
-        raise ValueError(f"ICP settings must be a mapping, got {type(document).__name__}")
+        raise ConfigError(f"ICP settings must be a mapping, got {type(document).__name__}")
     if SECTION_KEY in document:
         return _section(document[SECTION_KEY], SECTION_KEY)
     nodes = {name: body[ROS_PARAMETERS_KEY] for name, body in document.items()
@@ -179,19 +181,19 @@ def _icp_section(document: Mapping[str, Any]) -> Mapping[str, Any]:
     with_icp = {}
     for name, parameters in nodes.items():
         if not isinstance(parameters, Mapping):
-            raise ValueError(f"{name}.{ROS_PARAMETERS_KEY} must be a mapping")
+            raise ConfigError(f"{name}.{ROS_PARAMETERS_KEY} must be a mapping")
         dotted = {k[len(SECTION_KEY) + 1:]: v for k, v in parameters.items()
                   if isinstance(k, str) and k.startswith(SECTION_KEY + ".")}
         if SECTION_KEY in parameters or dotted:
             nested = dict(_section(parameters.get(SECTION_KEY, {}), f"{name}.{ROS_PARAMETERS_KEY}.icp"))
             both = sorted(set(nested) & set(dotted))
             if both:
-                raise ValueError(f"{name}.{ROS_PARAMETERS_KEY} sets icp setting(s) {both} twice")
+                raise ConfigError(f"{name}.{ROS_PARAMETERS_KEY} sets icp setting(s) {both} twice")
             with_icp[name] = {**nested, **dotted}
     if len(with_icp) > 1:
-        raise ValueError(f"several nodes have icp parameters: {sorted(with_icp)}")
+        raise ConfigError(f"several nodes have icp parameters: {sorted(with_icp)}")
     if not with_icp:
-        raise ValueError(f"ROS parameter file has no {SECTION_KEY} parameters "
+        raise ConfigError(f"ROS parameter file has no {SECTION_KEY} parameters "
                          f"(nodes: {sorted(nodes)})")
     return next(iter(with_icp.values()))
 
@@ -200,5 +202,5 @@ def _section(section: Any, where: str) -> Mapping[str, Any]:
     if section is None:
         return {}
     if not isinstance(section, Mapping):
-        raise ValueError(f"{where} must be a mapping, got {type(section).__name__}")
+        raise ConfigError(f"{where} must be a mapping, got {type(section).__name__}")
     return section
