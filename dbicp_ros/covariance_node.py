@@ -225,7 +225,7 @@ def resolve_node_estimator(settings: NodeSettings) -> ResolvedCovariance:
     source, reason = resolve_covariance_source(settings.covariance_source, settings.model_path)
     if settings.model_mean_correction and source != "model":
         raise ConfigError(f"parameter model_mean_correction needs the learned model, but the covariance "
-                         f"source is {source} ({reason})")
+                          f"source is {source} ({reason})")
     params = {
         "hessian": {},
         "censi": {"sensor_noise_std": settings.icp_config.sensor_noise_std},

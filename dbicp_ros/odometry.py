@@ -165,6 +165,8 @@ class LidarOdometry:
                  T_base_sensor: np.ndarray | None = None, order: int = 4, min_points: int = 100,
                  mean_correction: bool = False):
         T_base_sensor = np.eye(4) if T_base_sensor is None else T_base_sensor
+        if np.shape(T_base_sensor) != (4, 4):
+            raise ConfigError(f"T_base_sensor must be a finite 4x4 matrix, got shape {np.shape(T_base_sensor)}")
         try:
             T_base_sensor = se3.check_transform(T_base_sensor, "T_base_sensor")
         except ValueError as error:

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from dbicp_ros import __version__ as DBICP_VERSION
+from dbicp_ros.errors import ModelError
 from dbicp_ros.files import atomic_write, atomic_write_text, file_sha256, utc_now
 from dbicp_ros.model.network import STAGES, CovarianceNet, count_parameters, network_from_weights
 
@@ -40,7 +41,7 @@ MANIFEST_FORMAT_VERSION = 1
 DEFAULT_MANIFEST_NAME = "manifest.json"
 
 
-class ModelIntegrityError(ValueError):
+class ModelIntegrityError(ModelError):
     """A model file does not match the sha256 its metadata or the manifest records."""
 
 
