@@ -13,8 +13,8 @@ YAML shapes accepted by `ICPConfig.from_yaml` (and `from_mapping`):
   ``covariance_node: {ros__parameters: {icp: {min_range: 1.0, ...}, ...}}``
   (nested under `icp`, or as dotted names ``icp.min_range`` directly under ros__parameters)
 
-Unknown keys raise ValueError naming the key; `to_dict` gives the flat mapping to write next
-to results.
+Invalid values and unknown keys raise ConfigError (a ValueError) naming the key; `to_dict`
+gives the flat mapping to write next to results.
 """
 from __future__ import annotations
 
@@ -31,6 +31,11 @@ from dbicp_ros.parameters import check_fields, parameter
 
 ROS_PARAMETERS_KEY = "ros__parameters"
 SECTION_KEY = "icp"
+# The fields that do not change what a covariance model learns from the registrations of a
+# chain: `seed` (one random draw of the sampling, not its distribution; data set builders
+# draw their own) and `sensor_noise_std` (read only by the Censi covariance). A model, its
+# training data and its calibration data are compatible when they differ in these alone.
+FIELDS_NOT_LEARNED = ("seed", "sensor_noise_std")
 
 
 @dataclass(frozen=True)
@@ -91,13 +96,13 @@ class ICPConfig:
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> "ICPConfig":
         """An ICPConfig from a flat mapping of field names; missing fields keep their
-        defaults, unknown keys raise ValueError naming them."""
+        defaults, unknown keys raise ConfigError naming them."""
         if not isinstance(values, Mapping):
-            raise ValueError(f"ICP settings must be a mapping, got {type(values).__name__}")
+            raise ConfigError(f"ICP settings must be a mapping, got {type(values).__name__}")
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(str(k) for k in values if k not in names)
         if unknown:
-            raise ValueError(f"unknown ICP setting(s) {unknown}; known: {sorted(names)}")
+            raise ConfigError(f"unknown ICP setting(s) {unknown}; known: {sorted(names)}")
         return cls(**dict(values))
 
     @classmethod
@@ -113,13 +118,26 @@ class ICPConfig:
         try:
             document = yaml.safe_load(path.read_text())
         except (OSError, yaml.YAMLError) as error:
-            raise ValueError(f"cannot read ICP settings from {path}: {error}") from error
+            raise ConfigError(f"cannot read ICP settings from {path}: {error}") from error
         if document is None:
             document = {}
         try:
             return cls.from_mapping(document)
         except ValueError as error:
-            raise ValueError(f"{path}: {error}") from error
+            raise ConfigError(f"{path}: {error}") from error
+
+    def differences(self, other: "ICPConfig", ignore: tuple[str, ...] = ()) -> dict[str, tuple[Any, Any]]:
+        """{field: (value here, value in `other`)} of every field whose values differ, in
+        field order, leaving out the names in `ignore` (e.g. FIELDS_NOT_LEARNED). Raises
+        ValueError for a field name in `ignore` that ICPConfig does not have."""
+        if not isinstance(other, ICPConfig):
+            raise TypeError(f"ICPConfig.differences compares with an ICPConfig, got {type(other).__name__}")
+        names = [f.name for f in dataclasses.fields(self)]
+        unknown = sorted(set(ignore) - set(names))
+        if unknown:
+            raise ValueError(f"unknown ICP setting(s) to ignore {unknown}; known: {sorted(names)}")
+        return {name: (getattr(self, name), getattr(other, name)) for name in names
+                if name not in ignore and getattr(self, name) != getattr(other, name)}
 
     def to_dict(self) -> dict[str, Any]:
         """Flat mapping of every field (YAML/JSON-writable; `from_dict` reads it back)."""
@@ -129,7 +147,7 @@ class ICPConfig:
 def _icp_section(document: Mapping[str, Any]) -> Mapping[str, Any]:
     """The flat field mapping inside any accepted document shape."""
     if not isinstance(document, Mapping):
-        raise ValueError(f"ICP settings must be a mapping, got {type(document).__name__}")
+        raise ConfigError(f"ICP settings must be a mapping, got {type(document).__name__}")
     if SECTION_KEY in document:
         return _section(document[SECTION_KEY], SECTION_KEY)
     nodes = {name: body[ROS_PARAMETERS_KEY] for name, body in document.items()
@@ -139,19 +157,19 @@ def _icp_section(document: Mapping[str, Any]) -> Mapping[str, Any]:
     with_icp = {}
     for name, parameters in nodes.items():
         if not isinstance(parameters, Mapping):
-            raise ValueError(f"{name}.{ROS_PARAMETERS_KEY} must be a mapping")
+            raise ConfigError(f"{name}.{ROS_PARAMETERS_KEY} must be a mapping")
         dotted = {k[len(SECTION_KEY) + 1:]: v for k, v in parameters.items()
                   if isinstance(k, str) and k.startswith(SECTION_KEY + ".")}
         if SECTION_KEY in parameters or dotted:
             nested = dict(_section(parameters.get(SECTION_KEY, {}), f"{name}.{ROS_PARAMETERS_KEY}.icp"))
             both = sorted(set(nested) & set(dotted))
             if both:
-                raise ValueError(f"{name}.{ROS_PARAMETERS_KEY} sets icp setting(s) {both} twice")
+                raise ConfigError(f"{name}.{ROS_PARAMETERS_KEY} sets icp setting(s) {both} twice")
             with_icp[name] = {**nested, **dotted}
     if len(with_icp) > 1:
-        raise ValueError(f"several nodes have icp parameters: {sorted(with_icp)}")
+        raise ConfigError(f"several nodes have icp parameters: {sorted(with_icp)}")
     if not with_icp:
-        raise ValueError(f"ROS parameter file has no {SECTION_KEY} parameters "
+        raise ConfigError(f"ROS parameter file has no {SECTION_KEY} parameters "
                          f"(nodes: {sorted(nodes)})")
     return next(iter(with_icp.values()))
 
@@ -160,5 +178,5 @@ def _section(section: Any, where: str) -> Mapping[str, Any]:
     if section is None:
         return {}
     if not isinstance(section, Mapping):
-        raise ValueError(f"{where} must be a mapping, got {type(section).__name__}")
+        raise ConfigError(f"{where} must be a mapping, got {type(section).__name__}")
     return section

@@ -53,10 +53,9 @@ def seconds_to_stamp(seconds: float) -> Time:
 
 
 def _check_pose(T: np.ndarray, what: str = "pose") -> np.ndarray:
-    T = np.asarray(T, dtype=float)
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise ValueError(f"{what} must be a finite 4x4 matrix, got shape {T.shape}")
-    return T
+    if np.shape(T) != (4, 4):
+        raise ValueError(f"{what} must be a finite 4x4 matrix, got shape {np.shape(T)}")
+    return se3.check_transform(T, what)
 
 
 def _check_covariance(cov: np.ndarray, what: str) -> np.ndarray:
@@ -81,14 +80,9 @@ def pose_to_msg(T: np.ndarray) -> Pose:
 def msg_to_pose(msg: Pose) -> np.ndarray:
     """4x4 transform of a `geometry_msgs/Pose`; q and -q give the same rotation. The
     quaternion is normalised; a zero or non-finite quaternion raises ValueError."""
-    q = np.array([msg.orientation.x, msg.orientation.y, msg.orientation.z, msg.orientation.w])
-    norm = np.linalg.norm(q)
-    if not np.isfinite(q).all() or norm < 1e-9:
-        raise ValueError(f"pose orientation {q.tolist()} is not a valid quaternion")
-    T = np.eye(4)
-    T[:3, :3] = se3.quaternion_to_rotation(tuple(q / norm))
-    T[:3, 3] = (msg.position.x, msg.position.y, msg.position.z)
-    return T
+    return se3.pose_from_quaternion(
+        (msg.position.x, msg.position.y, msg.position.z),
+        (msg.orientation.x, msg.orientation.y, msg.orientation.z, msg.orientation.w), "pose message")
 
 
 def _header_frame_rotation(T: np.ndarray) -> np.ndarray:

@@ -41,7 +41,9 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 
-from dbicp_ros.covariance.estimators import make_covariance_estimator, resolve_covariance_source
+from dbicp_ros.covariance.estimators import CovarianceEstimator, make_covariance_estimator
+from dbicp_ros.errors import ConfigError
+from dbicp_ros.model_files import existing_model_file, resolve_covariance_source
 from dbicp_ros.odometry import DROP_REASONS, LidarOdometry, OdometryUpdate
 from dbicp_ros.pointcloud2 import read_xyz
 from dbicp_ros.ros.conversions import (make_header, make_odometry_msg, make_pose_with_covariance_stamped,
@@ -58,26 +60,28 @@ RELIABILITY = {"best_effort": ReliabilityPolicy.BEST_EFFORT, "reliable": Reliabi
 @dataclass(frozen=True)
 class ResolvedCovariance:
     """The covariance source the node runs: `source` (never auto), `reason` (why: auto's
-    choice), `estimator` (make_covariance_estimator's callable)."""
+    choice), `estimator` (make_covariance_estimator's CovarianceEstimator)."""
 
     source: str
     reason: str
-    estimator: Any
+    estimator: CovarianceEstimator
 
 
 def resolve_node_estimator(settings: NodeSettings) -> ResolvedCovariance:
-    """Resolve covariance_source (auto -> model or hessian) and build its estimator; raises
-    ValueError for a missing or unverifiable model, a model whose ICP settings differ from
-    the icp.* parameters, or model_mean_correction without the model."""
+    """Resolve covariance_source (auto -> model or hessian) and the model file, and build
+    the estimator; raises ConfigError for a missing model or model_mean_correction without
+    the model, ModelError for an unverifiable model or one whose ICP settings differ from
+    the icp.* parameters."""
     source, reason = resolve_covariance_source(settings.covariance_source, settings.model_path)
     if settings.model_mean_correction and source != "model":
-        raise ValueError(f"parameter model_mean_correction needs the learned model, but the covariance "
-                         f"source is {source} ({reason})")
+        raise ConfigError(f"parameter model_mean_correction needs the learned model, but the covariance "
+                          f"source is {source} ({reason})")
     params = {
         "hessian": {},
         "censi": {"sensor_noise_std": settings.icp_config.sensor_noise_std},
         "constant": {"std": settings.constant_covariance_std},
-        "model": {"model_path": settings.model_path, "icp_config": settings.icp_config,
+        "model": {"model_path": existing_model_file(settings.model_path) if source == "model" else None,
+                  "icp_config": settings.icp_config,
                   "mc_samples": settings.mc_samples, "seed": settings.icp_config.seed,
                   "num_threads": settings.model_threads,
                   "mean_correction": settings.model_mean_correction},
@@ -114,8 +118,8 @@ class CovarianceNode(Node):
         self.points_subscription = self.create_subscription(PointCloud2, topics.points_topic, self.on_points,
                                                             points_qos)
         self.get_logger().info(f"covariance source {self.covariance.source} ({self.covariance.reason})")
-        learned = self.covariance.estimator.learned
-        if learned is not None:
+        if self.covariance.source == "model":
+            learned = self.covariance.estimator
             self.get_logger().info(
                 f"learned covariance model {learned.path} (config {learned.config_name}, sha256 "
                 f"{learned.sha256}, verified against its manifest), {learned.mc_samples} MC-dropout "
@@ -189,8 +193,8 @@ class CovarianceNode(Node):
         values: dict[str, Any] = {"covariance_source": self.covariance.source,
                                   "covariance_source_requested": self.settings.covariance_source,
                                   "covariance_source_reason": self.covariance.reason}
-        learned = self.covariance.estimator.learned
-        if learned is not None:
+        if self.covariance.source == "model":
+            learned = self.covariance.estimator
             values.update({"model.name": learned.name, "model.path": str(learned.path),
                            "model.config": learned.config_name, "model.sha256": learned.sha256,
                            "model.mc_samples": learned.mc_samples,
@@ -284,7 +288,7 @@ def main(args: list[str] | None = None) -> int:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except ValueError as error:
+    except ConfigError as error:
         if not rclpy.ok():
             return 0
         rclpy.logging.get_logger(NODE_NAME).fatal(f"invalid configuration: {error}")
