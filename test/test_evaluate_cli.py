@@ -1,6 +1,8 @@
-"""`dbicp evaluate`: the table of every method, its JSON against evaluation.metrics computed
+"""`dbicp evaluate` and the library behind it (evaluation.dataset_evaluation.evaluate_dataset,
+evaluation.report): the table of every method, its JSON against evaluation.metrics computed
 directly (the model rows through the model package's mc_dropout_predict), per-environment
-rows, trajectories, the ICP-settings check and bad arguments."""
+rows with their own constant-fit, trajectories, the ICP-settings check and the exit codes
+of bad arguments, bad models and unreadable data."""
 from __future__ import annotations
 
 import json
@@ -12,6 +14,9 @@ import torch
 
 from dbicp_ros import cli
 from dbicp_ros.dataset import BuildSettings, SimulatedSource, build_dataset, load_dataset, make_strategy
+from dbicp_ros.errors import ConfigError, InputError, ModelError
+from dbicp_ros.evaluation import report
+from dbicp_ros.evaluation.dataset_evaluation import evaluate_dataset
 from dbicp_ros.evaluation.metrics import evaluate, fit_constant_covariance, trajectory_mahalanobis
 from dbicp_ros.model import build_model, export_model, load_model, mc_dropout_predict
 from dbicp_ros.registration import ICPConfig
@@ -85,8 +90,12 @@ def test_table_has_every_method_and_json_matches_metrics(files, direct, capsys):
     text = capsys.readouterr().out
     for method in ALL_METHODS:
         assert any(line.startswith(method + " ") for line in text.splitlines()), method
-    for header in ("D_M t", "D_M r", "D_M full", "cov95", "NNE t", "NNE r", "NLL"):
-        assert header in text
+    header = text.splitlines()[1].split()
+    assert header == ["method", "nne_t", "nne_r", "dm_t", "dm_r", "dm_6", "cover95", "cover95_t",
+                      "cover95_r", "cover99", "nll", "anees", "n"]
+    assert "constant-fit: the best constant covariance fitted on the registrations" in text
+    for plain in ("aleatoric trace t [m^2]", "epistemic trace r [rad^2]", "epistemic share r"):
+        assert plain in text
     xi = direct["xi"]
     constant = fit_constant_covariance(xi)
     expected = {
@@ -104,7 +113,9 @@ def test_table_has_every_method_and_json_matches_metrics(files, direct, capsys):
     for label, table in result["by_environment"].items():
         rows = direct["environment"] == label
         assert_row(table["hessian"], evaluate(xi[rows], direct["cov_hessian"][rows]))
-        assert_row(table["constant-fit"], evaluate(xi[rows], constant))
+        # Each environment gets its own best constant, fitted on its registrations alone.
+        assert_row(table["constant-fit"], evaluate(xi[rows], fit_constant_covariance(xi[rows])))
+        assert table["constant-fit"]["nll"] <= evaluate(xi[rows], constant)["nll"] + 1e-12
         assert_row(table["model-mean-corrected"],
                    evaluate(xi[rows], direct["cov_total"][rows], mean=direct["mean_xi"][rows]))
         assert f"environment {label}" in text
@@ -147,6 +158,29 @@ def test_analytic_methods_by_default_and_trajectories(files, direct, capsys):
                                 list(direct["T_gt"][rows]))
     assert chains[0]["methods"]["hessian"]["dm_t"] == pytest.approx(np.sqrt(np.mean(dm["translation"] ** 2)))
     assert chains[0]["methods"]["hessian"]["dm_full_last"] == pytest.approx(dm["full"][-1])
+    # One final position error per chain (the composed T_hat), not one copy per method.
+    T_hat_total, T_gt_total = np.eye(4), np.eye(4)
+    for T_hat, T_gt in zip(direct["T_hat"][rows], direct["T_gt"][rows]):
+        T_hat_total, T_gt_total = T_hat_total @ T_hat, T_gt_total @ T_gt
+    assert chains[0]["final_position_error_m"] == pytest.approx(
+        np.linalg.norm(T_hat_total[:3, 3] - T_gt_total[:3, 3]))
+    assert all("final_position_error_m" not in row for row in chains[0]["methods"].values())
+    assert result["trajectories"]["final_position_error_m"] == pytest.approx(
+        np.mean([c["final_position_error_m"] for c in chains]))
+
+
+def test_trajectories_of_a_mean_corrected_model_report_its_own_final_error(files):
+    result = evaluate_dataset(files["data"], files["model"], mc_samples=1, methods=["hessian"],
+                              mean_corrected=True, trajectories=True)
+    pooled = result["trajectories"]["pooled"]
+    assert "final_position_error_m" not in pooled["hessian"]
+    own = pooled["model-mean-corrected"]["final_position_error_m"]
+    chains = result["trajectories"]["chains"]
+    assert own == pytest.approx(np.mean([c["methods"]["model-mean-corrected"]["final_position_error_m"]
+                                         for c in chains]))
+    assert own != result["trajectories"]["final_position_error_m"]  # T_hat exp(mean_xi) moved the poses
+    text = report.format_evaluation(result)
+    assert "final position error [m]" in text and f"{own:.3f}" in text
 
 
 def test_registrations_beyond_a_rotation_error_are_left_out(files, direct, capsys):
@@ -172,9 +206,52 @@ def test_model_trained_with_other_icp_settings_is_refused(files, capsys):
     assert "warning" in capsys.readouterr().err and "num_samples" in result["warnings"][0]
 
 
-def test_bad_arguments_exit_2(files, capsys):
-    assert cli.main(["evaluate", "--data", str(files["root"] / "missing")]) == 2
-    assert "missing" in capsys.readouterr().err
+def test_evaluate_dataset_is_what_the_command_prints(files, capsys):
+    """The library call alone gives the command's JSON and printed table."""
+    result = evaluate_dataset(files["data"], methods=["hessian", "constant-fit"],
+                              max_rotation_error_deg=30.0)
+    code, printed = run_evaluate(files, "--methods", "hessian", "constant-fit", "--max-rotation-error-deg", "30",
+                                 json_name="same.json")
+    assert code == 0 and printed == result
+    assert capsys.readouterr().out.rstrip("\n") == report.format_evaluation(result)
+    assert result["by_environment"]["street"]["constant-fit"]["n"] == (
+        load_dataset(files["data"]).arrays(["environment"])["environment"] == "street").sum()
+
+
+def test_evaluate_dataset_raises_typed_errors(files):
+    with pytest.raises(InputError, match="no such data set folder"):
+        evaluate_dataset(files["root"] / "missing")
+    with pytest.raises(ConfigError, match="need a model"):
+        evaluate_dataset(files["data"], methods=["model"])
+    with pytest.raises(ConfigError, match="mc-samples"):
+        evaluate_dataset(files["data"], files["model"], mc_samples=0)
+    with pytest.raises(ModelError, match="not found"):
+        evaluate_dataset(files["data"], files["root"] / "no.pt")
+    with pytest.raises(ModelError, match="num_samples"):
+        evaluate_dataset(files["data"], files["other"], mc_samples=1)
+    warnings = []
+    result = evaluate_dataset(files["data"], files["other"], mc_samples=1, methods=["model"],
+                              allow_icp_mismatch=True, on_warning=warnings.append)
+    assert warnings == result["warnings"] and "num_samples" in warnings[0]
+
+
+def test_environment_too_small_for_a_constant_fit_leaves_that_row_out():
+    rng = np.random.default_rng(0)
+    xi = rng.normal(size=(10, 6)) * 0.01
+    estimates = {"constant-fit": (fit_constant_covariance(xi), None)}
+    assert "constant-fit" not in report.evaluate_methods(xi, estimates, np.arange(5))
+    assert_row(report.evaluate_methods(xi, estimates, np.arange(6))["constant-fit"],
+               evaluate(xi[:6], fit_constant_covariance(xi[:6])))
+
+
+def test_bad_arguments_exit_2_and_unreadable_data_exits_1(files, capsys):
+    assert cli.main(["evaluate", "--data", str(files["root"] / "missing")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("dbicp evaluate: error: ") and "missing" in err and err.count("\n") == 1
+    not_a_dataset = files["root"] / "empty_folder"
+    not_a_dataset.mkdir()
+    assert cli.main(["evaluate", "--data", str(not_a_dataset)]) == 1
+    assert "no manifest" in capsys.readouterr().err
     assert cli.main(["evaluate", "--data", str(files["data"]), "--methods", "model"]) == 2
     assert "--model" in capsys.readouterr().err
     assert cli.main(["evaluate", "--data", str(files["data"]), "--model", str(files["model"]),

@@ -19,6 +19,7 @@ from typing import Iterator
 
 import numpy as np
 
+from dbicp_ros.errors import InputError
 from dbicp_ros.dataset import manifest as manifest_io
 from dbicp_ros.dataset.initial_guess import strategy_from_dict
 from dbicp_ros.dataset.shards import SHARD_FIELDS, file_sha256, read_shard
@@ -77,7 +78,7 @@ class IcpErrorDataset:
             for name in names:
                 parts[name].append(shard[name])
         if not self.shards:
-            raise ValueError(f"{self.root}: the data set holds no shards")
+            raise InputError(f"{self.root}: the data set holds no shards")
         return {name: np.concatenate(values) for name, values in parts.items()}
 
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:
@@ -99,7 +100,7 @@ class IcpErrorDataset:
                if not (self.root / entry["file"]).is_file()
                or file_sha256(self.root / entry["file"]) != entry["sha256"]]
         if bad:
-            raise ValueError(f"{self.root}: shards missing or not matching the manifest: {', '.join(bad)}")
+            raise InputError(f"{self.root}: shards missing or not matching the manifest: {', '.join(bad)}")
 
 
 def load_dataset(path: str | os.PathLike, verify: bool = False, allow_partial: bool = False
@@ -115,7 +116,7 @@ def load_dataset(path: str | os.PathLike, verify: bool = False, allow_partial: b
     root = manifest_path.parent
     planned = manifest["plan"]["num_shards"]
     if not allow_partial and len(manifest["shards"]) != planned:
-        raise ValueError(f"{manifest_path}: {len(manifest['shards'])} of {planned} planned shards are "
+        raise InputError(f"{manifest_path}: {len(manifest['shards'])} of {planned} planned shards are "
                          "built; finish (or merge) the build, or pass allow_partial=True")
     dataset = IcpErrorDataset(root, manifest)
     if verify:

@@ -28,6 +28,8 @@ A `--shard i/n` job writes `manifest-i-of-n.json`; `merge_manifests` joins the p
 """
 from __future__ import annotations
 
+from dbicp_ros.errors import ConfigError, InputError
+
 import datetime
 import json
 import os
@@ -57,10 +59,10 @@ def parse_job(text: str) -> tuple[int, int]:
     """'i/n' -> (i, n) with 0 <= i < n; ValueError otherwise."""
     match = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", str(text))
     if not match:
-        raise ValueError(f"--shard expects i/n (e.g. 0/4), got {text!r}")
+        raise ConfigError(f"--shard expects i/n (e.g. 0/4), got {text!r}")
     index, count = int(match.group(1)), int(match.group(2))
     if count < 1 or not 0 <= index < count:
-        raise ValueError(f"--shard {text}: need 0 <= i < n")
+        raise ConfigError(f"--shard {text}: need 0 <= i < n")
     return index, count
 
 
@@ -105,19 +107,19 @@ def load_manifest(path: str | os.PathLike) -> dict:
     if path.is_dir():
         path = path / MANIFEST_NAME
     if not path.is_file():
-        raise FileNotFoundError(f"no manifest at {path}")
+        raise InputError(f"no manifest at {path}: not a dbicp dataset folder")
     try:
         manifest = json.loads(path.read_text())
     except json.JSONDecodeError as error:
-        raise ValueError(f"{path}: not valid JSON: {error}") from None
+        raise InputError(f"{path}: not valid JSON: {error}") from None
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise ValueError(f"{path}: not a {FORMAT} manifest")
+        raise InputError(f"{path}: not a {FORMAT} manifest")
     if manifest.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{path}: format_version {manifest.get('format_version')} is not "
+        raise InputError(f"{path}: format_version {manifest.get('format_version')} is not "
                          f"the supported {FORMAT_VERSION}")
     for key in ("settings", "plan", "shards", "job"):
         if key not in manifest:
-            raise ValueError(f"{path}: manifest lacks {key!r}")
+            raise InputError(f"{path}: manifest lacks {key!r}")
     return manifest
 
 
@@ -143,29 +145,29 @@ def merge_manifests(manifests: list[dict], package_version: str) -> dict:
     the same checksum in both. Raises ValueError when a planned shard is missing from every
     part (listing them), so a merged manifest always describes a complete data set."""
     if not manifests:
-        raise ValueError("merge_manifests: no manifests to merge")
+        raise InputError("merge_manifests: no manifests to merge")
     first = manifests[0]
     for other in manifests[1:]:
         differing = settings_mismatch(first["settings"], other["settings"])
         if differing:
-            raise ValueError(f"merge_manifests: the parts were built with different settings: {differing}")
+            raise InputError(f"merge_manifests: the parts were built with different settings: {differing}")
         if other["plan"] != first["plan"]:
-            raise ValueError("merge_manifests: the parts hold different shard plans")
+            raise InputError("merge_manifests: the parts hold different shard plans")
     built: dict[int, dict] = {}
     for manifest in manifests:
         for entry in manifest["shards"]:
             known = built.get(entry["index"])
             if known is not None and known["sha256"] != entry["sha256"]:
-                raise ValueError(f"merge_manifests: shard {entry['index']} has two different checksums")
+                raise InputError(f"merge_manifests: shard {entry['index']} has two different checksums")
             built[entry["index"]] = entry
     planned = {entry["index"] for entry in first["plan"]["shards"]}
     missing = sorted(planned - set(built))
     if missing:
         shown = ", ".join(str(i) for i in missing[:20]) + (" ..." if len(missing) > 20 else "")
-        raise ValueError(f"merge_manifests: {len(missing)} planned shards are in no part: {shown}")
+        raise InputError(f"merge_manifests: {len(missing)} planned shards are in no part: {shown}")
     unplanned = sorted(set(built) - planned)
     if unplanned:
-        raise ValueError(f"merge_manifests: shards {unplanned} are not in the plan")
+        raise InputError(f"merge_manifests: shards {unplanned} are not in the plan")
     merged = new_manifest(first["settings"], first["plan"]["shards"], package_version)
     merged["created"] = min(manifest["created"] for manifest in manifests)
     merged["merged_from"] = [{"job": manifest["job"], "package_version": manifest["package_version"],
