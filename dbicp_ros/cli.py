@@ -9,7 +9,8 @@ Exit codes, the same for every command (dbicp_ros.commands.exit_codes), decided 
 
 - EXIT_OK (0): done (or what the command returned: `dbicp train` returns 3 when it
   stopped at its time budget).
-- EXIT_USAGE (2): an argparse error, a dbicp_ros.errors.ConfigError or ModelError (bad
+- EXIT_USAGE (2): an argparse error (usage, then `dbicp <cmd>: error: ...`), a
+  dbicp_ros.errors.ConfigError or ModelError (bad
   option, bad configuration, a model that cannot be loaded, verified or used); one line
   `dbicp <cmd>: error: ...` on stderr, nothing was run.
 - EXIT_FAILURE (1): a dbicp_ros.errors.InputError (unusable input data) or an OSError
@@ -45,25 +46,38 @@ def build_parser() -> argparse.ArgumentParser:
     """Return the top-level parser with every subcommand registered."""
     parser = argparse.ArgumentParser(
         prog="dbicp",
-        description="dbicp_ros tools: simulate, build data sets, train, export, evaluate.",
+        description="dbicp_ros tools: simulate, build data sets, train, replay, evaluate, bench.",
         epilog=EPILOG)
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
         importlib.import_module(f"dbicp_ros.commands.{name}").add_parser(subparsers)
+    parser.set_defaults(subcommand_parsers=subparsers.choices)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run `dbicp`; returns the process exit code (see the module docstring). argparse
-    errors (and --help) exit through SystemExit with argparse's own code (2, or 0)."""
+    """Run `dbicp`; returns the process exit code (see the module docstring). An argparse
+    error prints the usage and `dbicp <cmd>: error: ...` and returns EXIT_USAGE; --help
+    prints the help and returns EXIT_OK."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args, unknown = parser.parse_known_args(argv)
+        if unknown:  # reported by the subcommand's parser: "dbicp <cmd>: error: ..."
+            subcommand = args.subcommand_parsers.get(args.command) if args.command else None
+            (subcommand or parser).error(f"unrecognized arguments: {' '.join(unknown)}")
+    except SystemExit as stop:  # argparse exits 2 on an error, 0 after --help
+        return EXIT_OK if stop.code in (None, 0) else EXIT_USAGE
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_OK
-    prog = f"dbicp {args.command}"
+    return run_command(args.func, args, f"dbicp {args.command}")
+
+
+def run_command(func, args: argparse.Namespace, prog: str) -> int:
+    """Call a command's `func(args)` and turn the typed errors into the exit codes of the
+    convention (see the module docstring); `prog` prefixes the one-line message."""
     try:
-        return int(args.func(args) or EXIT_OK)
+        return int(func(args) or EXIT_OK)
     except ConfigError as error:  # ModelError included
         _report(prog, error)
         return EXIT_USAGE

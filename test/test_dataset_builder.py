@@ -347,3 +347,52 @@ def test_simulated_source_is_the_sequence_dbicp_sim_writes(tmp_path, capsys):
     for i in range(2):
         np.testing.assert_allclose(on_the_fly[i].points, written[i].points, atol=1e-5)  # float32 file
     np.testing.assert_allclose(relative_motion(on_the_fly, 0, 1), relative_motion(written, 0, 1), atol=1e-9)
+
+
+def test_a_bag_written_by_dbicp_sim_needs_no_source_options(tmp_path, capsys):
+    """`dbicp dataset --source DIR/rosbag2` on `dbicp sim` output: the bag's only pose topic
+    (/ground_truth) is the ground truth, the environment label is the world kind of the
+    sim.json beside it, and the registrations are those of the same simulated source."""
+    sim_out = tmp_path / "sim"
+    assert cli.main(["sim", "--world", "street", "--sensor", "vlp16", "--scans", "3", "--seed", "3",
+                     "--out", str(sim_out), "--format", "rosbag2", "--storage", "mcap"]) == 0
+    assert SequenceSource(str(sim_out / "rosbag2")).environment == "street"
+    assert SequenceSource(str(sim_out / "rosbag2"), environment="yard").environment == "yard"
+    capsys.readouterr()
+    out = tmp_path / "data"
+    assert cli.main(["dataset", "--output", str(out), "--source", str(sim_out / "rosbag2"),
+                     "--strategy", "paper", "--guesses", "1", "--shard-size", "2", "--no-progress"]) == 0
+    dataset = load_dataset(out, verify=True)
+    assert dataset.sources[0]["environment"] == "street" and dataset.sources[0]["options"] == {}
+    arrays = dataset.arrays(["environment", "T_gt"])
+    assert list(arrays["environment"]) == ["street", "street"]
+    simulated = SimulatedSource(world="street", sensor="vlp16", num_scans=3, seed=3).open()
+    np.testing.assert_allclose(arrays["T_gt"][1], relative_motion(simulated, 1, 2), atol=1e-6)
+
+
+def test_realtime_preset_is_the_shipped_models_recipe():
+    """--preset realtime builds with the strategy and ICP settings models/realtime.pt
+    records, and the 4 guesses per pair of its training data."""
+    import argparse
+
+    from dbicp_ros.commands.dataset import add_parser, settings_from_args
+
+    repo = Path(__file__).resolve().parents[1]
+    metadata = json.loads((repo / "models" / "realtime.json").read_text())
+    parser = argparse.ArgumentParser()
+    add_parser(parser.add_subparsers())
+    args = parser.parse_args(["dataset", "--output", "unused", "--sim-world", "street", "--preset", "realtime"])
+    settings = settings_from_args(args)
+    assert settings.strategy.to_dict() == metadata["initial_guess_strategy"]
+    assert settings.icp_config.to_dict() == metadata["icp_config"]
+    assert settings.guesses == 4 == metadata["training_data_manifest"]["train"][0]["settings"]["guesses"]
+    # Explicit options override the preset; without it the documented defaults apply.
+    args = parser.parse_args(["dataset", "--output", "unused", "--sim-world", "street", "--preset", "realtime",
+                              "--paper-fraction", "0.6", "--guesses", "2"])
+    settings = settings_from_args(args)
+    assert settings.strategy.paper_fraction == 0.6 and settings.guesses == 2
+    settings = settings_from_args(parser.parse_args(["dataset", "--output", "unused", "--sim-world", "street"]))
+    assert settings.strategy.to_dict()["name"] == "constant-velocity" and settings.guesses == 2
+    settings = settings_from_args(parser.parse_args(["dataset", "--output", "unused", "--sim-world", "street",
+                                                     "--strategy", "mixture"]))
+    assert settings.strategy.paper_fraction == 0.5

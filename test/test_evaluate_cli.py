@@ -266,6 +266,6 @@ def test_bad_arguments_exit_2_and_unreadable_data_exits_1(files, capsys):
     (tampered / "tiny.pt").write_bytes(bytes(data))
     assert cli.main(["evaluate", "--data", str(files["data"]), "--model", str(tampered / "tiny.pt")]) == 2
     assert "sha256" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as exit_info:  # argparse rejects an unknown method
-        cli.main(["evaluate", "--data", str(files["data"]), "--methods", "oracle"])
-    assert exit_info.value.code == 2
+    # argparse rejects an unknown method: usage, then the one-line error
+    assert cli.main(["evaluate", "--data", str(files["data"]), "--methods", "oracle"]) == 2
+    assert "dbicp evaluate: error: argument --methods: invalid choice" in capsys.readouterr().err

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from dbicp_ros import se3
+from dbicp_ros.errors import InputError
 from dbicp_ros.readers import (KittiSequence, PcdFolderSequence, RosbagSequence,
                                 detect_layout, interpolate_poses, open_sequence, read_kitti_poses,
                                 read_pcd, read_tum_poses, relative_motion, write_kitti_poses,
@@ -368,8 +369,9 @@ def bag_scans():
 
 
 def write_bag(path: Path, storage: str | None, gt_type: str | None, child_frame_id="base_link",
-              extra_cloud_before_gt=False):
-    """A rosbag2 (storage "sqlite3" / "mcap") or, with storage None, a ROS 1 bag."""
+              extra_cloud_before_gt=False, second_gt_topic: str | None = None):
+    """A rosbag2 (storage "sqlite3" / "mcap") or, with storage None, a ROS 1 bag; with
+    second_gt_topic the ground truth is written on that topic too."""
     from rosbags.typesys import Stores, get_typestore
 
     ros1 = storage is None
@@ -390,6 +392,7 @@ def write_bag(path: Path, storage: str | None, gt_type: str | None, child_frame_
     with writer:
         clouds = writer.add_connection("/points", cloud_type, typestore=typestore)
         gt = writer.add_connection("/ground_truth", gt_type, typestore=typestore) if gt_type else None
+        gt2 = writer.add_connection(second_gt_topic, gt_type, typestore=typestore) if second_gt_topic else None
         messages = []
         for k, (xyz, t) in enumerate(zip(scans, stamps)):
             intensity = np.full(len(xyz), float(k), dtype=np.float32)
@@ -400,6 +403,8 @@ def write_bag(path: Path, storage: str | None, gt_type: str | None, child_frame_
             for t in GT_STAMPS:
                 msg = gt_message(typestore, gt_type, t, pose_at(t), child_frame_id, ros1)
                 messages.append((_ns(t) + RECEIVE_DELAY_NS, gt, serialize(msg, gt_type)))
+                if gt2 is not None:
+                    messages.append((_ns(t) + RECEIVE_DELAY_NS, gt2, serialize(msg, gt_type)))
         for bag_ns, connection, raw in sorted(messages, key=lambda m: m[0]):
             writer.write(connection, bag_ns, raw)
     return scans, T_world_lidar
@@ -439,6 +444,36 @@ def test_rosbag2_bare_storage_file_and_auto_topic(tmp_path):
     mcap_file = next((tmp_path / "bag").glob("*.mcap"))
     with open_sequence(mcap_file) as seq:
         assert seq.cloud_topic == "/points" and seq.gt_poses is None and len(seq) == 6
+
+
+def test_rosbag_ground_truth_topic_auto(tmp_path):
+    """gt_topic="auto": the only pose topic is the ground truth; none gives no ground truth;
+    several are refused with the candidates named."""
+    _, T_world_lidar = write_bag(tmp_path / "one", "mcap", "geometry_msgs/msg/PoseStamped")
+    with open_sequence(tmp_path / "one", gt_topic="auto", T_gtframe_lidar=T_BASE_LIDAR) as seq:
+        assert seq.gt_topic == "/ground_truth"
+        np.testing.assert_allclose(seq.gt_poses, T_world_lidar, atol=1e-9)
+    write_bag(tmp_path / "none", "sqlite3", None)
+    with open_sequence(tmp_path / "none", gt_topic="auto") as seq:
+        assert seq.gt_topic is None and seq.gt_poses is None
+    write_bag(tmp_path / "two", "sqlite3", "nav_msgs/msg/Odometry", second_gt_topic="/odom")
+    with pytest.raises(InputError, match=r"2 ground-truth candidate topics \(/ground_truth "
+                                         r"\(nav_msgs/msg/Odometry\), /odom \(nav_msgs/msg/Odometry\)\); pass gt_topic"):
+        open_sequence(tmp_path / "two", gt_topic="auto")
+
+
+def test_data_set_source_finds_the_bag_ground_truth_or_says_what_to_give(tmp_path):
+    """A data set source of a bag without gt options takes its only pose topic; a bag with
+    none is refused naming the topic types looked for and the options to give."""
+    from dbicp_ros.dataset import SequenceSource
+
+    write_bag(tmp_path / "posed", "mcap", "geometry_msgs/msg/PoseWithCovarianceStamped")
+    with SequenceSource(str(tmp_path / "posed")).open() as seq:
+        assert seq.gt_topic == "/ground_truth" and seq.gt_poses is not None
+    write_bag(tmp_path / "bare", "mcap", None)
+    with pytest.raises(InputError, match="the bag has no Odometry / PoseStamped / PoseWithCovarianceStamped "
+                                         "topic; give gt_file=POSES or gt_topic=TOPIC"):
+        SequenceSource(str(tmp_path / "bare")).open()
 
 
 def test_ros1_bag_round_trip(tmp_path):

@@ -360,15 +360,56 @@ def test_dbicp_sim_command(tmp_path, capsys):
     metadata = json.loads((out / "sim.json").read_text())
     assert metadata["world"]["kind"] == "corridor" and metadata["sensor"]["azimuth_steps"] == 360
     assert '"scans": 3' in capsys.readouterr().out
-    with pytest.raises(SystemExit):
-        main(["sim", "--scans", "0", "--out", str(tmp_path / "x")])
+    assert main(["sim", "--scans", "0", "--out", str(tmp_path / "x")]) == 2
+    assert capsys.readouterr().err.strip() == "dbicp sim: error: --scans must be >= 1, got 0"
+    # The same folder again: rosbag2 writes a new directory, so nothing is overwritten.
+    assert main(["sim", "--world", "corridor", "--sensor", "vlp16", "--scans", "1", "--out", str(out),
+                 "--format", "rosbag2"]) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert main(["sim", "--world", "moon", "--out", str(tmp_path / "y")]) == 2  # argparse: bad choice
+
+
+def test_record_simulation_writes_what_the_sequence_holds(tmp_path):
+    """The library call behind `dbicp sim`: the KITTI scans are the simulated sweeps, sim.json
+    records the settings and the environment label that the readers' sources pick up."""
+    import json
+
+    from dbicp_ros.errors import ConfigError
+    from dbicp_ros.sim.recording import record_simulation, recorded_environment, sensor_with_overrides
+    from dbicp_ros.sim.sequence import make_simulated_sequence
+
+    sensor = sensor_with_overrides("vlp16", 10.0, azimuth_steps=360, dropout_prob=None)
+    assert sensor.azimuth_steps == 360 and sensor.dropout_prob == SENSORS["vlp16"].dropout_prob
+    recording = record_simulation(tmp_path / "out", "plain", sensor, 2, 5, output_format="kitti")
+    metadata = json.loads((tmp_path / "out" / "sim.json").read_text())
+    assert metadata == recording.metadata and metadata["environment"] == "plain"
+    assert recording.summary()["scans"] == 2 and not (tmp_path / "out" / "rosbag2").exists()
+    expected = list(make_simulated_sequence("plain", sensor, 2, 5, world_length=metadata["world"]["length_m"]).sweeps())
+    for index, sweep in enumerate(expected):
+        written = np.fromfile(tmp_path / "out" / "kitti" / "velodyne" / f"{index:06d}.bin", dtype="<f4").reshape(-1, 4)
+        np.testing.assert_allclose(written[:, :3], sweep.points, atol=1e-5)
+    assert metadata["points_per_scan"]["min"] == min(len(sweep) for sweep in expected)
+    assert recorded_environment(tmp_path / "out" / "kitti") == "plain"
+    assert recorded_environment(tmp_path / "out") == "plain"
+    assert recorded_environment(tmp_path) is None
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "sim.json").write_text("{not json")
+    assert recorded_environment(tmp_path / "bad") is None
+    with pytest.raises(ConfigError, match="already holds"):
+        record_simulation(tmp_path / "out", "plain", sensor, 2, 5, output_format="kitti")
+    for bad in ({"scans": 0}, {"output_format": "zip"}, {"preview": tmp_path / "p.png", "preview_scan": 2}):
+        with pytest.raises(ConfigError):
+            record_simulation(tmp_path / "other", "plain", sensor, **{"scans": 2, "seed": 5, **bad})
+    with pytest.raises(ConfigError, match="unknown sensor overrides"):
+        sensor_with_overrides("vlp16", 10.0, colour="red")
+    with pytest.raises(ConfigError, match="rate"):
+        sensor_with_overrides("vlp16", 0.0)
 
 
 def test_dbicp_sim_help_names_units(capsys):
     from dbicp_ros.cli import main
 
-    with pytest.raises(SystemExit):
-        main(["sim", "--help"])
+    assert main(["sim", "--help"]) == 0
     text = capsys.readouterr().out
     for phrase in ("m/s", "Hz", "degrees", "--storage", "--preview", "--format"):
         assert phrase in text

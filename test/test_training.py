@@ -227,9 +227,9 @@ def test_export_round_trip_and_metadata(files, reference_run):
     assert rows[0] == rows[1]
 
 
-def test_bad_arguments_exit_2(files, reference_run, capsys):
+def test_bad_arguments_exit_2_and_missing_data_1(files, reference_run, capsys):
     missing = files["root"] / "nowhere"
-    assert cli.main(train_args(files, files["root"] / "x", "--val", str(missing))) == 2
+    assert cli.main(train_args(files, files["root"] / "x", "--val", str(missing))) == 1
     assert "nowhere" in capsys.readouterr().err
     mismatch = train_args(files, files["root"] / "y")
     mismatch[mismatch.index("--val") + 1] = str(files["other"])
@@ -344,3 +344,38 @@ def test_export_calibrated_on_validation_data(files, reference_run, capsys):
     assert cli.main(["export", "--checkpoint", str(reference_run / "best.pt"), "--out",
                      str(files["root"] / "models" / "bad.pt"), "--calibrate-on", str(files["other"])]) == 2
     assert "ICP settings" in capsys.readouterr().err
+    assert cli.main(["export", "--checkpoint", str(reference_run / "best.pt"), "--out",
+                     str(files["root"] / "models" / "bad.pt"), "--calibrate-on", str(files["root"] / "none")]) == 1
+    assert "no such data set folder" in capsys.readouterr().err
+
+
+def test_export_checkpoint_library_call(files, reference_run, tmp_path):
+    """training.export: the library behind `dbicp export` writes a verified model whose
+    network equals the checkpoint's, and raises typed errors."""
+    from dbicp_ros.errors import ConfigError, InputError, ModelError
+    from dbicp_ros.training.export import default_manifest_path, export_checkpoint, fit_calibration
+
+    out = tmp_path / "models" / "plain.pt"
+    summary = export_checkpoint(reference_run / "best.pt", out, default_manifest_path(out), note="library")
+    assert default_manifest_path(out) == tmp_path / "models" / "manifest.json"
+    module, metadata = load_model(out)  # verified against the manifest beside it
+    assert summary["sha256"] == metadata["model_sha256"] == sha256_file(out)
+    assert summary["calibration_std_scale"] is None and metadata["notes"]["text"] == "library"
+    assert metadata["notes"]["training"]["checkpoint_epoch"] == load_checkpoint(reference_run / "best.pt")["epoch"]
+    network = load_network(reference_run / "best.pt").model
+    val = load_dataset(files["val"]).arrays(["reading_points", "reference_points", "T_hat"])
+    torch.set_num_threads(1)
+    ours = mc_predictions(module, val["reading_points"][:2], val["reference_points"][:2], val["T_hat"][:2], 2)
+    theirs = mc_predictions(network, val["reading_points"][:2], val["reference_points"][:2], val["T_hat"][:2], 2)
+    np.testing.assert_allclose(ours["cov_aleatoric"], theirs["cov_aleatoric"], rtol=1e-6)
+    state = load_checkpoint(reference_run / "best.pt")
+    fit = fit_calibration(network, files["val"], state["icp_config"], mc_samples=2, max_pairs=2)
+    assert fit["data"]["num_pairs"] == 2 and len(fit["std_scale"]) == 6
+    with pytest.raises(ConfigError):
+        fit_calibration(network, files["val"], state["icp_config"], mc_samples=0)
+    with pytest.raises(InputError):
+        fit_calibration(network, tmp_path / "none", state["icp_config"])
+    with pytest.raises(ModelError, match="ICP settings"):
+        fit_calibration(network, files["other"], state["icp_config"], mc_samples=1)
+    with pytest.raises(ModelError, match="not a readable dbicp training checkpoint"):
+        export_checkpoint(files["config"], tmp_path / "m.pt")

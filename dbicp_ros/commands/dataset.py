@@ -1,25 +1,44 @@
-"""`dbicp dataset`: build the ICP-error data set (see dbicp_ros.dataset.builder).
+"""`dbicp dataset`: build the ICP-error data set (argument parsing and printing;
+dbicp_ros.dataset.builder builds, dbicp_ros.dataset.presets holds the named recipes).
 
 Examples:
 
-    # every simulated environment, the node's strategy mixed with the paper's
+    # every simulated environment with the shipped model's recipe (mixture strategy,
+    # paper fraction 0.3, K = 4 guesses, the node's ICP settings)
     dbicp dataset --output data/train --sim-world street corridor plain forest \\
         --sim-sensor hdl64 --sim-scans 100 --sim-sequences 2 --sim-seed 3 \\
-        --strategy mixture --paper-fraction 0.3 --guesses 4 --workers 2
+        --preset realtime --workers 2
 
     # a recorded sequence (any layout dbicp_ros.readers reads)
     dbicp dataset --output data/kitti00 --source /data/kitti/sequences/00 --environment kitti
 
+    # a bag written by `dbicp sim`: its only pose topic is the ground truth and the
+    # environment label comes from the sim.json beside it
+    dbicp dataset --output data/sim --source sim_out/rosbag2 --preset realtime
+
     # split over 4 cluster jobs, then merge
     dbicp dataset ... --shard 2/4
     dbicp dataset --output data/train --merge-manifests
+
+Defaults without --preset: the constant-velocity strategy (the node's prior), K = 2 guesses
+per pair, ICPConfig() (mixture: paper fraction 0.5). Explicit options override a preset.
+
+Exit codes: 0 built (or merged); 1 a source that cannot be read (missing path, corrupt bag,
+no ground truth, a missing topic); 2 bad arguments or settings (also: the folder holds a
+data set of other settings, pass --overwrite); 130 interrupted (finished shards are kept,
+the same command resumes).
 """
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
+
+from dbicp_ros.commands.exit_codes import EXIT_OK
+from dbicp_ros.dataset.presets import PRESETS, get_preset
+from dbicp_ros.errors import ConfigError
+
+DEFAULT_PAPER_FRACTION = 0.5
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -33,12 +52,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     sources = parser.add_argument_group("sources")
     sources.add_argument("--source", action="append", default=[], metavar="PATH",
                          help="a recorded sequence with ground truth (KITTI folder, PCD folder, "
-                              "rosbag2 / ROS 1 bag); repeatable")
+                              "rosbag2 / ROS 1 bag; a bag's only Odometry / PoseStamped / "
+                              "PoseWithCovarianceStamped topic is taken as ground truth); repeatable")
     sources.add_argument("--source-option", action="append", default=[], metavar="KEY=VALUE",
                          help="open_sequence option for every --source (e.g. cloud_topic=/points, "
                               "gt_topic=/odom, gt_file=poses.txt); value parsed as JSON if it can be")
     sources.add_argument("--environment", action="append", default=[], metavar="LABEL",
-                         help="environment label of each --source, in order (default: its name)")
+                         help="environment label of each --source, in order (default: the world "
+                              "kind in the sim.json beside it, written by dbicp sim, else its name)")
     sources.add_argument("--censi-noise-std", type=float, default=None, metavar="M",
                          help="sensor noise std (m) for the Censi covariance of recorded sources "
                               "(default: the ICP configuration's sensor_noise_std; simulated "
@@ -57,19 +78,27 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     sources.add_argument("--sim-no-distortion", action="store_true",
                          help="simulate sweeps without motion distortion")
     guesses = parser.add_argument_group("initial guesses")
+    guesses.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                         help="named recipe: realtime = the shipped model's (mixture strategy, "
+                              "paper fraction 0.3, --guesses 4, ICPConfig() = the node's ICP "
+                              "settings); explicit options override it")
     guesses.add_argument("--strategy", choices=("paper", "constant-velocity", "mixture"),
-                         default="constant-velocity",
-                         help="initial-guess strategy (constant-velocity is the node's prior)")
-    guesses.add_argument("--paper-fraction", type=float, default=0.5,
-                         help="mixture: probability that a guess comes from the paper strategy")
+                         default=None,
+                         help="initial-guess strategy (constant-velocity is the node's prior; "
+                              "None: the preset's, else constant-velocity)")
+    guesses.add_argument("--paper-fraction", type=float, default=None,
+                         help="mixture: probability that a guess comes from the paper strategy "
+                              f"(None: the preset's, else {DEFAULT_PAPER_FRACTION})")
     guesses.add_argument("--strategy-params", default=None, metavar="JSON",
                          help='strategy parameters as JSON, e.g. \'{"a": 0.25, "b": 0.2}\' for paper, '
                               '\'{"accel_std": [1, 0.5, 0.5]}\' for constant-velocity, or '
                               '\'{"paper": {...}, "constant_velocity": {...}}\' for mixture')
-    guesses.add_argument("--guesses", "-k", type=int, default=2, help="initial guesses per pair (K)")
+    guesses.add_argument("--guesses", "-k", type=int, default=None,
+                         help="initial guesses per pair (K; None: the preset's, else 2)")
     build = parser.add_argument_group("build")
     build.add_argument("--config", default=None, metavar="YAML",
-                       help="ICP configuration (ICPConfig YAML; default: ICPConfig())")
+                       help="ICP configuration (ICPConfig YAML, e.g. config/covariance_node.yaml; "
+                            "None: the preset's, else ICPConfig())")
     build.add_argument("--resample", choices=("guess", "pair"), default="guess",
                        help="re-sample the clouds for every guess, or once per pair")
     build.add_argument("--seed", type=int, default=0, help="base seed of the data set")
@@ -89,43 +118,38 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        return _run(args)
-    except (ValueError, FileNotFoundError) as error:
-        print(f"dbicp dataset: error: {error}", file=sys.stderr)
-        return 2
-
-
-def _run(args: argparse.Namespace) -> int:
     from dbicp_ros.dataset import build_dataset, merge_dataset
     from dbicp_ros.dataset.manifest import parse_job
 
     if args.merge_manifests is not None:
         merged = merge_dataset(args.output, args.merge_manifests or None)
         print(json.dumps(_summary(merged, Path(args.output) / "manifest.json"), indent=2))
-        return 0
+        return EXIT_OK
     settings = settings_from_args(args)
     report = build_dataset(args.output, settings, workers=args.workers, job=parse_job(args.shard),
                            progress=not args.no_progress, overwrite=args.overwrite)
     summary = _summary(report.manifest, report.manifest_path)
     summary.update(built_now=len(report.built), reused=len(report.reused))
     print(json.dumps(summary, indent=2))
-    return 0
+    return EXIT_OK
 
 
 def settings_from_args(args: argparse.Namespace):
-    """BuildSettings from the parsed command line; ValueError for inconsistent options."""
+    """BuildSettings from the parsed command line (explicit options over the --preset's
+    values over the defaults); ConfigError for inconsistent options."""
     from dbicp_ros.dataset import BuildSettings, SequenceSource, SimulatedSource, make_strategy
     from dbicp_ros.registration import ICPConfig
 
-    if args.guesses < 1:
-        raise ValueError(f"--guesses must be >= 1, got {args.guesses}")
-    if args.shard_size < args.guesses:
-        raise ValueError(f"--shard-size ({args.shard_size}) must be at least --guesses ({args.guesses})")
+    preset = get_preset(args.preset)
+    guesses = preset.guesses if args.guesses is None else args.guesses
+    if guesses < 1:
+        raise ConfigError(f"--guesses must be >= 1, got {guesses}")
+    if args.shard_size < guesses:
+        raise ConfigError(f"--shard-size ({args.shard_size}) must be at least --guesses ({guesses})")
     if args.environment and len(args.environment) != len(args.source):
-        raise ValueError(f"{len(args.environment)} --environment labels for {len(args.source)} --source paths")
+        raise ConfigError(f"{len(args.environment)} --environment labels for {len(args.source)} --source paths")
     if args.sim_sequences < 1:
-        raise ValueError(f"--sim-sequences must be >= 1, got {args.sim_sequences}")
+        raise ConfigError(f"--sim-sequences must be >= 1, got {args.sim_sequences}")
     options = dict(_parse_option(text) for text in args.source_option)
     sources = [SequenceSource(path, options=options,
                               environment=args.environment[n] if args.environment else "",
@@ -139,23 +163,35 @@ def settings_from_args(args: argparse.Namespace):
                                                speed_range=(0.0, args.sim_max_speed),
                                                motion_distortion=not args.sim_no_distortion))
     if not sources:
-        raise ValueError("no sources: give --source PATH and/or --sim-world KIND")
-    params = json.loads(args.strategy_params) if args.strategy_params else {}
-    if not isinstance(params, dict):
-        raise ValueError("--strategy-params must be a JSON object")
-    if args.strategy == "mixture":
-        params.setdefault("paper_fraction", args.paper_fraction)
-    strategy = make_strategy(args.strategy, **params)
-    config = ICPConfig.from_yaml(args.config) if args.config else ICPConfig()
+        raise ConfigError("no sources: give --source PATH and/or --sim-world KIND")
+    strategy_name = args.strategy or preset.strategy
+    params = dict(preset.strategy_params) if strategy_name == preset.strategy else {}
+    if args.strategy_params:
+        try:
+            given = json.loads(args.strategy_params)
+        except json.JSONDecodeError as error:
+            raise ConfigError(f"--strategy-params is not JSON: {error}") from None
+        if not isinstance(given, dict):
+            raise ConfigError("--strategy-params must be a JSON object")
+        params.update(given)
+    if strategy_name == "mixture":
+        if args.paper_fraction is not None:
+            params["paper_fraction"] = args.paper_fraction
+        params.setdefault("paper_fraction", DEFAULT_PAPER_FRACTION)
+    strategy = make_strategy(strategy_name, **params)
+    if args.config:
+        config = ICPConfig.from_yaml(args.config)
+    else:
+        config = ICPConfig.from_dict(preset.icp_config) if preset.icp_config else ICPConfig()
     return BuildSettings(icp_config=config, strategy=strategy, sources=tuple(sources),
-                         guesses=args.guesses, pairs_per_shard=args.shard_size // args.guesses,
+                         guesses=guesses, pairs_per_shard=args.shard_size // guesses,
                          resample=args.resample, seed=args.seed)
 
 
 def _parse_option(text: str) -> tuple[str, object]:
     key, sep, value = text.partition("=")
     if not sep or not key:
-        raise ValueError(f"--source-option expects KEY=VALUE, got {text!r}")
+        raise ConfigError(f"--source-option expects KEY=VALUE, got {text!r}")
     try:
         return key, json.loads(value)
     except json.JSONDecodeError:

@@ -1,30 +1,25 @@
 """`dbicp export`: a training checkpoint to a TorchScript model with its metadata and its
-sha256 in the models manifest (dbicp_ros.model.export does the export).
+sha256 in the models manifest (argument parsing and printing;
+dbicp_ros.training.export.export_checkpoint exports, dbicp_ros.model.export writes).
 
     dbicp export --checkpoint runs/realtime/best.pt --out models/realtime.pt \
         --calibrate-on data/val
     # writes models/realtime.pt, models/realtime.json and updates models/manifest.json
 
---calibrate-on DIR fits the post-hoc covariance calibration (dbicp_ros/evaluation/
-calibration.py: one standard-deviation factor for translation, one for rotation, maximum
-likelihood) on that data set's MC-dropout predictions, for the covariance about T_hat and
-for the mean-corrected residual, and bakes both into the exported network's config
-(calibration_std_scale, calibration_std_scale_mean_corrected); the metadata records the
-factors, the data set and its metrics before and after. Use validation data, never the
-test set the model card reports.
+--calibrate-on DIR fits the post-hoc covariance calibration on that data set (validation,
+never the test set; see dbicp_ros.training.export) and bakes it into the exported network.
 
-The metadata records, besides what the model package writes (network config, input and
-output scaling, dropout): the ICP settings and the initial-guess strategy of the training
-data, the training and validation data sets (paths, manifest sha256, every shard's sha256),
-the validation metrics of the checkpoint's epoch, and under notes.training the training
-time, epochs, steps, hyper-parameters and the parent model of a fine-tuning.
+Exit codes: 0 exported; 1 unreadable calibration data or files that cannot be written;
+2 bad arguments, a checkpoint that cannot be read or is calibrated already, calibration data
+of other ICP settings; 130 interrupted.
 """
 from __future__ import annotations
 
 import argparse
 import json
-import sys
-from pathlib import Path
+
+from dbicp_ros.commands.common import set_torch_threads
+from dbicp_ros.commands.exit_codes import EXIT_OK
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -52,156 +47,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        if args.threads is not None:
-            if args.threads < 1:
-                raise ValueError(f"--threads must be >= 1, got {args.threads}")
-            import torch
+    from dbicp_ros.training.export import default_manifest_path, export_checkpoint
 
-            torch.set_num_threads(args.threads)
-        summary = export_checkpoint(args.checkpoint, args.out,
-                                    None if args.no_manifest else (args.manifest or _default_manifest(args.out)),
-                                    note=args.note, calibrate_on=args.calibrate_on,
-                                    calibration_mc_samples=args.calibration_mc_samples,
-                                    calibration_max_pairs=args.calibration_max_pairs)
-    except (ValueError, FileNotFoundError) as error:
-        print(f"dbicp export: error: {error}", file=sys.stderr)
-        return 2
+    set_torch_threads(args.threads)
+    manifest = None if args.no_manifest else (args.manifest or default_manifest_path(args.out))
+    summary = export_checkpoint(args.checkpoint, args.out, manifest, note=args.note,
+                                calibrate_on=args.calibrate_on,
+                                calibration_mc_samples=args.calibration_mc_samples,
+                                calibration_max_pairs=args.calibration_max_pairs)
     print(json.dumps(summary, indent=2))
-    return 0
-
-
-def _default_manifest(out: str) -> Path:
-    from dbicp_ros.model.export import DEFAULT_MANIFEST_NAME
-
-    return Path(out).parent / DEFAULT_MANIFEST_NAME
-
-
-def training_notes(state: dict, checkpoint: Path) -> dict:
-    """notes.training of the metadata: time, progress, hyper-parameters, parent model."""
-    best = state["best"]
-    notes = {
-        "checkpoint": str(checkpoint.resolve()),
-        "checkpoint_epoch": state["epoch"],
-        "best_epoch": best.get("epoch"),
-        "selection_metric": best.get("metric"),
-        "selection_value": best.get("value"),
-        "global_step": state["global_step"],
-        "training_seconds": state["elapsed_seconds"],
-        "sessions": state["sessions"],
-        "world_size": state["world_size"],
-        "settings": state["settings"],
-        "parent_model": state["parent_model"],
-        "package_version": state["package_version"],
-        "torch_version": state["torch_version"],
-    }
-    last = checkpoint.parent / "last.pt"
-    if last.is_file() and last.resolve() != checkpoint.resolve():
-        from dbicp_ros.training.checkpoint import load_checkpoint
-
-        final = load_checkpoint(last)
-        notes["run_total"] = {"epochs": final["epoch"], "global_step": final["global_step"],
-                              "training_seconds": final["elapsed_seconds"]}
-    return notes
-
-
-def fit_calibration(model, data_dir, icp_config: dict | None, mc_samples: int = 20,
-                    max_pairs: int | None = None, seed: int = 0) -> dict:
-    """Fit both calibrations of `model` (a CovarianceNet, uncalibrated) on the data set in
-    `data_dir`: {"std_scale", "std_scale_mean_corrected" (6 floats each), "data" (folder,
-    manifest sha256, pairs used), "mc_samples", "metrics_before", "metrics_after" (each with
-    rows "model" and "model-mean-corrected", dbicp_ros.evaluation.metrics.evaluate)}.
-    ValueError when the data set was built with other ICP settings than `icp_config`."""
-    from dbicp_ros.dataset import load_dataset
-    from dbicp_ros.evaluation.calibration import apply_std_scale, fit_block_std_scale
-    from dbicp_ros.evaluation.metrics import evaluate
-    from dbicp_ros.training.data import dataset_reference, evenly_spaced, icp_mismatch
-    from dbicp_ros.training.predict import mc_predictions
-
-    if int(mc_samples) != mc_samples or mc_samples < 1:
-        raise ValueError(f"calibration MC samples must be >= 1, got {mc_samples}")
-    if not Path(data_dir).exists():
-        raise FileNotFoundError(f"--calibrate-on {data_dir}: no such data set folder")
-    dataset = load_dataset(data_dir)
-    if icp_config is not None:
-        differing = icp_mismatch(icp_config, dataset.icp_config.to_dict())
-        if differing:
-            raise ValueError(f"--calibrate-on {data_dir} was built with other ICP settings than the "
-                             f"model's training data (differing: {', '.join(differing)})")
-    arrays = dataset.arrays(["xi", "T_hat", "reading_points", "reference_points"])
-    rows = evenly_spaced(len(arrays["xi"]), max_pairs)
-    prediction = mc_predictions(model, arrays["reading_points"][rows], arrays["reference_points"][rows],
-                                arrays["T_hat"][rows], int(mc_samples), seed=seed)
-    xi = arrays["xi"][rows]
-    cov = prediction["cov_aleatoric"] + prediction["cov_epistemic"]
-    mean = prediction["mean_xi"]
-    scale = fit_block_std_scale(xi, cov)
-    scale_mean_corrected = fit_block_std_scale(xi, cov, mean)
-    reference = dataset_reference(dataset)
-    return {
-        "method": "maximum-likelihood variance scaling, one factor for translation and one for "
-                  "rotation (dbicp_ros.evaluation.calibration)",
-        "std_scale": scale.tolist(),
-        "std_scale_mean_corrected": scale_mean_corrected.tolist(),
-        "data": {"path": reference["path"], "manifest_sha256": reference["manifest_sha256"],
-                 "num_pairs": int(len(rows))},
-        "mc_samples": int(mc_samples),
-        "metrics_before": {"model": evaluate(xi, cov), "model-mean-corrected": evaluate(xi, cov, mean=mean)},
-        "metrics_after": {"model": evaluate(xi, apply_std_scale(cov, scale)),
-                          "model-mean-corrected": evaluate(xi, apply_std_scale(cov, scale_mean_corrected),
-                                                           mean=mean)},
-    }
-
-
-def export_checkpoint(checkpoint, out, manifest_path=None, note: str | None = None,
-                      calibrate_on=None, calibration_mc_samples: int = 20,
-                      calibration_max_pairs: int | None = None) -> dict:
-    """Export the network of `checkpoint` to `out` (.pt) via dbicp_ros.model.export_model,
-    calibrated on `calibrate_on` when given (see the module docstring); returns a summary
-    (paths, sha256, calibration factors)."""
-    from dbicp_ros.model import NetworkConfig, build_model, export_model
-    from dbicp_ros.training.checkpoint import load_checkpoint
-
-    checkpoint = Path(checkpoint)
-    state = load_checkpoint(checkpoint)
-    config = NetworkConfig.from_dict(state["network_config"])
-    if config.calibration_std_scale != (1.0,) * 6 or config.calibration_std_scale_mean_corrected != (1.0,) * 6:
-        raise ValueError(f"{checkpoint}: its network carries a calibration already; export the "
-                         "uncalibrated training checkpoint")
-    model = build_model(config)
-    model.load_state_dict(state["model_state"])
-    calibration = None
-    if calibrate_on is not None:
-        calibration = fit_calibration(model, calibrate_on, state["icp_config"], calibration_mc_samples,
-                                      calibration_max_pairs)
-        calibrated = build_model(config.replace(
-            calibration_std_scale=tuple(calibration["std_scale"]),
-            calibration_std_scale_mean_corrected=tuple(calibration["std_scale_mean_corrected"])))
-        calibrated.load_state_dict(model.state_dict())
-        model = calibrated
-    best_epoch = state["best"].get("epoch")
-    record = next((r for r in state["history"] if r["epoch"] == best_epoch), None)
-    if record is None and state["history"]:
-        record = state["history"][-1]
-    metrics = None
-    if record is not None:
-        metrics = {key: record.get(key) for key in ("epoch", "val", "val_aleatoric", "val_mean_corrected",
-                                                      "val_covariance_parts", "val_num_pairs",
-                                                      "val_mc_samples", "train_nll")}
-    if calibration is not None:
-        metrics = {**(metrics or {}), "calibration": calibration}
-    notes = {"training": training_notes(state, checkpoint)}
-    if note:
-        notes["text"] = note
-    exported = export_model(model, out, icp_config=state["icp_config"],
-                            initial_guess_strategy=state["initial_guess_strategy"],
-                            training_manifest=state["training_data"], metrics=metrics,
-                            manifest_path=manifest_path, notes=notes)
-    return {"model": str(exported.model_path), "metadata": str(exported.metadata_path),
-            "sha256": exported.sha256, "manifest": str(manifest_path) if manifest_path else None,
-            "config": exported.metadata["config_name"],
-            "num_parameters": exported.metadata["num_parameters"],
-            "val_nll": (metrics or {}).get("val", {}).get("nll") if metrics else None,
-            "calibration_std_scale": None if calibration is None else calibration["std_scale"],
-            "calibration_std_scale_mean_corrected":
-                None if calibration is None else calibration["std_scale_mean_corrected"]}
+    return EXIT_OK

@@ -1,25 +1,97 @@
-"""`dbicp info`: versions of the package and of the libraries it runs on."""
+"""`dbicp info`: versions of the package and of the libraries it runs on, and whether the
+default model (the node's model_path, models/realtime.pt) was found and verified.
+
+    dbicp info                     # versions and the shipped model
+    dbicp info --model tuned.pt    # another model file (relative: the package's models folder)
+
+The model is resolved as the node resolves model_path (relative names against
+share/dbicp_ros/models of the installed package, else the source tree's models/) and
+loaded as the node loads it (dbicp_ros.model.load_model: the sha256 in its metadata and in
+the manifest.json beside it). Printed as JSON under "model": name, path, found, verified,
+sha256, manifest, config, calibration factors (calibration_std_scale,
+calibration_std_scale_mean_corrected: [s_t]*3 + [s_r]*3 standard-deviation factors) and
+the error when it failed.
+
+Exit codes: 0 the model verified, or there is none (the node's auto source then uses the
+Hessian covariance); 2 a model file that fails its verification or cannot be loaded.
+"""
 from __future__ import annotations
 
 import argparse
 import json
+import sys
+
+from dbicp_ros.commands.exit_codes import EXIT_OK, EXIT_USAGE
+
+# The node's default model_path (config/covariance_node.yaml; a test keeps them equal).
+DEFAULT_MODEL = "realtime.pt"
+LIBRARIES = ("numpy", "scipy", "torch", "open3d-cpu", "rosbags", "ros-jazzy-rclpy")
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("info", help="print package and library versions as JSON")
+    parser = subparsers.add_parser(
+        "info", help="print package and library versions and the default model's state as JSON",
+        description="Print the versions of dbicp_ros and its libraries, and whether the default "
+                    "model (the node's model_path) was found and verified against its sha256 "
+                    "(metadata and manifest.json), with its calibration factors. Exit codes: 0 "
+                    "verified or no model, 2 a model that fails verification.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--model", default=DEFAULT_MODEL, metavar="PT",
+                        help="model file to check; relative: the package's models folder, as the "
+                             "node resolves model_path")
     parser.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
+def library_versions() -> dict:
+    """{distribution: version or None} of dbicp_ros and the libraries it runs on."""
     import importlib.metadata as metadata
 
     import dbicp_ros
 
     versions = {"dbicp_ros": dbicp_ros.__version__}
-    for dist in ("numpy", "scipy", "torch", "open3d-cpu", "rosbags", "ros-jazzy-rclpy"):
+    for dist in LIBRARIES:
         try:
             versions[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:
             versions[dist] = None
-    print(json.dumps(versions, indent=2))
-    return 0
+    return versions
+
+
+def model_status(model_path: str) -> dict:
+    """Where `model_path` resolves, whether the file is there and whether it verifies
+    (see the module docstring); never raises for a missing or bad model, it reports it."""
+    from dbicp_ros.covariance.estimators import resolve_model_path
+    from dbicp_ros.model.export import DEFAULT_MANIFEST_NAME, ModelIntegrityError, load_model
+
+    path = resolve_model_path(model_path)
+    status = {"name": str(model_path), "path": None if path is None else str(path),
+              "found": bool(path is not None and path.is_file()), "verified": False, "sha256": None,
+              "manifest": None, "config": None, "calibration_std_scale": None,
+              "calibration_std_scale_mean_corrected": None, "error": None}
+    if not status["found"]:
+        status["error"] = "no such file (the node's auto covariance source falls back to hessian)"
+        return status
+    manifest = path.parent / DEFAULT_MANIFEST_NAME
+    status["manifest"] = str(manifest) if manifest.is_file() else None
+    try:
+        _, metadata = load_model(path)
+    except (ModelIntegrityError, OSError, ValueError, RuntimeError) as error:
+        # What load_model raises for a file it cannot verify or load (torch: RuntimeError).
+        status["error"] = " ".join(f"{type(error).__name__}: {error}".split())
+        return status
+    config = metadata.get("network_config", {})
+    status.update(verified=True, sha256=metadata.get("model_sha256"), config=metadata.get("config_name"),
+                  calibration_std_scale=config.get("calibration_std_scale"),
+                  calibration_std_scale_mean_corrected=config.get("calibration_std_scale_mean_corrected"))
+    if status["manifest"] is None:
+        status["error"] = "verified against its metadata only: no manifest.json beside it"
+    return status
+
+
+def run(args: argparse.Namespace) -> int:
+    model = model_status(args.model)
+    print(json.dumps({**library_versions(), "model": model}, indent=2))
+    if model["found"] and not model["verified"]:
+        print(f"dbicp info: error: model {model['path']}: {model['error']}", file=sys.stderr)
+        return EXIT_USAGE
+    return EXIT_OK

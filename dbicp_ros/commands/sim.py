@@ -1,24 +1,28 @@
-"""`dbicp sim`: simulate a LiDAR sequence in a procedural world and write it to disk.
+"""`dbicp sim`: simulate a LiDAR sequence in a procedural world and write it to disk
+(argument parsing and printing; dbicp_ros.sim.recording.record_simulation simulates and
+writes).
 
 Output folder layout (--out DIR):
     DIR/kitti/     KITTI odometry sequence (velodyne/*.bin, calib.txt, poses.txt, times.txt)
     DIR/rosbag2/   rosbag2 with /points (PointCloud2) and /ground_truth (Odometry)
     DIR/sim.json   everything needed to regenerate the sequence (world, sensor, trajectory
-                   settings, seed) and the world pose of the first scan
+                   settings, seed), the world pose of the first scan and the environment
+                   label; `dbicp dataset --source DIR/rosbag2` finds the ground-truth topic
+                   and takes the label from it
+
+Exit codes: 0 written; 1 a file that cannot be written; 2 bad arguments or an output
+folder that already holds a recording; 130 interrupted.
 """
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 
-import numpy as np
-
+from dbicp_ros.commands.exit_codes import EXIT_OK
+from dbicp_ros.sim.recording import FORMATS
 from dbicp_ros.sim.sensors import SENSORS
 from dbicp_ros.sim.worlds import WORLD_KINDS
-
-FORMATS = ("kitti", "rosbag2", "both")
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -81,92 +85,19 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
-def sensor_from_args(args: argparse.Namespace):
-    """The chosen sensor model with the command-line overrides applied."""
-    overrides = {"range_noise_std": args.range_noise, "beam_jitter_std_deg": args.beam_jitter,
-                 "elevation_bias_deg": args.elevation_bias,
-                 "beam_elevation_error_std_deg": args.beam_elevation_error,
-                 "beam_range_offset_std": args.beam_range_offset, "calibration_seed": args.calibration_seed,
-                 "dropout_prob": args.dropout, "range_dropout_prob": args.range_dropout,
-                 "azimuth_steps": args.azimuth_steps}
-    sensor = SENSORS[args.sensor]
-    changes = {key: value for key, value in overrides.items() if value is not None}
-    sweep_period = 1.0 / args.rate if args.rate > 0 else sensor.sweep_period
-    return sensor.replace(sweep_period=sweep_period, **changes)
-
-
 def run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
+    from dbicp_ros.sim.recording import record_simulation, sensor_with_overrides
 
-    from dbicp_ros.sim.preview import save_preview
-    from dbicp_ros.sim.sequence import make_simulated_sequence, world_length_for
-    from dbicp_ros.sim.writers import KITTI_TR, KittiWriter, Rosbag2Writer
-
-    if args.scans < 1:
-        raise SystemExit("dbicp sim: --scans must be >= 1")
-    if args.rate <= 0:
-        raise SystemExit("dbicp sim: --rate must be positive (Hz)")
-    if not 0 <= args.preview_scan < args.scans:
-        raise SystemExit(f"dbicp sim: --preview-scan must lie in [0, {args.scans - 1}]")
-    try:
-        sensor = sensor_from_args(args)
-        length = args.world_length or world_length_for(args.scans, args.max_speed, args.rate)
-        sequence = make_simulated_sequence(
-            args.world, sensor, args.scans, args.seed, rate=args.rate,
-            speed_range=(args.min_speed, args.max_speed), mount_height=args.mount_height,
-            motion_distortion=not args.no_motion_distortion, world_length=length)
-    except ValueError as error:
-        raise SystemExit(f"dbicp sim: {error}") from None
-    trajectory = sequence.trajectory
-    twists = trajectory.twist_at(trajectory.stamps)
-
-    args.out.mkdir(parents=True, exist_ok=True)
-    try:
-        kitti = KittiWriter(args.out / "kitti") if args.format in ("kitti", "both") else None
-        bag = (Rosbag2Writer(args.out / "rosbag2", sensor.frame_id, storage=args.storage)
-               if args.format in ("rosbag2", "both") else None)
-    except ValueError as error:
-        raise SystemExit(f"dbicp sim: {error}") from None
-    num_points = []
-    try:
-        for index, scan in enumerate(tqdm(sequence.sweeps(), total=len(sequence), unit="scan",
-                                          desc=f"sim {args.world}/{args.sensor}")):
-            num_points.append(len(scan))
-            if kitti:
-                kitti.write(scan)
-            if bag:
-                bag.write(scan, twists[index])
-            if args.preview is not None and index == args.preview_scan:
-                relative = np.linalg.solve(scan.T_world_sensor, np.column_stack(
-                    [trajectory.poses[:, :3, 3], np.ones(len(trajectory))]).T).T
-                save_preview(scan.points, args.preview, trajectory_xy=relative[:, :2],
-                             title=f"{args.world} / {args.sensor} / seed {args.seed} / scan {index}: "
-                                   f"{len(scan)} points")
-    finally:
-        if bag:
-            bag.close()
-    if kitti:
-        kitti.close()
-
-    metadata = {
-        "world": {"kind": sequence.world.kind, "seed": sequence.world.seed,
-                  "length_m": length, "triangles": sequence.world.num_triangles},
-        "sensor": dataclasses.asdict(sensor),
-        "trajectory": {"scans": args.scans, "rate_hz": args.rate, "speed_range_mps": [args.min_speed, args.max_speed],
-                       "mount_height_m": args.mount_height, "seed": [args.seed, 1],
-                       "distance_m": float(np.sum(np.linalg.norm(np.diff(trajectory.poses[:, :3, 3], axis=0), axis=1)))},
-        "motion_distortion": not args.no_motion_distortion,
-        "scan_seeds": f"numpy.random.default_rng([{args.seed}, index])",
-        "frames": {"world": "map", "sensor": sensor.frame_id,
-                   "bag_ground_truth": f"nav_msgs/Odometry map -> {sensor.frame_id}"},
-        "T_map_sensor_first_scan": trajectory.poses[0].tolist(),
-        "kitti_Tr_cam0_lidar": KITTI_TR.tolist() if kitti else None,
-        "rosbag2_storage": args.storage if bag else None,
-        "points_per_scan": {"mean": float(np.mean(num_points)), "min": int(np.min(num_points)),
-                            "max": int(np.max(num_points))},
-    }
-    (args.out / "sim.json").write_text(json.dumps(metadata, indent=2) + "\n")
-    print(json.dumps({"out": str(args.out), "scans": args.scans,
-                      "points_per_scan": metadata["points_per_scan"],
-                      "distance_m": metadata["trajectory"]["distance_m"]}))
-    return 0
+    sensor = sensor_with_overrides(
+        args.sensor, args.rate, range_noise_std=args.range_noise, beam_jitter_std_deg=args.beam_jitter,
+        elevation_bias_deg=args.elevation_bias, beam_elevation_error_std_deg=args.beam_elevation_error,
+        beam_range_offset_std=args.beam_range_offset, calibration_seed=args.calibration_seed,
+        dropout_prob=args.dropout, range_dropout_prob=args.range_dropout, azimuth_steps=args.azimuth_steps)
+    recording = record_simulation(
+        args.out, args.world, sensor, args.scans, args.seed, rate=args.rate,
+        speed_range=(args.min_speed, args.max_speed), mount_height=args.mount_height,
+        motion_distortion=not args.no_motion_distortion, world_length=args.world_length,
+        output_format=args.format, storage=args.storage, preview=args.preview,
+        preview_scan=args.preview_scan, progress=True)
+    print(json.dumps(recording.summary()))
+    return EXIT_OK

@@ -14,19 +14,22 @@ Examples:
     dbicp train ... --nproc 2
     torchrun --nproc_per_node 2 -m dbicp_ros.commands.train ...
 
-Exit codes: 0 all epochs done, 3 stopped at the --max-minutes budget after writing the
-checkpoint (run the same command with --resume to continue), 2 bad arguments, 1 a failure
-during training.
+Exit codes (dbicp_ros.commands.exit_codes): 0 all epochs done, 3 (EXIT_STOPPED) stopped at
+the --max-minutes budget after writing the checkpoint (run the same command with --resume to
+continue), 2 bad arguments, configuration, data settings or model, 1 unreadable data,
+130 interrupted (the last checkpoint written is valid). A failure during training is a bug
+and surfaces with its traceback.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
-import traceback
 from pathlib import Path
 
-EXIT_STOPPED = 3
+from dbicp_ros import cli
+from dbicp_ros.commands.exit_codes import EXIT_OK, EXIT_STOPPED
+from dbicp_ros.errors import ConfigError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -117,35 +120,25 @@ def run(args: argparse.Namespace) -> int:
     from dbicp_ros.training.runlog import SUMMARY_NAME
     from dbicp_ros.training.trainer import STATE_FINISHED, prepare_run, run_spawned, train
 
-    try:
-        settings = settings_from_args(args)
-        launched = distributed.context_from_env()
-        if launched is not None and args.nproc != 1:
-            raise ValueError("--nproc spawns processes itself; do not combine it with torchrun")
-        if args.nproc < 1:
-            raise ValueError(f"--nproc must be >= 1, got {args.nproc}")
-        world = launched.world_size if launched is not None else args.nproc
-        plan = prepare_run(settings, world)
-        del plan
-    except (ValueError, FileNotFoundError) as error:
-        print(f"dbicp train: error: {error}", file=sys.stderr)
-        return 2
-    try:
-        if launched is not None:
-            summary = train(settings, launched)
-            if not launched.is_main:
-                return 0 if summary["state"] == STATE_FINISHED else EXIT_STOPPED
-        elif args.nproc > 1:
-            distributed.spawn(args.nproc, run_spawned, (settings,), args.backend)
-            summary = json.loads((Path(settings.out) / SUMMARY_NAME).read_text())
-        else:
-            summary = train(settings)
-    except Exception as error:  # noqa: BLE001 - report any training failure with exit code 1
-        traceback.print_exc()
-        print(f"dbicp train: training failed: {type(error).__name__}: {error}", file=sys.stderr)
-        return 1
+    settings = settings_from_args(args)
+    launched = distributed.context_from_env()
+    if launched is not None and args.nproc != 1:
+        raise ConfigError("--nproc spawns processes itself; do not combine it with torchrun")
+    if args.nproc < 1:
+        raise ConfigError(f"--nproc must be >= 1, got {args.nproc}")
+    world = launched.world_size if launched is not None else args.nproc
+    prepare_run(settings, world)  # checks data, config and run folder before anything runs
+    if launched is not None:
+        summary = train(settings, launched)
+        if not launched.is_main:
+            return EXIT_OK if summary["state"] == STATE_FINISHED else EXIT_STOPPED
+    elif args.nproc > 1:
+        distributed.spawn(args.nproc, run_spawned, (settings,), args.backend)
+        summary = json.loads((Path(settings.out) / SUMMARY_NAME).read_text())
+    else:
+        summary = train(settings)
     print(json.dumps(summary, indent=2))
-    return 0 if summary["state"] == STATE_FINISHED else EXIT_STOPPED
+    return EXIT_OK if summary["state"] == STATE_FINISHED else EXIT_STOPPED
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -153,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="dbicp train", description=__doc__.splitlines()[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return cli.run_command(run, parser.parse_args(argv), "dbicp train")
 
 
 if __name__ == "__main__":

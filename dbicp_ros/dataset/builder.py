@@ -52,6 +52,7 @@ from dbicp_ros.dataset import manifest as manifest_io
 from dbicp_ros.dataset.initial_guess import PairMotion, strategy_from_dict
 from dbicp_ros.dataset.shards import SHARD_FIELDS, file_sha256, shard_file_name, write_shard
 from dbicp_ros.dataset.sources import source_from_dict
+from dbicp_ros.errors import ConfigError, InputError
 from dbicp_ros.readers import relative_motion
 from dbicp_ros.registration import ICPConfig, prepare_scan, register
 
@@ -84,15 +85,15 @@ class BuildSettings:
 
     def __post_init__(self) -> None:
         if not self.sources:
-            raise ValueError("a data set needs at least one source")
+            raise ConfigError("a data set needs at least one source")
         for name in ("guesses", "pairs_per_shard"):
             value = getattr(self, name)
             if int(value) != value or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value}")
+                raise ConfigError(f"{name} must be a positive integer, got {value}")
         if self.resample not in RESAMPLE_POLICIES:
-            raise ValueError(f"resample must be one of {RESAMPLE_POLICIES}, got {self.resample!r}")
+            raise ConfigError(f"resample must be one of {RESAMPLE_POLICIES}, got {self.resample!r}")
         if int(self.seed) != self.seed or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {self.seed}")
+            raise ConfigError(f"seed must be a non-negative integer, got {self.seed}")
         object.__setattr__(self, "sources", tuple(self.sources))
 
     def to_dict(self) -> dict:
@@ -181,7 +182,7 @@ def _registration_record(reference, reading, T_init, T_gt, config, censi_noise_s
     for name in ("reading_points", "reference_points"):
         count = len(getattr(result, name))
         if count != config.num_samples:
-            raise ValueError(f"{name} holds {count} points, the data set needs exactly "
+            raise InputError(f"{name} holds {count} points, the data set needs exactly "
                              f"num_samples = {config.num_samples}")
     return {
         "reading_points": np.asarray(result.reading_points, dtype=np.float32),
@@ -297,17 +298,17 @@ def build_dataset(output: str | os.PathLike, settings: BuildSettings, *, workers
         settings (else ValueError).
     """
     if int(workers) != workers or workers < 1:
-        raise ValueError(f"workers must be a positive integer, got {workers}")
+        raise ConfigError(f"workers must be a positive integer, got {workers}")
     job_index, job_count = int(job[0]), int(job[1])
     if job_count < 1 or not 0 <= job_index < job_count:
-        raise ValueError(f"job must be (i, n) with 0 <= i < n, got {job}")
+        raise ConfigError(f"job must be (i, n) with 0 <= i < n, got {job}")
     output = Path(output)
     output.mkdir(parents=True, exist_ok=True)
     settings_dict = settings.to_dict()
     num_pairs = [len(source.open()) - 1 for source in settings.sources]
     for source, count in zip(settings.sources, num_pairs):
         if count < 1:
-            raise ValueError(f"source {source.name} has fewer than two scans")
+            raise InputError(f"source {source.name} has fewer than two scans")
     plan = plan_shards(num_pairs, settings.guesses, settings.pairs_per_shard)
     manifest_path = output / manifest_io.manifest_name(job_index, job_count)
     manifest = _resume_or_new(manifest_path, settings_dict, plan, job_index, job_count, overwrite)
@@ -356,7 +357,7 @@ def _resume_or_new(manifest_path: Path, settings_dict: dict, plan: list[dict], j
         differing = manifest_io.settings_mismatch(manifest["settings"], settings_dict)
         if differing or manifest["plan"]["shards"] != plan:
             what = ", ".join(differing) if differing else "the shard plan (source lengths)"
-            raise ValueError(f"{manifest_path} describes a data set built with other settings "
+            raise ConfigError(f"{manifest_path} describes a data set built with other settings "
                              f"({what}); use another output folder or overwrite=True (--overwrite)")
         return manifest
     return manifest_io.new_manifest(settings_dict, plan, dbicp_ros.__version__, job_index, job_count)
@@ -426,7 +427,7 @@ def merge_dataset(output: str | os.PathLike, parts: list[str | os.PathLike] | No
     output = Path(output)
     paths = [Path(p) for p in parts] if parts else manifest_io.part_manifests(output)
     if not paths:
-        raise ValueError(f"{output}: no manifest-i-of-n.json files to merge")
+        raise InputError(f"{output}: no manifest-i-of-n.json files to merge")
     merged = manifest_io.merge_manifests([manifest_io.load_manifest(p) for p in paths],
                                          dbicp_ros.__version__)
     if verify:
@@ -434,7 +435,7 @@ def merge_dataset(output: str | os.PathLike, parts: list[str | os.PathLike] | No
                if not (output / entry["file"]).is_file()
                or file_sha256(output / entry["file"]) != entry["sha256"]]
         if bad:
-            raise ValueError(f"{output}: {len(bad)} shard files are missing or differ from their "
+            raise InputError(f"{output}: {len(bad)} shard files are missing or differ from their "
                              f"manifest checksums: {', '.join(bad[:10])}")
     manifest_io.save_manifest(merged, output / manifest_io.MANIFEST_NAME)
     return merged

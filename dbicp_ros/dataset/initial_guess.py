@@ -57,6 +57,7 @@ from typing import Protocol
 import numpy as np
 
 from dbicp_ros import se3
+from dbicp_ros.errors import ConfigError, InputError
 from dbicp_ros.odometry import constant_velocity_guess
 
 STRATEGIES = ("paper", "constant-velocity", "mixture")
@@ -114,7 +115,7 @@ def _check_pose(T: np.ndarray, what: str) -> None:
 
 def _check_count(num_guesses: int) -> int:
     if int(num_guesses) != num_guesses or num_guesses < 1:
-        raise ValueError(f"num_guesses must be a positive integer, got {num_guesses}")
+        raise ConfigError(f"num_guesses must be a positive integer, got {num_guesses}")
     return int(num_guesses)
 
 
@@ -123,7 +124,7 @@ def _vector6(values, what: str) -> tuple[float, ...]:
     if array.size == 1:
         array = np.repeat(array, 6)
     if array.size != 6 or not np.all(np.isfinite(array)) or np.any(array < 0.0):
-        raise ValueError(f"{what} must be one or six finite non-negative numbers, got {values}")
+        raise ConfigError(f"{what} must be one or six finite non-negative numbers, got {values}")
     return tuple(float(v) for v in array)
 
 
@@ -132,7 +133,7 @@ def _triple(values, what: str) -> tuple[float, float, float]:
     if array.size == 1:
         array = np.repeat(array, 3)
     if array.size != 3 or not np.all(np.isfinite(array)) or np.any(array < 0.0):
-        raise ValueError(f"{what} must be one or three finite non-negative numbers, got {values}")
+        raise ConfigError(f"{what} must be one or three finite non-negative numbers, got {values}")
     return tuple(float(v) for v in array)
 
 
@@ -155,7 +156,7 @@ class PaperGuess:
         for attr in ("a", "b", "floor_rho", "floor_phi"):
             value = getattr(self, attr)
             if not (np.isfinite(value) and value >= 0.0):
-                raise ValueError(f"paper strategy: {attr} must be a finite number >= 0, got {value}")
+                raise ConfigError(f"paper strategy: {attr} must be a finite number >= 0, got {value}")
 
     def scale(self, T_gt: np.ndarray) -> np.ndarray:
         """Per-component motion magnitude s = max(|log T_gt|, floor), (6,) [m, m, m, rad, rad, rad]."""
@@ -233,7 +234,7 @@ class MixtureGuess:
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.paper_fraction) and 0.0 <= self.paper_fraction <= 1.0):
-            raise ValueError(f"mixture strategy: paper_fraction must lie in [0, 1], got {self.paper_fraction}")
+            raise ConfigError(f"mixture strategy: paper_fraction must lie in [0, 1], got {self.paper_fraction}")
 
     def sample(self, motion: PairMotion, num_guesses: int, rng: np.random.Generator) -> GuessDraw:
         count = _check_count(num_guesses)
@@ -266,14 +267,14 @@ def make_strategy(name: str, **params) -> PaperGuess | ConstantVelocityGuess | M
             prior = ConstantVelocityGuess(**_without_name(params.pop("constant_velocity", {})))
             return MixtureGuess(paper=paper, constant_velocity=prior, **params)
     except TypeError as error:
-        raise ValueError(f"strategy {name!r}: bad parameters {sorted(params)}: {error}") from None
-    raise ValueError(f"unknown initial-guess strategy {name!r}; known: {', '.join(STRATEGIES)}")
+        raise ConfigError(f"strategy {name!r}: bad parameters {sorted(params)}: {error}") from None
+    raise ConfigError(f"unknown initial-guess strategy {name!r}; known: {', '.join(STRATEGIES)}")
 
 
 def strategy_from_dict(spec: dict) -> PaperGuess | ConstantVelocityGuess | MixtureGuess:
     """Inverse of `to_dict()` (as stored in a manifest)."""
     if not isinstance(spec, dict) or "name" not in spec:
-        raise ValueError(f"a strategy description needs a 'name', got {spec!r}")
+        raise InputError(f"a strategy description needs a 'name', got {spec!r}")
     return make_strategy(spec["name"], **_without_name(spec))
 
 

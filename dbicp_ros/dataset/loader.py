@@ -19,10 +19,10 @@ from typing import Iterator
 
 import numpy as np
 
-from dbicp_ros.errors import InputError
 from dbicp_ros.dataset import manifest as manifest_io
 from dbicp_ros.dataset.initial_guess import strategy_from_dict
 from dbicp_ros.dataset.shards import SHARD_FIELDS, file_sha256, read_shard
+from dbicp_ros.errors import InputError
 from dbicp_ros.registration import ICPConfig
 
 

@@ -39,6 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dbicp_ros.errors import InputError
+
 # name -> (dtype, shape after the registration axis; "M" is the number of sampled points)
 SHARD_FIELDS: dict[str, tuple[str, tuple]] = {
     "reading_points": ("float32", ("M", 3)),
@@ -148,15 +150,15 @@ def read_shard(path: str | os.PathLike, fields: list[str] | tuple[str, ...] | No
     if unknown:
         raise ValueError(f"unknown shard fields {unknown}; known: {', '.join(SHARD_FIELDS)}")
     if not zipfile.is_zipfile(path):
-        raise ValueError(f"shard {path} is not a readable .npz file (not a zip archive)")
+        raise InputError(f"shard {path} is not a readable .npz file (not a zip archive)")
     try:
         with np.load(path, allow_pickle=False) as archive:
             absent = [name for name in wanted if name not in archive.files]
             if absent:
-                raise ValueError(f"shard {path} lacks fields {absent}")
+                raise InputError(f"shard {path} lacks fields {absent}")
             return {name: archive[name] for name in wanted}
     except (zipfile.BadZipFile, OSError, EOFError) as error:
-        raise ValueError(f"shard {path} is not a readable .npz file: {error}") from None
+        raise InputError(f"shard {path} is not a readable .npz file: {error}") from None
 
 
 def file_sha256(path: str | os.PathLike) -> str:

@@ -27,8 +27,12 @@ from pathlib import Path
 
 import numpy as np
 
+from dbicp_ros.errors import ConfigError, InputError
 from dbicp_ros.readers import ScanSequence, open_sequence
+from dbicp_ros.readers.factory import detect_layout
+from dbicp_ros.readers.rosbag import GROUND_TRUTH_TYPES, GT_TOPIC_AUTO
 from dbicp_ros.sim import SENSORS, WORLD_KINDS, get_sensor
+from dbicp_ros.sim.recording import recorded_environment
 from dbicp_ros.sim.sequence import SimulatedSequence, make_simulated_sequence
 
 SIM_RATE_HZ = 10.0
@@ -40,8 +44,11 @@ class SequenceSource:
     """A recorded sequence opened with dbicp_ros.readers.open_sequence.
 
     path:            file or folder (made absolute).
-    options:         keyword options of open_sequence (JSON values).
-    environment:     label stored with every registration (default: the path's name).
+    options:         keyword options of open_sequence (JSON values). A bag given neither
+                     gt_topic nor gt_file takes its only Odometry / PoseStamped /
+                     PoseWithCovarianceStamped topic as ground truth (gt_topic "auto").
+    environment:     label stored with every registration (default: the world kind in the
+                     sim.json `dbicp sim` wrote beside the path, else the path's name).
     censi_noise_std: sensor noise std for the Censi covariance, metres; None: the ICP
                      configuration's sensor_noise_std.
     """
@@ -56,7 +63,8 @@ class SequenceSource:
         object.__setattr__(self, "path", str(Path(self.path).expanduser().resolve()))
         object.__setattr__(self, "options", dict(self.options))
         if not self.environment:
-            object.__setattr__(self, "environment", Path(self.path).stem or "sequence")
+            label = recorded_environment(self.path) or Path(self.path).stem or "sequence"
+            object.__setattr__(self, "environment", label)
         _check_noise(self.censi_noise_std)
 
     @property
@@ -64,10 +72,16 @@ class SequenceSource:
         return Path(self.path).name
 
     def open(self) -> ScanSequence:
-        seq = open_sequence(self.path, **self.options)
+        options = dict(self.options)
+        is_bag_source = detect_layout(self.path, options.get("sequence")) == "rosbag"
+        if is_bag_source and options.get("gt_topic") is None and options.get("gt_file") is None:
+            options["gt_topic"] = GT_TOPIC_AUTO
+        seq = open_sequence(self.path, **options)
         if seq.gt_poses is None:
-            raise ValueError(f"{self.path}: the sequence has no ground truth; the data set needs "
-                             "it (give a gt_file or a ground-truth topic in the options)")
+            found = (f"the bag has no {' / '.join(t.split('/')[-1] for t in GROUND_TRUTH_TYPES)} topic; "
+                     if is_bag_source else "")
+            raise InputError(f"{self.path}: the sequence has no ground truth; the data set needs "
+                             f"it ({found}give gt_file=POSES or gt_topic=TOPIC with --source-option)")
         return seq
 
     def to_dict(self) -> dict:
@@ -99,17 +113,17 @@ class SimulatedSource:
 
     def __post_init__(self) -> None:
         if self.world not in WORLD_KINDS:
-            raise ValueError(f"unknown simulated world {self.world!r}; known: {', '.join(WORLD_KINDS)}")
+            raise ConfigError(f"unknown simulated world {self.world!r}; known: {', '.join(WORLD_KINDS)}")
         get_sensor(self.sensor)
         if int(self.num_scans) != self.num_scans or self.num_scans < 2:
-            raise ValueError(f"a simulated source needs num_scans >= 2, got {self.num_scans}")
+            raise ConfigError(f"a simulated source needs num_scans >= 2, got {self.num_scans}")
         if int(self.seed) != self.seed or self.seed < 0:
-            raise ValueError(f"simulator seed must be a non-negative integer, got {self.seed}")
+            raise ConfigError(f"simulator seed must be a non-negative integer, got {self.seed}")
         object.__setattr__(self, "num_scans", int(self.num_scans))
         object.__setattr__(self, "seed", int(self.seed))
         speeds = tuple(float(v) for v in self.speed_range)
         if len(speeds) != 2 or not 0.0 <= speeds[0] <= speeds[1] or not np.isfinite(speeds[1]):
-            raise ValueError(f"speed_range must be (min, max) m/s with 0 <= min <= max, got {self.speed_range}")
+            raise ConfigError(f"speed_range must be (min, max) m/s with 0 <= min <= max, got {self.speed_range}")
         object.__setattr__(self, "speed_range", speeds)
         if not self.environment:
             object.__setattr__(self, "environment", self.world)
@@ -142,7 +156,7 @@ def open_simulated(source: SimulatedSource) -> SimulatedSequence:
 def source_from_dict(spec: dict) -> SequenceSource | SimulatedSource:
     """Inverse of `to_dict()` (as stored in a manifest)."""
     if not isinstance(spec, dict):
-        raise ValueError(f"a source description must be a dict, got {spec!r}")
+        raise InputError(f"a source description must be a dict, got {spec!r}")
     fields = {key: value for key, value in spec.items() if key != "kind"}
     kind = spec.get("kind")
     try:
@@ -151,12 +165,12 @@ def source_from_dict(spec: dict) -> SequenceSource | SimulatedSource:
         if kind == "sim":
             return SimulatedSource(**fields)
     except TypeError as error:
-        raise ValueError(f"bad {kind} source description {spec!r}: {error}") from None
-    raise ValueError(f"unknown source kind {kind!r} (expected 'sequence' or 'sim')")
+        raise InputError(f"bad {kind} source description {spec!r}: {error}") from None
+    raise InputError(f"unknown source kind {kind!r} (expected 'sequence' or 'sim')")
 
 
 def _check_noise(value) -> None:
     if value is None:
         return
     if not (np.isfinite(value) and value > 0.0):
-        raise ValueError(f"censi_noise_std must be a positive number of metres, got {value}")
+        raise ConfigError(f"censi_noise_std must be a positive number of metres, got {value}")

@@ -4,6 +4,7 @@ from __future__ import annotations
 import inspect
 from pathlib import Path
 
+from dbicp_ros.errors import ConfigError, InputError
 from dbicp_ros.readers.ground_truth import attach_pose_file
 from dbicp_ros.readers.kitti import KittiSequence, is_kitti_sequence
 from dbicp_ros.readers.pcd_folder import PcdFolderSequence, cloud_folder
@@ -22,7 +23,7 @@ def detect_layout(path, sequence=None) -> str:
     or a root with sequences/ and `sequence`) or "pcd" (clouds/*.pcd or *.pcd)."""
     path = Path(path)
     if not path.exists():
-        raise ValueError(f"{path} does not exist")
+        raise InputError(f"{path} does not exist")
     if is_bag(path):
         return "rosbag"
     if path.is_dir() and (sequence is not None or is_kitti_sequence(path)
@@ -30,7 +31,7 @@ def detect_layout(path, sequence=None) -> str:
         return "kitti"
     if path.is_dir() and cloud_folder(path) is not None:
         return "pcd"
-    raise ValueError(f"{path}: unknown layout; expected a KITTI sequence folder (velodyne/), "
+    raise InputError(f"{path}: unknown layout; expected a KITTI sequence folder (velodyne/), "
                      "a KITTI root with sequences/ (pass sequence=...), a folder of PCD files "
                      "(clouds/*.pcd or *.pcd), a rosbag2 folder (metadata.yaml), a .mcap or "
                      ".db3 file, or a ROS 1 .bag file")
@@ -53,13 +54,13 @@ def open_sequence(path, *, gt_file=None, gt_format: str | None = None, T_gtframe
                 if name not in ("self", "path", "T_gtframe_lidar", "out_of_range")]
     unknown = sorted(set(options) - set(accepted))
     if unknown:
-        raise ValueError(f"{path}: option(s) {unknown} do not apply to the {layout} layout; "
+        raise ConfigError(f"{path}: option(s) {unknown} do not apply to the {layout} layout; "
                          f"it accepts {accepted}")
     from_topic = layout == "rosbag" and options.get("gt_topic") is not None
     if from_topic and gt_file is not None:
-        raise ValueError(f"{path}: give either gt_topic or gt_file, not both")
+        raise ConfigError(f"{path}: give either gt_topic or gt_file, not both")
     if T_gtframe_lidar is not None and gt_file is None and not from_topic:
-        raise ValueError("T_gtframe_lidar converts ground truth from gt_file or gt_topic; "
+        raise ConfigError("T_gtframe_lidar converts ground truth from gt_file or gt_topic; "
                          "neither was given")
     if layout == "rosbag":
         options = dict(options, T_gtframe_lidar=T_gtframe_lidar, out_of_range=out_of_range)

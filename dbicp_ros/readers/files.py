@@ -4,16 +4,18 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from dbicp_ros.errors import InputError
+
 
 def sorted_frames(folder: Path, suffix: str) -> list[Path]:
     """Files `folder/*suffix` in frame order: numerically by stem (0, 1, 2, ..., 10) when
     every stem is an integer, otherwise lexicographically. ValueError when there are none."""
     folder = Path(folder)
     if not folder.is_dir():
-        raise ValueError(f"{folder} is not a directory")
+        raise InputError(f"{folder} is not a directory")
     files = [p for p in folder.iterdir() if p.suffix == suffix and p.is_file()]
     if not files:
-        raise ValueError(f"{folder} holds no {suffix} files")
+        raise InputError(f"{folder} holds no {suffix} files")
     if all(p.stem.isdigit() for p in files):
         return sorted(files, key=lambda p: int(p.stem))
     return sorted(files, key=lambda p: p.name)
@@ -30,10 +32,10 @@ def read_stamps(path: Path, count: int) -> list[float]:
         try:
             stamp = float(line.split()[0])
         except ValueError:
-            raise ValueError(f"{path}:{lineno}: not a time stamp: {line[:80]!r}") from None
+            raise InputError(f"{path}:{lineno}: not a time stamp: {line[:80]!r}") from None
         if not math.isfinite(stamp):
-            raise ValueError(f"{path}:{lineno}: non-finite time stamp")
+            raise InputError(f"{path}:{lineno}: non-finite time stamp")
         stamps.append(stamp)
     if len(stamps) != count:
-        raise ValueError(f"{path} holds {len(stamps)} stamps for {count} scans")
+        raise InputError(f"{path} holds {len(stamps)} stamps for {count} scans")
     return stamps

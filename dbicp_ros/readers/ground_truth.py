@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dbicp_ros.errors import ConfigError, InputError
 from dbicp_ros.readers.interpolation import interpolate_poses, sorted_stamped_poses
 from dbicp_ros.readers.pose_files import read_kitti_poses, read_tum_poses
 from dbicp_ros.readers.scan import ScanSequence
@@ -44,7 +45,7 @@ def check_transform(T, name: str) -> np.ndarray:
 
 def _check_policy(out_of_range: str) -> None:
     if out_of_range not in OUT_OF_RANGE_POLICIES:
-        raise ValueError(f"out_of_range must be one of {OUT_OF_RANGE_POLICIES}, "
+        raise ConfigError(f"out_of_range must be one of {OUT_OF_RANGE_POLICIES}, "
                          f"got {out_of_range!r}")
 
 
@@ -69,7 +70,7 @@ def attach_stamped_poses(seq: ScanSequence, stamps_gt: np.ndarray, poses_gt: np.
                   f"lie outside the ground-truth time range [{stamps_gt[0]:.6f}, "
                   f"{stamps_gt[-1]:.6f}] s of {source}")
         if out_of_range == "error" or outside.size == len(seq):
-            raise ValueError(f"{seq.name}: {detail}; ground truth is not extrapolated"
+            raise InputError(f"{seq.name}: {detail}; ground truth is not extrapolated"
                              + ("" if out_of_range == "error" else " and no scan is left"))
         LOGGER.warning("%s: dropping %s", seq.name, detail)
     seq._keep_subset(inside)
@@ -82,7 +83,7 @@ def attach_per_scan_poses(seq: ScanSequence, poses_gt: np.ndarray, source: str,
     poses_gt = np.asarray(poses_gt, dtype=np.float64)
     n_source = seq._stamps_all.size
     if poses_gt.ndim != 3 or poses_gt.shape[0] != n_source:
-        raise ValueError(f"{seq.name}: {source} holds {poses_gt.shape[0]} poses for {n_source} "
+        raise InputError(f"{seq.name}: {source} holds {poses_gt.shape[0]} poses for {n_source} "
                          "scans (expected one pose per scan)")
     seq._set_gt_poses(_to_lidar(poses_gt[seq.source_indices], T_gtframe_lidar), source)
 
@@ -98,9 +99,9 @@ def detect_pose_format(gt_file) -> str:
                     return "tum"
                 if n == 12:
                     return "kitti"
-                raise ValueError(f"{gt_file}: cannot tell the pose format from a line of {n} "
+                raise InputError(f"{gt_file}: cannot tell the pose format from a line of {n} "
                                  "values (TUM has 8, KITTI 12); pass gt_format")
-    raise ValueError(f"pose file {gt_file} holds no poses")
+    raise InputError(f"pose file {gt_file} holds no poses")
 
 
 def attach_pose_file(seq: ScanSequence, gt_file, gt_format: str | None = None,
@@ -112,11 +113,11 @@ def attach_pose_file(seq: ScanSequence, gt_file, gt_format: str | None = None,
     gt_format None detects the format from the number of values per line."""
     gt_file = Path(gt_file)
     if not gt_file.is_file():
-        raise ValueError(f"gt_file {gt_file} does not exist")
+        raise InputError(f"gt_file {gt_file} does not exist")
     if gt_format is None:
         gt_format = detect_pose_format(gt_file)
     if gt_format not in GT_FORMATS:
-        raise ValueError(f"gt_format must be one of {GT_FORMATS}, got {gt_format!r}")
+        raise ConfigError(f"gt_format must be one of {GT_FORMATS}, got {gt_format!r}")
     if gt_format == "tum":
         stamps, poses = read_tum_poses(gt_file)
         attach_stamped_poses(seq, stamps, poses, str(gt_file), T_gtframe_lidar, out_of_range)

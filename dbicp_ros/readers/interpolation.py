@@ -12,6 +12,8 @@ import logging
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from dbicp_ros.errors import InputError
+
 LOGGER = logging.getLogger(__name__)
 
 STAMP_TOLERANCE_S = 1e-6
@@ -27,19 +29,19 @@ def sorted_stamped_poses(stamps: np.ndarray, poses: np.ndarray, source: str
     stamps = np.asarray(stamps, dtype=np.float64).reshape(-1)
     poses = np.asarray(poses, dtype=np.float64)
     if poses.ndim != 3 or poses.shape[1:] != (4, 4) or poses.shape[0] != stamps.size:
-        raise ValueError(f"{source}: expected (M,) stamps and (M,4,4) poses, got "
+        raise InputError(f"{source}: expected (M,) stamps and (M,4,4) poses, got "
                          f"{stamps.shape} and {poses.shape}")
     if stamps.size == 0:
-        raise ValueError(f"{source}: no ground-truth poses")
+        raise InputError(f"{source}: no ground-truth poses")
     if not (np.all(np.isfinite(stamps)) and np.all(np.isfinite(poses))):
-        raise ValueError(f"{source}: ground truth contains non-finite stamps or poses")
+        raise InputError(f"{source}: ground truth contains non-finite stamps or poses")
     order = np.argsort(stamps, kind="stable")
     stamps, poses = stamps[order], poses[order]
     duplicate = np.concatenate([[False], np.diff(stamps) == 0.0])
     if np.any(duplicate):
         idx = np.flatnonzero(duplicate)
         if not np.allclose(poses[idx], poses[idx - 1], atol=1e-9):
-            raise ValueError(f"{source}: {idx.size} ground-truth stamps repeat with different "
+            raise InputError(f"{source}: {idx.size} ground-truth stamps repeat with different "
                              f"poses (first at t = {stamps[idx[0]]:.9f} s)")
         LOGGER.warning("%s: dropped %d repeated ground-truth stamps", source, idx.size)
         stamps, poses = stamps[~duplicate], poses[~duplicate]
@@ -57,10 +59,10 @@ def interpolate_poses(stamps_gt: np.ndarray, poses_gt: np.ndarray, stamps: np.nd
     poses_gt = np.asarray(poses_gt, dtype=np.float64)
     stamps = np.asarray(stamps, dtype=np.float64).reshape(-1)
     if poses_gt.shape != (stamps_gt.size, 4, 4) or stamps_gt.size == 0:
-        raise ValueError(f"interpolate_poses: expected (M,) stamps and (M,4,4) poses, got "
+        raise InputError(f"interpolate_poses: expected (M,) stamps and (M,4,4) poses, got "
                          f"{stamps_gt.shape} and {poses_gt.shape}")
     if np.any(np.diff(stamps_gt) <= 0.0):
-        raise ValueError("interpolate_poses: ground-truth stamps must be strictly increasing")
+        raise InputError("interpolate_poses: ground-truth stamps must be strictly increasing")
     # Work relative to the first stamp so that epoch-sized stamps keep their resolution.
     t0 = stamps_gt[0]
     t_gt = stamps_gt - t0

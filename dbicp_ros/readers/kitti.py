@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from dbicp_ros import se3
+from dbicp_ros.errors import InputError
 from dbicp_ros.readers.files import read_stamps, sorted_frames
 from dbicp_ros.readers.ground_truth import attach_per_scan_poses
 from dbicp_ros.readers.pose_files import pose_from_12, read_kitti_poses
@@ -36,16 +37,16 @@ def read_calib_tr(calib_file: Path) -> np.ndarray:
     """T_cam0_velo (4,4) from the "Tr:" line of a KITTI odometry calib.txt."""
     calib_file = Path(calib_file)
     if not calib_file.is_file():
-        raise ValueError(f"{calib_file} does not exist (needed for Tr, LiDAR -> cam0)")
+        raise InputError(f"{calib_file} does not exist (needed for Tr, LiDAR -> cam0)")
     for lineno, line in enumerate(calib_file.read_text().splitlines(), start=1):
         key, sep, values = line.partition(":")
         if sep and key.strip() in _TR_KEYS:
             try:
                 numbers = [float(v) for v in values.split()]
             except ValueError:
-                raise ValueError(f"{calib_file}:{lineno}: Tr is not 12 numbers") from None
+                raise InputError(f"{calib_file}:{lineno}: Tr is not 12 numbers") from None
             return pose_from_12(numbers, f"{calib_file}:{lineno} (Tr)")
-    raise ValueError(f"{calib_file} has no 'Tr:' line (LiDAR -> cam0 extrinsic)")
+    raise InputError(f"{calib_file} has no 'Tr:' line (LiDAR -> cam0 extrinsic)")
 
 
 def is_kitti_sequence(path: Path) -> bool:
@@ -70,7 +71,7 @@ class KittiSequence(ScanSequence):
         if not is_kitti_sequence(seq_dir):
             hint = (" (a dataset root needs sequence=...)" if (path / "sequences").is_dir()
                     and sequence is None else "")
-            raise ValueError(f"{seq_dir} is not a KITTI sequence folder: no velodyne/ "
+            raise InputError(f"{seq_dir} is not a KITTI sequence folder: no velodyne/ "
                              f"subfolder{hint}")
         self.sequence_dir = seq_dir
         self.scan_files = sorted_frames(seq_dir / "velodyne", ".bin")
@@ -91,7 +92,7 @@ class KittiSequence(ScanSequence):
         pose_file = self._find_pose_file(seq_dir)
         if pose_file is not None:
             if self.T_cam0_velo is None:
-                raise ValueError(f"{seq_dir}: poses in {pose_file} are camera poses, but there "
+                raise InputError(f"{seq_dir}: poses in {pose_file} are camera poses, but there "
                                  "is no calib.txt with Tr to convert them to the LiDAR frame")
             Tr = self.T_cam0_velo
             T_cam = read_kitti_poses(pose_file)
@@ -108,7 +109,7 @@ class KittiSequence(ScanSequence):
         path = self.scan_files[k]
         size = path.stat().st_size
         if size % 16:
-            raise ValueError(f"{path}: size {size} bytes is not a whole number of 16-byte "
+            raise InputError(f"{path}: size {size} bytes is not a whole number of 16-byte "
                              "points (float32 x, y, z, intensity): truncated file?")
         raw = np.fromfile(path, dtype="<f4")
         raw = raw.reshape(-1, 4).astype(np.float64)

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dbicp_ros.errors import InputError
+
 _KIND = {"I": "i", "U": "u", "F": "f"}
 _VALID_SIZES = {"I": (1, 2, 4, 8), "U": (1, 2, 4, 8), "F": (4, 8)}
 _MAX_HEADER_BYTES = 1 << 16
@@ -42,7 +44,7 @@ class PcdCloud:
         """(N,3) float64 x, y, z columns (all points, finite or not)."""
         missing = [name for name in ("x", "y", "z") if name not in self.fields]
         if missing:
-            raise ValueError(f"PCD cloud has no field(s) {missing}; fields are {list(self.fields)}")
+            raise InputError(f"PCD cloud has no field(s) {missing}; fields are {list(self.fields)}")
         return np.stack([self.fields[n].astype(np.float64) for n in ("x", "y", "z")], axis=1)
 
 
@@ -53,7 +55,7 @@ def _parse_header(raw: bytes, path: Path) -> tuple[dict[str, list[str]], int]:
     while True:
         end = raw.find(b"\n", offset)
         if end < 0 or end > _MAX_HEADER_BYTES:
-            raise ValueError(f"{path}: PCD header has no DATA line")
+            raise InputError(f"{path}: PCD header has no DATA line")
         line = raw[offset:end].decode("ascii", errors="replace").strip()
         offset = end + 1
         if not line or line.startswith("#"):
@@ -68,7 +70,7 @@ def _parse_header(raw: bytes, path: Path) -> tuple[dict[str, list[str]], int]:
 def _int_entry(entries: dict[str, list[str]], key: str, path: Path) -> int:
     values = entries.get(key)
     if not values or len(values) != 1 or not values[0].isdigit():
-        raise ValueError(f"{path}: PCD header {key} must be one non-negative integer, got {values}")
+        raise InputError(f"{path}: PCD header {key} must be one non-negative integer, got {values}")
     return int(values[0])
 
 
@@ -76,22 +78,22 @@ def _layout(entries: dict[str, list[str]], path: Path) -> tuple[list[str], np.dt
     """Unique field names and the little-endian structured dtype of one point record."""
     names = entries.get("FIELDS")
     if not names:
-        raise ValueError(f"{path}: PCD header has no FIELDS line")
+        raise InputError(f"{path}: PCD header has no FIELDS line")
     sizes = entries.get("SIZE")
     types = entries.get("TYPE")
     counts = entries.get("COUNT", ["1"] * len(names))
     for key, values in (("SIZE", sizes), ("TYPE", types), ("COUNT", counts)):
         if values is None or len(values) != len(names):
-            raise ValueError(f"{path}: PCD header {key} has {0 if values is None else len(values)} "
+            raise InputError(f"{path}: PCD header {key} has {0 if values is None else len(values)} "
                              f"entries for {len(names)} FIELDS")
     unique: list[str] = []
     formats = []
     for name, size, typ, count in zip(names, sizes, types, counts):
         typ = typ.upper()
         if typ not in _KIND or not size.isdigit() or int(size) not in _VALID_SIZES[typ]:
-            raise ValueError(f"{path}: PCD field {name!r} has unsupported TYPE {typ} SIZE {size}")
+            raise InputError(f"{path}: PCD field {name!r} has unsupported TYPE {typ} SIZE {size}")
         if not count.isdigit() or int(count) < 1:
-            raise ValueError(f"{path}: PCD field {name!r} has invalid COUNT {count}")
+            raise InputError(f"{path}: PCD field {name!r} has invalid COUNT {count}")
         base, k = name, 1
         while name in unique:
             name = f"{base}_{k}"
@@ -106,7 +108,7 @@ def read_pcd(path) -> PcdCloud:
     """Parse a PCD file; ValueError names the file and the problem for malformed input."""
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"PCD file {path} does not exist")
+        raise InputError(f"PCD file {path} does not exist")
     raw = path.read_bytes()
     entries, offset = _parse_header(raw, path)
     names, record = _layout(entries, path)
@@ -114,7 +116,7 @@ def read_pcd(path) -> PcdCloud:
     height = _int_entry(entries, "HEIGHT", path) if "HEIGHT" in entries else 1
     n_points = _int_entry(entries, "POINTS", path) if "POINTS" in entries else width * height
     if n_points != width * height:
-        raise ValueError(f"{path}: PCD header POINTS {n_points} != WIDTH {width} x HEIGHT {height}")
+        raise InputError(f"{path}: PCD header POINTS {n_points} != WIDTH {width} x HEIGHT {height}")
     viewpoint = np.array([0, 0, 0, 1, 0, 0, 0.0])
     if "VIEWPOINT" in entries:
         try:
@@ -122,13 +124,13 @@ def read_pcd(path) -> PcdCloud:
         except ValueError:
             viewpoint = np.empty(0)
         if viewpoint.size != 7:
-            raise ValueError(f"{path}: PCD header VIEWPOINT must hold 7 numbers, got "
+            raise InputError(f"{path}: PCD header VIEWPOINT must hold 7 numbers, got "
                              f"{entries['VIEWPOINT']}")
     data_format = entries["DATA"][0].lower() if entries["DATA"] else ""
     if data_format == "binary":
         needed = n_points * record.itemsize
         if len(raw) - offset < needed:
-            raise ValueError(f"{path}: PCD binary data is truncated: {len(raw) - offset} bytes "
+            raise InputError(f"{path}: PCD binary data is truncated: {len(raw) - offset} bytes "
                              f"for {n_points} points of {record.itemsize} bytes ({needed} bytes)")
         records = np.frombuffer(raw, dtype=record, count=n_points, offset=offset)
         fields = {name: np.array(records[name]) for name in names}
@@ -137,12 +139,12 @@ def read_pcd(path) -> PcdCloud:
         widths = [int(np.prod(record[name].shape, dtype=int)) for name in names]
         per_point = sum(widths)
         if len(tokens) != n_points * per_point:
-            raise ValueError(f"{path}: PCD ascii data holds {len(tokens)} values, expected "
+            raise InputError(f"{path}: PCD ascii data holds {len(tokens)} values, expected "
                              f"{n_points} points x {per_point} values")
         try:
             values = np.array(tokens, dtype=np.float64).reshape(n_points, per_point)
         except ValueError:
-            raise ValueError(f"{path}: PCD ascii data contains a non-numeric value") from None
+            raise InputError(f"{path}: PCD ascii data contains a non-numeric value") from None
         fields = {}
         starts = np.cumsum([0, *widths])
         for name, start, width_f in zip(names, starts, widths):
@@ -150,14 +152,14 @@ def read_pcd(path) -> PcdCloud:
             scalar = (sub.base if sub.shape else sub).newbyteorder("=")
             block = values[:, start:start + width_f]
             if scalar.kind in "iu" and not np.all(np.isfinite(block) & (block == np.round(block))):
-                raise ValueError(f"{path}: PCD ascii field {name!r} of integer TYPE holds a "
+                raise InputError(f"{path}: PCD ascii field {name!r} of integer TYPE holds a "
                                  "non-integer value")
             fields[name] = (block if sub.shape else block[:, 0]).astype(scalar)
     elif data_format == "binary_compressed":
-        raise ValueError(f"{path}: PCD DATA binary_compressed (LZF) is not supported; convert "
+        raise InputError(f"{path}: PCD DATA binary_compressed (LZF) is not supported; convert "
                          "it to binary first (e.g. pcl_convert_pcd_ascii_binary <in> <out> 1, "
                          "or open3d.io.write_point_cloud(..., compressed=False))")
     else:
-        raise ValueError(f"{path}: unknown PCD DATA format {entries['DATA']}")
+        raise InputError(f"{path}: unknown PCD DATA format {entries['DATA']}")
     return PcdCloud(fields=fields, width=width, height=height, viewpoint=viewpoint,
                     data=data_format)

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dbicp_ros.errors import ConfigError, InputError
 from dbicp_ros.readers.files import read_stamps, sorted_frames
 from dbicp_ros.readers.ground_truth import attach_per_scan_poses
 from dbicp_ros.readers.pcd import read_pcd
@@ -40,7 +41,7 @@ def _read_pose_txt(path: Path) -> np.ndarray:
     try:
         values = [float(v) for v in path.read_text().split()]
     except ValueError:
-        raise ValueError(f"{path}: not a file of 12 numbers") from None
+        raise InputError(f"{path}: not a file of 12 numbers") from None
     return pose_from_12(values, str(path))
 
 
@@ -58,9 +59,9 @@ class PcdFolderSequence(ScanSequence):
         path = Path(path)
         clouds = cloud_folder(path)
         if clouds is None:
-            raise ValueError(f"{path} holds no .pcd files (neither directly nor in clouds/)")
+            raise InputError(f"{path} holds no .pcd files (neither directly nor in clouds/)")
         if not (np.isfinite(rate_hz) and rate_hz > 0):
-            raise ValueError(f"rate_hz must be a positive number, got {rate_hz}")
+            raise ConfigError(f"rate_hz must be a positive number, got {rate_hz}")
         self.root = path
         self.scan_files = sorted_frames(clouds, ".pcd")
         n = len(self.scan_files)
@@ -76,7 +77,7 @@ class PcdFolderSequence(ScanSequence):
             pose_files = [poses_dir / f"{p.stem}.txt" for p in self.scan_files]
             missing = [p.name for p in pose_files if not p.is_file()]
             if missing:
-                raise ValueError(f"{poses_dir} lacks pose files for {len(missing)} scans "
+                raise InputError(f"{poses_dir} lacks pose files for {len(missing)} scans "
                                  f"(e.g. {missing[0]})")
             poses = np.stack([_read_pose_txt(p) for p in pose_files])
             attach_per_scan_poses(self, poses, str(poses_dir))

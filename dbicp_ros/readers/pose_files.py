@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from dbicp_ros import se3
+from dbicp_ros.errors import InputError
 
 QUATERNION_NORM_TOLERANCE = 1e-3
 
@@ -51,7 +52,7 @@ def _numeric_lines(path: Path):
     """(line number, list of floats) of every non-blank, non-comment line."""
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"pose file {path} does not exist")
+        raise InputError(f"pose file {path} does not exist")
     for lineno, line in enumerate(path.read_text().splitlines(), start=1):
         line = line.strip()
         if not line or line.startswith("#"):
@@ -59,14 +60,14 @@ def _numeric_lines(path: Path):
         try:
             yield lineno, [float(x) for x in line.replace(",", " ").split()]
         except ValueError:
-            raise ValueError(f"{path}:{lineno}: not a line of numbers: {line[:80]!r}") from None
+            raise InputError(f"{path}:{lineno}: not a line of numbers: {line[:80]!r}") from None
 
 
 def read_kitti_poses(path) -> np.ndarray:
     """(M,4,4) float64 poses from a KITTI pose file (12 numbers per line)."""
     poses = [pose_from_12(values, f"{path}:{lineno}") for lineno, values in _numeric_lines(path)]
     if not poses:
-        raise ValueError(f"pose file {path} holds no poses")
+        raise InputError(f"pose file {path} holds no poses")
     return np.stack(poses)
 
 
@@ -76,12 +77,12 @@ def read_tum_poses(path) -> tuple[np.ndarray, np.ndarray]:
     for lineno, values in _numeric_lines(path):
         where = f"{path}:{lineno}"
         if len(values) != 8:
-            raise ValueError(f"{where}: expected 8 numbers (timestamp tx ty tz qx qy qz qw), "
+            raise InputError(f"{where}: expected 8 numbers (timestamp tx ty tz qx qy qz qw), "
                              f"got {len(values)}")
         stamps.append(values[0])
         poses.append(pose_from_quaternion(values[1:4], values[4:8], where))
     if not poses:
-        raise ValueError(f"pose file {path} holds no poses")
+        raise InputError(f"pose file {path} holds no poses")
     return np.asarray(stamps, dtype=np.float64), np.stack(poses)
 
 

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from dbicp_ros import pointcloud2
+from dbicp_ros.errors import ConfigError, InputError
 from dbicp_ros.readers.ground_truth import (OUT_OF_RANGE_POLICIES, attach_stamped_poses,
                                              check_transform)
 from dbicp_ros.readers.pose_files import pose_from_quaternion
@@ -45,6 +46,7 @@ ODOMETRY = "nav_msgs/msg/Odometry"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 POSE_WITH_COVARIANCE_STAMPED = "geometry_msgs/msg/PoseWithCovarianceStamped"
 GROUND_TRUTH_TYPES = (ODOMETRY, POSE_STAMPED, POSE_WITH_COVARIANCE_STAMPED)
+GT_TOPIC_AUTO = "auto"
 STAMP_SOURCES = ("header", "bag")
 
 
@@ -61,14 +63,20 @@ def _open_reader(path: Path):
     from rosbags.typesys import Stores, get_typestore
 
     if not is_bag(path):
-        raise ValueError(f"{path} is not a bag: expected a rosbag2 folder with metadata.yaml, "
+        raise InputError(f"{path} is not a bag: expected a rosbag2 folder with metadata.yaml, "
                          "a .mcap / .db3 file or a ROS 1 .bag file")
     reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY))
     try:
         reader.open()
     except (AnyReaderError, FileNotFoundError) as err:
-        raise ValueError(f"{path}: cannot open the bag: {err}") from None
+        raise InputError(f"{path}: cannot open the bag: {err}") from None
     return reader
+
+
+def ground_truth_topics(topics: dict) -> list[tuple[str, str]]:
+    """(name, msgtype) of every topic of a ground-truth type (GROUND_TRUTH_TYPES), sorted by
+    name; `topics` is rosbags' {name: TopicInfo}."""
+    return sorted((name, info.msgtype) for name, info in topics.items() if info.msgtype in GROUND_TRUTH_TYPES)
 
 
 def ns_to_seconds(stamps_ns: np.ndarray) -> np.ndarray:
@@ -92,7 +100,10 @@ class RosbagSequence(ScanSequence):
 
     path:            rosbag2 folder, .mcap / .db3 file, or ROS 1 .bag file.
     cloud_topic:     PointCloud2 topic; None picks the only PointCloud2 topic of the bag.
-    gt_topic:        Odometry / PoseStamped / PoseWithCovarianceStamped topic, or None.
+    gt_topic:        Odometry / PoseStamped / PoseWithCovarianceStamped topic, None (no
+                     ground truth) or GT_TOPIC_AUTO ("auto"): the only topic of those types
+                     in the bag (none there: no ground truth; several: InputError listing
+                     them, pass one).
     T_gtframe_lidar: fixed (4,4) extrinsic, LiDAR -> ground-truth body frame.
     stamp_source:    "header" (default) or "bag" (receive times), for clouds and poses.
     out_of_range:    "drop" (default, logged) or "error" for scans outside the ground truth.
@@ -105,9 +116,9 @@ class RosbagSequence(ScanSequence):
                  out_of_range: str = "drop", frame_id: str | None = None) -> None:
         self.path = Path(path)
         if stamp_source not in STAMP_SOURCES:
-            raise ValueError(f"stamp_source must be one of {STAMP_SOURCES}, got {stamp_source!r}")
+            raise ConfigError(f"stamp_source must be one of {STAMP_SOURCES}, got {stamp_source!r}")
         if out_of_range not in OUT_OF_RANGE_POLICIES:
-            raise ValueError(f"out_of_range must be one of {OUT_OF_RANGE_POLICIES}, "
+            raise ConfigError(f"out_of_range must be one of {OUT_OF_RANGE_POLICIES}, "
                              f"got {out_of_range!r}")
         if T_gtframe_lidar is not None:
             T_gtframe_lidar = check_transform(T_gtframe_lidar, "T_gtframe_lidar")
@@ -118,6 +129,7 @@ class RosbagSequence(ScanSequence):
             self.cloud_topic = self._choose_cloud_topic(reader, cloud_topic)
             stamps_ns, cloud_frame_id = self._index_clouds(reader)
             super().__init__(ns_to_seconds(stamps_ns), frame_id or cloud_frame_id, str(self.path))
+            gt_topic = self._choose_gt_topic(reader, gt_topic)
             self.gt_topic = gt_topic
             self.gt_frame_id: str | None = None
             if gt_topic is not None:
@@ -133,11 +145,11 @@ class RosbagSequence(ScanSequence):
         topics = reader.topics
         if topic not in topics:
             listing = ", ".join(f"{name} ({info.msgtype})" for name, info in sorted(topics.items()))
-            raise ValueError(f"{self.path}: {role} topic {topic!r} is not in the bag; topics: "
+            raise InputError(f"{self.path}: {role} topic {topic!r} is not in the bag; topics: "
                              f"{listing or 'none'}")
         msgtype = topics[topic].msgtype
         if msgtype not in allowed:
-            raise ValueError(f"{self.path}: {role} topic {topic!r} has type {msgtype}, expected "
+            raise InputError(f"{self.path}: {role} topic {topic!r} has type {msgtype}, expected "
                              f"{' or '.join(allowed)}")
         return msgtype
 
@@ -146,11 +158,24 @@ class RosbagSequence(ScanSequence):
             candidates = sorted(name for name, info in reader.topics.items()
                                 if info.msgtype == POINTCLOUD2)
             if len(candidates) != 1:
-                raise ValueError(f"{self.path}: {len(candidates)} PointCloud2 topics "
+                raise InputError(f"{self.path}: {len(candidates)} PointCloud2 topics "
                                  f"({', '.join(candidates) or 'none'}); pass cloud_topic")
             cloud_topic = candidates[0]
         self._topic_type(reader, cloud_topic, "cloud", (POINTCLOUD2,))
         return cloud_topic
+
+    def _choose_gt_topic(self, reader, gt_topic: str | None) -> str | None:
+        if gt_topic != GT_TOPIC_AUTO:
+            return gt_topic
+        candidates = ground_truth_topics(reader.topics)
+        if len(candidates) > 1:
+            raise InputError(f"{self.path}: {len(candidates)} ground-truth candidate topics "
+                             f"({', '.join(f'{name} ({msgtype})' for name, msgtype in candidates)}); "
+                             "pass gt_topic")
+        if candidates:
+            LOGGER.info("%s: ground truth from %s (%s), the only pose topic", self.path, *candidates[0])
+            return candidates[0][0]
+        return None
 
     def _connections(self, reader, topic: str) -> list:
         return [c for c in reader.connections if c.topic == topic]
@@ -169,9 +194,9 @@ class RosbagSequence(ScanSequence):
             entries.append((int(bag_ns), stamp_ns, occurrence))
             frame_ids.add(msg.header.frame_id)
         if not entries:
-            raise ValueError(f"{self.path}: cloud topic {self.cloud_topic!r} has no messages")
+            raise InputError(f"{self.path}: cloud topic {self.cloud_topic!r} has no messages")
         if len(frame_ids) > 1:
-            raise ValueError(f"{self.path}: cloud topic {self.cloud_topic!r} mixes frames "
+            raise InputError(f"{self.path}: cloud topic {self.cloud_topic!r} mixes frames "
                              f"{sorted(frame_ids)}; scans of one sequence must share a frame")
         order = sorted(range(len(entries)), key=lambda k: entries[k][1])
         self._index = [entries[k] for k in order]
@@ -191,14 +216,14 @@ class RosbagSequence(ScanSequence):
             if msgtype == ODOMETRY:
                 bodies.add(msg.child_frame_id)
         if not poses:
-            raise ValueError(f"{self.path}: ground-truth topic {topic!r} has no messages")
+            raise InputError(f"{self.path}: ground-truth topic {topic!r} has no messages")
         if len(worlds) > 1:
-            raise ValueError(f"{self.path}: ground-truth topic {topic!r} mixes fixed frames "
+            raise InputError(f"{self.path}: ground-truth topic {topic!r} mixes fixed frames "
                              f"{sorted(worlds)}")
         self.gt_frame_id = worlds.pop()
         mismatched = sorted(b for b in bodies if b and b != cloud_frame_id)
         if mismatched and T_gtframe_lidar is None:
-            raise ValueError(
+            raise InputError(
                 f"{self.path}: ground-truth topic {topic!r} gives poses of {mismatched}, the "
                 f"clouds are in {cloud_frame_id!r}; pass T_gtframe_lidar (LiDAR -> "
                 f"{mismatched[0]} extrinsic, numpy.eye(4) if the frames coincide)")
@@ -222,7 +247,7 @@ class RosbagSequence(ScanSequence):
             found += 1
             if found == occurrence:
                 return self._decode(msg)
-        raise ValueError(f"{self.path}: cloud message {k} of {self.cloud_topic!r} (bag time "
+        raise InputError(f"{self.path}: cloud message {k} of {self.cloud_topic!r} (bag time "
                          f"{bag_ns} ns) is no longer in the bag; was the file changed?")
 
     @staticmethod

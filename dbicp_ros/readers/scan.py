@@ -26,6 +26,7 @@ from typing import Iterator
 import numpy as np
 
 from dbicp_ros import se3
+from dbicp_ros.errors import InputError
 
 LOGGER = logging.getLogger(__name__)
 
@@ -66,7 +67,7 @@ class ScanSequence:
     def __init__(self, stamps_all: np.ndarray, frame_id: str, name: str) -> None:
         stamps_all = np.asarray(stamps_all, dtype=np.float64).reshape(-1)
         if not np.all(np.isfinite(stamps_all)):
-            raise ValueError(f"{name}: scan stamps contain non-finite values")
+            raise InputError(f"{name}: scan stamps contain non-finite values")
         self.name = name
         self.frame_id = frame_id
         self._stamps_all = stamps_all
@@ -124,11 +125,11 @@ class ScanSequence:
         """Set T_world_lidar for the current scans, (len,4,4)."""
         poses = np.asarray(poses, dtype=np.float64)
         if poses.shape != (len(self), 4, 4):
-            raise ValueError(
+            raise InputError(
                 f"{self.name}: {source} holds {poses.shape[0] if poses.ndim == 3 else '?'} "
                 f"poses for {len(self)} scans (expected one pose per scan)")
         if not np.all(np.isfinite(poses)):
-            raise ValueError(f"{self.name}: {source} contains non-finite poses")
+            raise InputError(f"{self.name}: {source} contains non-finite poses")
         self.gt_poses = poses
 
     def _keep_subset(self, mask: np.ndarray) -> None:
@@ -145,7 +146,7 @@ def relative_motion(seq: ScanSequence, i: int, j: int) -> np.ndarray:
     For j = i + 1 this is the ground-truth `T` of the registration of scan i+1 (reading) to
     scan i (reference). Raises ValueError when the sequence has no ground truth."""
     if seq.gt_poses is None:
-        raise ValueError(f"{seq.name}: relative_motion needs ground-truth poses, the sequence "
+        raise InputError(f"{seq.name}: relative_motion needs ground-truth poses, the sequence "
                          "has none")
     n = len(seq)
     for k in (i, j):

@@ -35,6 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dbicp_ros.errors import ConfigError
+
 
 @dataclass(frozen=True)
 class LidarSensor:
@@ -89,22 +91,22 @@ class LidarSensor:
     def __post_init__(self) -> None:
         elevations = np.asarray(self.elevations_deg, dtype=float)
         if elevations.ndim != 1 or elevations.size == 0:
-            raise ValueError(f"sensor {self.name!r}: elevations_deg must be a non-empty list")
+            raise ConfigError(f"sensor {self.name!r}: elevations_deg must be a non-empty list")
         if np.any(np.abs(elevations) >= 90.0):
-            raise ValueError(f"sensor {self.name!r}: elevations must lie in (-90, 90) degrees")
+            raise ConfigError(f"sensor {self.name!r}: elevations must lie in (-90, 90) degrees")
         if int(self.azimuth_steps) < 1:
-            raise ValueError(f"sensor {self.name!r}: azimuth_steps must be >= 1")
+            raise ConfigError(f"sensor {self.name!r}: azimuth_steps must be >= 1")
         if not 0.0 <= self.min_range < self.max_range:
-            raise ValueError(
+            raise ConfigError(
                 f"sensor {self.name!r}: need 0 <= min_range < max_range, got "
                 f"{self.min_range}, {self.max_range}")
         for field in ("range_noise_std", "beam_jitter_std_deg", "sweep_period",
                       "beam_elevation_error_std_deg", "beam_range_offset_std"):
             if getattr(self, field) < 0.0:
-                raise ValueError(f"sensor {self.name!r}: {field} must be >= 0")
+                raise ConfigError(f"sensor {self.name!r}: {field} must be >= 0")
         for field in ("dropout_prob", "range_dropout_prob"):
             if not 0.0 <= getattr(self, field) <= 1.0:
-                raise ValueError(f"sensor {self.name!r}: {field} must lie in [0, 1]")
+                raise ConfigError(f"sensor {self.name!r}: {field} must lie in [0, 1]")
         object.__setattr__(self, "elevations_deg", tuple(float(e) for e in elevations))
         object.__setattr__(self, "azimuth_steps", int(self.azimuth_steps))
 
@@ -189,4 +191,4 @@ def get_sensor(name: str) -> LidarSensor:
     try:
         return SENSORS[name]
     except KeyError:
-        raise ValueError(f"unknown sensor {name!r}; known: {', '.join(SENSORS)}") from None
+        raise ConfigError(f"unknown sensor {name!r}; known: {', '.join(SENSORS)}") from None

@@ -20,6 +20,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from dbicp_ros import se3
+from dbicp_ros.errors import ConfigError
 from dbicp_ros.sim.terrain import path_arc_length
 from dbicp_ros.sim.worlds import World
 
@@ -106,13 +107,13 @@ def make_trajectory(world: World, num_scans: int, rng: np.random.Generator, *,
     num_scans = int(num_scans)
     lo, hi = (float(v) for v in speed_range)
     if num_scans < 1:
-        raise ValueError(f"num_scans must be >= 1, got {num_scans}")
+        raise ConfigError(f"num_scans must be >= 1, got {num_scans}")
     if not rate > 0:
-        raise ValueError(f"rate must be positive (Hz), got {rate}")
+        raise ConfigError(f"rate must be positive (Hz), got {rate}")
     if not 0.0 <= lo <= hi:
-        raise ValueError(f"speed_range must satisfy 0 <= min <= max (m/s), got {speed_range}")
+        raise ConfigError(f"speed_range must satisfy 0 <= min <= max (m/s), got {speed_range}")
     if not (max_acceleration > 0 and max_lateral_acceleration > 0):
-        raise ValueError("max_acceleration and max_lateral_acceleration must be positive")
+        raise ConfigError("max_acceleration and max_lateral_acceleration must be positive")
 
     dt = 1.0 / _FINE_RATE
     t0 = start_time - _GUARD
@@ -136,7 +137,7 @@ def make_trajectory(world: World, num_scans: int, rng: np.random.Generator, *,
         speed[k] = max(0.0, min(speed[k - 1] + dv, limit))
         s[k] = s[k - 1] + 0.5 * (speed[k] + speed[k - 1]) * dt
     if s[-1] > path_s[-1] - 1.0:
-        raise ValueError(f"the trajectory needs {s[-1]:.0f} m but the {world.kind} world's path is "
+        raise ConfigError(f"the trajectory needs {s[-1]:.0f} m but the {world.kind} world's path is "
                          f"{path_s[-1]:.0f} m long: build the world with a larger length")
 
     # Position: path point plus a smooth sideways offset.

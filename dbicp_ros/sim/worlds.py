@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from dbicp_ros.errors import ConfigError
 from dbicp_ros.sim import meshes
 from dbicp_ros.sim.terrain import (Terrain, curvy_path, path_arc_length, rounded_polyline,
                                    straight_path)
@@ -110,9 +111,9 @@ def make_world(kind: str, seed: int, length: float = 600.0) -> World:
     """Generate the world `kind` (one of WORLD_KINDS) from `seed`, with a drivable path
     of at least `length` metres; the same (kind, seed, length) gives the same world."""
     if kind not in WORLD_KINDS:
-        raise ValueError(f"unknown world kind {kind!r}; known: {', '.join(WORLD_KINDS)}")
+        raise ConfigError(f"unknown world kind {kind!r}; known: {', '.join(WORLD_KINDS)}")
     if not np.isfinite(length) or length < 20.0:
-        raise ValueError(f"world length must be a finite number >= 20 m, got {length}")
+        raise ConfigError(f"world length must be a finite number >= 20 m, got {length}")
     seed = int(seed)
     rng = np.random.default_rng([seed, WORLD_KINDS.index(kind)])
     builder = {"corridor": _corridor, "plain": _plain, "street": _street, "forest": _forest}[kind]

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from dbicp_ros import se3
+from dbicp_ros.errors import ConfigError
 from dbicp_ros.readers.pose_files import write_kitti_poses
 from dbicp_ros.pointcloud2 import create_cloud_rosbags
 from dbicp_ros.sim.raycast import Scan
@@ -76,7 +77,7 @@ class KittiWriter:
         self.folder = Path(folder)
         self.velodyne = self.folder / "velodyne"
         if self.velodyne.is_dir() and any(self.velodyne.glob("*.bin")):
-            raise ValueError(f"{self.velodyne} already holds .bin scans; choose an empty output folder")
+            raise ConfigError(f"{self.velodyne} already holds .bin scans; choose an empty output folder")
         self.Tr = np.asarray(Tr, dtype=float)
         if self.Tr.shape != (4, 4):
             raise ValueError(f"Tr must be a (4, 4) transform, got {self.Tr.shape}")
@@ -132,10 +133,10 @@ class Rosbag2Writer:
         from rosbags.typesys import Stores, get_typestore
 
         if storage not in STORAGES:
-            raise ValueError(f"unknown rosbag2 storage {storage!r}; use one of {', '.join(STORAGES)}")
+            raise ConfigError(f"unknown rosbag2 storage {storage!r}; use one of {', '.join(STORAGES)}")
         self.path = Path(path)
         if self.path.exists():
-            raise ValueError(f"{self.path} already exists; rosbag2 writes a new directory")
+            raise ConfigError(f"{self.path} already exists; rosbag2 writes a new directory")
         self.frame_id, self.map_frame = frame_id, map_frame
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
         plugin = StoragePlugin.SQLITE3 if storage == "sqlite3" else StoragePlugin.MCAP

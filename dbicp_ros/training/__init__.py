@@ -1,4 +1,4 @@
-"""Training, fine-tuning and evaluation tooling of the covariance network.
+"""Training, fine-tuning and export tooling of the covariance network.
 
     data.py        PairDataset: registrations of ICP-error data sets as torch tensors
     trainer.py     TrainSettings, prepare_run, train (loop, validation, checkpoints, resume)
@@ -6,7 +6,8 @@
     checkpoint.py  the checkpoint file (save / load)
     weights.py     load_network: a network from a checkpoint or an exported model
     predict.py     MC-dropout predictions over many pairs (validation, dbicp evaluate)
-    report.py      the per-method evaluation table of `dbicp evaluate`
+    export.py      export_checkpoint (`dbicp export`): a checkpoint to an exported model,
+                   optionally calibrated on validation data (fit_calibration)
     runlog.py      metrics.jsonl, loss_curve.png, summary.json
     progress.py    progress bars
 """

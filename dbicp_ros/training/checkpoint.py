@@ -32,6 +32,8 @@ from pathlib import Path
 
 import torch
 
+from dbicp_ros.errors import ModelError
+
 FORMAT = "dbicp-training-checkpoint"
 FORMAT_VERSION = 1
 LAST_NAME = "last.pt"
@@ -59,20 +61,21 @@ def save_checkpoint(state: dict, path: str | os.PathLike) -> Path:
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict:
-    """Read a checkpoint; FileNotFoundError or ValueError naming the file and the problem."""
+    """Read a checkpoint; ModelError naming the file and the problem (missing, unreadable,
+    not a checkpoint of this format)."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
+        raise ModelError(f"checkpoint not found: {path}")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many types for a file that is not a checkpoint
         lines = [line.strip() for line in str(error).splitlines() if line.strip()]
         detail = next((line for line in lines if "error" in line.lower()), lines[0] if lines else "")
-        raise ValueError(f"{path} is not a readable dbicp training checkpoint "
+        raise ModelError(f"{path} is not a readable dbicp training checkpoint "
                          f"({type(error).__name__}: {detail})") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a dbicp training checkpoint")
+        raise ModelError(f"{path} is not a dbicp training checkpoint")
     if state.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{path}: checkpoint format_version {state.get('format_version')!r} is not "
+        raise ModelError(f"{path}: checkpoint format_version {state.get('format_version')!r} is not "
                          f"the supported {FORMAT_VERSION}")
     return state

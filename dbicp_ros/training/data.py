@@ -27,6 +27,7 @@ import torch
 from dbicp_ros.dataset import IcpErrorDataset, load_dataset
 from dbicp_ros.dataset.shards import file_sha256
 from dbicp_ros.dataset.manifest import MANIFEST_NAME
+from dbicp_ros.errors import ConfigError, InputError
 
 PAIR_FIELDS = ("reading_points", "reference_points", "T_hat", "xi")
 # ICPConfig fields that do not change what a registration stores: `seed` seeds the node's
@@ -38,7 +39,7 @@ def open_datasets(paths: Sequence[str | os.PathLike]) -> list[IcpErrorDataset]:
     """Load the complete data sets at `paths`; FileNotFoundError / ValueError name the one
     that is missing or incomplete."""
     if not paths:
-        raise ValueError("no data set given")
+        raise ConfigError("no data set given")
     return [load_dataset(path) for path in paths]
 
 
@@ -57,7 +58,7 @@ def check_same_icp_config(datasets: Sequence[IcpErrorDataset]) -> dict:
     for dataset in datasets[1:]:
         differing = icp_mismatch(reference, dataset.icp_config.to_dict())
         if differing:
-            raise ValueError(f"{dataset.root} was built with other ICP settings than {datasets[0].root} "
+            raise ConfigError(f"{dataset.root} was built with other ICP settings than {datasets[0].root} "
                              f"(differing: {', '.join(differing)}); train on data of one ICP chain")
     return reference
 
@@ -86,7 +87,7 @@ class PairDataset(torch.utils.data.Dataset):
 
     def __init__(self, datasets: Sequence[IcpErrorDataset], exclude_environments: Sequence[str] = ()):
         if not datasets:
-            raise ValueError("PairDataset needs at least one data set")
+            raise ConfigError("PairDataset needs at least one data set")
         check_same_icp_config(datasets)
         excluded = set(exclude_environments)
         parts = []
@@ -99,10 +100,10 @@ class PairDataset(torch.utils.data.Dataset):
         self.T_hat = np.concatenate([p["T_hat"] for p in parts]).astype(np.float64, copy=False)
         self.xi = np.concatenate([p["xi"] for p in parts]).astype(np.float64, copy=False)
         if len(self.xi) == 0:
-            raise ValueError("the training data sets hold no registrations")
+            raise InputError("the training data sets hold no registrations")
         for name in PAIR_FIELDS:
             if not np.all(np.isfinite(getattr(self, name))):
-                raise ValueError(f"the data sets contain non-finite {name}")
+                raise InputError(f"the data sets contain non-finite {name}")
 
     def __len__(self) -> int:
         return int(self.xi.shape[0])
@@ -124,5 +125,5 @@ def evenly_spaced(count: int, limit: int | None) -> np.ndarray:
     if limit is None or limit >= count:
         return np.arange(count)
     if limit < 1:
-        raise ValueError(f"an evenly spaced subset needs at least one pair, got {limit}")
+        raise ConfigError(f"an evenly spaced subset needs at least one pair, got {limit}")
     return np.unique(np.linspace(0, count - 1, int(limit)).round().astype(np.int64))

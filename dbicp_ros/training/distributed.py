@@ -23,6 +23,8 @@ from typing import Any, Callable
 import torch
 import torch.distributed as dist
 
+from dbicp_ros.errors import ConfigError
+
 BACKENDS = ("auto", "gloo", "nccl")
 _TIMEOUT = timedelta(minutes=30)
 
@@ -56,15 +58,15 @@ def context_from_env() -> DistContext | None:
         rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
         local = int(os.environ.get("LOCAL_RANK", rank))
     except ValueError:
-        raise ValueError("RANK, WORLD_SIZE and LOCAL_RANK must be integers") from None
+        raise ConfigError("RANK, WORLD_SIZE and LOCAL_RANK must be integers") from None
     if world < 1 or not 0 <= rank < world:
-        raise ValueError(f"invalid RANK={rank} / WORLD_SIZE={world}")
+        raise ConfigError(f"invalid RANK={rank} / WORLD_SIZE={world}")
     return DistContext(rank=rank, world_size=world, local_rank=local)
 
 
 def resolve_backend(backend: str, device: torch.device) -> str:
     if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        raise ConfigError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if backend == "auto":
         return "nccl" if device.type == "cuda" else "gloo"
     return backend
@@ -93,7 +95,7 @@ def spawn(nproc: int, target: Callable[..., Any], args: tuple, backend: str) -> 
     """Run `target(*args, context)` in `nproc` new local processes joined in one process
     group on localhost. Raises (after stopping the others) when any process fails."""
     if int(nproc) != nproc or nproc < 1:
-        raise ValueError(f"nproc must be a positive integer, got {nproc}")
+        raise ConfigError(f"nproc must be a positive integer, got {nproc}")
     import torch.multiprocessing as mp
 
     port = free_port()

@@ -50,6 +50,7 @@ from torch import nn
 
 import dbicp_ros
 from dbicp_ros.dataset import load_dataset
+from dbicp_ros.errors import ConfigError
 from dbicp_ros.evaluation.metrics import evaluate
 from dbicp_ros.model import STAGES, NetworkConfig, build_model, gaussian_nll_ldl, network_config
 from dbicp_ros.training import distributed as dist_utils
@@ -135,7 +136,7 @@ class TrainSettings:
     def __post_init__(self) -> None:
         data = (self.data,) if isinstance(self.data, (str, os.PathLike)) else tuple(self.data)
         if not data:
-            raise ValueError("give at least one training data set (--data DIR)")
+            raise ConfigError("give at least one training data set (--data DIR)")
         object.__setattr__(self, "data", tuple(str(Path(p).resolve()) for p in data))
         object.__setattr__(self, "val", str(Path(self.val).resolve()))
         object.__setattr__(self, "exclude_environments", tuple(sorted(map(str, self.exclude_environments))))
@@ -151,27 +152,27 @@ class TrainSettings:
         if self.threads is not None:
             _positive_int(self, "threads")
         if int(self.seed) != self.seed or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {self.seed}")
+            raise ConfigError(f"seed must be a non-negative integer, got {self.seed}")
         for name in ("lr", "lr_decay", "checkpoint_minutes"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"{name} must be a positive number, got {value}")
+                raise ConfigError(f"{name} must be a positive number, got {value}")
         for name in ("weight_decay", "grad_clip"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be a non-negative number, got {value}")
+                raise ConfigError(f"{name} must be a non-negative number, got {value}")
         if self.dropout is not None and not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+            raise ConfigError(f"dropout must be in [0, 1), got {self.dropout}")
         if self.dropout_start is not None and self.dropout_start not in STAGES:
-            raise ValueError(f"dropout_start must be one of {', '.join(STAGES)}, got {self.dropout_start!r}")
+            raise ConfigError(f"dropout_start must be one of {', '.join(STAGES)}, got {self.dropout_start!r}")
         if self.max_minutes is not None and not self.max_minutes >= 0.0:
-            raise ValueError(f"max_minutes must be >= 0, got {self.max_minutes}")
+            raise ConfigError(f"max_minutes must be >= 0, got {self.max_minutes}")
         if self.best_metric not in BEST_METRICS:
-            raise ValueError(f"best_metric must be one of {BEST_METRICS}, got {self.best_metric!r}")
+            raise ConfigError(f"best_metric must be one of {BEST_METRICS}, got {self.best_metric!r}")
         if self.device not in DEVICES:
-            raise ValueError(f"device must be one of {DEVICES}, got {self.device!r}")
+            raise ConfigError(f"device must be one of {DEVICES}, got {self.device!r}")
         if self.backend not in dist_utils.BACKENDS:
-            raise ValueError(f"backend must be one of {dist_utils.BACKENDS}, got {self.backend!r}")
+            raise ConfigError(f"backend must be one of {dist_utils.BACKENDS}, got {self.backend!r}")
 
     def fixed(self) -> dict:
         return {name: getattr(self, name) for name in self.FIXED_ON_RESUME}
@@ -183,7 +184,7 @@ class TrainSettings:
 def _positive_int(settings, name: str) -> None:
     value = getattr(settings, name)
     if isinstance(value, bool) or int(value) != value or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        raise ConfigError(f"{name} must be a positive integer, got {value!r}")
     object.__setattr__(settings, name, int(value))
 
 
@@ -210,12 +211,12 @@ def resolve_config(spec: str | None) -> NetworkConfig:
         return network_config(spec)
     path = Path(spec)
     if path.suffix != ".json" or not path.is_file():
-        raise ValueError(f"--config must be one of {sorted(CONFIGS)} or a NetworkConfig .json file, "
+        raise ConfigError(f"--config must be one of {sorted(CONFIGS)} or a NetworkConfig .json file, "
                          f"got {spec!r}")
     try:
         return NetworkConfig.from_dict(json.loads(path.read_text()))
     except (json.JSONDecodeError, KeyError, TypeError) as error:
-        raise ValueError(f"{path}: not a NetworkConfig JSON file ({error})") from None
+        raise ConfigError(f"{path}: not a NetworkConfig JSON file ({error})") from None
 
 
 # NetworkConfig fields that hold no weights: a fine-tuning may start from a network that
@@ -252,7 +253,7 @@ def prepare_run(settings: TrainSettings, world_size: int = 1) -> RunPlan:
     run_dir = Path(settings.out)
     last = run_dir / LAST_NAME
     if last.is_file() and not settings.resume:
-        raise ValueError(f"{run_dir} already holds a run ({LAST_NAME}); pass --resume to continue "
+        raise ConfigError(f"{run_dir} already holds a run ({LAST_NAME}); pass --resume to continue "
                          "it or choose another --out")
     if settings.resume and last.is_file():
         state = load_checkpoint(last)
@@ -265,17 +266,17 @@ def prepare_run(settings: TrainSettings, world_size: int = 1) -> RunPlan:
                 {"train": [dataset_reference(d) for d in train_sets], "val": dataset_reference(val_set)}):
             differing.append("data or val (shard contents)")
         if differing:
-            raise ValueError(f"--resume: {', '.join(differing)} differ from the run in {run_dir} "
+            raise ConfigError(f"--resume: {', '.join(differing)} differ from the run in {run_dir} "
                              f"(saved: {', '.join(f'{k}={saved.get(k)!r}' for k in differing)})")
         config = NetworkConfig.from_dict(state["network_config"])
         if settings.config is not None:
             wanted = resolve_config(settings.config)
             wanted = _with_dropout(wanted, settings)
             if wanted.to_dict() != config.to_dict():
-                raise ValueError(f"--resume: --config {settings.config} is not the network of the run "
+                raise ConfigError(f"--resume: --config {settings.config} is not the network of the run "
                                  f"in {run_dir} ({config.name})")
         if state["world_size"] != world_size:
-            raise ValueError(f"--resume: the run in {run_dir} trained with {state['world_size']} "
+            raise ConfigError(f"--resume: the run in {run_dir} trained with {state['world_size']} "
                              f"processes; resume it with the same number (got {world_size})")
         return RunPlan(network_config=config, resume_state=state, parent=None, icp_config=icp_config)
     parent = None
@@ -288,7 +289,7 @@ def prepare_run(settings: TrainSettings, world_size: int = 1) -> RunPlan:
         if settings.config is not None:
             wanted = resolve_config(settings.config)
             if _without(wanted.to_dict(), *WEIGHTLESS_FIELDS) != _without(config.to_dict(), *WEIGHTLESS_FIELDS):
-                raise ValueError(f"--config {settings.config} is not the network of --init-from "
+                raise ConfigError(f"--config {settings.config} is not the network of --init-from "
                                  f"{settings.init_from} ({config.name}); omit --config when fine-tuning")
     else:
         config = resolve_config(settings.config)
@@ -329,7 +330,7 @@ def _resolve_device(choice: str, context: DistContext) -> torch.device:
         choice = "cuda" if torch.cuda.is_available() else "cpu"
     if choice == "cuda":
         if not torch.cuda.is_available():
-            raise ValueError("--device cuda: CUDA is not available here")
+            raise ConfigError("--device cuda: CUDA is not available here")
         device = torch.device("cuda", context.local_rank % torch.cuda.device_count())
         torch.cuda.set_device(device)
         return device

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import torch
 
+from dbicp_ros.errors import ModelError
 from dbicp_ros.model import build_model, load_eager_model, load_model, sha256_file
 from dbicp_ros.model.export import metadata_path_for
 from dbicp_ros.training.checkpoint import load_checkpoint
@@ -72,7 +73,7 @@ def load_network(path: str | os.PathLike, eager: bool = True, manifest_path=None
     default, manifest.json beside the model when present)."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"model or checkpoint not found: {path}")
+        raise ModelError(f"model or checkpoint not found: {path}")
     if is_exported_model(path):
         if eager:
             model, metadata = load_eager_model(path, manifest_path)

@@ -1,0 +1,49 @@
+"""Named recipes of `dbicp dataset`: the initial-guess strategy, guesses per pair and ICP
+settings a data set is built with, so a recipe lives in one place rather than in a script.
+
+- DEFAULT (no --preset): the node's constant-velocity prior, K = 2 guesses per pair, the
+  default ICPConfig().
+- "realtime": the recipe of the shipped model models/realtime.pt (its metadata records the
+  same strategy and ICP settings; scripts/build_training_data.sh uses it): the mixture
+  strategy, a guess drawn from the paper strategy with probability 0.3 and from the
+  constant-velocity prior otherwise (default parameters of both), K = 4 guesses per pair,
+  the default ICPConfig() (equal to the icp section of config/covariance_node.yaml, the
+  node's settings). The sources (worlds, sensors, scans, seeds) stay the caller's choice.
+
+Explicit options override a preset's values.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from dbicp_ros.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class BuildPreset:
+    """strategy: initial-guess strategy name (dbicp_ros.dataset.STRATEGIES);
+    strategy_params: its parameters (make_strategy keywords); guesses: K per pair;
+    icp_config: ICPConfig fields to set (empty: ICPConfig() defaults)."""
+
+    name: str
+    strategy: str
+    guesses: int
+    strategy_params: dict = field(default_factory=dict)
+    icp_config: dict = field(default_factory=dict)
+
+
+DEFAULT = BuildPreset(name="default", strategy="constant-velocity", guesses=2)
+PRESETS = {
+    "realtime": BuildPreset(name="realtime", strategy="mixture", guesses=4,
+                            strategy_params={"paper_fraction": 0.3}),
+}
+
+
+def get_preset(name: str | None) -> BuildPreset:
+    """The preset `name` (None: DEFAULT); ConfigError for an unknown name."""
+    if name is None:
+        return DEFAULT
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ConfigError(f"unknown --preset {name!r}; known: {', '.join(PRESETS)}") from None
