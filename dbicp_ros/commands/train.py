@@ -25,11 +25,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
 from dbicp_ros import cli
 from dbicp_ros.commands.exit_codes import EXIT_OK, EXIT_STOPPED
-from dbicp_ros.errors import ConfigError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -116,28 +114,11 @@ def settings_from_args(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from dbicp_ros.training import distributed
-    from dbicp_ros.training.runlog import SUMMARY_NAME
-    from dbicp_ros.training.trainer import STATE_FINISHED, prepare_run, run_spawned, train
+    from dbicp_ros.training.trainer import STATE_FINISHED, launch_training
 
-    settings = settings_from_args(args)
-    launched = distributed.context_from_env()
-    if launched is not None and args.nproc != 1:
-        raise ConfigError("--nproc spawns processes itself; do not combine it with torchrun")
-    if args.nproc < 1:
-        raise ConfigError(f"--nproc must be >= 1, got {args.nproc}")
-    world = launched.world_size if launched is not None else args.nproc
-    prepare_run(settings, world)  # checks data, config and run folder before anything runs
-    if launched is not None:
-        summary = train(settings, launched)
-        if not launched.is_main:
-            return EXIT_OK if summary["state"] == STATE_FINISHED else EXIT_STOPPED
-    elif args.nproc > 1:
-        distributed.spawn(args.nproc, run_spawned, (settings,), args.backend)
-        summary = json.loads((Path(settings.out) / SUMMARY_NAME).read_text())
-    else:
-        summary = train(settings)
-    print(json.dumps(summary, indent=2))
+    summary, is_main = launch_training(settings_from_args(args), args.nproc)
+    if is_main:
+        print(json.dumps(summary, indent=2))
     return EXIT_OK if summary["state"] == STATE_FINISHED else EXIT_STOPPED
 
 

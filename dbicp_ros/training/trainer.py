@@ -651,3 +651,24 @@ class _Run:
 def run_spawned(settings: TrainSettings, context: DistContext, backend: str) -> None:
     """Entry point of a process started by `distributed.spawn` (dbicp train --nproc)."""
     train(settings, context, backend)
+
+
+def launch_training(settings: TrainSettings, nproc: int = 1) -> tuple[dict, bool]:
+    """Train as `dbicp train` does: in this process, in every rank of a torchrun launch
+    (RANK / WORLD_SIZE / LOCAL_RANK set), or in `nproc` processes spawned here
+    (DistributedDataParallel, settings.backend). The data, configuration and run folder
+    are checked (prepare_run) before anything runs. Returns (the run summary, whether this
+    process is the main one, which alone prints it). ConfigError for an inconsistent nproc."""
+    launched = dist_utils.context_from_env()
+    if launched is not None and nproc != 1:
+        raise ConfigError("--nproc spawns processes itself; do not combine it with torchrun")
+    if isinstance(nproc, bool) or int(nproc) != nproc or nproc < 1:
+        raise ConfigError(f"--nproc must be >= 1, got {nproc}")
+    prepare_run(settings, launched.world_size if launched is not None else nproc)
+    if launched is not None:
+        return train(settings, launched), launched.is_main
+    if nproc > 1:
+        dist_utils.spawn(nproc, run_spawned, (settings,), settings.backend)
+        return json.loads((Path(settings.out) / runlog.SUMMARY_NAME).read_text()), True
+    return train(settings), True
+
