@@ -34,7 +34,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "evaluate", help="calibration table of every covariance method over a data set",
         description="Score the Hessian, Censi, best-constant and model covariances of the "
-                    "registrations of an ICP-error data set (NNE, D_M, 95%% and 99%% coverage, "
+                    "registrations of an ICP-error data set (NNE, D_M, 95% and 99% coverage, "
                     "NLL; column names of the replay tool's metrics.json), overall, per "
                     "environment and along trajectories. constant-fit is the best constant "
                     "covariance fitted on the evaluated registrations themselves (per table), "
