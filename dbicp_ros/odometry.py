@@ -35,11 +35,29 @@ Per scan i+1 (the reading) against scan i (the reference), see `LidarOdometry.pr
 Dropped scans: bad input (too few points, non-finite points or stamp, a stamp not after the
 reference's, a preprocessing or registration step that raises ValueError, a covariance that
 is not symmetric positive definite) is dropped with a reason and counted in `drop_counts`;
-`process` returns None and the state is left as it was (only the sampling generator has
-moved on). In particular the reference scan is KEPT: the next good scan registers across
-the gap to the last good one, with the constant-velocity guess scaled to the longer dt, so
-the pose chain never breaks and odometry resumes at the next good scan. (After stamps jump
-back, e.g. a bag replayed in a loop, every scan is older than the reference: `reset()`.)
+`process` returns None and the pose is left as it was (only the sampling generator has
+moved on). Bad input keeps the reference scan: the next good scan registers across the
+hole to the last good one, with the constant-velocity guess scaled to the longer dt.
+
+Recovery rules (thresholds in `OdometryLimits`, each a node parameter under `limits.`):
+
+- Time jump back: a stamp earlier than the reference's by more than
+  `time_jump_back_s` (a bag replayed in a loop, a restarted driver) resets the odometry:
+  new odom origin at this scan, fresh motion model; counted in `resets`. Smaller
+  reorderings and duplicate stamps are dropped as `stamp_not_increasing`.
+- Gap: a pair more than `max_gap_s` apart is registered from the last motion unscaled
+  (the velocity is not extrapolated over the gap), and a motion measured over a gap is not
+  rescaled for the next pair either.
+- Divergence: a registration with fitness below `min_fitness`, inlier RMSE above
+  `max_inlier_rmse`, a base motion faster than `max_speed` or `max_angular_speed`, or
+  that ran to `icp.max_iterations` without converging (`reject_unconverged`) is dropped as
+  `registration_diverged`: it never reaches the pose nor the published messages.
+- Re-anchoring: a failed or diverged registration keeps the reference once (the next scan
+  tries it again, as for bad input); when the pair spanned a gap, or the previous pair
+  failed too, the newest scan becomes the reference instead (counted in `reanchors`).
+  The pose is held over that pair (its motion is not measured: an EKF fusing the pose
+  differentially or the twist sees no jump) and the last measured motion stays the
+  constant-velocity prior, so no failure poisons the scans after it.
 """
 from __future__ import annotations
 
@@ -60,10 +78,71 @@ DROP_NON_FINITE_POINTS = "non_finite_points"
 DROP_TOO_FEW_POINTS = "too_few_points"
 DROP_PREPROCESS_FAILED = "preprocess_failed"
 DROP_REGISTRATION_FAILED = "registration_failed"
+DROP_REGISTRATION_DIVERGED = "registration_diverged"
 DROP_COVARIANCE_INVALID = "covariance_invalid"
 DROP_REASONS = (DROP_INVALID_STAMP, DROP_STAMP_NOT_INCREASING, DROP_NON_FINITE_POINTS,
                 DROP_TOO_FEW_POINTS, DROP_PREPROCESS_FAILED, DROP_REGISTRATION_FAILED,
-                DROP_COVARIANCE_INVALID)
+                DROP_REGISTRATION_DIVERGED, DROP_COVARIANCE_INVALID)
+# Drops after which the recovery rule (module docstring) may re-anchor on the newest scan.
+_REGISTRATION_DROPS = (DROP_REGISTRATION_FAILED, DROP_REGISTRATION_DIVERGED)
+
+
+@dataclass(frozen=True)
+class OdometryLimits:
+    """Thresholds of the recovery rules (module docstring). Units: seconds, metres, radians.
+
+    Attributes:
+        time_jump_back_s: a stamp this much earlier than the reference's resets the
+            odometry [s], > 0 (5 periods of a 10 Hz sensor); smaller steps back are dropped.
+        max_gap_s: pairs farther apart are gaps: no velocity extrapolation [s], > 0
+            (5 periods of a 10 Hz sensor).
+        min_fitness: registrations matching a smaller fraction of the reading diverged [-],
+            in [0, 1).
+        max_inlier_rmse: registrations with a larger point-to-plane inlier RMSE diverged [m], > 0.
+        max_speed: base motions faster than this diverged [m/s], > 0.
+        max_angular_speed: base rotations faster than this diverged [rad/s], > 0.
+        reject_unconverged: registrations that ran to icp.max_iterations without meeting
+            the convergence tolerances diverged.
+    """
+
+    time_jump_back_s: float = 0.5
+    max_gap_s: float = 0.5
+    min_fitness: float = 0.2
+    max_inlier_rmse: float = 0.5
+    max_speed: float = 40.0
+    max_angular_speed: float = 4.0
+    reject_unconverged: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("time_jump_back_s", "max_gap_s", "max_inlier_rmse", "max_speed", "max_angular_speed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0.0 \
+                    or not np.isfinite(value):
+                raise ValueError(f"OdometryLimits.{name} must be a finite number > 0, got {value!r}")
+        if isinstance(self.min_fitness, bool) or not 0.0 <= self.min_fitness < 1.0:
+            raise ValueError(f"OdometryLimits.min_fitness must be in [0, 1), got {self.min_fitness!r}")
+        if not isinstance(self.reject_unconverged, (bool, np.bool_)):
+            raise ValueError(f"OdometryLimits.reject_unconverged must be true or false, "
+                             f"got {self.reject_unconverged!r}")
+
+    def divergence(self, result: RegistrationResult, T_rel_base: np.ndarray, dt: float,
+                   max_iterations: int) -> str | None:
+        """Why the registration `result` (base motion `T_rel_base` over `dt` s) diverged,
+        or None when it passes every limit."""
+        speed = float(np.linalg.norm(T_rel_base[:3, 3])) / dt
+        angular_speed = float(np.linalg.norm(se3.log_so3(T_rel_base[:3, :3]))) / dt
+        if result.fitness < self.min_fitness:
+            return f"fitness {result.fitness:.3f} < min_fitness {self.min_fitness}"
+        if result.inlier_rmse > self.max_inlier_rmse:
+            return f"inlier RMSE {result.inlier_rmse:.3f} m > max_inlier_rmse {self.max_inlier_rmse} m"
+        if speed > self.max_speed:
+            return f"speed {speed:.2f} m/s > max_speed {self.max_speed} m/s"
+        if angular_speed > self.max_angular_speed:
+            return (f"angular speed {angular_speed:.3f} rad/s > max_angular_speed "
+                    f"{self.max_angular_speed} rad/s")
+        if self.reject_unconverged and not result.converged and result.num_iterations >= max_iterations:
+            return f"not converged after icp.max_iterations = {max_iterations} iterations"
+        return None
 
 
 @dataclass(frozen=True)
@@ -112,11 +191,14 @@ class ScanDropped(Exception):
 
 
 def constant_velocity_guess(T_rel_prev: np.ndarray | None, dt_prev: float | None,
-                            dt: float) -> np.ndarray:
+                            dt: float, max_gap_s: float = np.inf) -> np.ndarray:
     """Initial guess for the next relative motion: `exp((dt / dt_prev) log(T_rel_prev))`,
-    identity when there is no previous motion."""
+    identity when there is no previous motion, and `T_rel_prev` unscaled when either pair
+    spans more than `max_gap_s` seconds (no velocity extrapolation over a gap)."""
     if T_rel_prev is None or dt_prev is None:
         return np.eye(4)
+    if dt > max_gap_s or dt_prev > max_gap_s:
+        return np.array(T_rel_prev, dtype=float)
     return se3.exp((dt / dt_prev) * se3.log(T_rel_prev))
 
 
@@ -152,11 +234,18 @@ class LidarOdometry:
         min_points: scans with fewer points (after non-finite check) are dropped.
         mean_correction: replace T_hat by `T_hat exp(estimate.mean)` (module docstring);
             needs an estimator with `predicts_mean` True (ValueError otherwise).
+        limits: thresholds of the recovery rules (OdometryLimits; defaults when None).
+
+    Counters (lifetime, they survive `reset`): `drop_counts` by reason, `resets` (time
+    jumps back), `reanchors` (failed registrations that moved the reference on).
     """
 
     def __init__(self, icp_config: ICPConfig, covariance_estimator,
                  T_base_sensor: np.ndarray | None = None, order: int = 4, min_points: int = 100,
-                 mean_correction: bool = False):
+                 mean_correction: bool = False, limits: OdometryLimits | None = None):
+        limits = OdometryLimits() if limits is None else limits
+        if not isinstance(limits, OdometryLimits):
+            raise ValueError(f"limits must be an OdometryLimits, got {type(limits).__name__}")
         T_base_sensor = np.eye(4) if T_base_sensor is None else np.asarray(T_base_sensor, dtype=float)
         if T_base_sensor.shape != (4, 4) or not np.isfinite(T_base_sensor).all():
             raise ValueError(f"T_base_sensor must be a finite 4x4 matrix, got shape {T_base_sensor.shape}")
@@ -181,10 +270,14 @@ class LidarOdometry:
         self.order = int(order)
         self.min_points = int(min_points)
         self.mean_correction = bool(mean_correction)
+        self.limits = limits
         self._Ad_base_sensor = se3.adjoint(T_base_sensor)
         self.drop_counts: Counter[str] = Counter()
         self.last_drop_reason: str | None = None
         self.last_drop_detail: str | None = None
+        self.resets = 0
+        self.reanchors = 0
+        self.last_reset_detail: str | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -195,6 +288,7 @@ class LidarOdometry:
         self._reference_stamp: float | None = None
         self._T_rel_prev: np.ndarray | None = None
         self._dt_prev: float | None = None
+        self._failed_since_reference = 0
         self.T_odom_base = np.eye(4)
         self.cov_odom_base = np.zeros((6, 6))
 
@@ -226,9 +320,14 @@ class LidarOdometry:
         if self._reference is None:
             self._set_reference(scan, stamp)
             return None
-        T_init = constant_velocity_guess(self._T_rel_prev, self._dt_prev, dt)
-        result = _dropping_value_errors(DROP_REGISTRATION_FAILED, register, scan, self._reference, T_init,
-                                        self.config)
+        T_init = constant_velocity_guess(self._T_rel_prev, self._dt_prev, dt, self.limits.max_gap_s)
+        try:
+            result = _dropping_value_errors(DROP_REGISTRATION_FAILED, register, scan, self._reference,
+                                            T_init, self.config)
+            self._check_divergence(result, dt)
+        except ScanDropped:
+            self._after_failed_registration(scan, stamp, dt)
+            raise
         timer.lap("registration")
         estimate = _dropping_value_errors(DROP_COVARIANCE_INVALID, self.estimate_covariance, result)
         timer.lap("covariance")
@@ -237,13 +336,33 @@ class LidarOdometry:
         self._commit(scan, update)
         return dataclasses.replace(update, timings_ms=timer.finish())
 
+    def _check_divergence(self, result: RegistrationResult, dt: float) -> None:
+        T_rel_base = self.T_base_sensor @ result.T_hat @ se3.inverse(self.T_base_sensor)
+        reason = self.limits.divergence(result, T_rel_base, dt, self.config.max_iterations)
+        if reason is not None:
+            raise ScanDropped(DROP_REGISTRATION_DIVERGED, reason)
+
+    def _after_failed_registration(self, scan: PreparedScan, stamp: float, dt: float) -> None:
+        """The re-anchoring rule (module docstring): keep the reference once, unless the
+        pair spans a gap or the previous registration against it failed too."""
+        self._failed_since_reference += 1
+        if dt > self.limits.max_gap_s or self._failed_since_reference > 1:
+            self._set_reference(scan, stamp)
+            self.reanchors += 1
+
     def _check_input(self, points: np.ndarray, stamp: float) -> float | None:
         if not np.isfinite(stamp):
             raise ScanDropped(DROP_INVALID_STAMP, f"stamp {stamp} is not finite")
         dt = None
         if self._reference_stamp is not None:
             dt = stamp - self._reference_stamp
-            if not dt > 0.0:
+            if dt < -self.limits.time_jump_back_s:
+                self.last_reset_detail = (f"stamp {stamp:.9f} s is {-dt:.3f} s before the reference "
+                                          f"scan's (limits.time_jump_back_s {self.limits.time_jump_back_s} s)")
+                self.reset()
+                self.resets += 1
+                dt = None
+            elif not dt > 0.0:
                 raise ScanDropped(DROP_STAMP_NOT_INCREASING,
                                   f"stamp {stamp:.9f} s is not after the reference scan's "
                                   f"{self._reference_stamp:.9f} s")
@@ -278,6 +397,7 @@ class LidarOdometry:
 
     def _set_reference(self, scan: PreparedScan, stamp: float) -> None:
         self._reference, self._reference_stamp = scan, stamp
+        self._failed_since_reference = 0
 
     def _commit(self, scan: PreparedScan, update: OdometryUpdate) -> None:
         self._set_reference(scan, update.stamp)

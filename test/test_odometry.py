@@ -140,7 +140,7 @@ def test_bad_scans_are_dropped_counted_and_the_reference_kept(drive):
     nan_scan[5] = np.nan
     bad = [
         (scans[1], stamps[0], DROP_STAMP_NOT_INCREASING),
-        (scans[1], stamps[0] - 1.0, DROP_STAMP_NOT_INCREASING),
+        (scans[1], stamps[0] - 0.3, DROP_STAMP_NOT_INCREASING),  # below limits.time_jump_back_s
         (scans[1], float("nan"), DROP_INVALID_STAMP),
         (nan_scan, stamps[1], DROP_NON_FINITE_POINTS),
         (np.zeros((0, 3)), stamps[1], DROP_TOO_FEW_POINTS),
@@ -264,3 +264,118 @@ def test_ensure_spd_rejects_what_cannot_be_published():
                          (nan, "non-finite"), (np.zeros((6, 6)), "zero"), (np.eye(5), "6x6")):
         with pytest.raises(ValueError, match=message):
             ensure_spd(cov)
+
+
+# ----------------------------------------------------------------------------- recovery
+
+def test_a_jump_back_in_time_resets_the_odometry_and_it_carries_on(drive):
+    """A bag replayed in a loop: after the last scan the stamps restart at the first; the
+    odometry starts a new odom frame there instead of dropping every later scan."""
+    stamps, scans, T_true = drive
+    odometry = make_odometry()
+    first_pass = [odometry.process(scans[k], stamps[k]) for k in range(NUM_SCANS)]
+    assert all(u is not None for u in first_pass[1:])
+    assert odometry.process(scans[0], stamps[0]) is None  # jump back: reset, new reference
+    assert odometry.resets == 1 and "before the reference" in odometry.last_reset_detail
+    assert odometry.last_drop_reason is None and odometry.dropped_total == 0
+    np.testing.assert_array_equal(odometry.T_odom_base, np.eye(4))
+    second_pass = [odometry.process(scans[k], stamps[k]) for k in range(1, NUM_SCANS)]
+    assert all(u is not None for u in second_pass), odometry.drop_counts
+    np.testing.assert_allclose(second_pass[-1].T_odom_base, first_pass[-1].T_odom_base, atol=1e-9)
+    np.testing.assert_allclose(second_pass[0].result.T_init, np.eye(4))  # fresh motion model
+    # Small steps back and duplicates are still drops, not resets.
+    assert odometry.process(scans[-1], stamps[-1]) is None
+    assert odometry.process(scans[-2], stamps[-2]) is None
+    assert odometry.drop_counts[DROP_STAMP_NOT_INCREASING] == 2 and odometry.resets == 1
+
+
+def test_a_long_gap_is_not_extrapolated_and_the_scans_after_it_work(drive):
+    """A sensor that stalls 30 s: the pair across the gap starts from the last motion, not
+    from the velocity scaled by 300, and the pairs after it use unscaled motion too."""
+    stamps, scans, T_true = drive
+    odometry = make_odometry()
+    shifted = stamps.copy()
+    shifted[4:] += 30.0
+    updates = [odometry.process(scans[k], shifted[k]) for k in range(NUM_SCANS)]
+    assert all(u is not None for u in updates[1:]), odometry.drop_counts
+    across = updates[4]
+    np.testing.assert_allclose(across.result.T_init, updates[3].T_rel_sensor, atol=1e-12)
+    after = updates[5]  # the previous pair spanned the gap: its motion is not rescaled
+    np.testing.assert_allclose(after.result.T_init, across.T_rel_sensor, atol=1e-12)
+    error = se3.inverse(T_true[-1]) @ updates[-1].T_odom_base
+    assert np.linalg.norm(error[:3, 3]) < pose_tolerance(5.0)
+    assert odometry.dropped_total == 0 and odometry.reanchors == 0
+
+
+def test_a_failed_pair_after_a_gap_reanchors_on_the_newest_scan(drive):
+    """When the pair across a gap cannot be registered (the robot moved too far), the newest
+    scan becomes the reference: the next pair registers again, the pose is held."""
+    stamps, scans, _ = drive
+    odometry = make_odometry()
+    for k in range(3):
+        odometry.process(scans[k], stamps[k])
+    pose_before = odometry.T_odom_base.copy()
+    far = scans[3] + np.array([0.0, 0.0, 60.0])  # nothing overlaps: registration fails
+    assert odometry.process(far, stamps[3] + 30.0) is None
+    assert odometry.last_drop_reason == DROP_REGISTRATION_FAILED and odometry.reanchors == 1
+    np.testing.assert_array_equal(odometry.T_odom_base, pose_before)
+    shifted = far.copy()
+    update = odometry.process(shifted, stamps[3] + 30.1)  # the same place again: identity
+    assert update is not None, odometry.last_drop_detail
+    assert np.linalg.norm(update.T_rel_sensor[:3, 3]) < 0.05
+
+
+def test_two_failures_in_a_row_reanchor_and_the_next_pair_works(drive):
+    stamps, scans, _ = drive
+    odometry = make_odometry()
+    for k in range(3):
+        odometry.process(scans[k], stamps[k])
+    garbage = [scans[3] + np.array([0.0, 0.0, 60.0]), scans[4] + np.array([0.0, 0.0, 60.0])]
+    assert odometry.process(garbage[0], stamps[3]) is None and odometry.reanchors == 0  # kept once
+    assert odometry.process(garbage[1], stamps[4]) is None and odometry.reanchors == 1  # moved on
+    # The reference is now the second garbage scan; the scan after it fails once against it,
+    # (kept once), and the one after that registers against the good scan 5.
+    assert odometry.process(scans[5], stamps[5]) is None
+    assert odometry.process(scans[6], stamps[6]) is None and odometry.reanchors == 2
+    assert odometry.process(scans[7], stamps[7]) is not None, odometry.last_drop_detail
+    assert odometry.drop_counts[DROP_REGISTRATION_FAILED] == 4
+
+
+def test_a_diverged_registration_is_dropped_and_counted(drive):
+    from dbicp_ros.odometry import DROP_REGISTRATION_DIVERGED, OdometryLimits
+
+    stamps, scans, _ = drive
+    # The drive moves at 3-6 m/s: a 1 m/s speed limit makes every registration diverged.
+    odometry = make_odometry(limits=OdometryLimits(max_speed=1.0))
+    odometry.process(scans[0], stamps[0])
+    assert odometry.process(scans[1], stamps[1]) is None
+    assert odometry.last_drop_reason == DROP_REGISTRATION_DIVERGED
+    assert "max_speed" in odometry.last_drop_detail
+    np.testing.assert_array_equal(odometry.T_odom_base, np.eye(4))
+    for limits, word in ((OdometryLimits(min_fitness=0.999), "fitness"),
+                         (OdometryLimits(max_inlier_rmse=1e-4), "RMSE"),
+                         (OdometryLimits(max_angular_speed=1e-4), "angular")):
+        odometry = make_odometry(limits=limits)
+        odometry.process(scans[0], stamps[0])
+        assert odometry.process(scans[1], stamps[1]) is None
+        assert odometry.last_drop_reason == DROP_REGISTRATION_DIVERGED and word in odometry.last_drop_detail
+    unconverged = LidarOdometry(ICPConfig(max_iterations=1), make_covariance_estimator("hessian"),
+                                T_BASE_SENSOR)
+    unconverged.process(scans[0], stamps[0])
+    assert unconverged.process(scans[1], stamps[1]) is None
+    assert "not converged" in unconverged.last_drop_detail
+    lenient = LidarOdometry(ICPConfig(max_iterations=1), make_covariance_estimator("hessian"),
+                            T_BASE_SENSOR, limits=OdometryLimits(reject_unconverged=False))
+    lenient.process(scans[0], stamps[0])
+    assert lenient.process(scans[1], stamps[1]) is not None
+
+
+def test_limits_validate_their_values():
+    from dbicp_ros.odometry import OdometryLimits
+
+    for bad in ({"max_gap_s": 0.0}, {"time_jump_back_s": -1.0}, {"max_speed": float("inf")},
+                {"min_fitness": 1.0}, {"reject_unconverged": 1}, {"max_inlier_rmse": True}):
+        with pytest.raises(ValueError, match="OdometryLimits"):
+            OdometryLimits(**bad)
+    with pytest.raises(ValueError, match="limits"):
+        LidarOdometry(ICPConfig(), make_covariance_estimator("hessian"), limits={"max_gap_s": 1.0})
