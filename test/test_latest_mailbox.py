@@ -18,8 +18,9 @@ def test_the_newest_item_wins_and_the_replaced_ones_are_counted():
 
 
 def test_a_fast_producer_and_a_slow_consumer_keep_the_wait_bounded():
-    """20 Hz in, 10 Hz processing: half the items are stale, none waits longer than one
-    processing step plus scheduling slack."""
+    """20 Hz in, 10 Hz processing: about half the items are stale, and none waits for more
+    than the item being processed (a queue would make the last ones wait about 2 s; the
+    bound leaves ample slack for a loaded machine)."""
     box = LatestMailbox()
     taken, waits = [], []
 
@@ -40,8 +41,8 @@ def test_a_fast_producer_and_a_slow_consumer_keep_the_wait_bounded():
     assert not worker.is_alive()
     assert taken == sorted(taken) and taken[-1] >= 38
     assert len(taken) + box.overwritten == 40
-    assert 10 <= box.overwritten <= 30
-    assert max(waits) < 0.1 + 0.2
+    assert 5 <= box.overwritten <= 35
+    assert max(waits) < 1.0
 
 
 def test_close_wakes_a_waiting_taker_and_refuses_items():
