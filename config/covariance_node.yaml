@@ -65,3 +65,15 @@ covariance_node:
       min_correspondences: 50     # fewer make the registration fail (scan dropped)
       sensor_noise_std: 0.02      # [m] point noise of the censi covariance
       seed: 0
+
+    # Recovery rules (dbicp_ros.odometry.OdometryLimits, docs/node.md "Recovery"): time
+    # jumps back reset the odometry, gaps are not extrapolated, diverged registrations are
+    # dropped and the reference re-anchored.
+    limits:
+      time_jump_back_s: 0.5       # [s] a larger step back in the stamps resets the odometry
+      max_gap_s: 0.5              # [s] pairs farther apart are gaps
+      min_fitness: 0.2            # registrations matching less of the reading diverged
+      max_inlier_rmse: 0.5        # [m]
+      max_speed: 40.0             # [m/s]
+      max_angular_speed: 4.0      # [rad/s]
+      reject_unconverged: true    # ran to icp.max_iterations without converging: diverged

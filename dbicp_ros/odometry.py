@@ -65,10 +65,13 @@ import dataclasses
 import time
 from collections import Counter
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
 from dbicp_ros import se3
+from dbicp_ros.errors import ConfigError
+from dbicp_ros.parameters import check_fields, parameter
 from dbicp_ros.covariance.estimators import CovarianceEstimate, ensure_spd
 from dbicp_ros.registration import ICPConfig, PreparedScan, RegistrationResult, prepare_scan, register
 
@@ -89,41 +92,41 @@ _REGISTRATION_DROPS = (DROP_REGISTRATION_FAILED, DROP_REGISTRATION_DIVERGED)
 
 @dataclass(frozen=True)
 class OdometryLimits:
-    """Thresholds of the recovery rules (module docstring). Units: seconds, metres, radians.
+    """Thresholds of the recovery rules (module docstring), the `limits` section of the
+    configuration (ROS parameters `limits.<field>`; unit, meaning and bounds are each field's
+    metadata, dbicp_ros.parameters). Invalid values raise ConfigError naming the parameter."""
 
-    Attributes:
-        time_jump_back_s: a stamp this much earlier than the reference's resets the
-            odometry [s], > 0 (5 periods of a 10 Hz sensor); smaller steps back are dropped.
-        max_gap_s: pairs farther apart are gaps: no velocity extrapolation [s], > 0
-            (5 periods of a 10 Hz sensor).
-        min_fitness: registrations matching a smaller fraction of the reading diverged [-],
-            in [0, 1).
-        max_inlier_rmse: registrations with a larger point-to-plane inlier RMSE diverged [m], > 0.
-        max_speed: base motions faster than this diverged [m/s], > 0.
-        max_angular_speed: base rotations faster than this diverged [rad/s], > 0.
-        reject_unconverged: registrations that ran to icp.max_iterations without meeting
-            the convergence tolerances diverged.
-    """
+    PARAMETER_PREFIX: ClassVar[str] = "limits."
 
-    time_jump_back_s: float = 0.5
-    max_gap_s: float = 0.5
-    min_fitness: float = 0.2
-    max_inlier_rmse: float = 0.5
-    max_speed: float = 40.0
-    max_angular_speed: float = 4.0
-    reject_unconverged: bool = True
+    time_jump_back_s: float = parameter(
+        0.5, "s", "A stamp this much earlier than the reference scan's (a looping bag, a "
+        "restarted driver) resets the odometry: new odom origin, fresh motion model; smaller "
+        "steps back and duplicates are dropped (stamp_not_increasing).",
+        minimum=0.0, minimum_exclusive=True)
+    max_gap_s: float = parameter(
+        0.5, "s", "Pairs of scans farther apart are gaps: registered from the last motion "
+        "unscaled (no velocity extrapolation), re-anchored on the newer scan when that fails.",
+        minimum=0.0, minimum_exclusive=True)
+    min_fitness: float = parameter(
+        0.2, "", "Registrations that match a smaller fraction of the reading diverged "
+        "(registration_diverged); 0 disables the check.", minimum=0.0)
+    max_inlier_rmse: float = parameter(
+        0.5, "m", "Registrations with a larger point-to-plane inlier RMSE diverged.",
+        minimum=0.0, minimum_exclusive=True, allow_inf=True)
+    max_speed: float = parameter(
+        40.0, "m/s", "Registrations whose base motion is faster diverged.",
+        minimum=0.0, minimum_exclusive=True, allow_inf=True)
+    max_angular_speed: float = parameter(
+        4.0, "rad/s", "Registrations whose base rotation is faster diverged.",
+        minimum=0.0, minimum_exclusive=True, allow_inf=True)
+    reject_unconverged: bool = parameter(
+        True, "", "Registrations that ran to icp.max_iterations without meeting the "
+        "convergence tolerances diverged.")
 
     def __post_init__(self) -> None:
-        for name in ("time_jump_back_s", "max_gap_s", "max_inlier_rmse", "max_speed", "max_angular_speed"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0.0 \
-                    or not np.isfinite(value):
-                raise ValueError(f"OdometryLimits.{name} must be a finite number > 0, got {value!r}")
-        if isinstance(self.min_fitness, bool) or not 0.0 <= self.min_fitness < 1.0:
-            raise ValueError(f"OdometryLimits.min_fitness must be in [0, 1), got {self.min_fitness!r}")
-        if not isinstance(self.reject_unconverged, (bool, np.bool_)):
-            raise ValueError(f"OdometryLimits.reject_unconverged must be true or false, "
-                             f"got {self.reject_unconverged!r}")
+        check_fields(self)
+        if self.min_fitness >= 1.0:
+            raise ConfigError(f"parameter limits.min_fitness must be < 1, got {self.min_fitness}")
 
     def divergence(self, result: RegistrationResult, T_rel_base: np.ndarray, dt: float,
                    max_iterations: int) -> str | None:
@@ -245,7 +248,7 @@ class LidarOdometry:
                  mean_correction: bool = False, limits: OdometryLimits | None = None):
         limits = OdometryLimits() if limits is None else limits
         if not isinstance(limits, OdometryLimits):
-            raise ValueError(f"limits must be an OdometryLimits, got {type(limits).__name__}")
+            raise ConfigError(f"limits must be an OdometryLimits, got {type(limits).__name__}")
         T_base_sensor = np.eye(4) if T_base_sensor is None else np.asarray(T_base_sensor, dtype=float)
         if T_base_sensor.shape != (4, 4) or not np.isfinite(T_base_sensor).all():
             raise ValueError(f"T_base_sensor must be a finite 4x4 matrix, got shape {T_base_sensor.shape}")

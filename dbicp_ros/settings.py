@@ -15,6 +15,8 @@ Sections (`NodeSettings` fields) and their parameter names:
 - `covariance` (CovarianceSettings): covariance_source, constant_covariance_std, model_path,
   mc_samples, model_threads, model_mean_correction.
 - `icp` (dbicp_ros.registration.ICPConfig): icp.<every ICPConfig field>.
+- `limits` (dbicp_ros.odometry.OdometryLimits): limits.<every field>: the recovery rules
+  (time jumps, gaps, diverged registrations).
 
 Entry points:
 
@@ -50,6 +52,7 @@ from dbicp_ros.covariance.estimators import SOURCE_CHOICES
 from dbicp_ros.errors import ConfigError
 from dbicp_ros.parameters import (ParameterInfo, check_fields, info_of, kind_of, parameter,
                                   parameter_name, ros_value)
+from dbicp_ros.odometry import OdometryLimits
 from dbicp_ros.registration.config import ICPConfig
 
 NODE_NAME = "covariance_node"
@@ -173,6 +176,7 @@ SECTIONS: tuple[tuple[str, type], ...] = (
     ("odometry", OdometrySettings),
     ("covariance", CovarianceSettings),
     ("icp", ICPConfig),
+    ("limits", OdometryLimits),
 )
 
 
@@ -189,6 +193,7 @@ class NodeSettings:
     odometry: OdometrySettings = dataclasses.field(default_factory=OdometrySettings)
     covariance: CovarianceSettings = dataclasses.field(default_factory=CovarianceSettings)
     icp: ICPConfig = dataclasses.field(default_factory=ICPConfig)
+    limits: OdometryLimits = dataclasses.field(default_factory=OdometryLimits)
 
     @property
     def icp_config(self) -> ICPConfig:

@@ -372,9 +372,12 @@ def test_a_diverged_registration_is_dropped_and_counted(drive):
 def test_limits_validate_their_values():
     from dbicp_ros.odometry import OdometryLimits
 
-    for bad in ({"max_gap_s": 0.0}, {"time_jump_back_s": -1.0}, {"max_speed": float("inf")},
-                {"min_fitness": 1.0}, {"reject_unconverged": 1}, {"max_inlier_rmse": True}):
-        with pytest.raises(ValueError, match="OdometryLimits"):
-            OdometryLimits(**bad)
+    from dbicp_ros.errors import ConfigError
+
+    for name, bad in (("max_gap_s", 0.0), ("time_jump_back_s", -1.0), ("max_speed", float("nan")),
+                      ("min_fitness", 1.0), ("reject_unconverged", 1), ("max_inlier_rmse", True)):
+        with pytest.raises(ConfigError, match=f"limits.{name}"):
+            OdometryLimits(**{name: bad})
+    assert OdometryLimits(max_speed=float("inf")).max_speed == float("inf")  # no limit
     with pytest.raises(ValueError, match="limits"):
         LidarOdometry(ICPConfig(), make_covariance_estimator("hessian"), limits={"max_gap_s": 1.0})
