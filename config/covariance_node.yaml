@@ -50,6 +50,10 @@ covariance_node:
     model_threads: 1
     model_mean_correction: false
 
+    # What the node reports: the INFO status line [s] and the input window of /diagnostics [s].
+    status_period_s: 10.0
+    input_window_s: 10.0
+
     # The ICP chain (dbicp_ros.registration.ICPConfig): range crop [m], random sampling,
     # normals from the nearest neighbours of the full cropped cloud, point-to-plane ICP.
     icp:

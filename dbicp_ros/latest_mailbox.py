@@ -52,6 +52,11 @@ class LatestMailbox(Generic[Item]):
             self._item = self._put_time = None
             return item, waited
 
+    @property
+    def closed(self) -> bool:
+        """True once close() was called."""
+        return self._closed
+
     def close(self) -> None:
         """Refuse further items and wake the taker; an item still in the slot is discarded."""
         with self._condition:

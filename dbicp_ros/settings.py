@@ -14,6 +14,7 @@ Sections (`NodeSettings` fields) and their parameter names:
 - `odometry` (OdometrySettings): min_points, compounding_order.
 - `covariance` (CovarianceSettings): covariance_source, constant_covariance_std, model_path,
   mc_samples, model_threads, model_mean_correction.
+- `monitoring` (MonitoringSettings): status_period_s, input_window_s.
 - `icp` (dbicp_ros.registration.ICPConfig): icp.<every ICPConfig field>.
 - `limits` (dbicp_ros.odometry.OdometryLimits): limits.<every field>: the recovery rules
   (time jumps, gaps, diverged registrations).
@@ -169,12 +170,31 @@ class CovarianceSettings:
         check_fields(self)
 
 
+@dataclass(frozen=True)
+class MonitoringSettings:
+    """What the node reports about its input and its health, besides each scan's status."""
+
+    PARAMETER_PREFIX: ClassVar[str] = ""
+
+    status_period_s: float = parameter(
+        10.0, "s", "Period of the INFO status line in the log (input rate, published and "
+        "dropped scans, latency, covariance source).", minimum=0.0, minimum_exclusive=True)
+    input_window_s: float = parameter(
+        10.0, "s", "Sliding window of the input rate and of the scans missing upstream on "
+        "/diagnostics; the status is WARN while scans went missing in it.",
+        minimum=0.0, minimum_exclusive=True)
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+
 # (field of NodeSettings, section class), in the order of config/covariance_node.yaml.
 SECTIONS: tuple[tuple[str, type], ...] = (
     ("topics", TopicSettings),
     ("frames", FrameSettings),
     ("odometry", OdometrySettings),
     ("covariance", CovarianceSettings),
+    ("monitoring", MonitoringSettings),
     ("icp", ICPConfig),
     ("limits", OdometryLimits),
 )
@@ -192,6 +212,7 @@ class NodeSettings:
     frames: FrameSettings = dataclasses.field(default_factory=FrameSettings)
     odometry: OdometrySettings = dataclasses.field(default_factory=OdometrySettings)
     covariance: CovarianceSettings = dataclasses.field(default_factory=CovarianceSettings)
+    monitoring: MonitoringSettings = dataclasses.field(default_factory=MonitoringSettings)
     icp: ICPConfig = dataclasses.field(default_factory=ICPConfig)
     limits: OdometryLimits = dataclasses.field(default_factory=OdometryLimits)
 
@@ -276,6 +297,20 @@ def parameter_specs() -> tuple[ParameterSpec, ...]:
 def parameter_names() -> frozenset[str]:
     """The dotted names of every known parameter."""
     return frozenset(spec.name for spec in parameter_specs())
+
+
+def unknown_parameter_warnings(names) -> list[str]:
+    """One message per name in `names` that is not a parameter, naming the closest known
+    one (a typo such as `mc_sample` for `mc_samples`)."""
+    import difflib
+
+    known = sorted(parameter_names())
+    messages = []
+    for name in sorted(set(names) - set(known)):
+        close = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
+        hint = f"; did you mean {close[0]}?" if close else ""
+        messages.append(f"unknown parameter {name} is ignored{hint}")
+    return messages
 
 
 def default_parameters() -> dict[str, Any]:

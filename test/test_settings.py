@@ -44,7 +44,7 @@ def test_parameter_names_and_defaults_stay_as_the_node_always_had_them():
     assert defaults["constant_covariance_std"] == [0.02, 0.02, 0.02, 0.002, 0.002, 0.002]
     assert (defaults["covariance_source"], defaults["model_path"], defaults["mc_samples"]) == ("auto", "realtime.pt", 20)
     assert defaults["icp.normal_max_radius"] == np.inf and defaults["icp.num_samples"] == 2048
-    assert set(defaults) == parameter_names() and len(defaults) == 30 + 7  # + the limits section
+    assert set(defaults) == parameter_names() and len(defaults) == 30 + 7 + 2  # + the limits and monitoring sections
 
 
 def test_config_file_holds_exactly_the_declared_parameters_with_their_defaults():
@@ -159,3 +159,13 @@ def test_load_settings_names_the_file_and_the_problem(tmp_path):
     not_a_mapping.write_text(yaml.safe_dump({"covariance_node": 3}))
     with pytest.raises(ConfigError, match="ros__parameters mapping"):
         load_settings(not_a_mapping)
+
+
+def test_unknown_parameters_are_named_with_the_closest_known_one():
+    from dbicp_ros.settings import unknown_parameter_warnings
+
+    messages = unknown_parameter_warnings(["mc_sample", "icp.num_sample", "zzz_qqq", "mc_samples"])
+    assert messages == ["unknown parameter icp.num_sample is ignored; did you mean icp.num_samples?",
+                        "unknown parameter mc_sample is ignored; did you mean mc_samples?",
+                        "unknown parameter zzz_qqq is ignored"]
+    assert unknown_parameter_warnings(default_parameters()) == []

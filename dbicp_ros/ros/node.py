@@ -17,16 +17,25 @@ icp.* parameters, and runs `mc_samples` MC-dropout passes per scan
 (dbicp_ros/covariance/learned.py).
 Every parameter is declared from the metadata of dbicp_ros.settings (description, unit and
 bounds; read-only), validated there, and listed in docs/node.md; config/covariance_node.yaml
-holds the defaults in the standard `covariance_node: {ros__parameters: {...}}` form.
+holds the defaults in the standard `covariance_node: {ros__parameters: {...}}` form. Names
+given in a parameter file or on the command line that are not parameters are warned about,
+with the closest known name.
+
+Threads: the subscription callback only hands each message to a one-slot mailbox
+(dbicp_ros.latest_mailbox) and records its stamp (dbicp_ros.stamp_monitor); a processing
+thread takes the newest message, so when scans arrive faster than they are processed the
+newest wins, the replaced ones are counted as `stale` drops, and the latency stays bounded
+by one scan's processing. The executor thread also runs the periodic INFO status line.
 """
 from __future__ import annotations
 
 import faulthandler
 import os
 import sys
+import threading
 import time
 import traceback
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,16 +51,26 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import PointCloud2
 
 from dbicp_ros.covariance.estimators import make_covariance_estimator, resolve_covariance_source
+from dbicp_ros.latest_mailbox import LatestMailbox
 from dbicp_ros.odometry import DROP_REASONS, LidarOdometry, OdometryUpdate
 from dbicp_ros.pointcloud2 import read_xyz
 from dbicp_ros.ros.conversions import (make_header, make_odometry_msg, make_pose_with_covariance_stamped,
                                        stamp_to_seconds)
-from dbicp_ros.settings import NODE_NAME, NodeSettings, ParameterSpec, parameter_specs, settings_from_parameters
+from dbicp_ros.settings import (NODE_NAME, NodeSettings, ParameterSpec, parameter_specs, settings_from_parameters,
+                                unknown_parameter_warnings)
+from dbicp_ros.stamp_monitor import StampMonitor
 
 DROP_DECODE_FAILED = "decode_failed"
+DROP_STALE = "stale"  # replaced in the mailbox by a newer scan before it was processed
 DROP_INTERNAL_ERROR = "internal_error"
-NODE_DROP_REASONS = (DROP_DECODE_FAILED, *DROP_REASONS, DROP_INTERNAL_ERROR)
+NODE_DROP_REASONS = (DROP_DECODE_FAILED, DROP_STALE, *DROP_REASONS, DROP_INTERNAL_ERROR)
 DROP_WARNING_PERIOD_S = 1.0  # a drop reason is logged at most once in this period
+LATENCY_HISTORY = 500  # scans whose latency the status line and the summary summarise
+WORKER_POLL_S = 0.2    # the processing thread checks for shutdown this often
+SUMMARY_LOGGER = "dbicp_ros"  # a logger of the process, not of the node (no /rosout at shutdown)
+# Parameter overrides that rclpy itself handles (declared by Node, or QoS overrides).
+ROS_OWN_PARAMETERS = ("use_sim_time", "start_type_description_service")
+ROS_OWN_PARAMETER_PREFIXES = ("qos_overrides.",)
 RELIABILITY = {"best_effort": ReliabilityPolicy.BEST_EFFORT, "reliable": ReliabilityPolicy.RELIABLE}
 
 
@@ -92,18 +111,25 @@ class CovarianceNode(Node):
         super().__init__(NODE_NAME, **node_kwargs)
         for spec in parameter_specs():
             self.declare_parameter(spec.name, spec.default, _descriptor(spec))
+        for message in unknown_parameter_warnings(self._unknown_override_names()):
+            self.get_logger().warning(message)
         self.settings = settings_from_parameters(
             {spec.name: self.get_parameter(spec.name).value for spec in parameter_specs()})
         s = self.settings
         self.covariance = resolve_node_estimator(s)
         self.odometry = LidarOdometry(s.icp_config, self.covariance.estimator, s.T_base_sensor,
                                       order=s.odometry.compounding_order, min_points=s.odometry.min_points,
-                                      mean_correction=s.model_mean_correction)
+                                      mean_correction=s.model_mean_correction, limits=s.limits)
         self._covariance_values = self._covariance_diagnostics()
         self.node_drop_counts: Counter[str] = Counter()
         self._last_drop_warning: dict[str, float] = {}
-        self.scans_received = 0
+        self.scans_processed = 0
         self.updates_published = 0
+        self._resets_seen = 0
+        self._latencies_ms: deque[float] = deque(maxlen=LATENCY_HISTORY)
+        self._status_since = (time.monotonic(), 0, 0)  # (time, scans received, published) at the last status line
+        self.mailbox: LatestMailbox = LatestMailbox()
+        self.input_monitor = StampMonitor(rate_window_s=s.monitoring.input_window_s)
         topics, frames = s.topics, s.frames
         points_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=topics.points_depth,
                                 reliability=RELIABILITY[topics.points_reliability],
@@ -113,6 +139,9 @@ class CovarianceNode(Node):
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, topics.diagnostics_topic, 10)
         self.points_subscription = self.create_subscription(PointCloud2, topics.points_topic, self.on_points,
                                                             points_qos)
+        self.status_timer = self.create_timer(s.monitoring.status_period_s, self.log_status)
+        self._worker = threading.Thread(target=self._process_loop, name="dbicp_processing", daemon=True)
+        self._worker.start()
         self.get_logger().info(f"covariance source {self.covariance.source} ({self.covariance.reason})")
         learned = self.covariance.estimator.learned
         if learned is not None:
@@ -126,9 +155,41 @@ class CovarianceNode(Node):
             f"{topics.points_depth}), covariance {self.covariance.source}, publishing "
             f"{self.odom_publisher.topic_name} in {frames.odom_frame} -> {frames.base_frame}")
 
+    @property
+    def scans_received(self) -> int:
+        """PointCloud2 messages received since start."""
+        return self.mailbox.received
+
     def on_points(self, msg: PointCloud2) -> None:
-        """One scan: decode, register, publish odometry and diagnostics. Never raises."""
-        self.scans_received += 1
+        """The subscription callback: record the stamp, hand the message to the processing
+        thread (replacing one it has not taken yet). Never raises."""
+        self.input_monitor.observe(stamp_to_seconds(msg.header.stamp), time.monotonic())
+        self.mailbox.put(msg)
+
+    def close(self) -> None:
+        """Stop the processing thread (the scan it is processing is finished first)."""
+        self.mailbox.close()
+        self._worker.join(timeout=30.0)
+
+    def _process_loop(self) -> None:
+        """The processing thread: the newest message, one at a time, until close()."""
+        while True:
+            taken = self.mailbox.take(timeout=WORKER_POLL_S)
+            if taken is None:
+                if self.mailbox.closed:
+                    return
+                continue
+            msg, waited_s = taken
+            try:
+                self.process_scan(msg, waited_s)
+            except Exception:  # publishing after the context was shut down: the node is stopping
+                if rclpy.ok(context=self.context):
+                    raise
+                return
+
+    def process_scan(self, msg: PointCloud2, waited_s: float = 0.0) -> None:
+        """One scan: decode, register, publish odometry and diagnostics. Never raises for
+        a scan: an unexpected error is logged with its traceback and counted."""
         start = time.perf_counter()
         try:
             latency_ms, update, drop_reason = self._process(msg)
@@ -137,8 +198,27 @@ class CovarianceNode(Node):
             self.get_logger().error(f"scan dropped ({DROP_INTERNAL_ERROR}): {error!r}\n"
                                     f"{traceback.format_exc()}")
             latency_ms, update, drop_reason = {}, None, DROP_INTERNAL_ERROR
-        latency_ms["total"] = 1e3 * (time.perf_counter() - start)
+        self.scans_processed += 1
+        latency_ms["queue"] = 1e3 * waited_s
+        latency_ms["total"] = 1e3 * (time.perf_counter() - start) + latency_ms["queue"]
+        self._latencies_ms.append(latency_ms["total"])
+        self._report_recovery()
         self.diagnostics_publisher.publish(self._diagnostics(msg, update, drop_reason, latency_ms))
+
+    def _report_recovery(self) -> None:
+        """Warn once for each reset of the odometry (a jump back in the stamps)."""
+        if self.odometry.resets > self._resets_seen:
+            self._resets_seen = self.odometry.resets
+            self.get_logger().warning(f"time jump back: {self.odometry.last_reset_detail}; odometry reset "
+                                      f"(new {self.settings.frames.odom_frame} origin, reset "
+                                      f"{self.odometry.resets})")
+
+    def _unknown_override_names(self) -> list[str]:
+        """Names set by the parameter files and -p arguments of this node that it does not
+        declare (rclpy keeps them in the node's parameter overrides and ignores them)."""
+        overrides = getattr(self, "_parameter_overrides", {}) or {}
+        return [name for name in overrides
+                if name not in ROS_OWN_PARAMETERS and not name.startswith(ROS_OWN_PARAMETER_PREFIXES)]
 
     def _process(self, msg: PointCloud2) -> tuple[dict[str, float], OdometryUpdate | None, str | None]:
         """(latency per stage in ms, the update or None, the drop reason or None)."""
@@ -182,7 +262,40 @@ class CovarianceNode(Node):
     def drop_counts(self) -> dict[str, int]:
         """Dropped scans by reason since start (every reason listed, zeros included)."""
         counts = self.node_drop_counts + self.odometry.drop_counts
+        counts[DROP_STALE] = self.mailbox.overwritten
         return {reason: int(counts.get(reason, 0)) for reason in NODE_DROP_REASONS}
+
+    def status_line(self) -> str:
+        """The periodic INFO line: input rate, published and dropped scans since the last
+        line, latency, recovery counters and the covariance source."""
+        now = time.monotonic()
+        since, received_then, published_then = self._status_since
+        self._status_since = (now, self.scans_received, self.updates_published)
+        latencies = np.array(self._latencies_ms) if self._latencies_ms else np.zeros(1)
+        drops = {reason: count for reason, count in self.drop_counts().items() if count}
+        return (f"{self.scans_received - received_then} scans in {now - since:.1f} s "
+                f"({self.input_monitor.input_rate_hz(now):.1f} Hz in), "
+                f"{self.updates_published - published_then} odometry published; since start: "
+                f"{self.updates_published} published, {_dropped_text(drops)}, "
+                f"{self.input_monitor.missing_total} missing upstream, {self.odometry.resets} resets, "
+                f"{self.odometry.reanchors} re-anchors; latency median {np.median(latencies):.1f} ms, "
+                f"max {latencies.max():.1f} ms (last {len(self._latencies_ms)} scans); covariance "
+                f"{self.covariance.source}")
+
+    def log_status(self) -> None:
+        self.get_logger().info(self.status_line())
+
+    def log_summary(self) -> None:
+        """The shutdown summary: everything the node did since start (logged on the process
+        logger, not the node's: by now the context may be shut down, and /rosout with it)."""
+        latencies = np.array(self._latencies_ms) if self._latencies_ms else np.zeros(1)
+        drops = {reason: count for reason, count in self.drop_counts().items() if count}
+        rclpy.logging.get_logger(SUMMARY_LOGGER).info(
+            f"shutting down: {self.scans_received} scans received, {self.scans_processed} processed, "
+            f"{self.updates_published} odometry published, {_dropped_text(drops)}, "
+            f"{self.input_monitor.missing_total} missing upstream, {self.odometry.resets} resets, "
+            f"{self.odometry.reanchors} re-anchors, latency median {np.median(latencies):.1f} ms "
+            f"(last {len(self._latencies_ms)} scans), covariance {self.covariance.source}")
 
     def _covariance_diagnostics(self) -> dict[str, Any]:
         """The diagnostics values of the covariance source that do not change per scan."""
@@ -203,13 +316,23 @@ class CovarianceNode(Node):
     def _diagnostics(self, msg: PointCloud2, update: OdometryUpdate | None, drop_reason: str | None,
                      latency_ms: dict[str, float]) -> DiagnosticArray:
         drops = self.drop_counts()
+        now = time.monotonic()
+        period = self.input_monitor.period_s
+        missing_recent = self.input_monitor.missing_recent(now)
         values = {
             **self._covariance_values,
             "scans_received": self.scans_received,
+            "scans_processed": self.scans_processed,
             "odometry_published": self.updates_published,
             "last_drop_reason": drop_reason or "",
             "dropped_scans_total": sum(drops.values()),
             **{f"dropped_scans.{reason}": count for reason, count in drops.items()},
+            "resets": self.odometry.resets,
+            "reanchors": self.odometry.reanchors,
+            "input_rate_hz": f"{self.input_monitor.input_rate_hz(now):.3f}",
+            "sensor_period_s": f"{period:.6f}" if period is not None else "",
+            "scans_missing_upstream_total": self.input_monitor.missing_total,
+            "scans_missing_upstream_recent": missing_recent,
             **{f"latency_ms.{stage}": f"{ms:.3f}" for stage, ms in latency_ms.items()},
         }
         if update is not None:
@@ -231,6 +354,10 @@ class CovarianceNode(Node):
         if drop_reason is not None:
             status.level = DiagnosticStatus.WARN
             status.message = f"scan dropped: {drop_reason}"
+        elif missing_recent:
+            status.level = DiagnosticStatus.WARN
+            status.message = (f"{missing_recent} scans missing upstream in the last "
+                              f"{self.input_monitor.rate_window_s:g} s (see docs/troubleshooting.md)")
         else:
             status.level = DiagnosticStatus.OK
             status.message = "odometry published" if update is not None else "first scan stored as reference"
@@ -239,6 +366,12 @@ class CovarianceNode(Node):
         array.header = make_header(stamp_to_seconds(msg.header.stamp), self.settings.frames.base_frame)
         array.status = [status]
         return array
+
+
+def _dropped_text(drops: dict[str, int]) -> str:
+    """"3 dropped (decode_failed 1, stale 2)" or "0 dropped"."""
+    detail = ", ".join(f"{reason} {count}" for reason, count in drops.items())
+    return f"{sum(drops.values())} dropped" + (f" ({detail})" if detail else "")
 
 
 def _learned_diagnostics(update: OdometryUpdate) -> dict[str, str]:
@@ -293,6 +426,9 @@ def main(args: list[str] | None = None) -> int:
         if rclpy.ok():
             raise
     finally:
+        if node is not None:
+            node.close()
+            node.log_summary()
         executor.shutdown()
         if node is not None:
             node.destroy_node()
