@@ -18,6 +18,8 @@ COMMANDS = (
     "train",
     "export",
     "evaluate",
+    "replay",
+    "calibrate",
 )
 
 

@@ -256,3 +256,72 @@ def evaluate(xi, cov, mean=None) -> dict[str, float]:
     row["nll"] = float(np.mean(0.5 * (d2["full"] + logdet_full + 6.0 * _LOG_2PI)))
     row["n"] = int(xi.shape[0])
     return row
+
+
+# ----------------------------------------------------------------------------- consistency tests
+
+def anees(xi, cov, part: str = "full") -> float:
+    """Average normalised estimation error squared per degree of freedom (Bar-Shalom, Li and
+    Kirubarajan 2001, Sec. 5.4): (1 / (N d)) sum_n xi_n^T S_n^-1 xi_n over the part's d
+    components. Calibrated Gaussian errors give N d ANEES ~ chi2(N d), so ANEES -> 1;
+    above: optimistic (over-confident) covariances. Equal to D_M squared of the part."""
+    sl = _check_part(part)
+    d2 = mahalanobis_squared(xi, cov, part)
+    return float(np.mean(d2) / (sl.stop - sl.start))
+
+
+def anees_band(n: int, dof: int = 6, level: float = 0.95) -> tuple[float, float]:
+    """Two-sided `level` acceptance interval of `anees` for n independent samples of dof
+    components: [chi2.ppf((1 - level) / 2, n dof), chi2.ppf((1 + level) / 2, n dof)] / (n dof).
+    An ANEES outside it rejects the hypothesis that the covariances are consistent."""
+    level = _check_level(level)
+    n, dof = int(n), int(dof)
+    if n < 1 or dof < 1:
+        raise ValueError(f"anees_band needs n >= 1 samples and dof >= 1, got n={n}, dof={dof}")
+    k = n * dof
+    return (float(chi2.ppf(0.5 * (1.0 - level), k) / k), float(chi2.ppf(0.5 * (1.0 + level), k) / k))
+
+
+CALIBRATION_LEVELS = tuple(np.round(np.concatenate([np.arange(0.1, 0.95, 0.05), [0.95, 0.99]]), 2))
+
+
+def calibration_curve(xi, cov, levels: Sequence[float] = CALIBRATION_LEVELS,
+                      part: str = "full") -> dict[str, list[float]]:
+    """Expected against observed coverage: for each confidence level p (default 0.10, 0.15,
+    ..., 0.90, 0.95, 0.99) the fraction of samples inside their p chi-square ellipsoid.
+    A calibrated covariance lies on the diagonal, an over-confident one below it.
+    Returns {"expected": levels, "observed": fractions}."""
+    sl = _check_part(part)
+    levels = [_check_level(level) for level in levels]
+    d2 = mahalanobis_squared(xi, cov, part)
+    dof = sl.stop - sl.start
+    return {"expected": [float(p) for p in levels],
+            "observed": [float(np.mean(d2 <= chi2.ppf(p, dof))) for p in levels]}
+
+
+def relative_pose_nees(T_hats: Sequence[np.ndarray], covs: Sequence[np.ndarray],
+                       T_gts: Sequence[np.ndarray], window: int, order: int = 4) -> np.ndarray:
+    """Normalised NEES (per degree of freedom, 6 dof) of the relative pose over `window`
+    consecutive steps, for every start k = 0 .. N - window: the estimates T_hat_k..k+w-1 with
+    their covariances compounded by se3.compose_uncertain_chain(order) against the product of
+    the ground truths T_gts[k..k+w-1] (same conventions as trajectory_mahalanobis). Its mean
+    is 1 for calibrated, independent registrations. Returns (N - window + 1,); empty when
+    the trajectory is shorter than the window."""
+    window = int(window)
+    if window < 1:
+        raise ValueError(f"window must be >= 1 step, got {window}")
+    n = len(T_hats)
+    if len(covs) != n or len(T_gts) != n:
+        raise ValueError(f"T_hats, covs and T_gts must have equal lengths, got "
+                         f"{n}, {len(covs)} and {len(T_gts)}")
+    values = []
+    for start in range(0, n - window + 1):
+        T_hat_w, cov_w = se3.compose_uncertain_chain(
+            list(zip(T_hats[start:start + window], covs[start:start + window])), order=order)[-1]
+        T_gt_w = np.eye(4)
+        for T in T_gts[start:start + window]:
+            T_gt_w = T_gt_w @ np.asarray(T, dtype=np.float64)
+        xi = se3.xi_error(T_hat_w, T_gt_w)[None, :]
+        d2 = _mahalanobis_squared(xi, np.asarray(cov_w)[None], PARTS["full"], "compounded cov")[0]
+        values.append(float(d2[0]) / 6.0)
+    return np.asarray(values, dtype=np.float64)

@@ -71,6 +71,16 @@ def _open_reader(path: Path):
     return reader
 
 
+def bag_topics(path) -> dict[str, str]:
+    """Topic name -> message type of every topic in the bag at `path` (ValueError when it
+    cannot be opened)."""
+    reader = _open_reader(Path(path))
+    try:
+        return {name: info.msgtype for name, info in sorted(reader.topics.items())}
+    finally:
+        reader.close()
+
+
 def ns_to_seconds(stamps_ns: np.ndarray) -> np.ndarray:
     """Integer nanoseconds to float64 seconds, whole seconds and the rest converted apart."""
     stamps_ns = np.asarray(stamps_ns, dtype=np.int64)

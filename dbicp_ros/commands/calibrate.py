@@ -1,0 +1,66 @@
+"""`dbicp calibrate`: from "my covariance is over-confident on my robot" to a fixed model in
+one command: replay INPUT through the node's pipeline with a model, fit the translation and
+rotation standard-deviation factors on it and write the calibrated copy
+(dbicp_ros/replay/calibrate.py; docs/replay.md).
+
+    dbicp calibrate my_robot.mcap --out my_models/realtime_mine.pt --end 200
+    covariance_node --ros-args -p model_path:=$PWD/my_models/realtime_mine.pt
+
+Exit codes as `dbicp replay` (0, 1 input, 2 arguments / model, 130 Ctrl-C: nothing written).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from dbicp_ros.commands.exit_codes import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
+from dbicp_ros.commands.replay import add_source_arguments, options_from_args
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "calibrate", help="fit a model's covariance calibration on a recording, write the calibrated copy",
+        description="Replay INPUT with the model (the node's pipeline), fit one standard-deviation factor for "
+                    "translation and one for rotation by maximum likelihood, and write NEW.pt, NEW.json and "
+                    "manifest.json beside it (loadable by covariance_node -p model_path:=NEW.pt).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("input", type=Path, metavar="INPUT",
+                        help="rosbag2 folder, .mcap / .db3 / ROS 1 .bag, KITTI sequence folder, PCD folder")
+    parser.add_argument("--out", type=Path, required=True, metavar="NEW.pt", help="calibrated model to write")
+    add_source_arguments(parser)
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from dbicp_ros.errors import ConfigError, InputError
+
+    try:
+        return _run(args)
+    except ConfigError as error:
+        print(f"dbicp calibrate: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    except InputError as error:
+        print(f"dbicp calibrate: error: {error}", file=sys.stderr)
+        return EXIT_FAILURE
+    except KeyboardInterrupt:
+        print("dbicp calibrate: interrupted; nothing written", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _run(args: argparse.Namespace) -> int:
+    from dbicp_ros.replay.calibrate import calibrate_from_replay
+    from dbicp_ros.replay.run import prepare, run_replay
+
+    options = options_from_args(args, methods=("model",))
+    run = run_replay(args.input, options, prepare(options))
+    if run.interrupted:
+        print("dbicp calibrate: interrupted; nothing written", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    summary = calibrate_from_replay(run, args.out)
+    print(json.dumps(summary, indent=2))
+    print(f"\ncalibrated model: {summary['model']} (manifest {summary['manifest']}); use it with\n"
+          f"  covariance_node --ros-args -p model_path:={Path(summary['model']).resolve()}\n"
+          f"  dbicp replay INPUT --model {summary['model']} --out DIR")
+    return EXIT_OK

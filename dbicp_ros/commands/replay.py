@@ -1,0 +1,159 @@
+"""`dbicp replay`: replay recordings through the node's own pipeline against their ground
+truth and report how well every covariance method describes the real errors
+(dbicp_ros/replay; docs/replay.md).
+
+    dbicp replay run.mcap --out replay_out
+    dbicp replay kitti/sequences/07 --gt-file poses/07.txt --out out07 --methods model,hessian
+    dbicp replay a.mcap b.mcap c.mcap --out fleet --workers 2 --shard 0/2
+
+Exit codes (dbicp_ros/commands/exit_codes.py): 0 done, 1 unusable input (missing topic, no
+or uncovered ground truth, corrupt bag), 2 bad arguments, configuration or model, 130
+Ctrl-C (the report of the scans replayed so far is written).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from dbicp_ros.commands.exit_codes import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
+
+
+def add_source_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options that choose and read the recording (shared with `dbicp calibrate`)."""
+    source = parser.add_argument_group("input")
+    source.add_argument("--points-topic", default=None, metavar="TOPIC",
+                        help="PointCloud2 topic of a bag (default: the only one)")
+    source.add_argument("--gt-topic", default=None, metavar="TOPIC",
+                        help="ground-truth topic of a bag: Odometry, PoseStamped or PoseWithCovarianceStamped "
+                             "(default: the only such topic)")
+    source.add_argument("--gt-file", type=Path, default=None, metavar="FILE",
+                        help="ground-truth pose file, TUM (interpolated to the scan stamps) or KITTI (one per scan)")
+    source.add_argument("--gt-format", choices=("tum", "kitti"), default=None,
+                        help="format of --gt-file (default: detected from the number of values per line)")
+    source.add_argument("--sequence", default=None, help="KITTI root with sequences/: which sequence")
+    source.add_argument("--drop-uncovered", action="store_true",
+                        help="drop scans outside the ground-truth time range instead of failing")
+    config = parser.add_argument_group("pipeline (the node's settings)")
+    config.add_argument("--params", type=Path, default=None, metavar="YAML",
+                        help="the node's parameter file (covariance_node: ros__parameters: ...; same names: "
+                             "icp.*, base_to_sensor.*, covariance_source, mc_samples, model_path, ...; "
+                             "default: the node's defaults)")
+    config.add_argument("--model", default=None, metavar="PT",
+                        help="model file (sets model_path; relative names resolve as the node's)")
+    config.add_argument("--mc-samples", type=int, default=None, metavar="N", help="MC-dropout passes per pair")
+    config.add_argument("--start", type=int, default=0, metavar="I", help="first scan index")
+    config.add_argument("--end", type=int, default=None, metavar="J", help="scan index to stop before (exclusive)")
+    config.add_argument("--stride", type=int, default=1, metavar="S", help="replay every S-th scan")
+    config.add_argument("--init", choices=("constant-velocity", "paper"), default="constant-velocity",
+                        help="constant-velocity: exactly what the node does; paper: --inits guesses per pair "
+                             "around the ground truth (the paper's protocol, no trajectory)")
+    config.add_argument("--inits", type=int, default=4, metavar="K", help="guesses per pair with --init paper")
+    config.add_argument("--seed", type=int, default=0, help="seed of the --init paper guesses")
+    config.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "replay", help="replay recordings through the node's pipeline and score the covariances",
+        description="Run LidarOdometry (the node's code: constant-velocity prior, extrinsic, compounding) "
+                    "over recordings with ground truth; evaluate every covariance method on the same "
+                    "registrations; write metrics.json, per_pair.csv, TUM trajectories, odometry.mcap, "
+                    "plots and report.md under --out.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("inputs", nargs="+", type=Path, metavar="INPUT",
+                        help="rosbag2 folder, .mcap / .db3 / ROS 1 .bag, KITTI sequence folder, PCD folder")
+    parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="report folder")
+    parser.add_argument("--methods", default=None,
+                        help="comma-separated covariance methods (default: model, model-aleatoric, hessian, "
+                             "censi, constant; the model ones only when a model file is found)")
+    parser.add_argument("--workers", type=int, default=1, help="inputs replayed in parallel (several inputs)")
+    parser.add_argument("--shard", default=None, metavar="i/n", help="replay only shard i of n of the inputs")
+    parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    add_source_arguments(parser)
+    parser.set_defaults(func=run)
+
+
+def options_from_args(args: argparse.Namespace, methods: tuple[str, ...] | None = None):
+    """ReplayOptions of the parsed source and pipeline arguments."""
+    from dbicp_ros.replay.run import ReplayOptions, SourceOptions
+
+    overrides = {}
+    if args.model is not None:
+        overrides["model_path"] = str(Path(args.model).resolve()) if Path(args.model).exists() else args.model
+    if args.mc_samples is not None:
+        overrides["mc_samples"] = args.mc_samples
+    source = SourceOptions(points_topic=args.points_topic, gt_topic=args.gt_topic, gt_file=args.gt_file,
+                           gt_format=args.gt_format, sequence=args.sequence, drop_uncovered=args.drop_uncovered)
+    return ReplayOptions(source=source, params_file=args.params, overrides=overrides,
+                         methods=methods or default_methods(args), start=args.start, end=args.end,
+                         stride=args.stride, init=args.init, inits=args.inits, seed=args.seed,
+                         progress=not args.no_progress, plots=not getattr(args, "no_plots", False))
+
+
+def default_methods(args: argparse.Namespace) -> tuple[str, ...]:
+    """--methods, or every method (the model ones only when the model file exists)."""
+    from dbicp_ros.covariance.estimators import resolve_model_path
+    from dbicp_ros.errors import ConfigError
+    from dbicp_ros.pipeline import METHODS, MODEL_METHODS, settings_from_parameter_file
+
+    if getattr(args, "methods", None):
+        methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+        unknown = sorted(set(methods) - set(METHODS))
+        if unknown:
+            raise ConfigError(f"--methods: unknown method(s) {unknown}; choose from {', '.join(METHODS)}")
+        return methods
+    model_path = args.model
+    if model_path is None:
+        model_path = settings_from_parameter_file(args.params).model_path
+    path = resolve_model_path(model_path)
+    if path is not None and path.is_file():
+        return METHODS
+    return tuple(m for m in METHODS if m not in MODEL_METHODS)
+
+
+def run(args: argparse.Namespace) -> int:
+    from dbicp_ros.errors import ConfigError, InputError
+
+    try:
+        return _run(args)
+    except ConfigError as error:
+        print(f"dbicp replay: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    except InputError as error:
+        print(f"dbicp replay: error: {error}", file=sys.stderr)
+        return EXIT_FAILURE
+    except KeyboardInterrupt:
+        print("dbicp replay: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _run(args: argparse.Namespace) -> int:
+    from dbicp_ros.evaluation.replay_report import summary_text
+    from dbicp_ros.replay.fleet import parse_shard, replay_fleet, shard_inputs
+    from dbicp_ros.replay.run import prepare, run_replay, write_replay_outputs
+
+    options = options_from_args(args)
+    inputs = shard_inputs(args.inputs, parse_shard(args.shard))
+    if not inputs:
+        print(f"dbicp replay: shard {args.shard} holds none of the {len(args.inputs)} inputs", file=sys.stderr)
+        return EXIT_OK
+    if len(inputs) > 1:
+        document = replay_fleet(inputs, args.out, options, workers=args.workers)
+        print(summary_text(document))
+        print(f"\npooled metrics: {args.out / 'metrics.json'}; per input: "
+              + ", ".join(str(args.out / row["folder"]) for row in document["inputs"]))
+        return EXIT_INTERRUPTED if any(row["interrupted"] for row in document["inputs"]) else EXIT_OK
+    run = run_replay(inputs[0], options, prepare(options))
+    written, document = write_replay_outputs(run, args.out)
+    print(summary_text(document))
+    print(f"\nreport: {written['report.md']}")
+    images = [str(p) for name, p in written.items() if name.endswith(".png")]
+    if images:
+        print("plots: " + ", ".join(images))
+    print(f"metrics: {written['metrics.json']}; {run.scans} scans in {run.run_time_s:.1f} s "
+          f"({run.scans / max(run.run_time_s, 1e-9):.2f} scans/s)")
+    if run.interrupted:
+        print("dbicp replay: interrupted; the report covers the scans replayed so far", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return EXIT_OK

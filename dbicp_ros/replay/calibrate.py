@@ -1,0 +1,109 @@
+"""`dbicp calibrate`: fit a model's covariance calibration on a replayed recording and write
+the calibrated copy, verified like any exported model.
+
+The replay (dbicp_ros/replay/run.py, constant-velocity by default) gives the errors xi
+(N, 6) of the recording's registrations and the model's covariances of them. Those carry
+the base model's calibration s0 (cov = cov_raw s0 s0^T; with mean correction on, the
+mean-corrected factors), so the fit runs on cov_raw and gives the new factors directly:
+one standard-deviation factor for translation and one for rotation by maximum likelihood
+(dbicp_ros.evaluation.calibration.fit_block_std_scale), for the covariance about T_hat and
+for the mean-corrected residual xi - mean. The network is rebuilt with the new factors and
+the base weights and exported with dbicp_ros.model.export_model: NEW.pt, NEW.json (the base
+metadata's ICP settings, initial-guess strategy and training data; `metrics.calibration`
+names the recording by sha256, the scan range, the factors and the metrics before and
+after) and its entry in manifest.json beside NEW.pt, so that
+`covariance_node -p model_path:=/abs/NEW.pt` loads it verified.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from dbicp_ros.errors import ConfigError, InputError, ModelError
+from dbicp_ros.replay.run import ReplayRun
+
+
+def calibrate_from_replay(run: ReplayRun, out: Path) -> dict:
+    """Fit on the run's model covariances and export the calibrated copy to `out` (.pt);
+    returns the summary (paths, sha256, factors, metrics before and after)."""
+    from dbicp_ros.evaluation.calibration import apply_std_scale, fit_block_std_scale
+    from dbicp_ros.evaluation.metrics import evaluate
+    from dbicp_ros.model import build_model, export_model
+    from dbicp_ros.model.export import DEFAULT_MANIFEST_NAME, load_eager_model
+
+    out = Path(out)
+    if out.suffix != ".pt":
+        raise ConfigError(f"--out must name a .pt file, got {out}")
+    info = run.estimators.model_info
+    if info is None or "model" not in run.estimators.methods:
+        raise ConfigError("calibrate needs the learned model (pass --model or set model_path)")
+    base_path = Path(info["path"])
+    if out.resolve() == base_path.resolve():
+        raise ConfigError(f"--out {out} is the base model itself; write the calibrated copy elsewhere")
+    records = [r for r in run.records if r.xi is not None]
+    if len(records) < 6:
+        raise InputError(f"{run.input}: {len(records)} registered pairs; at least 6 are needed to fit a calibration")
+    try:
+        base_model, metadata = load_eager_model(base_path)
+    except (ValueError, FileNotFoundError) as error:
+        raise ModelError(f"base model {base_path}: {error}") from None
+    config = base_model.config
+    mean_correction = run.settings.model_mean_correction
+    used = np.asarray(config.calibration_std_scale_mean_corrected if mean_correction
+                      else config.calibration_std_scale, dtype=float)
+    xi = np.stack([r.xi for r in records])
+    cov = np.stack([r.covs["model"] for r in records])
+    mean = np.stack([r.mean_xi for r in records])
+    cov_raw = apply_std_scale(cov, 1.0 / used)
+    try:
+        scale = fit_block_std_scale(xi, cov_raw)
+        scale_mean_corrected = fit_block_std_scale(xi, cov_raw, mean)
+    except ValueError as error:
+        raise InputError(f"{run.input}: cannot fit the calibration: {error}") from None
+    new_used = scale_mean_corrected if mean_correction else scale
+    reference = mean if mean_correction else None
+    fit = {
+        "method": "maximum-likelihood variance scaling, one factor for translation and one for rotation "
+                  "(dbicp_ros.evaluation.calibration), fitted on a replayed recording (dbicp calibrate)",
+        "recording": run.identity,
+        "scan_range": {"start": run.options.start, "end": run.options.end, "stride": run.options.stride},
+        "init": run.options.init,
+        "num_pairs": len(records),
+        "mc_samples": run.settings.mc_samples,
+        "mean_correction": mean_correction,
+        "base_model": {"path": str(base_path), "sha256": info["sha256"],
+                       "calibration_std_scale": list(config.calibration_std_scale),
+                       "calibration_std_scale_mean_corrected": list(config.calibration_std_scale_mean_corrected)},
+        "std_scale": scale.tolist(),
+        "std_scale_mean_corrected": scale_mean_corrected.tolist(),
+        "metrics_before": evaluate(xi, cov, mean=reference),
+        "metrics_after": evaluate(xi, apply_std_scale(cov_raw, new_used), mean=reference),
+    }
+    calibrated = build_model(config.replace(calibration_std_scale=tuple(float(v) for v in scale),
+                                            calibration_std_scale_mean_corrected=tuple(
+                                                float(v) for v in scale_mean_corrected)))
+    calibrated.load_state_dict(base_model.state_dict())
+    metrics = dict(metadata.get("metrics") or {})
+    if "calibration" in metrics:
+        metrics["base_calibration"] = metrics.pop("calibration")
+    metrics["calibration"] = fit
+    notes = dict(metadata.get("notes") or {})
+    notes["recalibrated_from"] = {"model": str(base_path), "sha256": info["sha256"],
+                                  "recording": run.identity.get("path"),
+                                  "recording_sha256": run.identity.get("sha256")}
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise InputError(f"--out {out}: cannot create the folder: {error}") from None
+    exported = export_model(calibrated, out, icp_config=metadata.get("icp_config"),
+                            initial_guess_strategy=metadata.get("initial_guess_strategy"),
+                            training_manifest=metadata.get("training_data_manifest"), metrics=metrics,
+                            manifest_path=out.parent / DEFAULT_MANIFEST_NAME, notes=notes)
+    return {"model": str(exported.model_path), "metadata": str(exported.metadata_path),
+            "manifest": str(out.parent / DEFAULT_MANIFEST_NAME), "sha256": exported.sha256,
+            "base_model": str(base_path), "recording_sha256": run.identity.get("sha256"),
+            "num_pairs": len(records), "std_scale": fit["std_scale"],
+            "std_scale_mean_corrected": fit["std_scale_mean_corrected"],
+            "before": {k: fit["metrics_before"][k] for k in ("dm_t", "dm_r", "dm_full", "coverage95_full", "nll")},
+            "after": {k: fit["metrics_after"][k] for k in ("dm_t", "dm_r", "dm_full", "coverage95_full", "nll")}}

@@ -1,0 +1,84 @@
+"""The files of a replay folder, each written atomically (temporary file in the same folder,
+then renamed), only under the output folder:
+
+- metrics.json: method -> row (+ trajectory), meta (replay_metrics, docs/replay.md);
+- per_pair.csv: one line per registered pair: reading and reference index, stamp (s), guess,
+  xi (m, rad; empty without ground truth), per method the 6 standard deviations of xi
+  (m, m, m, rad, rad, rad) and D_M (full 6 dof), ICP diagnostics (fitness, inlier RMSE in m,
+  iterations, converged);
+- estimate.tum, ground_truth.tum: base_link trajectories from the first scan's pose (TUM:
+  stamp tx ty tz qx qy qz qw), for `evo_ape tum ground_truth.tum estimate.tum`.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from dbicp_ros.model.export import _atomic_write  # the package's one atomic write
+from dbicp_ros.pipeline import PairRecord
+from dbicp_ros.readers.pose_files import write_tum_poses
+
+COMPONENTS = ("x", "y", "z", "roll", "pitch", "yaw")
+
+
+def write_text(path: Path, text: str) -> None:
+    """`text` to `path`, atomically."""
+    path = Path(path)
+    _atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+
+
+def write_json(path: Path, document: dict) -> None:
+    """`document` as indented JSON (NaN written as null), atomically."""
+    write_text(path, json.dumps(_finite(document), indent=2) + "\n")
+
+
+def _finite(value):
+    if isinstance(value, dict):
+        return {key: _finite(v) for key, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _finite(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
+def per_pair_csv(records: Sequence[PairRecord], methods: Sequence[str]) -> str:
+    """The text of per_pair.csv (see the module docstring)."""
+    from dbicp_ros.evaluation.metrics import mahalanobis_squared
+
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    header = ["index", "reference_index", "stamp_s", "guess"]
+    header += [f"xi_{c}" for c in COMPONENTS]
+    for method in methods:
+        header += [f"{method}_std_{c}" for c in COMPONENTS] + [f"{method}_dm"]
+    header += ["icp_fitness", "icp_inlier_rmse_m", "icp_iterations", "icp_converged"]
+    writer.writerow(header)
+    for record in records:
+        row = [record.index, record.reference_index, f"{record.stamp:.9f}", record.guess]
+        row += [""] * 6 if record.xi is None else [f"{v:.9g}" for v in record.xi]
+        for method in methods:
+            cov = record.covs[method]
+            row += [f"{v:.9g}" for v in np.sqrt(np.diag(cov))]
+            if record.xi is None:
+                row.append("")
+            else:
+                row.append(f"{np.sqrt(mahalanobis_squared(record.xi[None], cov[None])[0] / 6.0):.6g}")
+        row += [f"{record.fitness:.6f}", f"{record.inlier_rmse:.6g}", record.iterations, int(record.converged)]
+        writer.writerow(row)
+    return buffer.getvalue()
+
+
+def write_tum(path: Path, stamps: np.ndarray, poses: np.ndarray) -> None:
+    """A TUM trajectory file, atomically (readers.pose_files.write_tum_poses)."""
+    path = Path(path)
+    _atomic_write(path, lambda tmp: write_tum_poses(tmp, stamps, poses))

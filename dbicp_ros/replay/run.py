@@ -1,0 +1,378 @@
+"""Replay one recording: open it (readers), run the pipeline (dbicp_ros/pipeline.py), score
+every covariance method (evaluation.replay_metrics) and write the report folder.
+
+`run_replay(input, options)` returns the records in memory (what `dbicp calibrate` fits
+on); `write_replay_outputs(run, out)` writes metrics.json, per_pair.csv, estimate.tum,
+ground_truth.tum, odometry.mcap, the plots and report.md under `out` and nothing elsewhere.
+Ctrl-C during the replay stops it after the current scan: the pairs replayed so far are a
+valid, smaller replay (`ReplayRun.interrupted`), written like a complete one.
+
+Errors: InputError for the data (missing topic, listing the topics there are; no ground
+truth; ground truth that does not cover the scans; a corrupt bag or cloud), ConfigError for
+settings and arguments, ModelError for a model that cannot be loaded or verified.
+"""
+from __future__ import annotations
+
+import datetime
+import hashlib
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dbicp_ros import __version__ as PACKAGE_VERSION
+from dbicp_ros.errors import ConfigError, InputError
+from dbicp_ros.pipeline import (INIT_MODES, METHODS, MODEL_METHODS, Estimators, PairRecord, ReplaySettings,
+                                build_estimators, make_odometry, replay, replay_paper, scan_indices,
+                                settings_from_parameter_file)
+from dbicp_ros.readers.scan import ScanSequence
+
+IDENTITY_HASH_LIMIT_BYTES = 1 << 30  # folders up to 1 GiB are hashed, larger ones sized only
+
+
+@dataclass(frozen=True)
+class SourceOptions:
+    """How to read an input: points_topic (bags; None: the only PointCloud2 topic),
+    gt_topic (bags: Odometry, PoseStamped or PoseWithCovarianceStamped; None: the only such
+    topic), gt_file (TUM or KITTI pose file, replaces the source's own ground truth),
+    gt_format ("tum" | "kitti" | None: detected), sequence (KITTI root: which sequence),
+    drop_uncovered (drop scans outside the ground-truth time range instead of failing)."""
+
+    points_topic: str | None = None
+    gt_topic: str | None = None
+    gt_file: Path | None = None
+    gt_format: str | None = None
+    sequence: str | None = None
+    drop_uncovered: bool = False
+
+
+@dataclass(frozen=True)
+class ReplayOptions:
+    """What to replay: params_file (the node's parameter YAML or None: the defaults),
+    overrides (node parameter name -> value, e.g. model_path, mc_samples), methods, the scan
+    range start / end (exclusive; None: all) / stride, init ("constant-velocity" or "paper"),
+    inits (K guesses per pair for paper), seed (of the paper guesses), progress (a tqdm bar
+    on stderr) and plots."""
+
+    source: SourceOptions = SourceOptions()
+    params_file: Path | None = None
+    overrides: dict = field(default_factory=dict)
+    methods: tuple[str, ...] = METHODS
+    start: int = 0
+    end: int | None = None
+    stride: int = 1
+    init: str = "constant-velocity"
+    inits: int = 4
+    seed: int = 0
+    progress: bool = True
+    plots: bool = True
+
+
+@dataclass
+class ReplayRun:
+    """A finished (or interrupted) replay: the records of the registered pairs, the settings
+    and estimators used, the input's identity, drop counts, scan count, timing."""
+
+    input: Path
+    records: list[PairRecord]
+    settings: ReplaySettings
+    estimators: Estimators
+    options: ReplayOptions
+    identity: dict
+    scans: int
+    first_stamp: float | None
+    drop_counts: dict[str, int]
+    interrupted: bool
+    run_time_s: float
+    frame_id: str = ""
+
+
+def input_identity(path: Path) -> dict:
+    """{"path", "sha256" (a file, or a folder up to 1 GiB: sha256 over its files' relative
+    paths and sha256), "size_bytes", "files"}."""
+    path = Path(path)
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    size = sum(p.stat().st_size for p in files)
+    identity: dict[str, Any] = {"path": str(path), "size_bytes": int(size), "files": len(files), "sha256": None}
+    if size <= IDENTITY_HASH_LIMIT_BYTES:
+        from dbicp_ros.model.export import sha256_file
+
+        if path.is_file():
+            identity["sha256"] = sha256_file(path)
+        else:
+            digest = hashlib.sha256()
+            for p in files:
+                digest.update(f"{p.relative_to(path).as_posix()} {sha256_file(p)}\n".encode())
+            identity["sha256"] = digest.hexdigest()
+    return identity
+
+
+def open_input(path: Path, source: SourceOptions) -> ScanSequence:
+    """The ScanSequence of `path` with its ground truth (readers.open_sequence); InputError
+    for a missing input, topic or ground truth, a corrupt bag, ground truth that does not
+    cover the scans."""
+    from dbicp_ros.readers import detect_layout, open_sequence
+    from dbicp_ros.readers.rosbag import GROUND_TRUTH_TYPES, bag_topics
+
+    path = Path(path)
+    try:
+        layout = detect_layout(path, source.sequence)
+    except ValueError as error:
+        raise InputError(str(error)) from None
+    options: dict[str, Any] = {}
+    if layout == "rosbag":
+        topics = _bag_topics(path, bag_topics)
+        listing = ", ".join(f"{name} ({msgtype})" for name, msgtype in topics.items()) or "none"
+        if source.points_topic is not None and source.points_topic not in topics:
+            raise InputError(f"{path}: points topic {source.points_topic!r} is not in the bag; topics: {listing}")
+        gt_topic = source.gt_topic
+        if gt_topic is not None and gt_topic not in topics:
+            raise InputError(f"{path}: ground-truth topic {gt_topic!r} is not in the bag; topics: {listing}")
+        if gt_topic is None and source.gt_file is None:
+            candidates = [name for name, msgtype in topics.items() if msgtype in GROUND_TRUTH_TYPES]
+            if len(candidates) > 1:
+                raise InputError(f"{path}: {len(candidates)} pose topics could be the ground truth "
+                                 f"({', '.join(candidates)}); pass --gt-topic")
+            gt_topic = candidates[0] if candidates else None
+            if gt_topic is None:
+                raise InputError(f"{path}: no ground truth: the bag has no Odometry, PoseStamped or "
+                                 f"PoseWithCovarianceStamped topic (topics: {listing}); pass --gt-file")
+        options = {"cloud_topic": source.points_topic, "gt_topic": gt_topic}
+    elif source.points_topic is not None or source.gt_topic is not None:
+        raise ConfigError(f"{path} is a {layout} folder: --points-topic and --gt-topic apply to bags only")
+    if layout == "kitti" and source.sequence is not None:
+        options["sequence"] = source.sequence
+    try:
+        seq = open_sequence(path, gt_file=source.gt_file, gt_format=source.gt_format,
+                            out_of_range="drop" if source.drop_uncovered else "error", **options)
+    except ValueError as error:
+        message = str(error)
+        if "outside the ground-truth time range" in message and not source.drop_uncovered:
+            message += " (pass --drop-uncovered to replay only the covered scans)"
+        raise InputError(message) from None
+    except Exception as error:  # rosbags / storage errors of a corrupt file
+        raise InputError(f"{path}: cannot read the input: {type(error).__name__}: {error}") from None
+    if seq.gt_poses is None:
+        raise InputError(f"{path}: no ground truth for the {layout} input; pass --gt-file (TUM or KITTI)"
+                         + (" or --gt-topic" if layout == "rosbag" else ""))
+    return seq
+
+
+def _bag_topics(path: Path, bag_topics) -> dict[str, str]:
+    try:
+        return bag_topics(path)
+    except ValueError as error:
+        raise InputError(str(error)) from None
+    except Exception as error:  # a corrupt file: rosbags' own error types
+        raise InputError(f"{path}: cannot open the bag (corrupt or truncated?): "
+                         f"{type(error).__name__}: {error}") from None
+
+
+def prepare(options: ReplayOptions) -> tuple[ReplaySettings, Estimators]:
+    """The settings and estimators of a replay (ConfigError / ModelError)."""
+    if options.init not in INIT_MODES:
+        raise ConfigError(f"--init must be one of {INIT_MODES}, got {options.init!r}")
+    settings = settings_from_parameter_file(options.params_file, options.overrides)
+    return settings, build_estimators(settings, tuple(options.methods))
+
+
+def run_replay(path: Path, options: ReplayOptions, prepared: tuple[ReplaySettings, Estimators] | None = None
+               ) -> ReplayRun:
+    """Replay one input (see the module docstring); KeyboardInterrupt ends it early with
+    `interrupted` set."""
+    started = time.perf_counter()
+    settings, estimators = prepared or prepare(options)
+    path = Path(path)
+    seq = open_input(path, options.source)
+    try:
+        indices = scan_indices(len(seq), options.start, options.end, options.stride)
+        if options.init == "paper":
+            stream = replay_paper(seq, settings, estimators, indices, options.inits, options.seed)
+            total = len(indices)
+            odometry = None
+        else:
+            odometry = make_odometry(settings, estimators)
+            stream = replay(seq, odometry, estimators, indices)
+            total = len(indices)
+        records, interrupted = _collect(stream, total, options, path.name)
+        drops = {} if odometry is None else {k: int(v) for k, v in odometry.drop_counts.items()}
+        if options.init == "paper":  # K registrations per consecutive pair were attempted
+            drops = {"registration_failed": max(0, (len(indices) - 1) * options.inits - len(records))}
+        first_stamp = None
+        if records:
+            first_stamp = float(seq.stamps[records[0].reference_index])
+        frame_id = seq.frame_id
+    except ValueError as error:
+        if isinstance(error, (ConfigError, InputError)):
+            raise
+        raise InputError(f"{path}: {error}") from None
+    finally:
+        seq.close()
+    return ReplayRun(input=path, records=records, settings=settings, estimators=estimators, options=options,
+                     identity=input_identity(path), scans=len(indices), first_stamp=first_stamp,
+                     drop_counts=drops, interrupted=interrupted, run_time_s=time.perf_counter() - started,
+                     frame_id=frame_id)
+
+
+def _collect(stream, total: int, options: ReplayOptions, name: str) -> tuple[list[PairRecord], bool]:
+    from tqdm import tqdm
+
+    records: list[PairRecord] = []
+    bar = tqdm(total=total, unit="scan", desc=f"replay {name}", disable=not options.progress,
+               dynamic_ncols=True)
+    last_index = None
+    try:
+        for record in stream:
+            if record is not None:
+                records.append(record)
+                if record.index != last_index:
+                    bar.update(1)
+                    last_index = record.index
+            elif options.init != "paper":
+                bar.update(1)
+        return records, False
+    except KeyboardInterrupt:
+        return records, True
+    finally:
+        bar.close()
+
+
+# ----------------------------------------------------------------------------- scoring
+
+def stacked(records: list[PairRecord], methods: tuple[str, ...]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """xi (N, 6) and method -> covariances (N, 6, 6) of the records."""
+    xi = np.stack([r.xi for r in records])
+    return xi, {m: np.stack([r.covs[m] for r in records]) for m in methods}
+
+
+def score(run: ReplayRun) -> tuple[dict, dict | None]:
+    """The metrics.json document of a run and the shared trajectory data (or None)."""
+    from dbicp_ros.evaluation.replay_metrics import (base_frame_covariances, ground_truth_base_motions,
+                                                      method_rows, trajectory_rows)
+
+    records = run.records
+    if not records:
+        raise InputError(f"{run.input}: no pair was registered"
+                         + (" (interrupted)" if run.interrupted else f" (drops: {run.drop_counts})"))
+    methods = run.estimators.methods
+    xi, covs = stacked(records, methods)
+    rows, fitted = method_rows(xi, covs)
+    trajectory = None
+    if run.options.init == "constant-velocity":
+        T_bs = run.settings.T_base_sensor
+        stamps = np.array([run.first_stamp] + [r.stamp for r in records])
+        covs_base = {m: base_frame_covariances(c, T_bs) for m, c in covs.items()}
+        if fitted is not None:
+            covs_base["constant-fit"] = base_frame_covariances(np.broadcast_to(fitted, (len(records), 6, 6)), T_bs)
+        per_method, trajectory = trajectory_rows(
+            stamps, [r.T_rel_base for r in records], ground_truth_base_motions([r.T_gt for r in records], T_bs),
+            covs_base, order=run.settings.compounding_order)
+        for method, row in per_method.items():
+            rows[method]["trajectory"] = row
+    else:
+        for row in rows.values():
+            row["trajectory"] = None
+    document = dict(rows)
+    document["meta"] = meta(run, fitted)
+    return document, trajectory
+
+
+def meta(run: ReplayRun, fitted: np.ndarray | None) -> dict:
+    """The meta object of metrics.json."""
+    model = run.estimators.model_info
+    return {
+        "input": str(run.input),
+        "input_identity": run.identity,
+        "model": None if model is None else {"path": model["path"], "sha256": model["sha256"],
+                                             "config": model["config"], "mc_samples": model["mc_samples"],
+                                             "calibration_std_scale": model["calibration_std_scale"]},
+        "model_sha256": None if model is None else model["sha256"],
+        "odometry_covariance_source": run.estimators.odometry_source,
+        "odometry_covariance_reason": run.estimators.odometry_source_reason,
+        "methods": list(run.estimators.methods),
+        "init": run.options.init,
+        "inits": run.options.inits if run.options.init == "paper" else None,
+        "scan_range": {"start": run.options.start, "end": run.options.end, "stride": run.options.stride},
+        "scans": run.scans,
+        "pairs": len(run.records),
+        "dropped": run.drop_counts,
+        "interrupted": run.interrupted,
+        "constant_fit_std": None if fitted is None else np.sqrt(np.diag(fitted)).tolist(),
+        "parameters": run.settings.parameters,
+        "params_file": None if run.options.params_file is None else str(run.options.params_file),
+        "package_version": PACKAGE_VERSION,
+        "run_time_s": round(run.run_time_s, 3),
+        "scans_per_second": round(run.scans / run.run_time_s, 3) if run.run_time_s > 0 else None,
+        "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+# ----------------------------------------------------------------------------- writing
+
+OUTPUT_FILES = ("metrics.json", "per_pair.csv", "estimate.tum", "ground_truth.tum", "odometry.mcap", "report.md")
+IMAGES = {"errors": "errors.png", "trajectory": "trajectory.png", "nees": "nees.png",
+          "calibration": "calibration.png"}
+
+
+def write_replay_outputs(run: ReplayRun, out: Path) -> tuple[dict[str, Path], dict]:
+    """Write the report folder `out` (created); returns (name -> path of what was written,
+    the metrics.json document)."""
+    from dbicp_ros.evaluation import plots
+    from dbicp_ros.evaluation.metrics import calibration_curve, mahalanobis_squared
+    from dbicp_ros.evaluation.replay_report import report_markdown
+    from dbicp_ros.replay.odometry_bag import write_odometry_mcap
+    from dbicp_ros.replay.outputs import per_pair_csv, write_json, write_text, write_tum
+
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise InputError(f"--out {out}: cannot create the folder: {error}") from None
+    document, trajectory = score(run)
+    methods = run.estimators.methods
+    written: dict[str, Path] = {}
+    write_json(out / "metrics.json", document)
+    written["metrics.json"] = out / "metrics.json"
+    write_text(out / "per_pair.csv", per_pair_csv(run.records, methods))
+    written["per_pair.csv"] = out / "per_pair.csv"
+    if trajectory is not None:
+        write_tum(out / "estimate.tum", trajectory["stamps"], trajectory["estimate"])
+        write_tum(out / "ground_truth.tum", trajectory["stamps"], trajectory["ground_truth"])
+        written["estimate.tum"], written["ground_truth.tum"] = out / "estimate.tum", out / "ground_truth.tum"
+        params = run.settings.parameters
+        write_odometry_mcap(out / "odometry.mcap", run.records, run.settings.odom_frame, run.settings.base_frame,
+                            params.get("odom_topic", "~/odom"), params.get("pose_topic", "~/pose"))
+        written["odometry.mcap"] = out / "odometry.mcap"
+    images: dict[str, str] = {}
+    if run.options.plots:
+        xi, covs = stacked(run.records, methods)
+        index = np.array([r.index for r in run.records], dtype=float)
+        if run.options.init == "paper":  # K records per pair: spread them over the pair's index
+            index = index + np.array([r.guess for r in run.records]) / max(run.options.inits, 1)
+        has_model = "model" in methods and run.records[0].cov_aleatoric is not None
+        cov_aleatoric = np.stack([r.cov_aleatoric for r in run.records]) if has_model else None
+        title = f"{run.input.name}: {len(run.records)} pairs"
+        plots.plot_errors(out / IMAGES["errors"], index, xi, covs, cov_aleatoric, title=title)
+        images["errors"] = IMAGES["errors"]
+        if trajectory is not None:
+            cov_pose = np.concatenate([np.zeros((1, 6, 6)), np.stack([r.cov_odom_base for r in run.records])])
+            plots.plot_trajectory(out / IMAGES["trajectory"], trajectory["estimate"], trajectory["ground_truth"],
+                                  cov_pose, run.estimators.odometry_source, title=title)
+            images["trajectory"] = IMAGES["trajectory"]
+        nees = {m: mahalanobis_squared(xi, c) for m, c in covs.items()}
+        plots.plot_nees(out / IMAGES["nees"], index, nees, title=title)
+        images["nees"] = IMAGES["nees"]
+        curves = {m: calibration_curve(xi, c) for m, c in covs.items()}
+        plots.plot_calibration(out / IMAGES["calibration"], curves, title=title)
+        images["calibration"] = IMAGES["calibration"]
+        written.update({name: out / name for name in images.values()})
+    write_text(out / "report.md", report_markdown(document, images))
+    written["report.md"] = out / "report.md"
+    return written, document
+
+
+def model_methods_available(methods: tuple[str, ...]) -> bool:
+    """Whether any method needs the learned model."""
+    return any(m in MODEL_METHODS for m in methods)
