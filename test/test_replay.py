@@ -1,0 +1,355 @@
+"""`dbicp replay` and `dbicp calibrate` on real files: bags of each storage with each
+ground-truth type, a KITTI folder, the shared nuScenes set; metrics.json schema, plots,
+odometry.mcap; the paper protocol; several inputs; Ctrl-C; every error path; calibrate then
+replay on a sequence whose noise the shipped model under-states."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import replay_inputs
+from dbicp_ros.cli import main as dbicp
+from dbicp_ros.commands.exit_codes import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
+
+pytestmark = [pytest.mark.usefixtures("one_torch_thread"),
+              pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")]
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+CONFIG = REPO_ROOT / "config" / "covariance_node.yaml"
+NUM_SCANS = 8
+ANALYTIC = "hessian,censi,constant"
+ROW_KEYS = {"nne_t", "nne_r", "dm_t", "dm_r", "dm_6", "cover95", "cover95_t", "cover95_r", "cover99", "nll",
+            "anees", "n"}
+TRAJECTORY_KEYS = {"dm_t", "dm_r", "drift_pct", "ate_m", "rpe_m"}
+
+
+@pytest.fixture(scope="module")
+def scans():
+    return replay_inputs.simulate(NUM_SCANS)
+
+
+@pytest.fixture(scope="module")
+def inputs(scans, tmp_path_factory) -> dict[str, Path]:
+    """One input per format: mcap + Odometry, sqlite3 + PoseStamped, ROS 1 +
+    PoseWithCovarianceStamped, KITTI folder."""
+    folder = tmp_path_factory.mktemp("inputs")
+    odometry, pose, pose_cov = replay_inputs.GT_TYPES
+    return {
+        "mcap-odometry": replay_inputs.write_bag(folder / "drive_mcap", scans, "mcap", odometry),
+        "sqlite3-posestamped": replay_inputs.write_bag(folder / "drive_sqlite3", scans, "sqlite3", pose),
+        "ros1-posewithcovariancestamped": replay_inputs.write_bag(folder / "drive.bag", scans, "ros1", pose_cov),
+        "kitti": replay_inputs.write_kitti(folder / "kitti", scans),
+    }
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory) -> Path:
+    """A tiny network (random weights) exported with the node's ICP settings and a manifest."""
+    import torch
+
+    import tiny_network
+    from dbicp_ros.model import build_model, export_model
+    from dbicp_ros.registration import ICPConfig
+
+    folder = tmp_path_factory.mktemp("models")
+    torch.manual_seed(0)
+    return export_model(build_model(tiny_network.TINY_2048), folder / "tiny.pt",
+                        icp_config=ICPConfig.from_yaml(CONFIG), manifest_path=folder / "manifest.json").model_path
+
+
+@pytest.fixture(scope="module")
+def hessian_params(tmp_path_factory) -> Path:
+    """The node's parameter file with covariance_source hessian (the odometry then runs no
+    model: fast); every other parameter the shipped defaults."""
+    path = tmp_path_factory.mktemp("params") / "hessian.yaml"
+    path.write_text("covariance_node:\n  ros__parameters:\n    covariance_source: hessian\n")
+    return path
+
+
+def files_under(folder: Path) -> set[Path]:
+    return {p for p in folder.rglob("*")}
+
+
+# ----------------------------------------------------------------------------- formats
+
+@pytest.mark.parametrize("name", ["mcap-odometry", "sqlite3-posestamped", "ros1-posewithcovariancestamped", "kitti"])
+def test_replay_reads_every_format_and_ground_truth_type(inputs, hessian_params, tmp_path, name, capsys):
+    out = tmp_path / "out"
+    code = dbicp(["replay", str(inputs[name]), "--out", str(out), "--methods", ANALYTIC, "--no-progress",
+                  "--no-plots", "--params", str(hessian_params)])
+    printed = capsys.readouterr()
+    assert code == EXIT_OK, printed.err
+    document = json.loads((out / "metrics.json").read_text())
+    assert set(document) == {"hessian", "censi", "constant", "constant-fit", "meta"}
+    assert document["hessian"]["n"] == NUM_SCANS - 1
+    assert "| hessian |" in printed.out and str(out / "report.md") in printed.out
+    # the odometry follows the ground truth: the trajectories of the report agree to decimetres
+    assert document["hessian"]["trajectory"]["ate_m"] < 0.2
+    estimate = np.loadtxt(out / "estimate.tum")
+    truth = np.loadtxt(out / "ground_truth.tum")
+    assert estimate.shape == truth.shape == (NUM_SCANS, 8)
+    np.testing.assert_allclose(estimate[:, 0], truth[:, 0])
+    assert np.abs(estimate[:, 1:4] - truth[:, 1:4]).max() < 0.3
+
+
+def test_metrics_schema_plots_and_odometry_mcap_match_the_records(inputs, tiny_model, tmp_path):
+    from rosbags.highlevel import AnyReader
+
+    from dbicp_ros.replay.run import ReplayOptions, run_replay, write_replay_outputs
+    from dbicp_ros.ros_conversions import covariance_to_ros_pose, covariance_to_ros_twist
+
+    before = files_under(tmp_path)
+    out = tmp_path / "out"
+    options = ReplayOptions(params_file=CONFIG, overrides={"model_path": str(tiny_model), "mc_samples": 3},
+                            progress=False)
+    run = run_replay(inputs["mcap-odometry"], options)
+    written, document = write_replay_outputs(run, out)
+    assert files_under(tmp_path) - before == files_under(out) | {out}  # nothing outside --out
+
+    loaded = json.loads((out / "metrics.json").read_text())
+    assert loaded["model"] == json.loads(json.dumps(document["model"]))
+    assert loaded["meta"]["parameters"]["icp.normal_max_radius"] is None  # .inf: JSON has no infinity
+    methods = ["model", "model-aleatoric", "hessian", "censi", "constant", "constant-fit"]
+    assert [key for key in document if key != "meta"] == methods
+    for method in methods:
+        row = document[method]
+        assert ROW_KEYS <= set(row) and row["n"] == NUM_SCANS - 1
+        assert 0.0 <= row["cover95"] <= 1.0 and row["dm_6"] > 0.0
+        assert np.isclose(row["anees"], row["dm_6"] ** 2)
+        low, high = row["anees_band95"]
+        assert low < 1.0 < high
+        assert TRAJECTORY_KEYS <= set(row["trajectory"])
+    assert document["constant-fit"]["dm_6"] == pytest.approx(1.0)
+    meta = document["meta"]
+    assert meta["odometry_covariance_source"] == "model" and meta["pairs"] == NUM_SCANS - 1
+    assert meta["model_sha256"] == run.estimators.model_info["sha256"]
+    assert meta["input_identity"]["sha256"] and meta["parameters"]["icp.num_samples"] == 2048
+    assert not meta["interrupted"]
+    # the model's parts come from one estimate: total = aleatoric + epistemic
+    for record in run.records:
+        np.testing.assert_allclose(record.covs["model"], record.cov_aleatoric + record.cov_epistemic, rtol=1e-9,
+                                   atol=1e-18)
+        np.testing.assert_array_equal(record.covs["model-aleatoric"], record.cov_aleatoric)
+
+    for name in ("errors.png", "trajectory.png", "nees.png", "calibration.png"):
+        image = out / name
+        assert image.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        import matplotlib.image
+
+        pixels = matplotlib.image.imread(image)
+        assert pixels.shape[0] > 200 and pixels.shape[1] > 200 and pixels.std() > 0.01  # not blank
+        assert f"]({name})" in (out / "report.md").read_text()
+    csv_lines = (out / "per_pair.csv").read_text().splitlines()
+    assert len(csv_lines) == NUM_SCANS and "model_std_x" in csv_lines[0] and "icp_fitness" in csv_lines[0]
+
+    with AnyReader([out / "odometry.mcap"]) as reader:
+        topics = {c.topic: c.msgtype for c in reader.connections}
+        assert topics == {"/covariance_node/odom": "nav_msgs/msg/Odometry",
+                          "/covariance_node/pose": "geometry_msgs/msg/PoseWithCovarianceStamped"}
+        odometry = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages()
+                    if c.topic == "/covariance_node/odom"]
+    assert len(odometry) == NUM_SCANS - 1
+    for msg, record in zip(odometry, run.records):
+        assert msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9 == pytest.approx(record.stamp, abs=1e-9)
+        assert msg.header.frame_id == "odom" and msg.child_frame_id == "base_link"
+        position = [msg.pose.pose.position.x, msg.pose.pose.position.y, msg.pose.pose.position.z]
+        np.testing.assert_allclose(position, record.T_odom_base[:3, 3], atol=1e-12)
+        np.testing.assert_allclose(msg.pose.covariance, covariance_to_ros_pose(record.T_odom_base,
+                                                                                record.cov_odom_base), atol=0)
+        np.testing.assert_allclose(msg.twist.covariance, covariance_to_ros_twist(record.cov_twist), atol=0)
+
+
+def test_paper_protocol_registers_k_guesses_per_pair(inputs, hessian_params, tmp_path):
+    out = tmp_path / "out"
+    assert dbicp(["replay", str(inputs["mcap-odometry"]), "--out", str(out), "--methods", "hessian,constant",
+                  "--params", str(hessian_params),
+                  "--init", "paper", "--inits", "2", "--no-progress", "--no-plots"]) == EXIT_OK
+    document = json.loads((out / "metrics.json").read_text())
+    assert document["hessian"]["n"] == 2 * (NUM_SCANS - 1)
+    assert document["hessian"]["trajectory"] is None and document["meta"]["init"] == "paper"
+    assert not (out / "odometry.mcap").exists() and not (out / "estimate.tum").exists()
+
+
+def test_several_inputs_pool_their_pairs_and_shard(inputs, hessian_params, tmp_path):
+    from dbicp_ros.replay.fleet import parse_shard, shard_inputs
+
+    out = tmp_path / "fleet"
+    chosen = [str(inputs["mcap-odometry"]), str(inputs["kitti"])]
+    assert dbicp(["replay", *chosen, "--out", str(out), "--methods", "hessian", "--no-progress",
+                  "--no-plots", "--params", str(hessian_params)]) == EXIT_OK
+    document = json.loads((out / "metrics.json").read_text())
+    assert document["hessian"]["n"] == 2 * (NUM_SCANS - 1)
+    assert [row["folder"] for row in document["inputs"]] == ["drive_mcap", "kitti"]
+    for row in document["inputs"]:
+        assert (out / row["folder"] / "metrics.json").is_file() and row["pairs"] == NUM_SCANS - 1
+    paths = [Path(p) for p in ("d", "a", "c", "b", "e")]
+    assert shard_inputs(paths, parse_shard("1/2")) == [Path("b"), Path("d")]
+    assert shard_inputs(paths, parse_shard(None)) == sorted(paths)
+    with pytest.raises(ValueError, match="need 0 <= i < n"):
+        parse_shard("2/2")
+
+
+def test_ctrl_c_leaves_a_valid_partial_report(inputs, hessian_params, tmp_path, monkeypatch, capsys):
+    from dbicp_ros.replay import run as replay_run
+
+    real_replay = replay_run.replay
+
+    def interrupted_after_three(*args, **kwargs):
+        for count, record in enumerate(real_replay(*args, **kwargs)):
+            if count == 4:
+                raise KeyboardInterrupt
+            yield record
+
+    monkeypatch.setattr(replay_run, "replay", interrupted_after_three)
+    out = tmp_path / "out"
+    code = dbicp(["replay", str(inputs["mcap-odometry"]), "--out", str(out), "--methods", "hessian",
+                  "--no-progress", "--no-plots", "--params", str(hessian_params)])
+    assert code == EXIT_INTERRUPTED
+    document = json.loads((out / "metrics.json").read_text())
+    assert document["hessian"]["n"] == 3 and document["meta"]["interrupted"] is True
+    assert "interrupted" in capsys.readouterr().err
+    assert len(np.loadtxt(out / "estimate.tum")) == 4
+
+
+def test_replay_of_the_shared_nuscenes_set(nuscenes_dir, hessian_params, tmp_path):
+    out = tmp_path / "out"
+    assert dbicp(["replay", str(nuscenes_dir), "--out", str(out), "--end", "8", "--methods", "hessian,constant",
+                  "--params", str(hessian_params),
+                  "--no-progress", "--no-plots"]) == EXIT_OK
+    document = json.loads((out / "metrics.json").read_text())
+    assert document["hessian"]["n"] == 7 and document["constant-fit"]["dm_6"] == pytest.approx(1.0)
+
+
+# ----------------------------------------------------------------------------- errors
+
+@pytest.fixture
+def replay_cli(hessian_params, capsys):
+    """`dbicp replay ARGS` (hessian odometry unless --params or --model is given) -> (exit
+    code, stderr)."""
+    def run(args: list[str]) -> tuple[int, str]:
+        extra = [] if ("--params" in args or "--model" in args) else ["--params", str(hessian_params)]
+        code = dbicp(["replay", *args, "--no-progress", "--no-plots", *extra])
+        return code, capsys.readouterr().err
+    return run
+
+
+def test_missing_topic_lists_the_topics(inputs, tmp_path, replay_cli):
+    code, err = replay_cli([str(inputs["mcap-odometry"]), "--out", str(tmp_path / "o"), "--methods", "hessian",
+                             "--points-topic", "/velodyne_points"])
+    assert code == EXIT_FAILURE
+    assert "'/velodyne_points' is not in the bag" in err and "/points (sensor_msgs/msg/PointCloud2)" in err
+    assert "/ground_truth (nav_msgs/msg/Odometry)" in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_no_ground_truth_and_uncovered_ground_truth(scans, tmp_path, replay_cli):
+    bare = replay_inputs.write_bag(tmp_path / "bare", scans, "mcap", gt_topic=None)
+    code, err = replay_cli([str(bare), "--out", str(tmp_path / "o1"), "--methods", "hessian"])
+    assert code == EXIT_FAILURE and "no ground truth" in err and "--gt-file" in err
+    late = replay_inputs.write_bag(tmp_path / "late", scans, "mcap", gt_stamps_from=3)
+    code, err = replay_cli([str(late), "--out", str(tmp_path / "o2"), "--methods", "hessian"])
+    assert code == EXIT_FAILURE and "outside the ground-truth time range" in err and "--drop-uncovered" in err
+    code, err = replay_cli([str(late), "--out", str(tmp_path / "o3"), "--methods", "hessian",
+                             "--drop-uncovered"])
+    assert code == EXIT_OK, err
+    assert json.loads((tmp_path / "o3" / "metrics.json").read_text())["hessian"]["n"] == NUM_SCANS - 4
+
+
+def test_corrupt_bag(inputs, tmp_path, replay_cli):
+    (source,) = Path(inputs["mcap-odometry"]).glob("*.mcap")
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes(source.read_bytes()[: source.stat().st_size // 3])
+    code, err = replay_cli([str(broken), "--out", str(tmp_path / "o"), "--methods", "hessian"])
+    assert code == EXIT_FAILURE and "broken.mcap" in err and "Traceback" not in err
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(b"not a bag at all" * 100)
+    code, err = replay_cli([str(garbage), "--out", str(tmp_path / "o"), "--methods", "hessian"])
+    assert code == EXIT_FAILURE and "garbage.mcap" in err
+
+
+def test_unreadable_or_tampered_model(inputs, tiny_model, tmp_path, replay_cli):
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"\x00" * 64)
+    code, err = replay_cli([str(inputs["mcap-odometry"]), "--out", str(tmp_path / "o"), "--model", str(garbage)],
+                            )
+    assert code == EXIT_USAGE and "garbage" in err
+    tampered = tmp_path / "models"
+    tampered.mkdir()
+    for name in ("tiny.pt", "tiny.json", "manifest.json"):
+        (tampered / name).write_bytes((tiny_model.parent / name).read_bytes())
+    with open(tampered / "tiny.pt", "ab") as stream:
+        stream.write(b"\x00")
+    code, err = replay_cli([str(inputs["mcap-odometry"]), "--out", str(tmp_path / "o"), "--model",
+                             str(tampered / "tiny.pt")])
+    assert code == EXIT_USAGE and "sha256" in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_bad_arguments_and_parameter_files(inputs, tmp_path, replay_cli):
+    bag = str(inputs["mcap-odometry"])
+    code, err = replay_cli([bag, "--out", str(tmp_path / "o"), "--methods", "hessian", "--start", "20"])
+    assert code == EXIT_USAGE and "--start 20" in err
+    code, err = replay_cli([bag, "--out", str(tmp_path / "o"), "--methods", "magic"])
+    assert code == EXIT_USAGE and "magic" in err
+    params = tmp_path / "params.yaml"
+    params.write_text("covariance_node:\n  ros__parameters:\n    icp:\n      max_rnge: 5.0\n")
+    code, err = replay_cli([bag, "--out", str(tmp_path / "o"), "--methods", "hessian", "--params", str(params)],
+                            )
+    assert code == EXIT_USAGE and "icp.max_rnge" in err
+    code, err = replay_cli([str(tmp_path / "absent.mcap"), "--out", str(tmp_path / "o")])
+    assert code == EXIT_FAILURE and "does not exist" in err
+
+
+# ----------------------------------------------------------------------------- calibrate
+
+@pytest.fixture(scope="module")
+def over_confident_model(tmp_path_factory) -> Path:
+    """The shipped model with its standard deviations divided by 4 (exported with a
+    manifest): a model that under-states the noise of every sequence by a factor of 4."""
+    from dbicp_ros.model import build_model, export_model
+    from dbicp_ros.model.export import load_eager_model
+
+    base, metadata = load_eager_model(REPO_ROOT / "models" / "realtime.pt")
+    config = base.config
+    shrunk = build_model(config.replace(
+        calibration_std_scale=tuple(v / 4.0 for v in config.calibration_std_scale),
+        calibration_std_scale_mean_corrected=tuple(v / 4.0 for v in config.calibration_std_scale_mean_corrected)))
+    shrunk.load_state_dict(base.state_dict())
+    folder = tmp_path_factory.mktemp("over_confident")
+    return export_model(shrunk, folder / "over_confident.pt", icp_config=metadata["icp_config"],
+                        manifest_path=folder / "manifest.json").model_path
+
+
+def test_calibrate_then_replay_brings_dm_towards_one(over_confident_model, tmp_path, capsys):
+    """A model that under-states the noise of the sequence (4x too small standard
+    deviations): calibrated on the first scans, its D_M on the later ones comes near 1."""
+    from dbicp_ros.covariance.learned import LearnedCovariance
+    from dbicp_ros.model import load_model, sha256_file
+    from dbicp_ros.registration import ICPConfig
+
+    drive = replay_inputs.simulate(16, seed=5)
+    bag = replay_inputs.write_bag(tmp_path / "drive", drive, "mcap")
+    new_model = tmp_path / "models" / "mine.pt"
+    code = dbicp(["calibrate", str(bag), "--out", str(new_model), "--end", "10", "--mc-samples", "4",
+                  "--model", str(over_confident_model), "--no-progress"])
+    assert code == EXIT_OK, capsys.readouterr().err
+    metadata = json.loads(new_model.with_suffix(".json").read_text())
+    fit = metadata["metrics"]["calibration"]
+    assert fit["recording"]["sha256"] and fit["num_pairs"] == 9 and fit["scan_range"]["end"] == 10
+    assert fit["base_model"]["sha256"] == sha256_file(over_confident_model)
+    assert json.loads((new_model.parent / "manifest.json").read_text())["models"]["mine.pt"]["sha256"] == \
+        sha256_file(new_model)
+    load_model(new_model)  # verified against the manifest beside it
+    LearnedCovariance(new_model, ICPConfig.from_yaml(CONFIG), mc_samples=2)
+
+    dm = {}
+    for name, model in (("base", str(over_confident_model)), ("calibrated", str(new_model))):
+        out = tmp_path / name
+        assert dbicp(["replay", str(bag), "--out", str(out), "--start", "9", "--model", model, "--mc-samples", "4",
+                      "--methods", "model", "--no-progress", "--no-plots"]) == EXIT_OK
+        dm[name] = json.loads((out / "metrics.json").read_text())["model"]["dm_6"]
+    assert dm["base"] > 1.5, dm
+    assert abs(np.log(dm["calibrated"])) < 0.5 * abs(np.log(dm["base"])), dm
