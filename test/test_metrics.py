@@ -247,3 +247,58 @@ def test_bad_input_raises_value_error():
         metrics.fit_constant_covariance(xi[:3])
     with pytest.raises(ValueError, match="equal lengths"):
         metrics.trajectory_mahalanobis([np.eye(4)], [np.eye(6)], [np.eye(4)] * 2)
+
+
+# ----------------------------------------------------------------------------- consistency tests
+
+def _calibrated_samples(n: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(6, 6))
+    cov = A @ A.T + 0.5 * np.eye(6)
+    xi = rng.multivariate_normal(np.zeros(6), cov, size=n)
+    return xi, cov
+
+
+def test_anees_of_calibrated_errors_lies_in_its_band_and_scales_with_the_covariance():
+    from dbicp_ros.evaluation.metrics import anees, anees_band, mahalanobis
+
+    xi, cov = _calibrated_samples(4000)
+    low, high = anees_band(len(xi), 6)
+    assert low < anees(xi, cov) < high
+    assert anees(xi, cov / 4.0) == pytest.approx(4.0 * anees(xi, cov))
+    assert anees(xi, cov / 4.0) > high  # over-confident by 2x in sigma: rejected
+    assert anees(xi, cov) == pytest.approx(mahalanobis(xi, cov)["full"] ** 2)
+    narrow, wide = anees_band(1000, 6), anees_band(10, 6)
+    assert wide[0] < narrow[0] < 1.0 < narrow[1] < wide[1]
+    with pytest.raises(ValueError):
+        anees_band(0, 6)
+
+
+def test_calibration_curve_follows_the_diagonal_for_calibrated_errors():
+    from dbicp_ros.evaluation.metrics import CALIBRATION_LEVELS, calibration_curve
+
+    xi, cov = _calibrated_samples(4000, seed=1)
+    curve = calibration_curve(xi, cov)
+    assert curve["expected"] == list(CALIBRATION_LEVELS) and curve["expected"][0] == 0.1
+    assert curve["expected"][-1] == 0.99
+    np.testing.assert_allclose(curve["observed"], curve["expected"], atol=0.03)
+    over_confident = calibration_curve(xi, cov / 4.0)
+    assert all(o < e - 0.05 for o, e in zip(over_confident["observed"][2:-1], over_confident["expected"][2:-1]))
+
+
+def test_relative_pose_nees_of_one_step_is_the_nees_of_each_pair():
+    from dbicp_ros import se3
+    from dbicp_ros.evaluation.metrics import mahalanobis_squared, relative_pose_nees
+
+    rng = np.random.default_rng(2)
+    cov = np.diag([1e-4, 1e-4, 4e-4, 1e-6, 1e-6, 4e-6])
+    T_gts = [se3.exp(np.array([1.0, 0.1, 0.0, 0.0, 0.0, 0.05]) + rng.normal(0, 0.01, 6)) for _ in range(12)]
+    xis = rng.multivariate_normal(np.zeros(6), cov, size=12)
+    T_hats = [T @ se3.exp(-xi) for T, xi in zip(T_gts, xis)]  # T = T_hat exp(xi)
+    covs = [cov] * 12
+    one = relative_pose_nees(T_hats, covs, T_gts, 1)
+    np.testing.assert_allclose(one, mahalanobis_squared(xis, cov) / 6.0, rtol=1e-6)
+    assert relative_pose_nees(T_hats, covs, T_gts, 10).shape == (3,)
+    assert relative_pose_nees(T_hats, covs, T_gts, 50).size == 0
+    with pytest.raises(ValueError):
+        relative_pose_nees(T_hats, covs, T_gts, 0)

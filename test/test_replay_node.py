@@ -1,0 +1,84 @@
+"""The replay runs the node's own pipeline: the same scans through the installed
+covariance_node over DDS and through `dbicp replay` give the same poses, twists and
+covariances (to 1e-9).
+
+The scans are a short simulated drive written to an mcap bag (test/replay_inputs.py); the
+test publishes each cloud of that bag (as the bag reader decodes it) to the real node with a
+non-trivial extrinsic, records its Odometry, and compares them with the Odometry messages of
+the replay's odometry.mcap for the same bag and the same parameter file.
+"""
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import replay_inputs
+from test_node_e2e import DISCOVERY_TIMEOUT_S, SCAN_TIMEOUT_S, Probe, cloud, node_log, start_node, stop
+
+NUM_SCANS = 6
+PARAMETERS = """covariance_node:
+  ros__parameters:
+    covariance_source: hessian
+    points_qos:
+      reliability: reliable
+      depth: 50
+    base_to_sensor:
+      xyz: [0.4, -0.1, 1.73]
+      rpy: [0.0, 0.02, 0.15]
+"""
+
+
+@pytest.mark.ros
+def test_node_over_dds_and_replay_publish_the_same_odometry(ros_env, tmp_path):
+    from rosbags.highlevel import AnyReader
+
+    from dbicp_ros.cli import main as dbicp
+    from dbicp_ros.readers import open_sequence
+
+    bag = replay_inputs.write_bag(tmp_path / "drive", replay_inputs.simulate(NUM_SCANS), "mcap")
+    params = tmp_path / "params.yaml"
+    params.write_text(PARAMETERS)
+
+    out = tmp_path / "replay"
+    assert dbicp(["replay", str(bag), "--out", str(out), "--params", str(params), "--methods", "hessian",
+                  "--no-progress", "--no-plots"]) == 0
+    with AnyReader([out / "odometry.mcap"]) as reader:
+        replayed = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages()
+                    if c.topic == "/covariance_node/odom"]
+
+    process = start_node(ros_env, tmp_path / "node.log", "covariance_source:=hessian",
+                         "points_qos.reliability:=reliable", "points_qos.depth:=50",
+                         "base_to_sensor.xyz:=[0.4,-0.1,1.73]", "base_to_sensor.rpy:=[0.0,0.02,0.15]")
+    probe = Probe("replay_equality_probe")
+    try:
+        probe.spin_until(probe.discovered, DISCOVERY_TIMEOUT_S, process, "discovery")
+        with open_sequence(bag, gt_topic="/ground_truth") as seq:
+            for k in range(len(seq)):
+                scan = seq[k]
+                probe.points.publish(cloud(scan.points, scan.stamp, frame_id=seq.frame_id))
+                probe.spin_until(lambda: len(probe.diagnostics) > k, SCAN_TIMEOUT_S, process,
+                                 f"diagnostics of scan {k}")
+        probe.spin_until(lambda: len(probe.odom) >= NUM_SCANS - 1, SCAN_TIMEOUT_S, process, "the last odometry")
+        process.send_signal(signal.SIGINT)
+        assert process.wait(timeout=15) == 0, node_log(process)
+    finally:
+        stop(process)
+        probe.close()
+
+    assert len(probe.odom) == len(replayed) == NUM_SCANS - 1
+    for live, offline in zip(probe.odom, replayed):
+        assert (live.header.stamp.sec, live.header.stamp.nanosec) == (offline.header.stamp.sec,
+                                                                      offline.header.stamp.nanosec)
+        for get in (lambda m: m.pose.pose.position, lambda m: m.pose.pose.orientation):
+            a, b = get(live), get(offline)
+            np.testing.assert_allclose([getattr(a, f) for f in "xyz"], [getattr(b, f) for f in "xyz"], atol=1e-9)
+        np.testing.assert_allclose(np.asarray(live.pose.covariance), np.asarray(offline.pose.covariance),
+                                   rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(np.asarray(live.twist.covariance), np.asarray(offline.twist.covariance),
+                                   rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose([live.twist.twist.linear.x, live.twist.twist.angular.z],
+                                   [offline.twist.twist.linear.x, offline.twist.twist.angular.z], atol=1e-9)
+    assert np.linalg.norm([replayed[-1].pose.pose.position.x, replayed[-1].pose.pose.position.y]) > 0.5
