@@ -1,6 +1,18 @@
 # Convenience aliases for the two README commands.
-.PHONY: setup test
+.PHONY: setup test demo
 setup:
 	bash scripts/setup.sh
 test:
 	bash scripts/test.sh
+
+# The demo (docs/replay.md): simulate a short street drive into an mcap bag (no download),
+# replay it through the node's pipeline with the shipped model and the analytic covariances,
+# and write the report (metrics.json, plots, report.md) to $(DEMO_OUT)/report.
+DEMO_OUT ?= demo_out
+DEMO_SCANS ?= 100
+DBICP ?= .venv/bin/dbicp
+.PHONY: demo
+demo:
+	rm -rf "$(DEMO_OUT)/sim"
+	$(DBICP) sim --world street --scans $(DEMO_SCANS) --seed 7 --format rosbag2 --storage mcap --out "$(DEMO_OUT)/sim"
+	$(DBICP) replay "$(DEMO_OUT)/sim/rosbag2" --out "$(DEMO_OUT)/report"
