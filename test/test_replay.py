@@ -353,3 +353,14 @@ def test_calibrate_then_replay_brings_dm_towards_one(over_confident_model, tmp_p
         dm[name] = json.loads((out / "metrics.json").read_text())["model"]["dm_6"]
     assert dm["base"] > 1.5, dm
     assert abs(np.log(dm["calibrated"])) < 0.5 * abs(np.log(dm["base"])), dm
+
+
+def test_pipeline_and_evaluation_modules_do_not_import_rclpy():
+    import subprocess
+    import sys
+
+    code = ("import sys, dbicp_ros.pipeline, dbicp_ros.evaluation.replay_metrics, dbicp_ros.evaluation.plots, "
+            "dbicp_ros.evaluation.replay_report, dbicp_ros.replay.run, dbicp_ros.replay.calibrate; "
+            "assert 'rclpy' not in sys.modules, 'rclpy imported'")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
