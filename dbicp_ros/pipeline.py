@@ -300,6 +300,25 @@ def _method_covariances(estimate: CovarianceEstimate, odometry_source: str, resu
     return covs, model_estimate
 
 
+def prefetched_scans(seq: ScanSequence, indices: range) -> Iterator[tuple[int, Any]]:
+    """(i, seq[i]) for i in indices, reading scan i+1 in a background thread while the
+    caller processes scan i (reading and decoding a cloud is a fifth of a scan's time on a
+    bag; registration and the model release the GIL most of the time). All reads of `seq`
+    happen in that one thread, one at a time; a reader error surfaces at its scan."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    order = list(indices)
+    if not order:
+        return
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="scan-reader") as reader:
+        pending = reader.submit(seq.__getitem__, order[0])
+        for position, i in enumerate(order):
+            scan = pending.result()
+            if position + 1 < len(order):
+                pending = reader.submit(seq.__getitem__, order[position + 1])
+            yield i, scan
+
+
 def replay(seq: ScanSequence, odometry: LidarOdometry, estimators: Estimators,
            indices: range) -> Iterator[PairRecord | None]:
     """Feed the scans at `indices` to `odometry.process` in order, as the node would receive
@@ -307,8 +326,7 @@ def replay(seq: ScanSequence, odometry: LidarOdometry, estimators: Estimators,
     dropped one (then `odometry.last_drop_reason` says why). ValueError from a reader (a
     corrupt message) propagates."""
     reference_index: int | None = None
-    for i in indices:
-        scan = seq[i]
+    for i, scan in prefetched_scans(seq, indices):
         update = odometry.process(scan.points, scan.stamp)
         if update is None:
             if odometry.last_drop_reason is None:  # the first scan became the reference
