@@ -344,6 +344,12 @@ def test_calibrate_then_replay_brings_dm_towards_one(over_confident_model, tmp_p
         sha256_file(new_model)
     load_model(new_model)  # verified against the manifest beside it
     LearnedCovariance(new_model, ICPConfig.from_yaml(CONFIG), mc_samples=2)
+    assert fit["excluded_pairs"]["reading_indices"] == []
+    # failed registrations can be left out of the fit; leaving out all but a few is refused
+    code = dbicp(["calibrate", str(bag), "--out", str(tmp_path / "none.pt"), "--end", "10", "--mc-samples", "1",
+                  "--model", str(over_confident_model), "--max-error-m", "1e-6", "--no-progress"])
+    assert code == EXIT_FAILURE and "at least 6" in capsys.readouterr().err
+    assert not (tmp_path / "none.pt").exists()
 
     dm = {}
     for name, model in (("base", str(over_confident_model)), ("calibrated", str(new_model))):

@@ -29,6 +29,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("input", type=Path, metavar="INPUT",
                         help="rosbag2 folder, .mcap / .db3 / ROS 1 .bag, KITTI sequence folder, PCD folder")
     parser.add_argument("--out", type=Path, required=True, metavar="NEW.pt", help="calibrated model to write")
+    parser.add_argument("--max-error-m", type=float, default=None, metavar="M",
+                        help="leave pairs with a translation error above M metres out of the fit (failed "
+                             "registrations, not noise; listed in NEW.json); default: every pair")
     add_source_arguments(parser)
     parser.set_defaults(func=run)
 
@@ -58,7 +61,7 @@ def _run(args: argparse.Namespace) -> int:
     if run.interrupted:
         print("dbicp calibrate: interrupted; nothing written", file=sys.stderr)
         return EXIT_INTERRUPTED
-    summary = calibrate_from_replay(run, args.out)
+    summary = calibrate_from_replay(run, args.out, args.max_error_m)
     print(json.dumps(summary, indent=2))
     print(f"\ncalibrated model: {summary['model']} (manifest {summary['manifest']}); use it with\n"
           f"  covariance_node --ros-args -p model_path:={Path(summary['model']).resolve()}\n"

@@ -24,9 +24,15 @@ from dbicp_ros.errors import ConfigError, InputError, ModelError
 from dbicp_ros.replay.run import ReplayRun
 
 
-def calibrate_from_replay(run: ReplayRun, out: Path) -> dict:
+def calibrate_from_replay(run: ReplayRun, out: Path, max_error_m: float | None = None) -> dict:
     """Fit on the run's model covariances and export the calibrated copy to `out` (.pt);
-    returns the summary (paths, sha256, factors, metrics before and after)."""
+    returns the summary (paths, sha256, factors, metrics before and after).
+
+    max_error_m: pairs whose translation error |xi[:3]| exceeds it (metres) are left out of
+    the fit as failed registrations (ICP converged to a wrong solution, e.g. the first pairs
+    of a fast recording where the constant-velocity prior still starts from rest): a
+    variance factor describes noise, and a few metre-sized failures would inflate it for
+    every other pair. They are counted and listed in the fit; None keeps every pair."""
     from dbicp_ros.evaluation.calibration import apply_std_scale, fit_block_std_scale
     from dbicp_ros.evaluation.metrics import evaluate
     from dbicp_ros.model import build_model, export_model
@@ -42,6 +48,12 @@ def calibrate_from_replay(run: ReplayRun, out: Path) -> dict:
     if out.resolve() == base_path.resolve():
         raise ConfigError(f"--out {out} is the base model itself; write the calibrated copy elsewhere")
     records = [r for r in run.records if r.xi is not None]
+    excluded = []
+    if max_error_m is not None:
+        if not (np.isfinite(max_error_m) and max_error_m > 0.0):
+            raise ConfigError(f"--max-error-m must be > 0 metres, got {max_error_m}")
+        excluded = [r for r in records if float(np.linalg.norm(r.xi[:3])) > max_error_m]
+        records = [r for r in records if float(np.linalg.norm(r.xi[:3])) <= max_error_m]
     if len(records) < 6:
         raise InputError(f"{run.input}: {len(records)} registered pairs; at least 6 are needed to fit a calibration")
     try:
@@ -70,6 +82,9 @@ def calibrate_from_replay(run: ReplayRun, out: Path) -> dict:
         "scan_range": {"start": run.options.start, "end": run.options.end, "stride": run.options.stride},
         "init": run.options.init,
         "num_pairs": len(records),
+        "excluded_pairs": {"max_error_m": max_error_m,
+                           "reading_indices": [int(r.index) for r in excluded],
+                           "translation_errors_m": [round(float(np.linalg.norm(r.xi[:3])), 4) for r in excluded]},
         "mc_samples": run.settings.mc_samples,
         "mean_correction": mean_correction,
         "base_model": {"path": str(base_path), "sha256": info["sha256"],
@@ -103,7 +118,7 @@ def calibrate_from_replay(run: ReplayRun, out: Path) -> dict:
     return {"model": str(exported.model_path), "metadata": str(exported.metadata_path),
             "manifest": str(out.parent / DEFAULT_MANIFEST_NAME), "sha256": exported.sha256,
             "base_model": str(base_path), "recording_sha256": run.identity.get("sha256"),
-            "num_pairs": len(records), "std_scale": fit["std_scale"],
+            "num_pairs": len(records), "excluded_pairs": fit["excluded_pairs"], "std_scale": fit["std_scale"],
             "std_scale_mean_corrected": fit["std_scale_mean_corrected"],
             "before": {k: fit["metrics_before"][k] for k in ("dm_t", "dm_r", "dm_full", "coverage95_full", "nll")},
             "after": {k: fit["metrics_after"][k] for k in ("dm_t", "dm_r", "dm_full", "coverage95_full", "nll")}}
