@@ -178,7 +178,7 @@ def test_several_inputs_pool_their_pairs_and_shard(inputs, hessian_params, tmp_p
 
     out = tmp_path / "fleet"
     chosen = [str(inputs["mcap-odometry"]), str(inputs["kitti"])]
-    assert dbicp(["replay", *chosen, "--out", str(out), "--methods", "hessian", "--no-progress",
+    assert dbicp(["replay", *chosen, "--out", str(out), "--methods", "hessian", "--no-progress", "--workers", "2",
                   "--no-plots", "--params", str(hessian_params)]) == EXIT_OK
     document = json.loads((out / "metrics.json").read_text())
     assert document["hessian"]["n"] == 2 * (NUM_SCANS - 1)
