@@ -95,6 +95,30 @@ def test_replay_reads_every_format_and_ground_truth_type(inputs, hessian_params,
     assert np.abs(estimate[:, 1:4] - truth[:, 1:4]).max() < 0.3
 
 
+@pytest.mark.parametrize("pose_format", ["tum", "kitti"])
+def test_ground_truth_from_a_pose_file(scans, hessian_params, tmp_path, pose_format):
+    """--gt-file: a TUM file (interpolated to the scan stamps) for a bag without ground
+    truth, a KITTI file (one pose per scan) for a KITTI folder; same pairs as the source's
+    own ground truth."""
+    from dbicp_ros.readers import write_kitti_poses, write_tum_poses
+
+    poses = np.stack([scan.T_world_sensor for scan in scans])
+    if pose_format == "tum":
+        source = replay_inputs.write_bag(tmp_path / "bare", scans, "mcap", gt_topic=None)
+        gt_file = tmp_path / "gt.tum"
+        write_tum_poses(gt_file, np.array([scan.stamp for scan in scans]), poses)
+    else:
+        source = replay_inputs.write_kitti(tmp_path / "kitti", scans)
+        (source / "poses.txt").unlink()  # only the pose file given on the command line
+        gt_file = tmp_path / "gt_lidar.txt"
+        write_kitti_poses(gt_file, poses)
+    out = tmp_path / "out"
+    assert dbicp(["replay", str(source), "--out", str(out), "--gt-file", str(gt_file), "--methods", "hessian",
+                  "--params", str(hessian_params), "--no-progress", "--no-plots"]) == EXIT_OK
+    document = json.loads((out / "metrics.json").read_text())
+    assert document["hessian"]["n"] == NUM_SCANS - 1 and document["hessian"]["trajectory"]["ate_m"] < 0.2
+
+
 def test_metrics_schema_plots_and_odometry_mcap_match_the_records(inputs, tiny_model, tmp_path):
     from rosbags.highlevel import AnyReader
 
