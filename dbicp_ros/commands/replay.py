@@ -145,6 +145,9 @@ def _run(args: argparse.Namespace) -> int:
               + ", ".join(str(args.out / row["folder"]) for row in document["inputs"]))
         return EXIT_INTERRUPTED if any(row["interrupted"] for row in document["inputs"]) else EXIT_OK
     run = run_replay(inputs[0], options, prepare(options))
+    if run.interrupted and not run.records:
+        print("dbicp replay: interrupted before the first pair; nothing written", file=sys.stderr)
+        return EXIT_INTERRUPTED
     written, document = write_replay_outputs(run, args.out)
     print(summary_text(document))
     print(f"\nreport: {written['report.md']}")
