@@ -35,6 +35,8 @@ COMMANDS = (
     "train",
     "export",
     "evaluate",
+    "replay",
+    "calibrate",
 )
 
 EPILOG = ("exit codes: 0 done; 1 unusable input data or a file that cannot be read or written; "

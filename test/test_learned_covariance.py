@@ -254,7 +254,8 @@ def node_settings(**overrides):
 
 
 def test_node_resolution_of_the_covariance_source(models, tmp_path):
-    from dbicp_ros.ros.node import resolve_node_estimator
+    from dbicp_ros.errors import ModelError
+    from dbicp_ros.pipeline import resolve_covariance as resolve_node_estimator
 
     resolved = resolve_node_estimator(node_settings(model_path=str(models["tiny"]), mc_samples=3))
     assert resolved.source == "model" and resolved.estimator.mc_samples == 3
@@ -268,6 +269,13 @@ def test_node_resolution_of_the_covariance_source(models, tmp_path):
         resolve_node_estimator(node_settings(covariance_source="model", model_path=str(models["other_icp"])))
     with pytest.raises(ValueError, match="model_mean_correction needs the learned model"):
         resolve_node_estimator(node_settings(model_path=str(tmp_path / "absent.pt"), model_mean_correction=True))
+    # auto promises a fallback: a model that cannot serve the icp.* settings gives hessian,
+    # with the reason; covariance_source model keeps refusing it.
+    resolved = resolve_node_estimator(node_settings(model_path=str(models["other_icp"])))
+    assert resolved.source == "hessian" and resolved.estimator.source == "hessian"
+    assert "falling back to hessian" in resolved.reason and "icp.num_samples" in resolved.reason
+    with pytest.raises(ModelError):
+        resolve_node_estimator(node_settings(covariance_source="model", model_path=str(models["other_icp"])))
     for name, bad in [("model_threads", 0), ("model_mean_correction", "yes")]:
         with pytest.raises(ValueError, match=name):
             node_settings(**{name: bad})

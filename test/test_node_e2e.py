@@ -404,3 +404,30 @@ def test_node_refuses_a_model_it_cannot_use(ros_env, tmp_path, tiny_model, overr
         stop(process)
     log = (tmp_path / "node.log").read_text()
     assert "invalid configuration" in log and message in log and "Traceback" not in log
+
+
+@pytest.mark.ros
+def test_auto_falls_back_to_hessian_when_the_model_cannot_serve_the_icp_chain(ros_env, tmp_path, drive,
+                                                                              tiny_model):
+    """covariance_source auto (the default) with a model trained for other icp.* settings:
+    the node runs with the Hessian, warns, and says why on /diagnostics."""
+    stamps, scans, _ = drive
+    process = start_node(ros_env, tmp_path / "node.log", f"model_path:={tiny_model}", "icp.num_samples:=1024",
+                         "points_qos.reliability:=reliable")
+    probe = Probe("fallback_probe")
+    try:
+        probe.spin_until(probe.discovered, DISCOVERY_TIMEOUT_S, process, "discovery")
+        for k in range(2):
+            probe.points.publish(cloud(scans[k], stamps[k]))
+            probe.spin_until(lambda: len(probe.diagnostics) > k, SCAN_TIMEOUT_S, process, f"diagnostics {k}")
+        process.send_signal(signal.SIGINT)
+        assert process.wait(timeout=15) == 0, node_log(process)
+    finally:
+        stop(process)
+        probe.close()
+    last = probe.diagnostics[-1]
+    assert last["covariance_source_requested"] == "auto" and last["covariance_source"] == "hessian"
+    assert "falling back to hessian" in last["covariance_source_reason"]
+    assert "icp.num_samples: node 1024, model 2048" in last["covariance_source_reason"]
+    log = (tmp_path / "node.log").read_text()
+    assert "[WARN]" in log and "falling back to hessian" in log and "Traceback" not in log

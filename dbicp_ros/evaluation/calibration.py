@@ -24,7 +24,6 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import minimize
 
-from dbicp_ros.model.calibration import apply_std_scale  # noqa: F401 (the arithmetic, next to the model)
 
 # Calibration factors outside this range mean the covariances are not a scaled version of
 # the truth (wrong data set, broken model): refuse rather than ship them.

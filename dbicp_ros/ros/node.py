@@ -11,7 +11,8 @@ convert and publish. Topics (names are parameters; `~` is the node's namespace):
 
 Covariance conventions of the messages: dbicp_ros/ros/conversions.py and docs/node.md.
 Covariance source: `covariance_source` auto (default) resolves at start to model when the
-model file named by `model_path` exists, else to hessian (`resolve_node_estimator`); the
+model file named by `model_path` exists and can serve the icp.* settings, else to hessian
+(`dbicp_ros.pipeline.resolve_covariance`, shared with the replay tool); the
 learned model is verified (sha256 against the manifest beside it) and checked against the
 icp.* parameters, and runs `mc_samples` MC-dropout passes per scan
 (dbicp_ros/covariance/learned.py).
@@ -36,7 +37,6 @@ import threading
 import time
 import traceback
 from collections import Counter, deque
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -50,15 +50,14 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 
-from dbicp_ros.covariance.estimators import CovarianceEstimator, make_covariance_estimator
 from dbicp_ros.errors import ConfigError
-from dbicp_ros.model_files import existing_model_file, resolve_covariance_source
 from dbicp_ros.latest_mailbox import LatestMailbox
-from dbicp_ros.odometry import DROP_REASONS, LidarOdometry, OdometryUpdate
+from dbicp_ros.odometry import DROP_REASONS, OdometryUpdate
+from dbicp_ros.pipeline import make_odometry, resolve_covariance
 from dbicp_ros.pointcloud2 import read_xyz
 from dbicp_ros.ros.conversions import (make_header, make_odometry_msg, make_pose_with_covariance_stamped,
                                        stamp_to_seconds)
-from dbicp_ros.settings import (NODE_NAME, NodeSettings, ParameterSpec, parameter_specs, settings_from_parameters,
+from dbicp_ros.settings import (NODE_NAME, ParameterSpec, parameter_specs, settings_from_parameters,
                                 unknown_parameter_warnings)
 from dbicp_ros.stamp_monitor import StampMonitor
 
@@ -70,42 +69,7 @@ DROP_WARNING_PERIOD_S = 1.0  # a drop reason is logged at most once in this peri
 LATENCY_HISTORY = 500  # scans whose latency the status line and the summary summarise
 WORKER_POLL_S = 0.2    # the processing thread checks for shutdown this often
 SUMMARY_LOGGER = "dbicp_ros"  # a logger of the process, not of the node (no /rosout at shutdown)
-# Parameter overrides that rclpy itself handles (declared by Node, or QoS overrides).
-ROS_OWN_PARAMETERS = ("use_sim_time", "start_type_description_service")
-ROS_OWN_PARAMETER_PREFIXES = ("qos_overrides.",)
 RELIABILITY = {"best_effort": ReliabilityPolicy.BEST_EFFORT, "reliable": ReliabilityPolicy.RELIABLE}
-
-
-@dataclass(frozen=True)
-class ResolvedCovariance:
-    """The covariance source the node runs: `source` (never auto), `reason` (why: auto's
-    choice), `estimator` (make_covariance_estimator's CovarianceEstimator)."""
-
-    source: str
-    reason: str
-    estimator: CovarianceEstimator
-
-
-def resolve_node_estimator(settings: NodeSettings) -> ResolvedCovariance:
-    """Resolve covariance_source (auto -> model or hessian) and the model file, and build
-    the estimator; raises ConfigError for a missing model or model_mean_correction without
-    the model, ModelError for an unverifiable model or one whose ICP settings differ from
-    the icp.* parameters."""
-    source, reason = resolve_covariance_source(settings.covariance_source, settings.model_path)
-    if settings.model_mean_correction and source != "model":
-        raise ConfigError(f"parameter model_mean_correction needs the learned model, but the covariance "
-                          f"source is {source} ({reason})")
-    params = {
-        "hessian": {},
-        "censi": {"sensor_noise_std": settings.icp_config.sensor_noise_std},
-        "constant": {"std": settings.constant_covariance_std},
-        "model": {"model_path": existing_model_file(settings.model_path) if source == "model" else None,
-                  "icp_config": settings.icp_config,
-                  "mc_samples": settings.mc_samples, "seed": settings.icp_config.seed,
-                  "num_threads": settings.model_threads,
-                  "mean_correction": settings.model_mean_correction},
-    }[source]
-    return ResolvedCovariance(source, reason, make_covariance_estimator(source, **params))
 
 
 class CovarianceNode(Node):
@@ -120,10 +84,8 @@ class CovarianceNode(Node):
         self.settings = settings_from_parameters(
             {spec.name: self.get_parameter(spec.name).value for spec in parameter_specs()})
         s = self.settings
-        self.covariance = resolve_node_estimator(s)
-        self.odometry = LidarOdometry(s.icp_config, self.covariance.estimator, s.T_base_sensor,
-                                      order=s.odometry.compounding_order, min_points=s.odometry.min_points,
-                                      mean_correction=s.model_mean_correction, limits=s.limits)
+        self.covariance = resolve_covariance(s)
+        self.odometry = make_odometry(s, self.covariance.estimator)
         self._covariance_values = self._covariance_diagnostics()
         self.node_drop_counts: Counter[str] = Counter()
         self._last_drop_warning: dict[str, float] = {}
@@ -146,7 +108,10 @@ class CovarianceNode(Node):
         self.status_timer = self.create_timer(s.monitoring.status_period_s, self.log_status)
         self._worker = threading.Thread(target=self._process_loop, name="dbicp_processing", daemon=True)
         self._worker.start()
-        self.get_logger().info(f"covariance source {self.covariance.source} ({self.covariance.reason})")
+        if "falling back" in self.covariance.reason:  # auto could not use the model
+            self.get_logger().warning(f"covariance source {self.covariance.source} ({self.covariance.reason})")
+        else:
+            self.get_logger().info(f"covariance source {self.covariance.source} ({self.covariance.reason})")
         if self.covariance.source == "model":
             learned = self.covariance.estimator
             self.get_logger().info(
@@ -220,9 +185,7 @@ class CovarianceNode(Node):
     def _unknown_override_names(self) -> list[str]:
         """Names set by the parameter files and -p arguments of this node that it does not
         declare (rclpy keeps them in the node's parameter overrides and ignores them)."""
-        overrides = getattr(self, "_parameter_overrides", {}) or {}
-        return [name for name in overrides
-                if name not in ROS_OWN_PARAMETERS and not name.startswith(ROS_OWN_PARAMETER_PREFIXES)]
+        return list(getattr(self, "_parameter_overrides", {}) or {})
 
     def _process(self, msg: PointCloud2) -> tuple[dict[str, float], OdometryUpdate | None, str | None]:
         """(latency per stage in ms, the update or None, the drop reason or None)."""

@@ -27,7 +27,8 @@ from pathlib import Path
 
 from dbicp_ros.dataset import load_dataset
 from dbicp_ros.errors import ConfigError, InputError, ModelError
-from dbicp_ros.evaluation.calibration import apply_std_scale, fit_block_std_scale
+from dbicp_ros.evaluation.calibration import fit_block_std_scale
+from dbicp_ros.model.calibration import apply_std_scale
 from dbicp_ros.evaluation.metrics import evaluate
 from dbicp_ros.model import NetworkConfig, export_model, network_from_weights
 from dbicp_ros.model.export import DEFAULT_MANIFEST_NAME

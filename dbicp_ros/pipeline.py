@@ -1,0 +1,364 @@
+"""The offline pipeline of the node's own code: ScanSequence -> LidarOdometry.process -> one
+record per scan, with every covariance method evaluated on the same registration.
+
+The node (dbicp_ros/ros/node.py) and `replay` build the same `LidarOdometry` from the same
+settings (`resolve_covariance`, `make_odometry`) and call its `process` per scan; nothing of
+the odometry is written twice. What `replay` adds is what the
+node cannot know: the ground truth of each pair, the registration error
+`xi = log(T_hat^-1 T)^vee = [rho; phi]` (right perturbation, frame of the reading scan i+1,
+metres and radians; T_hat is ICP's `result.T_hat`) and the covariance of that xi from every
+requested method, computed on `update.result` so that ICP runs once per pair and methods
+differ only in their covariance:
+
+- `model`: the learned network with MC dropout, total covariance (aleatoric + epistemic);
+- `model-aleatoric`: its aleatoric part only (the same estimate, not a second run);
+- `hessian`, `censi`, `constant`: the analytic sources (dbicp_ros/covariance/analytic.py).
+
+When the odometry itself runs the model (covariance_source model, or auto with the model
+file present) the model's estimate is the odometry's own `update.covariance`; otherwise the
+model runs once more on the same result.
+
+Two initial-guess modes:
+- "constant-velocity" (`replay`): exactly the node: LidarOdometry with its
+  constant-velocity prior, extrinsic, compounding and recovery rules; a dropped scan keeps
+  the reference (or re-anchors, see dbicp_ros.odometry), and the ground truth of each pair
+  is taken between the scans the odometry actually registered.
+- "paper" (`replay_paper`): the paper's protocol: for each consecutive pair K guesses
+  drawn around the ground truth (dbicp_ros.dataset.initial_guess.PaperGuess), ICP from
+  each; no trajectory.
+
+Ground truth: `seq.gt_poses` are T_world_lidar (sensor frame), so the ground-truth motion
+of a pair (ref, read) is `inv(T_world_lidar[ref]) T_world_lidar[read]` (sensor frame of the
+reference), the T of xi.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Mapping
+
+import numpy as np
+
+from dbicp_ros import se3
+from dbicp_ros.covariance.estimate import CovarianceEstimate
+from dbicp_ros.covariance.estimators import CovarianceEstimator, make_covariance_estimator
+from dbicp_ros.errors import ConfigError, CovarianceInvalid, RegistrationFailed
+from dbicp_ros.odometry import LidarOdometry
+from dbicp_ros.readers.scan import ScanSequence
+from dbicp_ros.registration import prepare_scan, register
+from dbicp_ros.settings import NodeSettings, load_settings
+
+METHODS = ("model", "model-aleatoric", "hessian", "censi", "constant")
+MODEL_METHODS = ("model", "model-aleatoric")
+INIT_MODES = ("constant-velocity", "paper")
+
+
+def settings_from_parameter_file(path: str | Path | None,
+                                 overrides: Mapping[str, Any] | None = None) -> NodeSettings:
+    """The node's settings from its parameter YAML (the node's own file format,
+    dbicp_ros.settings.read_parameter_file) over the declared defaults, with `overrides`
+    (dotted name -> value) on top; None reads only the defaults. Raises ConfigError naming
+    the file and the parameter for an invalid value, and for names that are not parameters
+    (with the closest known name): offline, a typo must not silently change the run (the
+    node, which ROS hands every name, warns instead)."""
+    from dbicp_ros.settings import merge_parameters, read_parameter_file, unknown_parameter_warnings
+
+    values = merge_parameters(read_parameter_file(path) if path is not None else {}, overrides or {})
+    unknown = unknown_parameter_warnings(values)
+    if unknown:
+        raise ConfigError(f"{path or 'overrides'}: {'; '.join(unknown)}")
+    return load_settings(path, overrides)
+
+
+@dataclass(frozen=True)
+class ResolvedCovariance:
+    """The covariance source the odometry runs: `source` (never auto), `reason` (why: auto's
+    choice or its fallback), `estimator` (a CovarianceEstimator)."""
+
+    source: str
+    reason: str
+    estimator: CovarianceEstimator
+
+
+def estimator_parameters(settings: NodeSettings, source: str) -> dict[str, Any]:
+    """The make_covariance_estimator parameters of `source` under these settings (the model
+    file resolved at this edge: relative names in the package's models folder)."""
+    if source == "model":
+        from dbicp_ros.model_files import existing_model_file
+
+        return {"model_path": existing_model_file(settings.model_path), "icp_config": settings.icp_config,
+                "mc_samples": settings.mc_samples, "seed": settings.icp_config.seed,
+                "num_threads": settings.model_threads, "mean_correction": settings.model_mean_correction}
+    return {"hessian": {},
+            "censi": {"sensor_noise_std": settings.icp_config.sensor_noise_std},
+            "constant": {"std": settings.constant_covariance_std}}[source]
+
+
+def resolve_covariance(settings: NodeSettings) -> ResolvedCovariance:
+    """Resolve covariance_source and build its estimator, as the node does at start:
+
+    - auto: the model when the file named by model_path exists and can serve the configured
+      ICP chain (verified, trained with these icp.* settings); otherwise hessian, with the
+      reason (`auto: ... falling back to hessian`) for the log and /diagnostics;
+    - model: the model, or ModelError / ConfigError (the node exits 2);
+    - hessian, censi, constant: that source.
+
+    model_mean_correction without the model is a ConfigError."""
+    from dbicp_ros.errors import ModelError
+    from dbicp_ros.model_files import AUTO, AUTO_FALLBACK, resolve_covariance_source
+
+    source, reason = resolve_covariance_source(settings.covariance_source, settings.model_path)
+    if source == "model" and settings.covariance_source == AUTO:
+        try:
+            estimator = make_covariance_estimator("model", **estimator_parameters(settings, "model"))
+        except ModelError as error:
+            source, reason = AUTO_FALLBACK, f"auto: the model cannot serve this configuration ({error}); " \
+                                            f"falling back to {AUTO_FALLBACK}"
+        else:
+            return ResolvedCovariance(source, reason, estimator)
+    if settings.model_mean_correction and source != "model":
+        raise ConfigError(f"parameter model_mean_correction needs the learned model, but the covariance "
+                          f"source is {source} ({reason})")
+    return ResolvedCovariance(source, reason,
+                              make_covariance_estimator(source, **estimator_parameters(settings, source)))
+
+
+def make_odometry(settings: NodeSettings, estimator: CovarianceEstimator) -> LidarOdometry:
+    """The LidarOdometry of these settings: what the node runs, and the replay with it."""
+    return LidarOdometry(settings.icp_config, estimator, settings.T_base_sensor,
+                         order=settings.odometry.compounding_order, min_points=settings.odometry.min_points,
+                         mean_correction=settings.model_mean_correction, limits=settings.limits)
+
+
+@dataclass
+class Estimators:
+    """The covariance estimators of a replay: `odometry` (what LidarOdometry runs, the
+    node's resolved source), `odometry_source` (its name) and `odometry_source_reason`,
+    `extra` (method -> estimator for the methods not read from the odometry's estimate),
+    `methods` (the requested ones) and `model_info` (the learned model's describe() or None)."""
+
+    odometry: CovarianceEstimator
+    odometry_source: str
+    odometry_source_reason: str
+    extra: dict[str, CovarianceEstimator]
+    methods: tuple[str, ...]
+    model_info: dict | None = None
+
+
+def build_estimators(settings: NodeSettings, methods: tuple[str, ...] = METHODS) -> Estimators:
+    """The odometry's estimator (resolve_covariance: the node's choice) and one estimator
+    per extra method. Raises ModelError for a model that cannot be loaded, ConfigError for
+    unknown methods or settings."""
+    unknown = sorted(set(methods) - set(METHODS))
+    if unknown:
+        raise ConfigError(f"unknown method(s) {unknown}; choose from {', '.join(METHODS)}")
+    if not methods:
+        raise ConfigError("no covariance method selected")
+    resolved = resolve_covariance(settings)
+    extra: dict[str, CovarianceEstimator] = {}
+    if any(m in MODEL_METHODS for m in methods) and resolved.source != "model":
+        extra["model"] = make_covariance_estimator("model", **estimator_parameters(settings, "model"))
+    for method in methods:
+        if method not in MODEL_METHODS and method != resolved.source:
+            extra[method] = make_covariance_estimator(method, **estimator_parameters(settings, method))
+    learned = resolved.estimator if resolved.source == "model" else extra.get("model")
+    return Estimators(resolved.estimator, resolved.source, resolved.reason, extra, tuple(methods),
+                      None if learned is None else learned.describe())
+
+
+@dataclass(frozen=True)
+class PairRecord:
+    """One registered pair (reading scan `index`, reference scan `reference_index`, both
+    positions in the sequence).
+
+    stamp, dt: reading stamp and time since the reference (s).
+    T_hat: ICP's estimate (sensor frame, reading -> reference), T_gt: the ground truth of the
+        same motion or None, xi: log(T_hat^-1 T_gt)^vee [rho; phi] (m, rad) or None.
+    covs: method -> (6,6) covariance of xi; cov_aleatoric, cov_epistemic, mean_xi: the
+        model's parts (None without the model).
+    T_rel_base: the motion the odometry compounds (base frame; T_hat with mean correction
+        applied); T_odom_base, cov_odom_base: the published pose and its covariance (right
+        perturbation, base frame); twist, cov_twist: the published twist (base_link).
+    guess: which initial guess (0 in constant-velocity mode), fitness, inlier_rmse (m),
+        iterations, converged: ICP diagnostics; timings_ms: the odometry's stage times.
+    """
+
+    index: int
+    reference_index: int
+    stamp: float
+    dt: float
+    T_hat: np.ndarray
+    T_gt: np.ndarray | None
+    xi: np.ndarray | None
+    covs: dict[str, np.ndarray]
+    cov_aleatoric: np.ndarray | None
+    cov_epistemic: np.ndarray | None
+    mean_xi: np.ndarray | None
+    T_rel_base: np.ndarray | None
+    T_odom_base: np.ndarray | None
+    cov_odom_base: np.ndarray | None
+    twist: np.ndarray | None
+    cov_twist: np.ndarray | None
+    guess: int
+    fitness: float
+    inlier_rmse: float
+    iterations: int
+    converged: bool
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def scan_indices(length: int, start: int = 0, end: int | None = None, stride: int = 1) -> range:
+    """The scan positions `start, start + stride, ...` below `end` (exclusive; None: all),
+    checked against the sequence length; ConfigError otherwise."""
+    end = length if end is None else end
+    if stride < 1:
+        raise ConfigError(f"--stride must be >= 1, got {stride}")
+    if not 0 <= start < length:
+        raise ConfigError(f"--start {start} is outside the {length} scans of the input")
+    if not start < end <= length:
+        raise ConfigError(f"--end {end} must lie in ({start}, {length}] (scan indices, end exclusive)")
+    indices = range(start, end, stride)
+    if len(indices) < 2:
+        raise ConfigError(f"scans {start}..{end} with stride {stride} hold fewer than two scans: "
+                          "no pair to register")
+    return indices
+
+
+def ground_truth_motion(seq: ScanSequence, reference_index: int, index: int) -> np.ndarray | None:
+    """inv(T_world_lidar[reference]) T_world_lidar[index] or None without ground truth."""
+    if seq.gt_poses is None:
+        return None
+    return se3.inverse(seq.gt_poses[reference_index]) @ seq.gt_poses[index]
+
+
+def _method_covariances(estimate: CovarianceEstimate, odometry_source: str, result,
+                        estimators: Estimators) -> tuple[dict[str, np.ndarray], CovarianceEstimate | None]:
+    """method -> covariance of xi for this registration, and the model's estimate."""
+    model_estimate = estimate if odometry_source == "model" else None
+    if model_estimate is None and "model" in estimators.extra:
+        model_estimate = estimators.extra["model"](result)
+    covs: dict[str, np.ndarray] = {}
+    for method in estimators.methods:
+        if method == "model":
+            covs[method] = model_estimate.cov
+        elif method == "model-aleatoric":
+            covs[method] = model_estimate.cov_aleatoric
+        elif method == odometry_source:
+            covs[method] = estimate.cov
+        else:
+            covs[method] = estimators.extra[method](result).cov
+    return covs, model_estimate
+
+
+def prefetched_scans(seq: ScanSequence, indices: range) -> Iterator[tuple[int, Any]]:
+    """(i, seq[i]) for i in indices, reading scan i+1 in a background thread while the
+    caller processes scan i (reading and decoding a cloud is a fifth of a scan's time on a
+    bag; registration and the model release the GIL most of the time). All reads of `seq`
+    happen in that one thread, one at a time; a reader error surfaces at its scan."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    order = list(indices)
+    if not order:
+        return
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="scan-reader") as reader:
+        pending = reader.submit(seq.__getitem__, order[0])
+        for position, i in enumerate(order):
+            scan = pending.result()
+            if position + 1 < len(order):
+                pending = reader.submit(seq.__getitem__, order[position + 1])
+            yield i, scan
+
+
+def replay(seq: ScanSequence, odometry: LidarOdometry, estimators: Estimators,
+           indices: range) -> Iterator[PairRecord | None]:
+    """Feed the scans at `indices` to `odometry.process` in order, as the node would receive
+    them; yield one PairRecord per registered scan and None for the first scan and for each
+    dropped one (then `odometry.last_drop_reason` says why). ValueError from a reader (a
+    corrupt message) propagates."""
+    reference_index: int | None = None
+    for i, scan in prefetched_scans(seq, indices):
+        reanchors, resets = odometry.reanchors, odometry.resets
+        update = odometry.process(scan.points, scan.stamp)
+        if update is None:
+            # The scan became the reference: the first one, the first after a reset, or a
+            # re-anchoring after a failed pair (dbicp_ros.odometry's recovery rules).
+            if odometry.last_drop_reason is None or odometry.reanchors > reanchors or odometry.resets > resets:
+                reference_index = i
+            yield None
+            continue
+        result = update.result
+        try:
+            covs, model_estimate = _method_covariances(update.covariance, estimators.odometry_source,
+                                                       result, estimators)
+        except CovarianceInvalid as error:  # an extra method failed on this pair: counted, not fatal
+            odometry.drop_counts["method_covariance_invalid"] += 1
+            odometry.last_drop_reason, odometry.last_drop_detail = "method_covariance_invalid", str(error)
+            reference_index = i
+            yield None
+            continue
+        T_gt = ground_truth_motion(seq, reference_index, i)
+        yield PairRecord(
+            index=i, reference_index=reference_index, stamp=update.stamp, dt=update.dt,
+            T_hat=result.T_hat, T_gt=T_gt, xi=None if T_gt is None else se3.xi_error(result.T_hat, T_gt),
+            covs=covs,
+            cov_aleatoric=None if model_estimate is None else model_estimate.cov_aleatoric,
+            cov_epistemic=None if model_estimate is None else model_estimate.cov_epistemic,
+            mean_xi=None if model_estimate is None else model_estimate.mean,
+            T_rel_base=update.T_rel_base, T_odom_base=update.T_odom_base,
+            cov_odom_base=update.cov_odom_base, twist=update.twist, cov_twist=update.cov_twist,
+            guess=0, fitness=float(result.fitness), inlier_rmse=float(result.inlier_rmse),
+            iterations=int(result.num_iterations), converged=bool(result.converged),
+            timings_ms=dict(update.timings_ms))
+        reference_index = i
+
+
+def replay_paper(seq: ScanSequence, settings: NodeSettings, estimators: Estimators, indices: range,
+                 num_guesses: int, seed: int = 0) -> Iterator[PairRecord | None]:
+    """The paper's protocol on consecutive scans of `indices`: K = num_guesses initial
+    guesses per pair around the ground truth (PaperGuess, random stream seeded by `seed`),
+    ICP from each (the node's chain: prepare_scan, register), every method on each result.
+    Needs ground truth. Yields the K records of each pair, None for a failed registration
+    (and for the first scan). No pose is compounded (T_odom_base etc. are None)."""
+    from dbicp_ros.dataset.initial_guess import PairMotion, PaperGuess
+    from dbicp_ros.errors import InputError
+
+    if seq.gt_poses is None:
+        raise InputError(f"{seq.name}: --init paper draws guesses around the ground truth; the input has none")
+    if int(num_guesses) < 1:
+        raise ConfigError(f"--inits must be >= 1, got {num_guesses}")
+    strategy = PaperGuess()
+    guess_rng = np.random.default_rng(seed)
+    sampling_rng = np.random.default_rng(settings.icp_config.seed)
+    reference, reference_index, reference_stamp = None, None, None
+    for i in indices:
+        scan = seq[i]
+        try:
+            prepared = prepare_scan(scan.points, settings.icp_config, sampling_rng)
+        except RegistrationFailed:
+            yield None
+            continue
+        if reference is None:
+            reference, reference_index, reference_stamp = prepared, i, scan.stamp
+            yield None
+            continue
+        T_gt = ground_truth_motion(seq, reference_index, i)
+        draw = strategy.sample(PairMotion(T_gt=T_gt), int(num_guesses), guess_rng)
+        for k, T_init in enumerate(draw.T_init):
+            try:
+                result = register(prepared, reference, T_init, settings.icp_config)
+                estimate = estimators.odometry(result)
+                covs, model_estimate = _method_covariances(estimate, estimators.odometry_source, result,
+                                                           estimators)
+            except (RegistrationFailed, CovarianceInvalid):
+                yield None
+                continue
+            yield PairRecord(
+                index=i, reference_index=reference_index, stamp=scan.stamp, dt=scan.stamp - reference_stamp,
+                T_hat=result.T_hat, T_gt=T_gt, xi=se3.xi_error(result.T_hat, T_gt), covs=covs,
+                cov_aleatoric=None if model_estimate is None else model_estimate.cov_aleatoric,
+                cov_epistemic=None if model_estimate is None else model_estimate.cov_epistemic,
+                mean_xi=None if model_estimate is None else model_estimate.mean,
+                T_rel_base=None, T_odom_base=None, cov_odom_base=None, twist=None, cov_twist=None,
+                guess=k, fitness=float(result.fitness), inlier_rmse=float(result.inlier_rmse),
+                iterations=int(result.num_iterations), converged=bool(result.converged))
+        reference, reference_index, reference_stamp = prepared, i, scan.stamp
