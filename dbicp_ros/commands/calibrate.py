@@ -15,7 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-from dbicp_ros.commands.exit_codes import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
+from dbicp_ros.commands.exit_codes import EXIT_INTERRUPTED, EXIT_OK
 from dbicp_ros.commands.replay import add_source_arguments, options_from_args
 
 
@@ -37,22 +37,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dbicp_ros.errors import ConfigError, InputError
-
-    try:
-        return _run(args)
-    except ConfigError as error:
-        print(f"dbicp calibrate: error: {error}", file=sys.stderr)
-        return EXIT_USAGE
-    except InputError as error:
-        print(f"dbicp calibrate: error: {error}", file=sys.stderr)
-        return EXIT_FAILURE
-    except KeyboardInterrupt:
-        print("dbicp calibrate: interrupted; nothing written", file=sys.stderr)
-        return EXIT_INTERRUPTED
-
-
-def _run(args: argparse.Namespace) -> int:
+    """The command; errors become exit codes in dbicp_ros.cli.run_command (ConfigError 2,
+    InputError 1, Ctrl-C 130)."""
     from dbicp_ros.replay.calibrate import calibrate_from_replay
     from dbicp_ros.replay.run import prepare, run_replay
 

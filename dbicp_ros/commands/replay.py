@@ -16,7 +16,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from dbicp_ros.commands.exit_codes import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
+from dbicp_ros.commands.exit_codes import EXIT_INTERRUPTED, EXIT_OK
 
 
 def add_source_arguments(parser: argparse.ArgumentParser) -> None:
@@ -113,22 +113,8 @@ def default_methods(args: argparse.Namespace) -> tuple[str, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dbicp_ros.errors import ConfigError, InputError
-
-    try:
-        return _run(args)
-    except ConfigError as error:
-        print(f"dbicp replay: error: {error}", file=sys.stderr)
-        return EXIT_USAGE
-    except InputError as error:
-        print(f"dbicp replay: error: {error}", file=sys.stderr)
-        return EXIT_FAILURE
-    except KeyboardInterrupt:
-        print("dbicp replay: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
-
-
-def _run(args: argparse.Namespace) -> int:
+    """The command; errors become exit codes in dbicp_ros.cli.run_command (ConfigError 2,
+    InputError 1, Ctrl-C 130)."""
     from dbicp_ros.evaluation.replay_report import summary_text
     from dbicp_ros.replay.fleet import parse_shard, replay_fleet, shard_inputs
     from dbicp_ros.replay.run import prepare, run_replay, write_replay_outputs
