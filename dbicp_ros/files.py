@@ -14,10 +14,12 @@ from __future__ import annotations
 
 import datetime
 import hashlib
+import json
+import math
 import os
 import tempfile
 from pathlib import Path
-from typing import Callable, TypeVar
+from typing import Any, Callable, TypeVar
 
 READ_BLOCK_BYTES = 1 << 20
 FILE_MODE = 0o644
@@ -67,3 +69,25 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
 def utc_now() -> str:
     """The current time, ISO 8601 UTC with seconds ("YYYY-MM-DDTHH:MM:SS+00:00")."""
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+def atomic_write_json(path: str | os.PathLike, document: Any) -> Path:
+    """`document` as indented JSON at `path`, atomically (parent folders created); numpy
+    arrays and scalars become lists and numbers, NaN and infinities null (valid JSON)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return atomic_write_text(path, json.dumps(jsonable(document), indent=2) + "\n")
+
+
+def jsonable(value: Any) -> Any:
+    """`value` as JSON can hold it: numpy arrays and scalars as lists and numbers, NaN and
+    infinities as None (null)."""
+    if isinstance(value, dict):
+        return {key: jsonable(v) for key, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if hasattr(value, "tolist"):  # numpy arrays and scalars
+        return jsonable(value.tolist())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value

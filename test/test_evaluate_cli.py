@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from dbicp_ros.files import jsonable
 from dbicp_ros import cli
 from dbicp_ros.dataset import BuildSettings, SimulatedSource, build_dataset, load_dataset, make_strategy
 from dbicp_ros.errors import ConfigError, InputError, ModelError
@@ -212,7 +213,7 @@ def test_evaluate_dataset_is_what_the_command_prints(files, capsys):
                               max_rotation_error_deg=30.0)
     code, printed = run_evaluate(files, "--methods", "hessian", "constant-fit", "--max-rotation-error-deg", "30",
                                  json_name="same.json")
-    assert code == 0 and printed == result
+    assert code == 0 and printed == jsonable(result)  # non-finite numbers are null in JSON
     assert capsys.readouterr().out.rstrip("\n") == report.format_evaluation(result)
     assert result["by_environment"]["street"]["constant-fit"]["n"] == (
         load_dataset(files["data"]).arrays(["environment"])["environment"] == "street").sum()

@@ -60,3 +60,17 @@ def test_utc_now_is_iso_8601_utc_with_seconds():
     assert parsed.utcoffset() == datetime.timedelta(0) and parsed.microsecond == 0
     assert stamp.endswith("+00:00") and len(stamp) == len("2026-12-16T22:13:34+00:00")
     assert abs((datetime.datetime.now(datetime.timezone.utc) - parsed).total_seconds()) < 5
+
+
+def test_atomic_write_json_writes_valid_json_with_numpy_and_non_finite_values(tmp_path):
+    import json
+
+    import numpy as np
+
+    from dbicp_ros.files import atomic_write_json
+
+    path = atomic_write_json(tmp_path / "sub" / "doc.json",
+                             {"a": np.arange(3), "b": np.float64(0.5), "c": [float("nan"), float("inf")]})
+    text = path.read_text()
+    assert json.loads(text) == {"a": [0, 1, 2], "b": 0.5, "c": [None, None]}
+    assert "NaN" not in text and "Infinity" not in text

@@ -1,10 +1,5 @@
-"""What several `dbicp` commands share at the command-line edge: torch's thread count and
-writing a JSON result file."""
+"""What several `dbicp` commands share at the command-line edge: torch's thread count."""
 from __future__ import annotations
-
-import json
-import os
-from pathlib import Path
 
 from dbicp_ros.errors import ConfigError
 
@@ -19,11 +14,3 @@ def set_torch_threads(threads: int | None) -> None:
     import torch
 
     torch.set_num_threads(int(threads))
-
-
-def write_json(path: str | os.PathLike, value) -> Path:
-    """Write `value` as indented JSON to `path` (parent folders created); returns the path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(value, indent=2) + "\n")
-    return path

@@ -26,7 +26,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from dbicp_ros.commands.common import set_torch_threads, write_json
+from dbicp_ros.commands.common import set_torch_threads
+from dbicp_ros.files import atomic_write_json
 from dbicp_ros.commands.exit_codes import EXIT_OK
 
 
@@ -90,5 +91,5 @@ def run(args: argparse.Namespace) -> int:
         on_warning=lambda message: print(f"dbicp evaluate: warning: {message}", file=sys.stderr))
     print(format_evaluation(result))
     if args.json:
-        write_json(args.json, result)
+        atomic_write_json(args.json, result)
     return EXIT_OK

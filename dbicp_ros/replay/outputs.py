@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from dbicp_ros.files import atomic_write, atomic_write_text
+from dbicp_ros.files import atomic_write, atomic_write_json, atomic_write_text
 from dbicp_ros.pipeline import PairRecord
 from dbicp_ros.readers.pose_files import write_tum_poses
 
@@ -33,21 +32,7 @@ def write_text(path: Path, text: str) -> None:
 
 def write_json(path: Path, document: dict) -> None:
     """`document` as indented JSON (NaN written as null), atomically."""
-    write_text(path, json.dumps(_finite(document), indent=2) + "\n")
-
-
-def _finite(value):
-    if isinstance(value, dict):
-        return {key: _finite(v) for key, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _finite(value.tolist())
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not np.isfinite(value):
-        return None
-    return value
+    atomic_write_json(path, document)
 
 
 def per_pair_csv(records: Sequence[PairRecord], methods: Sequence[str]) -> str:
