@@ -294,6 +294,36 @@ def test_corrupt_bag(inputs, tmp_path, replay_cli):
     assert code == EXIT_FAILURE and "garbage.mcap" in err
 
 
+def test_truncated_kitti_file(inputs, tmp_path, replay_cli):
+    """A truncated KITTI .bin: a clear error naming the file, exit 1, no traceback."""
+    import shutil
+
+    kitti = tmp_path / "kitti"
+    shutil.copytree(inputs["kitti"], kitti)
+    bins = sorted(kitti.rglob("*.bin"))
+    with open(bins[2], "r+b") as handle:
+        handle.truncate(1001)
+    code, err = replay_cli([str(kitti), "--out", str(tmp_path / "o"), "--methods", "hessian"])
+    assert code == EXIT_FAILURE and bins[2].name in err and "truncated" in err and "Traceback" not in err
+
+
+def test_truncated_pcd_file(tmp_path, replay_cli, nuscenes_dir):
+    """A truncated PCD cloud of the shared nuScenes layout: the same (skipped without ../shared)."""
+    import shutil
+
+    pcd = tmp_path / "pcd"
+    for part in ("clouds", "poses"):
+        (pcd / part).mkdir(parents=True)
+    for k in range(3):
+        shutil.copy(nuscenes_dir / "clouds" / f"{k}.pcd", pcd / "clouds" / f"{k}.pcd")
+        shutil.copy(nuscenes_dir / "poses" / f"{k}.txt", pcd / "poses" / f"{k}.txt")
+    (pcd / "clouds" / "1.pcd").chmod(0o644)
+    with open(pcd / "clouds" / "1.pcd", "r+b") as handle:
+        handle.truncate(5000)
+    code, err = replay_cli([str(pcd), "--out", str(tmp_path / "o2"), "--methods", "hessian"])
+    assert code == EXIT_FAILURE and "1.pcd" in err and "truncated" in err and "Traceback" not in err
+
+
 def test_unreadable_or_tampered_model(inputs, tiny_model, tmp_path, replay_cli):
     garbage = tmp_path / "garbage.pt"
     garbage.write_bytes(b"\x00" * 64)
