@@ -81,3 +81,16 @@ covariance_node:
       max_speed: 40.0             # [m/s]
       max_angular_speed: 4.0      # [rad/s]
       reject_unconverged: true    # ran to icp.max_iterations without converging: diverged
+
+    # Constant-velocity deskewing before sampling (dbicp_ros.registration.deskew, docs/node.md
+    # "Deskewing"). Off by default: the shipped model was trained on scans not deskewed.
+    # Drivers: Ouster t/ns/stamp, Velodyne time/s/stamp, Hesai timestamp/s/absolute,
+    # Livox offset_time/ns/stamp; the simulator writes time/s/stamp.
+    deskew:
+      mode: none                  # none (off) | field (per-point time field) | azimuth
+      time_field: time            # PointCloud2 field of the per-point times (mode field)
+      time_unit: s                # s | ms | us | ns
+      time_reference: stamp       # stamp (offsets from header.stamp) | absolute
+      scan_period: 0.1            # [s] one revolution (mode azimuth)
+      stamp_azimuth: 0.0          # [rad] azimuth the head faces at header.stamp (mode azimuth)
+      stamp_fraction: 0.5         # part of the sweep fired before header.stamp (mode azimuth)

@@ -32,10 +32,17 @@ Per scan i+1 (the reading) against scan i (the reference), see `LidarOdometry.pr
   `J_r^-1 cov_rel_base J_r^-T / dt^2` (J_r the right Jacobian at log(T_rel_base)); for the
   small motions between scans J_r^-1 is close to identity and this is about cov / dt^2.
 
+Deskewing (optional, `deskew=True`; dbicp_ros.registration.deskew): each scan comes with
+per-point times (seconds from its stamp) and is moved, before sampling, into the sensor
+frame of its stamp under the constant body twist of the last relative motion,
+`log(T_rel_prev)^vee / dt_prev` (the motion the constant-velocity guess extrapolates; no
+deskewing before the first registration). Everything below then refers to the stamps.
+
 Dropped scans: bad input (too few points, non-finite points or stamp, a stamp not after the
-reference's), a preprocessing or registration step that raises RegistrationFailed, or a
-covariance that raises CovarianceInvalid (not symmetric positive definite, or a model that
-refuses the pair) is dropped with a reason and counted in `drop_counts`; `process` returns
+reference's, per-point times missing or invalid when deskewing), a preprocessing or
+registration step that raises RegistrationFailed, or a covariance that raises
+CovarianceInvalid (not symmetric positive definite, or a model that refuses the pair) is
+dropped with a reason and counted in `drop_counts`; `process` returns
 None and the pose is left as it was (only the sampling generator has moved on). Bad input
 keeps the reference scan: the next good scan registers across the hole to the last good
 one, with the constant-velocity guess scaled to the longer dt. Any other exception (a
@@ -74,9 +81,10 @@ import numpy as np
 from dbicp_ros import se3
 from dbicp_ros.covariance.estimate import CovarianceEstimate, ensure_spd
 from dbicp_ros.covariance.estimators import CovarianceEstimator
-from dbicp_ros.errors import ConfigError, CovarianceInvalid, RegistrationFailed
+from dbicp_ros.errors import ConfigError, CovarianceInvalid, InputError, RegistrationFailed
 from dbicp_ros.parameters import check_fields, parameter
 from dbicp_ros.registration import ICPConfig, PreparedScan, RegistrationResult, prepare_scan, register
+from dbicp_ros.registration.deskew import check_point_times, constant_velocity_twist, deskew_points
 
 DROP_INVALID_STAMP = "invalid_stamp"
 DROP_STAMP_NOT_INCREASING = "stamp_not_increasing"
@@ -86,8 +94,11 @@ DROP_PREPROCESS_FAILED = "preprocess_failed"
 DROP_REGISTRATION_FAILED = "registration_failed"
 DROP_REGISTRATION_DIVERGED = "registration_diverged"
 DROP_COVARIANCE_INVALID = "covariance_invalid"
+DROP_MISSING_POINT_TIMES = "missing_point_times"  # deskewing, but the scan has no per-point times
+DROP_INVALID_POINT_TIMES = "invalid_point_times"  # deskewing, times not finite or far off the stamp
 DROP_REASONS = (DROP_INVALID_STAMP, DROP_STAMP_NOT_INCREASING, DROP_NON_FINITE_POINTS,
-                DROP_TOO_FEW_POINTS, DROP_PREPROCESS_FAILED, DROP_REGISTRATION_FAILED,
+                DROP_TOO_FEW_POINTS, DROP_MISSING_POINT_TIMES, DROP_INVALID_POINT_TIMES,
+                DROP_PREPROCESS_FAILED, DROP_REGISTRATION_FAILED,
                 DROP_REGISTRATION_DIVERGED, DROP_COVARIANCE_INVALID)
 # Drops after which the recovery rule (module docstring) may re-anchor on the newest scan.
 _REGISTRATION_DROPS = (DROP_REGISTRATION_FAILED, DROP_REGISTRATION_DIVERGED)
@@ -242,6 +253,8 @@ class LidarOdometry:
         mean_correction: replace T_hat by `T_hat exp(estimate.mean)` (module docstring);
             needs an estimator with `predicts_mean` True and the same `mean_correction`.
         limits: thresholds of the recovery rules (OdometryLimits; defaults when None).
+        deskew: deskew every scan with its per-point times before sampling (module
+            docstring); `process` then needs `point_times`.
 
     Counters (lifetime, they survive `reset`): `drop_counts` by reason, `resets` (time
     jumps back), `reanchors` (failed registrations that moved the reference on).
@@ -251,7 +264,8 @@ class LidarOdometry:
 
     def __init__(self, icp_config: ICPConfig, covariance_estimator: CovarianceEstimator,
                  T_base_sensor: np.ndarray | None = None, order: int = 4, min_points: int = 100,
-                 mean_correction: bool = False, limits: OdometryLimits | None = None):
+                 mean_correction: bool = False, limits: OdometryLimits | None = None,
+                 deskew: bool = False):
         limits = OdometryLimits() if limits is None else limits
         if not isinstance(limits, OdometryLimits):
             raise ConfigError(f"limits must be an OdometryLimits, got {type(limits).__name__}")
@@ -281,6 +295,7 @@ class LidarOdometry:
         self.min_points = int(min_points)
         self.mean_correction = bool(mean_correction)
         self.limits = limits
+        self.deskew = bool(deskew)
         self._Ad_base_sensor = se3.adjoint(T_base_sensor)
         self.drop_counts: Counter[str] = Counter()
         self.last_drop_reason: str | None = None
@@ -307,25 +322,35 @@ class LidarOdometry:
         """Number of scans dropped since construction."""
         return int(sum(self.drop_counts.values()))
 
-    def process(self, points: np.ndarray, stamp: float) -> OdometryUpdate | None:
+    def process(self, points: np.ndarray, stamp: float,
+                point_times: np.ndarray | None = None) -> OdometryUpdate | None:
         """Register a scan (N, 3) in the sensor frame, stamped `stamp` seconds, to the
-        previous one. Returns None for the first scan and for a dropped scan (then
-        `last_drop_reason` says why); raises ValueError for a wrong array shape, and lets
-        any error other than RegistrationFailed / CovarianceInvalid (a bug) propagate."""
+        previous one. `point_times` (N,): seconds of each point from `stamp`, needed when
+        deskewing (a scan without them is dropped as missing_point_times) and refused
+        otherwise. Returns None for the first scan and for a dropped scan (then
+        `last_drop_reason` says why); raises ValueError for a wrong array shape or point
+        times without deskewing, and lets any error other than RegistrationFailed /
+        CovarianceInvalid (a bug) propagate."""
         points = np.asarray(points, dtype=float)
         if points.ndim != 2 or points.shape[1] != 3:
             raise ValueError(f"points must be an (N, 3) array, got shape {points.shape}")
+        if point_times is not None and not self.deskew:
+            raise ValueError("point_times given but deskewing is off (LidarOdometry(deskew=True))")
         self.last_drop_reason = self.last_drop_detail = None
         try:
-            return self._process(points, float(stamp))
+            return self._process(points, float(stamp), point_times)
         except ScanDropped as drop:
             self.drop_counts[drop.reason] += 1
             self.last_drop_reason, self.last_drop_detail = drop.reason, drop.detail
             return None
 
-    def _process(self, points: np.ndarray, stamp: float) -> OdometryUpdate | None:
+    def _process(self, points: np.ndarray, stamp: float,
+                 point_times: np.ndarray | None) -> OdometryUpdate | None:
         timer = _StageTimer()
         dt = self._check_input(points, stamp)
+        if self.deskew:
+            points = self._deskewed(points, point_times)
+            timer.lap("deskew")
         scan = _dropping(RegistrationFailed, DROP_PREPROCESS_FAILED, prepare_scan, points, self.config, self._rng)
         timer.lap("preprocess")
         if self._reference is None:
@@ -347,6 +372,15 @@ class LidarOdometry:
         timer.lap("integration")
         self._commit(scan, update)
         return dataclasses.replace(update, timings_ms=timer.finish())
+
+    def _deskewed(self, points: np.ndarray, point_times: np.ndarray | None) -> np.ndarray:
+        """The scan moved into the frame of its stamp under the last motion's twist (as it
+        is before the first registration, when there is none)."""
+        if point_times is None:
+            raise ScanDropped(DROP_MISSING_POINT_TIMES, "deskewing is on but the scan has no per-point times")
+        times = _dropping(InputError, DROP_INVALID_POINT_TIMES, check_point_times, point_times, len(points))
+        twist = constant_velocity_twist(self._T_rel_prev, self._dt_prev)
+        return points if twist is None else deskew_points(points, times, twist)
 
     def _check_divergence(self, result: RegistrationResult, dt: float) -> None:
         T_rel_base = self.T_base_sensor @ result.T_hat @ se3.inverse(self.T_base_sensor)

@@ -42,10 +42,11 @@ import numpy as np
 from dbicp_ros import se3
 from dbicp_ros.covariance.estimate import CovarianceEstimate
 from dbicp_ros.covariance.estimators import CovarianceEstimator, make_covariance_estimator
-from dbicp_ros.errors import ConfigError, CovarianceInvalid, RegistrationFailed
+from dbicp_ros.errors import ConfigError, CovarianceInvalid, InputError, RegistrationFailed
 from dbicp_ros.odometry import LidarOdometry
 from dbicp_ros.readers.scan import ScanSequence
 from dbicp_ros.registration import prepare_scan, register
+from dbicp_ros.registration.deskew import DeskewSettings, deskewed_scan, scan_times_from_extra
 from dbicp_ros.settings import NodeSettings, load_settings
 
 METHODS = ("model", "model-aleatoric", "hessian", "censi", "constant")
@@ -127,7 +128,8 @@ def make_odometry(settings: NodeSettings, estimator: CovarianceEstimator) -> Lid
     """The LidarOdometry of these settings: what the node runs, and the replay with it."""
     return LidarOdometry(settings.icp_config, estimator, settings.T_base_sensor,
                          order=settings.odometry.compounding_order, min_points=settings.odometry.min_points,
-                         mean_correction=settings.model_mean_correction, limits=settings.limits)
+                         mean_correction=settings.model_mean_correction, limits=settings.limits,
+                         deskew=settings.deskew.enabled)
 
 
 @dataclass
@@ -270,15 +272,27 @@ def prefetched_scans(seq: ScanSequence, indices: range) -> Iterator[tuple[int, A
 
 
 def replay(seq: ScanSequence, odometry: LidarOdometry, estimators: Estimators,
-           indices: range) -> Iterator[PairRecord | None]:
+           indices: range, deskew: DeskewSettings | None = None) -> Iterator[PairRecord | None]:
     """Feed the scans at `indices` to `odometry.process` in order, as the node would receive
     them; yield one PairRecord per registered scan and None for the first scan and for each
     dropped one (then `odometry.last_drop_reason` says why). ValueError from a reader (a
-    corrupt message) propagates."""
+    corrupt message) propagates.
+
+    `deskew` (the odometry's deskew settings, when it deskews): each scan's per-point times
+    come from its `extra` arrays as the node reads them from the PointCloud2
+    (registration.deskew.scan_times_from_extra); a first scan without the time field is an
+    InputError naming the fields there are, a later one is dropped (missing_point_times)."""
     reference_index: int | None = None
-    for i, scan in prefetched_scans(seq, indices):
+    for position, (i, scan) in enumerate(prefetched_scans(seq, indices)):
         reanchors, resets = odometry.reanchors, odometry.resets
-        update = odometry.process(scan.points, scan.stamp)
+        point_times = None
+        if deskew is not None and deskew.enabled:
+            try:
+                point_times = scan_times_from_extra(deskew, scan.points, scan.stamp, scan.extra)
+            except InputError as error:
+                if position == 0:
+                    raise InputError(f"{seq.name}: {error}") from None
+        update = odometry.process(scan.points, scan.stamp, point_times)
         if update is None:
             # The scan became the reference: the first one, the first after a reset, or a
             # re-anchoring after a failed pair (dbicp_ros.odometry's recovery rules).
@@ -318,9 +332,12 @@ def replay_paper(seq: ScanSequence, settings: NodeSettings, estimators: Estimato
     guesses per pair around the ground truth (PaperGuess, random stream seeded by `seed`),
     ICP from each (the node's chain: prepare_scan, register), every method on each result.
     Needs ground truth. Yields the K records of each pair, None for a failed registration
-    (and for the first scan). No pose is compounded (T_odom_base etc. are None)."""
+    (and for the first scan). No pose is compounded (T_odom_base etc. are None).
+
+    With settings.deskew on, each scan is deskewed as the node would with a perfect previous
+    registration: under the twist of the ground-truth motion between the two scans of
+    `indices` before it (registration.deskew.deskewed_scan; none for the first two)."""
     from dbicp_ros.dataset.initial_guess import PairMotion, PaperGuess
-    from dbicp_ros.errors import InputError
 
     if seq.gt_poses is None:
         raise InputError(f"{seq.name}: --init paper draws guesses around the ground truth; the input has none")
@@ -330,10 +347,19 @@ def replay_paper(seq: ScanSequence, settings: NodeSettings, estimators: Estimato
     guess_rng = np.random.default_rng(seed)
     sampling_rng = np.random.default_rng(settings.icp_config.seed)
     reference, reference_index, reference_stamp = None, None, None
-    for i in indices:
+    for position, i in enumerate(indices):
         scan = seq[i]
+        points = scan.points
+        if settings.deskew.enabled:
+            before = indices[position - 2:position] if position >= 2 else ()
+            T_prev = ground_truth_motion(seq, before[0], before[1]) if before else None
+            dt_prev = float(seq.stamps[before[1]] - seq.stamps[before[0]]) if before else None
+            try:
+                points = deskewed_scan(settings.deskew, points, scan.stamp, scan.extra, T_prev, dt_prev)
+            except InputError as error:
+                raise InputError(f"{seq.name}: scan {i}: {error}") from None
         try:
-            prepared = prepare_scan(scan.points, settings.icp_config, sampling_rng)
+            prepared = prepare_scan(points, settings.icp_config, sampling_rng)
         except RegistrationFailed:
             yield None
             continue

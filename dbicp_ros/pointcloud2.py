@@ -231,14 +231,40 @@ def read_points(
 
 def read_xyz(msg: Any) -> np.ndarray:
     """``(N, 3)`` float64 x, y, z in metres (frame ``msg.header.frame_id``), NaN/inf removed."""
-    layout = CloudLayout.from_msg(msg)
+    _check_xyz(CloudLayout.from_msg(msg))
+    return read_points(msg, XYZ, skip_nonfinite=True)
+
+
+def _check_xyz(layout: CloudLayout) -> None:
     missing = [name for name in XYZ if name not in layout.names]
     if missing:
         raise ValueError(f"PointCloud2 lacks the coordinate field(s) {missing}; fields are {list(layout.names)}")
     for name in XYZ:
         if layout.field(name).count != 1:
             raise ValueError(f"PointCloud2 field {name!r} has count {layout.field(name).count}, expected 1")
-    return read_points(msg, XYZ, skip_nonfinite=True)
+
+
+def read_xyz_and_field(msg: Any, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(N, 3)`` float64 x, y, z (as ``read_xyz``) and the ``(N,)`` float64 values of the
+    scalar field ``name`` of the same points (e.g. per-point times), the points with a
+    non-finite coordinate removed from both. ``MissingField`` (a ValueError naming the fields
+    there are) when the cloud has no field ``name``; ValueError for a malformed cloud or a
+    field with ``count != 1``."""
+    layout = CloudLayout.from_msg(msg)
+    if name not in layout.names:
+        raise MissingField(f"PointCloud2 has no field {name!r}; fields are {list(layout.names)}")
+    if layout.field(name).count != 1:
+        raise ValueError(f"PointCloud2 field {name!r} has count {layout.field(name).count}, expected 1")
+    _check_xyz(layout)
+    values = read_points(msg, (*XYZ, name), skip_nonfinite=False)
+    finite = np.isfinite(values[:, :3]).all(axis=1)
+    if not finite.all():
+        values = np.compress(finite, values, axis=0)
+    return np.ascontiguousarray(values[:, :3]), np.ascontiguousarray(values[:, 3])
+
+
+class MissingField(ValueError):
+    """A PointCloud2 lacks a field it was asked for."""
 
 
 def data_as_uint8(data: Any) -> np.ndarray:

@@ -18,6 +18,8 @@ Sections (`NodeSettings` fields) and their parameter names:
 - `icp` (dbicp_ros.registration.ICPConfig): icp.<every ICPConfig field>.
 - `limits` (dbicp_ros.odometry.OdometryLimits): limits.<every field>: the recovery rules
   (time jumps, gaps, diverged registrations).
+- `deskew` (dbicp_ros.registration.deskew.DeskewSettings): deskew.<every field>: where the
+  per-point times of constant-velocity deskewing come from (off by default).
 
 Entry points:
 
@@ -55,6 +57,7 @@ from dbicp_ros.parameters import (ParameterInfo, check_fields, info_of, kind_of,
                                   parameter_name, ros_value)
 from dbicp_ros.odometry import OdometryLimits
 from dbicp_ros.registration.config import ICPConfig
+from dbicp_ros.registration.deskew import DeskewSettings
 
 NODE_NAME = "covariance_node"
 ROS_PARAMETERS_KEY = "ros__parameters"
@@ -200,6 +203,7 @@ SECTIONS: tuple[tuple[str, type], ...] = (
     ("monitoring", MonitoringSettings),
     ("icp", ICPConfig),
     ("limits", OdometryLimits),
+    ("deskew", DeskewSettings),
 )
 
 
@@ -218,6 +222,7 @@ class NodeSettings:
     monitoring: MonitoringSettings = dataclasses.field(default_factory=MonitoringSettings)
     icp: ICPConfig = dataclasses.field(default_factory=ICPConfig)
     limits: OdometryLimits = dataclasses.field(default_factory=OdometryLimits)
+    deskew: DeskewSettings = dataclasses.field(default_factory=DeskewSettings)
 
     @property
     def icp_config(self) -> ICPConfig:

@@ -44,7 +44,7 @@ def test_parameter_names_and_defaults_stay_as_the_node_always_had_them():
     assert defaults["constant_covariance_std"] == [0.02, 0.02, 0.02, 0.002, 0.002, 0.002]
     assert (defaults["covariance_source"], defaults["model_path"], defaults["mc_samples"]) == ("auto", "realtime.pt", 20)
     assert defaults["icp.normal_max_radius"] == np.inf and defaults["icp.num_samples"] == 2048
-    assert set(defaults) == parameter_names() and len(defaults) == 30 + 7 + 2  # + the limits and monitoring sections
+    assert set(defaults) == parameter_names() and len(defaults) == 30 + 7 + 2 + 7  # + the limits, monitoring and deskew sections
 
 
 def test_config_file_holds_exactly_the_declared_parameters_with_their_defaults():

@@ -191,7 +191,7 @@ def run_replay(path: Path, options: ReplayOptions, prepared: tuple[NodeSettings,
             odometry = None
         else:
             odometry = make_odometry(settings, estimators.odometry)
-            stream = replay(seq, odometry, estimators, indices)
+            stream = replay(seq, odometry, estimators, indices, settings.deskew)
             total = len(indices)
         records, interrupted = _collect(stream, total, options, path.name)
         drops = {} if odometry is None else {k: int(v) for k, v in odometry.drop_counts.items()}

@@ -52,9 +52,10 @@ from sensor_msgs.msg import PointCloud2
 
 from dbicp_ros.errors import ConfigError
 from dbicp_ros.latest_mailbox import LatestMailbox
-from dbicp_ros.odometry import DROP_REASONS, OdometryUpdate
+from dbicp_ros.odometry import DROP_MISSING_POINT_TIMES, DROP_REASONS, OdometryUpdate
 from dbicp_ros.pipeline import make_odometry, resolve_covariance
-from dbicp_ros.pointcloud2 import read_xyz
+from dbicp_ros.pointcloud2 import MissingField, read_xyz, read_xyz_and_field
+from dbicp_ros.registration.deskew import MODE_FIELD, scan_point_times
 from dbicp_ros.ros.conversions import (make_header, make_odometry_msg, make_pose_with_covariance_stamped,
                                        stamp_to_seconds)
 from dbicp_ros.settings import (NODE_NAME, ParameterSpec, parameter_specs, settings_from_parameters,
@@ -190,14 +191,24 @@ class CovarianceNode(Node):
     def _process(self, msg: PointCloud2) -> tuple[dict[str, float], OdometryUpdate | None, str | None]:
         """(latency per stage in ms, the update or None, the drop reason or None)."""
         start = time.perf_counter()
+        deskew = self.settings.deskew
+        stamp = stamp_to_seconds(msg.header.stamp)
         try:
-            points = read_xyz(msg)
+            if deskew.mode == MODE_FIELD:
+                points, time_values = read_xyz_and_field(msg, deskew.time_field)
+            else:
+                points, time_values = read_xyz(msg), None
+        except MissingField as error:  # deskewing by a field the cloud does not have
+            self.node_drop_counts[DROP_MISSING_POINT_TIMES] += 1
+            self._warn_drop(DROP_MISSING_POINT_TIMES, f"{error} (deskew.time_field)")
+            return {}, None, DROP_MISSING_POINT_TIMES
         except ValueError as error:
             self.node_drop_counts[DROP_DECODE_FAILED] += 1
             self._warn_drop(DROP_DECODE_FAILED, str(error))
             return {}, None, DROP_DECODE_FAILED
+        point_times = scan_point_times(deskew, points, stamp, time_values)
         latency_ms = {"decode": 1e3 * (time.perf_counter() - start)}
-        update = self.odometry.process(points, stamp_to_seconds(msg.header.stamp))
+        update = self.odometry.process(points, stamp, point_times)
         if update is None:
             reason = self.odometry.last_drop_reason
             if reason is not None:

@@ -1,0 +1,110 @@
+"""Drift of the node's own chain with and without deskewing, printed as JSON.
+
+Simulated HDL-64E street drives with motion distortion (`dbicp sim`'s recording: the
+simulator casts every firing column from the pose at its own time and writes the per-point
+`time` field, seconds from header.stamp) are replayed through the node's pipeline
+(`dbicp_ros.replay.run.run_replay`, constant-velocity guesses, exactly the node) under each
+configuration below; the drift is metrics.json's `trajectory.drift_pct` (final translation
+error in % of the path length), next to the ATE and RPE (m) and the D_M of the registration
+covariance (single registrations, t and r).
+
+Configurations (covariance source x deskewing x the model's predicted-mean correction):
+hessian, model, model + model_mean_correction, each with deskew.mode none and field, and
+hessian with deskew.mode azimuth (times derived from the azimuths).
+
+    .venv/bin/python benchmarks/drift_deskew.py --simulate 101,102,103 --folder /tmp/drives
+    .venv/bin/python benchmarks/drift_deskew.py --bags /tmp/drives/street_101/rosbag2 ...
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+CONFIG = REPO_ROOT / "config" / "covariance_node.yaml"
+
+# name -> (node parameter overrides, covariance methods scored)
+CONFIGURATIONS: dict[str, tuple[dict, tuple[str, ...]]] = {
+    "hessian": ({"covariance_source": "hessian", "deskew.mode": "none"}, ("hessian",)),
+    "hessian+deskew": ({"covariance_source": "hessian", "deskew.mode": "field"}, ("hessian",)),
+    "hessian+deskew-azimuth": ({"covariance_source": "hessian", "deskew.mode": "azimuth"}, ("hessian",)),
+    "model": ({"covariance_source": "model", "deskew.mode": "none"}, ("model", "hessian")),
+    "model+deskew": ({"covariance_source": "model", "deskew.mode": "field"}, ("model", "hessian")),
+    "model+mean": ({"covariance_source": "model", "deskew.mode": "none", "model_mean_correction": True},
+                   ("model", "hessian")),
+    "model+mean+deskew": ({"covariance_source": "model", "deskew.mode": "field", "model_mean_correction": True},
+                          ("model", "hessian")),
+}
+
+
+def simulate(folder: Path, seed: int, scans: int, min_speed: float, max_speed: float) -> Path:
+    """`dbicp sim --world street --sensor hdl64 --seed SEED --scans N --min-speed --max-speed
+    --format rosbag2 --storage mcap` into folder/street_SEED; returns the bag."""
+    from dbicp_ros.sim.recording import record_simulation, sensor_with_overrides
+
+    out = folder / f"street_{seed}"
+    if not (out / "rosbag2").exists():
+        record_simulation(out, "street", sensor_with_overrides("hdl64", 10.0), scans, seed,
+                          speed_range=(min_speed, max_speed), output_format="rosbag2", storage="mcap")
+    return out / "rosbag2"
+
+
+def replay_drift(bag: Path, overrides: dict, methods: tuple[str, ...], mc_samples: int) -> dict:
+    from dbicp_ros.replay.run import ReplayOptions, prepare, run_replay, score
+
+    options = ReplayOptions(params_file=CONFIG, overrides={**overrides, "mc_samples": mc_samples},
+                            methods=methods, progress=False, plots=False)
+    start = time.perf_counter()
+    run = run_replay(bag, options, prepare(options))
+    document, _ = score(run)
+    trajectory = document[methods[0]]["trajectory"]
+    row = {"drift_pct": trajectory["drift_pct"], "ate_m": trajectory["ate_m"], "rpe_m": trajectory["rpe_m"],
+           "path_m": trajectory["path_m"], "pairs": len(run.records), "dropped": run.drop_counts,
+           "run_time_s": round(time.perf_counter() - start, 1)}
+    for method in methods:
+        row[f"{method}_dm_t"], row[f"{method}_dm_r"] = document[method]["dm_t"], document[method]["dm_r"]
+        row[f"{method}_cover95"] = document[method]["cover95"]
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--bags", nargs="*", type=Path, default=[], help="recordings to replay")
+    parser.add_argument("--simulate", default="", metavar="SEEDS", help="comma-separated seeds of drives to simulate")
+    parser.add_argument("--folder", type=Path, default=Path("/tmp/drift_deskew"), help="where simulated drives go")
+    parser.add_argument("--scans", type=int, default=100)
+    parser.add_argument("--min-speed", type=float, default=10.0)
+    parser.add_argument("--max-speed", type=float, default=15.0)
+    parser.add_argument("--mc-samples", type=int, default=20)
+    parser.add_argument("--configurations", default=",".join(CONFIGURATIONS),
+                        help="comma-separated subset of " + ", ".join(CONFIGURATIONS))
+    args = parser.parse_args(argv)
+    bags = list(args.bags)
+    for seed in (int(s) for s in args.simulate.split(",") if s.strip()):
+        bags.append(simulate(args.folder, seed, args.scans, args.min_speed, args.max_speed))
+    if not bags:
+        parser.error("give --bags or --simulate")
+    names = [n.strip() for n in args.configurations.split(",") if n.strip()]
+    unknown = sorted(set(names) - set(CONFIGURATIONS))
+    if unknown:
+        parser.error(f"unknown configuration(s) {unknown}")
+    results: dict = {"bags": [str(b) for b in bags], "mc_samples": args.mc_samples,
+                     "load_average": os.getloadavg(), "configurations": {}}
+    for name in names:
+        overrides, methods = CONFIGURATIONS[name]
+        rows = [replay_drift(bag, overrides, methods, args.mc_samples) for bag in bags]
+        drifts = [row["drift_pct"] for row in rows]
+        results["configurations"][name] = {"overrides": overrides, "per_bag": rows,
+                                           "mean_drift_pct": sum(drifts) / len(drifts),
+                                           "max_drift_pct": max(drifts)}
+        print(f"{name}: drift % {[round(d, 2) for d in drifts]}", file=sys.stderr, flush=True)
+    print(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
