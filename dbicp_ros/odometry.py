@@ -35,8 +35,10 @@ Per scan i+1 (the reading) against scan i (the reference), see `LidarOdometry.pr
 Deskewing (optional, `deskew=True`; dbicp_ros.registration.deskew): each scan comes with
 per-point times (seconds from its stamp) and is moved, before sampling, into the sensor
 frame of its stamp under the constant body twist of the last relative motion,
-`log(T_rel_prev)^vee / dt_prev` (the motion the constant-velocity guess extrapolates; no
-deskewing before the first registration). Everything below then refers to the stamps.
+`log(T_rel_prev)^vee / dt_prev` (the motion the constant-velocity guess extrapolates).
+Before any motion is known (after a start or reset) the scan is registered as it is and
+deskewed afterwards with the motion just measured, so that both scans of every later pair
+are deskewed. Everything below then refers to the stamps.
 
 Dropped scans: bad input (too few points, non-finite points or stamp, a stamp not after the
 reference's, per-point times missing or invalid when deskewing), a preprocessing or
@@ -84,7 +86,8 @@ from dbicp_ros.covariance.estimators import CovarianceEstimator
 from dbicp_ros.errors import ConfigError, CovarianceInvalid, InputError, RegistrationFailed
 from dbicp_ros.parameters import check_fields, parameter
 from dbicp_ros.registration import ICPConfig, PreparedScan, RegistrationResult, prepare_scan, register
-from dbicp_ros.registration.deskew import check_point_times, constant_velocity_twist, deskew_points
+from dbicp_ros.registration.deskew import (check_point_times, constant_velocity_twist, deskew_points,
+                                           deskew_prepared_scan)
 
 DROP_INVALID_STAMP = "invalid_stamp"
 DROP_STAMP_NOT_INCREASING = "stamp_not_increasing"
@@ -348,8 +351,9 @@ class LidarOdometry:
                  point_times: np.ndarray | None) -> OdometryUpdate | None:
         timer = _StageTimer()
         dt = self._check_input(points, stamp)
+        times = None
         if self.deskew:
-            points = self._deskewed(points, point_times)
+            points, times = self._deskewed(points, point_times)
             timer.lap("deskew")
         scan = _dropping(RegistrationFailed, DROP_PREPROCESS_FAILED, prepare_scan, points, self.config, self._rng)
         timer.lap("preprocess")
@@ -370,17 +374,20 @@ class LidarOdometry:
         update = _dropping(CovarianceInvalid, DROP_COVARIANCE_INVALID, self._integrate, result, estimate,
                            stamp, dt)
         timer.lap("integration")
+        if times is not None:  # registered before any motion was known: deskew it with this one
+            scan = deskew_prepared_scan(scan, times, constant_velocity_twist(update.T_rel_sensor, dt))
         self._commit(scan, update)
         return dataclasses.replace(update, timings_ms=timer.finish())
 
-    def _deskewed(self, points: np.ndarray, point_times: np.ndarray | None) -> np.ndarray:
-        """The scan moved into the frame of its stamp under the last motion's twist (as it
-        is before the first registration, when there is none)."""
+    def _deskewed(self, points: np.ndarray, point_times: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+        """The scan moved into the frame of its stamp under the last motion's twist, and None;
+        before any motion is known, the scan as it is and its times (it is deskewed once
+        registered, `_commit`)."""
         if point_times is None:
             raise ScanDropped(DROP_MISSING_POINT_TIMES, "deskewing is on but the scan has no per-point times")
         times = _dropping(InputError, DROP_INVALID_POINT_TIMES, check_point_times, point_times, len(points))
         twist = constant_velocity_twist(self._T_rel_prev, self._dt_prev)
-        return points if twist is None else deskew_points(points, times, twist)
+        return (points, times) if twist is None else (deskew_points(points, times, twist), None)
 
     def _check_divergence(self, result: RegistrationResult, dt: float) -> None:
         T_rel_base = self.T_base_sensor @ result.T_hat @ se3.inverse(self.T_base_sensor)

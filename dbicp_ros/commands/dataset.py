@@ -37,6 +37,7 @@ from pathlib import Path
 from dbicp_ros.commands.exit_codes import EXIT_OK
 from dbicp_ros.dataset.presets import PRESETS, get_preset
 from dbicp_ros.errors import ConfigError
+from dbicp_ros.registration.deskew import DESKEW_MODES, TIME_REFERENCES, TIME_UNITS, DeskewSettings
 
 DEFAULT_PAPER_FRACTION = 0.5
 
@@ -102,6 +103,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     build.add_argument("--resample", choices=("guess", "pair"), default="guess",
                        help="re-sample the clouds for every guess, or once per pair")
     build.add_argument("--seed", type=int, default=0, help="base seed of the data set")
+    build.add_argument("--deskew", choices=DESKEW_MODES, default=DESKEW_MODES[0],
+                       help="deskew every scan before sampling (the node's deskew.mode), under the "
+                            "ground-truth motion of the two scans before it")
+    build.add_argument("--deskew-time-field", default="time", metavar="FIELD",
+                       help="per-point time field for --deskew field (the simulator's: time)")
+    build.add_argument("--deskew-time-unit", choices=tuple(TIME_UNITS), default="s",
+                       help="unit of --deskew-time-field")
+    build.add_argument("--deskew-time-reference", choices=TIME_REFERENCES, default="stamp",
+                       help="--deskew-time-field counts from the header stamp or is absolute")
     build.add_argument("--shard-size", type=int, default=256,
                        help="registrations per shard (rounded down to a multiple of --guesses)")
     build.add_argument("--workers", "-j", type=int, default=1, help="parallel worker processes")
@@ -185,7 +195,10 @@ def settings_from_args(args: argparse.Namespace):
         config = ICPConfig.from_dict(preset.icp_config) if preset.icp_config else ICPConfig()
     return BuildSettings(icp_config=config, strategy=strategy, sources=tuple(sources),
                          guesses=guesses, pairs_per_shard=args.shard_size // guesses,
-                         resample=args.resample, seed=args.seed)
+                         resample=args.resample, seed=args.seed,
+                         deskew=DeskewSettings(mode=args.deskew, time_field=args.deskew_time_field,
+                                               time_unit=args.deskew_time_unit,
+                                               time_reference=args.deskew_time_reference))
 
 
 def _parse_option(text: str) -> tuple[str, object]:

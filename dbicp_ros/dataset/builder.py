@@ -27,6 +27,12 @@ Resuming: a shard whose file exists and whose sha256 matches the manifest is kep
 are written atomically (temporary file + rename) and the manifest is rewritten after each
 one, so an interrupted build continues where it stopped.
 
+Deskewing (`deskew`, DeskewSettings, off unless given): every scan is deskewed before
+sampling as the node deskews it (registration.deskew.deskewed_scan), under the twist of the
+ground-truth motion between the two scans before it (the node's constant-velocity prior
+with a perfect previous registration; scans 0 and 1 are not deskewed). A scan without the
+time field stops the build (InputError naming the fields there are).
+
 Registrations that cannot be stored are skipped and listed in their shard's manifest entry
 with the reason (`skipped`): a scan with fewer than `num_samples` points after cropping
 (the network needs exactly num_samples points per cloud) or a ValueError from the ICP chain
@@ -35,6 +41,7 @@ or a covariance.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import multiprocessing
 import os
@@ -56,6 +63,7 @@ from dbicp_ros.dataset.sources import source_from_dict
 from dbicp_ros.errors import ConfigError, InputError
 from dbicp_ros.readers import relative_motion
 from dbicp_ros.registration import ICPConfig, prepare_scan, register
+from dbicp_ros.registration.deskew import DeskewSettings, deskewed_scan
 
 LOGGER = logging.getLogger(__name__)
 
@@ -74,6 +82,7 @@ class BuildSettings:
     pairs_per_shard: consecutive pairs per shard.
     resample:        "guess" (new sampling per registration) or "pair" (one per pair).
     seed:            base seed of every random draw.
+    deskew:          DeskewSettings of the scans (module docstring) or None: not deskewed.
     """
 
     icp_config: ICPConfig
@@ -83,6 +92,7 @@ class BuildSettings:
     pairs_per_shard: int = 64
     resample: str = "guess"
     seed: int = 0
+    deskew: DeskewSettings | None = None
 
     def __post_init__(self) -> None:
         if not self.sources:
@@ -96,9 +106,12 @@ class BuildSettings:
         if int(self.seed) != self.seed or self.seed < 0:
             raise ConfigError(f"seed must be a non-negative integer, got {self.seed}")
         object.__setattr__(self, "sources", tuple(self.sources))
+        if self.deskew is not None and not self.deskew.enabled:
+            object.__setattr__(self, "deskew", None)
 
     def to_dict(self) -> dict:
-        return {
+        deskew = {} if self.deskew is None else {"deskew": dataclasses.asdict(self.deskew)}
+        return {**deskew,
             "icp_config": self.icp_config.to_dict(),
             "strategy": self.strategy.to_dict(),
             "guesses": int(self.guesses),
@@ -115,7 +128,8 @@ class BuildSettings:
                    strategy=strategy_from_dict(spec["strategy"]),
                    sources=tuple(source_from_dict(s) for s in spec["sources"]),
                    guesses=spec["guesses"], pairs_per_shard=spec["pairs_per_shard"],
-                   resample=spec["resample"], seed=spec["seed"])
+                   resample=spec["resample"], seed=spec["seed"],
+                   deskew=DeskewSettings(**spec["deskew"]) if spec.get("deskew") else None)
 
 
 @dataclass
@@ -167,6 +181,20 @@ def pair_motion(seq, pair: int) -> PairMotion:
     return PairMotion(T_gt=relative_motion(seq, pair, pair + 1),
                       T_prev=relative_motion(seq, pair - 1, pair), dt=dt,
                       dt_prev=float(stamps[pair] - stamps[pair - 1]))
+
+
+def scan_points(seq, scan, deskew: DeskewSettings | None) -> np.ndarray:
+    """The points of `scan` (seq[scan.index]), deskewed under the ground-truth motion of the
+    two scans before it when `deskew` is given (module docstring)."""
+    if deskew is None:
+        return scan.points
+    j = scan.index
+    T_prev = relative_motion(seq, j - 2, j - 1) if j >= 2 else None
+    dt_prev = float(seq.stamps[j - 1] - seq.stamps[j - 2]) if j >= 2 else None
+    try:
+        return deskewed_scan(deskew, scan.points, scan.stamp, scan.extra, T_prev, dt_prev)
+    except InputError as error:
+        raise InputError(f"{seq.name}: scan {j}: {error}") from None
 
 
 def prepare_pair(reference_full: np.ndarray, reading_full: np.ndarray, config: ICPConfig,
@@ -239,6 +267,8 @@ def build_shard(settings: BuildSettings, entry: dict, output: str | os.PathLike,
         reference_scan = next_scan if next_scan is not None and next_scan.index == pair else seq[pair]
         reading_scan = seq[pair + 1]
         next_scan = reading_scan
+        reference_points = scan_points(seq, reference_scan, settings.deskew)
+        reading_points = scan_points(seq, reading_scan, settings.deskew)
         prepared = None
         for k in range(K):
             label = {"source_index": entry["source_index"], "pair_index": pair, "guess_index": k,
@@ -247,7 +277,7 @@ def build_shard(settings: BuildSettings, entry: dict, output: str | os.PathLike,
                      "stamp_reading": reading_scan.stamp}
             try:
                 if settings.resample == "guess" or prepared is None:
-                    prepared = prepare_pair(reference_scan.points, reading_scan.points, config, int(seeds[k]))
+                    prepared = prepare_pair(reference_points, reading_points, config, int(seeds[k]))
                 record = _registration_record(*prepared, draw.T_init[k], motion.T_gt, config,
                                               censi_noise_std)
                 records.append({**record, **label})

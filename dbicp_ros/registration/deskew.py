@@ -19,6 +19,13 @@ time tau is, in the frame of the stamp,
 
     p' = exp(tau twist) p     (`deskew_points`).
 
+Both scans of a pair must be deskewed, or neither: a distorted scan registered to a
+deskewed one is off by the whole distortion, while two scans distorted by the same constant
+velocity are distorted alike and register nearly without bias. So the scan that is
+registered before any motion is known (the second after a start or reset) is deskewed
+afterwards with the motion just measured (`deskew_prepared_scan`), before it becomes the
+reference of the next pair.
+
 The scan's stamp is therefore the instant its deskewed cloud, its registration and its
 pose refer to; the ground truth of a pair stays the poses at the stamps.
 
@@ -36,6 +43,7 @@ import numpy as np
 from dbicp_ros import se3
 from dbicp_ros.errors import ConfigError, InputError
 from dbicp_ros.parameters import check_fields, parameter
+from dbicp_ros.registration.icp import PreparedScan
 
 MODE_OFF = "none"
 MODE_FIELD = "field"
@@ -188,14 +196,34 @@ def deskew_points(points: np.ndarray, times: np.ndarray, twist: np.ndarray) -> n
     frame of its own time, moved into the sensor frame of the stamp under the constant body
     twist `twist` [v; w] (m/s, rad/s): `p' = exp(tau twist) p`. Points that share a time (a
     firing column) share one exp."""
-    points = np.asarray(points, dtype=np.float64)
+    rotations, translations = _point_motions(times, twist)
+    return np.einsum("nij,nj->ni", rotations, np.asarray(points, dtype=np.float64)) + translations
+
+
+def deskew_prepared_scan(scan: PreparedScan, times: np.ndarray, twist: np.ndarray) -> PreparedScan:
+    """A scan prepared for ICP without deskewing (its samples taken at `times[scan.indices]`,
+    `times` the (N,) times of the cloud given to prepare_scan) deskewed afterwards: the
+    samples moved as `deskew_points` moves them, their normals rotated with them. The odometry
+    uses it once after a start or reset, when the motion becomes known only after the scan was
+    prepared; the normals come from the distorted neighbourhood, which a sweep deskews as a
+    nearly rigid motion over a few neighbouring columns."""
+    sample_times = np.asarray(times, dtype=np.float64)[scan.indices]
+    rotations, translations = _point_motions(sample_times, twist)
+    points = np.einsum("nij,nj->ni", rotations, scan.points) + translations
+    normals = np.einsum("nij,nj->ni", rotations, scan.normals)
+    return PreparedScan(points, normals / np.linalg.norm(normals, axis=1, keepdims=True), scan.indices,
+                        scan.num_cropped)
+
+
+def _point_motions(times: np.ndarray, twist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """exp(tau twist) of each time as rotations (N, 3, 3) and translations (N, 3); points
+    that share a time (a firing column) share one exp."""
     twist = np.asarray(twist, dtype=np.float64)
     if twist.shape != (6,) or not np.isfinite(twist).all():
         raise ValueError(f"twist must be 6 finite numbers [v; w], got {twist.tolist()}")
     unique_times, which = np.unique(np.asarray(times, dtype=np.float64), return_inverse=True)
     motions = se3.exp(unique_times[:, None] * twist[None, :])  # (K, 4, 4)
-    rotations = motions[which, :3, :3]
-    return np.einsum("nij,nj->ni", rotations, points) + motions[which, :3, 3]
+    return motions[which, :3, :3], motions[which, :3, 3]
 
 
 def deskewed_scan(settings: DeskewSettings, points: np.ndarray, stamp: float,
