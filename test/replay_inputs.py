@@ -57,9 +57,11 @@ def _pose_message(types, header, T: np.ndarray, gt_type: str):
 
 def write_bag(path: Path, scans, storage: str = "mcap", gt_type: str = GT_TYPES[0],
               points_topic: str = "/points", gt_topic: str | None = "/ground_truth",
-              gt_stamps_from: int = 0) -> Path:
+              gt_stamps_from: int = 0, time_field: str | None = None) -> Path:
     """Write the sweeps as a bag (module docstring); ground truth for scans from
-    `gt_stamps_from` on only (to test uncovered scans); gt_topic None writes none."""
+    `gt_stamps_from` on only (to test uncovered scans); gt_topic None writes none;
+    `time_field` names a per-point float32 field of the sweeps' times (seconds from the
+    stamp), none by default."""
     from rosbags.typesys import Stores, get_typestore
 
     from dbicp_ros.pointcloud2 import create_cloud_rosbags
@@ -90,8 +92,10 @@ def write_bag(path: Path, scans, storage: str = "mcap", gt_type: str = GT_TYPES[
             header_type = types["std_msgs/msg/Header"]
             header = (header_type(seq=k, stamp=stamp, frame_id=FRAME) if storage == "ros1"
                       else header_type(stamp=stamp, frame_id=FRAME))
-            cloud = create_cloud_rosbags(typestore, header, scan.points,
-                                         {"intensity": scan.intensity.astype(np.float32)})
+            fields = {"intensity": scan.intensity.astype(np.float32)}
+            if time_field is not None:
+                fields[time_field] = scan.time.astype(np.float32)
+            cloud = create_cloud_rosbags(typestore, header, scan.points, fields)
             writer.write(clouds, stamp_ns, serialize(cloud, "sensor_msgs/msg/PointCloud2"))
             if poses is not None and k >= gt_stamps_from:
                 map_header = (header_type(seq=k, stamp=stamp, frame_id="map") if storage == "ros1"

@@ -168,8 +168,8 @@ def step_rotation_errors_rad(deskew: bool, scans, times, poses) -> np.ndarray:
 
 def test_deskewing_removes_the_rotation_bias_of_a_fast_turn():
     """Turning at 1.5 rad/s (a handheld sensor; 8.6 degrees per sweep) distorts the scans so
-    that ICP under-estimates the rotation by about 0.3 degree per scan (measured); deskewed,
-    the bias is gone (measured 0.03 degree). Measured: 0.0045 rad without, 0.0010 rad with."""
+    that ICP misses the rotation by 0.0039 rad (0.22 degree) per scan on average; deskewed,
+    by 0.0010 rad (measured on this drive: 0.0030-0.0045 rad without, 0.0004-0.0015 with)."""
     scans, times, poses = moving_scans(6, np.array([3.0, 0.0, 0.0, 0.0, 0.0, 1.5]))
     without = step_rotation_errors_rad(False, scans, times, poses)
     with_deskew = step_rotation_errors_rad(True, scans, times, poses)

@@ -431,3 +431,71 @@ def test_auto_falls_back_to_hessian_when_the_model_cannot_serve_the_icp_chain(ro
     assert "icp.num_samples: node 1024, model 2048" in last["covariance_source_reason"]
     log = (tmp_path / "node.log").read_text()
     assert "[WARN]" in log and "falling back to hessian" in log and "Traceback" not in log
+
+
+# ----------------------------------------------------------------------------- deskewing
+
+DESKEW_SCANS = 8
+
+
+@pytest.fixture(scope="module")
+def distorted_drive():
+    """Motion-distorted scans of a street (each column cast from the pose at its own time)
+    with the simulator's per-point `time` (float32 seconds from the stamp), and the true
+    base_link poses at the stamps."""
+    from dbicp_ros.sim import SENSORS, make_trajectory, make_world, simulate_sweep
+
+    world = make_world("street", seed=4, length=120.0)
+    rng = np.random.default_rng(4)
+    trajectory = make_trajectory(world, DESKEW_SCANS, rng, speed_range=(4.0, 6.0), start_time=100.0)
+    T_base_sensor = se3.transform_from_xyz_rpy(MOUNT_XYZ, MOUNT_RPY)
+    T_world_base = trajectory.poses @ se3.inverse(T_base_sensor)
+    sweeps = [simulate_sweep(world, SENSORS["os1_64"], T, rng, trajectory.pose_at, stamp)
+              for T, stamp in zip(trajectory.poses, trajectory.stamps)]
+    return trajectory.stamps, sweeps, se3.inverse(T_world_base[0]) @ T_world_base
+
+
+@pytest.mark.ros
+def test_node_deskews_with_the_point_time_field(ros_env, tmp_path, distorted_drive):
+    """deskew.mode field over DDS: the odometry of distorted scans stays within the e2e
+    tolerances, and a scan without the time field is dropped, counted and logged."""
+    from std_msgs.msg import Header
+
+    from dbicp_ros.pointcloud2 import create_cloud
+    from dbicp_ros.ros.conversions import seconds_to_stamp
+
+    stamps, sweeps, T_odom_base_true = distorted_drive
+    xyz = ",".join(str(v) for v in MOUNT_XYZ)
+    rpy = ",".join(str(v) for v in MOUNT_RPY)
+    process = start_node(ros_env, tmp_path / "node.log", "points_qos.reliability:=reliable",
+                         "points_qos.depth:=50", f"base_to_sensor.xyz:=[{xyz}]", f"base_to_sensor.rpy:=[{rpy}]",
+                         "covariance_source:=hessian", "deskew.mode:=field", "deskew.time_field:=time")
+    probe = Probe("deskew_probe")
+    try:
+        probe.spin_until(probe.discovered, DISCOVERY_TIMEOUT_S, process, "discovery")
+        sent = 0
+        for k, (stamp, sweep) in enumerate(zip(stamps, sweeps)):
+            if k == 3:  # a driver that forgot its time field: dropped, the reference kept
+                probe.points.publish(cloud(sweep.points, stamp - 0.01))
+                sent += 1
+                probe.spin_until(lambda: len(probe.diagnostics) >= sent, SCAN_TIMEOUT_S, process, "diagnostics")
+            header = Header(stamp=seconds_to_stamp(stamp), frame_id="velodyne")
+            probe.points.publish(create_cloud(header, sweep.points, {"intensity": sweep.intensity,
+                                                                     "time": sweep.time}))
+            sent += 1
+            probe.spin_until(lambda: len(probe.diagnostics) >= sent, SCAN_TIMEOUT_S, process, f"scan {k}")
+        probe.spin_until(lambda: len(probe.odom) >= DESKEW_SCANS - 1, SCAN_TIMEOUT_S, process, "the last odometry")
+        check_odometry(probe.odom, stamps, T_odom_base_true)
+        last = probe.diagnostics[-1]
+        assert last["dropped_scans.missing_point_times"] == "1" and last["dropped_scans_total"] == "1"
+        assert probe.diagnostics[3]["last_drop_reason"] == "missing_point_times"
+        assert float(last["latency_ms.deskew"]) >= 0.0
+        process.send_signal(signal.SIGINT)
+        assert process.wait(timeout=15) == 0, node_log(process)
+    finally:
+        stop(process)
+        probe.close()
+    log = (tmp_path / "node.log").read_text()
+    assert "Traceback" not in log, log
+    assert "deskewing with the per-point field time (s, from the stamp)" in log
+    assert "missing_point_times" in log and "no field 'time'" in log

@@ -197,6 +197,40 @@ def test_paper_protocol_registers_k_guesses_per_pair(inputs, hessian_params, tmp
     assert not (out / "odometry.mcap").exists() and not (out / "estimate.tum").exists()
 
 
+def test_replay_deskews_with_the_time_field_or_the_azimuths(scans, inputs, tmp_path, capsys):
+    """deskew.mode field on a bag with the simulator's per-point `time`, azimuth on a KITTI
+    folder (no time field); both keep the odometry on the ground truth, and the deskewed
+    registrations differ from the plain ones. A bag without the field is refused at start,
+    naming the fields it has (exit 1)."""
+    bag = replay_inputs.write_bag(tmp_path / "timed", scans, "mcap", time_field="time")
+    results = {}
+    for name, source, mode in (("plain", bag, "none"), ("field", bag, "field"),
+                               ("azimuth", inputs["kitti"], "azimuth")):
+        params = tmp_path / f"{name}.yaml"
+        params.write_text("covariance_node:\n  ros__parameters:\n    covariance_source: hessian\n"
+                          f"    deskew:\n      mode: {mode}\n      time_field: time\n")
+        out = tmp_path / name
+        assert dbicp(["replay", str(source), "--out", str(out), "--methods", "hessian", "--no-progress",
+                      "--no-plots", "--params", str(params)]) == EXIT_OK, capsys.readouterr().err
+        document = json.loads((out / "metrics.json").read_text())
+        assert document["meta"]["parameters"]["deskew.mode"] == mode
+        assert document["hessian"]["n"] == NUM_SCANS - 1 and document["meta"]["dropped"] == {}
+        assert document["hessian"]["trajectory"]["ate_m"] < 0.2
+        results[name] = np.loadtxt(out / "estimate.tum")
+    assert np.abs(results["field"][:, 1:4] - results["plain"][:, 1:4]).max() > 1e-4
+    params = tmp_path / "field.yaml"
+    assert dbicp(["replay", str(inputs["mcap-odometry"]), "--out", str(tmp_path / "missing"), "--methods",
+                  "hessian", "--no-progress", "--no-plots", "--params", str(params)]) == EXIT_FAILURE
+    err = capsys.readouterr().err
+    assert "no per-point field 'time' (fields: x, y, z, intensity)" in err and "deskew.mode azimuth" in err
+    assert not (tmp_path / "missing" / "metrics.json").exists()
+    # the paper protocol deskews too (under the ground-truth motion of the scans before)
+    out = tmp_path / "paper"
+    assert dbicp(["replay", str(bag), "--out", str(out), "--methods", "hessian", "--params", str(params),
+                  "--init", "paper", "--inits", "1", "--no-progress", "--no-plots"]) == EXIT_OK
+    assert json.loads((out / "metrics.json").read_text())["hessian"]["n"] == NUM_SCANS - 1
+
+
 def test_several_inputs_pool_their_pairs_and_shard(inputs, hessian_params, tmp_path):
     from dbicp_ros.replay.fleet import parse_shard, shard_inputs
 

@@ -4,7 +4,8 @@ A thin adapter over dbicp_ros.odometry.LidarOdometry: decode the scan, call the 
 convert and publish. Topics (names are parameters; `~` is the node's namespace):
 
 - subscribes `points` (sensor_msgs/PointCloud2, sensor frame; sensor-data QoS with
-  configurable reliability and depth),
+  configurable reliability and depth; with `deskew.mode` field also its per-point time
+  field, and each scan is deskewed before sampling, dbicp_ros.registration.deskew),
 - publishes `~/odom` (nav_msgs/Odometry, header.frame_id = odom_frame, child_frame_id =
   base_frame, stamped with the scan's stamp), `~/pose` (PoseWithCovarianceStamped of the
   same pose) and `/diagnostics` (diagnostic_msgs/DiagnosticArray, one status per scan).
@@ -55,7 +56,7 @@ from dbicp_ros.latest_mailbox import LatestMailbox
 from dbicp_ros.odometry import DROP_MISSING_POINT_TIMES, DROP_REASONS, OdometryUpdate
 from dbicp_ros.pipeline import make_odometry, resolve_covariance
 from dbicp_ros.pointcloud2 import MissingField, read_xyz, read_xyz_and_field
-from dbicp_ros.registration.deskew import MODE_FIELD, scan_point_times
+from dbicp_ros.registration.deskew import MODE_AZIMUTH, MODE_FIELD, scan_point_times
 from dbicp_ros.ros.conversions import (make_header, make_odometry_msg, make_pose_with_covariance_stamped,
                                        stamp_to_seconds)
 from dbicp_ros.settings import (NODE_NAME, ParameterSpec, parameter_specs, settings_from_parameters,
@@ -123,7 +124,8 @@ class CovarianceNode(Node):
         self.get_logger().info(
             f"registering {self.points_subscription.topic_name} ({topics.points_reliability}, depth "
             f"{topics.points_depth}), covariance {self.covariance.source}, publishing "
-            f"{self.odom_publisher.topic_name} in {frames.odom_frame} -> {frames.base_frame}")
+            f"{self.odom_publisher.topic_name} in {frames.odom_frame} -> {frames.base_frame}"
+            + _deskew_text(s.deskew))
 
     @property
     def scans_received(self) -> int:
@@ -344,6 +346,16 @@ class CovarianceNode(Node):
         array.header = make_header(stamp_to_seconds(msg.header.stamp), self.settings.frames.base_frame)
         array.status = [status]
         return array
+
+
+def _deskew_text(deskew) -> str:
+    """", deskewing with the per-point field time (s, from the stamp)" or "" when off."""
+    if deskew.mode == MODE_FIELD:
+        return (f", deskewing with the per-point field {deskew.time_field} ({deskew.time_unit}, "
+                f"{'from the stamp' if deskew.time_reference == 'stamp' else 'absolute'})")
+    if deskew.mode == MODE_AZIMUTH:
+        return f", deskewing with azimuth-derived point times (sweep {deskew.scan_period:g} s)"
+    return ""
 
 
 def _dropped_text(drops: dict[str, int]) -> str:
