@@ -266,3 +266,14 @@ def test_data_set_builder_deskews_with_the_ground_truth_prior(tmp_path):
     seed = int(shard["sampling_seed"][1])
     _, reading = prepare_pair(scan_points(seq, seq[1], deskew), expected, settings.icp_config, seed)
     np.testing.assert_allclose(shard["reading_points"][1], reading.points.astype(np.float32))
+
+
+def test_data_set_builder_refuses_a_source_without_the_time_field(tmp_path):
+    import replay_inputs
+    from dbicp_ros.dataset import BuildSettings, SequenceSource, build_dataset, make_strategy
+
+    folder = replay_inputs.write_kitti(tmp_path / "kitti", replay_inputs.simulate(3))
+    settings = BuildSettings(icp_config=ICPConfig(), strategy=make_strategy("paper"),
+                             sources=(SequenceSource(str(folder)),), guesses=1, deskew=DeskewSettings(mode="field"))
+    with pytest.raises(InputError, match="no per-point field 'time'.*deskew.mode azimuth"):
+        build_dataset(tmp_path / "set", settings, progress=False)
