@@ -347,6 +347,49 @@ def log(T) -> np.ndarray:
     return np.concatenate([rho, phi], axis=-1)
 
 
+def apply_scaled_exp(xi, scales, points, rotation_only: bool = False) -> np.ndarray:
+    """`exp(s_i xi) p_i` for each point p_i (N, 3) and scale s_i (N,) of one twist xi (6,)
+    [m, rad]: the pose of each point along the one-parameter motion exp(s xi), applied
+    without forming N matrices (a constant-velocity sweep, s the time of each point).
+    With `rotation_only` only the rotation is applied (directions, normals).
+
+    Along a fixed xi the rotation axis a = phi / |phi| is fixed and theta_i = s_i |phi|, so
+    Rodrigues' formula and the translation J_l(s phi) s rho read, with K = hat(a),
+    R p = p + sin(theta) K p + (1 - cos theta) K^2 p and
+    t = s rho + (1 - cos theta) / |phi| K rho + (theta - sin theta) / |phi| K^2 rho
+    (1 - cos theta evaluated as 2 sin^2(theta / 2)); for |phi| < 1e-12 rad, R = I and
+    t = s rho (the neglected rotation moves a point 100 m away by less than 1e-10 m per unit s)."""
+    xi = _as_array(xi, "xi", (6,))
+    if xi.shape != (6,):
+        raise ValueError(f"xi must be one twist of shape (6,), got {xi.shape}")
+    points = _as_array(points, "points", (3,))
+    scales = np.asarray(scales, dtype=np.float64).reshape(-1)
+    if points.ndim != 2 or len(scales) != len(points):
+        raise ValueError(f"points must be (N, 3) with N = {len(scales)} scales, got shape {points.shape}")
+    rho, phi = xi[:3], xi[3:]
+    rate = float(np.linalg.norm(phi))
+    if rate < 1e-12:
+        return points.copy() if rotation_only else points + scales[:, None] * rho[None, :]
+    K = hat_so3(phi / rate)
+    theta = scales * rate
+    sin_theta = np.sin(theta)
+    one_minus_cos = np.sin(0.5 * theta)
+    one_minus_cos *= one_minus_cos
+    one_minus_cos *= 2.0
+    Kp = points @ K.T
+    out = Kp @ K.T                    # K^2 p
+    out *= one_minus_cos[:, None]
+    Kp *= sin_theta[:, None]
+    out += Kp
+    out += points
+    if rotation_only:
+        return out
+    K_rho = K @ rho
+    coefficients = np.stack([scales, one_minus_cos / rate, (theta - sin_theta) / rate], axis=1)
+    out += coefficients @ np.stack([rho, K_rho, K @ K_rho])
+    return out
+
+
 def inverse(T) -> np.ndarray:
     """T^-1 = [[R^T, -R^T t], [0, 1]] for poses T (..., 4, 4)."""
     return _inverse(_as_transform(T))

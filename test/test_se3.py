@@ -443,3 +443,21 @@ def test_xyz_rpy_follows_urdf_convention():
     np.testing.assert_allclose(T[:3, 3], [1.0, 2.0, 3.0])
     with pytest.raises(ValueError):
         se3.transform_from_xyz_rpy([0.0, 0.0], [0.0, 0.0, 0.0])
+
+
+def test_apply_scaled_exp_is_exp_of_each_scaled_twist():
+    """se3.apply_scaled_exp (deskewing's per-point motion) against se3.exp of each s_i xi."""
+    rng = np.random.default_rng(11)
+    points = rng.normal(size=(500, 3)) * 30.0
+    scales = rng.uniform(-0.6, 0.6, 500)
+    for xi in (np.array([14.0, 0.3, -0.1, 0.02, -0.03, 0.3]), np.array([1.0, 2.0, 3.0, 2.0, -4.0, 5.0]),
+               np.array([5.0, 0.0, 0.0, 0.0, 0.0, 1e-13]), np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0])):
+        T = se3.exp(scales[:, None] * xi[None, :])
+        expected = np.einsum("nij,nj->ni", T[:, :3, :3], points) + T[:, :3, 3]
+        np.testing.assert_allclose(se3.apply_scaled_exp(xi, scales, points), expected, rtol=0, atol=1e-11)
+        np.testing.assert_allclose(se3.apply_scaled_exp(xi, scales, points, rotation_only=True),
+                                   np.einsum("nij,nj->ni", T[:, :3, :3], points), rtol=0, atol=1e-11)
+    with pytest.raises(ValueError):
+        se3.apply_scaled_exp(np.zeros(6), np.zeros(3), points)
+    with pytest.raises(ValueError):
+        se3.apply_scaled_exp(np.zeros((2, 6)), scales, points)

@@ -194,10 +194,8 @@ def constant_velocity_twist(T_rel_prev: np.ndarray | None, dt_prev: float | None
 def deskew_points(points: np.ndarray, times: np.ndarray, twist: np.ndarray) -> np.ndarray:
     """The points (N, 3) measured at `times` (N,) seconds from the stamp, each in the sensor
     frame of its own time, moved into the sensor frame of the stamp under the constant body
-    twist `twist` [v; w] (m/s, rad/s): `p' = exp(tau twist) p`. Points that share a time (a
-    firing column) share one exp."""
-    rotations, translations = _point_motions(times, twist)
-    return np.einsum("nij,nj->ni", rotations, np.asarray(points, dtype=np.float64)) + translations
+    twist `twist` [v; w] (m/s, rad/s): `p' = exp(tau twist) p` (se3.apply_scaled_exp)."""
+    return se3.apply_scaled_exp(_checked_twist(twist), times, points)
 
 
 def deskew_prepared_scan(scan: PreparedScan, times: np.ndarray, twist: np.ndarray) -> PreparedScan:
@@ -207,23 +205,19 @@ def deskew_prepared_scan(scan: PreparedScan, times: np.ndarray, twist: np.ndarra
     uses it once after a start or reset, when the motion becomes known only after the scan was
     prepared; the normals come from the distorted neighbourhood, which a sweep deskews as a
     nearly rigid motion over a few neighbouring columns."""
+    twist = _checked_twist(twist)
     sample_times = np.asarray(times, dtype=np.float64)[scan.indices]
-    rotations, translations = _point_motions(sample_times, twist)
-    points = np.einsum("nij,nj->ni", rotations, scan.points) + translations
-    normals = np.einsum("nij,nj->ni", rotations, scan.normals)
+    points = se3.apply_scaled_exp(twist, sample_times, scan.points)
+    normals = se3.apply_scaled_exp(twist, sample_times, scan.normals, rotation_only=True)
     return PreparedScan(points, normals / np.linalg.norm(normals, axis=1, keepdims=True), scan.indices,
                         scan.num_cropped)
 
 
-def _point_motions(times: np.ndarray, twist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """exp(tau twist) of each time as rotations (N, 3, 3) and translations (N, 3); points
-    that share a time (a firing column) share one exp."""
+def _checked_twist(twist: np.ndarray) -> np.ndarray:
     twist = np.asarray(twist, dtype=np.float64)
     if twist.shape != (6,) or not np.isfinite(twist).all():
         raise ValueError(f"twist must be 6 finite numbers [v; w], got {twist.tolist()}")
-    unique_times, which = np.unique(np.asarray(times, dtype=np.float64), return_inverse=True)
-    motions = se3.exp(unique_times[:, None] * twist[None, :])  # (K, 4, 4)
-    return motions[which, :3, :3], motions[which, :3, 3]
+    return twist
 
 
 def deskewed_scan(settings: DeskewSettings, points: np.ndarray, stamp: float,
