@@ -13,6 +13,8 @@ hessian, model, model + model_mean_correction, each with deskew.mode none and fi
 hessian with deskew.mode azimuth (times derived from the azimuths).
 
     .venv/bin/python benchmarks/drift_deskew.py --simulate 101,102,103 --folder /tmp/drives
+    .venv/bin/python benchmarks/drift_deskew.py --simulate 101,102,103 --folder /tmp/drives \
+        --no-motion-distortion --configurations hessian,model+mean
     .venv/bin/python benchmarks/drift_deskew.py --bags /tmp/drives/street_101/rosbag2 ...
 """
 from __future__ import annotations
@@ -41,15 +43,18 @@ CONFIGURATIONS: dict[str, tuple[dict, tuple[str, ...]]] = {
 }
 
 
-def simulate(folder: Path, seed: int, scans: int, min_speed: float, max_speed: float) -> Path:
+def simulate(folder: Path, seed: int, scans: int, min_speed: float, max_speed: float,
+             motion_distortion: bool = True) -> Path:
     """`dbicp sim --world street --sensor hdl64 --seed SEED --scans N --min-speed --max-speed
-    --format rosbag2 --storage mcap` into folder/street_SEED; returns the bag."""
+    --format rosbag2 --storage mcap [--no-motion-distortion]` into folder/street_SEED (or
+    street_SEED_nodist); returns the bag."""
     from dbicp_ros.sim.recording import record_simulation, sensor_with_overrides
 
-    out = folder / f"street_{seed}"
+    out = folder / (f"street_{seed}" if motion_distortion else f"street_{seed}_nodist")
     if not (out / "rosbag2").exists():
         record_simulation(out, "street", sensor_with_overrides("hdl64", 10.0), scans, seed,
-                          speed_range=(min_speed, max_speed), output_format="rosbag2", storage="mcap")
+                          speed_range=(min_speed, max_speed), motion_distortion=motion_distortion,
+                          output_format="rosbag2", storage="mcap")
     return out / "rosbag2"
 
 
@@ -79,13 +84,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scans", type=int, default=100)
     parser.add_argument("--min-speed", type=float, default=10.0)
     parser.add_argument("--max-speed", type=float, default=15.0)
+    parser.add_argument("--no-motion-distortion", action="store_true",
+                        help="simulate the --simulate drives without motion distortion (the reference)")
     parser.add_argument("--mc-samples", type=int, default=20)
     parser.add_argument("--configurations", default=",".join(CONFIGURATIONS),
                         help="comma-separated subset of " + ", ".join(CONFIGURATIONS))
     args = parser.parse_args(argv)
     bags = list(args.bags)
     for seed in (int(s) for s in args.simulate.split(",") if s.strip()):
-        bags.append(simulate(args.folder, seed, args.scans, args.min_speed, args.max_speed))
+        bags.append(simulate(args.folder, seed, args.scans, args.min_speed, args.max_speed,
+                             not args.no_motion_distortion))
     if not bags:
         parser.error("give --bags or --simulate")
     names = [n.strip() for n in args.configurations.split(",") if n.strip()]
