@@ -336,7 +336,8 @@ def replay_paper(seq: ScanSequence, settings: NodeSettings, estimators: Estimato
 
     With settings.deskew on, each scan is deskewed as the node would with a perfect previous
     registration: under the twist of the ground-truth motion between the two scans of
-    `indices` before it (registration.deskew.deskewed_scan; none for the first two)."""
+    `indices` before it (registration.deskew.deskewed_scan; the first two under the motion
+    between them, so that both scans of every pair are deskewed)."""
     from dbicp_ros.dataset.initial_guess import PairMotion, PaperGuess
 
     if seq.gt_poses is None:
@@ -351,9 +352,9 @@ def replay_paper(seq: ScanSequence, settings: NodeSettings, estimators: Estimato
         scan = seq[i]
         points = scan.points
         if settings.deskew.enabled:
-            before = indices[position - 2:position] if position >= 2 else ()
-            T_prev = ground_truth_motion(seq, before[0], before[1]) if before else None
-            dt_prev = float(seq.stamps[before[1]] - seq.stamps[before[0]]) if before else None
+            first = max(position - 2, 0)
+            a, b = indices[first], indices[first + 1]
+            T_prev, dt_prev = ground_truth_motion(seq, a, b), float(seq.stamps[b] - seq.stamps[a])
             try:
                 points = deskewed_scan(settings.deskew, points, scan.stamp, scan.extra, T_prev, dt_prev)
             except InputError as error:

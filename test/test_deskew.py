@@ -260,8 +260,10 @@ def test_data_set_builder_deskews_with_the_ground_truth_prior(tmp_path):
     expected = deskewed_scan(deskew, seq[2].points, seq[2].stamp, seq[2].extra, T_prev,
                              float(seq.stamps[1] - seq.stamps[0]))
     np.testing.assert_array_equal(scan_points(seq, seq[2], deskew), expected)
-    np.testing.assert_array_equal(scan_points(seq, seq[1], deskew), seq[1].points)  # no prior yet
     assert not np.array_equal(expected, seq[2].points)
+    for j in (0, 1):  # the first two under the motion between them: both scans of pair 0 deskewed
+        np.testing.assert_array_equal(scan_points(seq, seq[j], deskew), deskewed_scan(
+            deskew, seq[j].points, seq[j].stamp, seq[j].extra, T_prev, float(seq.stamps[1] - seq.stamps[0])))
     # pair 1 -> 2 (the second stored registration) was sampled from the deskewed scans
     seed = int(shard["sampling_seed"][1])
     _, reading = prepare_pair(scan_points(seq, seq[1], deskew), expected, settings.icp_config, seed)

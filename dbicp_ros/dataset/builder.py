@@ -30,8 +30,9 @@ one, so an interrupted build continues where it stopped.
 Deskewing (`deskew`, DeskewSettings, off unless given): every scan is deskewed before
 sampling as the node deskews it (registration.deskew.deskewed_scan), under the twist of the
 ground-truth motion between the two scans before it (the node's constant-velocity prior
-with a perfect previous registration; scans 0 and 1 are not deskewed). A scan without the
-time field stops the build (InputError naming the fields there are).
+with a perfect previous registration; scans 0 and 1 under the motion between them, so that
+both scans of every pair are deskewed). A scan without the time field stops the build
+(InputError naming the fields there are).
 
 Registrations that cannot be stored are skipped and listed in their shard's manifest entry
 with the reason (`skipped`): a scan with fewer than `num_samples` points after cropping
@@ -185,12 +186,14 @@ def pair_motion(seq, pair: int) -> PairMotion:
 
 def scan_points(seq, scan, deskew: DeskewSettings | None) -> np.ndarray:
     """The points of `scan` (seq[scan.index]), deskewed under the ground-truth motion of the
-    two scans before it when `deskew` is given (module docstring)."""
+    two scans before it (scans 0 and 1: of scans 0 and 1) when `deskew` is given (module
+    docstring)."""
     if deskew is None:
         return scan.points
     j = scan.index
-    T_prev = relative_motion(seq, j - 2, j - 1) if j >= 2 else None
-    dt_prev = float(seq.stamps[j - 1] - seq.stamps[j - 2]) if j >= 2 else None
+    first = max(j - 2, 0)
+    T_prev = relative_motion(seq, first, first + 1)
+    dt_prev = float(seq.stamps[first + 1] - seq.stamps[first])
     try:
         return deskewed_scan(deskew, scan.points, scan.stamp, scan.extra, T_prev, dt_prev)
     except InputError as error:
