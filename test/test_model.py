@@ -16,7 +16,7 @@ from dbicp_ros.model.gaussian import (covariance_to_ldl, gaussian_nll_ldl, ldl_t
 from dbicp_ros.model.inference import combine_mc_samples, mc_dropout_predict
 from dbicp_ros.model.layers import MCDropout, SetConv
 from dbicp_ros.model.neighbours import ball_query, gather, nearest_centre
-from dbicp_ros.model.network import (PAPER_CONFIG, REALTIME_CONFIG, FlowEmbeddingSpec,
+from dbicp_ros.model.network import (PAPER_CONFIG, REALTIME_CONFIG, STAGES, FlowEmbeddingSpec,
                                      NetworkConfig, SetConvSpec, UpConvSpec, build_model,
                                      network_config)
 
@@ -168,18 +168,26 @@ def test_outputs_are_unscaled_by_xi_scale():
     assert torch.allclose(model.scale_xi(mu[0].float()), mu_scaled[0])
 
 
-@pytest.mark.parametrize("config", [TINY, TINY_FULL], ids=["tiny", "tiny_full"])
+@pytest.mark.parametrize("config", [TINY, TINY_FULL, TINY.replace(dropout_start="regression")],
+                         ids=["tiny", "tiny_full", "tiny_regression"])
 def test_cached_backbone_equals_full_passes(config):
     """sample() runs the deterministic stages once; with the same seed its passes equal
-    full forward passes drawing the same masks in the same order."""
+    full forward passes drawing the same masks in the same order: one batch of 3 copies of
+    the pair when the passes are batched (dropout from up3 on), else 3 passes in turn."""
     model = build_model(config).eval()
     reading, reference, T_hat = make_pair()
     mu, cov = model.sample(reading, reference, T_hat, 3, seed=11)
     torch.manual_seed(11)
-    for n in range(3):
-        full_mu, full_cov = model.to_physical(*model.predict_scaled(reading[None], reference[None], T_hat[None]))
-        assert torch.allclose(mu[n], full_mu[0], atol=1e-6, rtol=1e-5)
-        assert torch.allclose(cov[n], full_cov[0], atol=1e-12, rtol=1e-5)
+    if model.batch_passes:
+        batch = [x[None].expand(3, *x.shape) for x in (reading, reference, T_hat)]
+        full_mu, full_cov = model.to_physical(*model.predict_scaled(*batch))
+    else:
+        passes = [model.to_physical(*model.predict_scaled(reading[None], reference[None], T_hat[None]))
+                  for _ in range(3)]
+        full_mu, full_cov = torch.cat([p[0] for p in passes]), torch.cat([p[1] for p in passes])
+    assert model.batch_passes == (STAGES.index(config.dropout_start) >= STAGES.index("up3"))
+    assert torch.allclose(mu, full_mu, atol=1e-9, rtol=1e-5)
+    assert torch.allclose(cov, full_cov, atol=1e-14, rtol=1e-5)
 
 
 def test_network_reads_reference_mapped_into_reading_frame():

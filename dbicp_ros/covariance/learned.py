@@ -31,6 +31,14 @@ Checks when a model is loaded (each failure is a ModelError naming the file):
   (`ICPConfig.differences`, the rule `dbicp export --calibrate-on` applies too);
 - size: `icp_config.num_samples` must not exceed the model's `max_points`.
 
+What runs: with `compiled` on (the default) the file's weights compiled for inference by
+`dbicp_ros.model.runtime.compile_for_inference` (BatchNorm folded, the N passes batched, a
+scan's sampling and grouping computed once although it is the reading of one pair and the
+reference of the next), checked against the file's own output at load; a file whose
+compiled form does not reproduce it runs as it is (`runtime` says which and why). The
+compiled form draws the dropout masks of N > 1 passes in another order than the file's
+forward: the same covariance in distribution, not in value for a given seed.
+
 Dropout masks: each call draws a fresh seed from a numpy generator seeded with `seed`, so a
 replay of the same scans gives the same covariances while every scan gets new masks
 (`last_seed` holds the seed of the last call). The module seeds torch's global generator
@@ -50,6 +58,7 @@ from dbicp_ros.errors import ConfigError, CovarianceInvalid, ModelError
 from dbicp_ros.model import load_model, mc_dropout_predict
 from dbicp_ros.model.calibration import apply_std_scale
 from dbicp_ros.model.export import DEFAULT_MANIFEST_NAME
+from dbicp_ros.model.runtime import compile_for_inference
 from dbicp_ros.registration import ICPConfig
 from dbicp_ros.registration.config import FIELDS_NOT_LEARNED
 # TorchScript's profiling executor optimises a module during its first two calls (about
@@ -86,10 +95,13 @@ class LearnedCovariance:
         warmup: run WARMUP_PASSES passes on a synthetic pair now (see WARMUP_PASSES).
         mean_correction: the caller corrects T_hat by the predicted mean, so return the
             covariance of the residual xi - mean (its own calibration, see the module doc).
+        compiled: run the compiled form of the file (module doc); False runs the file's
+            TorchScript module as it is (the reference the compiled form is checked against).
 
     Attributes: source ("model"), predicts_mean (True), mean_correction, path, name (file
-    stem), sha256, config_name, num_parameters, metadata, mc_samples, last_seed, module
-    (the TorchScript module).
+    stem), sha256, config_name, num_parameters, metadata, mc_samples, last_seed, file_module
+    (the file's TorchScript module), module (what runs: the compiled form or file_module),
+    runtime ("compiled", "file", or "file (...why the compiled form was not used)").
 
     Raises ModelError (naming the file) when the model cannot be loaded or verified or its
     ICP settings differ from `icp_config`, ConfigError on bad arguments. Calling it returns
@@ -101,7 +113,8 @@ class LearnedCovariance:
     predicts_mean = True
 
     def __init__(self, model_path, icp_config: ICPConfig, mc_samples: int = 20, seed: int | None = 0,
-                 num_threads: int | None = None, warmup: bool = True, mean_correction: bool = False):
+                 num_threads: int | None = None, warmup: bool = True, mean_correction: bool = False,
+                 compiled: bool = True):
         if not isinstance(icp_config, ICPConfig):
             raise ConfigError(f"icp_config must be an ICPConfig, got {type(icp_config).__name__}")
         if not _is_integer(mc_samples, minimum=1):
@@ -112,11 +125,17 @@ class LearnedCovariance:
             raise ConfigError(f"num_threads must be an integer >= 1 or None, got {num_threads!r}")
         self.path = Path(model_path)
         self.name = self.path.stem
-        self.module, self.metadata = _load_verified(self.path)
+        self.file_module, self.metadata = _load_verified(self.path)
         self.sha256 = str(self.metadata["model_sha256"])
         self.config_name = str(self.metadata.get("config_name"))
         self.num_parameters = self.metadata.get("num_parameters")
         self._check_compatible(icp_config)
+        self.module, self.runtime = self.file_module, "file"
+        if compiled:
+            try:
+                self.module, self.runtime = compile_for_inference(self.file_module, self.metadata), "compiled"
+            except ModelError as error:
+                self.runtime = f"file (its compiled form was not used: {error})"
         self.mean_correction = bool(mean_correction)
         self._rescale = (self.module.mean_corrected_rescale().double().numpy()
                          if self.mean_correction else np.ones(6))
@@ -161,6 +180,7 @@ class LearnedCovariance:
         return {"name": self.name, "path": str(self.path), "sha256": self.sha256,
                 "config": self.config_name, "num_parameters": self.num_parameters,
                 "mc_samples": self.mc_samples, "mean_correction": self.mean_correction,
+                "runtime": self.runtime,
                 "calibration_std_scale": output.get("calibration_std_scale")}
 
     def _check_compatible(self, icp_config: ICPConfig) -> None:

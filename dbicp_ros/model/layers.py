@@ -13,6 +13,9 @@ after max pooling, which is the same thing (a non-negative per-channel factor sh
 commutes with the max) at 1/K of the cost.
 
 Neighbour indices come from `neighbours.py`; these modules only gather and compute.
+
+`fold_batch_norm` turns a network into its inference form: every BatchNorm (eval mode, running
+statistics) folded into the Linear before it, the same function with one op less per layer.
 """
 from __future__ import annotations
 
@@ -280,3 +283,35 @@ class GaussianHead(nn.Module):
         for block in self.fc:
             pooled = block(pooled)
         return self.out(pooled)
+
+
+def fold_batch_norm(model: nn.Module) -> nn.Module:
+    """Fold every BatchNorm of `model` into the Linear in front of it, in place, for inference.
+
+    In eval mode BatchNorm is the per-channel affine map y = s (x - mean) + beta with
+    s = gamma / sqrt(running_var + eps). Every norm here follows a linear map of the layer's
+    input: a LinearBlock's `linear`, or a SetConv's `first` layer (evaluated as a gathered
+    point term minus a centre term, both linear in its weight, so scaling the weight's rows
+    by s and mapping the bias b to s (b - mean) + beta folds the norm exactly). The norms are
+    removed (set to None): the result computes what the eval-mode network computes, up to
+    float rounding, and is for inference only (training it would train without BatchNorm).
+    Returns `model`."""
+    for module in model.modules():
+        if isinstance(module, LinearBlock):
+            _fold_into(module.linear, module.act)
+        elif isinstance(module, SetConv):
+            _fold_into(module.first, module.first_act)
+    return model
+
+
+def _fold_into(linear: nn.Linear, act: NormReLUDropout) -> None:
+    norm = act.norm
+    if norm is None:
+        return
+    if norm.training or norm.running_mean is None or norm.running_var is None:
+        raise ValueError("fold_batch_norm needs BatchNorm layers in eval mode with running statistics")
+    with torch.no_grad():
+        scale = norm.weight / torch.sqrt(norm.running_var + norm.eps)
+        linear.weight.mul_(scale.unsqueeze(1))
+        linear.bias.copy_(scale * (linear.bias - norm.running_mean) + norm.bias)
+    act.norm = None

@@ -37,7 +37,8 @@ cheaper "partition" grouping (each point joins its nearest centre).
 MC dropout. Every MLP layer from the stage `dropout_start` on carries an `MCDropout` with
 probability `dropout_p`, active in train() and eval(). Sampling and neighbour indices and
 every stage before `dropout_start` are deterministic: `sample` computes them once and runs
-only the stochastic stages N times, one pass per sample.
+only the stochastic stages N times (as one batch of N copies when dropout starts at up3 or
+later, see `_stochastic_passes`).
 
 Configs. `paper`: the paper's network, dropout from sa1 on (about 0.3 s a pass on 2 cores).
 `realtime`: the same topology sized for the node (see its comment and
@@ -304,6 +305,10 @@ class CovarianceNet(nn.Module):
           -> (mean_xi (6,), cov_aleatoric (6,6), cov_epistemic (6,6)), metres and radians,
           float64, the paper's MC-dropout combination of `num_samples` passes times the
           calibration (config.calibration_std_scale), no autograd.
+      predict_with_levels(reading, reference, T_hat, reading_levels, reference_levels,
+          num_samples=20, seed=-1) -> forward's output, with either cloud's `cloud_levels`
+          given (None: computed).
+      cloud_levels(points (N,3)) -> the sampling and sa1/sa2 grouping of one cloud.
       mean_corrected_rescale() -> (6,) factors turning forward's covariances into those of
           the mean-corrected residual.
       sample(reading, reference, T_hat, num_samples, seed=-1) -> (mu (S,6), cov (S,6,6))
@@ -322,6 +327,8 @@ class CovarianceNet(nn.Module):
         start = STAGES.index(config.dropout_start)
         self.dropout_stage = start
         self.num_stages = _NUM_STAGES
+        # MC passes as one batch when only the sparse levels are stochastic (_stochastic_passes).
+        self.batch_passes = start >= _UP3
         bn = config.batch_norm
 
         def p(stage: int) -> float:
@@ -390,11 +397,31 @@ class CovarianceNet(nn.Module):
                 num_samples: int = 20, seed: int = -1) -> Tuple[Tensor, Tensor, Tensor]:
         """MC-dropout prediction for one pair: (mean_xi, cov_aleatoric, cov_epistemic), both
         covariances multiplied by s s^T with s = calibration_std_scale."""
+        return self.predict_with_levels(reading_points, reference_points, T_hat, None, None,
+                                        num_samples, seed)
+
+    @torch.jit.export
+    def predict_with_levels(self, reading_points: Tensor, reference_points: Tensor, T_hat: Tensor,
+                            reading_levels: Optional[Dict[str, Tensor]],
+                            reference_levels: Optional[Dict[str, Tensor]],
+                            num_samples: int = 20, seed: int = -1) -> Tuple[Tensor, Tensor, Tensor]:
+        """`forward` with the `cloud_levels` of either cloud given when already known (None:
+        computed here): a scan that was the reading of one pair is the reference of the
+        next, and its levels do not depend on the frame it is seen in."""
         with torch.no_grad():
-            mu, cov = self.sample(reading_points, reference_points, T_hat, num_samples, seed)
+            mu, cov = self._sample(reading_points, reference_points, T_hat, num_samples, seed,
+                                   reading_levels, reference_levels)
             mean_xi, cov_aleatoric, cov_epistemic = combine_mc_samples(mu, cov)
             outer = self.calibration_std_scale.unsqueeze(1) * self.calibration_std_scale.unsqueeze(0)
             return mean_xi, cov_aleatoric * outer, cov_epistemic * outer
+
+    @torch.jit.export
+    def cloud_levels(self, points: Tensor) -> Dict[str, Tensor]:
+        """The sampling and set-conv grouping of one cloud (N, 3) in metres, any frame:
+        "order1" (the level-1 points' indices into the cloud), "idx_sa1" and "idx_sa2" (the
+        sa1 and sa2 groupings), batch 1. Only distances between points of the cloud enter,
+        so a rigid motion of the cloud leaves them unchanged (up to float rounding)."""
+        return self._cloud_levels(points.to(torch.float32).unsqueeze(0))
 
     @torch.jit.export
     def mean_corrected_rescale(self) -> Tensor:
@@ -408,20 +435,20 @@ class CovarianceNet(nn.Module):
                num_samples: int, seed: int = -1) -> Tuple[Tensor, Tensor]:
         """`num_samples` stochastic passes for one pair: mu (S, 6) and cov (S, 6, 6) of xi,
         metres and radians. The deterministic stages run once."""
+        return self._sample(reading_points, reference_points, T_hat, num_samples, seed, None, None)
+
+    def _sample(self, reading_points: Tensor, reference_points: Tensor, T_hat: Tensor,
+                num_samples: int, seed: int, reading_levels: Optional[Dict[str, Tensor]],
+                reference_levels: Optional[Dict[str, Tensor]]) -> Tuple[Tensor, Tensor]:
         if num_samples < 1:
             raise ValueError("num_samples must be >= 1, got " + str(num_samples))
         self._check_pair(reading_points, reference_points, T_hat)
         if seed >= 0:
             torch.manual_seed(seed)
         geometry = self._geometry(reading_points.unsqueeze(0), reference_points.unsqueeze(0),
-                                  T_hat.unsqueeze(0))
+                                  T_hat.unsqueeze(0), reading_levels, reference_levels)
         cached = self._run_stages(geometry, self._input_features(geometry), 0, self.dropout_stage)
-        # One pass per sample: on 2 cores this beats one batched pass over all samples.
-        outputs: List[Tensor] = []
-        for _ in range(num_samples):
-            features = self._run_stages(geometry, cached, self.dropout_stage, self.num_stages)
-            outputs.append(features["out"])
-        mu_scaled, l_lower, log_d = self._split(torch.cat(outputs, dim=0))
+        mu_scaled, l_lower, log_d = self._split(self._stochastic_passes(geometry, cached, num_samples))
         return self.to_physical(mu_scaled, l_lower, log_d)
 
     @torch.jit.export
@@ -432,7 +459,7 @@ class CovarianceNet(nn.Module):
             raise ValueError("predict_scaled takes batches (B,N,3), (B,M,3), (B,4,4)")
         for b in range(reading_points.shape[0]):
             self._check_pair(reading_points[b], reference_points[b], T_hat[b])
-        geometry = self._geometry(reading_points, reference_points, T_hat)
+        geometry = self._geometry(reading_points, reference_points, T_hat, None, None)
         features = self._run_stages(geometry, self._input_features(geometry), 0, self.num_stages)
         return self._split(features["out"])
 
@@ -467,22 +494,47 @@ class CovarianceNet(nn.Module):
         log_d = soft_clamp(out[:, 21:27], self.log_d_min, self.log_d_max)
         return mu_scaled, l_lower, log_d
 
-    def _geometry(self, reading: Tensor, reference: Tensor, T_hat: Tensor) -> Dict[str, Tensor]:
-        """Sampled levels and neighbour indices of a batch of pairs (metres, reading frame)."""
+    def _stochastic_passes(self, g: Dict[str, Tensor], cached: Dict[str, Tensor],
+                           num_samples: int) -> Tensor:
+        """The stages from the dropout start on, `num_samples` times, for one pair whose
+        deterministic stages are `cached`: raw outputs (num_samples, 27).
+
+        With dropout from up3 on (the sparse levels: 128 points or fewer in the shipped
+        configs) all passes run as one batch of num_samples copies of the pair: every copy
+        draws its own dropout masks, so the passes are independent samples as before, in a
+        few large ops instead of num_samples x as many small ones (N = 20: about half the
+        time of a loop, benchmarks/bench_model.py). Earlier dropout starts (the paper's sa1)
+        run one pass per sample: a batch would hold num_samples copies of the dense levels."""
+        if self.batch_passes and num_samples > 1:
+            g_batch = {name: _repeat_batch(value, num_samples) for name, value in g.items()}
+            f_batch = {name: _repeat_batch(value, num_samples) for name, value in cached.items()}
+            return self._run_stages(g_batch, f_batch, self.dropout_stage, self.num_stages)["out"]
+        outputs: List[Tensor] = []
+        for _ in range(num_samples):
+            outputs.append(self._run_stages(g, cached, self.dropout_stage, self.num_stages)["out"])
+        return torch.cat(outputs, dim=0)
+
+    def _geometry(self, reading: Tensor, reference: Tensor, T_hat: Tensor,
+                  reading_levels: Optional[Dict[str, Tensor]],
+                  reference_levels: Optional[Dict[str, Tensor]]) -> Dict[str, Tensor]:
+        """Sampled levels and neighbour indices of a batch of pairs (metres, reading frame).
+        The levels of each cloud (`_cloud_levels`) are computed in the cloud's own frame
+        unless given (batch 1 only)."""
         reading = reading.to(torch.float32)
+        reference_own = reference.to(torch.float32)
         reference = inverse_transform_points(reference.to(torch.float64),
                                              T_hat.to(torch.float64)).to(torch.float32)
+        if reading_levels is None:
+            reading_levels = self._cloud_levels(reading)
+        if reference_levels is None:
+            reference_levels = self._cloud_levels(reference_own)
         g: Dict[str, Tensor] = {"xyz0_1": reading, "xyz0_2": reference}
-        for c in ["1", "2"]:
-            xyz0 = g["xyz0_" + c]
-            order = sample_order(self.permutation, xyz0.shape[1])
-            m1 = _count(xyz0.shape[1], self.ratios[0])
-            xyz1 = xyz0.index_select(1, order[:m1])
-            xyz2 = xyz1[:, :_count(m1, self.ratios[1])]
+        for c, levels in [("1", reading_levels), ("2", reference_levels)]:
+            xyz1 = g["xyz0_" + c].index_select(1, levels["order1"])
             g["xyz1_" + c] = xyz1
-            g["xyz2_" + c] = xyz2
-            g["idx_sa1_" + c] = self._grouping(0, xyz1, xyz0)
-            g["idx_sa2_" + c] = self._grouping(1, xyz2, xyz1)
+            g["xyz2_" + c] = xyz1[:, :_count(xyz1.shape[1], self.ratios[1])]
+            g["idx_sa1_" + c] = levels["idx_sa1"]
+            g["idx_sa2_" + c] = levels["idx_sa2"]
         xyz1, xyz2 = g["xyz1_1"], g["xyz2_1"]
         xyz3 = xyz2[:, :_count(xyz2.shape[1], self.ratios[2])]
         xyz4 = xyz3[:, :_count(xyz3.shape[1], self.ratios[3])]
@@ -500,6 +552,16 @@ class CovarianceNet(nn.Module):
             g["idx_fp0"] = idx
             g["w_fp0"] = weights
         return g
+
+    def _cloud_levels(self, xyz0: Tensor) -> Dict[str, Tensor]:
+        """Levels 1 and 2 of a batch of clouds (B, N, 3): see `cloud_levels`."""
+        order = sample_order(self.permutation, xyz0.shape[1])
+        m1 = _count(xyz0.shape[1], self.ratios[0])
+        order1 = order[:m1]
+        xyz1 = xyz0.index_select(1, order1)
+        xyz2 = xyz1[:, :_count(m1, self.ratios[1])]
+        return {"order1": order1, "idx_sa1": self._grouping(0, xyz1, xyz0),
+                "idx_sa2": self._grouping(1, xyz2, xyz1)}
 
     def _grouping(self, level: int, centres: Tensor, points: Tensor) -> Tensor:
         """Ball-query indices (B, S, K) or the partition assignment (B, N) of set conv `level`."""
@@ -555,6 +617,13 @@ class CovarianceNet(nn.Module):
                 parts.append(f["top"])
             f["out"] = self.head(torch.cat(parts, dim=-1))
         return f
+
+
+def _repeat_batch(tensor: Tensor, count: int) -> Tensor:
+    """A batch-1 tensor (1, ...) seen as `count` copies (count, ...), without a copy."""
+    sizes = list(tensor.shape)
+    sizes[0] = count
+    return tensor.expand(sizes)
 
 
 def count_parameters(model: nn.Module) -> int:

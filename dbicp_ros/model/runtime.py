@@ -1,0 +1,122 @@
+"""The form of an exported model that the node runs: the verified file's weights, compiled
+for inference with the package's network code.
+
+`compile_for_inference(module, metadata)` rebuilds the network of the file's metadata
+(`network_config`) with the file's weights (`network_from_weights`, the one way a stored
+network is rebuilt), folds every BatchNorm into the linear layer in front of it
+(`layers.fold_batch_norm`), scripts it and checks it against the file before it is used:
+on a fixed synthetic pair, one MC pass with the same dropout seed (the same masks) must give
+the file's mean and covariances to a relative 1e-4, and `mean_corrected_rescale` must be the
+file's. The file stays the model (its sha256 is what `load_model` verified); this is the same
+function evaluated faster:
+
+- BatchNorm folded: one op less per layer;
+- the N Monte-Carlo passes as one batch (`CovarianceNet._stochastic_passes`, for dropout
+  starting at up3 or later, as in the shipped `realtime` config);
+- a scan's sampling and sa1 / sa2 grouping computed once: the reading of one pair is the
+  reference of the next, and those indices do not depend on the frame the cloud is seen in
+  (`InferenceNetwork` keeps the last reading's `cloud_levels`).
+
+What changes against the file's own `forward`: the dropout masks of N > 1 passes are drawn in
+another order (each pass still gets independent masks, so the covariance is the same in
+distribution, not in value for a given seed; docs/benchmarks.md has the accuracy before and
+after), and float rounding (folding) of order 1e-7 relative. The reference cloud's grouping
+is computed in its own frame rather than after the mapping by T_hat^-1, the same distances
+up to float rounding.
+
+TorchScript freezing (`torch.jit.freeze`, `optimize_for_inference`) was measured and made the
+module slower on this CPU (benchmarks/bench_model.py --runtime), so it is not applied.
+"""
+from __future__ import annotations
+
+import warnings
+from typing import Optional, Tuple
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from dbicp_ros.errors import ModelError
+from dbicp_ros.model.layers import fold_batch_norm
+from dbicp_ros.model.network import network_from_weights
+
+# The check pair: two noisy random clouds (metres), identity T_hat, one pass with this seed.
+CHECK_POINTS = 1024
+CHECK_SEED = 12345
+CHECK_RTOL = 1e-4
+
+
+class InferenceNetwork(nn.Module):
+    """The compiled network with the levels of the last reading cloud remembered.
+
+    forward(reading (N,3), reference (M,3), T_hat (4,4), num_samples=20, seed=-1) returns
+    what the file's forward returns: (mean_xi (6,), cov_aleatoric (6,6), cov_epistemic (6,6)),
+    metres and radians, float64, calibrated. When `reference` equals the previous call's
+    `reading` (the scan that was the reading is the reference now), its `cloud_levels` are
+    reused instead of recomputed; the result is the same either way.
+    mean_corrected_rescale() as the file's. Attributes: compiled (the TorchScript module),
+    levels_reused (calls that reused the reference's levels)."""
+
+    def __init__(self, compiled: torch.jit.ScriptModule):
+        super().__init__()
+        self.compiled = compiled
+        self.levels_reused = 0
+        self._last_points: Optional[Tensor] = None
+        self._last_levels = None
+
+    def forward(self, reading_points: Tensor, reference_points: Tensor, T_hat: Tensor,
+                num_samples: int = 20, seed: int = -1) -> Tuple[Tensor, Tensor, Tensor]:
+        reference_levels = None
+        last = self._last_points
+        if last is not None and last.shape == reference_points.shape and last.dtype == reference_points.dtype \
+                and torch.equal(last, reference_points):
+            reference_levels = self._last_levels
+            self.levels_reused += 1
+        self._last_points = self._last_levels = None
+        reading_levels = self.compiled.cloud_levels(reading_points)
+        outputs = self.compiled.predict_with_levels(reading_points, reference_points, T_hat, reading_levels,
+                                                    reference_levels, num_samples, seed)
+        self._last_points, self._last_levels = reading_points, reading_levels
+        return outputs
+
+    def mean_corrected_rescale(self) -> Tensor:
+        return self.compiled.mean_corrected_rescale()
+
+
+def compile_for_inference(module: torch.jit.ScriptModule, metadata: dict) -> InferenceNetwork:
+    """The node's form of a loaded model file (module docstring). `module` and `metadata`
+    are what `load_model` returns. Raises ModelError when the file's weights do not fit the
+    network of its metadata, or when the compiled network does not reproduce the file's
+    output on the check pair (a file exported by code that computes something else)."""
+    network = network_from_weights(metadata["network_config"], module.state_dict(), only_known_keys=True)
+    network.eval()
+    fold_batch_norm(network)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*torch.jit.*deprecated.*")
+        compiled = torch.jit.script(network)
+    compiled.eval()
+    _check_same_function(module, compiled, metadata)
+    return InferenceNetwork(compiled)
+
+
+def _check_same_function(file_module, compiled, metadata: dict) -> None:
+    inputs = metadata.get("input") or {}
+    count = int(np.clip(CHECK_POINTS, inputs.get("min_points", 1), inputs.get("max_points", CHECK_POINTS)))
+    rng = np.random.default_rng(CHECK_SEED)
+    reading = torch.from_numpy(rng.uniform(-20.0, 20.0, (count, 3)).astype(np.float32))
+    reference = reading + torch.from_numpy(rng.normal(0.0, 0.05, (count, 3)).astype(np.float32))
+    T_hat = torch.eye(4, dtype=torch.float64)
+    with torch.no_grad():
+        expected = file_module(reading, reference, T_hat, 1, CHECK_SEED)
+        got = compiled(reading, reference, T_hat, 1, CHECK_SEED)
+    names = ("mean_xi", "cov_aleatoric", "cov_epistemic")
+    for name, a, b in zip(names, expected, got):
+        scale = float(a.abs().max())
+        if not torch.allclose(a, b, rtol=CHECK_RTOL, atol=CHECK_RTOL * scale + 1e-30):
+            raise ModelError(f"the network rebuilt from the model's weights does not reproduce the file's "
+                             f"{name} (max difference {float((a - b).abs().max()):.3g}, scale {scale:.3g}): "
+                             "the file was exported by code that computes another function")
+    if not torch.allclose(file_module.mean_corrected_rescale(), compiled.mean_corrected_rescale(), rtol=1e-12):
+        raise ModelError("the network rebuilt from the model's metadata has another mean-corrected calibration "
+                         "than the file")
+

@@ -1,0 +1,175 @@
+"""The inference form of a model (dbicp_ros/model/runtime.py) and the network changes it
+relies on: BatchNorm folding, the MC passes as one batch, a cloud's levels reused."""
+from __future__ import annotations
+
+import copy
+import json
+import shutil
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from dbicp_ros.covariance.learned import LearnedCovariance
+from dbicp_ros.errors import ModelError
+from dbicp_ros.model import build_model, combine_mc_samples, export_model, load_model, mc_dropout_predict
+from dbicp_ros.model.export import update_manifest
+from dbicp_ros.model.layers import fold_batch_norm
+from dbicp_ros.model.runtime import InferenceNetwork, compile_for_inference
+from dbicp_ros.registration import ICPConfig
+from tiny_network import TINY
+
+warnings.filterwarnings("ignore", message=".*torch.jit.*deprecated.*")
+
+
+def _pair(n=300, seed=0, shift=0.3):
+    rng = np.random.default_rng(seed)
+    reference = rng.uniform(-15.0, 15.0, (n, 3)).astype(np.float32)
+    reading = (reference + rng.normal(0.0, 0.05, (n, 3)) - [shift, 0.0, 0.0]).astype(np.float32)
+    T_hat = np.eye(4)
+    T_hat[0, 3] = shift
+    return torch.from_numpy(reading), torch.from_numpy(reference), torch.from_numpy(T_hat)
+
+
+def _trained_like(config=TINY, seed=0):
+    """A network in eval mode with non-trivial BatchNorm statistics (as after training)."""
+    torch.manual_seed(seed)
+    model = build_model(config)
+    with torch.no_grad():
+        for module in model.modules():
+            if isinstance(module, torch.nn.BatchNorm1d):
+                module.running_mean.uniform_(-0.5, 0.5)
+                module.running_var.uniform_(0.5, 2.0)
+                module.weight.uniform_(0.5, 1.5)
+                module.bias.uniform_(-0.2, 0.2)
+    return model.eval()
+
+
+def _close(a, b, rtol=1e-5):
+    return all(torch.allclose(x, y, rtol=rtol, atol=rtol * float(x.abs().max()) + 1e-30) for x, y in zip(a, b))
+
+
+def test_fold_batch_norm_computes_the_same_function():
+    model = _trained_like()
+    folded = fold_batch_norm(copy.deepcopy(model))
+    assert not any(isinstance(m, torch.nn.BatchNorm1d) for m in folded.modules())
+    pair = _pair()
+    with torch.no_grad():
+        expected = model(*pair, 1, 3)
+        got = folded(*pair, 1, 3)
+    assert _close(expected, got)
+    # BatchNorm in training mode has no fixed affine map to fold.
+    with pytest.raises(ValueError, match="eval mode"):
+        fold_batch_norm(build_model(TINY).train())
+
+
+def test_batched_passes_equal_the_loop_without_dropout_and_are_independent_with_it():
+    model = _trained_like(TINY.replace(dropout_p=0.0))
+    assert model.batch_passes
+    pair = _pair()
+    with torch.no_grad():
+        mu, cov = model.sample(*pair, 5)
+        mu_1, cov_1 = model.sample(*pair, 1)
+    # No dropout: every pass of the batch is the one deterministic pass.
+    assert _close((mu, cov), (mu_1.expand_as(mu), cov_1.expand_as(cov)))
+    stochastic = _trained_like()
+    with torch.no_grad():
+        mu, cov = stochastic.sample(*pair, 8, 11)
+        again = stochastic.sample(*pair, 8, 11)
+        mean_xi, cov_aleatoric, cov_epistemic = stochastic(*pair, 8, 11)
+    assert torch.equal(mu, again[0]) and torch.equal(cov, again[1])  # same seed, same masks
+    assert len({tuple(row.tolist()) for row in mu}) == 8  # each pass has its own masks
+    # forward is the paper's combination of the batched passes, times the calibration.
+    expected = combine_mc_samples(mu, cov)
+    outer = stochastic.calibration_std_scale.unsqueeze(1) * stochastic.calibration_std_scale.unsqueeze(0)
+    assert torch.allclose(mean_xi, expected[0])
+    assert torch.allclose(cov_aleatoric, expected[1] * outer)
+    assert torch.allclose(cov_epistemic, expected[2] * outer)
+
+
+def test_early_dropout_runs_one_pass_per_sample():
+    model = _trained_like(TINY.replace(dropout_start="sa1"))
+    assert not model.batch_passes
+    with torch.no_grad():
+        mu, _ = model.sample(*_pair(), 4, 2)
+    assert mu.shape == (4, 6) and len({tuple(row.tolist()) for row in mu}) == 4
+
+
+def test_given_levels_give_the_same_prediction_in_any_frame():
+    model = torch.jit.script(_trained_like())
+    reading, reference, T_hat = _pair()
+    with torch.no_grad():
+        expected = model(reading, reference, T_hat, 6, 5)
+        levels_reading = model.cloud_levels(reading)
+        levels_reference = model.cloud_levels(reference)
+        got = model.predict_with_levels(reading, reference, T_hat, levels_reading, levels_reference, 6, 5)
+        # The levels of a cloud moved rigidly are the cloud's own (distances only).
+        R = torch.from_numpy(np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], dtype=np.float32))
+        moved = model.cloud_levels(reference @ R.T + torch.tensor([3.0, -2.0, 0.5]))
+    for name in ("order1", "idx_sa1", "idx_sa2"):
+        assert torch.equal(moved[name], levels_reference[name])
+    assert all(torch.equal(a, b) for a, b in zip(expected, got))
+
+
+def _export(tmp_path, model, name="net"):
+    manifest = tmp_path / "manifest.json"
+    exported = export_model(model, tmp_path / f"{name}.pt", icp_config=ICPConfig(num_samples=300),
+                            manifest_path=manifest)
+    return exported.model_path
+
+
+def test_compiled_form_reproduces_the_file_and_reuses_the_reference_levels(tmp_path):
+    path = _export(tmp_path, _trained_like())
+    module, metadata = load_model(path)
+    runtime = compile_for_inference(module, metadata)
+    assert isinstance(runtime, InferenceNetwork)
+    a, b, c = _pair(seed=1), _pair(seed=2), _pair(seed=3)
+    with torch.no_grad():
+        # One pass, same seed: the same masks, so the file's output to rounding.
+        assert _close(module(*a, 1, 7), runtime(*a, 1, 7))
+        first = runtime(b[0], a[0], a[2], 10, 4)  # reference a[0] was the last reading
+        assert runtime.levels_reused == 1
+        second = runtime(c[0], b[0], b[2], 10, 4)
+        assert runtime.levels_reused == 2
+        runtime(c[0], a[0], a[2], 10, 4)  # a[0] is not the last reading: computed
+        assert runtime.levels_reused == 2
+        fresh = compile_for_inference(module, metadata)
+        assert all(torch.equal(x, y) for x, y in zip(fresh(b[0], a[0], a[2], 10, 4), first))
+        assert all(torch.equal(x, y) for x, y in zip(fresh(c[0], b[0], b[2], 10, 4), second))
+    assert torch.equal(runtime.mean_corrected_rescale(), module.mean_corrected_rescale())
+
+
+def test_a_file_its_metadata_does_not_describe_runs_as_it_is(tmp_path):
+    path = _export(tmp_path, _trained_like())
+    metadata_path = path.with_suffix(".json")
+    metadata = json.loads(metadata_path.read_text())
+    # Metadata claiming another calibration than the file computes with.
+    metadata["network_config"]["calibration_std_scale"] = [2.0] * 6
+    metadata_path.write_text(json.dumps(metadata))
+    update_manifest(tmp_path / "manifest.json", path, metadata_path, "tiny", metadata["exported_utc"])
+    module, metadata = load_model(path)
+    with pytest.raises(ModelError, match="does not reproduce"):
+        compile_for_inference(module, metadata)
+    estimator = LearnedCovariance(path, ICPConfig(num_samples=300), mc_samples=4, warmup=False)
+    assert estimator.runtime.startswith("file (") and estimator.module is estimator.file_module
+
+
+def test_learned_covariance_compiled_against_the_file(tmp_path):
+    source = _export(tmp_path, _trained_like())
+    config = ICPConfig(num_samples=300)
+    compiled = LearnedCovariance(source, config, mc_samples=1, warmup=False)
+    as_file = LearnedCovariance(source, config, mc_samples=1, warmup=False, compiled=False)
+    assert compiled.runtime == "compiled" and as_file.runtime == "file"
+    assert compiled.describe()["runtime"] == "compiled"
+    reading, reference, T_hat = (x.numpy().astype(np.float64) for x in _pair(seed=4))
+    one = compiled.predict(reading, reference, T_hat, 9)
+    two = as_file.predict(reading, reference, T_hat, 9)
+    np.testing.assert_allclose(one.cov, two.cov, rtol=1e-4)
+    np.testing.assert_allclose(one.mean, two.mean, rtol=1e-4, atol=1e-9)
+    # Same seed, same output from the compiled form; the numpy front end runs it unchanged.
+    compiled.mc_samples = 12
+    np.testing.assert_array_equal(compiled.predict(reading, reference, T_hat, 3).cov,
+                                  compiled.predict(reading, reference, T_hat, 3).cov)
+    prediction = mc_dropout_predict(compiled.module, reading, reference, T_hat, 12, 3)
+    assert prediction.cov_total.shape == (6, 6) and prediction.num_samples == 12
