@@ -25,12 +25,23 @@ p99 and mean in milliseconds over the timed scans (after --warmup scans).
 With `--covariance-source model --model PATH` the learned covariance runs (the node's
 estimator: make_covariance_estimator("model", ...), verified against the manifest beside
 PATH, warmed up at load, torch threads --model-threads); `--mc-samples 1 10 20` times the
-same scans once per N and reports one entry of "runs" per N. The machine's load average
-is reported with every run (the CPU may be shared).
+same scans once per N and reports one entry of "runs" per N; `--model-runtime compiled file`
+times both forms of the model (dbicp_ros/model/runtime.py: the compiled form the node runs,
+and the file's TorchScript module as it is, the form before it). `--with-hessian` times the
+Hessian-only pipeline on the same scans first, in the same run.
+
+Targets (issue 12), judged per run in "targets" with the value, the limit and "pass":
+hessian: median total <= 30 ms; model with N = 20: median total <= 40 ms, p95 <= 60 ms, at
+most 1.3 x the Hessian's median of the same run (with --with-hessian) and at most 1.3 x the
+median of N = 1 of the same run and runtime (when N = 1 is timed too). The machine's load
+average is reported with every run (the CPU may be shared); "gpu" says whether a CUDA
+device was there (this benchmark times the CPU only).
 
     .venv/bin/python benchmarks/bench_pipeline.py [--scans 100] [--covariance-source hessian]
     .venv/bin/python benchmarks/bench_pipeline.py --covariance-source model \
         --model models/realtime.pt --mc-samples 1 10 20
+    .venv/bin/python benchmarks/bench_pipeline.py --covariance-source model --model models/realtime.pt \
+        --mc-samples 1 20 --model-runtime compiled file --with-hessian      # issue 12's comparison
 """
 from __future__ import annotations
 
@@ -45,7 +56,9 @@ import numpy as np
 
 from provenance import recorded_path  # benchmarks/provenance.py, beside this script
 
-TARGET_MEDIAN_MS = 30.0
+TARGET_MEDIAN_MS = 30.0  # hessian
+MODEL_TARGETS = {"median_ms": 40.0, "p95_ms": 60.0, "over_hessian_median": 1.3, "over_n1_median": 1.3}
+MODEL_TARGET_SAMPLES = 20  # the model targets are for N = 20
 
 
 def simulated_scans(count: int, seed: int) -> tuple[list[np.ndarray], list[dict], np.ndarray]:
@@ -93,20 +106,50 @@ def instrument_preprocess(clock: StageClock) -> None:
 
 def summary(values: list[float]) -> dict:
     array = np.asarray(values)
-    return {"median": round(float(np.median(array)), 3), "p99": round(float(np.percentile(array, 99)), 3),
-            "mean": round(float(array.mean()), 3)}
+    return {"median": round(float(np.median(array)), 3), "p95": round(float(np.percentile(array, 95)), 3),
+            "p99": round(float(np.percentile(array, 99)), 3), "mean": round(float(array.mean()), 3)}
 
 
-def make_estimator(args, config, mc_samples: int | None):
-    """The covariance estimator of --covariance-source (the node's factory)."""
+def _target(value: float, limit: float) -> dict:
+    return {"value": round(float(value), 3), "limit": limit, "pass": bool(value <= limit)}
+
+
+def judge_targets(runs: list[dict]) -> None:
+    """Add "targets" to every run (module docstring): hessian runs against TARGET_MEDIAN_MS,
+    model runs with N = MODEL_TARGET_SAMPLES against MODEL_TARGETS."""
+    hessian = next((r for r in runs if r["covariance_source"] == "hessian"), None)
+    for run in runs:
+        total = run["stages_ms"]["total"]
+        if run["covariance_source"] == "hessian":
+            run["targets"] = {"median_ms": _target(total["median"], TARGET_MEDIAN_MS)}
+        elif run["covariance_source"] == "model" and run["mc_samples"] == MODEL_TARGET_SAMPLES:
+            targets = {"median_ms": _target(total["median"], MODEL_TARGETS["median_ms"]),
+                       "p95_ms": _target(total["p95"], MODEL_TARGETS["p95_ms"])}
+            if hessian is not None:
+                targets["over_hessian_median"] = _target(total["median"] / hessian["stages_ms"]["total"]["median"],
+                                                         MODEL_TARGETS["over_hessian_median"])
+            n1 = next((r for r in runs if r["covariance_source"] == "model" and r["mc_samples"] == 1
+                       and r.get("model_runtime") == run.get("model_runtime")), None)
+            if n1 is not None:
+                targets["over_n1_median"] = _target(total["median"] / n1["stages_ms"]["total"]["median"],
+                                                    MODEL_TARGETS["over_n1_median"])
+            run["targets"] = targets
+        else:
+            continue
+        run["meets_targets"] = all(t["pass"] for t in run["targets"].values())
+
+
+def make_estimator(args, config, source: str, mc_samples: int | None, runtime: str | None):
+    """The covariance estimator of `source` (the node's factory)."""
     from dbicp_ros.covariance.estimators import make_covariance_estimator
     from dbicp_ros.model_files import existing_model_file
 
     params = {"hessian": {}, "censi": {"sensor_noise_std": config.sensor_noise_std},
               "constant": {"std": [0.02, 0.02, 0.02, 0.002, 0.002, 0.002]},
-              "model": {"model_path": existing_model_file(args.model) if args.covariance_source == "model" else None, "icp_config": config, "mc_samples": mc_samples,
-                        "seed": config.seed, "num_threads": args.model_threads}}[args.covariance_source]
-    return make_covariance_estimator(args.covariance_source, **params)
+              "model": {"model_path": existing_model_file(args.model) if source == "model" else None,
+                        "icp_config": config, "mc_samples": mc_samples, "seed": config.seed,
+                        "num_threads": args.model_threads, "compiled": runtime == "compiled"}}[source]
+    return make_covariance_estimator(source, **params)
 
 
 def run(args) -> dict:
@@ -131,7 +174,11 @@ def run(args) -> dict:
     instrument_preprocess(clock)
     config = ICPConfig.from_yaml(args.config) if args.config else ICPConfig()
     learned = args.covariance_source == "model"
-    sample_counts = args.mc_samples if learned else [None]
+    specs = [("hessian", None, None)] if (args.with_hessian or not learned) else []
+    if not learned and args.covariance_source != "hessian":
+        specs = [(args.covariance_source, None, None)]
+    if learned:
+        specs += [("model", n, runtime) for runtime in args.model_runtime for n in args.mc_samples]
 
     rclpy.init(domain_id=args.domain_id)
     node = rclpy.create_node("bench_pipeline")
@@ -186,22 +233,25 @@ def run(args) -> dict:
                 iterations.append(update.result.num_iterations)
         return rows, points, iterations
 
-    stage_names = ["decode", "crop_sampling", "normals", "preprocess", "icp", "covariance",
-                   *(["model_inference"] if learned else []),
-                   "integration", "publish_no_subscriber", "publish", "total"]
     runs, model = [], None
     try:
-        for mc_samples in sample_counts:
-            estimator = make_estimator(args, config, mc_samples)
+        for source, mc_samples, runtime in specs:
+            estimator = make_estimator(args, config, source, mc_samples, runtime)
             if estimator.source == "model":
-                model = {k: v for k, v in estimator.describe().items() if k != "mc_samples"}
+                model = {k: v for k, v in estimator.describe().items() if k not in ("mc_samples", "runtime")}
                 model["path"] = recorded_path(model["path"])  # identified by its sha256 beside it
             rows, points, iterations = time_scans(LidarOdometry(config, estimator))
+            stage_names = ["decode", "crop_sampling", "normals", "preprocess", "icp", "covariance",
+                           *(["model_inference"] if source == "model" else []),
+                           "integration", "publish_no_subscriber", "publish", "total"]
             stages_ms = {name: summary([row[name] for row in rows]) for name in stage_names}
-            runs.append({"mc_samples": mc_samples, "scans_timed": len(rows),
+            run_entry = {"covariance_source": source, "mc_samples": mc_samples, "scans_timed": len(rows),
                          "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()],
-                         "stages_ms": stages_ms,
-                         "meets_target": stages_ms["total"]["median"] < TARGET_MEDIAN_MS})
+                         "stages_ms": stages_ms}
+            if source == "model":
+                run_entry["model_runtime"] = estimator.runtime
+            runs.append(run_entry)
+        judge_targets(runs)
     finally:
         node.destroy_node()
         listener.destroy_node()
@@ -218,16 +268,29 @@ def run(args) -> dict:
         "covariance_source": args.covariance_source,
         "icp_config": {k: v if not isinstance(v, float) or np.isfinite(v) else str(v)
                        for k, v in config.to_dict().items()},  # JSON has no Infinity
-        "target_median_total_ms": TARGET_MEDIAN_MS,
+        "targets": {"hessian_median_total_ms": TARGET_MEDIAN_MS,
+                    f"model_n{MODEL_TARGET_SAMPLES}": MODEL_TARGETS},
         "subscriber_messages_received": len(received),
+        "gpu": gpu_note(),
     }
     if learned:
         report.update({"model": model, "model_threads": args.model_threads,
                        "runs": [{k: v for k, v in r.items() if k != "scans_timed"} for r in runs]})
     else:
         report.update({"load_average_1_5_15": runs[0]["load_average_1_5_15"],
-                       "stages_ms": runs[0]["stages_ms"], "meets_target": runs[0]["meets_target"]})
+                       "stages_ms": runs[0]["stages_ms"], "targets_met": runs[0].get("targets"),
+                       "meets_target": runs[0].get("meets_targets")})
     return report
+
+
+def gpu_note() -> dict:
+    """Whether torch sees a CUDA device; this benchmark runs the network on the CPU only."""
+    import torch
+
+    available = bool(torch.cuda.is_available())
+    return {"cuda_available": available,
+            "note": ("a CUDA device is present, but this benchmark times the CPU only" if available else
+                     "no CUDA device on this machine: no GPU figures (the network ran on the CPU)")}
 
 
 def main() -> None:
@@ -240,6 +303,10 @@ def main() -> None:
     parser.add_argument("--mc-samples", type=int, nargs="+", default=[20], metavar="N",
                         help="MC-dropout samples of the model; several values time one run each")
     parser.add_argument("--model-threads", type=int, default=1, help="torch threads of the model")
+    parser.add_argument("--model-runtime", nargs="+", default=["compiled"], choices=("compiled", "file"),
+                        help="form of the model: compiled (what the node runs) and/or file (the file's own module)")
+    parser.add_argument("--with-hessian", action="store_true",
+                        help="with --covariance-source model: time the Hessian-only pipeline first, same scans")
     parser.add_argument("--config", default="config/covariance_node.yaml",
                         help="parameter file whose icp section sets the ICP chain ('' for defaults)")
     parser.add_argument("--seed", type=int, default=0)

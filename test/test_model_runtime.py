@@ -173,3 +173,20 @@ def test_learned_covariance_compiled_against_the_file(tmp_path):
                                   compiled.predict(reading, reference, T_hat, 3).cov)
     prediction = mc_dropout_predict(compiled.module, reading, reference, T_hat, 12, 3)
     assert prediction.cov_total.shape == (6, 6) and prediction.num_samples == 12
+
+
+def test_passes_from_the_regression_layer_equal_the_batched_stages():
+    """The shipped config's shortcut (deterministic parts of the regression and head's first
+    layers computed once) is the batched stages' function with the same masks."""
+    for config in (TINY, TINY.replace(head_reads_features=True, regression_mlp=(16, 8))):
+        model = _trained_like(config)
+        pair = _pair()
+        with torch.no_grad():
+            mu, cov = model.sample(*pair, 6, 21)
+            torch.manual_seed(21)
+            batch = [x[None].expand(6, *x.shape) for x in pair]
+            full_mu, full_cov = model.to_physical(*model.predict_scaled(*batch))
+        assert _close((mu, cov), (full_mu, full_cov))
+        scripted = torch.jit.script(model)
+        with torch.no_grad():
+            assert _close(scripted.sample(*pair, 6, 21), (mu, cov))

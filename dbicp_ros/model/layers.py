@@ -61,11 +61,15 @@ class NormReLUDropout(nn.Module):
         self.dropout = MCDropout(dropout_p)
 
     def forward(self, x: Tensor, shared_dim: int = -1) -> Tensor:
+        return self.dropout(self.activate(x), shared_dim)
+
+    def activate(self, x: Tensor) -> Tensor:
+        """The deterministic part: BatchNorm (if any) and ReLU, no dropout."""
         norm = self.norm
         if norm is not None:
             shape = x.shape
             x = norm(x.reshape(-1, shape[-1])).view(shape)
-        return self.dropout(torch.relu(x), shared_dim)
+        return torch.relu(x)
 
 
 class LinearBlock(nn.Module):
@@ -256,6 +260,23 @@ class FlowRegression(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         return self.out(self.mlp(x))
 
+    def first_activation(self, x: Tensor) -> Tensor:
+        """The deterministic start of `forward`: the first MLP layer before its dropout."""
+        first = self.mlp.blocks[0]
+        return first.act.activate(first.linear(x))
+
+    def from_first_activation(self, activation: Tensor) -> Tensor:
+        """The rest of `forward` from `first_activation`'s output (any batch size): the
+        first layer's dropout, the other layers, the 3-vector. The same masks in the same
+        order as `forward`."""
+        x = activation
+        for i, block in enumerate(self.mlp.blocks):
+            if i == 0:
+                x = block.act.dropout(x)
+            else:
+                x = block(x)
+        return self.out(x)
+
 
 class GaussianHead(nn.Module):
     """The final MLP: per-point MLP over the regression output (and the point's position),
@@ -279,7 +300,29 @@ class GaussianHead(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """x (B, N, c_in) -> (B, num_outputs)."""
-        pooled = self.point_mlp(x).amax(dim=1)
+        return self._pool_and_regress(self.point_mlp(x))
+
+    def first_layer_fixed(self, fixed: Tensor, offset: int) -> Tensor:
+        """The first point-MLP layer's linear map of the input channels from `offset` on
+        (`fixed` (B, N, c_in - offset)), bias included: the part of the first layer that
+        does not depend on the channels before `offset`."""
+        linear = self.point_mlp.blocks[0].linear
+        return torch.nn.functional.linear(fixed, linear.weight[:, offset:], linear.bias)
+
+    def from_first_layer_fixed(self, varying: Tensor, fixed_term: Tensor) -> Tensor:
+        """`forward` of the input [varying, fixed] given `first_layer_fixed(fixed, C)` for
+        varying (B, N, C): the same function and the same masks in the same order."""
+        x = varying
+        for i, block in enumerate(self.point_mlp.blocks):
+            if i == 0:
+                weight = block.linear.weight[:, :varying.shape[-1]]
+                x = block.act(torch.matmul(x, weight.t()) + fixed_term)
+            else:
+                x = block(x)
+        return self._pool_and_regress(x)
+
+    def _pool_and_regress(self, point_features: Tensor) -> Tensor:
+        pooled = point_features.amax(dim=1)
         for block in self.fc:
             pooled = block(pooled)
         return self.out(pooled)

@@ -505,6 +505,8 @@ class CovarianceNet(nn.Module):
         few large ops instead of num_samples x as many small ones (N = 20: about half the
         time of a loop, benchmarks/bench_model.py). Earlier dropout starts (the paper's sa1)
         run one pass per sample: a batch would hold num_samples copies of the dense levels."""
+        if self.dropout_stage == 9 and num_samples > 1:
+            return self._passes_from_regression(cached, num_samples)
         if self.batch_passes and num_samples > 1:
             g_batch = {name: _repeat_batch(value, num_samples) for name, value in g.items()}
             f_batch = {name: _repeat_batch(value, num_samples) for name, value in cached.items()}
@@ -513,6 +515,21 @@ class CovarianceNet(nn.Module):
         for _ in range(num_samples):
             outputs.append(self._run_stages(g, cached, self.dropout_stage, self.num_stages)["out"])
         return torch.cat(outputs, dim=0)
+
+    def _passes_from_regression(self, cached: Dict[str, Tensor], num_samples: int) -> Tensor:
+        """`_stochastic_passes` for dropout from the regression layer on (the shipped
+        `realtime` config), with what does not depend on the masks computed once: the
+        regression's first layer up to its dropout, and the head's first linear map of
+        [position / position_scale, features] (only the flow, 3 channels, changes between
+        passes). The same function, masks and mask order as the batched stages."""
+        top = cached["top"]
+        activation = self.regression.first_activation(top)
+        parts = [cached["top_xyz"] * self.inv_position_scale]
+        if self.head_reads_features:
+            parts.append(top)
+        fixed_term = self.head.first_layer_fixed(torch.cat(parts, dim=-1), 3)
+        flow = self.regression.from_first_activation(_repeat_batch(activation, num_samples))
+        return self.head.from_first_layer_fixed(flow, _repeat_batch(fixed_term, num_samples))
 
     def _geometry(self, reading: Tensor, reference: Tensor, T_hat: Tensor,
                   reading_levels: Optional[Dict[str, Tensor]],
