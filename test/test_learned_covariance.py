@@ -99,11 +99,16 @@ def test_estimate_is_the_papers_combination_of_the_modules_own_samples(models, r
     seed = estimator.last_seed
     assert seed is not None
 
+    pair = (torch.from_numpy(result.reading_points.astype(np.float32)),
+            torch.from_numpy(result.reference_points.astype(np.float32)), torch.from_numpy(result.T_hat))
     module, _ = load_model(models["tiny"])  # a second, independent load of the same file
     with torch.no_grad():
-        mu, cov = module.sample(torch.from_numpy(result.reading_points.astype(np.float32)),
-                                torch.from_numpy(result.reference_points.astype(np.float32)),
-                                torch.from_numpy(result.T_hat), MC_SAMPLES, seed)
+        mu_file, cov_file = module.sample(*pair, MC_SAMPLES, seed)
+        # What runs is the file's compiled form (dbicp_ros/model/runtime.py): BatchNorm
+        # folded, so the file's samples to float rounding.
+        mu, cov = estimator.module.compiled.sample(*pair, MC_SAMPLES, seed)
+    np.testing.assert_allclose(mu.numpy(), mu_file.numpy(), rtol=1e-5, atol=1e-6 * float(mu_file.abs().max()))
+    np.testing.assert_allclose(cov.numpy(), cov_file.numpy(), rtol=1e-5, atol=1e-6 * float(cov_file.abs().max()))
     mean, aleatoric, epistemic = (t.numpy() for t in combine_mc_samples(mu, cov))
     np.testing.assert_allclose(estimate.cov, aleatoric + epistemic, rtol=1e-12, atol=0)
     np.testing.assert_allclose(estimate.cov_aleatoric, aleatoric, rtol=1e-12, atol=0)

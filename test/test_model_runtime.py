@@ -190,3 +190,43 @@ def test_passes_from_the_regression_layer_equal_the_batched_stages():
         scripted = torch.jit.script(model)
         with torch.no_grad():
             assert _close(scripted.sample(*pair, 6, 21), (mu, cov))
+
+
+def test_masks_keep_units_with_the_effective_probability_and_repeat_with_the_seed():
+    from dbicp_ros.model.layers import MCDropout, effective_keep, keep_mask
+
+    assert abs(effective_keep(0.1) - 0.9) <= 2.0 ** -17
+    torch.manual_seed(5)
+    mask = keep_mask([400, 1000], effective_keep(0.1), torch.device("cpu"))
+    sigma = (0.9 * 0.1 / mask.numel()) ** 0.5
+    assert mask.shape == (400, 1000) and abs(float(mask.float().mean()) - effective_keep(0.1)) < 5 * sigma
+    torch.manual_seed(5)
+    assert torch.equal(mask, keep_mask([400, 1000], effective_keep(0.1), torch.device("cpu")))
+    dropout = MCDropout(0.3)
+    out = dropout(torch.ones(2000, 50))
+    values = torch.unique(out).tolist()
+    assert len(values) == 2 and values[0] == 0.0 and values[1] == pytest.approx(1.0 / effective_keep(0.3), rel=1e-7)
+    shared = dropout(torch.ones(4, 6, 5, 3), 2)  # one mask per (4, 6, 3), shared along dim 2
+    assert bool((shared == shared[:, :, :1]).all())
+    with pytest.raises(ValueError):
+        MCDropout(1.0 - 2.0 ** -18)
+
+
+def test_the_shipped_model_compiles_and_keeps_its_covariance_in_distribution():
+    """models/realtime.pt passes the check; its covariance from another mask stream is the
+    file's to the sampling noise of N = 100 passes (seed to seed about 10-20% per variance)."""
+    from dbicp_ros.model_files import existing_model_file
+
+    path = existing_model_file("realtime.pt")
+    config = ICPConfig()
+    compiled = LearnedCovariance(path, config, mc_samples=100, warmup=False)
+    as_file = LearnedCovariance(path, config, mc_samples=100, warmup=False, compiled=False)
+    assert compiled.runtime == "compiled"
+    rng = np.random.default_rng(8)
+    reference = np.c_[rng.uniform(-30, 30, (2048, 2)), rng.uniform(-1.7, 3.0, 2048)]
+    reference[:1024, 2] = -1.7  # ground
+    reading = reference + rng.normal(0.0, 0.02, reference.shape)
+    one = compiled.predict(reading, reference, np.eye(4), 1)
+    two = as_file.predict(reading, reference, np.eye(4), 1)
+    np.testing.assert_allclose(np.diag(one.cov_aleatoric), np.diag(two.cov_aleatoric), rtol=0.25)
+    assert np.all(np.abs(one.mean - two.mean) <= 0.5 * np.sqrt(np.diag(two.cov)))

@@ -27,17 +27,46 @@ from torch import Tensor, nn
 from dbicp_ros.model.neighbours import gather
 
 
+# Dropout masks compare 16-bit uniform integers with a threshold, three of them from each
+# 64-bit draw of torch's generator (`random_` on int64 fills 63 uniform bits; the low 48 are
+# used): about twice as fast on a CPU as `torch.rand(...) < keep`, and the masks were the
+# largest part of the MC passes (benchmarks/bench_model.py). The drop probability is p
+# rounded to a multiple of 2^-16 (`effective_keep`, within 2^-17 of 1 - p).
+# (TorchScript cannot read module globals: the functions below spell 16 and 2^16 = 65536.)
+MASK_BITS = 16
+
+
+def effective_keep(p: float) -> float:
+    """The keep probability the masks of dropout probability p have: round((1 - p) 2^16) / 2^16."""
+    return float(round((1.0 - p) * 65536.0)) / 65536.0
+
+
+def keep_mask(shape: List[int], keep: float, device: torch.device) -> Tensor:
+    """A Bernoulli(keep) bool mask of `shape`, keep a multiple of 2^-16 in (0, 1] (see
+    MASK_BITS), from torch's global generator (so torch.manual_seed repeats it)."""
+    numel = 1
+    for size in shape:
+        numel *= size
+    words = (numel + 2) // 3
+    raw = torch.empty([words], dtype=torch.int64, device=device).random_()
+    fields = torch.stack([raw & 65535, (raw >> 16) & 65535, (raw >> 32) & 65535], dim=1)
+    threshold = int(round(keep * 65536.0))
+    return (fields < threshold).view(-1)[:numel].view(shape)
+
+
 class MCDropout(nn.Module):
     """Dropout with probability p that stays on regardless of train()/eval().
 
     forward(x, shared_dim): when shared_dim >= 0 the Bernoulli mask has size 1 along that
-    dimension (shared by its entries). Kept activations are scaled by 1/(1-p). p = 0 is
-    the identity (a layer before the network's dropout start point)."""
+    dimension (shared by its entries). Units are kept with probability
+    `effective_keep(p)` (1 - p to 2^-17, see MASK_BITS) and scaled by its inverse, so the
+    expectation is unchanged. p = 0 is the identity (a layer before the network's dropout
+    start point)."""
 
     def __init__(self, p: float):
         super().__init__()
-        if not 0.0 <= p < 1.0:
-            raise ValueError(f"dropout probability must be in [0, 1), got {p}")
+        if not 0.0 <= p < 1.0 or (p > 0.0 and effective_keep(p) <= 0.0):
+            raise ValueError(f"dropout probability must be in [0, 1 - 2^-17), got {p}")
         self.p = float(p)
 
     def forward(self, x: Tensor, shared_dim: int = -1) -> Tensor:
@@ -46,10 +75,9 @@ class MCDropout(nn.Module):
         shape = list(x.shape)
         if shared_dim >= 0:
             shape[shared_dim] = 1
-        keep = 1.0 - self.p
-        # rand < keep is a Bernoulli(keep) mask; cheaper on a CPU than bernoulli_.
-        mask = torch.rand(shape, dtype=x.dtype, device=x.device) < keep
-        return x * mask.to(x.dtype) * (1.0 / keep)
+        keep = effective_keep(self.p)
+        mask = keep_mask(shape, keep, x.device)
+        return x * (mask.to(x.dtype) * (1.0 / keep))
 
 
 class NormReLUDropout(nn.Module):

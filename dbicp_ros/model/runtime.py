@@ -5,9 +5,9 @@ for inference with the package's network code.
 (`network_config`) with the file's weights (`network_from_weights`, the one way a stored
 network is rebuilt), folds every BatchNorm into the linear layer in front of it
 (`layers.fold_batch_norm`), scripts it and checks it against the file before it is used:
-on a fixed synthetic pair, one MC pass with the same dropout seed (the same masks) must give
-the file's mean and covariances to a relative 1e-4, and `mean_corrected_rescale` must be the
-file's. The file stays the model (its sha256 is what `load_model` verified); this is the same
+the same dropout layers with the same probabilities, and with dropout switched off in both
+(the deterministic function the masks act on) the file's mean and covariance on a fixed
+synthetic pair to a relative 1e-4; `mean_corrected_rescale` must be the file's. The file stays the model (its sha256 is what `load_model` verified); this is the same
 function evaluated faster:
 
 - BatchNorm folded: one op less per layer;
@@ -17,10 +17,12 @@ function evaluated faster:
   reference of the next, and those indices do not depend on the frame the cloud is seen in
   (`InferenceNetwork` keeps the last reading's `cloud_levels`).
 
-What changes against the file's own `forward`: the dropout masks of N > 1 passes are drawn in
-another order (each pass still gets independent masks, so the covariance is the same in
-distribution, not in value for a given seed; docs/benchmarks.md has the accuracy before and
-after), and float rounding (folding) of order 1e-7 relative. The reference cloud's grouping
+What changes against the file's own `forward`: the dropout masks come from the package's
+mask generator (`layers.keep_mask`, 16-bit, p within 2^-17) in the batched order, where the
+file draws them with torch.rand one pass after the other: independent masks either way, so
+the covariance is the same in distribution, not in value for a given seed
+(docs/benchmarks.md has the accuracy before and after); and float rounding (folding) of
+order 1e-7 relative. The reference cloud's grouping
 is computed in its own frame rather than after the mapping by T_hat^-1, the same distances
 up to float rounding.
 
@@ -30,6 +32,7 @@ module slower on this CPU (benchmarks/bench_model.py --runtime), so it is not ap
 from __future__ import annotations
 
 import warnings
+from contextlib import contextmanager
 from typing import Optional, Tuple
 
 import numpy as np
@@ -100,19 +103,26 @@ def compile_for_inference(module: torch.jit.ScriptModule, metadata: dict) -> Inf
 
 
 def _check_same_function(file_module, compiled, metadata: dict) -> None:
+    """The compiled network is the file's: the same dropout layers and probabilities, and,
+    with every dropout switched off in both (the deterministic function the masks act on),
+    the same output on the check pair."""
+    file_dropout, compiled_dropout = _dropout_layers(file_module), _dropout_layers(compiled)
+    if {name: float(layer.p) for name, layer in file_dropout.items()} != \
+            {name: float(layer.p) for name, layer in compiled_dropout.items()}:
+        raise ModelError("the network rebuilt from the model's metadata does not reproduce the file's "
+                         "dropout layers: the file was exported by code that computes another function")
     inputs = metadata.get("input") or {}
     count = int(np.clip(CHECK_POINTS, inputs.get("min_points", 1), inputs.get("max_points", CHECK_POINTS)))
     rng = np.random.default_rng(CHECK_SEED)
     reading = torch.from_numpy(rng.uniform(-20.0, 20.0, (count, 3)).astype(np.float32))
     reference = reading + torch.from_numpy(rng.normal(0.0, 0.05, (count, 3)).astype(np.float32))
     T_hat = torch.eye(4, dtype=torch.float64)
-    with torch.no_grad():
-        expected = file_module(reading, reference, T_hat, 1, CHECK_SEED)
-        got = compiled(reading, reference, T_hat, 1, CHECK_SEED)
-    names = ("mean_xi", "cov_aleatoric", "cov_epistemic")
-    for name, a, b in zip(names, expected, got):
-        scale = float(a.abs().max())
-        if not torch.allclose(a, b, rtol=CHECK_RTOL, atol=CHECK_RTOL * scale + 1e-30):
+    with _dropout_off(file_dropout), _dropout_off(compiled_dropout), torch.no_grad():
+        expected = file_module(reading, reference, T_hat, 2, CHECK_SEED)
+        got = compiled(reading, reference, T_hat, 2, CHECK_SEED)
+    for name, a, b in zip(("mean_xi", "cov_aleatoric"), expected, got):
+        scale = float(torch.nan_to_num(a, nan=0.0, posinf=0.0, neginf=0.0).abs().max())
+        if not torch.allclose(a, b, rtol=CHECK_RTOL, atol=CHECK_RTOL * scale + 1e-30, equal_nan=True):
             raise ModelError(f"the network rebuilt from the model's weights does not reproduce the file's "
                              f"{name} (max difference {float((a - b).abs().max()):.3g}, scale {scale:.3g}): "
                              "the file was exported by code that computes another function")
@@ -120,3 +130,21 @@ def _check_same_function(file_module, compiled, metadata: dict) -> None:
         raise ModelError("the network rebuilt from the model's metadata has another mean-corrected calibration "
                          "than the file")
 
+
+def _dropout_layers(module) -> dict:
+    """The MCDropout layers of a network or TorchScript module, by name."""
+    return {name: layer for name, layer in module.named_modules()
+            if getattr(layer, "original_name", type(layer).__name__) == "MCDropout"}
+
+
+@contextmanager
+def _dropout_off(layers: dict):
+    """Every layer's probability p set to 0 (identity) inside the block, restored after."""
+    saved = {name: float(layer.p) for name, layer in layers.items()}
+    try:
+        for layer in layers.values():
+            layer.p = 0.0
+        yield
+    finally:
+        for name, layer in layers.items():
+            layer.p = saved[name]
