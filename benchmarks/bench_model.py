@@ -15,7 +15,13 @@ too: the cores are shared, and a busy neighbour inflates the numbers.
     .venv/bin/python benchmarks/bench_model.py --model models/realtime.pt   # the shipped file
 
 --model times exported model files (verified against their manifest, as the node loads
-them) instead of freshly built configs.
+them) instead of freshly built configs; `--runtime file compiled` times each file as it is
+and in the compiled form the node runs (dbicp_ros/model/runtime.py; the same pair every
+call, so the reference's levels are not reused as in the node's chain of scans). Besides
+the wall time, "cpu_median_ms" is the calling thread's CPU time (time.thread_time), less
+sensitive to a busy machine than the wall time with one torch thread.
+
+    .venv/bin/python benchmarks/bench_model.py --model models/realtime.pt --runtime file compiled --threads 1
 """
 from __future__ import annotations
 
@@ -62,14 +68,16 @@ def time_forward(module, pair, num_samples: int, repeats: int, warmup: int) -> d
     with torch.no_grad():
         for _ in range(warmup):
             module(reading, reference, T_hat, num_samples)
-        times = []
+        times, cpu_times = [], []
         for _ in range(repeats):
-            start = time.perf_counter()
+            start, cpu_start = time.perf_counter(), time.thread_time()
             module(reading, reference, T_hat, num_samples)
             times.append(time.perf_counter() - start)
+            cpu_times.append(time.thread_time() - cpu_start)
     times_ms = np.array(times) * 1e3
     return {"median_ms": round(float(np.median(times_ms)), 2),
             "p90_ms": round(float(np.percentile(times_ms, 90)), 2),
+            "cpu_median_ms": round(float(np.median(cpu_times) * 1e3), 2),
             "repeats": repeats}
 
 
@@ -84,6 +92,8 @@ def main(argv=None) -> int:
     parser.add_argument("--eager", action="store_true", help="time the eager module, not TorchScript")
     parser.add_argument("--model", nargs="+", default=None, metavar="PT",
                         help="exported model files to time instead of --configs")
+    parser.add_argument("--runtime", nargs="+", default=["file"], choices=("file", "compiled"),
+                        help="with --model: the file's module as it is and/or its compiled form")
     args = parser.parse_args(argv)
 
     torch.set_num_threads(args.threads)
@@ -96,12 +106,19 @@ def main(argv=None) -> int:
     for path in args.model or []:
         from dbicp_ros.model import load_model
 
-        module, metadata = load_model(path)
+        from dbicp_ros.model.runtime import compile_for_inference
+
+        file_module, metadata = load_model(path)
         entry = {"file": recorded_path(path), "sha256": metadata["model_sha256"], "config": metadata["config_name"],
                  "parameters": metadata["num_parameters"], "dropout_start": metadata["dropout"]["start"],
                  "dropout_p": metadata["dropout"]["p"]}
-        for n in args.samples:
-            entry[f"N={n}"] = time_forward(module, pair, n, args.repeats, warmup=5)
+        for runtime in args.runtime:
+            module = file_module if runtime == "file" else compile_for_inference(file_module, metadata)
+            timings = {f"N={n}": time_forward(module, pair, n, args.repeats, warmup=5) for n in args.samples}
+            if len(args.runtime) == 1 and runtime == "file":
+                entry.update(timings)  # the layout before --runtime existed
+            else:
+                entry[runtime] = timings
         report["configs"][recorded_path(path)] = entry
     for name in [] if args.model else args.configs:
         config = network_config(name).replace(**args.override) if args.override else network_config(name)

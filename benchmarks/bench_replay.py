@@ -12,8 +12,10 @@ an mcap bag. Then, with the same parameters (config/covariance_node.yaml: the sh
   /diagnostics for the previous one arrives, so the rate is the node's processing rate.
 
 Replay has no DDS, so its scans per second should be at least the node's
-(`replay_at_least_node_rate`). The machine's load average is reported (the CPU may be
-shared).
+(`replay_at_least_node_rate`). Issue 12's target for the replay with N = 20 is at least
+TARGET_SCANS_PER_SECOND (`replay_target`: value, limit, pass); `--no-node` skips the node.
+The machine's load average is reported (the CPU may be shared), and whether a CUDA device
+was there ("gpu"; the replay runs the network on the CPU).
 
     .venv/bin/python benchmarks/bench_replay.py [--scans 30] [--mc-samples 20] [--methods model]
 """
@@ -29,6 +31,7 @@ import tempfile
 import time
 from pathlib import Path
 
+TARGET_SCANS_PER_SECOND = 25.0  # issue 12, replay with N = 20
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CONFIG = REPO_ROOT / "config" / "covariance_node.yaml"
 NODE = REPO_ROOT / ".venv" / "bin" / "covariance_node"
@@ -124,6 +127,7 @@ def main(argv=None) -> int:
                              "either way)")
     parser.add_argument("--seed", type=int, default=11)
     parser.add_argument("--domain-id", type=int, default=77)
+    parser.add_argument("--no-node", action="store_true", help="time the replay only")
     args = parser.parse_args(argv)
     import torch
 
@@ -131,15 +135,22 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as folder:
         bag = write_drive(Path(folder), args.scans, args.seed)
         replay = time_replay(bag, args.mc_samples, tuple(args.methods.split(",")))
-        node = time_node(bag, args.mc_samples, args.domain_id)
-    print(json.dumps({
-        "benchmark": "replay_throughput", "sensor": "hdl64", "mc_samples": args.mc_samples,
-        "replay": replay, "node": node,
-        "replay_over_node": round(replay["scans_per_second"] / node["scans_per_second"], 3),
-        "replay_at_least_node_rate": replay["scans_per_second"] >= node["scans_per_second"],
-        "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()],
-        "cpu_count": os.cpu_count(), "python": sys.version.split()[0],
-    }, indent=2))
+        node = None if args.no_node else time_node(bag, args.mc_samples, args.domain_id)
+    rate = replay["scans_per_second"]
+    report = {"benchmark": "replay_throughput", "sensor": "hdl64", "mc_samples": args.mc_samples,
+              "replay": replay, "node": node,
+              "replay_target": {"value": rate, "limit": TARGET_SCANS_PER_SECOND,
+                                "pass": bool(rate >= TARGET_SCANS_PER_SECOND),
+                                "applies": args.mc_samples == 20}}
+    if node is not None:
+        report.update({"replay_over_node": round(rate / node["scans_per_second"], 3),
+                       "replay_at_least_node_rate": rate >= node["scans_per_second"]})
+    report.update({"load_average_1_5_15": [round(v, 2) for v in os.getloadavg()],
+                   "cpu_count": os.cpu_count(), "python": sys.version.split()[0],
+                   "gpu": {"cuda_available": bool(torch.cuda.is_available()),
+                           "note": "the replay ran the network on the CPU" + (
+                               "" if torch.cuda.is_available() else "; no CUDA device on this machine")}})
+    print(json.dumps(report, indent=2))
     return 0
 
 
