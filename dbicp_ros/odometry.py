@@ -332,6 +332,9 @@ class LidarOdometry:
             self._set_reference(scan, stamp)
             return None
         T_init = constant_velocity_guess(self._T_rel_prev, self._dt_prev, dt, self.limits.max_gap_s)
+        prepare_reading = getattr(self.estimate_covariance, "prepare_reading", None)
+        if prepare_reading is not None:  # work on the reading alone, alongside ICP
+            prepare_reading(scan.points)
         try:
             result = _dropping(RegistrationFailed, DROP_REGISTRATION_FAILED, register, scan, self._reference,
                                T_init, self.config)

@@ -230,3 +230,39 @@ def test_the_shipped_model_compiles_and_keeps_its_covariance_in_distribution():
     two = as_file.predict(reading, reference, np.eye(4), 1)
     np.testing.assert_allclose(np.diag(one.cov_aleatoric), np.diag(two.cov_aleatoric), rtol=0.25)
     assert np.all(np.abs(one.mean - two.mean) <= 0.5 * np.sqrt(np.diag(two.cov)))
+
+
+def test_prepared_reading_levels_are_used_and_give_the_same_output(tmp_path):
+    path = _export(tmp_path, _trained_like())
+    module, metadata = load_model(path)
+    runtime, plain = compile_for_inference(module, metadata), compile_for_inference(module, metadata)
+    a, b = _pair(seed=5), _pair(seed=6)
+    with torch.no_grad():
+        runtime.prepare_reading(a[0].clone())
+        got = runtime(*a, 8, 2)
+        assert runtime.levels_prepared == 1
+        assert all(torch.equal(x, y) for x, y in zip(got, plain(*a, 8, 2)))
+        runtime.prepare_reading(a[1])  # announced another cloud: computed inline
+        runtime(*b, 8, 2)
+        assert runtime.levels_prepared == 1
+        runtime.prepare_reading(torch.zeros(5000, 3))  # too many points: the preparation fails,
+        with pytest.raises((RuntimeError, torch.jit.Error), match="max_points"):  # the call reports it
+            runtime(torch.zeros(5000, 3), b[1], b[2], 8, 2)
+
+
+def test_odometry_announces_the_reading_before_registration(tmp_path):
+    from dbicp_ros.odometry import LidarOdometry
+
+    path = _export(tmp_path, _trained_like())
+    config = ICPConfig(num_samples=300)
+    estimator = LearnedCovariance(path, config, mc_samples=4, warmup=False)
+    rng = np.random.default_rng(0)
+    ground = np.c_[rng.uniform(-20, 20, (6000, 2)), np.full(6000, -1.5)]
+    walls = np.c_[rng.uniform(-20, 20, 3000), np.full(3000, 6.0), rng.uniform(-1.5, 3.0, 3000)]
+    side = np.c_[np.full(3000, 15.0), rng.uniform(-20, 20, 3000), rng.uniform(-1.5, 3.0, 3000)]
+    scene = np.r_[ground, walls, side]
+    odometry = LidarOdometry(config, estimator)
+    for k in range(3):
+        odometry.process(scene - [0.3 * k, 0.0, 0.0] + rng.normal(0, 0.01, scene.shape), 0.1 * k)
+    assert odometry.dropped_total == 0
+    assert estimator.module.levels_prepared == 2 and estimator.module.levels_reused == 1

@@ -43,6 +43,10 @@ class CovarianceEstimator(Protocol):
         predicts_mean: True when its estimates carry the predicted mean of xi.
         mean_correction: True when its covariances are those of the residual xi - mean,
             for a caller that corrects T_hat by the mean (only with predicts_mean).
+
+    Optional: `prepare_reading(points)`, told the reading cloud (the prepared scan's points)
+    of the next call before registration starts, so that it can start work that needs
+    only that cloud (LearnedCovariance does; LidarOdometry calls it when present).
     """
 
     source: str

@@ -154,6 +154,16 @@ class LearnedCovariance:
         estimate = self.predict(result.reading_points, result.reference_points, result.T_hat, seed)
         return check_estimate(estimate, self.source)
 
+    def prepare_reading(self, reading_points: np.ndarray) -> None:
+        """The reading (N, 3) of the next call is known (the node: before ICP): let the
+        compiled form start its per-cloud work on it (`InferenceNetwork.prepare_reading`).
+        Nothing for the file's module as it is, or for malformed points (the call reports)."""
+        prepare = getattr(self.module, "prepare_reading", None)
+        points = np.asarray(reading_points)
+        if prepare is None or points.ndim != 2 or points.shape[1:] != (3,) or not np.issubdtype(points.dtype, np.floating):
+            return
+        prepare(torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32)))
+
     def predict(self, reading_points: np.ndarray, reference_points: np.ndarray, T_hat: np.ndarray,
                 seed: int | None = None) -> CovarianceEstimate:
         """`mc_samples` MC-dropout passes on one pair (reading (N,3) and reference (M,3) in

@@ -15,7 +15,8 @@ function evaluated faster:
   starting at up3 or later, as in the shipped `realtime` config);
 - a scan's sampling and sa1 / sa2 grouping computed once: the reading of one pair is the
   reference of the next, and those indices do not depend on the frame the cloud is seen in
-  (`InferenceNetwork` keeps the last reading's `cloud_levels`).
+  (`InferenceNetwork` keeps the last reading's `cloud_levels`), and the reading's computed on a
+  worker thread while ICP runs when the caller announces it (`prepare_reading`).
 
 What changes against the file's own `forward`: the dropout masks come from the package's
 mask generator (`layers.keep_mask`, 16-bit, p within 2^-17) in the batched order, where the
@@ -32,6 +33,7 @@ module slower on this CPU (benchmarks/bench_model.py --runtime), so it is not ap
 from __future__ import annotations
 
 import warnings
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from typing import Optional, Tuple
 
@@ -58,25 +60,43 @@ class InferenceNetwork(nn.Module):
     `reading` (the scan that was the reading is the reference now), its `cloud_levels` are
     reused instead of recomputed; the result is the same either way.
     mean_corrected_rescale() as the file's. Attributes: compiled (the TorchScript module),
-    levels_reused (calls that reused the reference's levels)."""
+    levels_reused (calls that reused the reference's levels), levels_prepared (calls whose
+    reading's levels `prepare_reading` had computed)."""
 
     def __init__(self, compiled: torch.jit.ScriptModule):
         super().__init__()
         self.compiled = compiled
         self.levels_reused = 0
+        self.levels_prepared = 0
         self._last_points: Optional[Tensor] = None
         self._last_levels = None
+        self._pending: Optional[Tuple[Tensor, Future]] = None
+        self._worker: Optional[ThreadPoolExecutor] = None
+
+    def prepare_reading(self, reading_points: Tensor) -> None:
+        """Start computing the `cloud_levels` of the next call's reading (N, 3) float32 on a
+        worker thread, while the caller does something else (the node: ICP); `forward` uses
+        them when its reading equals these points, else computes them itself. The result
+        is the same either way (torch releases the GIL, so on a second core this takes the
+        levels off the scan's critical path)."""
+        if self._worker is None:
+            self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dbicp-levels")
+        self._pending = (reading_points, self._worker.submit(self._levels_no_grad, reading_points))
+
+    def _levels_no_grad(self, points: Tensor):
+        with torch.no_grad():
+            return self.compiled.cloud_levels(points)
 
     def forward(self, reading_points: Tensor, reference_points: Tensor, T_hat: Tensor,
                 num_samples: int = 20, seed: int = -1) -> Tuple[Tensor, Tensor, Tensor]:
         reference_levels = None
-        last = self._last_points
-        if last is not None and last.shape == reference_points.shape and last.dtype == reference_points.dtype \
-                and torch.equal(last, reference_points):
+        if _same_cloud(self._last_points, reference_points):
             reference_levels = self._last_levels
             self.levels_reused += 1
         self._last_points = self._last_levels = None
-        reading_levels = self.compiled.cloud_levels(reading_points)
+        reading_levels = self._prepared_levels(reading_points)
+        if reading_levels is None:
+            reading_levels = self.compiled.cloud_levels(reading_points)
         outputs = self.compiled.predict_with_levels(reading_points, reference_points, T_hat, reading_levels,
                                                     reference_levels, num_samples, seed)
         self._last_points, self._last_levels = reading_points, reading_levels
@@ -84,6 +104,23 @@ class InferenceNetwork(nn.Module):
 
     def mean_corrected_rescale(self) -> Tensor:
         return self.compiled.mean_corrected_rescale()
+
+    def _prepared_levels(self, reading_points: Tensor):
+        """The levels `prepare_reading` computed for these points, or None (other points,
+        nothing prepared, or the preparation failed: forward then computes and reports)."""
+        pending, self._pending = self._pending, None
+        if pending is None or not _same_cloud(pending[0], reading_points):
+            return None
+        try:
+            levels = pending[1].result()
+        except Exception:  # noqa: BLE001 - forward computes them again and raises what it raises
+            return None
+        self.levels_prepared += 1
+        return levels
+
+
+def _same_cloud(a: Optional[Tensor], b: Tensor) -> bool:
+    return a is not None and a.shape == b.shape and a.dtype == b.dtype and torch.equal(a, b)
 
 
 def compile_for_inference(module: torch.jit.ScriptModule, metadata: dict) -> InferenceNetwork:
