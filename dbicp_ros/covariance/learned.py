@@ -34,10 +34,12 @@ Checks when a model is loaded (each failure is a ModelError naming the file):
 What runs: with `compiled` on (the default) the file's weights compiled for inference by
 `dbicp_ros.model.runtime.compile_for_inference` (BatchNorm folded, the N passes batched, a
 scan's sampling and grouping computed once although it is the reading of one pair and the
-reference of the next), checked against the file's own output at load; a file whose
-compiled form does not reproduce it runs as it is (`runtime` says which and why). The
-compiled form draws the dropout masks of N > 1 passes in another order than the file's
-forward: the same covariance in distribution, not in value for a given seed.
+reference of the next, and the reading's computed beside ICP after `prepare_reading`),
+checked against the file's own output at load; a file whose compiled form does not
+reproduce it runs as it is (`runtime` says which and why). The compiled form draws its
+dropout masks with the package's mask generator, in batch order, where the file's forward
+uses torch.rand pass after pass: the same covariance in distribution, not in value for a
+given seed.
 
 Dropout masks: each call draws a fresh seed from a numpy generator seeded with `seed`, so a
 replay of the same scans gives the same covariances while every scan gets new masks
