@@ -27,7 +27,8 @@ estimator: make_covariance_estimator("model", ...), verified against the manifes
 PATH, warmed up at load, torch threads --model-threads); `--mc-samples 1 10 20` times the
 same scans once per N and reports one entry of "runs" per N; `--model-runtime compiled file`
 times both forms of the model (dbicp_ros/model/runtime.py: the compiled form the node runs,
-and the file's TorchScript module as it is, the form before it). `--with-hessian` times the
+and the file's TorchScript module as it is, the form before it; `compiled-sequential` is the
+compiled form without the reading's grouping computed beside ICP). `--with-hessian` times the
 Hessian-only pipeline on the same scans first, in the same run.
 
 Targets (issue 12), judged per run in "targets" with the value, the limit and "pass":
@@ -148,8 +149,11 @@ def make_estimator(args, config, source: str, mc_samples: int | None, runtime: s
               "constant": {"std": [0.02, 0.02, 0.02, 0.002, 0.002, 0.002]},
               "model": {"model_path": existing_model_file(args.model) if source == "model" else None,
                         "icp_config": config, "mc_samples": mc_samples, "seed": config.seed,
-                        "num_threads": args.model_threads, "compiled": runtime == "compiled"}}[source]
-    return make_covariance_estimator(source, **params)
+                        "num_threads": args.model_threads, "compiled": runtime != "file"}}[source]
+    estimator = make_covariance_estimator(source, **params)
+    if runtime == "compiled-sequential":  # no announcement of the reading: its levels after ICP
+        estimator.prepare_reading = None
+    return estimator
 
 
 def run(args) -> dict:
@@ -249,7 +253,7 @@ def run(args) -> dict:
                          "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()],
                          "stages_ms": stages_ms}
             if source == "model":
-                run_entry["model_runtime"] = estimator.runtime
+                run_entry["model_runtime"] = runtime if estimator.runtime == "compiled" else estimator.runtime
             runs.append(run_entry)
         judge_targets(runs)
     finally:
@@ -303,8 +307,10 @@ def main() -> None:
     parser.add_argument("--mc-samples", type=int, nargs="+", default=[20], metavar="N",
                         help="MC-dropout samples of the model; several values time one run each")
     parser.add_argument("--model-threads", type=int, default=1, help="torch threads of the model")
-    parser.add_argument("--model-runtime", nargs="+", default=["compiled"], choices=("compiled", "file"),
-                        help="form of the model: compiled (what the node runs) and/or file (the file's own module)")
+    parser.add_argument("--model-runtime", nargs="+", default=["compiled"],
+                        choices=("compiled", "compiled-sequential", "file"),
+                        help="form of the model: compiled (what the node runs), compiled-sequential (the same "
+                             "without the reading's levels computed beside ICP) and/or file (the file's own module)")
     parser.add_argument("--with-hessian", action="store_true",
                         help="with --covariance-source model: time the Hessian-only pipeline first, same scans")
     parser.add_argument("--config", default="config/covariance_node.yaml",
