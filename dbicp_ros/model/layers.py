@@ -13,6 +13,9 @@ after max pooling, which is the same thing (a non-negative per-channel factor sh
 commutes with the max) at 1/K of the cost.
 
 Neighbour indices come from `neighbours.py`; these modules only gather and compute.
+
+`fold_batch_norm` turns a network into its inference form: every BatchNorm (eval mode, running
+statistics) folded into the Linear before it, the same function with one op less per layer.
 """
 from __future__ import annotations
 
@@ -24,17 +27,46 @@ from torch import Tensor, nn
 from dbicp_ros.model.neighbours import gather
 
 
+# Dropout masks compare 16-bit uniform integers with a threshold, three of them from each
+# 64-bit draw of torch's generator (`random_` on int64 fills 63 uniform bits; the low 48 are
+# used): about twice as fast on a CPU as `torch.rand(...) < keep`, and the masks were the
+# largest part of the MC passes (benchmarks/bench_model.py). The drop probability is p
+# rounded to a multiple of 2^-16 (`effective_keep`, within 2^-17 of 1 - p).
+# (TorchScript cannot read module globals: the functions below spell 16 and 2^16 = 65536.)
+MASK_BITS = 16
+
+
+def effective_keep(p: float) -> float:
+    """The keep probability the masks of dropout probability p have: round((1 - p) 2^16) / 2^16."""
+    return float(round((1.0 - p) * 65536.0)) / 65536.0
+
+
+def keep_mask(shape: List[int], keep: float, device: torch.device) -> Tensor:
+    """A Bernoulli(keep) bool mask of `shape`, keep a multiple of 2^-16 in (0, 1] (see
+    MASK_BITS), from torch's global generator (so torch.manual_seed repeats it)."""
+    numel = 1
+    for size in shape:
+        numel *= size
+    words = (numel + 2) // 3
+    raw = torch.empty([words], dtype=torch.int64, device=device).random_()
+    fields = torch.stack([raw & 65535, (raw >> 16) & 65535, (raw >> 32) & 65535], dim=1)
+    threshold = int(round(keep * 65536.0))
+    return (fields < threshold).view(-1)[:numel].view(shape)
+
+
 class MCDropout(nn.Module):
     """Dropout with probability p that stays on regardless of train()/eval().
 
     forward(x, shared_dim): when shared_dim >= 0 the Bernoulli mask has size 1 along that
-    dimension (shared by its entries). Kept activations are scaled by 1/(1-p). p = 0 is
-    the identity (a layer before the network's dropout start point)."""
+    dimension (shared by its entries). Units are kept with probability
+    `effective_keep(p)` (1 - p to 2^-17, see MASK_BITS) and scaled by its inverse, so the
+    expectation is unchanged. p = 0 is the identity (a layer before the network's dropout
+    start point)."""
 
     def __init__(self, p: float):
         super().__init__()
-        if not 0.0 <= p < 1.0:
-            raise ValueError(f"dropout probability must be in [0, 1), got {p}")
+        if not 0.0 <= p < 1.0 or (p > 0.0 and effective_keep(p) <= 0.0):
+            raise ValueError(f"dropout probability must be in [0, 1 - 2^-17), got {p}")
         self.p = float(p)
 
     def forward(self, x: Tensor, shared_dim: int = -1) -> Tensor:
@@ -43,10 +75,9 @@ class MCDropout(nn.Module):
         shape = list(x.shape)
         if shared_dim >= 0:
             shape[shared_dim] = 1
-        keep = 1.0 - self.p
-        # rand < keep is a Bernoulli(keep) mask; cheaper on a CPU than bernoulli_.
-        mask = torch.rand(shape, dtype=x.dtype, device=x.device) < keep
-        return x * mask.to(x.dtype) * (1.0 / keep)
+        keep = effective_keep(self.p)
+        mask = keep_mask(shape, keep, x.device)
+        return x * (mask.to(x.dtype) * (1.0 / keep))
 
 
 class NormReLUDropout(nn.Module):
@@ -58,11 +89,15 @@ class NormReLUDropout(nn.Module):
         self.dropout = MCDropout(dropout_p)
 
     def forward(self, x: Tensor, shared_dim: int = -1) -> Tensor:
+        return self.dropout(self.activate(x), shared_dim)
+
+    def activate(self, x: Tensor) -> Tensor:
+        """The deterministic part: BatchNorm (if any) and ReLU, no dropout."""
         norm = self.norm
         if norm is not None:
             shape = x.shape
             x = norm(x.reshape(-1, shape[-1])).view(shape)
-        return self.dropout(torch.relu(x), shared_dim)
+        return torch.relu(x)
 
 
 class LinearBlock(nn.Module):
@@ -253,6 +288,23 @@ class FlowRegression(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         return self.out(self.mlp(x))
 
+    def first_activation(self, x: Tensor) -> Tensor:
+        """The deterministic start of `forward`: the first MLP layer before its dropout."""
+        first = self.mlp.blocks[0]
+        return first.act.activate(first.linear(x))
+
+    def from_first_activation(self, activation: Tensor) -> Tensor:
+        """The rest of `forward` from `first_activation`'s output (any batch size): the
+        first layer's dropout, the other layers, the 3-vector. The same masks in the same
+        order as `forward`."""
+        x = activation
+        for i, block in enumerate(self.mlp.blocks):
+            if i == 0:
+                x = block.act.dropout(x)
+            else:
+                x = block(x)
+        return self.out(x)
+
 
 class GaussianHead(nn.Module):
     """The final MLP: per-point MLP over the regression output (and the point's position),
@@ -276,7 +328,61 @@ class GaussianHead(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """x (B, N, c_in) -> (B, num_outputs)."""
-        pooled = self.point_mlp(x).amax(dim=1)
+        return self._pool_and_regress(self.point_mlp(x))
+
+    def first_layer_fixed(self, fixed: Tensor, offset: int) -> Tensor:
+        """The first point-MLP layer's linear map of the input channels from `offset` on
+        (`fixed` (B, N, c_in - offset)), bias included: the part of the first layer that
+        does not depend on the channels before `offset`."""
+        linear = self.point_mlp.blocks[0].linear
+        return torch.nn.functional.linear(fixed, linear.weight[:, offset:], linear.bias)
+
+    def from_first_layer_fixed(self, varying: Tensor, fixed_term: Tensor) -> Tensor:
+        """`forward` of the input [varying, fixed] given `first_layer_fixed(fixed, C)` for
+        varying (B, N, C): the same function and the same masks in the same order."""
+        x = varying
+        for i, block in enumerate(self.point_mlp.blocks):
+            if i == 0:
+                weight = block.linear.weight[:, :varying.shape[-1]]
+                x = block.act(torch.matmul(x, weight.t()) + fixed_term)
+            else:
+                x = block(x)
+        return self._pool_and_regress(x)
+
+    def _pool_and_regress(self, point_features: Tensor) -> Tensor:
+        pooled = point_features.amax(dim=1)
         for block in self.fc:
             pooled = block(pooled)
         return self.out(pooled)
+
+
+def fold_batch_norm(model: nn.Module) -> nn.Module:
+    """Fold every BatchNorm of `model` into the Linear in front of it, in place, for inference.
+
+    In eval mode BatchNorm is the per-channel affine map y = s (x - mean) + beta with
+    s = gamma / sqrt(running_var + eps). Every norm here follows a linear map of the layer's
+    input: a LinearBlock's `linear`, or a SetConv's `first` layer (evaluated as a gathered
+    point term minus a centre term, both linear in its weight, so scaling the weight's rows
+    by s and mapping the bias b to s (b - mean) + beta folds the norm exactly). The norms are
+    removed (set to None): the result computes what the eval-mode network computes, up to
+    float rounding, and is for inference only (training it would train without BatchNorm).
+    Returns `model`."""
+    for module in model.modules():
+        if isinstance(module, LinearBlock):
+            _fold_into(module.linear, module.act)
+        elif isinstance(module, SetConv):
+            _fold_into(module.first, module.first_act)
+    return model
+
+
+def _fold_into(linear: nn.Linear, act: NormReLUDropout) -> None:
+    norm = act.norm
+    if norm is None:
+        return
+    if norm.training or norm.running_mean is None or norm.running_var is None:
+        raise ValueError("fold_batch_norm needs BatchNorm layers in eval mode with running statistics")
+    with torch.no_grad():
+        scale = norm.weight / torch.sqrt(norm.running_var + norm.eps)
+        linear.weight.mul_(scale.unsqueeze(1))
+        linear.bias.copy_(scale * (linear.bias - norm.running_mean) + norm.bias)
+    act.norm = None
