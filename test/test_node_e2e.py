@@ -38,7 +38,7 @@ MALFORMED_AFTER = 6           # the bad clouds are sent after this many good sca
 STEP_POSITION_TOLERANCE_M = 0.04
 STEP_ROTATION_TOLERANCE_RAD = np.deg2rad(0.25)
 DRIFT_ROTATION_TOLERANCE_RAD = np.deg2rad(0.8)
-DISCOVERY_TIMEOUT_S = 30.0
+DISCOVERY_TIMEOUT_S = 90.0  # the node verifies, compiles and warms the model up before it subscribes
 SCAN_TIMEOUT_S = 10.0
 
 
