@@ -61,7 +61,7 @@ from dbicp_ros.dataset.initial_guess import PairMotion, strategy_from_dict
 from dbicp_ros.dataset.shards import SHARD_FIELDS, shard_file_name, write_shard
 from dbicp_ros.files import file_sha256, temporary_pattern
 from dbicp_ros.dataset.sources import source_from_dict
-from dbicp_ros.errors import ConfigError, InputError
+from dbicp_ros.errors import ConfigError, CovarianceInvalid, InputError, RegistrationFailed
 from dbicp_ros.readers import relative_motion
 from dbicp_ros.registration import ICPConfig, prepare_scan, register
 from dbicp_ros.registration.deskew import DeskewSettings, deskewed_scan
@@ -284,7 +284,7 @@ def build_shard(settings: BuildSettings, entry: dict, output: str | os.PathLike,
                 record = _registration_record(*prepared, draw.T_init[k], motion.T_gt, config,
                                               censi_noise_std)
                 records.append({**record, **label})
-            except ValueError as error:
+            except (RegistrationFailed, CovarianceInvalid, InputError) as error:  # an unusable pair; bugs surface
                 skipped.append({"pair_index": pair, "guess_index": k, "reason": str(error)})
                 LOGGER.warning("%s pair %d guess %d skipped: %s", source.name, pair, k, error)
             if on_registration is not None:
