@@ -62,13 +62,7 @@ def settings_from_parameter_file(path: str | Path | None,
     the file and the parameter for an invalid value, and for names that are not parameters
     (with the closest known name): offline, a typo must not silently change the run (the
     node, which ROS hands every name, warns instead)."""
-    from dbicp_ros.settings import merge_parameters, read_parameter_file, unknown_parameter_warnings
-
-    values = merge_parameters(read_parameter_file(path) if path is not None else {}, overrides or {})
-    unknown = unknown_parameter_warnings(values)
-    if unknown:
-        raise ConfigError(f"{path or 'overrides'}: {'; '.join(unknown)}")
-    return load_settings(path, overrides)
+    return load_settings(path, overrides, strict=True)
 
 
 @dataclass(frozen=True)

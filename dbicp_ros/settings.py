@@ -406,13 +406,20 @@ def read_parameter_file(path: str | Path, node_name: str = NODE_NAME) -> dict[st
 
 
 def load_settings(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None,
-                  node_name: str = NODE_NAME) -> NodeSettings:
+                  node_name: str = NODE_NAME, strict: bool = False) -> NodeSettings:
     """Validated settings from the node's parameter YAML (None: the defaults) with
     `overrides` (nested or dotted names) on top: the one call behind an offline tool's
-    `--params FILE`. Raises ConfigError (unreadable file, invalid value, named)."""
+    `--params FILE`. Raises ConfigError (unreadable file, invalid value, named); with
+    `strict`, also for names that are not parameters (unknown_parameter_warnings: the
+    closest known name), where the node only warns."""
     layers = [read_parameter_file(path, node_name)] if path is not None else []
+    where = str(path) if path is not None else "overrides"
+    values = merge_parameters(*layers, overrides or {})
+    unknown = unknown_parameter_warnings(values) if strict else []
+    if unknown:
+        raise ConfigError(f"{where}: {'; '.join(unknown)}")
     try:
-        return settings_from_parameters(merge_parameters(*layers, overrides or {}))
+        return settings_from_parameters(values)
     except ConfigError as error:
         raise ConfigError(f"{path}: {error}" if path is not None else str(error)) from error
 

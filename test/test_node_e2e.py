@@ -69,6 +69,19 @@ def node_log(process: subprocess.Popen) -> str:
     return Path(process.log_path).read_text(errors="replace")[-4000:]
 
 
+def stop_cleanly(process: subprocess.Popen) -> None:
+    """SIGINT, after which the node must exit with code 0 (its log in the message)."""
+    process.send_signal(signal.SIGINT)
+    assert process.wait(timeout=15) == 0, node_log(process)
+
+
+def clean_log(path: Path) -> str:
+    """The node's log at `path`, which must hold no traceback."""
+    log = Path(path).read_text()
+    assert "Traceback" not in log, log
+    return log
+
+
 def stop(process: subprocess.Popen) -> None:
     if process.poll() is None:
         process.kill()
@@ -198,13 +211,11 @@ def test_node_publishes_odometry_that_follows_the_motion(ros_env, tmp_path, driv
         check_pose_messages(probe.pose, probe.odom)
         check_diagnostics(probe.diagnostics)
 
-        process.send_signal(signal.SIGINT)
-        assert process.wait(timeout=15) == 0, node_log(process)
+        stop_cleanly(process)
     finally:
         stop(process)
         probe.close()
-    log = (tmp_path / "node.log").read_text()
-    assert "Traceback" not in log, log
+    log = clean_log(tmp_path / "node.log")
     assert "decode_failed" in log and "too_few_points" in log  # drops are logged
 
 
@@ -360,8 +371,7 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
             probe.points.publish(cloud(scans[k], stamps[k]))
             probe.spin_until(lambda: len(probe.diagnostics) > k, SCAN_TIMEOUT_S, process, f"diagnostics of scan {k}")
         probe.spin_until(lambda: len(probe.odom) >= MODEL_SCANS - 1, SCAN_TIMEOUT_S, process, "the last odometry")
-        process.send_signal(signal.SIGINT)
-        assert process.wait(timeout=15) == 0, node_log(process)
+        stop_cleanly(process)
     finally:
         stop(process)
         probe.close()
@@ -420,8 +430,7 @@ def test_auto_falls_back_to_hessian_when_the_model_cannot_serve_the_icp_chain(ro
         for k in range(2):
             probe.points.publish(cloud(scans[k], stamps[k]))
             probe.spin_until(lambda: len(probe.diagnostics) > k, SCAN_TIMEOUT_S, process, f"diagnostics {k}")
-        process.send_signal(signal.SIGINT)
-        assert process.wait(timeout=15) == 0, node_log(process)
+        stop_cleanly(process)
     finally:
         stop(process)
         probe.close()
@@ -490,12 +499,10 @@ def test_node_deskews_with_the_point_time_field(ros_env, tmp_path, distorted_dri
         assert last["dropped_scans.missing_point_times"] == "1" and last["dropped_scans_total"] == "1"
         assert probe.diagnostics[3]["last_drop_reason"] == "missing_point_times"
         assert float(last["latency_ms.deskew"]) >= 0.0
-        process.send_signal(signal.SIGINT)
-        assert process.wait(timeout=15) == 0, node_log(process)
+        stop_cleanly(process)
     finally:
         stop(process)
         probe.close()
-    log = (tmp_path / "node.log").read_text()
-    assert "Traceback" not in log, log
+    log = clean_log(tmp_path / "node.log")
     assert "deskewing with the per-point field time (s, from the stamp)" in log
     assert "missing_point_times" in log and "no field 'time'" in log

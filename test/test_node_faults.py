@@ -10,13 +10,12 @@ what was sent, and in the burst the newest scan wins.
 """
 from __future__ import annotations
 
-import signal
 
 import numpy as np
 import pytest
 
-from test_node_e2e import (DISCOVERY_TIMEOUT_S, NUM_SCANS, SCAN_TIMEOUT_S, Probe, cloud, cloud_without_z,
-                           drive, node_log, start_node, stop)
+from test_node_e2e import (DISCOVERY_TIMEOUT_S, NUM_SCANS, SCAN_TIMEOUT_S, Probe, clean_log, cloud, cloud_without_z,
+                           drive, node_log, start_node, stop, stop_cleanly)
 
 GAP_S = 30.0
 BURST = 12
@@ -106,11 +105,9 @@ def test_node_recovers_from_every_fault(ros_env, tmp_path, drive):
         assert answered(burst_stamps[-1:]) == 1, node_log(process)  # the newest is never stale
         for msg in probe.odom:
             check_message(msg)
-        process.send_signal(signal.SIGINT)
-        assert process.wait(timeout=15) == 0, node_log(process)
+        stop_cleanly(process)
     finally:
         stop(process)
         probe.close()
-    log = (tmp_path / "node.log").read_text()
-    assert "Traceback" not in log, log
+    log = clean_log(tmp_path / "node.log")
     assert "time jump back" in log and "shutting down:" in log

@@ -11,14 +11,13 @@ dropout masks are seeded alike in both, so the covariances must agree too).
 """
 from __future__ import annotations
 
-import signal
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 import replay_inputs
-from test_node_e2e import DISCOVERY_TIMEOUT_S, SCAN_TIMEOUT_S, Probe, cloud, node_log, start_node, stop
+from test_node_e2e import DISCOVERY_TIMEOUT_S, SCAN_TIMEOUT_S, Probe, cloud, start_node, stop, stop_cleanly
 
 NUM_SCANS = 6
 MC_SAMPLES = 3
@@ -88,8 +87,7 @@ def test_node_over_dds_and_replay_publish_the_same_odometry(ros_env, tmp_path, s
                 probe.spin_until(lambda: len(probe.diagnostics) > k, SCAN_TIMEOUT_S, process,
                                  f"diagnostics of scan {k}")
         probe.spin_until(lambda: len(probe.odom) >= NUM_SCANS - 1, SCAN_TIMEOUT_S, process, "the last odometry")
-        process.send_signal(signal.SIGINT)
-        assert process.wait(timeout=15) == 0, node_log(process)
+        stop_cleanly(process)
     finally:
         stop(process)
         probe.close()

@@ -169,3 +169,16 @@ def test_unknown_parameters_are_named_with_the_closest_known_one():
                         "unknown parameter mc_sample is ignored; did you mean mc_samples?",
                         "unknown parameter zzz_qqq is ignored"]
     assert unknown_parameter_warnings(default_parameters()) == []
+
+
+def test_strict_loading_refuses_unknown_names_where_the_node_only_warns(tmp_path):
+    from dbicp_ros.errors import ConfigError
+    from dbicp_ros.settings import load_settings
+
+    params = tmp_path / "params.yaml"
+    params.write_text("covariance_node:\n  ros__parameters:\n    mc_sample: 5\n    use_sim_time: false\n")
+    assert load_settings(params).mc_samples == 20  # as the node: ignored (and warned about there)
+    with pytest.raises(ConfigError, match="mc_sample is ignored; did you mean mc_samples"):
+        load_settings(params, strict=True)
+    with pytest.raises(ConfigError, match="overrides: unknown parameter icp.num_sample"):
+        load_settings(None, {"icp.num_sample": 5}, strict=True)

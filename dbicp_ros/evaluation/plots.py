@@ -104,12 +104,13 @@ def plot_trajectory(path: Path, estimate: np.ndarray, ground_truth: np.ndarray,
     axis.plot(estimate[:, 0, 3], estimate[:, 1, 3], "-", color=COLOURS.get(method, "tab:blue"), lw=1.2,
               label=f"estimate ({method})" if method else "estimate")
     if cov_pose is not None and len(cov_pose) > 1:
-        for k in np.unique(np.linspace(1, len(cov_pose) - 1, min(ellipses, len(cov_pose) - 1)).astype(int)):
+        steps = np.unique(np.linspace(1, len(cov_pose) - 1, min(ellipses, len(cov_pose) - 1)).astype(int))
+        for n, k in enumerate(steps):
             R = estimate[k, :3, :3]
             cov_position = R @ cov_pose[k, :3, :3] @ R.T
             outline = _ellipse_xy(estimate[k, :2, 3], cov_position[:2, :2])
             axis.plot(outline[:, 0], outline[:, 1], color=COLOURS.get(method, "tab:blue"), lw=0.8, alpha=0.8,
-                      label="2 sigma" if k == 1 or (k == np.min(np.arange(1, len(cov_pose)))) else None)
+                      label="2 sigma" if n == 0 else None)
     axis.set_aspect("equal", adjustable="datalim")
     axis.set_xlabel("x [m] (odom)")
     axis.set_ylabel("y [m] (odom)")

@@ -246,21 +246,15 @@ class CovarianceNode(Node):
         return {reason: int(counts.get(reason, 0)) for reason in NODE_DROP_REASONS}
 
     def status_line(self) -> str:
-        """The periodic INFO line: input rate, published and dropped scans since the last
-        line, latency, recovery counters and the covariance source."""
+        """The periodic INFO line: input rate, scans and odometry since the last line, then
+        the totals since start (`_totals_text`)."""
         now = time.monotonic()
         since, received_then, published_then = self._status_since
         self._status_since = (now, self.scans_received, self.updates_published)
-        latencies = np.array(self._latencies_ms) if self._latencies_ms else np.zeros(1)
-        drops = {reason: count for reason, count in self.drop_counts().items() if count}
         return (f"{self.scans_received - received_then} scans in {now - since:.1f} s "
                 f"({self.input_monitor.input_rate_hz(now):.1f} Hz in), "
                 f"{self.updates_published - published_then} odometry published; since start: "
-                f"{self.updates_published} published, {_dropped_text(drops)}, "
-                f"{self.input_monitor.missing_total} missing upstream, {self.odometry.resets} resets, "
-                f"{self.odometry.reanchors} re-anchors; latency median {np.median(latencies):.1f} ms, "
-                f"max {latencies.max():.1f} ms (last {len(self._latencies_ms)} scans); covariance "
-                f"{self.covariance.source}")
+                f"{self._totals_text()}")
 
     def log_status(self) -> None:
         self.get_logger().info(self.status_line())
@@ -268,14 +262,20 @@ class CovarianceNode(Node):
     def log_summary(self) -> None:
         """The shutdown summary: everything the node did since start (logged on the process
         logger, not the node's: by now the context may be shut down, and /rosout with it)."""
-        latencies = np.array(self._latencies_ms) if self._latencies_ms else np.zeros(1)
-        drops = {reason: count for reason, count in self.drop_counts().items() if count}
         rclpy.logging.get_logger(SUMMARY_LOGGER).info(
             f"shutting down: {self.scans_received} scans received, {self.scans_processed} processed, "
-            f"{self.updates_published} odometry published, {_dropped_text(drops)}, "
-            f"{self.input_monitor.missing_total} missing upstream, {self.odometry.resets} resets, "
-            f"{self.odometry.reanchors} re-anchors, latency median {np.median(latencies):.1f} ms "
-            f"(last {len(self._latencies_ms)} scans), covariance {self.covariance.source}")
+            f"{self._totals_text()}")
+
+    def _totals_text(self) -> str:
+        """Odometry published, drops by reason, missing upstream, resets, re-anchors,
+        latency median and max over the last LATENCY_HISTORY scans, covariance source."""
+        latencies = np.array(self._latencies_ms) if self._latencies_ms else np.zeros(1)
+        drops = {reason: count for reason, count in self.drop_counts().items() if count}
+        return (f"{self.updates_published} odometry published, {_dropped_text(drops)}, "
+                f"{self.input_monitor.missing_total} missing upstream, {self.odometry.resets} resets, "
+                f"{self.odometry.reanchors} re-anchors, latency median {np.median(latencies):.1f} ms, "
+                f"max {latencies.max():.1f} ms (last {len(self._latencies_ms)} scans), covariance "
+                f"{self.covariance.source}")
 
     def _covariance_diagnostics(self) -> dict[str, Any]:
         """The diagnostics values of the covariance source that do not change per scan."""
