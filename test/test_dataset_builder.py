@@ -235,6 +235,54 @@ def test_mixture_draws_both_and_round_trips():
         make_strategy("paper", c=1.0)
 
 
+def test_mixture_without_wide_guesses_draws_what_it_drew_before():
+    T = se3.exp(np.array([1.0, 0.1, 0, 0, 0, 0.02]))
+    motion = PairMotion(T_gt=T, T_prev=T, dt=0.1, dt_prev=0.1)
+    mixture = make_strategy("mixture", paper_fraction=0.3)
+    assert "wide" not in mixture.to_dict()
+    draw = mixture.sample(motion, 50, np.random.default_rng(7))
+    rng = np.random.default_rng(7)
+    use_paper = rng.random(50) < 0.3
+    paper, prior = mixture.paper.sample(motion, 50, rng), mixture.constant_velocity.sample(motion, 50, rng)
+    np.testing.assert_array_equal(draw.T_init, np.where(use_paper[:, None, None], paper.T_init, prior.T_init))
+
+
+def test_wide_guesses_give_the_heavy_tail():
+    T = se3.exp(np.array([0.1, 0.0, 0, 0, 0, 0.0]))  # a slow motion: small paper guesses
+    motion = PairMotion(T_gt=T, T_prev=T, dt=0.1, dt_prev=0.1)
+    strategy = make_strategy("mixture", paper_fraction=0.25, wide_fraction=0.1)
+    assert strategy_from_dict(json.loads(json.dumps(strategy.to_dict()))) == strategy
+    draw = strategy.sample(motion, 6000, np.random.default_rng(3))
+    labels = np.array(draw.strategy)
+    assert np.mean(labels == "wide") == pytest.approx(0.1, abs=0.015)
+    assert np.mean(labels == "paper") == pytest.approx(0.25, abs=0.02)
+    error = np.array([se3.log(np.linalg.solve(T, T_init)) for T_init in draw.T_init])
+    wide_x = np.abs(error[labels == "wide", 0])
+    other_x = np.abs(error[labels != "wide", 0])
+    assert np.percentile(wide_x, 90) > 0.3 and np.percentile(other_x, 99) < 0.3
+    assert np.percentile(wide_x, 10) < 0.05  # log-uniform scale: small ones too
+    with pytest.raises(ValueError, match="must not exceed 1"):
+        make_strategy("mixture", paper_fraction=0.95, wide_fraction=0.1)
+    with pytest.raises(ValueError, match="min_fraction"):
+        make_strategy("wide", min_fraction=0.0)
+
+
+def test_simulated_source_with_rate_and_randomised_noise_round_trips():
+    from dbicp_ros.dataset.sources import source_from_dict
+
+    source = SimulatedSource(world="corridor", sensor="hesai_xt32", num_scans=3, seed=5, rate_hz=20.0,
+                             randomise_noise=True)
+    assert source_from_dict(json.loads(json.dumps(source.to_dict()))) == source
+    assert source.censi_noise_std == pytest.approx(source.sensor_model().range_noise_std)
+    assert source.censi_noise_std != SimulatedSource(world="corridor", sensor="hesai_xt32").censi_noise_std
+    sequence = source.open()
+    assert sequence.sensor.sweep_period == pytest.approx(0.05) and sequence.sensor.azimuth_steps == 1000
+    assert np.diff(sequence.stamps) == pytest.approx(0.05)
+    assert "20hz-randomised" in source.name
+    old = {key: value for key, value in source.to_dict().items() if key not in ("rate_hz", "randomise_noise")}
+    assert source_from_dict(old).rate_hz == 10.0  # manifests written before these fields
+
+
 # -- manifest, format, loader ------------------------------------------------------------------
 
 def test_manifest_describes_the_build(built):
@@ -249,7 +297,7 @@ def test_manifest_describes_the_build(built):
     assert manifest["settings"]["sources"] == [{
         "kind": "sim", "world": "street", "sensor": "vlp16", "num_scans": 5, "seed": 3,
         "speed_range": [0.0, 15.0], "motion_distortion": True, "environment": "street",
-        "censi_noise_std": 0.03}]
+        "censi_noise_std": 0.03, "rate_hz": 10.0, "randomise_noise": False}]
     assert manifest["plan"]["num_shards"] == 2 and manifest["plan"]["num_registrations"] == 4 * K
     for entry in manifest["shards"]:
         assert entry["sha256"] == file_sha256(folder / entry["file"])

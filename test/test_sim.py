@@ -160,6 +160,85 @@ def test_dropouts_remove_the_configured_fraction(street, street_trajectory):
     assert dropped / full == pytest.approx(0.8, abs=0.01)
 
 
+def test_sensor_catalogue_has_the_layouts_users_have():
+    for family, half_fov in (("os0", 45.0), ("os1", 22.5), ("os2", 11.25)):
+        for beams in (32, 64, 128):
+            sensor = SENSORS[f"{family}_{beams}"]
+            assert sensor.num_beams == beams and sensor.fixed_columns
+            assert min(sensor.elevations_deg) == pytest.approx(-half_fov)
+            assert max(sensor.elevations_deg) == pytest.approx(half_fov)
+    for name, beams, low, high in (("vlp32c", 32, -25.0, 15.0), ("hesai_xt32", 32, -16.0, 15.0),
+                                   ("hesai_p64", 64, -25.0, 15.0)):
+        sensor = SENSORS[name]
+        assert sensor.num_beams == beams and not sensor.fixed_columns
+        assert min(sensor.elevations_deg) == pytest.approx(low) and max(sensor.elevations_deg) == pytest.approx(high)
+        assert len(set(sensor.elevations_deg)) == beams
+
+
+def test_at_rate_halves_the_columns_of_a_fixed_firing_rate_only():
+    velodyne, ouster = SENSORS["hdl64"], SENSORS["os1_128"]
+    assert velodyne.at_rate(10.0) == velodyne
+    assert velodyne.at_rate(20.0).azimuth_steps == round(velodyne.azimuth_steps / 2)
+    assert velodyne.at_rate(20.0).sweep_period == pytest.approx(0.05)
+    assert ouster.at_rate(20.0).azimuth_steps == ouster.azimuth_steps
+    with pytest.raises(ValueError, match="rate"):
+        velodyne.at_rate(0.0)
+
+
+def test_randomised_sensor_draws_every_effect_within_its_range():
+    from dataclasses import fields
+
+    from dbicp_ros.sim.sensors import NoiseRanges, randomised_sensor
+
+    base = SENSORS["hesai_p64"]
+    draws = [randomised_sensor(base, np.random.default_rng(seed)) for seed in range(40)]
+    assert randomised_sensor(base, np.random.default_rng(3)) == draws[3]
+    for field in fields(NoiseRanges):
+        low, high = getattr(NoiseRanges(), field.name)
+        values = np.array([getattr(d, field.name) for d in draws])
+        assert values.min() >= low and values.max() <= high, field.name
+        assert values.std() > 0.1 * (high - low) / np.sqrt(12) or field.name in ("range_noise_std", "mixed_pixel_prob")
+    assert len({d.calibration_seed for d in draws}) == len(draws)
+    assert all(d.elevations_deg == base.elevations_deg and d.azimuth_steps == base.azimuth_steps for d in draws)
+    noise = np.array([d.range_noise_std for d in draws])
+    assert noise.min() < 0.012 and noise.max() > 0.04  # log-uniform over [0.5, 8] cm
+
+
+def test_mixed_pixels_return_short_of_the_surface(street, street_trajectory):
+    clean = SENSORS["hdl32"].noiseless()
+    T = street_trajectory.poses[8]
+    a = simulate_sweep(street, clean, T, np.random.default_rng(4))
+    b = simulate_sweep(street, clean.replace(mixed_pixel_prob=0.2), T, np.random.default_rng(4))
+    assert len(b) <= len(a)  # a mixed pixel nearer than min_range is lost
+    range_a = {(int(r), float(t)): np.linalg.norm(p) for r, t, p in zip(a.ring, a.time, a.points)}
+    shorter = [np.linalg.norm(p) < range_a[(int(r), float(t))] - 1e-6
+               for r, t, p in zip(b.ring, b.time, b.points) if (int(r), float(t)) in range_a]
+    assert np.mean(shorter) == pytest.approx(0.2, abs=0.03)
+
+
+def test_low_intensity_dropout_takes_dark_returns_first(street, street_trajectory):
+    clean = SENSORS["hdl32"].noiseless()
+    T = street_trajectory.poses[8]
+    full = simulate_sweep(street, clean, T, np.random.default_rng(2))
+    dark = simulate_sweep(street, clean.replace(low_intensity_dropout_prob=1.0, low_intensity=0.1), T,
+                          np.random.default_rng(2))
+    assert len(dark) < len(full)
+    assert np.mean(dark.intensity < 0.05) < 0.5 * np.mean(full.intensity < 0.05)
+    assert np.all(np.isin(dark.intensity, full.intensity))
+
+
+def test_randomised_sequence_records_its_drawn_sensor(tmp_path):
+    from dbicp_ros.sim.recording import record_simulation
+    from dbicp_ros.sim.sequence import sequence_sensor
+
+    recording = record_simulation(tmp_path / "out", "corridor", SENSORS["vlp16"], 2, 4, output_format="kitti",
+                                  randomise_noise=True, world_length=300.0)
+    drawn = sequence_sensor(SENSORS["vlp16"], 4, 10.0, randomise_noise=True)
+    assert recording.metadata["randomise_noise"] is True
+    assert recording.metadata["sensor"]["range_noise_std"] == pytest.approx(drawn.range_noise_std)
+    assert drawn.range_noise_std != SENSORS["vlp16"].range_noise_std
+
+
 def test_motion_distortion_changes_a_moving_scan_only(street, street_trajectory):
     sensor = SENSORS["vlp16"].noiseless()
     k = 12

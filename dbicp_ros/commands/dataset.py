@@ -68,7 +68,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     sources.add_argument("--sim-world", nargs="+", default=[], metavar="KIND",
                          help="simulated worlds generated on the fly (corridor, plain, street, forest)")
     sources.add_argument("--sim-sensor", nargs="+", default=["hdl64"], metavar="NAME",
-                         help="simulated sensors (hdl64, hdl32, vlp16, os1_64); every world with every sensor")
+                         help="simulated sensors (dbicp_ros.sim.SENSORS: hdl64, hdl32, vlp16, vlp32c, os0_32 ... os2_128, hesai_xt32, hesai_p64, os1_64); every world with every sensor")
     sources.add_argument("--sim-scans", type=int, default=100, help="scans per simulated sequence")
     sources.add_argument("--sim-seed", type=int, default=0,
                          help="seed of the first simulated sequence of each world and sensor")
@@ -76,14 +76,20 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                          help="sequences per world and sensor, seeds sim-seed .. sim-seed+R-1")
     sources.add_argument("--sim-max-speed", type=float, default=15.0, metavar="M_S",
                          help="top target speed of the simulated vehicle, m/s")
+    sources.add_argument("--sim-rate", nargs="+", type=float, default=[10.0], metavar="HZ",
+                         help="sensor rates, Hz (every world and sensor at each; default 10)")
+    sources.add_argument("--sim-randomise-noise", action="store_true",
+                         help="draw each simulated sequence's sensor noise, calibration, dropouts "
+                              "and mixed pixels (domain randomisation, dbicp_ros.sim.sensors.NoiseRanges)")
     sources.add_argument("--sim-no-distortion", action="store_true",
                          help="simulate sweeps without motion distortion")
     guesses = parser.add_argument_group("initial guesses")
     guesses.add_argument("--preset", choices=sorted(PRESETS), default=None,
                          help="named recipe: realtime = the shipped model's (mixture strategy, "
                               "paper fraction 0.3, --guesses 4, ICPConfig() = the node's ICP "
-                              "settings); explicit options override it")
-    guesses.add_argument("--strategy", choices=("paper", "constant-velocity", "mixture"),
+                              "settings); v2 = model v2's (the same with 10%% heavy-tailed wide "
+                              "guesses, paper fraction 0.25); explicit options override it")
+    guesses.add_argument("--strategy", choices=("paper", "constant-velocity", "mixture", "wide"),
                          default=None,
                          help="initial-guess strategy (constant-velocity is the node's prior; "
                               "None: the preset's, else constant-velocity)")
@@ -167,11 +173,13 @@ def settings_from_args(args: argparse.Namespace):
                for n, path in enumerate(args.source)]
     for world in args.sim_world:
         for sensor in args.sim_sensor:
-            for r in range(args.sim_sequences):
-                sources.append(SimulatedSource(world=world, sensor=sensor, num_scans=args.sim_scans,
-                                               seed=args.sim_seed + r,
-                                               speed_range=(0.0, args.sim_max_speed),
-                                               motion_distortion=not args.sim_no_distortion))
+            for rate in args.sim_rate:
+                for r in range(args.sim_sequences):
+                    sources.append(SimulatedSource(world=world, sensor=sensor, num_scans=args.sim_scans,
+                                                   seed=args.sim_seed + r,
+                                                   speed_range=(0.0, args.sim_max_speed),
+                                                   motion_distortion=not args.sim_no_distortion,
+                                                   rate_hz=rate, randomise_noise=args.sim_randomise_noise))
     if not sources:
         raise ConfigError("no sources: give --source PATH and/or --sim-world KIND")
     strategy_name = args.strategy or preset.strategy

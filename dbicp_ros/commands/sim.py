@@ -38,7 +38,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                              "trees, kerbs), forest (trees on uneven ground)")
     parser.add_argument("--sensor", choices=sorted(SENSORS), default="hdl64",
                         help="sensor model: hdl64 (Velodyne HDL-64E, KITTI), hdl32 (HDL-32E, "
-                             "nuScenes), vlp16 (VLP-16), os1_64 (Ouster OS1-64)")
+                             "nuScenes), vlp16 (VLP-16), vlp32c, os0/os1/os2_{32,64,128} (Ouster), "
+                             "hesai_xt32, hesai_p64, os1_64 (Ouster OS1-64)")
     parser.add_argument("--scans", type=int, default=50, help="number of sweeps to simulate")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the world, the trajectory and every sensor effect")
@@ -82,6 +83,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                              "(grows with (range / max range)^2)")
     parser.add_argument("--azimuth-steps", type=int, default=None, metavar="N",
                         help="override the columns per revolution (horizontal resolution 360/N deg)")
+    parser.add_argument("--randomise-noise", action="store_true",
+                        help="draw every measurement effect of the sensor for this sequence "
+                             "(domain randomisation, dbicp_ros.sim.sensors.NoiseRanges) instead of "
+                             "the model's values and the overrides above")
     parser.set_defaults(func=run)
 
 
@@ -98,6 +103,6 @@ def run(args: argparse.Namespace) -> int:
         speed_range=(args.min_speed, args.max_speed), mount_height=args.mount_height,
         motion_distortion=not args.no_motion_distortion, world_length=args.world_length,
         output_format=args.format, storage=args.storage, preview=args.preview,
-        preview_scan=args.preview_scan, progress=True)
+        preview_scan=args.preview_scan, progress=True, randomise_noise=args.randomise_noise)
     print(json.dumps(recording.summary()))
     return EXIT_OK

@@ -10,7 +10,7 @@ stored in shards with a manifest, for training and evaluating covariance models.
 """
 from dbicp_ros.dataset.builder import BuildReport, BuildSettings, build_dataset, merge_dataset
 from dbicp_ros.dataset.initial_guess import (STRATEGIES, ConstantVelocityGuess, MixtureGuess,
-                                             PairMotion, PaperGuess, make_strategy,
+                                             PairMotion, PaperGuess, WideGuess, make_strategy,
                                              strategy_from_dict)
 from dbicp_ros.dataset.loader import IcpErrorDataset, load_dataset
 from dbicp_ros.dataset.shards import SHARD_FIELDS, read_shard
@@ -18,7 +18,7 @@ from dbicp_ros.dataset.sources import SequenceSource, SimulatedSource, source_fr
 
 __all__ = [
     "SHARD_FIELDS", "STRATEGIES", "BuildReport", "BuildSettings", "ConstantVelocityGuess",
-    "IcpErrorDataset", "MixtureGuess", "PairMotion", "PaperGuess", "SequenceSource",
+    "IcpErrorDataset", "MixtureGuess", "PairMotion", "PaperGuess", "WideGuess", "SequenceSource",
     "SimulatedSource", "build_dataset", "load_dataset", "make_strategy", "merge_dataset",
     "read_shard", "source_from_dict", "strategy_from_dict",
 ]

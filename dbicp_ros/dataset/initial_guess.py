@@ -45,9 +45,17 @@ Strategies (`make_strategy(name, **params)`; every one round-trips through `to_d
       ICP error enters too: estimate_std defaults to 2, 1, 1 cm and 0.002, 0.001, 0.001 rad,
       the ICP error spread on KITTI street scans (issue 3: 2.2, 1.0, 0.8 cm, 0.10, 0.05,
       0.06 deg).
+- `wide` (WideGuess): the heavy tail, `T_init = T_gt exp(delta)` with
+  `delta ~ N(0, diag((u std)^2))`, `u` log-uniform in [min_fraction, 1] drawn per guess:
+  initial errors from a few centimetres up to about `std` (default 0.8, 0.4, 0.2 m and
+  0.02, 0.02, 0.08 rad: a lost prior, a wheel slip, a relocalisation), where ICP converges
+  far from the truth or to a wrong minimum; the covariance of such registrations must be
+  large, so the training data must hold them.
 - `mixture` (MixtureGuess): each guess independently comes from `paper` with probability
-  `paper_fraction`, otherwise from `constant-velocity`. Both parts are always drawn, so the
-  random stream does not depend on which one is kept.
+  `paper_fraction`, from `wide` with probability `wide_fraction`, otherwise from
+  `constant-velocity`. The paper and constant-velocity parts are always drawn, so the random
+  stream does not depend on which one is kept; the wide part is drawn after them, and only
+  when `wide_fraction` > 0 (a mixture without it draws what it drew before).
 """
 from __future__ import annotations
 
@@ -60,7 +68,7 @@ from dbicp_ros import se3
 from dbicp_ros.errors import ConfigError, InputError
 from dbicp_ros.odometry import constant_velocity_guess
 
-STRATEGIES = ("paper", "constant-velocity", "mixture")
+STRATEGIES = ("paper", "constant-velocity", "mixture", "wide")
 
 
 @dataclass(frozen=True)
@@ -224,48 +232,99 @@ class ConstantVelocityGuess:
 
 
 @dataclass(frozen=True)
+class WideGuess:
+    """Heavy-tailed initial errors around the truth (see the module docstring).
+
+    std:          largest per-component std of delta, (6,) [m x3, rad x3], sensor axes.
+    min_fraction: smallest scale u of the log-uniform draw, in (0, 1].
+    """
+
+    std: tuple[float, ...] = (0.8, 0.4, 0.2, 0.02, 0.02, 0.08)
+    min_fraction: float = 0.05
+    name: str = field(default="wide", init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "std", _vector6(self.std, "wide std"))
+        if not (np.isfinite(self.min_fraction) and 0.0 < self.min_fraction <= 1.0):
+            raise ConfigError(f"wide strategy: min_fraction must lie in (0, 1], got {self.min_fraction}")
+
+    def sample(self, motion: PairMotion, num_guesses: int, rng: np.random.Generator) -> GuessDraw:
+        """K guesses T_gt exp(delta_k), delta_k ~ N(0, diag((u_k std)^2)), u_k log-uniform."""
+        count = _check_count(num_guesses)
+        _check_pose(motion.T_gt, "T_gt")
+        scale = np.exp(rng.uniform(np.log(self.min_fraction), 0.0, count))
+        delta = rng.normal(0.0, 1.0, (count, 6)) * np.asarray(self.std) * scale[:, None]
+        T_init = np.asarray(motion.T_gt, dtype=float) @ se3.exp(delta)
+        return GuessDraw(T_init=T_init, strategy=(self.name,) * count)
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "std": list(self.std), "min_fraction": self.min_fraction}
+
+
+@dataclass(frozen=True)
 class MixtureGuess:
-    """Each guess from `paper` with probability paper_fraction, else `constant-velocity`."""
+    """Each guess from `paper` with probability paper_fraction, from `wide` with
+    probability wide_fraction, else `constant-velocity`."""
 
     paper_fraction: float = 0.5
     paper: PaperGuess = field(default_factory=PaperGuess)
     constant_velocity: ConstantVelocityGuess = field(default_factory=ConstantVelocityGuess)
+    wide_fraction: float = 0.0
+    wide: WideGuess = field(default_factory=WideGuess)
     name: str = field(default="mixture", init=False)
 
     def __post_init__(self) -> None:
-        if not (np.isfinite(self.paper_fraction) and 0.0 <= self.paper_fraction <= 1.0):
-            raise ConfigError(f"mixture strategy: paper_fraction must lie in [0, 1], got {self.paper_fraction}")
+        for attr in ("paper_fraction", "wide_fraction"):
+            value = getattr(self, attr)
+            if not (np.isfinite(value) and 0.0 <= value <= 1.0):
+                raise ConfigError(f"mixture strategy: {attr} must lie in [0, 1], got {value}")
+        if self.paper_fraction + self.wide_fraction > 1.0:
+            raise ConfigError("mixture strategy: paper_fraction + wide_fraction must not exceed 1, got "
+                              f"{self.paper_fraction} + {self.wide_fraction}")
 
     def sample(self, motion: PairMotion, num_guesses: int, rng: np.random.Generator) -> GuessDraw:
         count = _check_count(num_guesses)
-        use_paper = rng.random(count) < self.paper_fraction
+        choice = rng.random(count)
+        use_paper = choice < self.paper_fraction
         from_paper = self.paper.sample(motion, count, rng)
         from_prior = self.constant_velocity.sample(motion, count, rng)
         T_init = np.where(use_paper[:, None, None], from_paper.T_init, from_prior.T_init)
-        labels = tuple(self.paper.name if p else self.constant_velocity.name for p in use_paper)
-        return GuessDraw(T_init=T_init, strategy=labels)
+        labels = [self.paper.name if p else self.constant_velocity.name for p in use_paper]
+        if self.wide_fraction > 0.0:
+            use_wide = (choice >= self.paper_fraction) & (choice < self.paper_fraction + self.wide_fraction)
+            from_wide = self.wide.sample(motion, count, rng)
+            T_init = np.where(use_wide[:, None, None], from_wide.T_init, T_init)
+            labels = [self.wide.name if w else label for w, label in zip(use_wide, labels)]
+        return GuessDraw(T_init=T_init, strategy=tuple(labels))
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "paper_fraction": self.paper_fraction,
+        spec = {"name": self.name, "paper_fraction": self.paper_fraction,
                 "paper": self.paper.to_dict(), "constant_velocity": self.constant_velocity.to_dict()}
+        if self.wide_fraction > 0.0:
+            spec.update(wide_fraction=self.wide_fraction, wide=self.wide.to_dict())
+        return spec
 
 
-def make_strategy(name: str, **params) -> PaperGuess | ConstantVelocityGuess | MixtureGuess:
+def make_strategy(name: str, **params) -> PaperGuess | ConstantVelocityGuess | MixtureGuess | WideGuess:
     """The strategy `name` (one of STRATEGIES) with its parameters.
 
     `paper`: a, b, floor_rho, floor_phi. `constant-velocity`: accel_std, angular_accel_std,
-    estimate_std. `mixture`: paper_fraction, and `paper` / `constant_velocity` dicts of the
-    parts' parameters. Unknown names or parameters raise ValueError."""
+    estimate_std. `wide`: std, min_fraction. `mixture`: paper_fraction, wide_fraction, and
+    `paper` / `constant_velocity` / `wide` dicts of the parts' parameters. Unknown names or
+    parameters raise ValueError."""
     try:
         if name == "paper":
             return PaperGuess(**params)
         if name == "constant-velocity":
             return ConstantVelocityGuess(**params)
+        if name == "wide":
+            return WideGuess(**params)
         if name == "mixture":
             params = dict(params)
             paper = PaperGuess(**_without_name(params.pop("paper", {})))
             prior = ConstantVelocityGuess(**_without_name(params.pop("constant_velocity", {})))
-            return MixtureGuess(paper=paper, constant_velocity=prior, **params)
+            wide = WideGuess(**_without_name(params.pop("wide", {})))
+            return MixtureGuess(paper=paper, constant_velocity=prior, wide=wide, **params)
     except TypeError as error:
         raise ConfigError(f"strategy {name!r}: bad parameters {sorted(params)}: {error}") from None
     raise ConfigError(f"unknown initial-guess strategy {name!r}; known: {', '.join(STRATEGIES)}")
@@ -283,4 +342,4 @@ def _without_name(spec: dict) -> dict:
 
 
 __all__ = ["STRATEGIES", "PairMotion", "GuessDraw", "PaperGuess", "ConstantVelocityGuess",
-           "MixtureGuess", "make_strategy", "strategy_from_dict"]
+           "MixtureGuess", "WideGuess", "make_strategy", "strategy_from_dict"]

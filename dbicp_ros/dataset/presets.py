@@ -9,6 +9,10 @@ settings a data set is built with, so a recipe lives in one place rather than in
   constant-velocity prior otherwise (default parameters of both), K = 4 guesses per pair,
   the default ICPConfig() (equal to the icp section of config/covariance_node.yaml, the
   node's settings). The sources (worlds, sensors, scans, seeds) stay the caller's choice.
+- "v2": the recipe of model v2 (issue 10): the mixture with a heavy tail, a guess from the
+  paper strategy with probability 0.25, from the wide strategy (initial errors up to
+  decimetres and degrees, dbicp_ros.dataset.initial_guess.WideGuess) with probability 0.1,
+  else the constant-velocity prior; K = 4, the default ICPConfig().
 
 Explicit options override a preset's values.
 """
@@ -36,6 +40,8 @@ DEFAULT = BuildPreset(name="default", strategy="constant-velocity", guesses=2)
 PRESETS = {
     "realtime": BuildPreset(name="realtime", strategy="mixture", guesses=4,
                             strategy_params={"paper_fraction": 0.3}),
+    "v2": BuildPreset(name="v2", strategy="mixture", guesses=4,
+                      strategy_params={"paper_fraction": 0.25, "wide_fraction": 0.1}),
 }
 
 

@@ -31,9 +31,9 @@ from dbicp_ros.errors import ConfigError, InputError
 from dbicp_ros.readers import ScanSequence, open_sequence
 from dbicp_ros.readers.factory import detect_layout
 from dbicp_ros.readers.rosbag import GROUND_TRUTH_TYPES, GT_TOPIC_AUTO
-from dbicp_ros.sim import SENSORS, WORLD_KINDS, get_sensor
+from dbicp_ros.sim import WORLD_KINDS, LidarSensor, get_sensor
 from dbicp_ros.sim.recording import recorded_environment
-from dbicp_ros.sim.sequence import SimulatedSequence, make_simulated_sequence
+from dbicp_ros.sim.sequence import SimulatedSequence, make_simulated_sequence, sequence_sensor
 
 SIM_RATE_HZ = 10.0
 SIM_MOUNT_HEIGHT_M = 1.73
@@ -99,6 +99,11 @@ class SimulatedSource:
     seed:        world, trajectory and sensor-noise seed.
     speed_range: (min, max) target speeds of the vehicle, m/s.
     motion_distortion: cast each column from the pose at its firing time.
+    rate_hz:     sensor rate, Hz (10 or 20 for the sensors users have; the trajectory's
+                 stamps and the sweep period follow it, `LidarSensor.at_rate`).
+    randomise_noise: the sensor's measurement effects drawn for this sequence
+                 (dbicp_ros.sim.sequence.sequence_sensor, domain randomisation); the Censi
+                 noise std is then the drawn range noise.
     """
 
     world: str
@@ -109,6 +114,8 @@ class SimulatedSource:
     motion_distortion: bool = True
     environment: str = ""
     censi_noise_std: float | None = None
+    rate_hz: float = SIM_RATE_HZ
+    randomise_noise: bool = False
     kind: str = field(default="sim", init=False)
 
     def __post_init__(self) -> None:
@@ -127,13 +134,23 @@ class SimulatedSource:
         object.__setattr__(self, "speed_range", speeds)
         if not self.environment:
             object.__setattr__(self, "environment", self.world)
+        if not (np.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise ConfigError(f"a simulated source needs a positive rate_hz, got {self.rate_hz}")
+        object.__setattr__(self, "rate_hz", float(self.rate_hz))
+        object.__setattr__(self, "randomise_noise", bool(self.randomise_noise))
         if self.censi_noise_std is None:
-            object.__setattr__(self, "censi_noise_std", float(SENSORS[self.sensor].range_noise_std))
+            object.__setattr__(self, "censi_noise_std", float(self.sensor_model().range_noise_std))
         _check_noise(self.censi_noise_std)
 
     @property
     def name(self) -> str:
-        return f"sim-{self.world}-{self.sensor}-seed{self.seed}"
+        rate = "" if self.rate_hz == SIM_RATE_HZ else f"-{self.rate_hz:g}hz"
+        noise = "-randomised" if self.randomise_noise else ""
+        return f"sim-{self.world}-{self.sensor}{rate}{noise}-seed{self.seed}"
+
+    def sensor_model(self) -> LidarSensor:
+        """The sensor model of this sequence (rate and, if on, the drawn effects applied)."""
+        return sequence_sensor(get_sensor(self.sensor), self.seed, self.rate_hz, self.randomise_noise)
 
     def open(self) -> SimulatedSequence:
         return open_simulated(self)
@@ -142,15 +159,17 @@ class SimulatedSource:
         return {"kind": self.kind, "world": self.world, "sensor": self.sensor,
                 "num_scans": self.num_scans, "seed": self.seed,
                 "speed_range": list(self.speed_range), "motion_distortion": self.motion_distortion,
-                "environment": self.environment, "censi_noise_std": self.censi_noise_std}
+                "environment": self.environment, "censi_noise_std": self.censi_noise_std,
+                "rate_hz": self.rate_hz, "randomise_noise": self.randomise_noise}
 
 
 def open_simulated(source: SimulatedSource) -> SimulatedSequence:
     """The lazily simulated sequence of `source` (the construction of `dbicp sim`)."""
     return make_simulated_sequence(source.world, get_sensor(source.sensor), source.num_scans,
-                                   source.seed, rate=SIM_RATE_HZ, speed_range=source.speed_range,
+                                   source.seed, rate=source.rate_hz, speed_range=source.speed_range,
                                    mount_height=SIM_MOUNT_HEIGHT_M,
-                                   motion_distortion=source.motion_distortion)
+                                   motion_distortion=source.motion_distortion,
+                                   randomise_noise=source.randomise_noise)
 
 
 def source_from_dict(spec: dict) -> SequenceSource | SimulatedSource:

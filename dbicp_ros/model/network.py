@@ -251,11 +251,34 @@ REALTIME_CONFIG = NetworkConfig(
     dropout_start="regression",
 )
 
-CONFIGS = {"paper": PAPER_CONFIG, "realtime": REALTIME_CONFIG}
+# Model v2 (issue 10/12): the realtime topology with about a quarter of its multiply-adds
+# ahead of the dropout point (half the channels at sa1-sa4, flow embedding kNN 8 with two
+# 64-channel layers), so that dropout can act earlier for the same time per scan
+# (measured per dropout start by benchmarks/bench_model.py --configs fast).
+FAST_CONFIG = NetworkConfig(
+    name="fast",
+    set_convs=(SetConvSpec(2.0, 0.25, 16, (16, 16, 32), grouping="partition"),
+               SetConvSpec(4.0, 0.25, 16, (32, 32, 64)),
+               SetConvSpec(8.0, 0.25, 8, (64, 64, 128)),
+               SetConvSpec(16.0, 0.25, 8, (128, 128)),
+               ),
+    flow_embedding=FlowEmbeddingSpec(8, 4.0, (64, 64)),
+    upconvs=(UpConvSpec(9.6, 8, (), (128,)),
+             UpConvSpec(4.8, 8, (64,), (64,))),
+    feature_propagation=(),
+    regression_mlp=(32,),
+    head_point_mlp=(32, 64),
+    head_fc=(64, 32),
+    head_reads_features=True,
+    dropout_p=0.1,
+    dropout_start="up2",
+)
+
+CONFIGS = {"paper": PAPER_CONFIG, "realtime": REALTIME_CONFIG, "fast": FAST_CONFIG}
 
 
 def network_config(name: str) -> NetworkConfig:
-    """The shipped config called `name` ('paper' or 'realtime')."""
+    """The shipped config called `name` ('paper', 'realtime' or 'fast')."""
     if name not in CONFIGS:
         raise ValueError(f"unknown network config {name!r}; choose one of {sorted(CONFIGS)}")
     return CONFIGS[name]

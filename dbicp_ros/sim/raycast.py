@@ -12,7 +12,9 @@ the unit and drawn from no generator.
 
 Random effects, drawn from `rng` in a fixed order whatever their magnitudes (so that two
 sensors differing only in one effect see the same draws of the others): elevation jitter,
-azimuth jitter, range noise, dropout.
+azimuth jitter, range noise, dropout, mixed pixel, mixed-pixel range. A return's intensity
+(reflectivity x |cos incidence|) also sets its low-intensity dropout
+(`LidarSensor.low_intensity_dropout_prob`).
 """
 from __future__ import annotations
 
@@ -85,6 +87,8 @@ def simulate_sweep(world: World, sensor: LidarSensor, T_world_sensor: np.ndarray
     azimuth_fired = azimuth + jitter * rng.standard_normal((columns, beams))
     range_noise = sensor.range_noise_std * rng.standard_normal((columns, beams))
     keep_draw = rng.random((columns, beams))
+    mixed_draw = rng.random((columns, beams))
+    mixed_fraction = rng.random((columns, beams))
 
     directions_fired = _unit_directions(elevation_fired, azimuth_fired)  # (C, B, 3)
     column_times = sensor.column_times()
@@ -103,17 +107,26 @@ def simulate_sweep(world: World, sensor: LidarSensor, T_world_sensor: np.ndarray
 
     hits = world.scene().cast_rays(o3d.core.Tensor(rays))
     true_range = hits["t_hit"].numpy().reshape(columns, beams).astype(np.float64)
-    measured = true_range + range_offset[None, :] + range_noise
     hit = np.isfinite(true_range)
+    mixed = hit & (mixed_draw < sensor.mixed_pixel_prob)
+    returned_range = np.where(mixed, sensor.min_range + mixed_fraction * (true_range - sensor.min_range),
+                              true_range)
+    measured = returned_range + range_offset[None, :] + range_noise
+
+    normals = hits["primitive_normals"].numpy().reshape(columns, beams, 3)[hit].astype(np.float64)
+    incidence = np.abs(np.einsum("ni,ni->n", normals, directions_world[hit]))
+    reflectivity = world.reflectivity(hits["geometry_ids"].numpy().reshape(columns, beams)[hit])
+    intensity = np.zeros((columns, beams))
+    intensity[hit] = np.clip(reflectivity * incidence, 0.0, 1.0)
+
     relative_range = np.where(hit, true_range, sensor.max_range) / sensor.max_range
     drop = sensor.dropout_prob + sensor.range_dropout_prob * relative_range ** 2
+    if sensor.low_intensity_dropout_prob > 0.0:
+        dark = np.clip(1.0 - intensity / max(sensor.low_intensity, 1e-9), 0.0, 1.0)
+        drop = drop + sensor.low_intensity_dropout_prob * dark
     valid = (hit & (true_range <= sensor.max_range)
              & (measured >= sensor.min_range) & (measured <= sensor.max_range)
              & (keep_draw >= drop))
-
-    normals = hits["primitive_normals"].numpy().reshape(columns, beams, 3)[valid].astype(np.float64)
-    incidence = np.abs(np.einsum("ni,ni->n", normals, directions_world[valid]))
-    reflectivity = world.reflectivity(hits["geometry_ids"].numpy().reshape(columns, beams)[valid])
 
     nominal = _unit_directions(np.broadcast_to(elevation, (columns, beams)),
                                np.broadcast_to(azimuth, (columns, beams)))
@@ -121,7 +134,7 @@ def simulate_sweep(world: World, sensor: LidarSensor, T_world_sensor: np.ndarray
     ring = np.broadcast_to(np.arange(beams, dtype=np.uint16)[None, :], (columns, beams))[valid]
     time = np.broadcast_to(column_times[:, None], (columns, beams))[valid]
     return Scan(points=points,
-                intensity=np.clip(reflectivity * incidence, 0.0, 1.0).astype(np.float32),
+                intensity=intensity[valid].astype(np.float32),
                 ring=ring.astype(np.uint16), time=time.astype(np.float32),
                 stamp=float(stamp), T_world_sensor=T_world_sensor.copy())
 

@@ -48,7 +48,7 @@ def sensor_with_overrides(name: str, rate: float, **overrides) -> LidarSensor:
     if unknown:
         raise ConfigError(f"unknown sensor overrides {unknown}; known: {', '.join(SENSOR_OVERRIDES)}")
     changes = {key: value for key, value in overrides.items() if value is not None}
-    return get_sensor(name).replace(sweep_period=1.0 / rate, **changes)
+    return get_sensor(name).at_rate(rate).replace(**changes)
 
 
 @dataclass(frozen=True)
@@ -70,12 +70,14 @@ def record_simulation(out: str | os.PathLike, world: str, sensor: LidarSensor, s
                       mount_height: float = 1.73, motion_distortion: bool = True,
                       world_length: float | None = None, output_format: str = "both",
                       storage: str = "sqlite3", preview: str | os.PathLike | None = None,
-                      preview_scan: int = 0, progress: bool = False) -> SimulationRecording:
+                      preview_scan: int = 0, progress: bool = False,
+                      randomise_noise: bool = False) -> SimulationRecording:
     """Simulate `scans` sweeps of `sensor` in the world kind `world` (seed `seed`) and write
     them under `out` (see the module docstring) as output_format "kitti", "rosbag2" or
     "both" (rosbag2 storage "sqlite3" or "mcap"); with `preview` also a bird's-eye PNG of
     sweep `preview_scan` (0-based). world_length: metres of drivable path (None: enough
-    for the trajectory at the top speed, at least 300). ConfigError for bad settings or an
+    for the trajectory at the top speed, at least 300). randomise_noise: draw the sensor's
+    measurement effects for this sequence (make_simulated_sequence). ConfigError for bad settings or an
     output folder that already holds a recording."""
     from tqdm import tqdm
 
@@ -93,7 +95,8 @@ def record_simulation(out: str | os.PathLike, world: str, sensor: LidarSensor, s
     length = world_length or world_length_for(scans, speed_range[1], rate)
     sequence = make_simulated_sequence(world, sensor, scans, seed, rate=rate, speed_range=speed_range,
                                        mount_height=mount_height, motion_distortion=motion_distortion,
-                                       world_length=length)
+                                       world_length=length, randomise_noise=randomise_noise)
+    sensor = sequence.sensor
     trajectory = sequence.trajectory
     twists = trajectory.twist_at(trajectory.stamps)
 
@@ -132,6 +135,7 @@ def record_simulation(out: str | os.PathLike, world: str, sensor: LidarSensor, s
                        "distance_m": float(np.sum(np.linalg.norm(np.diff(trajectory.poses[:, :3, 3], axis=0),
                                                                  axis=1)))},
         "motion_distortion": motion_distortion,
+        "randomise_noise": bool(randomise_noise),
         "scan_seeds": f"numpy.random.default_rng([{seed}, index])",
         "frames": {"world": "map", "sensor": sensor.frame_id,
                    "bag_ground_truth": f"nav_msgs/Odometry map -> {sensor.frame_id}"},

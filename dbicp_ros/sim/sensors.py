@@ -16,6 +16,15 @@ Beam layouts (degrees, positive up):
 - HDL-32E (nuScenes): 32 lasers from -30.67 to +10.67 at 4/3 deg (user manual table).
 - VLP-16: 16 lasers from -15 to +15 at 2 deg (datasheet).
 - OS1-64: 64 lasers uniform over +-22.5 deg (Ouster OS1 rev6 45 deg field of view).
+- Ouster OS0 / OS1 / OS2 at 32, 64 and 128 beams (os0_32 ... os2_128): uniform over +-45,
+  +-22.5 and +-11.25 deg, 1024 columns at 10 and 20 Hz.
+- VLP-32C: 32 lasers from -25 to +15 deg, 1/3 deg around the horizon; Hesai XT32: 32 lasers
+  from -16 to +15 deg at 1 deg; Hesai Pandar64: 64 lasers from -25 to +15 deg, 0.167 deg
+  around the horizon (layouts approximated from the manuals, see the functions below).
+
+`randomised_sensor` draws every measurement effect of a sequence from `NoiseRanges` (domain
+randomisation for training data). `LidarSensor.at_rate` gives the 20 Hz variant (half the
+columns where the firing rate is fixed).
 
 Measurement effects of the built-in models (1 sigma): range noise 2-3 cm (datasheets: HDL-64E
 < 2 cm, HDL-32E +-2 cm, VLP-16 +-3 cm, OS1 1.5-5 cm; 3 cm for the HDL-64E, as KITTI's scans
@@ -70,6 +79,16 @@ class LidarSensor:
             (range / max_range)^2 (weak far returns).
         sweep_period: duration of one revolution, seconds (10 Hz -> 0.1).
         frame_id: the frame of the scan's points, used as header.frame_id.
+        low_intensity_dropout_prob: extra loss probability of a return whose intensity
+            (reflectivity x |cos incidence|, in [0, 1]) is 0, falling linearly to 0 at
+            `low_intensity`: dark, absorbing or grazing surfaces lose returns first.
+        low_intensity: the intensity, in [0, 1], above which intensity costs no returns.
+        mixed_pixel_prob: probability that a return is a mixed pixel or an early return
+            (beam split by an edge, foliage, dust): its range is drawn uniformly between
+            min_range and the true range. The heavy tail of real range errors.
+        fixed_columns: the column count does not depend on the rate (Ouster's 1024x10 and
+            1024x20 modes); False: a fixed firing rate, so twice the rate gives half the
+            columns (Velodyne, Hesai). See `at_rate`.
     """
 
     name: str
@@ -87,6 +106,10 @@ class LidarSensor:
     range_dropout_prob: float = 0.0
     sweep_period: float = 0.1
     frame_id: str = "velodyne"
+    low_intensity_dropout_prob: float = 0.0
+    low_intensity: float = 0.05
+    mixed_pixel_prob: float = 0.0
+    fixed_columns: bool = False
 
     def __post_init__(self) -> None:
         elevations = np.asarray(self.elevations_deg, dtype=float)
@@ -104,7 +127,8 @@ class LidarSensor:
                       "beam_elevation_error_std_deg", "beam_range_offset_std"):
             if getattr(self, field) < 0.0:
                 raise ConfigError(f"sensor {self.name!r}: {field} must be >= 0")
-        for field in ("dropout_prob", "range_dropout_prob"):
+        for field in ("dropout_prob", "range_dropout_prob", "low_intensity_dropout_prob",
+                      "low_intensity", "mixed_pixel_prob"):
             if not 0.0 <= getattr(self, field) <= 1.0:
                 raise ConfigError(f"sensor {self.name!r}: {field} must lie in [0, 1]")
         object.__setattr__(self, "elevations_deg", tuple(float(e) for e in elevations))
@@ -144,6 +168,18 @@ class LidarSensor:
         range_offset = self.beam_range_offset_std * rng.standard_normal(self.num_beams)
         return np.deg2rad(self.elevation_bias_deg + elevation_error), range_offset
 
+    def at_rate(self, rate: float) -> "LidarSensor":
+        """This sensor spinning at `rate` Hz: sweep_period 1 / rate and, unless
+        `fixed_columns`, the columns scaled by 0.1 s / sweep_period (the built-in column
+        counts are those at 10 Hz); at 10 Hz the sensor itself."""
+        if not (np.isfinite(rate) and rate > 0):
+            raise ConfigError(f"sensor {self.name!r}: rate must be positive (Hz), got {rate}")
+        period = 1.0 / float(rate)
+        columns = self.azimuth_steps
+        if not self.fixed_columns and abs(period - 0.1) > 1e-12:
+            columns = max(1, int(round(self.azimuth_steps * period / 0.1)))
+        return self.replace(sweep_period=period, azimuth_steps=columns)
+
     def replace(self, **changes) -> "LidarSensor":
         """A copy with some attributes changed (e.g. `sensor.replace(range_noise_std=0)`)."""
         return dataclasses.replace(self, **changes)
@@ -152,7 +188,8 @@ class LidarSensor:
         """The same beam layout with every random and systematic effect switched off."""
         return self.replace(range_noise_std=0.0, beam_jitter_std_deg=0.0, elevation_bias_deg=0.0,
                             beam_elevation_error_std_deg=0.0, beam_range_offset_std=0.0,
-                            dropout_prob=0.0, range_dropout_prob=0.0)
+                            dropout_prob=0.0, range_dropout_prob=0.0,
+                            low_intensity_dropout_prob=0.0, mixed_pixel_prob=0.0)
 
 
 def _hdl64_elevations() -> tuple[float, ...]:
@@ -184,6 +221,101 @@ SENSORS: dict[str, LidarSensor] = {
         dropout_prob=0.03, range_dropout_prob=0.3, frame_id="os_sensor"),
 }
 """The built-in sensor models by name; copy one with `.replace(...)` to change effects."""
+
+
+def _vlp32c_elevations() -> tuple[float, ...]:
+    # VLP-32C: 32 lasers from -25 to +15 deg, densest (1/3 deg) around the horizon
+    # (approximation of the user manual's table).
+    return (-25.0, -15.639, -11.31, -8.843, -7.254, -6.148, -5.333, -4.667, -4.0, -3.667,
+            -3.333, -3.0, -2.667, -2.333, -2.0, -1.667, -1.333, -1.0, -0.667, -0.333, 0.0,
+            0.333, 0.667, 1.0, 1.333, 1.667, 2.333, 3.333, 4.667, 7.0, 10.333, 15.0)
+
+
+def _pandar64_elevations() -> tuple[float, ...]:
+    # Hesai Pandar64 layout: 64 lasers from -25 to +15 deg, 0.167 deg around the horizon
+    # (an approximation of the datasheet's channel table: 6 sparse upper, 48 dense, 10
+    # sparse lower lasers).
+    upper = (15.0, 11.0, 8.0, 5.0, 3.0, 2.0)
+    dense = tuple(1.833 - 0.167 * np.arange(48))
+    lower = (-7.0, -8.0, -9.0, -10.0, -11.0, -12.0, -13.0, -14.0, -19.0, -25.0)
+    return upper + dense + lower
+
+
+def _ouster(family: str, beams: int, half_fov_deg: float, min_range: float, max_range: float,
+            range_noise_std: float) -> LidarSensor:
+    return LidarSensor(
+        name=f"{family}_{beams}", elevations_deg=tuple(np.linspace(-half_fov_deg, half_fov_deg, beams)),
+        azimuth_steps=1024, min_range=min_range, max_range=max_range, range_noise_std=range_noise_std,
+        beam_jitter_std_deg=0.01, beam_elevation_error_std_deg=0.03, beam_range_offset_std=0.01,
+        dropout_prob=0.03, range_dropout_prob=0.3, frame_id="os_sensor", fixed_columns=True)
+
+
+# The Ouster families (uniform beam spacing, 1024 columns in the 1024x10 and 1024x20 modes):
+# OS0 +-45 deg (short range), OS1 +-22.5 deg, OS2 +-11.25 deg (long range), 32 / 64 / 128
+# beams. Ranges and precision rounded from the datasheets (OS0 about 50 m, OS1 120 m, OS2
+# 200 m at the reflectivities a scene has; 2-4 cm precision). os1_64 above stays as it was.
+for _family, _half_fov, _min_range, _max_range, _noise in (
+        ("os0", 45.0, 0.3, 50.0, 0.03), ("os1", 22.5, 0.3, 120.0, 0.03), ("os2", 11.25, 1.0, 200.0, 0.04)):
+    for _beams in (32, 64, 128):
+        _name = f"{_family}_{_beams}"
+        if _name not in SENSORS:
+            SENSORS[_name] = _ouster(_family, _beams, _half_fov, _min_range, _max_range, _noise)
+SENSORS["os1_64"] = SENSORS["os1_64"].replace(fixed_columns=True)
+SENSORS["vlp32c"] = LidarSensor(
+    name="vlp32c", elevations_deg=_vlp32c_elevations(), azimuth_steps=1800, min_range=1.0,
+    max_range=200.0, range_noise_std=0.03, beam_jitter_std_deg=0.01,
+    beam_elevation_error_std_deg=0.05, beam_range_offset_std=0.01, dropout_prob=0.04,
+    range_dropout_prob=0.3, frame_id="velodyne")
+SENSORS["hesai_xt32"] = LidarSensor(
+    name="hesai_xt32", elevations_deg=tuple(np.linspace(-16.0, 15.0, 32)), azimuth_steps=2000,
+    min_range=0.5, max_range=120.0, range_noise_std=0.02, beam_jitter_std_deg=0.01,
+    beam_elevation_error_std_deg=0.03, beam_range_offset_std=0.01, dropout_prob=0.03,
+    range_dropout_prob=0.3, frame_id="hesai_lidar")
+SENSORS["hesai_p64"] = LidarSensor(
+    name="hesai_p64", elevations_deg=_pandar64_elevations(), azimuth_steps=1800, min_range=0.3,
+    max_range=200.0, range_noise_std=0.02, beam_jitter_std_deg=0.01,
+    beam_elevation_error_std_deg=0.05, beam_range_offset_std=0.01, dropout_prob=0.04,
+    range_dropout_prob=0.3, frame_id="hesai_lidar")
+
+
+@dataclass(frozen=True)
+class NoiseRanges:
+    """The ranges `randomised_sensor` draws a sequence's measurement effects from: (low,
+    high) for each. They cover the datasheets of current spinning LiDARs (range precision
+    0.7-5 cm, calibrations to a few hundredths of a degree) and worse (old or badly
+    calibrated units, rain, dust). Range noise and mixed pixels are drawn log-uniformly (a
+    scale parameter), the rest uniformly."""
+
+    range_noise_std: tuple[float, float] = (0.005, 0.08)
+    beam_jitter_std_deg: tuple[float, float] = (0.0, 0.05)
+    elevation_bias_deg: tuple[float, float] = (-0.3, 0.3)
+    beam_elevation_error_std_deg: tuple[float, float] = (0.0, 0.15)
+    beam_range_offset_std: tuple[float, float] = (0.0, 0.05)
+    dropout_prob: tuple[float, float] = (0.0, 0.25)
+    range_dropout_prob: tuple[float, float] = (0.0, 0.6)
+    low_intensity_dropout_prob: tuple[float, float] = (0.0, 0.8)
+    low_intensity: tuple[float, float] = (0.02, 0.15)
+    mixed_pixel_prob: tuple[float, float] = (1e-4, 0.02)
+
+
+LOG_UNIFORM_FIELDS = ("range_noise_std", "mixed_pixel_prob")
+
+
+def randomised_sensor(sensor: LidarSensor, rng: np.random.Generator,
+                      ranges: NoiseRanges = NoiseRanges()) -> LidarSensor:
+    """`sensor`'s beam layout with every measurement effect drawn from `ranges` by `rng`
+    (domain randomisation: one draw per sequence, so that a network trained on many
+    sequences must read the noise level from the clouds), and a new unit (calibration_seed).
+    The draws come in the order of NoiseRanges' fields, then the calibration seed."""
+    changes = {}
+    for field in dataclasses.fields(ranges):
+        low, high = getattr(ranges, field.name)
+        if field.name in LOG_UNIFORM_FIELDS:
+            changes[field.name] = float(np.exp(rng.uniform(np.log(low), np.log(high))))
+        else:
+            changes[field.name] = float(rng.uniform(low, high))
+    changes["calibration_seed"] = int(rng.integers(0, 2 ** 31 - 1))
+    return sensor.replace(**changes)
 
 
 def get_sensor(name: str) -> LidarSensor:

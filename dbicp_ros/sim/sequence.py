@@ -13,7 +13,7 @@ import numpy as np
 
 from dbicp_ros.readers.scan import ScanSequence
 from dbicp_ros.sim.raycast import Scan, simulate_sweep
-from dbicp_ros.sim.sensors import LidarSensor
+from dbicp_ros.sim.sensors import LidarSensor, randomised_sensor
 from dbicp_ros.sim.trajectory import Trajectory
 from dbicp_ros.sim.worlds import World
 
@@ -54,6 +54,16 @@ class SimulatedSequence(ScanSequence):
         return scan.points, extra
 
 
+def sequence_sensor(sensor: LidarSensor, seed: int, rate: float = 10.0,
+                    randomise_noise: bool = False) -> LidarSensor:
+    """The sensor a simulated sequence of `seed` uses: `sensor` at `rate` Hz and, with
+    `randomise_noise`, its measurement effects drawn from default_rng([seed, 2])."""
+    sensor = sensor.at_rate(rate)
+    if randomise_noise:
+        sensor = randomised_sensor(sensor, np.random.default_rng([int(seed), 2]))
+    return sensor
+
+
 def world_length_for(num_scans: int, max_speed: float, rate: float) -> float:
     """World length (metres) that holds a trajectory of `num_scans` sweeps at up to
     `max_speed` (m/s) and `rate` (Hz), with margin: at least 300 m."""
@@ -63,14 +73,17 @@ def world_length_for(num_scans: int, max_speed: float, rate: float) -> float:
 def make_simulated_sequence(world_kind: str, sensor: LidarSensor, num_scans: int, seed: int, *,
                             rate: float = 10.0, speed_range: tuple[float, float] = (0.0, 15.0),
                             mount_height: float = 1.73, motion_distortion: bool = True,
-                            world_length: float | None = None) -> SimulatedSequence:
+                            world_length: float | None = None,
+                            randomise_noise: bool = False) -> SimulatedSequence:
     """The one construction of a simulated sequence, shared by `dbicp sim` and the data set
     builder so that both give the same scans for the same settings.
 
     The world is make_world(world_kind, seed) long enough for the trajectory (or
     `world_length` metres); the trajectory is drawn with default_rng([seed, 1]) at `rate` Hz,
     speeds in `speed_range` (m/s), the sensor `mount_height` metres above the ground; the
-    sensor's sweep period is set to 1 / rate."""
+    sensor runs at `rate` (`LidarSensor.at_rate`). With `randomise_noise` every measurement
+    effect of the sensor is drawn for this sequence by
+    `sensors.randomised_sensor(sensor, default_rng([seed, 2]))` (domain randomisation)."""
     from dbicp_ros.sim.trajectory import make_trajectory
     from dbicp_ros.sim.worlds import make_world
 
@@ -78,5 +91,6 @@ def make_simulated_sequence(world_kind: str, sensor: LidarSensor, num_scans: int
     world = make_world(world_kind, seed, length=length)
     trajectory = make_trajectory(world, num_scans, np.random.default_rng([seed, 1]), rate=rate,
                                  speed_range=speed_range, mount_height=mount_height)
-    return SimulatedSequence(world, sensor.replace(sweep_period=1.0 / rate), trajectory,
+    sensor = sequence_sensor(sensor, seed, rate, randomise_noise)
+    return SimulatedSequence(world, sensor, trajectory,
                              seed=seed, motion_distortion=motion_distortion)
