@@ -99,10 +99,8 @@ def simulate_sweep(world: World, sensor: LidarSensor, T_world_sensor: np.ndarray
     origins = np.broadcast_to(poses[:, None, :3, 3], (columns, beams, 3))
     rays = np.concatenate([origins, directions_world], axis=-1).reshape(-1, 6).astype(np.float32)
 
-    import open3d as o3d
-
-    hits = world.scene().cast_rays(o3d.core.Tensor(rays))
-    true_range = hits["t_hit"].numpy().reshape(columns, beams).astype(np.float64)
+    hits = world.cast_rays(rays, stamp)  # the static meshes and the movers at `stamp`
+    true_range = hits["t_hit"].reshape(columns, beams).astype(np.float64)
     measured = true_range + range_offset[None, :] + range_noise
     hit = np.isfinite(true_range)
     relative_range = np.where(hit, true_range, sensor.max_range) / sensor.max_range
@@ -111,9 +109,9 @@ def simulate_sweep(world: World, sensor: LidarSensor, T_world_sensor: np.ndarray
              & (measured >= sensor.min_range) & (measured <= sensor.max_range)
              & (keep_draw >= drop))
 
-    normals = hits["primitive_normals"].numpy().reshape(columns, beams, 3)[valid].astype(np.float64)
+    normals = hits["primitive_normals"].reshape(columns, beams, 3)[valid].astype(np.float64)
     incidence = np.abs(np.einsum("ni,ni->n", normals, directions_world[valid]))
-    reflectivity = world.reflectivity(hits["geometry_ids"].numpy().reshape(columns, beams)[valid])
+    reflectivity = world.reflectivity(hits["geometry_ids"].reshape(columns, beams)[valid])
 
     nominal = _unit_directions(np.broadcast_to(elevation, (columns, beams)),
                                np.broadcast_to(azimuth, (columns, beams)))

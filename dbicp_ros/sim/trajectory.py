@@ -21,6 +21,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from dbicp_ros import se3
 from dbicp_ros.errors import ConfigError
+from dbicp_ros.sim.platforms import Platform, get_platform
 from dbicp_ros.sim.terrain import path_arc_length
 from dbicp_ros.sim.worlds import World
 
@@ -83,27 +84,43 @@ class Trajectory:
 
 
 def make_trajectory(world: World, num_scans: int, rng: np.random.Generator, *,
-                    rate: float = 10.0, speed_range: tuple[float, float] = (0.0, 15.0),
-                    mount_height: float = 1.73, start_time: float = 0.0,
-                    max_acceleration: float = 2.0, max_lateral_acceleration: float = 3.0,
-                    sway_deg: float = 0.3) -> Trajectory:
+                    platform: str | Platform = "car", rate: float = 10.0,
+                    speed_range: tuple[float, float] | None = None,
+                    mount_height: float | None = None, start_time: float = 0.0,
+                    max_acceleration: float | None = None,
+                    max_lateral_acceleration: float | None = None,
+                    sway_deg: float | None = None) -> Trajectory:
     """A random trajectory of `num_scans` stamps at `rate` Hz along `world.path`.
 
     Args:
-        world: the world whose path the vehicle follows.
+        world: the world whose path the platform follows (its height along the path,
+            `World.path_height`, is added to the terrain's: the stairwell's path climbs).
         num_scans: number of scan stamps (>= 1).
-        rng: source of the speed profile, sideways wander and sway.
+        rng: source of the speed profile, sideways wander and every oscillation.
+        platform: a key of dbicp_ros.sim.platforms.PLATFORMS (car, handheld, legged,
+            indoor) or a Platform; "car" is the original vehicle motion, unchanged.
         rate: sensor rate, Hz.
-        speed_range: (min, max) target speeds, m/s, 0 <= min <= max.
-        mount_height: sensor height above the ground contact point, metres.
+        speed_range: (min, max) target speeds, m/s, 0 <= min <= max <= the platform's
+            max_speed (None: the platform's speed_range; the car's is (0, 15)).
+        mount_height: sensor height above the ground contact point, metres (None: the
+            platform's; the car's is 1.73).
         start_time: time of the first stamp, seconds.
-        max_acceleration: longitudinal acceleration limit, m/s^2.
-        max_lateral_acceleration: sets the speed limit in turns (v^2 kappa <= this), m/s^2.
-        sway_deg: amplitude scale of the pitch and roll oscillations, degrees.
+        max_acceleration: longitudinal acceleration limit, m/s^2 (None: the platform's).
+        max_lateral_acceleration: sets the speed limit in turns (v^2 kappa <= this), m/s^2
+            (None: the platform's).
+        sway_deg: amplitude scale of the small pitch and roll oscillations, degrees (None:
+            the platform's).
 
-    Raises ValueError for bad arguments, and when the trajectory would run past the end of
-    the world's path (make the world longer or lower the speed).
+    Raises ConfigError (a ValueError) for bad arguments, and when the trajectory would run
+    past the end of the world's path (make the world longer or lower the speed).
     """
+    spec = get_platform(platform)
+    speed_range = spec.speed_range if speed_range is None else speed_range
+    mount_height = spec.mount_height if mount_height is None else float(mount_height)
+    max_acceleration = spec.max_acceleration if max_acceleration is None else max_acceleration
+    max_lateral_acceleration = (spec.max_lateral_acceleration if max_lateral_acceleration is None
+                                else max_lateral_acceleration)
+    sway_deg = spec.sway_deg if sway_deg is None else sway_deg
     num_scans = int(num_scans)
     lo, hi = (float(v) for v in speed_range)
     if num_scans < 1:
@@ -112,8 +129,21 @@ def make_trajectory(world: World, num_scans: int, rng: np.random.Generator, *,
         raise ConfigError(f"rate must be positive (Hz), got {rate}")
     if not 0.0 <= lo <= hi:
         raise ConfigError(f"speed_range must satisfy 0 <= min <= max (m/s), got {speed_range}")
+    if hi > spec.max_speed:
+        raise ConfigError(f"speed_range {speed_range} m/s: the {spec.name} platform moves at most "
+                          f"{spec.max_speed:g} m/s")
     if not (max_acceleration > 0 and max_lateral_acceleration > 0):
         raise ConfigError("max_acceleration and max_lateral_acceleration must be positive")
+    if not (np.isfinite(mount_height) and mount_height > 0):
+        raise ConfigError(f"mount_height must be a positive number of metres, got {mount_height}")
+    if spec.name != "car":
+        from dbicp_ros.sim.platform_motion import platform_trajectory
+
+        return platform_trajectory(world, num_scans, rng, spec, rate=rate, speed_range=(lo, hi),
+                                   mount_height=mount_height, start_time=start_time,
+                                   max_acceleration=max_acceleration,
+                                   max_lateral_acceleration=max_lateral_acceleration,
+                                   sway_deg=sway_deg)
 
     dt = 1.0 / _FINE_RATE
     t0 = start_time - _GUARD
@@ -165,6 +195,8 @@ def make_trajectory(world: World, num_scans: int, rng: np.random.Generator, *,
             + sway * _oscillation(rng, times))
     rotation = Rotation.from_euler("ZYX", np.column_stack([yaw, pitch, roll]))
     ground = world.terrain.height(xy[:, 0], xy[:, 1])
+    if world.path_height is not None:
+        ground = ground + world.path_elevation(s)
     # The sensor sits mount_height above the ground contact point along the body z axis.
     positions = np.column_stack([xy, ground]) + rotation.apply([0.0, 0.0, mount_height])
 

@@ -30,12 +30,17 @@ from dbicp_ros.sim import meshes
 from dbicp_ros.sim.terrain import (Terrain, curvy_path, path_arc_length, rounded_polyline,
                                    straight_path)
 
-WORLD_KINDS = ("corridor", "plain", "street", "forest")
+WORLD_KINDS = ("corridor", "plain", "street", "forest", "indoor", "stairwell", "garage", "campus",
+               "construction")
+MOVING_OBJECT_WORLDS = ("street", "campus")
+VEGETATION_WORLDS = ("forest", "campus", "plain")
 
 # Diffuse reflectivity per material, in [0, 1]; scales the simulated intensity.
 REFLECTIVITY = {
     "ground": 0.25, "road": 0.12, "sidewalk": 0.35, "building": 0.45, "wall": 0.40,
     "car": 0.70, "pole": 0.50, "trunk": 0.30, "canopy": 0.18, "rock": 0.35,
+    "floor": 0.30, "ceiling": 0.55, "furniture": 0.40, "concrete": 0.35, "container": 0.55,
+    "gravel": 0.22, "fence": 0.45, "machine": 0.60, "person": 0.30, "vegetation": 0.20,
 }
 
 # How far from the path, metres, the world is filled with geometry.
@@ -54,6 +59,11 @@ class World:
         meshes: {material: (vertices (V,3), triangles (F,3))} in the world frame.
         lane_half_width: how far, metres, a trajectory may wander sideways off the path.
         max_curvature: largest path curvature, 1/m (for speed limits in turns).
+        path_height: (K,) height of the walking surface along the path added to the
+            terrain's, metres (the stairwell's flights), or None (0).
+        movers: the moving objects (dbicp_ros.sim.movers.Mover), cast at each sweep's stamp.
+        mover_routes: {material: [(route (P, 2), ground heights (P,))]} the movers of each
+            material may take (roads' lanes, sidewalks, walkways), metres.
     """
 
     kind: str
@@ -63,6 +73,9 @@ class World:
     meshes: dict[str, meshes.Mesh]
     lane_half_width: float
     max_curvature: float
+    path_height: np.ndarray | None = None
+    movers: tuple = ()
+    mover_routes: dict = field(default_factory=dict, repr=False, compare=False)
     _scene: object = field(default=None, repr=False, compare=False)
     _materials: tuple = field(default=(), repr=False, compare=False)
 
@@ -73,7 +86,55 @@ class World:
 
     @property
     def num_triangles(self) -> int:
+        """Triangles of the static meshes."""
         return int(sum(len(t) for _, t in self.meshes.values()))
+
+    def path_elevation(self, s) -> np.ndarray:
+        """Height of the walking surface above the terrain at arc lengths s (metres) along
+        the path: World.path_height interpolated, 0 without one."""
+        s = np.asarray(s, dtype=float)
+        if self.path_height is None:
+            return np.zeros(s.shape)
+        return np.interp(s, path_arc_length(self.path), self.path_height)
+
+    def cast_rays(self, rays: np.ndarray, stamp: float = 0.0) -> dict[str, np.ndarray]:
+        """Cast rays (R, 6) float32 [origin, unit direction] in the world frame against the
+        static meshes and the movers at their poses at `stamp` (seconds): {"t_hit" (R,)
+        float32 metres (inf: no hit), "primitive_normals" (R, 3), "geometry_ids" (R,)}, the
+        nearest hit of the two; a mover's geometry id follows the static ones (see
+        `reflectivity`)."""
+        import open3d as o3d
+
+        hits = {key: value.numpy() for key, value in self.scene().cast_rays(o3d.core.Tensor(rays)).items()
+                if key in ("t_hit", "primitive_normals", "geometry_ids")}
+        if not self.movers:
+            return hits
+        from dbicp_ros.sim.movers import movers_meshes
+
+        placed = movers_meshes(self.movers, stamp, np.asarray(rays[:, :3], dtype=float))
+        if not placed:
+            return hits
+        scene = o3d.t.geometry.RaycastingScene()
+        ids = []
+        for material, parts in placed.items():
+            offsets = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
+            vertices = np.concatenate([v for v, _ in parts]).astype(np.float32)
+            triangles = np.concatenate([t + o for (_, t), o in zip(parts, offsets)]).astype(np.uint32)
+            scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(triangles))
+            ids.append(self._mover_material_id(material))
+        moving = scene.cast_rays(o3d.core.Tensor(rays))
+        t_moving = moving["t_hit"].numpy()
+        nearer = t_moving < hits["t_hit"]
+        local_ids = moving["geometry_ids"].numpy()[nearer].astype(np.int64)
+        hits["t_hit"] = np.where(nearer, t_moving, hits["t_hit"])
+        hits["primitive_normals"][nearer] = moving["primitive_normals"].numpy()[nearer]
+        hits["geometry_ids"][nearer] = np.asarray(ids, dtype=np.uint32)[local_ids]
+        return hits
+
+    def _mover_material_id(self, material: str) -> int:
+        """Geometry id of a mover material: after the static materials, in REFLECTIVITY order."""
+        self.scene()
+        return len(self._materials) + list(REFLECTIVITY).index(material)
 
     def scene(self):
         """The open3d RaycastingScene of all meshes (built once, one geometry per material)."""
@@ -95,9 +156,10 @@ class World:
     def reflectivity(self, geometry_ids: np.ndarray) -> np.ndarray:
         """Reflectivity of the material hit, per geometry id of a ray-cast result."""
         self.scene()
-        table = np.array([REFLECTIVITY[m] for m in self._materials] + [0.0])
+        materials = list(self._materials) + list(REFLECTIVITY)  # static, then movers' ids
+        table = np.array([REFLECTIVITY[m] for m in materials] + [0.0])
         ids = np.asarray(geometry_ids).astype(np.int64)
-        ids = np.where((ids >= 0) & (ids < len(self._materials)), ids, len(self._materials))
+        ids = np.where((ids >= 0) & (ids < len(materials)), ids, len(materials))
         return table[ids]
 
     def __getstate__(self):
@@ -107,17 +169,60 @@ class World:
         return state
 
 
-def make_world(kind: str, seed: int, length: float = 600.0) -> World:
+def make_world(kind: str, seed: int, length: float = 600.0, *, moving_objects: int = 0,
+               vegetation: int = 0) -> World:
     """Generate the world `kind` (one of WORLD_KINDS) from `seed`, with a drivable path
-    of at least `length` metres; the same (kind, seed, length) gives the same world."""
+    of at least `length` metres; the same (kind, seed, length, options) gives the same world.
+
+    moving_objects: cars and pedestrians moving near the path (MOVING_OBJECT_WORLDS only;
+        dbicp_ros.sim.movers). vegetation: clumps of grass tufts and small bushes per 100
+        square metres within 40 m of the path (VEGETATION_WORLDS only;
+        dbicp_ros.sim.vegetation). Both default to 0, which leaves the world exactly as
+        without them; each draws from its own generator, so it adds to the world without
+        moving anything else.
+    """
     if kind not in WORLD_KINDS:
         raise ConfigError(f"unknown world kind {kind!r}; known: {', '.join(WORLD_KINDS)}")
     if not np.isfinite(length) or length < 20.0:
         raise ConfigError(f"world length must be a finite number >= 20 m, got {length}")
+    for name, value, worlds in (("moving_objects", moving_objects, MOVING_OBJECT_WORLDS),
+                                ("vegetation", vegetation, VEGETATION_WORLDS)):
+        if isinstance(value, bool) or int(value) != value or value < 0:
+            raise ConfigError(f"{name} must be a non-negative integer, got {value!r}")
+        if value and kind not in worlds:
+            raise ConfigError(f"{name} is made for the {', '.join(worlds)} worlds, not {kind!r}")
     seed = int(seed)
-    rng = np.random.default_rng([seed, WORLD_KINDS.index(kind)])
-    builder = {"corridor": _corridor, "plain": _plain, "street": _street, "forest": _forest}[kind]
-    return builder(rng, seed, float(length))
+    index = WORLD_KINDS.index(kind)
+    rng = np.random.default_rng([seed, index])
+    if kind in ("corridor", "plain", "street", "forest"):
+        builder = {"corridor": _corridor, "plain": _plain, "street": _street, "forest": _forest}[kind]
+        world = builder(rng, seed, float(length))
+    else:
+        from dbicp_ros.sim import built_worlds, outdoor_worlds
+
+        builder = {"indoor": built_worlds.indoor, "stairwell": built_worlds.stairwell,
+                   "garage": built_worlds.garage, "campus": outdoor_worlds.campus,
+                   "construction": outdoor_worlds.construction}[kind]
+        world = builder(rng, seed, float(length))
+    if moving_objects:
+        from dbicp_ros.sim.movers import routes_mover
+
+        mover_rng = np.random.default_rng([seed, index, 101])
+        routes = world.mover_routes
+        world.movers = tuple(routes_mover(mover_rng, material, routes[material], speeds)
+                             for material, speeds in _mover_kinds(kind, int(moving_objects), mover_rng))
+    if vegetation:
+        from dbicp_ros.sim.vegetation import add_vegetation
+
+        add_vegetation(world, np.random.default_rng([seed, index, 102]), int(vegetation))
+    return world
+
+
+def _mover_kinds(kind: str, count: int, rng) -> list[tuple[str, tuple[float, float]]]:
+    """(material, speed range m/s) of each mover: the street half cars (4-12 m/s), half
+    pedestrians (0.8-1.6 m/s); the campus pedestrians only."""
+    cars = (count + 1) // 2 if kind == "street" else 0
+    return [("car", (4.0, 12.0))] * cars + [("person", (0.8, 1.6))] * (count - cars)
 
 
 def _corridor(rng, seed, length) -> World:
@@ -203,6 +308,7 @@ def _street(rng, seed, length) -> World:
     path = rounded_polyline(corners, turn_radius)
     tree = cKDTree(path)
     collector = meshes.MeshCollector()
+    sidewalk_loops = []
     lo = np.floor((path.min(0) - _MARGIN) / pitch).astype(int)
     hi = np.ceil((path.max(0) + _MARGIN) / pitch).astype(int)
     ground_lo, ground_hi = lo * pitch - road_width, hi * pitch + road_width
@@ -216,8 +322,35 @@ def _street(rng, seed, length) -> World:
             if tree.query(centre)[0] > _MARGIN + 0.5 * np.linalg.norm(block):
                 continue
             _city_block(rng, collector, (x0, y0, x1, y1), sidewalk, kerb)
+            if tree.query(centre)[0] < 0.5 * np.linalg.norm(block) + 40.0:
+                inset = sidewalk / 2.0
+                loop = np.array([[x0 + inset, y0 + inset], [x1 - inset, y0 + inset], [x1 - inset, y1 - inset],
+                                 [x0 + inset, y1 - inset], [x0 + inset, y0 + inset]])
+                sidewalk_loops.append((loop, np.full(len(loop), kerb)))
+    routes = {"car": _lane_routes(corners, road_width, ground_lo, ground_hi), "person": sidewalk_loops}
     return World("street", seed, path, Terrain(), collector.merged(), lane_half_width=1.0,
-                 max_curvature=1.0 / turn_radius)
+                 max_curvature=1.0 / turn_radius, mover_routes=routes)
+
+
+def _lane_routes(corners, road_width, lo, hi) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The two lanes (right-hand traffic, road_width / 4 off the centre line) of every road
+    the path drives along, across the whole world (from `lo` to `hi`), as mover routes."""
+    routes, seen = [], set()
+    for a, b in zip(corners[:-1], corners[1:]):
+        axis = 0 if abs(b[0] - a[0]) > abs(b[1] - a[1]) else 1
+        line = round(float(a[1 - axis]), 3)
+        if (axis, line) in seen:
+            continue
+        seen.add((axis, line))
+        for direction in (1.0, -1.0):
+            along = np.array([lo[axis], hi[axis]])[:: int(direction)]
+            # The lane to the right of the direction of travel.
+            right = -direction if axis == 0 else direction
+            route = np.zeros((2, 2))
+            route[:, axis] = along
+            route[:, 1 - axis] = line + right * road_width / 4.0
+            routes.append((route, np.zeros(2)))
+    return routes
 
 
 def _grid_walk(rng, pitch, length) -> np.ndarray:
