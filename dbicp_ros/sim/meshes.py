@@ -135,3 +135,43 @@ class MeshCollector:
             triangles = np.concatenate([t + o for (_, t), o in zip(parts, offsets)])
             out[material] = (vertices, triangles)
         return out
+
+
+def oriented_box(center, size, rotation: np.ndarray) -> Mesh:
+    """Box of `size` (sx, sy, sz) centred at `center`, its axes turned by the 3x3
+    `rotation` (columns: the box's x, y, z axes in the world frame)."""
+    vertices, triangles = box((0.0, 0.0, 0.0), size)
+    return vertices @ np.asarray(rotation, dtype=float).T + np.asarray(center, dtype=float), triangles
+
+
+def wall_panels(starts: np.ndarray, ends: np.ndarray, z0, z1) -> Mesh:
+    """Vertical rectangles from the 2-D segments starts (n, 2) -> ends (n, 2), spanning
+    heights z0 to z1 (scalars or (n,) arrays), two triangles each."""
+    starts, ends = np.atleast_2d(starts).astype(float), np.atleast_2d(ends).astype(float)
+    n = len(starts)
+    z0, z1 = np.broadcast_to(np.asarray(z0, dtype=float), (n,)), np.broadcast_to(np.asarray(z1, dtype=float), (n,))
+    vertices = np.stack([np.column_stack([starts, z0]), np.column_stack([ends, z0]),
+                         np.column_stack([ends, z1]), np.column_stack([starts, z1])], axis=1).reshape(-1, 3)
+    base = 4 * np.arange(n)[:, None]
+    triangles = np.concatenate([base + [0, 1, 2], base + [0, 2, 3]])
+    return vertices, triangles
+
+
+def quad(corners) -> Mesh:
+    """One planar quadrilateral from its four corners (4, 3), in order around it."""
+    return np.asarray(corners, dtype=float).reshape(4, 3), np.array([[0, 1, 2], [0, 2, 3]])
+
+
+def ribbon(centre: np.ndarray, half_width: float, heights: np.ndarray) -> Mesh:
+    """A strip of `half_width` metres either side of the polyline `centre` (K, 2), at
+    `heights` (K,) metres (a walkway), two triangles per segment."""
+    centre = np.asarray(centre, dtype=float)
+    tangent = np.gradient(centre, axis=0)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+    left = np.column_stack([-tangent[:, 1], tangent[:, 0]])
+    k = len(centre)
+    vertices = np.concatenate([np.column_stack([centre + half_width * left, heights]),
+                               np.column_stack([centre - half_width * left, heights])])
+    i = np.arange(k - 1)
+    triangles = np.concatenate([np.stack([i, i + k, i + k + 1], 1), np.stack([i, i + k + 1, i + 1], 1)])
+    return vertices, triangles

@@ -246,10 +246,10 @@ def _plain(rng, seed, length) -> World:
     terrain = Terrain.random(rng, (0.05, 0.3), (60.0, 250.0), 4)
     path = curvy_path(rng, length, max_curvature=1.0 / 60.0)
     collector = meshes.MeshCollector()
-    collector.add("ground", _ground(path, terrain, spacing=2.0))
+    collector.add("ground", ground_mesh(path, terrain, spacing=2.0))
     lo, hi = path.min(0) - _MARGIN, path.max(0) + _MARGIN
     count = rng.poisson(np.prod(hi - lo) / 4000.0)
-    xy = _away_from(rng.uniform(lo, hi, size=(count, 2)), path, 6.0)
+    xy = away_from(rng.uniform(lo, hi, size=(count, 2)), path, 6.0)
     for x, y in xy:
         z = terrain(x, y) - 0.2
         choice = rng.random()
@@ -270,10 +270,10 @@ def _forest(rng, seed, length) -> World:
                               Terrain.random(rng, (0.05, 0.2), (4.0, 15.0), 6))
     path = curvy_path(rng, length, max_curvature=1.0 / 25.0)
     collector = meshes.MeshCollector()
-    collector.add("ground", _ground(path, terrain, spacing=1.0, margin=90.0))
+    collector.add("ground", ground_mesh(path, terrain, spacing=1.0, margin=90.0))
     lo, hi = path.min(0) - 70.0, path.max(0) + 70.0
     count = rng.poisson(np.prod(hi - lo) / 30.0)
-    xy = _away_from(rng.uniform(lo, hi, size=(count, 2)), path, 3.5)
+    xy = away_from(rng.uniform(lo, hi, size=(count, 2)), path, 3.5)
     distance, _ = cKDTree(path).query(xy)
     xy = xy[distance < 70.0]
     for x, y in xy:
@@ -289,7 +289,7 @@ def _forest(rng, seed, length) -> World:
             half_height = 0.5 * (tree_height - crown_base)
             collector.add("canopy", meshes.ellipsoid((x, y, z + crown_base + half_height),
                                                      (crown_radius, crown_radius, half_height), 4, 8))
-    bushes = _away_from(rng.uniform(lo, hi, size=(rng.poisson(np.prod(hi - lo) / 200.0), 2)), path, 3.0)
+    bushes = away_from(rng.uniform(lo, hi, size=(rng.poisson(np.prod(hi - lo) / 200.0), 2)), path, 3.0)
     for x, y in bushes:
         radius = rng.uniform(0.3, 1.0)
         collector.add("canopy", meshes.ellipsoid((x, y, terrain(x, y)), (radius, radius, 0.7 * radius), 3, 6))
@@ -448,13 +448,13 @@ def _kerb_furniture(rng, collector, start, along, inward, edge_length, yaw, kerb
         u += car_length + rng.uniform(0.8, 6.0)
 
 
-def _ground(path, terrain, spacing, margin=_MARGIN) -> meshes.Mesh:
+def ground_mesh(path, terrain, spacing, margin=_MARGIN) -> meshes.Mesh:
     """Terrain mesh over the path's bounding box grown by `margin` metres."""
     lo, hi = path.min(0) - margin, path.max(0) + margin
     return meshes.heightfield((lo[0], hi[0]), (lo[1], hi[1]), spacing, terrain.height)
 
 
-def _away_from(xy: np.ndarray, path: np.ndarray, clearance: float) -> np.ndarray:
+def away_from(xy: np.ndarray, path: np.ndarray, clearance: float) -> np.ndarray:
     """The points of xy farther than `clearance` metres from every path point."""
     if len(xy) == 0:
         return xy.reshape(0, 2)
