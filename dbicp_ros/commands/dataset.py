@@ -66,7 +66,17 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                               "(default: the ICP configuration's sensor_noise_std; simulated "
                               "sources use their sensor's range noise)")
     sources.add_argument("--sim-world", nargs="+", default=[], metavar="KIND",
-                         help="simulated worlds generated on the fly (corridor, plain, street, forest)")
+                         help="simulated worlds generated on the fly (corridor, plain, street, forest, "
+                              "indoor, stairwell, garage, campus, construction)")
+    sources.add_argument("--sim-platform", nargs="+", default=["car"], metavar="NAME",
+                         help="platforms carrying the simulated sensor (car, handheld, legged, indoor); "
+                              "every world with every sensor and platform")
+    sources.add_argument("--sim-moving-objects", type=int, default=0, metavar="N",
+                         help="moving cars and pedestrians in each street and campus sequence (other "
+                              "worlds have none; recorded per source)")
+    sources.add_argument("--sim-vegetation", type=int, default=0, metavar="N",
+                         help="grass tufts and bushes per 100 square metres in each forest, campus and "
+                              "plain sequence (other worlds have none; recorded per source)")
     sources.add_argument("--sim-sensor", nargs="+", default=["hdl64"], metavar="NAME",
                          help="simulated sensors (hdl64, hdl32, vlp16, os1_64); every world with every sensor")
     sources.add_argument("--sim-scans", type=int, default=100, help="scans per simulated sequence")
@@ -74,8 +84,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                          help="seed of the first simulated sequence of each world and sensor")
     sources.add_argument("--sim-sequences", type=int, default=1, metavar="R",
                          help="sequences per world and sensor, seeds sim-seed .. sim-seed+R-1")
-    sources.add_argument("--sim-max-speed", type=float, default=15.0, metavar="M_S",
-                         help="top target speed of the simulated vehicle, m/s")
+    sources.add_argument("--sim-max-speed", type=float, default=None, metavar="M_S",
+                         help="top target speed of the simulated platform, m/s (default: the "
+                              "platform's: car 15, handheld 1.8, legged 1.5, indoor 1.2)")
     sources.add_argument("--sim-no-distortion", action="store_true",
                          help="simulate sweeps without motion distortion")
     guesses = parser.add_argument_group("initial guesses")
@@ -165,13 +176,26 @@ def settings_from_args(args: argparse.Namespace):
                               environment=args.environment[n] if args.environment else "",
                               censi_noise_std=args.censi_noise_std)
                for n, path in enumerate(args.source)]
+    from dbicp_ros.sim.platforms import get_platform
+    from dbicp_ros.sim.worlds import MOVING_OBJECT_WORLDS, VEGETATION_WORLDS
+
+    for option, value in (("--sim-moving-objects", args.sim_moving_objects), ("--sim-vegetation", args.sim_vegetation)):
+        if value < 0:
+            raise ConfigError(f"{option} must be >= 0, got {value}")
+
     for world in args.sim_world:
         for sensor in args.sim_sensor:
-            for r in range(args.sim_sequences):
-                sources.append(SimulatedSource(world=world, sensor=sensor, num_scans=args.sim_scans,
-                                               seed=args.sim_seed + r,
-                                               speed_range=(0.0, args.sim_max_speed),
-                                               motion_distortion=not args.sim_no_distortion))
+            for platform in args.sim_platform:
+                spec = get_platform(platform)
+                speed_range = (None if args.sim_max_speed is None else
+                               (min(spec.speed_range[0], args.sim_max_speed), args.sim_max_speed))
+                for r in range(args.sim_sequences):
+                    sources.append(SimulatedSource(
+                        world=world, sensor=sensor, num_scans=args.sim_scans, seed=args.sim_seed + r,
+                        speed_range=speed_range, motion_distortion=not args.sim_no_distortion,
+                        platform=platform,
+                        moving_objects=args.sim_moving_objects if world in MOVING_OBJECT_WORLDS else 0,
+                        vegetation=args.sim_vegetation if world in VEGETATION_WORLDS else 0))
     if not sources:
         raise ConfigError("no sources: give --source PATH and/or --sim-world KIND")
     strategy_name = args.strategy or preset.strategy

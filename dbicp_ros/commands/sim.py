@@ -20,9 +20,10 @@ import json
 from pathlib import Path
 
 from dbicp_ros.commands.exit_codes import EXIT_OK
+from dbicp_ros.sim.platforms import PLATFORMS
 from dbicp_ros.sim.recording import FORMATS
 from dbicp_ros.sim.sensors import SENSORS
-from dbicp_ros.sim.worlds import WORLD_KINDS
+from dbicp_ros.sim.worlds import MOVING_OBJECT_WORLDS, VEGETATION_WORLDS, WORLD_KINDS
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -35,7 +36,26 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--world", choices=WORLD_KINDS, default="street",
                         help="world kind: corridor (tunnel, featureless along its axis), plain "
                              "(wide, nearly flat, few objects), street (city blocks, cars, poles, "
-                             "trees, kerbs), forest (trees on uneven ground)")
+                             "trees, kerbs), forest (trees on uneven ground), indoor (rooms, "
+                             "corridors, doorways, furniture, ceiling), stairwell (switch-back "
+                             "flights in a shaft; the path climbs), garage (low ceiling, pillars, "
+                             "parked cars, a ramp), campus (buildings, lawns, walkways, trees, "
+                             "benches), construction (containers, piles, fences, machines, "
+                             "uneven ground)")
+    parser.add_argument("--sim-platform", "--platform", dest="platform", choices=tuple(PLATFORMS),
+                        default="car",
+                        help="what carries the sensor: car (0-15 m/s by default, up to 25), handheld "
+                             "(walking 0.5-1.8 m/s, yaw up to 90 deg/s, pitch and roll 30-60 deg/s, "
+                             "hand shake), legged (0.3-1.5 m/s, gait oscillation, turns on the spot), "
+                             "indoor (wheeled robot 0.2-1.2 m/s, planar, rotations on the spot)")
+    parser.add_argument("--sim-moving-objects", "--moving-objects", dest="moving_objects", type=int,
+                        default=0, metavar="N",
+                        help=f"cars and pedestrians moving between sweeps ({', '.join(MOVING_OBJECT_WORLDS)} "
+                             "only; 0: none)")
+    parser.add_argument("--sim-vegetation", "--vegetation", dest="vegetation", type=int, default=0,
+                        metavar="N",
+                        help=f"grass tufts and small bushes per 100 square metres near the path "
+                             f"({', '.join(VEGETATION_WORLDS)} only; 0: none)")
     parser.add_argument("--sensor", choices=sorted(SENSORS), default="hdl64",
                         help="sensor model: hdl64 (Velodyne HDL-64E, KITTI), hdl32 (HDL-32E, "
                              "nuScenes), vlp16 (VLP-16), os1_64 (Ouster OS1-64)")
@@ -52,10 +72,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--preview-scan", type=int, default=0, metavar="INDEX",
                         help="which sweep the preview shows (0-based)")
     parser.add_argument("--rate", type=float, default=10.0, help="sensor rate, Hz (sweeps per second)")
-    parser.add_argument("--min-speed", type=float, default=0.0, help="lowest target speed, m/s")
-    parser.add_argument("--max-speed", type=float, default=15.0, help="highest target speed, m/s")
-    parser.add_argument("--mount-height", type=float, default=1.73,
-                        help="sensor height above the ground, m (KITTI: 1.73)")
+    parser.add_argument("--min-speed", type=float, default=None,
+                        help="lowest target speed, m/s (default: the platform's; car 0)")
+    parser.add_argument("--max-speed", type=float, default=None,
+                        help="highest target speed, m/s (default: the platform's; car 15)")
+    parser.add_argument("--mount-height", type=float, default=None,
+                        help="sensor height above the ground, m (default: the platform's; car 1.73 "
+                             "as KITTI)")
     parser.add_argument("--world-length", type=float, default=None, metavar="M",
                         help="length of the world's drivable path, m (default: enough for the "
                              "trajectory at --max-speed, at least 300)")
@@ -93,9 +116,13 @@ def run(args: argparse.Namespace) -> int:
         elevation_bias_deg=args.elevation_bias, beam_elevation_error_std_deg=args.beam_elevation_error,
         beam_range_offset_std=args.beam_range_offset, calibration_seed=args.calibration_seed,
         dropout_prob=args.dropout, range_dropout_prob=args.range_dropout, azimuth_steps=args.azimuth_steps)
+    platform = PLATFORMS[args.platform]
+    speed_range = (platform.speed_range[0] if args.min_speed is None else args.min_speed,
+                   platform.speed_range[1] if args.max_speed is None else args.max_speed)
     recording = record_simulation(
         args.out, args.world, sensor, args.scans, args.seed, rate=args.rate,
-        speed_range=(args.min_speed, args.max_speed), mount_height=args.mount_height,
+        speed_range=speed_range, mount_height=args.mount_height, platform=args.platform,
+        moving_objects=args.moving_objects, vegetation=args.vegetation,
         motion_distortion=not args.no_motion_distortion, world_length=args.world_length,
         output_format=args.format, storage=args.storage, preview=args.preview,
         preview_scan=args.preview_scan, progress=True)

@@ -8,10 +8,13 @@ process can re-open by itself (the builder's workers open their own copy):
   truth.
 - SimulatedSource: a sequence generated on the fly by dbicp_ros.sim, from (world kind,
   seed, sensor, number of scans) alone, built exactly as `dbicp sim --world W --seed S
-  --sensor X --scans N --max-speed V` builds it (world make_world(W, S, length) with
-  length = max(300, 1.1 N V / 10 + 50) m, trajectory make_trajectory(world, N,
-  default_rng([S, 1])) at 10 Hz, mount height 1.73 m): the data set of a simulated source
-  and the sequence that command writes to disk are the same scans. Scans are simulated
+  --sensor X --scans N --max-speed V --sim-platform P` builds it (world make_world(W, S,
+  length) with length = max(300, 1.1 N V / 10 + 50) m, trajectory make_trajectory(world, N,
+  default_rng([S, 1]), platform=P) at 10 Hz, the platform's mount height, 1.73 m for the
+  car): the data set of a simulated source and the sequence that command writes to disk are
+  the same scans. The platform, moving objects and vegetation are written into the
+  source's description (the manifest) only when they are not the defaults (car, 0, 0), so
+  the manifests of data sets built before they existed still describe their sources. Scans are simulated
   lazily by dbicp_ros.sim.sequence.SimulatedSequence (scan j from default_rng([S, j])),
   so a scan is the same whichever worker simulates it, in whatever order.
 
@@ -32,11 +35,12 @@ from dbicp_ros.readers import ScanSequence, open_sequence
 from dbicp_ros.readers.factory import detect_layout
 from dbicp_ros.readers.rosbag import GROUND_TRUTH_TYPES, GT_TOPIC_AUTO
 from dbicp_ros.sim import SENSORS, WORLD_KINDS, get_sensor
+from dbicp_ros.sim.platforms import get_platform
+from dbicp_ros.sim.worlds import MOVING_OBJECT_WORLDS, VEGETATION_WORLDS
 from dbicp_ros.sim.recording import recorded_environment
 from dbicp_ros.sim.sequence import SimulatedSequence, make_simulated_sequence
 
 SIM_RATE_HZ = 10.0
-SIM_MOUNT_HEIGHT_M = 1.73
 
 
 @dataclass(frozen=True)
@@ -97,18 +101,25 @@ class SimulatedSource:
     sensor:      sensor name (dbicp_ros.sim.SENSORS).
     num_scans:   scans in the sequence (>= 2).
     seed:        world, trajectory and sensor-noise seed.
-    speed_range: (min, max) target speeds of the vehicle, m/s.
+    speed_range: (min, max) target speeds of the platform, m/s (None: the platform's;
+                 the car's (0, 15)).
     motion_distortion: cast each column from the pose at its firing time.
+    platform:    what carries the sensor (dbicp_ros.sim.platforms.PLATFORMS).
+    moving_objects: cars and pedestrians moving in the world (street, campus).
+    vegetation:  grass tufts and bushes per 100 square metres (forest, campus, plain).
     """
 
     world: str
     sensor: str = "hdl64"
     num_scans: int = 100
     seed: int = 0
-    speed_range: tuple[float, float] = (0.0, 15.0)
+    speed_range: tuple[float, float] | None = None
     motion_distortion: bool = True
     environment: str = ""
     censi_noise_std: float | None = None
+    platform: str = "car"
+    moving_objects: int = 0
+    vegetation: int = 0
     kind: str = field(default="sim", init=False)
 
     def __post_init__(self) -> None:
@@ -121,9 +132,20 @@ class SimulatedSource:
             raise ConfigError(f"simulator seed must be a non-negative integer, got {self.seed}")
         object.__setattr__(self, "num_scans", int(self.num_scans))
         object.__setattr__(self, "seed", int(self.seed))
-        speeds = tuple(float(v) for v in self.speed_range)
+        platform = get_platform(self.platform)
+        for name, worlds in (("moving_objects", MOVING_OBJECT_WORLDS), ("vegetation", VEGETATION_WORLDS)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or int(value) != value or value < 0:
+                raise ConfigError(f"{name} must be a non-negative integer, got {value!r}")
+            if value and self.world not in worlds:
+                raise ConfigError(f"{name} is made for the {', '.join(worlds)} worlds, not {self.world!r}")
+            object.__setattr__(self, name, int(value))
+        speeds = tuple(float(v) for v in (platform.speed_range if self.speed_range is None else self.speed_range))
         if len(speeds) != 2 or not 0.0 <= speeds[0] <= speeds[1] or not np.isfinite(speeds[1]):
             raise ConfigError(f"speed_range must be (min, max) m/s with 0 <= min <= max, got {self.speed_range}")
+        if speeds[1] > platform.max_speed:
+            raise ConfigError(f"speed_range {speeds} m/s: the {platform.name} platform moves at most "
+                              f"{platform.max_speed:g} m/s")
         object.__setattr__(self, "speed_range", speeds)
         if not self.environment:
             object.__setattr__(self, "environment", self.world)
@@ -133,24 +155,31 @@ class SimulatedSource:
 
     @property
     def name(self) -> str:
-        return f"sim-{self.world}-{self.sensor}-seed{self.seed}"
+        platform = "" if self.platform == "car" else f"-{self.platform}"
+        return f"sim-{self.world}-{self.sensor}{platform}-seed{self.seed}"
 
     def open(self) -> SimulatedSequence:
         return open_simulated(self)
 
     def to_dict(self) -> dict:
-        return {"kind": self.kind, "world": self.world, "sensor": self.sensor,
+        spec = {"kind": self.kind, "world": self.world, "sensor": self.sensor,
                 "num_scans": self.num_scans, "seed": self.seed,
                 "speed_range": list(self.speed_range), "motion_distortion": self.motion_distortion,
                 "environment": self.environment, "censi_noise_std": self.censi_noise_std}
+        # Only when not the defaults: older manifests (car, none, none) stay valid.
+        for name, default in (("platform", "car"), ("moving_objects", 0), ("vegetation", 0)):
+            if getattr(self, name) != default:
+                spec[name] = getattr(self, name)
+        return spec
 
 
 def open_simulated(source: SimulatedSource) -> SimulatedSequence:
     """The lazily simulated sequence of `source` (the construction of `dbicp sim`)."""
     return make_simulated_sequence(source.world, get_sensor(source.sensor), source.num_scans,
                                    source.seed, rate=SIM_RATE_HZ, speed_range=source.speed_range,
-                                   mount_height=SIM_MOUNT_HEIGHT_M,
-                                   motion_distortion=source.motion_distortion)
+                                   mount_height=get_platform(source.platform).mount_height,
+                                   motion_distortion=source.motion_distortion, platform=source.platform,
+                                   moving_objects=source.moving_objects, vegetation=source.vegetation)
 
 
 def source_from_dict(spec: dict) -> SequenceSource | SimulatedSource:

@@ -163,8 +163,8 @@ def construction(rng: np.random.Generator, seed: int, length: float) -> World:
         corners = centre + np.array([[a * size[0] / 2, b * size[1] / 2] for a in (-1, 1) for b in (-1, 1)]) @ np.array([[c, s], [-s, c]])
         return float(terrain(corners[:, 0], corners[:, 1]).min()) - 0.05
 
-    for _ in range(int(path_length / 25.0)):  # container rows
-        centre, yaw = _beside_path(rng, path, heading, (7.0, 40.0))
+    for _ in range(int(path_length / 8.0)):  # container rows
+        centre, yaw = _beside_path(rng, path, heading, (6.0, 30.0))
         yaw += rng.choice([0.0, np.pi / 2]) + rng.normal(0.0, 0.1)
         long = rng.random() < 0.4
         size = np.array([12.19 if long else 6.06, 2.44])
@@ -182,7 +182,7 @@ def construction(rng: np.random.Generator, seed: int, length: float) -> World:
                 height = 2.59 if rng.random() < 0.7 else 2.9
                 collector.add("container", meshes.box((*xy, z + height / 2), (*size, height), yaw + rng.normal(0.0, 0.01)))
                 z += height
-    for _ in range(int(path_length / 30.0)):  # gravel and sand piles
+    for _ in range(int(path_length / 12.0)):  # gravel and sand piles
         centre, _ = _beside_path(rng, path, heading, (6.0, 35.0))
         radius, height = rng.uniform(2.0, 6.0), rng.uniform(1.0, 3.5)
         if not placer.fits(*centre, radius):
@@ -194,7 +194,7 @@ def construction(rng: np.random.Generator, seed: int, length: float) -> World:
         vertices[:14, :2] = centre + (vertices[:14, :2] - centre) * wobble[:, None]
         vertices[14, :2] += rng.normal(0.0, 0.15 * radius, size=2)
         collector.add("gravel", (vertices, triangles))
-    for _ in range(int(path_length / 30.0)):  # stacks of material and pipes
+    for _ in range(int(path_length / 10.0)):  # stacks of material and pipes
         centre, yaw = _beside_path(rng, path, heading, (5.0, 30.0))
         yaw += rng.uniform(0.0, np.pi)
         if not placer.fits(*centre, 3.5):
@@ -210,7 +210,7 @@ def construction(rng: np.random.Generator, seed: int, length: float) -> World:
             for i in range(int(rng.integers(2, 5))):
                 _pipe(collector, centre + across * i * 2.1 * pipe_radius, z + pipe_radius - 0.05,
                       pipe_radius, pipe_length, yaw)
-    for _ in range(int(path_length / 60.0) + 1):  # site fences
+    for _ in range(int(path_length / 30.0) + 1):  # site fences
         start, yaw = _beside_path(rng, path, heading, (6.0, 15.0))
         yaw += rng.normal(0.0, 0.1)
         along = np.array([np.cos(yaw), np.sin(yaw)])
@@ -227,7 +227,7 @@ def construction(rng: np.random.Generator, seed: int, length: float) -> World:
                 for rail in (0.5, 1.9):
                     collector.add("fence", meshes.box((*(xy + along * 1.8), z + rail), (3.6, 0.04, 0.04), yaw))
             collector.add("concrete", meshes.box((*xy, z + 0.05), (0.6, 0.2, 0.2), yaw))
-    for _ in range(int(path_length / 60.0) + 1):  # excavators
+    for _ in range(int(path_length / 40.0) + 1):  # excavators
         centre, yaw = _beside_path(rng, path, heading, (7.0, 25.0))
         yaw += rng.uniform(0.0, 2.0 * np.pi)
         if not placer.fits(*centre, 5.0):

@@ -10,7 +10,7 @@ numbers):
   `path_yaw_rate_deg`; on slopes (the stairwell's flights) so that the speed along the
   slope stays within the speed range;
 - platforms with `turn_rate_deg` stop every `turn_interval_s` seconds and turn on the spot:
-  out by 60-180 deg and back (sin^2 profile), or a full turn (3 in 10), at a peak yaw rate
+  out by 60-180 deg and back (sin^2 profile), or a full turn (1 in 5), at a peak yaw rate
   of `turn_rate_deg`, then walk on;
 - oscillations, each a sum of sinusoids whose peak rate is bounded by construction:
   look-around in yaw, pitch and roll, hand shake (rotation and translation), gait bob in
@@ -34,7 +34,7 @@ from dbicp_ros.sim.terrain import path_arc_length
 from dbicp_ros.sim.trajectory import _FINE_RATE, _GUARD, Trajectory, _oscillation, _speed_limit
 from dbicp_ros.sim.worlds import World
 
-_FULL_TURN_PROBABILITY = 0.3
+_FULL_TURN_PROBABILITY = 0.2
 _TURN_ANGLE_DEG = (60.0, 180.0)
 
 

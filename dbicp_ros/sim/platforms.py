@@ -8,17 +8,19 @@ and roll of T_world_sensor, REP 103 axes), lengths metres, frequencies Hz.
   25 m/s allowed, pitch and roll from the ground slope and the accelerations, small sway;
   sensor 1.73 m above the ground contact point (KITTI).
 - "handheld": a person walking with a hand-held scanner at 0.5-1.8 m/s: strong, fast
-  rotations (yaw up to 90 deg/s: at most 30 deg/s from following the path's turns plus a
-  look-around of at most 57 deg/s; pitch and roll each up to a per-sequence cap drawn in
-  30-60 deg/s), a walking bob and hand shake (4-9 Hz); the hand does not tilt with the
+  rotations (yaw up to 90 deg/s: at most 30 deg/s from following the path's turns, a
+  look-around of at most 50 deg/s, 8 deg/s of shake and 2 of sideways wander; pitch and
+  roll each up to a per-sequence cap drawn in 30-60 deg/s, shake included), a walking bob
+  (1-2.5 cm at 1.6-2.2 Hz) and hand shake (4-9 Hz, 1.5 mm); the hand does not tilt with the
   ground; sensor 1.35 m above the ground.
 - "legged": a quadruped walking or trotting at 0.3-1.5 m/s: body oscillation at its gait
   frequency (1.5-2.5 Hz) in height (1-3 cm) and in pitch and roll (0.5-2 deg, at most
-  35 deg/s with the sway), tilting with the ground, stopping now and then to turn on the
-  spot (at most 60 deg/s); sensor 0.65 m above the ground.
+  37 deg/s with the sway on level ground), tilting with the ground (and with the stairs),
+  stopping every 10-30 s to turn on the spot (at most 60 deg/s); sensor 0.65 m above the
+  ground.
 - "indoor": a slow wheeled robot at 0.2-1.2 m/s, planar (pitch and roll only from the
-  ground and a 0.05 deg vibration), rotating on the spot now and then (at most 45 deg/s);
-  sensor 0.45 m above the floor.
+  ground and a 0.05 deg vibration), rotating on the spot every 15-40 s (at most 45 deg/s);
+  sensor 0.45 m above the floor. Path turns: at most 30 deg/s for the three.
 """
 from __future__ import annotations
 
@@ -83,9 +85,9 @@ class Platform:
 
     def peak_yaw_rate_deg(self) -> float:
         """Bound on |d yaw / dt|, deg/s, from the platform's own motion on a path whose
-        sideways wander adds at most 3 deg/s (the walkers'; the car has no bound)."""
+        sideways wander adds at most 2 deg/s (the walkers'; not a bound for the car)."""
         moving = (self.path_yaw_rate_deg or 0.0) + self.look_yaw_rate_deg + self.shake_rate_deg
-        return max(moving, self.turn_rate_deg or 0.0) + 3.0
+        return max(moving, self.turn_rate_deg or 0.0) + 2.0
 
     def peak_tilt_rate_deg(self) -> float:
         """Bound on |d pitch / dt| and |d roll / dt| on level ground, deg/s."""
@@ -102,19 +104,19 @@ PLATFORMS: dict[str, Platform] = {
     "handheld": Platform(
         name="handheld", speed_range=(0.5, 1.8), max_speed=1.8, mount_height=1.35,
         max_acceleration=1.0, max_lateral_acceleration=1.0, sway_deg=0.0, path_yaw_rate_deg=30.0,
-        look_yaw_rate_deg=57.0, look_tilt_rate_deg=(22.0, 52.0), shake_rate_deg=8.0,
+        look_yaw_rate_deg=50.0, look_tilt_rate_deg=(22.0, 52.0), shake_rate_deg=8.0,
         shake_translation=0.0015, gait_frequency_hz=(1.6, 2.2), gait_height=(0.01, 0.025),
         tilts_with_ground=False, pivot_below_sensor=0.0, wander_max=0.25),
     "legged": Platform(
         name="legged", speed_range=(0.3, 1.5), max_speed=1.5, mount_height=0.65,
         max_acceleration=1.0, max_lateral_acceleration=1.0, sway_deg=0.2, path_yaw_rate_deg=30.0,
-        turn_rate_deg=60.0, turn_interval_s=(8.0, 25.0), gait_frequency_hz=(1.5, 2.5),
+        turn_rate_deg=60.0, turn_interval_s=(10.0, 30.0), gait_frequency_hz=(1.5, 2.5),
         gait_height=(0.01, 0.03), gait_tilt_deg=(0.5, 2.0), pivot_below_sensor=0.15,
         wander_max=0.25),
     "indoor": Platform(
         name="indoor", speed_range=(0.2, 1.2), max_speed=1.2, mount_height=0.45,
         max_acceleration=0.7, max_lateral_acceleration=0.8, sway_deg=0.05, path_yaw_rate_deg=30.0,
-        turn_rate_deg=45.0, turn_interval_s=(10.0, 30.0), wander_max=0.1),
+        turn_rate_deg=45.0, turn_interval_s=(15.0, 40.0), wander_max=0.1),
 }
 """The built-in platforms by name."""
 

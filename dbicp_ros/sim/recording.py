@@ -66,17 +66,22 @@ class SimulationRecording:
 
 
 def record_simulation(out: str | os.PathLike, world: str, sensor: LidarSensor, scans: int, seed: int, *,
-                      rate: float = 10.0, speed_range: tuple[float, float] = (0.0, 15.0),
-                      mount_height: float = 1.73, motion_distortion: bool = True,
+                      rate: float = 10.0, speed_range: tuple[float, float] | None = None,
+                      mount_height: float | None = None, motion_distortion: bool = True,
                       world_length: float | None = None, output_format: str = "both",
                       storage: str = "sqlite3", preview: str | os.PathLike | None = None,
-                      preview_scan: int = 0, progress: bool = False) -> SimulationRecording:
+                      preview_scan: int = 0, progress: bool = False, platform: str = "car",
+                      moving_objects: int = 0, vegetation: int = 0) -> SimulationRecording:
     """Simulate `scans` sweeps of `sensor` in the world kind `world` (seed `seed`) and write
     them under `out` (see the module docstring) as output_format "kitti", "rosbag2" or
     "both" (rosbag2 storage "sqlite3" or "mcap"); with `preview` also a bird's-eye PNG of
     sweep `preview_scan` (0-based). world_length: metres of drivable path (None: enough
-    for the trajectory at the top speed, at least 300). ConfigError for bad settings or an
-    output folder that already holds a recording."""
+    for the trajectory at the top speed, at least 300). platform, moving_objects,
+    vegetation, speed_range (None: the platform's) and mount_height (None: the platform's):
+    see make_simulated_sequence. ConfigError for bad settings or an output folder that
+    already holds a recording."""
+    from dbicp_ros.sim.platforms import get_platform
+
     from tqdm import tqdm
 
     from dbicp_ros.sim.preview import save_preview
@@ -90,10 +95,14 @@ def record_simulation(out: str | os.PathLike, world: str, sensor: LidarSensor, s
     if preview is not None and not 0 <= preview_scan < scans:
         raise ConfigError(f"--preview-scan must lie in [0, {scans - 1}], got {preview_scan}")
     out = Path(out)
+    spec = get_platform(platform)
+    speed_range = tuple(spec.speed_range if speed_range is None else speed_range)
+    mount_height = spec.mount_height if mount_height is None else mount_height
     length = world_length or world_length_for(scans, speed_range[1], rate)
     sequence = make_simulated_sequence(world, sensor, scans, seed, rate=rate, speed_range=speed_range,
                                        mount_height=mount_height, motion_distortion=motion_distortion,
-                                       world_length=length)
+                                       world_length=length, platform=spec.name,
+                                       moving_objects=moving_objects, vegetation=vegetation)
     trajectory = sequence.trajectory
     twists = trajectory.twist_at(trajectory.stamps)
 
@@ -124,7 +133,9 @@ def record_simulation(out: str | os.PathLike, world: str, sensor: LidarSensor, s
 
     metadata = {
         "world": {"kind": sequence.world.kind, "seed": sequence.world.seed,
-                  "length_m": length, "triangles": sequence.world.num_triangles},
+                  "length_m": length, "triangles": sequence.world.num_triangles,
+                  "moving_objects": int(moving_objects), "vegetation_per_100m2": int(vegetation)},
+        "platform": spec.name,
         "environment": sequence.world.kind,
         "sensor": dataclasses.asdict(sensor),
         "trajectory": {"scans": int(scans), "rate_hz": rate, "speed_range_mps": list(speed_range),

@@ -61,22 +61,28 @@ def world_length_for(num_scans: int, max_speed: float, rate: float) -> float:
 
 
 def make_simulated_sequence(world_kind: str, sensor: LidarSensor, num_scans: int, seed: int, *,
-                            rate: float = 10.0, speed_range: tuple[float, float] = (0.0, 15.0),
-                            mount_height: float = 1.73, motion_distortion: bool = True,
-                            world_length: float | None = None) -> SimulatedSequence:
+                            rate: float = 10.0, speed_range: tuple[float, float] | None = None,
+                            mount_height: float | None = None, motion_distortion: bool = True,
+                            world_length: float | None = None, platform: str = "car",
+                            moving_objects: int = 0, vegetation: int = 0) -> SimulatedSequence:
     """The one construction of a simulated sequence, shared by `dbicp sim` and the data set
     builder so that both give the same scans for the same settings.
 
-    The world is make_world(world_kind, seed) long enough for the trajectory (or
-    `world_length` metres); the trajectory is drawn with default_rng([seed, 1]) at `rate` Hz,
-    speeds in `speed_range` (m/s), the sensor `mount_height` metres above the ground; the
-    sensor's sweep period is set to 1 / rate."""
+    The world is make_world(world_kind, seed, length, moving_objects=..., vegetation=...)
+    long enough for the trajectory (or `world_length` metres); the trajectory is drawn with
+    default_rng([seed, 1]) for `platform` (dbicp_ros.sim.platforms: car, handheld, legged,
+    indoor) at `rate` Hz, speeds in `speed_range` (m/s; None: the platform's, the car's
+    (0, 15)), the sensor `mount_height` metres above the ground (None: the platform's, the
+    car's 1.73); the sensor's sweep period is set to 1 / rate."""
+    from dbicp_ros.sim.platforms import get_platform
     from dbicp_ros.sim.trajectory import make_trajectory
     from dbicp_ros.sim.worlds import make_world
 
+    spec = get_platform(platform)
+    speed_range = spec.speed_range if speed_range is None else speed_range
     length = world_length or world_length_for(num_scans, speed_range[1], rate)
-    world = make_world(world_kind, seed, length=length)
-    trajectory = make_trajectory(world, num_scans, np.random.default_rng([seed, 1]), rate=rate,
-                                 speed_range=speed_range, mount_height=mount_height)
+    world = make_world(world_kind, seed, length=length, moving_objects=moving_objects, vegetation=vegetation)
+    trajectory = make_trajectory(world, num_scans, np.random.default_rng([seed, 1]), platform=spec,
+                                 rate=rate, speed_range=speed_range, mount_height=mount_height)
     return SimulatedSequence(world, sensor.replace(sweep_period=1.0 / rate), trajectory,
                              seed=seed, motion_distortion=motion_distortion)
