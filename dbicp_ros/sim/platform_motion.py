@@ -12,7 +12,7 @@ numbers):
 - platforms with `turn_rate_deg` stop every `turn_interval_s` seconds and turn on the spot:
   out by 60-180 deg and back (sin^2 profile), or a full turn (1 in 5), at a peak yaw rate
   of `turn_rate_deg`, then walk on;
-- oscillations, each a sum of sinusoids whose peak rate is bounded by construction:
+- oscillations, each a sum of sinusoids scaled to its peak rate over the sequence:
   look-around in yaw, pitch and roll, hand shake (rotation and translation), gait bob in
   height and gait rock in pitch and roll (amplitudes grow with the speed), small sway;
 - pitch and roll follow the ground slope (and the path's climb) only if the platform
@@ -213,12 +213,16 @@ def _turn_offsets(times, windows) -> np.ndarray:
 
 def _bounded_oscillation(rng, times, peak_rate: float, frequency_range, count: int = 3) -> np.ndarray:
     """Sum of `count` sinusoids (frequencies uniform in frequency_range, Hz) scaled so that
-    the sum of their peak rates, hence the signal's largest rate, is `peak_rate` (per s)."""
+    its largest rate over `times` is `peak_rate` (per s): the rate reaches the cap once in
+    the sequence; over a short span where the sinusoids' rates cancel, the amplitude is kept
+    within twice that of the sum of their peak rates."""
     frequencies = rng.uniform(*frequency_range, size=count)
     weights = rng.uniform(0.2, 1.0, size=count)
     phases = rng.uniform(0.0, 2.0 * np.pi, size=count)
-    scale = peak_rate / np.sum(weights * 2.0 * np.pi * frequencies)
-    return scale * sum(w * np.sin(2 * np.pi * f * times + p) for w, f, p in zip(weights, frequencies, phases))
+    omega = 2.0 * np.pi * frequencies
+    signal = sum(w * np.sin(o * times + p) for w, o, p in zip(weights, omega, phases))
+    rate = sum(w * o * np.cos(o * times + p) for w, o, p in zip(weights, omega, phases))
+    return peak_rate / max(np.abs(rate).max(), 0.5 * np.sum(weights * omega)) * signal
 
 
 def _oscillation_in(rng, times, frequency_range) -> np.ndarray:
