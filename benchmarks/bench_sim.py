@@ -1,7 +1,9 @@
 """Benchmark of the LiDAR simulator: sweeps simulated per second per world and sensor.
 
-Prints one JSON object: the machine (CPU count, open3d version), and per world the build
-time of the world and of its ray-casting scene, and per sensor the sweeps per second, rays
+Prints one JSON object: the machine (CPU count, open3d version), and per world (400 m of
+path) the build time of the world and of its ray-casting scene, its triangle count, the
+platform driven through it (dbicp_ros.sim.platforms.PLATFORM_FOR_WORLD; the car at 5-15
+m/s), and per sensor the sweeps per second, rays
 cast per second and mean returns per sweep, with motion distortion on (each column cast
 from its own pose) as `dbicp sim` runs by default.
 
@@ -28,17 +30,25 @@ import time
 import numpy as np
 
 from dbicp_ros.sim import SENSORS, WORLD_KINDS, make_trajectory, make_world, simulate_sweep
+from dbicp_ros.sim.platforms import PLATFORM_FOR_WORLD
 
 
-def bench_world(kind: str, sensors: list[str], scans: int, seed: int) -> dict:
+def bench_world(kind: str, sensors: list[str], scans: int, seed: int, moving_objects: int = 0,
+                vegetation: int = 0) -> dict:
+    from dbicp_ros.sim.worlds import MOVING_OBJECT_WORLDS, VEGETATION_WORLDS
+
+    options = {"moving_objects": moving_objects if kind in MOVING_OBJECT_WORLDS else 0,
+               "vegetation": vegetation if kind in VEGETATION_WORLDS else 0}
     start = time.perf_counter()
-    world = make_world(kind, seed, length=400.0)
+    world = make_world(kind, seed, length=400.0, **options)
     built = time.perf_counter()
     world.scene()
     scene_built = time.perf_counter()
-    trajectory = make_trajectory(world, scans + 1, np.random.default_rng(seed), speed_range=(5.0, 15.0))
+    carrier = PLATFORM_FOR_WORLD[kind]
+    trajectory = make_trajectory(world, scans + 1, np.random.default_rng(seed), platform=carrier,
+                                 speed_range=(5.0, 15.0) if carrier == "car" else None)
     result = {"build_world_s": built - start, "build_scene_s": scene_built - built,
-              "triangles": world.num_triangles, "sensors": {}}
+              "triangles": world.num_triangles, "platform": carrier, **options, "sensors": {}}
     for name in sensors:
         sensor = SENSORS[name]
         rng = np.random.default_rng(seed)
@@ -93,6 +103,10 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3], help="--icp-errors: seeds")
     parser.add_argument("--guesses", type=int, default=4, help="--icp-errors: initial guesses per pair")
     parser.add_argument("--no-motion-distortion", action="store_true")
+    parser.add_argument("--moving-objects", type=int, default=0,
+                        help="moving cars and pedestrians in the worlds that take them (street, campus)")
+    parser.add_argument("--vegetation", type=int, default=0,
+                        help="vegetation clumps per 100 m^2 in the worlds that take them (forest, campus, plain)")
     args = parser.parse_args()
     if args.icp_errors:
         report = {"benchmark": "sim-icp-errors", "protocol": "paper initial guesses, ICPConfig defaults",
@@ -106,7 +120,8 @@ def main() -> None:
 
     report = {"benchmark": "sim", "cpu_count": os.cpu_count(), "machine": platform.machine(),
               "open3d": open3d.__version__, "scans_timed": args.scans, "motion_distortion": True,
-              "worlds": {kind: bench_world(kind, args.sensors, args.scans, args.seed) for kind in args.worlds}}
+              "worlds": {kind: bench_world(kind, args.sensors, args.scans, args.seed, args.moving_objects,
+                                           args.vegetation) for kind in args.worlds}}
     print(json.dumps(report, indent=2))
 
 

@@ -13,14 +13,12 @@ from scipy.spatial.transform import Rotation
 from dbicp_ros import se3
 from dbicp_ros.errors import ConfigError
 from dbicp_ros.sim import SENSORS, WORLD_KINDS, make_trajectory, make_world
-from dbicp_ros.sim.platforms import PLATFORMS, get_platform
+from dbicp_ros.sim.platforms import PLATFORM_FOR_WORLD, PLATFORMS, get_platform
 from dbicp_ros.sim.sequence import SimulatedSequence, make_simulated_sequence
 
 NEW_WORLDS = ("indoor", "stairwell", "garage", "campus", "construction")
 # A platform that fits each world (the ICP and clearance tests use it).
-FITTING_PLATFORM = {"corridor": "car", "plain": "car", "street": "car", "forest": "legged",
-                    "indoor": "indoor", "stairwell": "handheld", "garage": "car",
-                    "campus": "handheld", "construction": "legged"}
+FITTING_PLATFORM = PLATFORM_FOR_WORLD
 
 # Recorded before platforms, new worlds, moving objects and vegetation existed (commit
 # 872e9bf): make_world(kind, 11, 150) meshes, make_trajectory(world, 5, default_rng(4)) last
@@ -311,3 +309,72 @@ def test_icp_converges_close_to_the_truth(kind):
     else:
         rotation_tolerance = 1.0 if kind == "stairwell" else 0.3
         assert np.linalg.norm(xi[:3]) < 0.08 and np.degrees(np.linalg.norm(xi[3:])) < rotation_tolerance
+
+
+# --- the command lines and the data set's simulated sources ----------------------------------
+
+def test_dbicp_sim_platform_world_options(tmp_path, capsys):
+    from dbicp_ros.cli import main
+
+    out = tmp_path / "campus"
+    code = main(["sim", "--world", "campus", "--sim-platform", "handheld", "--sim-moving-objects", "4",
+                 "--sim-vegetation", "1", "--sensor", "vlp16", "--azimuth-steps", "180", "--scans", "2",
+                 "--seed", "1", "--out", str(out), "--format", "kitti"])
+    assert code == 0
+    metadata = json.loads((out / "sim.json").read_text())
+    assert metadata["platform"] == "handheld" and metadata["environment"] == "campus"
+    assert metadata["trajectory"]["speed_range_mps"] == [0.5, 1.8]
+    assert metadata["trajectory"]["mount_height_m"] == PLATFORMS["handheld"].mount_height
+    assert metadata["world"]["moving_objects"] == 4 and metadata["world"]["vegetation_per_100m2"] == 1
+    expected = make_simulated_sequence("campus", SENSORS["vlp16"].replace(azimuth_steps=180), 2, 1,
+                                       platform="handheld", moving_objects=4, vegetation=1,
+                                       world_length=metadata["world"]["length_m"])
+    written = np.fromfile(out / "kitti" / "velodyne" / "000001.bin", dtype="<f4").reshape(-1, 4)
+    np.testing.assert_allclose(written[:, :3], expected[1].points, atol=1e-5)
+    capsys.readouterr()
+    assert main(["sim", "--sim-platform", "handheld", "--max-speed", "3", "--scans", "2",
+                 "--out", str(tmp_path / "fast")]) == 2
+    assert "at most 1.8" in capsys.readouterr().err
+    assert main(["sim", "--world", "street", "--sim-vegetation", "2", "--scans", "2",
+                 "--out", str(tmp_path / "street")]) == 2
+    assert "vegetation is made for" in capsys.readouterr().err
+
+
+def test_dataset_sources_record_the_platform_and_options():
+    import argparse
+
+    from dbicp_ros.commands.dataset import add_parser, settings_from_args
+    from dbicp_ros.dataset.sources import SimulatedSource, source_from_dict
+
+    car = SimulatedSource(world="street", sensor="vlp16", num_scans=3, seed=2)
+    # A car source's description is the one data sets were built with before platforms existed.
+    assert car.to_dict() == {"kind": "sim", "world": "street", "sensor": "vlp16", "num_scans": 3, "seed": 2,
+                             "speed_range": [0.0, 15.0], "motion_distortion": True, "environment": "street",
+                             "censi_noise_std": SENSORS["vlp16"].range_noise_std}
+    walker = SimulatedSource(world="campus", sensor="vlp16", num_scans=3, seed=2, platform="handheld",
+                             moving_objects=3, vegetation=1)
+    spec = walker.to_dict()
+    assert (spec["platform"], spec["moving_objects"], spec["vegetation"], spec["speed_range"]) == (
+        "handheld", 3, 1, [0.5, 1.8])
+    assert source_from_dict(spec) == walker and walker.name == "sim-campus-vlp16-handheld-seed2"
+    sequence = walker.open()
+    assert len(sequence.world.movers) == 3 and "vegetation" in sequence.world.meshes
+    np.testing.assert_array_equal(sequence.gt_poses, make_simulated_sequence(
+        "campus", SENSORS["vlp16"], 3, 2, platform="handheld", moving_objects=3, vegetation=1).gt_poses)
+    with pytest.raises(ConfigError, match="at most 1.2"):
+        SimulatedSource(world="indoor", platform="indoor", speed_range=(0.0, 3.0))
+    with pytest.raises(ConfigError, match="moving_objects is made for"):
+        SimulatedSource(world="garage", moving_objects=2)
+
+    parser = argparse.ArgumentParser()
+    add_parser(parser.add_subparsers())
+    settings = settings_from_args(parser.parse_args([
+        "dataset", "--output", "unused", "--sim-world", "street", "garage", "--sim-platform", "car", "legged",
+        "--sim-moving-objects", "6", "--sim-sensor", "vlp16"]))
+    described = [(s.world, s.platform, s.moving_objects, s.speed_range) for s in settings.sources]
+    assert described == [("street", "car", 6, (0.0, 15.0)), ("street", "legged", 6, (0.3, 1.5)),
+                         ("garage", "car", 0, (0.0, 15.0)), ("garage", "legged", 0, (0.3, 1.5))]
+    settings = settings_from_args(parser.parse_args([
+        "dataset", "--output", "unused", "--sim-world", "campus", "--sim-platform", "handheld",
+        "--sim-max-speed", "1.2"]))
+    assert settings.sources[0].speed_range == (0.5, 1.2)

@@ -132,3 +132,8 @@ def get_platform(name: str | Platform) -> Platform:
         return PLATFORMS[name]
     except (KeyError, TypeError):
         raise ConfigError(f"unknown platform {name!r}; known: {', '.join(PLATFORMS)}") from None
+
+PLATFORM_FOR_WORLD: dict[str, str] = {
+    "corridor": "car", "plain": "car", "street": "car", "forest": "legged", "indoor": "indoor",
+    "stairwell": "handheld", "garage": "car", "campus": "handheld", "construction": "legged"}
+"""A platform each world kind suits (what the benchmarks and tests drive through it)."""
