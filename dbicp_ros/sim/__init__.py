@@ -3,9 +3,13 @@
     import numpy as np
     from dbicp_ros.sim import SENSORS, make_trajectory, make_world, simulate_scan
 
-    world = make_world("street", seed=3)              # corridor, plain, street, forest
+    world = make_world("street", seed=3)              # WORLD_KINDS: corridor, plain, street,
+                                                       # forest, indoor, stairwell, garage,
+                                                       # campus, construction
     sensor = SENSORS["hdl64"]                          # hdl64, hdl32, vlp16, os1_64
-    trajectory = make_trajectory(world, 50, np.random.default_rng(3))
+    trajectory = make_trajectory(world, 50, np.random.default_rng(3))   # platform="car"
+    # platforms: car, handheld, legged, indoor (dbicp_ros.sim.platforms); options of the
+    # worlds: make_world("street", 3, moving_objects=20), make_world("plain", 3, vegetation=2)
     rng = np.random.default_rng(0)
     points = simulate_scan(world, sensor, trajectory.poses[0], rng)          # static sweep
     points = simulate_scan(world, sensor, trajectory.poses[0], rng,          # motion-distorted

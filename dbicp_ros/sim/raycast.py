@@ -1,6 +1,7 @@
 """Simulate one LiDAR sweep by ray casting a `World` with open3d's RaycastingScene.
 
-A sweep fires `sensor.azimuth_steps` columns of `sensor.num_beams` rays. Without motion,
+A sweep fires `sensor.azimuth_steps` columns of `sensor.num_beams` rays (at the world's
+meshes and its moving objects at their poses at `stamp`: World.cast_rays). Without motion,
 every ray starts at the reference pose `T_world_sensor`. With `pose_at`, each column is
 cast from the sensor pose at its own firing time (`stamp + sensor.column_times()`), and,
 as in a real sensor without de-skewing, each return is reported in the sensor frame of

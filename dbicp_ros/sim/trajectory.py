@@ -1,9 +1,12 @@
-"""Vehicle trajectories through a world: continuous in time, sampled at the sensor rate.
+"""Platform trajectories through a world: continuous in time, sampled at the sensor rate.
 
-The vehicle follows the world's drivable path with a smooth sideways wander, a random
-speed profile (new target speeds every 2-6 s, acceleration limited, slowing for turns),
-sits on the terrain (pitch and roll from the ground slope) and sways a little (pitch from
-longitudinal and roll from lateral acceleration, plus small oscillations). The motion is
+`make_trajectory(..., platform=...)` moves a car (default, below), a person with a
+hand-held scanner, a legged robot or an indoor wheeled robot (dbicp_ros.sim.platforms for
+their numbers, dbicp_ros.sim.platform_motion for how the last three move). The car follows
+the world's drivable path with a smooth sideways wander, a random speed profile (new target
+speeds every 2-6 s, acceleration limited, slowing for turns), sits on the terrain (pitch and
+roll from the ground slope) and sways a little (pitch from longitudinal and roll from
+lateral acceleration, plus small oscillations). The motion is
 first computed on a 200 Hz grid and `pose_at` interpolates it (linear position, spherical
 linear rotation). That interpolant *is* the trajectory: the simulator casts each column
 from it and the ground-truth pose of a scan is `pose_at(stamp)`, exact by construction.

@@ -1,7 +1,7 @@
 """Procedural, seeded worlds of triangle meshes for the ray caster.
 
 World frame ("map"): metres, z up, the drivable centre line (`World.path`) starts at the
-origin heading +x. Four kinds:
+origin heading +x. Nine kinds (WORLD_KINDS):
 
 - "corridor": a straight tunnel or corridor along +x (rectangular or arched cross-section,
   4-8 m wide), perfectly smooth walls, floor and ceiling: no feature along the axis, so
@@ -14,6 +14,12 @@ origin heading +x. Four kinds:
   drives through the grid with 90-degree turns.
 - "forest": an off-road track through uneven ground (waves of 0.3-1.5 m over 50-150 m
   plus 0.05-0.2 m bumps) among conifer and broadleaf trees.
+- "indoor", "stairwell", "garage": inside buildings (dbicp_ros.sim.built_worlds);
+  "campus", "construction": outdoors for walking platforms (dbicp_ros.sim.outdoor_worlds).
+
+Options: moving cars and pedestrians (`moving_objects`, street and campus,
+dbicp_ros.sim.movers) and vegetation clutter (`vegetation`, forest, campus and plain,
+dbicp_ros.sim.vegetation), both off by default.
 
 Each world is generated from (kind, seed, length) alone and is large enough for the path
 of `length` metres plus the sensor's range on every side of it.
@@ -54,7 +60,8 @@ class World:
     Attributes:
         kind: one of WORLD_KINDS.
         seed: the generator seed.
-        path: (K, 2) drivable centre line in the world frame, points 0.5 m apart.
+        path: (K, 2) drivable centre line in the world frame, points 0.5 m apart (0.1 m in
+            the stairwell).
         terrain: ground height under the path (the vehicle drives on it).
         meshes: {material: (vertices (V,3), triangles (F,3))} in the world frame.
         lane_half_width: how far, metres, a trajectory may wander sideways off the path.
