@@ -124,7 +124,8 @@ def campus(rng: np.random.Generator, seed: int, length: float) -> World:
             _tree(rng, collector, x, y, float(terrain(x, y)))
             placer.take(x, y, 1.5)
     return World("campus", seed, path, terrain, collector.merged(), lane_half_width=min(0.5, walk_half - 0.7),
-                 max_curvature=1.0 / 15.0, mover_routes={"person": routes})
+                 max_curvature=1.0 / 15.0, mover_routes={"person": routes},
+                 clutter_free_half_width=walk_half + 0.3)
 
 
 def _walk_loop(path, terrain, walk_half) -> tuple[np.ndarray, np.ndarray]:

@@ -4,8 +4,9 @@ Real low vegetation returns a scatter of points from many small, randomly orient
 surfaces, not a closed surface: each tuft is 6-14 thin blades (one triangle each, 0.15-0.5 m
 tall, leaning up to 35 deg), each bush 25-50 leaves (triangles of 5-15 cm) scattered in an
 ellipsoid of 0.2-0.6 m radii. Clumps are 60 % tufts, 40 % bushes, set on the terrain,
-uniformly over the ground within 40 m of the path and farther than the lane half width
-plus 0.5 m from it. Material "vegetation"; metres, world frame.
+uniformly over the ground within 40 m of the path and outside the band along it that the
+world keeps clear (World.clutter_free_half_width: the lane half width plus 0.5 m unless
+the world says otherwise, as the campus does for its walkway). Material "vegetation"; metres, world frame.
 """
 from __future__ import annotations
 
@@ -24,7 +25,9 @@ def add_vegetation(world, rng: np.random.Generator, density: int) -> None:
     count = rng.poisson(density * np.prod(hi - lo) / 100.0)
     xy = rng.uniform(lo, hi, size=(count, 2))
     distance, _ = cKDTree(world.path).query(xy)
-    xy = xy[(distance < _REACH) & (distance > world.lane_half_width + 0.5)]
+    clear = (world.lane_half_width + 0.5 if world.clutter_free_half_width is None
+             else world.clutter_free_half_width)
+    xy = xy[(distance < _REACH) & (distance > clear)]
     ground = world.terrain.height(xy[:, 0], xy[:, 1])
     tuft = rng.random(len(xy)) < 0.6
     parts = [_tufts(rng, xy[tuft], ground[tuft]), _bushes(rng, xy[~tuft], ground[~tuft])]

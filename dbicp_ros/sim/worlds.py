@@ -71,6 +71,9 @@ class World:
         movers: the moving objects (dbicp_ros.sim.movers.Mover), cast at each sweep's stamp.
         mover_routes: {material: [(route (P, 2), ground heights (P,))]} the movers of each
             material may take (roads' lanes, sidewalks, walkways), metres.
+        clutter_free_half_width: half width, metres, of the band along the path that
+            vegetation clutter keeps clear of (the campus's walkway); None: the lane half
+            width plus 0.5 m.
     """
 
     kind: str
@@ -83,6 +86,7 @@ class World:
     path_height: np.ndarray | None = None
     movers: tuple = ()
     mover_routes: dict = field(default_factory=dict, repr=False, compare=False)
+    clutter_free_half_width: float | None = None
     _scene: object = field(default=None, repr=False, compare=False)
     _materials: tuple = field(default=(), repr=False, compare=False)
 
