@@ -39,12 +39,13 @@ def grid_walk(rng: np.random.Generator, pitch: np.ndarray, length: float, max_ru
     heading = np.array([1, 0])
     corners, visited, travelled = [position.copy()], {(0, 0)}, 0.0
     while travelled < length:
-        for _ in range(8):
+        for attempt in range(8):
             run = int(rng.integers(1, max_run + 1))
+            if attempt % 2:  # the other turn (never back along the last run)
+                heading = -heading
             cells = [tuple(position + heading * k) for k in range(1, run + 1)]
             if not visited.intersection(cells):
                 break
-            heading = np.array([-heading[1], heading[0]]) * (1 if rng.random() < 0.5 else -1)
         visited.update(cells)
         position = position + heading * run
         corners.append(position.copy())
