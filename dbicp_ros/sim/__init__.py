@@ -19,12 +19,13 @@
 `dbicp_ros.readers.scan.ScanSequence`; `dbicp_ros.sim.writers` writes KITTI folders and
 rosbag2; `dbicp sim` is the command line.
 """
+from dbicp_ros.sim.platforms import PLATFORMS, Platform, get_platform
 from dbicp_ros.sim.raycast import Scan, simulate_scan, simulate_sweep
 from dbicp_ros.sim.sensors import SENSORS, LidarSensor, get_sensor
 from dbicp_ros.sim.trajectory import Trajectory, make_trajectory
 from dbicp_ros.sim.worlds import WORLD_KINDS, World, make_world
 
 __all__ = [
-    "SENSORS", "WORLD_KINDS", "LidarSensor", "Scan", "Trajectory", "World", "get_sensor",
-    "make_trajectory", "make_world", "simulate_scan", "simulate_sweep",
+    "PLATFORMS", "SENSORS", "WORLD_KINDS", "LidarSensor", "Platform", "Scan", "Trajectory", "World",
+    "get_platform", "get_sensor", "make_trajectory", "make_world", "simulate_scan", "simulate_sweep",
 ]

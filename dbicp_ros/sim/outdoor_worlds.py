@@ -267,12 +267,10 @@ def _excavator(rng, collector, centre, yaw, z) -> None:
     forward, left = np.array([cs, ss]), np.array([-ss, cs])
     collector.add("machine", meshes.box((*centre, z + 1.5), (3.2, 2.6, 1.2), swing))
     collector.add("machine", meshes.box((*(centre + 0.6 * forward + 0.7 * left), z + 2.9), (1.0, 0.95, 1.6), swing))
-    for start, angle, segment in ((np.array([*(centre + 1.2 * forward), z + 2.0]), rng.uniform(0.4, 0.8), 5.5),
-                                  (None, -rng.uniform(0.6, 1.2), 3.0)):
-        if start is None:
-            start = end
+    joint = np.array([*(centre + 1.2 * forward), z + 2.0])
+    for angle, segment in ((rng.uniform(0.4, 0.8), 5.5), (-rng.uniform(0.6, 1.2), 3.0)):  # boom, arm
         direction = np.array([cs * np.cos(angle), ss * np.cos(angle), np.sin(angle)])
-        end = start + segment * direction
         axis_y = np.array([-ss, cs, 0.0])
         rotation = np.column_stack([direction, axis_y, np.cross(direction, axis_y)])
-        collector.add("machine", meshes.oriented_box((start + end) / 2, (segment, 0.5, 0.6), rotation))
+        collector.add("machine", meshes.oriented_box(joint + 0.5 * segment * direction, (segment, 0.5, 0.6), rotation))
+        joint = joint + segment * direction

@@ -26,6 +26,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from dbicp_ros.errors import ConfigError
 
 
@@ -90,9 +92,8 @@ class Platform:
         return max(moving, self.turn_rate_deg or 0.0) + 2.0
 
     def peak_tilt_rate_deg(self) -> float:
-        """Bound on |d pitch / dt| and |d roll / dt| on level ground, deg/s."""
-        import numpy as np
-
+        """Bound on |d pitch / dt| and |d roll / dt| on level ground, deg/s (the gait's
+        amplitude grows with the speed, hence the 10 % margin on its rate)."""
         gait = 2.0 * np.pi * self.gait_frequency_hz[1] * self.gait_tilt_deg[1]
         return float(self.look_tilt_rate_deg[1] + self.shake_rate_deg + 1.1 * gait
                      + 2.0 * np.pi * 2.0 * self.sway_deg)
