@@ -114,10 +114,10 @@ def platform_trajectory(world: World, num_scans: int, rng: np.random.Generator, 
         frequency = rng.uniform(*spec.gait_frequency_hz)
         phase = 2.0 * np.pi * frequency * times + rng.uniform(0.0, 2.0 * np.pi)
         effort = 0.3 + 0.7 * np.clip(speed / max(hi, 1e-9), 0.0, 1.0)
-        height += effort * rng.uniform(*spec.gait_height) * np.sin(2.0 * phase)
+        height += effort * rng.uniform(*spec.gait_height) * np.sin(2.0 * phase)  # once per step
         if spec.gait_tilt_deg[1] > 0:
             tilt = np.deg2rad(rng.uniform(*spec.gait_tilt_deg, size=2))
-            pitch += effort * tilt[0] * np.sin(phase + rng.uniform(0.0, 2.0 * np.pi))
+            pitch += effort * tilt[0] * np.sin(phase + rng.uniform(0.0, 2.0 * np.pi))  # once per stride
             roll += effort * tilt[1] * np.sin(phase + rng.uniform(0.0, 2.0 * np.pi))
 
     rotation = Rotation.from_euler("ZYX", np.column_stack([yaw, pitch, roll]))

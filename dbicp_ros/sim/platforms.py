@@ -14,7 +14,7 @@ and roll of T_world_sensor, REP 103 axes), lengths metres, frequencies Hz.
   (1-2.5 cm at 1.6-2.2 Hz) and hand shake (4-9 Hz, 1.5 mm); the hand does not tilt with the
   ground; sensor 1.35 m above the ground.
 - "legged": a quadruped walking or trotting at 0.3-1.5 m/s: body oscillation at its gait
-  frequency (1.5-2.5 Hz) in height (1-3 cm) and in pitch and roll (0.5-2 deg, at most
+  frequency (strides of 1.5-2.5 Hz; twice per stride) in height (1-3 cm) and in pitch and roll (0.5-2 deg, at most
   37 deg/s with the sway on level ground), tilting with the ground (and with the stairs),
   stopping every 10-30 s to turn on the spot (at most 60 deg/s); sensor 0.65 m above the
   ground.
@@ -53,7 +53,9 @@ class Platform:
             look-around oscillation, deg/s ((0, 0): none).
         shake_rate_deg: peak rate of the hand shake in each of yaw, pitch and roll, deg/s.
         shake_translation: amplitude of the hand shake along each axis, metres.
-        gait_frequency_hz: (min, max) of the per-sequence gait (step) frequency, Hz.
+        gait_frequency_hz: (min, max) of the per-sequence stride frequency (one cycle of the
+            gait, two steps), Hz: the height bobs once per step, pitch and roll rock once
+            per stride.
         gait_height: (min, max) amplitude of the height bob at full speed, metres.
         gait_tilt_deg: (min, max) amplitude of the pitch and roll oscillation at full speed,
             degrees.
@@ -106,7 +108,7 @@ PLATFORMS: dict[str, Platform] = {
         name="handheld", speed_range=(0.5, 1.8), max_speed=1.8, mount_height=1.35,
         max_acceleration=1.0, max_lateral_acceleration=1.0, sway_deg=0.0, path_yaw_rate_deg=30.0,
         look_yaw_rate_deg=50.0, look_tilt_rate_deg=(22.0, 52.0), shake_rate_deg=8.0,
-        shake_translation=0.0015, gait_frequency_hz=(1.6, 2.2), gait_height=(0.01, 0.025),
+        shake_translation=0.0015, gait_frequency_hz=(0.8, 1.1), gait_height=(0.01, 0.025),
         tilts_with_ground=False, pivot_below_sensor=0.0, wander_max=0.25),
     "legged": Platform(
         name="legged", speed_range=(0.3, 1.5), max_speed=1.5, mount_height=0.65,
