@@ -9,7 +9,8 @@ numbers):
 - the speed in turns is limited so that following the path turns the platform at most
   `path_yaw_rate_deg`; on slopes (the stairwell's flights) so that the speed along the
   slope stays within the speed range;
-- platforms with `turn_rate_deg` stop every `turn_interval_s` seconds and turn on the spot:
+- platforms with `turn_rate_deg` stop every `turn_interval_s` seconds (on level ground,
+  never on a flight of stairs) and turn on the spot:
   out by 60-180 deg and back (sin^2 profile), or a full turn (1 in 5), at a peak yaw rate
   of `turn_rate_deg`, then walk on;
 - oscillations, each a sum of sinusoids scaled to its peak rate over the sequence:
@@ -61,7 +62,8 @@ def platform_trajectory(world: World, num_scans: int, rng: np.random.Generator, 
     target_times = np.cumsum(rng.uniform(2.0, 6.0, size=int(duration / 2.0) + 2)) + t0
     targets = rng.uniform(lo, hi, size=len(target_times) + 1)
     turns = _draw_turns(rng, spec, duration)
-    speed, s, turn_windows = _speed_profile(times, targets, target_times, turns, path_s, v_allowed,
+    level = np.abs(climb) < 0.05  # where a turn on the spot may start (not on the stairs)
+    speed, s, turn_windows = _speed_profile(times, targets, target_times, turns, path_s, v_allowed, level,
                                             lo, hi, max_acceleration, rng)
     if s[-1] > path_s[-1] - 1.0:
         raise ConfigError(f"the trajectory needs {s[-1]:.0f} m but the {world.kind} world's path is "
@@ -162,10 +164,11 @@ def _draw_turns(rng, spec: Platform, duration: float) -> list[tuple[float, float
     return turns
 
 
-def _speed_profile(times, targets, target_times, turns, path_s, v_allowed, lo, hi, acceleration, rng):
+def _speed_profile(times, targets, target_times, turns, path_s, v_allowed, level, lo, hi, acceleration, rng):
     """Speed (M,), arc length (M,) and the turn windows [(start s, duration s, angle rad,
     full turn?)] of the platform: it walks towards the target speeds within the path's speed
-    limit, and before each turn on the spot brakes at `acceleration` to a stand."""
+    limit, and before each turn on the spot brakes at `acceleration` to a stand; a turn
+    falling due where the path is not `level` (K,) waits for level ground."""
     dt = times[1] - times[0]
     speed = np.empty(len(times))
     s = np.empty(len(times))
@@ -180,7 +183,7 @@ def _speed_profile(times, targets, target_times, turns, path_s, v_allowed, lo, h
         if state == "turn" and t >= turn_end:
             state = "walk"
             next_turn = t + turns[turn_index][0] if turn_index < len(turns) else np.inf
-        if state == "walk" and t >= next_turn:
+        if state == "walk" and t >= next_turn and level[min(np.searchsorted(path_s, s[k - 1]), len(level) - 1)]:
             state = "stop"
         limit = np.interp(s[k - 1], path_s, v_allowed)
         if state == "walk":
