@@ -297,7 +297,7 @@ def test_manifest_describes_the_build(built):
     assert manifest["settings"]["sources"] == [{
         "kind": "sim", "world": "street", "sensor": "vlp16", "num_scans": 5, "seed": 3,
         "speed_range": [0.0, 15.0], "motion_distortion": True, "environment": "street",
-        "censi_noise_std": 0.03, "rate_hz": 10.0, "randomise_noise": False}]
+        "censi_noise_std": 0.03}]
     assert manifest["plan"]["num_shards"] == 2 and manifest["plan"]["num_registrations"] == 4 * K
     for entry in manifest["shards"]:
         assert entry["sha256"] == file_sha256(folder / entry["file"])

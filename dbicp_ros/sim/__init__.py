@@ -3,9 +3,14 @@
     import numpy as np
     from dbicp_ros.sim import SENSORS, make_trajectory, make_world, simulate_scan
 
-    world = make_world("street", seed=3)              # corridor, plain, street, forest
-    sensor = SENSORS["hdl64"]                          # hdl64, hdl32, vlp16, vlp32c, os0_32 .. os2_128, hesai_xt32, hesai_p64
-    trajectory = make_trajectory(world, 50, np.random.default_rng(3))
+    world = make_world("street", seed=3)              # WORLD_KINDS: corridor, plain, street,
+                                                       # forest, indoor, stairwell, garage,
+                                                       # campus, construction
+    sensor = SENSORS["hdl64"]                          # hdl64, hdl32, vlp16, vlp32c, os0_32 ..
+                                                       # os2_128, hesai_xt32, hesai_p64, os1_64
+    trajectory = make_trajectory(world, 50, np.random.default_rng(3))   # platform="car"
+    # platforms: car, handheld, legged, indoor (dbicp_ros.sim.platforms); options of the
+    # worlds: make_world("street", 3, moving_objects=20), make_world("plain", 3, vegetation=2)
     rng = np.random.default_rng(0)
     points = simulate_scan(world, sensor, trajectory.poses[0], rng)          # static sweep
     points = simulate_scan(world, sensor, trajectory.poses[0], rng,          # motion-distorted
@@ -15,12 +20,13 @@
 `dbicp_ros.readers.scan.ScanSequence`; `dbicp_ros.sim.writers` writes KITTI folders and
 rosbag2; `dbicp sim` is the command line.
 """
+from dbicp_ros.sim.platforms import PLATFORMS, Platform, get_platform
 from dbicp_ros.sim.raycast import Scan, simulate_scan, simulate_sweep
 from dbicp_ros.sim.sensors import SENSORS, LidarSensor, get_sensor
 from dbicp_ros.sim.trajectory import Trajectory, make_trajectory
 from dbicp_ros.sim.worlds import WORLD_KINDS, World, make_world
 
 __all__ = [
-    "SENSORS", "WORLD_KINDS", "LidarSensor", "Scan", "Trajectory", "World", "get_sensor",
-    "make_trajectory", "make_world", "simulate_scan", "simulate_sweep",
+    "PLATFORMS", "SENSORS", "WORLD_KINDS", "LidarSensor", "Platform", "Scan", "Trajectory", "World",
+    "get_platform", "get_sensor", "make_trajectory", "make_world", "simulate_scan", "simulate_sweep",
 ]

@@ -1,6 +1,7 @@
 """Simulate one LiDAR sweep by ray casting a `World` with open3d's RaycastingScene.
 
-A sweep fires `sensor.azimuth_steps` columns of `sensor.num_beams` rays. Without motion,
+A sweep fires `sensor.azimuth_steps` columns of `sensor.num_beams` rays (at the world's
+meshes and its moving objects at their poses at `stamp`: World.cast_rays). Without motion,
 every ray starts at the reference pose `T_world_sensor`. With `pose_at`, each column is
 cast from the sensor pose at its own firing time (`stamp + sensor.column_times()`), and,
 as in a real sensor without de-skewing, each return is reported in the sensor frame of
@@ -103,19 +104,17 @@ def simulate_sweep(world: World, sensor: LidarSensor, T_world_sensor: np.ndarray
     origins = np.broadcast_to(poses[:, None, :3, 3], (columns, beams, 3))
     rays = np.concatenate([origins, directions_world], axis=-1).reshape(-1, 6).astype(np.float32)
 
-    import open3d as o3d
-
-    hits = world.scene().cast_rays(o3d.core.Tensor(rays))
-    true_range = hits["t_hit"].numpy().reshape(columns, beams).astype(np.float64)
+    hits = world.cast_rays(rays, stamp)  # the static meshes and the movers at `stamp`
+    true_range = hits["t_hit"].reshape(columns, beams).astype(np.float64)
     hit = np.isfinite(true_range)
     mixed = hit & (mixed_draw < sensor.mixed_pixel_prob)
     returned_range = np.where(mixed, sensor.min_range + mixed_fraction * (true_range - sensor.min_range),
                               true_range)
     measured = returned_range + range_offset[None, :] + range_noise
 
-    normals = hits["primitive_normals"].numpy().reshape(columns, beams, 3)[hit].astype(np.float64)
+    normals = hits["primitive_normals"].reshape(columns, beams, 3)[hit].astype(np.float64)
     incidence = np.abs(np.einsum("ni,ni->n", normals, directions_world[hit]))
-    reflectivity = world.reflectivity(hits["geometry_ids"].numpy().reshape(columns, beams)[hit])
+    reflectivity = world.reflectivity(hits["geometry_ids"].reshape(columns, beams)[hit])
     intensity = np.zeros((columns, beams))
     intensity[hit] = np.clip(reflectivity * incidence, 0.0, 1.0)
 
