@@ -58,10 +58,14 @@ def simulate(folder: Path, seed: int, scans: int, min_speed: float, max_speed: f
     return out / "rosbag2"
 
 
-def replay_drift(bag: Path, overrides: dict, methods: tuple[str, ...], mc_samples: int) -> dict:
+def replay_drift(bag: Path, overrides: dict, methods: tuple[str, ...], mc_samples: int,
+                 model: Path | None = None) -> dict:
     from dbicp_ros.replay.run import ReplayOptions, prepare, run_replay, score
 
-    options = ReplayOptions(params_file=CONFIG, overrides={**overrides, "mc_samples": mc_samples},
+    overrides = {**overrides, "mc_samples": mc_samples}
+    if model is not None and overrides.get("covariance_source") == "model":
+        overrides["model_path"] = str(model)
+    options = ReplayOptions(params_file=CONFIG, overrides=overrides,
                             methods=methods, progress=False, plots=False)
     start = time.perf_counter()
     run = run_replay(bag, options, prepare(options))
@@ -87,6 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-motion-distortion", action="store_true",
                         help="simulate the --simulate drives without motion distortion (the reference)")
     parser.add_argument("--mc-samples", type=int, default=20)
+    parser.add_argument("--model", type=Path, default=None,
+                        help="model file of the model configurations (default: the node's model_path)")
     parser.add_argument("--configurations", default=",".join(CONFIGURATIONS),
                         help="comma-separated subset of " + ", ".join(CONFIGURATIONS))
     args = parser.parse_args(argv)
@@ -101,10 +107,11 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         parser.error(f"unknown configuration(s) {unknown}")
     results: dict = {"bags": [str(b) for b in bags], "mc_samples": args.mc_samples,
+                     "model": str(args.model) if args.model else "the node's model_path",
                      "load_average": os.getloadavg(), "configurations": {}}
     for name in names:
         overrides, methods = CONFIGURATIONS[name]
-        rows = [replay_drift(bag, overrides, methods, args.mc_samples) for bag in bags]
+        rows = [replay_drift(bag, overrides, methods, args.mc_samples, args.model) for bag in bags]
         drifts = [row["drift_pct"] for row in rows]
         results["configurations"][name] = {"overrides": overrides, "per_bag": rows,
                                            "mean_drift_pct": sum(drifts) / len(drifts),

@@ -57,6 +57,7 @@ status=0
   --epochs 8 --batch-size 8 --lr 2e-4 --val-mc-samples 8 --threads 1 --no-progress > "$WORK/train.json" || status=$?
 if [ "$status" -ne 0 ]; then echo "fine-tuning failed ($status)" >&2; exit "$status"; fi
 mkdir -p "$WORK/model"
-.venv/bin/dbicp export --checkpoint "$WORK/run/best.pt" --out "$WORK/model/realtime_nuscenes.pt" \
+name="$(basename "$MODEL" .pt)"
+.venv/bin/dbicp export --checkpoint "$WORK/run/best.pt" --out "$WORK/model/${name}_nuscenes.pt" \
   --calibrate-on "$WORK/ftval" --threads 1 > "$WORK/export.json"
-evaluate "$WORK/model/realtime_nuscenes.pt" finetuned
+evaluate "$WORK/model/${name}_nuscenes.pt" finetuned
