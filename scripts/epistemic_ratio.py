@@ -29,7 +29,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     parts = {name: model["covariance_parts"]["all"] for name, model in models.items()}
     ratio = epistemic_ratio(parts, "ood")
-    print(json.dumps({"model": models["ood"].get("name"), "sha256": models["ood"].get("sha256"),
+    print(json.dumps({"model": models["ood"].get("path"), "sha256": models["ood"].get("sha256"),
                       "ood": args.ood, "reference": args.reference,
                       "translation": ratio["translation"], "rotation": ratio["rotation"],
                       "ood_traces": parts["ood"], "reference_traces": parts["reference"]}, indent=2))

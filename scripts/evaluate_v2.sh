@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# Every table of model v2's card (models/README.md, "Model v2"), for one model file, on the
+# data sets of scripts/build_training_data_v2.sh and the shared real sets. Usage:
+#   bash scripts/evaluate_v2.sh MODEL [DATA_DIR] [OUT_DIR]
+# Writes OUT_DIR/{test,heldout}_NAME.{txt,json} (in distribution; sensors never trained on),
+# OUT_DIR/epistemic_ratio_NAME.json (heldout over test), and through
+# scripts/evaluate_real_v2.sh the nuScenes and Livox results (direct, every registration and
+# the converged ones) into DATA_DIR/real/, copied to OUT_DIR.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+MODEL="$1"
+DATA="${2:-data_v2}"
+OUT="${3:-docs/results/v2}"
+name="$(basename "$MODEL" .pt)"
+mkdir -p "$OUT"
+EVAL=(--model "$MODEL" --mc-samples 20 --mean-corrected --threads 1 --no-progress)
+for set in test heldout; do
+  .venv/bin/dbicp evaluate --data "$DATA/$set" "${EVAL[@]}" --trajectories \
+    --json "$OUT/${set}_$name.json" > "$OUT/${set}_$name.txt"
+done
+.venv/bin/python scripts/epistemic_ratio.py "$OUT/heldout_$name.json" "$OUT/test_$name.json" \
+  > "$OUT/epistemic_ratio_$name.json"
+if [ -d ../shared/data/nuscenes_lidartop_39 ] && [ -d ../shared/data/livox_avia_hku_mb_457 ]; then
+  bash scripts/evaluate_real_v2.sh "$MODEL" "$DATA/real"
+  cp "$DATA"/real/eval_*_"$name"*.{txt,json} "$OUT/"
+fi
