@@ -53,6 +53,10 @@ covariance_node:
     # What the node reports: the INFO status line [s] and the input window of /diagnostics [s].
     status_period_s: 10.0
     input_window_s: 10.0
+    # Out-of-distribution alarm [fraction]: WARN on /diagnostics when the learned model's
+    # epistemic share of the covariance trace exceeds it (1 disables; the default is measured
+    # in docs/node.md, "Epistemic share").
+    epistemic_share_warn: 0.05
 
     # The ICP chain (dbicp_ros.registration.ICPConfig): range crop [m], random sampling,
     # normals from the nearest neighbours of the full cropped cloud, point-to-plane ICP.

@@ -14,7 +14,7 @@ Sections (`NodeSettings` fields) and their parameter names:
 - `odometry` (OdometrySettings): min_points, compounding_order.
 - `covariance` (CovarianceSettings): covariance_source, constant_covariance_std, model_path,
   mc_samples, model_threads, model_mean_correction.
-- `monitoring` (MonitoringSettings): status_period_s, input_window_s.
+- `monitoring` (MonitoringSettings): status_period_s, input_window_s, epistemic_share_warn.
 - `icp` (dbicp_ros.registration.ICPConfig): icp.<every ICPConfig field>.
 - `limits` (dbicp_ros.odometry.OdometryLimits): limits.<every field>: the recovery rules
   (time jumps, gaps, diverged registrations).
@@ -189,9 +189,20 @@ class MonitoringSettings:
         10.0, "s", "Sliding window of the input rate and of the scans missing upstream on "
         "/diagnostics; the status is WARN while scans went missing in it.",
         minimum=0.0, minimum_exclusive=True)
+    epistemic_share_warn: float = parameter(
+        0.05, "fraction", "Out-of-distribution alarm of the learned model: a scan whose epistemic "
+        "share (trace of the epistemic covariance over the trace of the total, after the "
+        "model's calibration, translation or rotation block) exceeds this is reported WARN "
+        "on /diagnostics and counted (epistemic_warnings): the MC-dropout passes disagree, "
+        "the scans are unlike what the model was trained on and its covariance is less "
+        "trustworthy. In (0, 1]; 1 disables the alarm (a share is always below 1). The "
+        "default comes from docs/node.md, \"Epistemic share\".", minimum=0.0, minimum_exclusive=True)
 
     def __post_init__(self) -> None:
         check_fields(self)
+        if self.epistemic_share_warn > 1.0:
+            raise ConfigError(f"parameter epistemic_share_warn must be <= 1 (a fraction), got "
+                              f"{self.epistemic_share_warn}")
 
 
 # (field of NodeSettings, section class), in the order of config/covariance_node.yaml.

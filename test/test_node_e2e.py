@@ -118,7 +118,9 @@ class Probe:
     def _on_diagnostics(self, msg) -> None:
         for status in msg.status:
             if status.name.startswith("covariance_node"):
-                self.diagnostics.append({kv.key: kv.value for kv in status.values})
+                values = {kv.key: kv.value for kv in status.values}
+                values["_level"], values["_message"] = int.from_bytes(status.level, "little"), status.message
+                self.diagnostics.append(values)
 
     def spin_until(self, predicate, timeout: float, process: subprocess.Popen, what: str) -> None:
         deadline = time.monotonic() + timeout
@@ -363,7 +365,8 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
     stamps, scans, _ = drive
     process = start_node(ros_env, tmp_path / "node.log", "points_qos.reliability:=reliable",
                          "points_qos.depth:=50", "covariance_source:=model", f"model_path:={tiny_model}",
-                         f"mc_samples:={MODEL_MC_SAMPLES}", "model_mean_correction:=true")
+                         f"mc_samples:={MODEL_MC_SAMPLES}", "model_mean_correction:=true",
+                         "epistemic_share_warn:=1.0")
     probe = Probe("model_probe")
     try:
         probe.spin_until(probe.discovered, DISCOVERY_TIMEOUT_S, process, "discovery")
@@ -397,8 +400,44 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
                                rtol=1e-4)
     assert len(last["model_mean_xi"].split()) == 6
     assert 0.0 < float(last["latency_ms.model_inference"]) <= float(last["latency_ms.covariance"])
+    # epistemic share = epistemic trace / total trace; 1.0 never warns: every scan OK
+    share = float(last["epistemic_share_translation"])
+    assert 0.0 < share < 1.0 and share == pytest.approx(epistemic[0] / (aleatoric[0] + epistemic[0]), rel=1e-3)
+    assert 0.0 < float(last["epistemic_share_rotation"]) < 1.0
+    assert all(d["_level"] == 0 and d["epistemic_warnings"] == "0" for d in probe.diagnostics)
     log = (tmp_path / "node.log").read_text()
     assert "Traceback" not in log and "verified against its manifest" in log
+    assert "(0 epistemic warnings)" in log  # the shutdown summary
+
+
+@pytest.mark.ros
+@pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
+def test_node_warns_when_the_epistemic_share_is_high(ros_env, tmp_path, drive, tiny_model):
+    """A threshold below the share of every scan (the tiny network's dropout always gives a
+    non-zero epistemic part): each published scan is WARN, out of distribution, counted."""
+    stamps, scans, _ = drive
+    process = start_node(ros_env, tmp_path / "node.log", "points_qos.reliability:=reliable",
+                         "points_qos.depth:=50", "covariance_source:=model", f"model_path:={tiny_model}",
+                         f"mc_samples:={MODEL_MC_SAMPLES}", "epistemic_share_warn:=1.0e-9")
+    probe = Probe("epistemic_probe")
+    try:
+        probe.spin_until(probe.discovered, DISCOVERY_TIMEOUT_S, process, "discovery")
+        for k in range(3):
+            probe.points.publish(cloud(scans[k], stamps[k]))
+            probe.spin_until(lambda: len(probe.diagnostics) > k, SCAN_TIMEOUT_S, process, f"diagnostics of scan {k}")
+        stop_cleanly(process)
+    finally:
+        stop(process)
+        probe.close()
+    first, *published = probe.diagnostics
+    assert first["_level"] == 0 and first["epistemic_warnings"] == "0"  # the reference: no covariance yet
+    assert [d["epistemic_warnings"] for d in published] == ["1", "2"]
+    for values in published:
+        assert values["_level"] == 1  # WARN
+        assert "outside what the covariance model was trained on" in values["_message"]
+        assert float(values["epistemic_share_translation"]) > 1e-9
+    log = clean_log(tmp_path / "node.log")
+    assert "outside what the covariance model was trained on" in log and "(2 epistemic warnings)" in log
 
 
 @pytest.mark.parametrize("override, message", [

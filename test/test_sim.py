@@ -85,7 +85,7 @@ def test_scan_size_and_ranges_are_plausible(street, street_trajectory, name, low
     assert ranges.min() >= sensor.min_range and ranges.max() <= sensor.max_range
 
 
-@pytest.mark.parametrize("name", sorted(SENSORS))
+@pytest.mark.parametrize("name", sorted(name for name, sensor in SENSORS.items() if sensor.spinning))
 def test_beam_elevations_match_the_model(street, street_trajectory, name):
     sensor = SENSORS[name].replace(beam_jitter_std_deg=0.0)
     scan = simulate_sweep(street, sensor, street_trajectory.poses[5], np.random.default_rng(0),

@@ -28,7 +28,7 @@ from dbicp_ros.sim.worlds import WORLD_KINDS
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "sim", help="simulate a LiDAR sequence (KITTI folder and/or rosbag2)",
-        description="Ray-cast a spinning LiDAR along a random vehicle trajectory through a "
+        description="Ray-cast a spinning or Livox-class LiDAR along a random vehicle trajectory through a "
                     "procedurally generated, seeded world, and write the sweeps with exact "
                     "ground-truth poses.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -39,7 +39,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--sensor", choices=sorted(SENSORS), default="hdl64",
                         help="sensor model: hdl64 (Velodyne HDL-64E, KITTI), hdl32 (HDL-32E, "
                              "nuScenes), vlp16 (VLP-16), vlp32c, os0/os1/os2_{32,64,128} (Ouster), "
-                             "hesai_xt32, hesai_p64, os1_64 (Ouster OS1-64)")
+                             "hesai_xt32, hesai_p64, os1_64 (Ouster OS1-64); livox_avia, livox_mid360: "
+                             "non-repetitive Livox-class patterns (not spinning: deskew them by the "
+                             "per-point time field, never by azimuth)")
     parser.add_argument("--scans", type=int, default=50, help="number of sweeps to simulate")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the world, the trajectory and every sensor effect")
@@ -82,7 +84,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         help="override the extra dropout probability at max range, 0-1 "
                              "(grows with (range / max range)^2)")
     parser.add_argument("--azimuth-steps", type=int, default=None, metavar="N",
-                        help="override the columns per revolution (horizontal resolution 360/N deg)")
+                        help="override the columns per revolution (horizontal resolution 360/N deg; "
+                             "for the Livox patterns: the firings per sweep)")
     parser.add_argument("--randomise-noise", action="store_true",
                         help="draw every measurement effect of the sensor for this sequence "
                              "(domain randomisation, dbicp_ros.sim.sensors.NoiseRanges) instead of "

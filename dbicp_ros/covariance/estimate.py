@@ -82,6 +82,36 @@ def ensure_psd(cov: np.ndarray, what: str = "covariance") -> np.ndarray:
     return cov
 
 
+def epistemic_shares(cov_aleatoric: np.ndarray, cov_epistemic: np.ndarray) -> np.ndarray:
+    """The epistemic share of the covariance of xi = [rho; phi], separately for translation
+    and rotation: `trace(epistemic block) / trace(aleatoric block + epistemic block)`, a
+    fraction in [0, 1) (the aleatoric part is positive definite). Near 0: the MC-dropout
+    passes agree, the model knows inputs like this one; towards 1: they disagree more than
+    the noise the model predicts, the input lies outside what it was trained on.
+
+    The parts as the source returns them (the learned model: after its calibration).
+    Shapes (..., 6, 6) each; returns (..., 2) [translation, rotation]."""
+    aleatoric = np.asarray(cov_aleatoric, dtype=float)
+    epistemic = np.asarray(cov_epistemic, dtype=float)
+    if aleatoric.shape[-2:] != (6, 6) or epistemic.shape != aleatoric.shape:
+        raise ValueError(f"epistemic_shares needs two (..., 6, 6) arrays of one shape, got "
+                         f"{aleatoric.shape} and {epistemic.shape}")
+    shares = []
+    for block in (slice(0, 3), slice(3, 6)):
+        epistemic_trace = np.trace(epistemic[..., block, block], axis1=-2, axis2=-1)
+        total_trace = np.trace(aleatoric[..., block, block], axis1=-2, axis2=-1) + epistemic_trace
+        shares.append(epistemic_trace / total_trace)
+    return np.stack(shares, axis=-1)
+
+
+def estimate_epistemic_shares(estimate: CovarianceEstimate) -> np.ndarray | None:
+    """`epistemic_shares` of an estimate whose source separates the parts (2,)
+    [translation, rotation]; None for a source that does not (the analytic ones)."""
+    if estimate.cov_aleatoric is None or estimate.cov_epistemic is None:
+        return None
+    return epistemic_shares(estimate.cov_aleatoric, estimate.cov_epistemic)
+
+
 def check_estimate(estimate: CovarianceEstimate, source: str) -> CovarianceEstimate:
     """`estimate` with every part checked (and symmetrised): cov and cov_aleatoric SPD,
     cov_epistemic PSD, mean 6 finite numbers; CovarianceInvalid naming `source` otherwise."""

@@ -32,7 +32,9 @@ sampling as the node deskews it (registration.deskew.deskewed_scan), under the t
 ground-truth motion between the two scans before it (the node's constant-velocity prior
 with a perfect previous registration; scans 0 and 1 under the motion between them, so that
 both scans of every pair are deskewed). A scan without the time field stops the build
-(InputError naming the fields there are).
+(InputError naming the fields there are). Mode azimuth is refused (ConfigError) for a
+source whose sensor is known not to spin (a simulated Livox-class sensor, or a recording
+whose sim.json says so): use mode field, the simulator writes the `time` field.
 
 Registrations that cannot be stored are skipped and listed in their shard's manifest entry
 with the reason (`skipped`): a scan with fewer than `num_samples` points after cropping
@@ -60,11 +62,11 @@ from dbicp_ros.dataset import manifest as manifest_io
 from dbicp_ros.dataset.initial_guess import PairMotion, strategy_from_dict
 from dbicp_ros.dataset.shards import SHARD_FIELDS, shard_file_name, write_shard
 from dbicp_ros.files import file_sha256, temporary_pattern
-from dbicp_ros.dataset.sources import source_from_dict
+from dbicp_ros.dataset.sources import source_from_dict, source_scan_pattern
 from dbicp_ros.errors import ConfigError, CovarianceInvalid, InputError, RegistrationFailed
 from dbicp_ros.readers import relative_motion
 from dbicp_ros.registration import ICPConfig, prepare_scan, register
-from dbicp_ros.registration.deskew import DeskewSettings, deskewed_scan
+from dbicp_ros.registration.deskew import DeskewSettings, check_azimuth_applies, deskewed_scan
 
 LOGGER = logging.getLogger(__name__)
 
@@ -109,6 +111,9 @@ class BuildSettings:
         object.__setattr__(self, "sources", tuple(self.sources))
         if self.deskew is not None and not self.deskew.enabled:
             object.__setattr__(self, "deskew", None)
+        if self.deskew is not None:
+            for source in self.sources:
+                check_azimuth_applies(self.deskew, source_scan_pattern(source), f"source {source.name}")
 
     def to_dict(self) -> dict:
         deskew = {} if self.deskew is None else {"deskew": dataclasses.asdict(self.deskew)}

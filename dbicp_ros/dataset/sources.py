@@ -32,7 +32,7 @@ from dbicp_ros.readers import ScanSequence, open_sequence
 from dbicp_ros.readers.factory import detect_layout
 from dbicp_ros.readers.rosbag import GROUND_TRUTH_TYPES, GT_TOPIC_AUTO
 from dbicp_ros.sim import WORLD_KINDS, LidarSensor, get_sensor
-from dbicp_ros.sim.recording import recorded_environment
+from dbicp_ros.sim.recording import recorded_environment, recorded_scan_pattern
 from dbicp_ros.sim.sequence import SimulatedSequence, make_simulated_sequence, sequence_sensor
 
 SIM_RATE_HZ = 10.0
@@ -155,12 +155,31 @@ class SimulatedSource:
     def open(self) -> SimulatedSequence:
         return open_simulated(self)
 
+    @property
+    def scan_pattern(self) -> str:
+        """The sensor's scan pattern (LidarSensor.scan_pattern: "spinning", "rosette", ...)."""
+        return get_sensor(self.sensor).scan_pattern
+
     def to_dict(self) -> dict:
-        return {"kind": self.kind, "world": self.world, "sensor": self.sensor,
+        """The JSON description (manifest); a non-spinning sensor's also records its
+        `scan_pattern` (informative: source_from_dict ignores it; spinning sources keep the
+        description they always had, so existing data sets resume)."""
+        spec = {"kind": self.kind, "world": self.world, "sensor": self.sensor,
                 "num_scans": self.num_scans, "seed": self.seed,
                 "speed_range": list(self.speed_range), "motion_distortion": self.motion_distortion,
                 "environment": self.environment, "censi_noise_std": self.censi_noise_std,
                 "rate_hz": self.rate_hz, "randomise_noise": self.randomise_noise}
+        if self.scan_pattern != "spinning":
+            spec["scan_pattern"] = self.scan_pattern
+        return spec
+
+
+def source_scan_pattern(source: "SequenceSource | SimulatedSource") -> str | None:
+    """The scan pattern of a source's sensor: a simulated source's, a recorded sequence's
+    from the sim.json `dbicp sim` wrote beside it; None when unknown (real recordings)."""
+    if isinstance(source, SimulatedSource):
+        return source.scan_pattern
+    return recorded_scan_pattern(source.path)
 
 
 def open_simulated(source: SimulatedSource) -> SimulatedSequence:
@@ -176,7 +195,7 @@ def source_from_dict(spec: dict) -> SequenceSource | SimulatedSource:
     """Inverse of `to_dict()` (as stored in a manifest)."""
     if not isinstance(spec, dict):
         raise InputError(f"a source description must be a dict, got {spec!r}")
-    fields = {key: value for key, value in spec.items() if key != "kind"}
+    fields = {key: value for key, value in spec.items() if key not in ("kind", "scan_pattern")}
     kind = spec.get("kind")
     try:
         if kind == "sequence":

@@ -81,6 +81,15 @@ def summary_text(document: Mapping) -> str:
     if trajectory:
         parts += ["", "Along the trajectory (4th-order compounding; NEES per dof over windows of 1, 10 and "
                       "50 scans, 1 = consistent):", "", trajectory]
+    share = meta.get("epistemic_share")
+    if share:
+        parts += ["", "Epistemic share of the model's covariance (trace epistemic / trace total; the node "
+                      "warns above epistemic_share_warn): translation median "
+                      f"{_number(share['translation']['median'])}, p95 {_number(share['translation']['p95'])}, "
+                      f"max {_number(share['translation']['max'])}; rotation median "
+                      f"{_number(share['rotation']['median'])}, p95 {_number(share['rotation']['p95'])}, "
+                      f"max {_number(share['rotation']['max'])}; {share['pairs_above_threshold']} of "
+                      f"{meta.get('pairs', '?')} pairs above {_number(share['threshold'])}."]
     return "\n".join(parts)
 
 

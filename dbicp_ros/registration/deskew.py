@@ -77,7 +77,8 @@ class DeskewSettings:
     mode: str = parameter(
         MODE_OFF, "", "Constant-velocity deskewing of each scan before sampling: none (off); field "
         "(per-point times from the PointCloud2 field deskew.time_field); azimuth (times from "
-        "each point's azimuth, spinning sensors without a time field). The shipped model was "
+        "each point's azimuth, spinning sensors without a time field; never for non-repetitive "
+        "Livox patterns, whose azimuths say nothing of the time). The shipped model was "
         "trained without deskewing.", choices=DESKEW_MODES)
     time_field: str = parameter(
         "time", "", "PointCloud2 field of the per-point times for mode field: t (Ouster, ns), "
@@ -109,6 +110,19 @@ class DeskewSettings:
     @property
     def enabled(self) -> bool:
         return self.mode != MODE_OFF
+
+
+def check_azimuth_applies(settings: DeskewSettings, scan_pattern: str | None, what: str) -> None:
+    """ConfigError when `settings` derive the point times from azimuths (mode azimuth) but
+    `what` (a source, a recording) comes from a sensor whose scan pattern (`scan_pattern`,
+    dbicp_ros.sim.LidarSensor.scan_pattern: "spinning", "rosette", ...; None: unknown, not
+    checked) is not a spinning head: there a point's azimuth does not give its time."""
+    if settings.mode != MODE_AZIMUTH or scan_pattern is None or scan_pattern == "spinning":
+        return
+    raise ConfigError(f"deskew mode azimuth derives each point's time from its azimuth, which only a "
+                      f"spinning head allows; {what} comes from a non-repetitive ({scan_pattern}) scan "
+                      "pattern: use deskew mode field with its per-point time field (the simulator's: "
+                      "time, s; Livox drivers: offset_time, ns)")
 
 
 def point_times_from_field(values: np.ndarray, stamp: float, unit: str, reference: str) -> np.ndarray:

@@ -5,7 +5,9 @@ then renamed), only under the output folder:
 - per_pair.csv: one line per registered pair: reading and reference index, stamp (s), guess,
   xi (m, rad; empty without ground truth), per method the 6 standard deviations of xi
   (m, m, m, rad, rad, rad) and D_M (full 6 dof), ICP diagnostics (fitness, inlier RMSE in m,
-  iterations, converged);
+  iterations, converged) and, with the learned model, its epistemic shares
+  (model_epistemic_share_t, _r: fractions of the covariance trace, covariance.estimate.
+  epistemic_shares; the node's out-of-distribution alarm on /diagnostics);
 - estimate.tum, ground_truth.tum: base_link trajectories from the first scan's pose (TUM:
   stamp tx ty tz qx qy qz qw), for `evo_ape tum ground_truth.tum estimate.tum`.
 """
@@ -18,6 +20,7 @@ from typing import Sequence
 
 import numpy as np
 
+from dbicp_ros.covariance.estimate import epistemic_shares
 from dbicp_ros.files import atomic_write, atomic_write_json, atomic_write_text
 from dbicp_ros.pipeline import PairRecord
 from dbicp_ros.readers.pose_files import write_tum_poses
@@ -35,10 +38,36 @@ def write_json(path: Path, document: dict) -> None:
     atomic_write_json(path, document)
 
 
+def record_epistemic_shares(records: Sequence[PairRecord]) -> np.ndarray | None:
+    """(N, 2) epistemic shares [translation, rotation] of the model's covariance of each
+    record (covariance.estimate.epistemic_shares), None when the records hold no model parts."""
+    if not records or any(r.cov_aleatoric is None or r.cov_epistemic is None for r in records):
+        return None
+    return epistemic_shares(np.stack([r.cov_aleatoric for r in records]),
+                            np.stack([r.cov_epistemic for r in records]))
+
+
+def epistemic_share_summary(records: Sequence[PairRecord], threshold: float) -> dict | None:
+    """Median, 95th percentile and maximum of the records' epistemic shares per block and
+    how many pairs exceed `threshold` (the node's epistemic_share_warn) in either; None
+    without model parts."""
+    shares = record_epistemic_shares(records)
+    if shares is None:
+        return None
+    summary: dict = {"threshold": float(threshold),
+                     "pairs_above_threshold": int(np.sum(np.any(shares > threshold, axis=1)))}
+    for column, block in enumerate(("translation", "rotation")):
+        values = shares[:, column]
+        summary[block] = {"median": float(np.median(values)), "p95": float(np.percentile(values, 95)),
+                          "max": float(values.max())}
+    return summary
+
+
 def per_pair_csv(records: Sequence[PairRecord], methods: Sequence[str]) -> str:
     """The text of per_pair.csv (see the module docstring)."""
     from dbicp_ros.evaluation.metrics import mahalanobis_squared
 
+    shares = record_epistemic_shares(records)
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
     header = ["index", "reference_index", "stamp_s", "guess"]
@@ -46,8 +75,10 @@ def per_pair_csv(records: Sequence[PairRecord], methods: Sequence[str]) -> str:
     for method in methods:
         header += [f"{method}_std_{c}" for c in COMPONENTS] + [f"{method}_dm"]
     header += ["icp_fitness", "icp_inlier_rmse_m", "icp_iterations", "icp_converged"]
+    if shares is not None:
+        header += ["model_epistemic_share_t", "model_epistemic_share_r"]
     writer.writerow(header)
-    for record in records:
+    for k, record in enumerate(records):
         row = [record.index, record.reference_index, f"{record.stamp:.9f}", record.guess]
         row += [""] * 6 if record.xi is None else [f"{v:.9g}" for v in record.xi]
         for method in methods:
@@ -58,6 +89,8 @@ def per_pair_csv(records: Sequence[PairRecord], methods: Sequence[str]) -> str:
             else:
                 row.append(f"{np.sqrt(mahalanobis_squared(record.xi[None], cov[None])[0] / 6.0):.6g}")
         row += [f"{record.fitness:.6f}", f"{record.inlier_rmse:.6g}", record.iterations, int(record.converged)]
+        if shares is not None:
+            row += [f"{v:.6g}" for v in shares[k]]
         writer.writerow(row)
     return buffer.getvalue()
 

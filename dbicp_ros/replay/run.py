@@ -180,8 +180,12 @@ def run_replay(path: Path, options: ReplayOptions, prepared: tuple[NodeSettings,
     """Replay one input (see the module docstring); KeyboardInterrupt ends it early with
     `interrupted` set."""
     started = time.perf_counter()
+    from dbicp_ros.registration.deskew import check_azimuth_applies
+    from dbicp_ros.sim.recording import recorded_scan_pattern
+
     settings, estimators = prepared or prepare(options)
     path = Path(path)
+    check_azimuth_applies(settings.deskew, recorded_scan_pattern(path), str(path))
     seq = open_input(path, options.source)
     try:
         indices = scan_indices(len(seq), options.start, options.end, options.stride)
@@ -278,6 +282,8 @@ def score(run: ReplayRun) -> tuple[dict, dict | None]:
 
 def meta(run: ReplayRun, fitted: np.ndarray | None) -> dict:
     """The meta object of metrics.json."""
+    from dbicp_ros.replay.outputs import epistemic_share_summary
+
     model = run.estimators.model_info
     return {
         "input": str(run.input),
@@ -297,6 +303,7 @@ def meta(run: ReplayRun, fitted: np.ndarray | None) -> dict:
         "dropped": run.drop_counts,
         "interrupted": run.interrupted,
         "constant_fit_std": None if fitted is None else np.sqrt(np.diag(fitted)).tolist(),
+        "epistemic_share": epistemic_share_summary(run.records, run.settings.monitoring.epistemic_share_warn),
         "parameters": run.settings.to_parameters(),
         "params_file": None if run.options.params_file is None else str(run.options.params_file),
         "package_version": PACKAGE_VERSION,

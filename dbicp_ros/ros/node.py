@@ -51,6 +51,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 
+from dbicp_ros.covariance.estimate import estimate_epistemic_shares
 from dbicp_ros.errors import ConfigError
 from dbicp_ros.latest_mailbox import LatestMailbox
 from dbicp_ros.odometry import DROP_MISSING_POINT_TIMES, DROP_REASONS, OdometryUpdate
@@ -93,6 +94,7 @@ class CovarianceNode(Node):
         self._last_drop_warning: dict[str, float] = {}
         self.scans_processed = 0
         self.updates_published = 0
+        self.epistemic_warnings = 0  # scans whose epistemic share exceeded epistemic_share_warn
         self._resets_seen = 0
         self._latencies_ms: deque[float] = deque(maxlen=LATENCY_HISTORY)
         self._status_since = (time.monotonic(), 0, 0)  # (time, scans received, published) at the last status line
@@ -175,7 +177,21 @@ class CovarianceNode(Node):
         latency_ms["total"] = 1e3 * (time.perf_counter() - start) + latency_ms["queue"]
         self._latencies_ms.append(latency_ms["total"])
         self._report_recovery()
-        self.diagnostics_publisher.publish(self._diagnostics(msg, update, drop_reason, latency_ms))
+        shares = None if update is None else estimate_epistemic_shares(update.covariance)
+        out_of_distribution = self._check_epistemic_share(shares)
+        self.diagnostics_publisher.publish(self._diagnostics(msg, update, drop_reason, latency_ms,
+                                                             shares, out_of_distribution))
+
+    def _check_epistemic_share(self, shares: np.ndarray | None) -> bool:
+        """Whether a scan's epistemic shares [translation, rotation] (None: the covariance
+        source does not separate them) exceed monitoring's epistemic_share_warn; such a scan
+        is counted and warned about (at most once a second)."""
+        threshold = self.settings.monitoring.epistemic_share_warn
+        if shares is None or not np.any(shares > threshold):
+            return False
+        self.epistemic_warnings += 1
+        self._warn_throttled("epistemic_share", _epistemic_share_text(shares, threshold))
+        return True
 
     def _report_recovery(self) -> None:
         """Warn once for each reset of the odometry (a jump back in the stamps)."""
@@ -234,10 +250,14 @@ class CovarianceNode(Node):
 
     def _warn_drop(self, reason: str, detail: str | None) -> None:
         """Warn about a drop, at most once a second for each reason."""
+        self._warn_throttled(reason, f"scan dropped ({reason}): {detail}")
+
+    def _warn_throttled(self, key: str, text: str) -> None:
+        """Log `text` as a warning, at most once every DROP_WARNING_PERIOD_S for each key."""
         now = time.monotonic()
-        if now - self._last_drop_warning.get(reason, -np.inf) >= DROP_WARNING_PERIOD_S:
-            self._last_drop_warning[reason] = now
-            self.get_logger().warning(f"scan dropped ({reason}): {detail}")
+        if now - self._last_drop_warning.get(key, -np.inf) >= DROP_WARNING_PERIOD_S:
+            self._last_drop_warning[key] = now
+            self.get_logger().warning(text)
 
     def drop_counts(self) -> dict[str, int]:
         """Dropped scans by reason since start (every reason listed, zeros included)."""
@@ -271,11 +291,13 @@ class CovarianceNode(Node):
         latency median and max over the last LATENCY_HISTORY scans, covariance source."""
         latencies = np.array(self._latencies_ms) if self._latencies_ms else np.zeros(1)
         drops = {reason: count for reason, count in self.drop_counts().items() if count}
+        epistemic = (f" ({self.epistemic_warnings} epistemic warnings)"
+                     if self.covariance.source == "model" else "")
         return (f"{self.updates_published} odometry published, {_dropped_text(drops)}, "
                 f"{self.input_monitor.missing_total} missing upstream, {self.odometry.resets} resets, "
                 f"{self.odometry.reanchors} re-anchors, latency median {np.median(latencies):.1f} ms, "
                 f"max {latencies.max():.1f} ms (last {len(self._latencies_ms)} scans), covariance "
-                f"{self.covariance.source}")
+                f"{self.covariance.source}{epistemic}")
 
     def _covariance_diagnostics(self) -> dict[str, Any]:
         """The diagnostics values of the covariance source that do not change per scan."""
@@ -294,7 +316,8 @@ class CovarianceNode(Node):
         return values
 
     def _diagnostics(self, msg: PointCloud2, update: OdometryUpdate | None, drop_reason: str | None,
-                     latency_ms: dict[str, float]) -> DiagnosticArray:
+                     latency_ms: dict[str, float], shares: np.ndarray | None = None,
+                     out_of_distribution: bool = False) -> DiagnosticArray:
         drops = self.drop_counts()
         now = time.monotonic()
         period = self.input_monitor.period_s
@@ -313,6 +336,7 @@ class CovarianceNode(Node):
             "sensor_period_s": f"{period:.6f}" if period is not None else "",
             "scans_missing_upstream_total": self.input_monitor.missing_total,
             "scans_missing_upstream_recent": missing_recent,
+            "epistemic_warnings": self.epistemic_warnings,
             **{f"latency_ms.{stage}": f"{ms:.3f}" for stage, ms in latency_ms.items()},
         }
         if update is not None:
@@ -327,17 +351,22 @@ class CovarianceNode(Node):
                 "pose_cov_trace_translation_m2": f"{np.trace(cov_pose[:3, :3]):.6g}",
                 "pose_cov_trace_rotation_rad2": f"{np.trace(cov_pose[3:, 3:]):.6g}",
             })
-            values.update(_learned_diagnostics(update))
+            values.update(_learned_diagnostics(update, shares))
         status = DiagnosticStatus()
         status.name = f"{self.get_name()}: lidar odometry"
         status.hardware_id = self.settings.frames.base_frame
+        warnings = []
+        if out_of_distribution:
+            warnings.append(_epistemic_share_text(shares, self.settings.monitoring.epistemic_share_warn))
+        if missing_recent:
+            warnings.append(f"{missing_recent} scans missing upstream in the last "
+                            f"{self.input_monitor.rate_window_s:g} s (see docs/troubleshooting.md)")
         if drop_reason is not None:
             status.level = DiagnosticStatus.WARN
             status.message = f"scan dropped: {drop_reason}"
-        elif missing_recent:
+        elif warnings:
             status.level = DiagnosticStatus.WARN
-            status.message = (f"{missing_recent} scans missing upstream in the last "
-                              f"{self.input_monitor.rate_window_s:g} s (see docs/troubleshooting.md)")
+            status.message = "; ".join(warnings)
         else:
             status.level = DiagnosticStatus.OK
             status.message = "odometry published" if update is not None else "first scan stored as reference"
@@ -364,15 +393,27 @@ def _dropped_text(drops: dict[str, int]) -> str:
     return f"{sum(drops.values())} dropped" + (f" ({detail})" if detail else "")
 
 
-def _learned_diagnostics(update: OdometryUpdate) -> dict[str, str]:
-    """Traces of the aleatoric and epistemic parts (m^2, rad^2) and the predicted mean of xi
-    of an estimate that separates them (the learned model); empty otherwise."""
+def _epistemic_share_text(shares: np.ndarray, threshold: float) -> str:
+    """The WARN message of a scan whose epistemic share exceeds `threshold`."""
+    return (f"epistemic share {shares[0]:.2f} (translation), {shares[1]:.2f} (rotation) above "
+            f"{threshold:g}: the scans are outside what the covariance model was trained on, its "
+            "covariance is less trustworthy (docs/node.md, \"Epistemic share\")")
+
+
+def _learned_diagnostics(update: OdometryUpdate, shares: np.ndarray | None = None) -> dict[str, str]:
+    """Traces of the aleatoric and epistemic parts (m^2, rad^2), the epistemic shares
+    (`shares`, covariance.estimate.epistemic_shares: fractions of the total trace) and the
+    predicted mean of xi of an estimate that separates them (the learned model); empty
+    otherwise."""
     estimate = update.covariance
     values = {}
     for part, cov in (("aleatoric", estimate.cov_aleatoric), ("epistemic", estimate.cov_epistemic)):
         if cov is not None:
             values[f"{part}_cov_trace_translation_m2"] = f"{np.trace(cov[:3, :3]):.6g}"
             values[f"{part}_cov_trace_rotation_rad2"] = f"{np.trace(cov[3:, 3:]):.6g}"
+    if shares is not None:
+        values["epistemic_share_translation"] = f"{shares[0]:.4f}"
+        values["epistemic_share_rotation"] = f"{shares[1]:.4f}"
     if estimate.mean is not None:
         values["model_mean_xi"] = " ".join(f"{v:.6g}" for v in estimate.mean)
     return values

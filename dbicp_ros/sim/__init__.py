@@ -4,7 +4,8 @@
     from dbicp_ros.sim import SENSORS, make_trajectory, make_world, simulate_scan
 
     world = make_world("street", seed=3)              # corridor, plain, street, forest
-    sensor = SENSORS["hdl64"]                          # hdl64, hdl32, vlp16, vlp32c, os0_32 .. os2_128, hesai_xt32, hesai_p64
+    sensor = SENSORS["hdl64"]                          # hdl64, hdl32, vlp16, vlp32c, os0_32 .. os2_128, hesai_xt32, hesai_p64,
+                                                       # livox_avia, livox_mid360 (non-repetitive patterns)
     trajectory = make_trajectory(world, 50, np.random.default_rng(3))
     rng = np.random.default_rng(0)
     points = simulate_scan(world, sensor, trajectory.poses[0], rng)          # static sweep

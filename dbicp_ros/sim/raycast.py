@@ -1,8 +1,11 @@
 """Simulate one LiDAR sweep by ray casting a `World` with open3d's RaycastingScene.
 
-A sweep fires `sensor.azimuth_steps` columns of `sensor.num_beams` rays. Without motion,
-every ray starts at the reference pose `T_world_sensor`. With `pose_at`, each column is
-cast from the sensor pose at its own firing time (`stamp + sensor.column_times()`), and,
+A sweep fires C = `sensor.azimuth_steps` firings of B = `sensor.num_beams` rays, whose
+nominal directions and times the sensor gives (`LidarSensor.firing_pattern(stamp)`, (C, B)
+each: a spinning head's fixed grid of columns, or a non-repetitive pattern's rays at their
+absolute times). Without motion, every ray starts at the reference pose `T_world_sensor`.
+With `pose_at`, each firing is cast from the sensor pose at its own time (`stamp + time`;
+one pose per firing when its lasers fire together, else one per ray), and,
 as in a real sensor without de-skewing, each return is reported in the sensor frame of
 its own firing instant but stacked as if all were taken at the reference pose: this is
 motion distortion. A column's reported point is `range * nominal direction`, so ranges
@@ -38,7 +41,7 @@ class Scan:
         intensity: (N,) float32 in [0, 1]: material reflectivity times |cos(incidence)|.
         ring: (N,) uint16 beam index into `sensor.elevations_deg`.
         time: (N,) float32 seconds of each return relative to `stamp`, in
-            [-sweep_period / 2, +sweep_period / 2].
+            [-sweep_period / 2, +sweep_period / 2] (its firing's time, spinning or not).
         stamp: the reference time, seconds.
         T_world_sensor: (4, 4) the exact sensor pose at `stamp` (ground truth).
     """
@@ -78,8 +81,7 @@ def simulate_sweep(world: World, sensor: LidarSensor, T_world_sensor: np.ndarray
     if not isinstance(rng, np.random.Generator):
         raise ValueError("rng must be a numpy.random.Generator")
     beams, columns = sensor.num_beams, sensor.azimuth_steps
-    elevation = sensor.elevations()[None, :]
-    azimuth = sensor.column_azimuths()[:, None]
+    elevation, azimuth, ray_times = sensor.firing_pattern(stamp)  # (C, B) each
     jitter = np.deg2rad(sensor.beam_jitter_std_deg)
     elevation_error, range_offset = sensor.beam_errors()
     elevation_fired = (elevation + elevation_error[None, :]
@@ -91,16 +93,9 @@ def simulate_sweep(world: World, sensor: LidarSensor, T_world_sensor: np.ndarray
     mixed_fraction = rng.random((columns, beams))
 
     directions_fired = _unit_directions(elevation_fired, azimuth_fired)  # (C, B, 3)
-    column_times = sensor.column_times()
-    if pose_at is None:
-        poses = np.broadcast_to(T_world_sensor, (columns, 4, 4))
-    else:
-        poses = np.asarray(pose_at(stamp + column_times), dtype=float)
-        if poses.shape != (columns, 4, 4) or not np.all(np.isfinite(poses)):
-            raise ValueError(f"pose_at must return finite poses of shape ({columns}, 4, 4), "
-                             f"got {poses.shape}")
-    directions_world = np.einsum("cij,cbj->cbi", poses[:, :3, :3], directions_fired)
-    origins = np.broadcast_to(poses[:, None, :3, 3], (columns, beams, 3))
+    poses = _firing_poses(T_world_sensor, pose_at, stamp, ray_times)  # (C, 1 or B, 4, 4)
+    directions_world = np.einsum("cbij,cbj->cbi", poses[..., :3, :3], directions_fired)
+    origins = np.broadcast_to(poses[..., :3, 3], (columns, beams, 3))
     rays = np.concatenate([origins, directions_world], axis=-1).reshape(-1, 6).astype(np.float32)
 
     import open3d as o3d
@@ -128,11 +123,10 @@ def simulate_sweep(world: World, sensor: LidarSensor, T_world_sensor: np.ndarray
              & (measured >= sensor.min_range) & (measured <= sensor.max_range)
              & (keep_draw >= drop))
 
-    nominal = _unit_directions(np.broadcast_to(elevation, (columns, beams)),
-                               np.broadcast_to(azimuth, (columns, beams)))
+    nominal = _unit_directions(elevation, azimuth)
     points = nominal[valid] * measured[valid][:, None]
     ring = np.broadcast_to(np.arange(beams, dtype=np.uint16)[None, :], (columns, beams))[valid]
-    time = np.broadcast_to(column_times[:, None], (columns, beams))[valid]
+    time = ray_times[valid]
     return Scan(points=points,
                 intensity=intensity[valid].astype(np.float32),
                 ring=ring.astype(np.uint16), time=time.astype(np.float32),
@@ -146,6 +140,23 @@ def simulate_scan(world: World, sensor: LidarSensor, T_world_sensor: np.ndarray,
     """Points (N, 3) float64, metres, in the sensor frame, of one simulated sweep; see
     `simulate_sweep` for the arguments."""
     return simulate_sweep(world, sensor, T_world_sensor, rng, pose_at, stamp).points
+
+
+def _firing_poses(T_world_sensor: np.ndarray, pose_at: Callable[[np.ndarray], np.ndarray] | None,
+                  stamp: float, ray_times: np.ndarray) -> np.ndarray:
+    """The sensor pose of every ray, (C, 1, 4, 4) when the lasers of each firing fire
+    together (one pose per firing), else (C, B, 4, 4); the reference pose without
+    `pose_at`."""
+    columns, beams = ray_times.shape
+    if pose_at is None:
+        return np.broadcast_to(T_world_sensor, (columns, 1, 4, 4))
+    together = bool(np.all(ray_times == ray_times[:, :1]))
+    times = ray_times[:, 0] if together else ray_times.reshape(-1)
+    poses = np.asarray(pose_at(stamp + times), dtype=float)
+    if poses.shape != (len(times), 4, 4) or not np.all(np.isfinite(poses)):
+        raise ValueError(f"pose_at must return finite poses of shape ({len(times)}, 4, 4), "
+                         f"got {poses.shape}")
+    return poses.reshape(columns, 1 if together else beams, 4, 4)
 
 
 def _unit_directions(elevation: np.ndarray, azimuth: np.ndarray) -> np.ndarray:

@@ -5,8 +5,10 @@ Output folder layout (`out`):
     out/rosbag2/   rosbag2 with /points (PointCloud2) and /ground_truth (Odometry map ->
                    the sensor frame)
     out/sim.json   everything needed to regenerate the sequence (world, sensor, trajectory
-                   settings, seed), the world pose of the first scan and the environment
-                   label (the world kind) that `dbicp dataset --source` reads
+                   settings, seed), the world pose of the first scan, the environment
+                   label (the world kind) that `dbicp dataset --source` reads and the
+                   sensor's `scan_pattern` ("spinning", or "rosette" / "spiral" for the
+                   Livox-class sensors, which azimuth deskewing must refuse)
 
 The sequence is dbicp_ros.sim.sequence.make_simulated_sequence, the construction the data
 set builder's simulated sources use, so the files hold the scans a SimulatedSource of the
@@ -130,6 +132,8 @@ def record_simulation(out: str | os.PathLike, world: str, sensor: LidarSensor, s
                   "length_m": length, "triangles": sequence.world.num_triangles},
         "environment": sequence.world.kind,
         "sensor": dataclasses.asdict(sensor),
+        "scan_pattern": sensor.scan_pattern,
+        "azimuth_gives_point_time": sensor.spinning,
         "trajectory": {"scans": int(scans), "rate_hz": rate, "speed_range_mps": list(speed_range),
                        "mount_height_m": mount_height, "seed": [seed, 1],
                        "distance_m": float(np.sum(np.linalg.norm(np.diff(trajectory.poses[:, :3, 3], axis=0),
@@ -150,10 +154,33 @@ def record_simulation(out: str | os.PathLike, world: str, sensor: LidarSensor, s
     return SimulationRecording(out=out, metadata=json.loads(text))
 
 
+def recorded_scan_pattern(path: str | os.PathLike) -> str | None:
+    """The scan pattern ("spinning", "rosette", ...) of the sensor of a sequence `dbicp sim`
+    wrote (the sim.json beside `path`, found as `recorded_environment` finds it); None when
+    there is none or it does not say (written before the field existed: a spinning sensor)."""
+    metadata = _recorded_metadata(path, "scan pattern")
+    pattern = None if metadata is None else metadata.get("scan_pattern")
+    return str(pattern) if pattern else None
+
+
 def recorded_environment(path: str | os.PathLike) -> str | None:
     """The environment label of a sequence `dbicp sim` wrote: the world kind in the sim.json
     beside `path` (out/kitti or out/rosbag2; also out itself or a file in out/rosbag2), None
     when there is none or it names no world."""
+    metadata = _recorded_metadata(path, "environment label")
+    if metadata is None:
+        return None
+    world = metadata.get("world")
+    label = metadata.get("environment")
+    if not label and isinstance(world, dict):
+        label = world.get("kind")
+    return str(label) if label else None
+
+
+def _recorded_metadata(path: str | os.PathLike, what: str) -> dict | None:
+    """The content of the sim.json beside `path` (out/kitti or out/rosbag2, out itself or a
+    file in out/rosbag2); None when there is none, or (warned about: no `what` from it) it
+    is not a readable JSON object."""
     path = Path(path)
     folders = [path, path.parent] if path.is_dir() else [path.parent, path.parent.parent]
     for folder in folders:
@@ -163,12 +190,7 @@ def recorded_environment(path: str | os.PathLike) -> str | None:
         try:
             metadata = json.loads(candidate.read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-            LOGGER.warning("%s: not readable as dbicp sim metadata (%s); no environment label from it",
-                           candidate, error)
+            LOGGER.warning("%s: not readable as dbicp sim metadata (%s); no %s from it", candidate, error, what)
             return None
-        world = metadata.get("world") if isinstance(metadata, dict) else None
-        label = metadata.get("environment") if isinstance(metadata, dict) else None
-        if not label and isinstance(world, dict):
-            label = world.get("kind")
-        return str(label) if label else None
+        return metadata if isinstance(metadata, dict) else None
     return None

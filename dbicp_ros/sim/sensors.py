@@ -1,4 +1,18 @@
-"""Spinning LiDAR models: beam layout, sweep timing and measurement effects.
+"""LiDAR models: beam layout or scan pattern, sweep timing and measurement effects.
+
+Two kinds of sensor share one model (`LidarSensor`) and one ray caster (sim/raycast.py),
+which asks the sensor for the nominal direction and firing time of every (firing, laser)
+ray of a sweep (`LidarSensor.firing_pattern`, arrays (C, B)):
+
+- spinning heads (Velodyne, Ouster, Hesai; `pattern` None): a grid of `azimuth_steps`
+  columns of `num_beams` lasers at fixed elevations, the same grid every sweep;
+- non-repetitive solid-state scanners of the Livox kind (`pattern` a RosettePattern or a
+  SpiralPattern): `num_beams` lasers fired together `azimuth_steps` times per sweep at a
+  fixed rate, their directions steered along a curve that never closes. The pattern's
+  phase follows the absolute time, so consecutive sweeps cover different parts of the
+  field of view and the coverage grows with the integration time. The azimuth of a point
+  says nothing about its time: deskewing needs the per-point `time` field
+  (registration.deskew mode field), never mode azimuth.
 
 Sensor frame (REP 103): x forward, y left, z up, origin at the optical centre. A beam's
 elevation is its angle above the x-y plane (positive up); azimuth is measured from +x
@@ -36,6 +50,23 @@ protocol gives ICP errors close to those reported for KITTI (see the project not
 Horizontal resolutions are those at 10 Hz: HDL-64E 2083 columns (0.173 deg, about 120k
 returns in a street), HDL-32E 1084 (0.33 deg), VLP-16 1800 (0.2 deg), OS1-64 1024
 (0.35 deg).
+
+Livox-class scanners (figures rounded from the datasheets; the patterns are approximations
+of the real ones, which Livox does not publish):
+
+- livox_avia (Avia / Mid-70 class): 6 lasers fired together 40,000 times a second (240,000
+  points/s, 24,000 per 0.1 s frame), a Risley-prism rosette facing +x over about 70.4 deg
+  (azimuth) x 77.2 deg (elevation), range 0.5-190 m (190 m is the datasheet's range at
+  10 % reflectivity), 2 cm range precision, 0.05 deg angular precision. In 0.1 s the rosette
+  draws about 50 petal strokes, a coverage like a 32-line spinning sensor's; it fills the
+  field of view within about a second.
+- livox_mid360 (Mid-360 class): 4 lasers fired together 50,000 times a second (200,000
+  points/s, 20,000 per 0.1 s frame), 360 deg in azimuth x -7 to +52 deg in elevation, the
+  elevation weaving non-repetitively while the head turns; range 0.1-70 m (70 m at 80 %
+  reflectivity), 2 cm range precision, 0.15 deg angular precision.
+
+Both run at a fixed point rate (`fixed_columns` False): at 20 Hz a frame holds half the
+points.
 """
 from __future__ import annotations
 
@@ -48,15 +79,109 @@ from dbicp_ros.errors import ConfigError
 
 
 @dataclass(frozen=True)
+class RosettePattern:
+    """The non-repetitive scan of a Risley-prism head (Livox Avia, Mid-70 class), facing +x.
+
+    Two prisms turning at `prism_hz` (revolutions per second, opposite signs: opposite
+    directions) each deflect the beam by half the field of view, so the deflection is the
+    sum of two rotating vectors, a rosette through the centre:
+
+        u(t) = (cos(2 pi f1 t) + cos(2 pi f2 t)) / 2,  v(t) = (sin(2 pi f1 t) + sin(2 pi f2 t)) / 2
+
+    (|u, v| <= 1), and laser b points at azimuth `half_width_deg * u(t) + azimuth_offsets_deg[b]`,
+    elevation `half_height_deg * v(t) + LidarSensor.elevations_deg[b]` (degrees; the lasers
+    share the prisms and sit side by side). t is the absolute time in seconds, so the curve
+    goes on from one sweep to the next; with an irrational ratio f1 / f2 it never closes.
+
+    Attributes:
+        half_width_deg: half the azimuth span of one laser's rosette, degrees.
+        half_height_deg: half its elevation span, degrees.
+        prism_hz: (f1, f2), revolutions per second of the two prisms.
+        azimuth_offsets_deg: per-laser azimuth offset, degrees (len = number of lasers).
+    """
+
+    half_width_deg: float
+    half_height_deg: float
+    prism_hz: tuple[float, float]
+    azimuth_offsets_deg: tuple[float, ...]
+    kind: str = dataclasses.field(default="rosette", init=False)
+
+    def deflection(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(azimuth, elevation) of the pattern's centre line at absolute `times` (K,)
+        seconds, radians, before the lasers' offsets."""
+        f1, f2 = self.prism_hz
+        phase1, phase2 = 2.0 * np.pi * f1 * times, 2.0 * np.pi * f2 * times
+        u = 0.5 * (np.cos(phase1) + np.cos(phase2))
+        v = 0.5 * (np.sin(phase1) + np.sin(phase2))
+        return np.deg2rad(self.half_width_deg) * u, np.deg2rad(self.half_height_deg) * v
+
+    def check(self, sensor_name: str) -> None:
+        if not (self.half_width_deg > 0 and self.half_height_deg > 0):
+            raise ConfigError(f"sensor {sensor_name!r}: the rosette's half width and height must be > 0")
+        if len(self.prism_hz) != 2 or not all(np.isfinite(self.prism_hz)):
+            raise ConfigError(f"sensor {sensor_name!r}: prism_hz must be two finite numbers")
+
+
+@dataclass(frozen=True)
+class SpiralPattern:
+    """The non-repetitive 360-degree scan of a Livox Mid-360-class head: the head turns at
+    `spin_hz` revolutions per second (counter-clockwise seen from above, azimuth increasing)
+    while the elevation weaves between `centre_deg - half_span_deg` and `centre_deg +
+    half_span_deg` as the mean of two sines of incommensurate frequencies `weave_hz`:
+
+        azimuth(t) = 2 pi spin_hz t,  elevation(t) = centre + half_span (sin(2 pi w1 t) + sin(2 pi w2 t)) / 2
+
+    and laser b adds its offsets (azimuth `azimuth_offsets_deg[b]`, elevation
+    `LidarSensor.elevations_deg[b]`). t is the absolute time, seconds: the weave goes on from
+    one sweep to the next, and the spin is not tied to the frame rate, so a point's azimuth
+    does not give its time.
+
+    Attributes:
+        centre_deg, half_span_deg: the elevation band, degrees.
+        spin_hz: revolutions per second of the head.
+        weave_hz: (w1, w2), Hz, of the elevation weave.
+        azimuth_offsets_deg: per-laser azimuth offset, degrees (len = number of lasers).
+    """
+
+    centre_deg: float
+    half_span_deg: float
+    spin_hz: float
+    weave_hz: tuple[float, float]
+    azimuth_offsets_deg: tuple[float, ...]
+    kind: str = dataclasses.field(default="spiral", init=False)
+
+    def deflection(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(azimuth, elevation) of the pattern's centre line at absolute `times` (K,)
+        seconds, radians, before the lasers' offsets (azimuth wrapped to (-pi, pi])."""
+        w1, w2 = self.weave_hz
+        turns = self.spin_hz * times
+        azimuth = 2.0 * np.pi * (turns - np.round(turns))
+        weave = 0.5 * (np.sin(2.0 * np.pi * w1 * times) + np.sin(2.0 * np.pi * w2 * times))
+        return azimuth, np.deg2rad(self.centre_deg + self.half_span_deg * weave)
+
+    def check(self, sensor_name: str) -> None:
+        if not (self.half_span_deg > 0 and np.isfinite(self.spin_hz) and self.spin_hz != 0):
+            raise ConfigError(f"sensor {sensor_name!r}: the spiral needs half_span_deg > 0 and a non-zero spin_hz")
+        if len(self.weave_hz) != 2 or not all(np.isfinite(self.weave_hz)):
+            raise ConfigError(f"sensor {sensor_name!r}: weave_hz must be two finite numbers")
+
+
+SCAN_PATTERN_SPINNING = "spinning"
+
+
+@dataclass(frozen=True)
 class LidarSensor:
-    """A spinning multi-beam LiDAR and its measurement effects.
+    """A multi-beam LiDAR, spinning or with a non-repetitive pattern (module docstring), and
+    its measurement effects.
 
     Attributes:
         name: short identifier (a key of `SENSORS`).
         elevations_deg: per-beam elevation angle in degrees, positive up; beam index is
-            the ring number.
+            the ring number. With a `pattern`: each laser's elevation offset from the
+            pattern's centre line.
         azimuth_steps: firing columns per revolution (horizontal resolution
-            360 / azimuth_steps degrees).
+            360 / azimuth_steps degrees); with a `pattern`: firings per sweep (each fires
+            every laser once).
         min_range, max_range: valid range of a return, metres; rays hitting nothing
             within max_range give no point.
         range_noise_std: standard deviation of the Gaussian range noise, metres.
@@ -88,7 +213,10 @@ class LidarSensor:
             min_range and the true range. The heavy tail of real range errors.
         fixed_columns: the column count does not depend on the rate (Ouster's 1024x10 and
             1024x20 modes); False: a fixed firing rate, so twice the rate gives half the
-            columns (Velodyne, Hesai). See `at_rate`.
+            columns (Velodyne, Hesai, Livox). See `at_rate`.
+        pattern: None for a spinning head (the grid above); a RosettePattern or
+            SpiralPattern for a non-repetitive scanner, whose lasers fire together
+            `azimuth_steps` times per sweep at a fixed rate along the pattern.
     """
 
     name: str
@@ -110,6 +238,7 @@ class LidarSensor:
     low_intensity: float = 0.05
     mixed_pixel_prob: float = 0.0
     fixed_columns: bool = False
+    pattern: RosettePattern | SpiralPattern | None = None
 
     def __post_init__(self) -> None:
         elevations = np.asarray(self.elevations_deg, dtype=float)
@@ -133,6 +262,25 @@ class LidarSensor:
                 raise ConfigError(f"sensor {self.name!r}: {field} must lie in [0, 1]")
         object.__setattr__(self, "elevations_deg", tuple(float(e) for e in elevations))
         object.__setattr__(self, "azimuth_steps", int(self.azimuth_steps))
+        if self.pattern is not None:
+            if not isinstance(self.pattern, (RosettePattern, SpiralPattern)):
+                raise ConfigError(f"sensor {self.name!r}: pattern must be a RosettePattern, a "
+                                  f"SpiralPattern or None, got {type(self.pattern).__name__}")
+            self.pattern.check(self.name)
+            if len(self.pattern.azimuth_offsets_deg) != elevations.size:
+                raise ConfigError(f"sensor {self.name!r}: the pattern gives {len(self.pattern.azimuth_offsets_deg)} "
+                                  f"azimuth offsets for {elevations.size} lasers")
+
+    @property
+    def spinning(self) -> bool:
+        """True for a spinning head (a point's azimuth gives its firing time), False for a
+        non-repetitive pattern."""
+        return self.pattern is None
+
+    @property
+    def scan_pattern(self) -> str:
+        """"spinning", or the kind of the non-repetitive pattern ("rosette", "spiral")."""
+        return SCAN_PATTERN_SPINNING if self.pattern is None else self.pattern.kind
 
     @property
     def num_beams(self) -> int:
@@ -150,15 +298,41 @@ class LidarSensor:
 
     def column_azimuths(self) -> np.ndarray:
         """Azimuth of each firing column in radians, (azimuth_steps,), in firing order:
-        from +pi (rear) decreasing through 0 (forward) towards -pi."""
+        from +pi (rear) decreasing through 0 (forward) towards -pi (spinning heads)."""
         step = 2.0 * np.pi / self.azimuth_steps
         return np.pi - step * (np.arange(self.azimuth_steps) + 0.5)
 
     def column_times(self) -> np.ndarray:
         """Firing time of each column relative to the scan's reference time, seconds,
-        (azimuth_steps,), spanning [-sweep_period / 2, +sweep_period / 2]; the column at
-        azimuth 0 fires at 0."""
+        (azimuth_steps,), spanning [-sweep_period / 2, +sweep_period / 2], evenly spaced
+        (`-sweep_period / 2 + (k + 1/2) sweep_period / azimuth_steps`); for a spinning head
+        the column at azimuth 0 fires at 0."""
         return -self.column_azimuths() / (2.0 * np.pi) * self.sweep_period
+
+    def firing_pattern(self, stamp: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The nominal rays of the sweep referenced at `stamp` (absolute, seconds), in firing
+        order: (elevation, azimuth) radians and firing time in seconds relative to `stamp`,
+        each (C, B) = (azimuth_steps firings, num_beams lasers). A spinning head's grid does
+        not depend on `stamp`; a pattern's rays are those at the absolute times
+        `stamp + time`. Calibration errors and jitter are not included (the ray caster adds
+        them)."""
+        shape = (self.azimuth_steps, self.num_beams)
+        times = np.broadcast_to(self.column_times()[:, None], shape)
+        if self.pattern is None:
+            return (np.broadcast_to(self.elevations()[None, :], shape),
+                    np.broadcast_to(self.column_azimuths()[:, None], shape), times)
+        elevation, azimuth = self.pattern_angles(float(stamp) + self.column_times())
+        return elevation, azimuth, times
+
+    def pattern_angles(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(elevation, azimuth), radians, (K, num_beams), of every laser of a non-repetitive
+        pattern fired at the absolute `times` (K,) seconds (azimuth wrapped to (-pi, pi])."""
+        if self.pattern is None:
+            raise ConfigError(f"sensor {self.name!r} spins: its rays are a fixed grid, not a pattern")
+        azimuth, elevation = self.pattern.deflection(np.asarray(times, dtype=np.float64).reshape(-1))
+        azimuth = azimuth[:, None] + np.deg2rad(np.asarray(self.pattern.azimuth_offsets_deg))[None, :]
+        azimuth = np.angle(np.exp(1j * azimuth))
+        return elevation[:, None] + self.elevations()[None, :], azimuth
 
     def beam_errors(self) -> tuple[np.ndarray, np.ndarray]:
         """This unit's fixed per-laser errors: (true minus table elevation, radians,
@@ -169,9 +343,9 @@ class LidarSensor:
         return np.deg2rad(self.elevation_bias_deg + elevation_error), range_offset
 
     def at_rate(self, rate: float) -> "LidarSensor":
-        """This sensor spinning at `rate` Hz: sweep_period 1 / rate and, unless
-        `fixed_columns`, the columns scaled by 0.1 s / sweep_period (the built-in column
-        counts are those at 10 Hz); at 10 Hz the sensor itself."""
+        """This sensor at `rate` Hz (sweeps per second): sweep_period 1 / rate and, unless
+        `fixed_columns`, the columns (a pattern's firings) scaled by 0.1 s / sweep_period
+        (the built-in counts are those at 10 Hz); at 10 Hz the sensor itself."""
         if not (np.isfinite(rate) and rate > 0):
             raise ConfigError(f"sensor {self.name!r}: rate must be positive (Hz), got {rate}")
         period = 1.0 / float(rate)
@@ -276,6 +450,26 @@ SENSORS["hesai_p64"] = LidarSensor(
     max_range=200.0, range_noise_std=0.02, beam_jitter_std_deg=0.01,
     beam_elevation_error_std_deg=0.05, beam_range_offset_std=0.01, dropout_prob=0.04,
     range_dropout_prob=0.3, frame_id="hesai_lidar")
+# Livox-class non-repetitive scanners (module docstring; rounded datasheet figures,
+# approximated patterns). Avia: 6 lasers 1.36 deg apart in elevation under one rosette of
+# +-35.2 deg, so 70.4 x 77.2 deg; prisms at +304.3 and -197.9 rev/s (about 50 strokes through
+# the centre per 0.1 s; an irrational-looking ratio, so the rosette never closes).
+SENSORS["livox_avia"] = LidarSensor(
+    name="livox_avia", elevations_deg=tuple(np.linspace(-3.4, 3.4, 6)), azimuth_steps=4000,
+    min_range=0.5, max_range=190.0, range_noise_std=0.02, beam_jitter_std_deg=0.05,
+    beam_elevation_error_std_deg=0.03, beam_range_offset_std=0.01, dropout_prob=0.03,
+    range_dropout_prob=0.3, frame_id="livox_frame",
+    pattern=RosettePattern(half_width_deg=35.2, half_height_deg=35.2, prism_hz=(304.3, -197.9),
+                           azimuth_offsets_deg=(0.0,) * 6))
+# Mid-360: 4 lasers a quarter turn apart, 1 deg apart in elevation, under a weave of
+# 22.5 +- 28.5 deg (so -7 to +52 deg); head at 26.3 rev/s, weave at 1417 and 1103 Hz.
+SENSORS["livox_mid360"] = LidarSensor(
+    name="livox_mid360", elevations_deg=(-1.5, -0.5, 0.5, 1.5), azimuth_steps=5000,
+    min_range=0.1, max_range=70.0, range_noise_std=0.02, beam_jitter_std_deg=0.15,
+    beam_elevation_error_std_deg=0.03, beam_range_offset_std=0.01, dropout_prob=0.03,
+    range_dropout_prob=0.3, frame_id="livox_frame",
+    pattern=SpiralPattern(centre_deg=22.5, half_span_deg=28.0, spin_hz=26.3, weave_hz=(1417.0, 1103.0),
+                          azimuth_offsets_deg=(0.0, 90.0, 180.0, 270.0)))
 
 
 @dataclass(frozen=True)
@@ -303,7 +497,7 @@ LOG_UNIFORM_FIELDS = ("range_noise_std", "mixed_pixel_prob")
 
 def randomised_sensor(sensor: LidarSensor, rng: np.random.Generator,
                       ranges: NoiseRanges = NoiseRanges()) -> LidarSensor:
-    """`sensor`'s beam layout with every measurement effect drawn from `ranges` by `rng`
+    """`sensor`'s beam layout or pattern with every measurement effect drawn from `ranges` by `rng`
     (domain randomisation: one draw per sequence, so that a network trained on many
     sequences must read the noise level from the clouds), and a new unit (calibration_seed).
     The draws come in the order of NoiseRanges' fields, then the calibration seed."""

@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from dbicp_ros.covariance.estimate import epistemic_shares
 from dbicp_ros.training.progress import progress_bar
 
 
@@ -79,11 +80,12 @@ def covariance_parts_summary(prediction: dict[str, np.ndarray], rows: np.ndarray
     rotation block in rad^2) and the epistemic share of the combined trace, over `rows`
     (default: all pairs)."""
     select = slice(None) if rows is None else rows
+    shares = epistemic_shares(prediction["cov_aleatoric"][select], prediction["cov_epistemic"][select])
     out = {}
-    for part, block in (("t", slice(0, 3)), ("r", slice(3, 6))):
+    for column, (part, block) in enumerate((("t", slice(0, 3)), ("r", slice(3, 6)))):
         aleatoric = np.trace(prediction["cov_aleatoric"][select][:, block, block], axis1=1, axis2=2)
         epistemic = np.trace(prediction["cov_epistemic"][select][:, block, block], axis1=1, axis2=2)
         out[f"trace_aleatoric_{part}"] = float(np.mean(aleatoric))
         out[f"trace_epistemic_{part}"] = float(np.mean(epistemic))
-        out[f"epistemic_share_{part}"] = float(np.mean(epistemic / (aleatoric + epistemic)))
+        out[f"epistemic_share_{part}"] = float(np.mean(shares[:, column]))
     return out
