@@ -385,3 +385,29 @@ def test_load_time_failures_are_typed(models, tmp_path):
         existing_model_file(tmp_path / "absent.pt")
     with pytest.raises(ConfigError, match="model_path is empty"):
         existing_model_file("")
+
+
+def test_epistemic_shares_are_the_trace_fractions_the_tools_report():
+    from dbicp_ros.covariance.estimate import CovarianceEstimate, epistemic_shares, estimate_epistemic_shares
+    from dbicp_ros.training.predict import covariance_parts_summary
+
+    rng = np.random.default_rng(0)
+    aleatoric = np.stack([np.diag(rng.uniform(1e-4, 1e-2, 6)) for _ in range(5)])
+    epistemic = np.stack([np.diag(rng.uniform(0.0, 1e-2, 6)) for _ in range(5)])
+    shares = epistemic_shares(aleatoric, epistemic)
+    assert shares.shape == (5, 2)
+    for k in range(5):
+        for column, block in enumerate((slice(0, 3), slice(3, 6))):
+            expected = np.trace(epistemic[k][block, block]) / np.trace(aleatoric[k][block, block] + epistemic[k][block, block])
+            assert shares[k, column] == pytest.approx(expected, rel=1e-12)
+    assert np.all((shares >= 0.0) & (shares < 1.0))
+    np.testing.assert_array_equal(epistemic_shares(aleatoric[0], np.zeros((6, 6))), [0.0, 0.0])
+    summary = covariance_parts_summary({"cov_aleatoric": aleatoric, "cov_epistemic": epistemic})
+    assert summary["epistemic_share_t"] == pytest.approx(shares[:, 0].mean())
+    assert summary["epistemic_share_r"] == pytest.approx(shares[:, 1].mean())
+    assert estimate_epistemic_shares(CovarianceEstimate(cov=aleatoric[0])) is None  # analytic sources
+    np.testing.assert_allclose(estimate_epistemic_shares(
+        CovarianceEstimate(cov=aleatoric[1] + epistemic[1], cov_aleatoric=aleatoric[1], cov_epistemic=epistemic[1])),
+        shares[1])
+    with pytest.raises(ValueError, match="6, 6"):
+        epistemic_shares(np.eye(3), np.eye(3))

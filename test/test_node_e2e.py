@@ -365,8 +365,7 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
     stamps, scans, _ = drive
     process = start_node(ros_env, tmp_path / "node.log", "points_qos.reliability:=reliable",
                          "points_qos.depth:=50", "covariance_source:=model", f"model_path:={tiny_model}",
-                         f"mc_samples:={MODEL_MC_SAMPLES}", "model_mean_correction:=true",
-                         "epistemic_share_warn:=1.0")
+                         f"mc_samples:={MODEL_MC_SAMPLES}", "model_mean_correction:=true")
     probe = Probe("model_probe")
     try:
         probe.spin_until(probe.discovered, DISCOVERY_TIMEOUT_S, process, "discovery")
@@ -400,7 +399,8 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
                                rtol=1e-4)
     assert len(last["model_mean_xi"].split()) == 6
     assert 0.0 < float(last["latency_ms.model_inference"]) <= float(last["latency_ms.covariance"])
-    # epistemic share = epistemic trace / total trace; 1.0 never warns: every scan OK
+    # epistemic share = epistemic trace / total trace, far below the default epistemic_share_warn
+    # for this network (about 1e-5): every scan OK, none counted
     share = float(last["epistemic_share_translation"])
     assert 0.0 < share < 1.0 and share == pytest.approx(epistemic[0] / (aleatoric[0] + epistemic[0]), rel=1e-3)
     assert 0.0 < float(last["epistemic_share_rotation"]) < 1.0

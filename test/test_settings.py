@@ -44,7 +44,8 @@ def test_parameter_names_and_defaults_stay_as_the_node_always_had_them():
     assert defaults["constant_covariance_std"] == [0.02, 0.02, 0.02, 0.002, 0.002, 0.002]
     assert (defaults["covariance_source"], defaults["model_path"], defaults["mc_samples"]) == ("auto", "realtime.pt", 20)
     assert defaults["icp.normal_max_radius"] == np.inf and defaults["icp.num_samples"] == 2048
-    assert set(defaults) == parameter_names() and len(defaults) == 30 + 7 + 2 + 7  # + the limits, monitoring and deskew sections
+    assert set(defaults) == parameter_names() and len(defaults) == 30 + 7 + 3 + 7  # + the limits, monitoring and deskew sections
+    assert defaults["epistemic_share_warn"] == 0.05
 
 
 def test_config_file_holds_exactly_the_declared_parameters_with_their_defaults():
@@ -182,3 +183,12 @@ def test_strict_loading_refuses_unknown_names_where_the_node_only_warns(tmp_path
         load_settings(params, strict=True)
     with pytest.raises(ConfigError, match="overrides: unknown parameter icp.num_sample"):
         load_settings(None, {"icp.num_sample": 5}, strict=True)
+
+
+def test_epistemic_share_warn_is_a_fraction():
+    from dbicp_ros.settings import MonitoringSettings
+
+    assert MonitoringSettings(epistemic_share_warn=1.0).epistemic_share_warn == 1.0  # 1 disables it
+    for bad in (0.0, -0.1, 1.5):
+        with pytest.raises(ConfigError, match="epistemic_share_warn"):
+            MonitoringSettings(epistemic_share_warn=bad)

@@ -218,3 +218,20 @@ def test_dataset_builder_refuses_azimuth_deskew_for_a_livox_source():
     with pytest.raises(ConfigError, match="azimuth.*non-repetitive \\(spiral\\)"):
         BuildSettings(deskew=DeskewSettings(mode="azimuth"), **common)
     assert BuildSettings(deskew=DeskewSettings(mode="field"), **common).deskew.mode == "field"
+
+
+def test_rays_of_one_firing_at_different_times_get_their_own_poses():
+    from dbicp_ros.sim.raycast import _firing_poses
+
+    def pose_at(times):
+        poses = np.broadcast_to(np.eye(4), (len(times), 4, 4)).copy()
+        poses[:, 0, 3] = 10.0 * np.asarray(times)  # 10 m/s along x
+        return poses
+
+    together = np.repeat(np.array([[-0.01], [0.02]]), 3, axis=1)
+    staggered = together + np.array([0.0, 0.001, 0.002])[None, :]
+    assert _firing_poses(np.eye(4), pose_at, 5.0, together).shape == (2, 1, 4, 4)
+    poses = _firing_poses(np.eye(4), pose_at, 5.0, staggered)
+    assert poses.shape == (2, 3, 4, 4)
+    np.testing.assert_allclose(poses[..., 0, 3], 10.0 * (5.0 + staggered))
+    assert _firing_poses(np.eye(4), None, 5.0, staggered).shape == (2, 1, 4, 4)

@@ -16,7 +16,9 @@ model file named by `model_path` exists and can serve the icp.* settings, else t
 (`dbicp_ros.pipeline.resolve_covariance`, shared with the replay tool); the
 learned model is verified (sha256 against the manifest beside it) and checked against the
 icp.* parameters, and runs `mc_samples` MC-dropout passes per scan
-(dbicp_ros/covariance/learned.py).
+(dbicp_ros/covariance/learned.py). Its epistemic share (covariance.estimate.epistemic_shares)
+is on /diagnostics; above `epistemic_share_warn` the scan is WARN (out of distribution)
+and counted in `epistemic_warnings`.
 Every parameter is declared from the metadata of dbicp_ros.settings (description, unit and
 bounds; read-only), validated there, and listed in docs/node.md; config/covariance_node.yaml
 holds the defaults in the standard `covariance_node: {ros__parameters: {...}}` form. Names
@@ -412,8 +414,8 @@ def _learned_diagnostics(update: OdometryUpdate, shares: np.ndarray | None = Non
             values[f"{part}_cov_trace_translation_m2"] = f"{np.trace(cov[:3, :3]):.6g}"
             values[f"{part}_cov_trace_rotation_rad2"] = f"{np.trace(cov[3:, 3:]):.6g}"
     if shares is not None:
-        values["epistemic_share_translation"] = f"{shares[0]:.4f}"
-        values["epistemic_share_rotation"] = f"{shares[1]:.4f}"
+        values["epistemic_share_translation"] = f"{shares[0]:.6g}"
+        values["epistemic_share_rotation"] = f"{shares[1]:.6g}"
     if estimate.mean is not None:
         values["model_mean_xi"] = " ".join(f"{v:.6g}" for v in estimate.mean)
     return values
