@@ -168,6 +168,14 @@ def test_metrics_schema_plots_and_odometry_mcap_match_the_records(inputs, tiny_m
         assert f"]({name})" in (out / "report.md").read_text()
     csv_lines = (out / "per_pair.csv").read_text().splitlines()
     assert len(csv_lines) == NUM_SCANS and "model_std_x" in csv_lines[0] and "icp_fitness" in csv_lines[0]
+    # the model's epistemic share per pair and its summary (covariance.estimate.epistemic_shares)
+    header = csv_lines[0].split(",")
+    share_t = [float(line.split(",")[header.index("model_epistemic_share_t")]) for line in csv_lines[1:]]
+    expected = [np.trace(r.cov_epistemic[:3, :3]) / np.trace(r.covs["model"][:3, :3]) for r in run.records]
+    np.testing.assert_allclose(share_t, expected, rtol=1e-5)
+    share = meta["epistemic_share"]
+    assert share["translation"]["max"] == pytest.approx(max(expected), rel=1e-9) and share["threshold"] == 0.05
+    assert "Epistemic share" in (out / "report.md").read_text()
 
     with AnyReader([out / "odometry.mcap"]) as reader:
         topics = {c.topic: c.msgtype for c in reader.connections}
