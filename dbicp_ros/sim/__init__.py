@@ -7,7 +7,8 @@
                                                        # forest, indoor, stairwell, garage,
                                                        # campus, construction
     sensor = SENSORS["hdl64"]                          # hdl64, hdl32, vlp16, vlp32c, os0_32 ..
-                                                       # os2_128, hesai_xt32, hesai_p64, os1_64
+                                                       # os2_128, hesai_xt32, hesai_p64, os1_64,
+                                                       # livox_avia, livox_mid360 (non-repetitive)
     trajectory = make_trajectory(world, 50, np.random.default_rng(3))   # platform="car"
     # platforms: car, handheld, legged, indoor (dbicp_ros.sim.platforms); options of the
     # worlds: make_world("street", 3, moving_objects=20), make_world("plain", 3, vegetation=2)
