@@ -8,8 +8,12 @@ then goes through exactly what the node's callback runs:
     decode         dbicp_ros.pointcloud2.read_xyz
     crop_sampling  range crop and seeded random sampling   (inside prepare_scan)
     normals        k-d tree of the cropped cloud, 10-NN, normals at the samples (inside prepare_scan)
-    preprocess     the whole prepare_scan (crop_sampling + normals + copies and checks)
-    icp            register (point-to-plane ICP)
+    preprocess     the whole prepare_scan (crop_sampling + normals + copies and checks); with
+                   the reading's normals beside ICP (--reading-normals beside-icp, the node's
+                   default) only the crop and sampling: the normals then run on a worker
+                   thread while ICP runs ("normals" is their time there)
+    icp            register (point-to-plane ICP), with the normals beside it including the
+                   wait for them (and ICP again on the kept samples if any were dropped)
     covariance     the covariance estimator (--covariance-source)
     model_inference  (model only) the MC-dropout passes of the network, inside covariance
     integration    extrinsic, 4th-order compounding, twist
@@ -29,12 +33,15 @@ same scans once per N and reports one entry of "runs" per N; `--model-runtime co
 times both forms of the model (dbicp_ros/model/runtime.py: the compiled form the node runs,
 and the file's TorchScript module as it is, the form before it; `compiled-sequential` is the
 compiled form without the reading's grouping computed beside ICP). `--with-hessian` times the
-Hessian-only pipeline on the same scans first, in the same run.
+Hessian-only pipeline on the same scans first, in the same run. `--reading-normals beside-icp
+sequential` repeats everything with the reading's normals computed beside ICP (the node's
+LidarOdometry default, overlap_normals) and before it (the sequential chain, the same outputs).
 
 Targets (issue 12), judged per run in "targets" with the value, the limit and "pass":
 hessian: median total <= 30 ms; model with N = 20: median total <= 40 ms, p95 <= 60 ms, at
 most 1.3 x the Hessian's median of the same run (with --with-hessian) and at most 1.3 x the
-median of N = 1 of the same run and runtime (when N = 1 is timed too). The machine's load
+median of N = 1 of the same run and runtime (when N = 1 is timed too), each with the same
+--reading-normals. The machine's load
 average is reported with every run (the CPU may be shared); "gpu" says whether a CUDA
 device was there (this benchmark times the CPU only).
 
@@ -118,8 +125,9 @@ def _target(value: float, limit: float) -> dict:
 def judge_targets(runs: list[dict]) -> None:
     """Add "targets" to every run (module docstring): hessian runs against TARGET_MEDIAN_MS,
     model runs with N = MODEL_TARGET_SAMPLES against MODEL_TARGETS."""
-    hessian = next((r for r in runs if r["covariance_source"] == "hessian"), None)
     for run in runs:
+        hessian = next((r for r in runs if r["covariance_source"] == "hessian"
+                        and r["reading_normals"] == run["reading_normals"]), None)
         total = run["stages_ms"]["total"]
         if run["covariance_source"] == "hessian":
             run["targets"] = {"median_ms": _target(total["median"], TARGET_MEDIAN_MS)}
@@ -130,7 +138,8 @@ def judge_targets(runs: list[dict]) -> None:
                 targets["over_hessian_median"] = _target(total["median"] / hessian["stages_ms"]["total"]["median"],
                                                          MODEL_TARGETS["over_hessian_median"])
             n1 = next((r for r in runs if r["covariance_source"] == "model" and r["mc_samples"] == 1
-                       and r.get("model_runtime") == run.get("model_runtime")), None)
+                       and r.get("model_runtime") == run.get("model_runtime")
+                       and r["reading_normals"] == run["reading_normals"]), None)
             if n1 is not None:
                 targets["over_n1_median"] = _target(total["median"] / n1["stages_ms"]["total"]["median"],
                                                     MODEL_TARGETS["over_n1_median"])
@@ -178,11 +187,12 @@ def run(args) -> dict:
     instrument_preprocess(clock)
     config = ICPConfig.from_yaml(args.config) if args.config else ICPConfig()
     learned = args.covariance_source == "model"
-    specs = [("hessian", None, None)] if (args.with_hessian or not learned) else []
+    sources = [("hessian", None, None)] if (args.with_hessian or not learned) else []
     if not learned and args.covariance_source != "hessian":
-        specs = [(args.covariance_source, None, None)]
+        sources = [(args.covariance_source, None, None)]
     if learned:
-        specs += [("model", n, runtime) for runtime in args.model_runtime for n in args.mc_samples]
+        sources += [("model", n, runtime) for runtime in args.model_runtime for n in args.mc_samples]
+    specs = [(*source, normals) for normals in args.reading_normals for source in sources]
 
     rclpy.init(domain_id=args.domain_id)
     node = rclpy.create_node("bench_pipeline")
@@ -231,6 +241,8 @@ def run(args) -> dict:
             stages["total"] = (decode_ms + update.timings_ms["total"] + heard_ms)
             for _ in range(4):  # deliver to the subscriber, outside the timed region
                 rclpy.spin_once(listener, timeout_sec=0.0)
+            if "reading_normals" in update.timings_ms:  # on the worker thread, beside ICP
+                stages["reading_normals"] = update.timings_ms["reading_normals"]
             if k > args.warmup:
                 rows.append(stages)
                 points.append(len(scan_points))
@@ -239,17 +251,20 @@ def run(args) -> dict:
 
     runs, model = [], None
     try:
-        for source, mc_samples, runtime in specs:
+        for source, mc_samples, runtime, normals in specs:
             estimator = make_estimator(args, config, source, mc_samples, runtime)
             if estimator.source == "model":
                 model = {k: v for k, v in estimator.describe().items() if k not in ("mc_samples", "runtime")}
                 model["path"] = recorded_path(model["path"])  # identified by its sha256 beside it
-            rows, points, iterations = time_scans(LidarOdometry(config, estimator))
+            odometry = LidarOdometry(config, estimator, overlap_normals=normals == "beside-icp")
+            rows, points, iterations = time_scans(odometry)
             stage_names = ["decode", "crop_sampling", "normals", "preprocess", "icp", "covariance",
                            *(["model_inference"] if source == "model" else []),
+                           *(["reading_normals"] if normals == "beside-icp" else []),
                            "integration", "publish_no_subscriber", "publish", "total"]
             stages_ms = {name: summary([row[name] for row in rows]) for name in stage_names}
-            run_entry = {"covariance_source": source, "mc_samples": mc_samples, "scans_timed": len(rows),
+            run_entry = {"covariance_source": source, "mc_samples": mc_samples, "reading_normals": normals,
+                         "scans_timed": len(rows),
                          "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()],
                          "stages_ms": stages_ms}
             if source == "model":
@@ -277,7 +292,7 @@ def run(args) -> dict:
         "subscriber_messages_received": len(received),
         "gpu": gpu_note(),
     }
-    if learned:
+    if learned or len(runs) > 1:
         report.update({"model": model, "model_threads": args.model_threads,
                        "runs": [{k: v for k, v in r.items() if k != "scans_timed"} for r in runs]})
     else:
@@ -311,6 +326,10 @@ def main() -> None:
                         choices=("compiled", "compiled-sequential", "file"),
                         help="form of the model: compiled (what the node runs), compiled-sequential (the same "
                              "without the reading's levels computed beside ICP) and/or file (the file's own module)")
+    parser.add_argument("--reading-normals", nargs="+", default=["beside-icp"],
+                        choices=("beside-icp", "sequential"),
+                        help="the reading's normals on a worker thread beside ICP (the node's default) and/or "
+                             "before ICP (the sequential chain); one set of runs each, same scans")
     parser.add_argument("--with-hessian", action="store_true",
                         help="with --covariance-source model: time the Hessian-only pipeline first, same scans")
     parser.add_argument("--config", default="config/covariance_node.yaml",

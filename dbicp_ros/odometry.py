@@ -75,6 +75,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -85,7 +86,8 @@ from dbicp_ros.covariance.estimate import CovarianceEstimate, ensure_spd
 from dbicp_ros.covariance.estimators import CovarianceEstimator
 from dbicp_ros.errors import ConfigError, CovarianceInvalid, InputError, RegistrationFailed
 from dbicp_ros.parameters import check_fields, parameter
-from dbicp_ros.registration import ICPConfig, PreparedScan, RegistrationResult, prepare_scan, register
+from dbicp_ros.registration import (CroppedScan, ICPConfig, PreparedScan, RegistrationResult, SampledScan, crop_scan,
+                                    register, sample_scan, scan_normals)
 from dbicp_ros.registration.deskew import (check_point_times, constant_velocity_twist, deskew_points,
                                            deskew_prepared_scan)
 
@@ -183,7 +185,9 @@ class OdometryUpdate:
         covariance: the estimator's full output for this registration (sensor frame).
         result: the RegistrationResult (T_init holds the constant-velocity guess).
         timings_ms: wall time per stage (preprocess, registration, covariance,
-            integration, total), milliseconds.
+            integration, total), milliseconds; with `overlap_normals` preprocess is the
+            crop and sampling, registration includes waiting for the reading's normals,
+            and reading_normals is their time on the worker thread (beside ICP).
     """
 
     stamp: float
@@ -258,6 +262,12 @@ class LidarOdometry:
         limits: thresholds of the recovery rules (OdometryLimits; defaults when None).
         deskew: deskew every scan with its per-point times before sampling (module
             docstring); `process` then needs `point_times`.
+        overlap_normals: compute the reading's normals on a worker thread while ICP
+            registers its samples (ICP reads only the reference's normals; the reading's
+            are needed for the next pair and to drop samples with degenerate
+            neighbourhoods: when any is dropped, ICP runs again on the kept samples), so
+            that every output is bit-identical to the sequential chain (False: normals,
+            then ICP), the normals' time hidden behind ICP when a core is free.
 
     Counters (lifetime, they survive `reset`): `drop_counts` by reason, `resets` (time
     jumps back), `reanchors` (failed registrations that moved the reference on).
@@ -268,7 +278,7 @@ class LidarOdometry:
     def __init__(self, icp_config: ICPConfig, covariance_estimator: CovarianceEstimator,
                  T_base_sensor: np.ndarray | None = None, order: int = 4, min_points: int = 100,
                  mean_correction: bool = False, limits: OdometryLimits | None = None,
-                 deskew: bool = False):
+                 deskew: bool = False, overlap_normals: bool = True):
         limits = OdometryLimits() if limits is None else limits
         if not isinstance(limits, OdometryLimits):
             raise ConfigError(f"limits must be an OdometryLimits, got {type(limits).__name__}")
@@ -299,6 +309,8 @@ class LidarOdometry:
         self.mean_correction = bool(mean_correction)
         self.limits = limits
         self.deskew = bool(deskew)
+        self.overlap_normals = bool(overlap_normals)
+        self._normals_worker: ThreadPoolExecutor | None = None
         self._Ad_base_sensor = se3.adjoint(T_base_sensor)
         self.drop_counts: Counter[str] = Counter()
         self.last_drop_reason: str | None = None
@@ -325,12 +337,25 @@ class LidarOdometry:
         """Number of scans dropped since construction."""
         return int(sum(self.drop_counts.values()))
 
+    def crop_ahead(self, points: np.ndarray) -> CroppedScan | None:
+        """The range crop and the neighbour tree of a scan (N, 3) that `process` will be
+        given next, computed now: it reads only the ICP settings, so it may run on another
+        thread while `process` registers the scan before (the replay does). Returns None
+        when the crop fails (process meets the same failure and drops the scan). Pass the
+        result as `process(ahead.points, ..., ahead=ahead)`."""
+        try:
+            return crop_scan(points, self.config, build_tree=True)
+        except (ValueError, RegistrationFailed):
+            return None
+
     def process(self, points: np.ndarray, stamp: float,
-                point_times: np.ndarray | None = None) -> OdometryUpdate | None:
+                point_times: np.ndarray | None = None, ahead: CroppedScan | None = None) -> OdometryUpdate | None:
         """Register a scan (N, 3) in the sensor frame, stamped `stamp` seconds, to the
         previous one. `point_times` (N,): seconds of each point from `stamp`, needed when
         deskewing (a scan without them is dropped as missing_point_times) and refused
-        otherwise. Returns None for the first scan and for a dropped scan (then
+        otherwise. `ahead`: `crop_ahead(points)` of this very array, used when the cloud
+        to prepare is that array (not when deskewing moved it): the same result, its crop
+        and tree already built. Returns None for the first scan and for a dropped scan (then
         `last_drop_reason` says why); raises ValueError for a wrong array shape or point
         times without deskewing, and lets any error other than RegistrationFailed /
         CovarianceInvalid (a bug) propagate."""
@@ -341,32 +366,43 @@ class LidarOdometry:
             raise ValueError("point_times given but deskewing is off (LidarOdometry(deskew=True))")
         self.last_drop_reason = self.last_drop_detail = None
         try:
-            return self._process(points, float(stamp), point_times)
+            return self._process(points, float(stamp), point_times, ahead)
         except ScanDropped as drop:
             self.drop_counts[drop.reason] += 1
             self.last_drop_reason, self.last_drop_detail = drop.reason, drop.detail
             return None
 
-    def _process(self, points: np.ndarray, stamp: float,
-                 point_times: np.ndarray | None) -> OdometryUpdate | None:
+    def _process(self, points: np.ndarray, stamp: float, point_times: np.ndarray | None,
+                 ahead: CroppedScan | None) -> OdometryUpdate | None:
         timer = _StageTimer()
         dt = self._check_input(points, stamp)
         times = None
         if self.deskew:
             points, times = self._deskewed(points, point_times)
             timer.lap("deskew")
-        scan = _dropping(RegistrationFailed, DROP_PREPROCESS_FAILED, prepare_scan, points, self.config, self._rng)
+        cropped = ahead if isinstance(ahead, CroppedScan) and ahead.points is points else None
+        if cropped is None:
+            cropped = _dropping(RegistrationFailed, DROP_PREPROCESS_FAILED, crop_scan, points, self.config)
+        sampled = sample_scan(cropped, self.config, self._rng)
+        beside_icp = self.overlap_normals and self._reference is not None
+        if not beside_icp:
+            scan = _dropping(RegistrationFailed, DROP_PREPROCESS_FAILED, scan_normals, sampled, self.config)
         timer.lap("preprocess")
         if self._reference is None:
             self._set_reference(scan, stamp)
             return None
         T_init = constant_velocity_guess(self._T_rel_prev, self._dt_prev, dt, self.limits.max_gap_s)
-        prepare_reading = getattr(self.estimate_covariance, "prepare_reading", None)
-        if prepare_reading is not None:  # work on the reading alone, alongside ICP
-            prepare_reading(scan.points)
+        outcome = None
+        if beside_icp:
+            scan, outcome, normals_ms = self._register_beside_normals(sampled, T_init)
+            timer.laps_ms["reading_normals"] = normals_ms
+        else:
+            self._announce_reading(scan.points)
         try:
-            result = _dropping(RegistrationFailed, DROP_REGISTRATION_FAILED, register, scan, self._reference,
-                               T_init, self.config)
+            if isinstance(outcome, RegistrationFailed):
+                raise ScanDropped(DROP_REGISTRATION_FAILED, str(outcome)) from outcome
+            result = outcome if outcome is not None else _dropping(
+                RegistrationFailed, DROP_REGISTRATION_FAILED, register, scan, self._reference, T_init, self.config)
             self._check_divergence(result, dt)
         except ScanDropped:
             self._after_failed_registration(scan, stamp, dt)
@@ -381,6 +417,38 @@ class LidarOdometry:
             scan = deskew_prepared_scan(scan, times, constant_velocity_twist(update.T_rel_sensor, dt))
         self._commit(scan, update)
         return dataclasses.replace(update, timings_ms=timer.finish())
+
+    def _announce_reading(self, reading_points: np.ndarray) -> None:
+        """Let the covariance estimator start its work on the reading alone (the learned
+        model's grouping) while ICP runs."""
+        prepare_reading = getattr(self.estimate_covariance, "prepare_reading", None)
+        if prepare_reading is not None:
+            prepare_reading(reading_points)
+
+    def _register_beside_normals(self, sampled: SampledScan, T_init: np.ndarray
+                                 ) -> tuple[PreparedScan, RegistrationResult | RegistrationFailed | None, float]:
+        """ICP of the reading's samples while their normals are computed on the worker
+        thread (`overlap_normals`). Returns (the prepared reading, ICP's result or its
+        RegistrationFailed, the normals' wall time in ms); the outcome is None when the
+        normals dropped samples, for the caller to register the kept ones (the sequential
+        chain's registration). A failure of the normals is the sequential chain's
+        preprocess drop (ScanDropped), whatever ICP did; any other error of ICP (a bug)
+        propagates once the normals are known not to have decided otherwise."""
+        if self._normals_worker is None:
+            self._normals_worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dbicp-normals")
+        pending = self._normals_worker.submit(_timed_ms, scan_normals, sampled, self.config)
+        self._announce_reading(sampled.points)
+        try:
+            outcome = register(sampled, self._reference, T_init, self.config)
+        except Exception as error:  # noqa: BLE001 - decided below, once the normals are in
+            outcome = error
+        scan, normals_ms = _dropping(RegistrationFailed, DROP_PREPROCESS_FAILED, pending.result)
+        if len(scan) != len(sampled):  # samples dropped: ICP runs again on the kept ones
+            self._announce_reading(scan.points)
+            return scan, None, normals_ms
+        if isinstance(outcome, Exception) and not isinstance(outcome, RegistrationFailed):
+            raise outcome
+        return scan, outcome, normals_ms
 
     def _deskewed(self, points: np.ndarray, point_times: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
         """The scan moved into the frame of its stamp under the last motion's twist, and None;
@@ -459,6 +527,13 @@ class LidarOdometry:
         self._set_reference(scan, update.stamp)
         self._T_rel_prev, self._dt_prev = update.T_rel_sensor, update.dt
         self.T_odom_base, self.cov_odom_base = update.T_odom_base, update.cov_odom_base
+
+
+def _timed_ms(function, *args):
+    """(function(*args), its wall time in milliseconds)."""
+    start = time.perf_counter()
+    value = function(*args)
+    return value, 1e3 * (time.perf_counter() - start)
 
 
 def _dropping(error_type: type[Exception], reason: str, function, *args):

@@ -133,9 +133,44 @@ class RegistrationResult:
         return len(self.reading_inliers)
 
 
+@dataclass(frozen=True, eq=False)
+class CroppedScan:
+    """A scan after the range crop, before sampling (sensor frame, metres).
+
+    Attributes:
+        points: (N, 3) float64, the cloud given to `crop_scan` (finite).
+        kept: (K,) indices of the points within [min_range, max_range] m, in order.
+        cloud: (K, 3) float64 contiguous, points[kept]: what is sampled and what the
+            normals' neighbours come from.
+        tree: the NeighbourTree of `cloud` when built ahead (`crop_scan(build_tree=True)`),
+            else None (the normals build it).
+    """
+
+    points: np.ndarray
+    kept: np.ndarray
+    cloud: np.ndarray
+    tree: preprocess.NeighbourTree | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class SampledScan:
+    """A cropped scan and its random samples, before their normals: all that ICP needs of a
+    READING (`register` reads the reading's points only; the reference's normals are the
+    point-to-plane normals). Attributes: cropped (CroppedScan), samples (M,) indices into
+    cropped.cloud, sorted; points (M, 3) float64, cropped.cloud[samples]."""
+
+    cropped: CroppedScan
+    samples: np.ndarray
+    points: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
 def prepare_scan(points_full: np.ndarray, config: ICPConfig, rng: np.random.Generator | int,
                  timings: dict | None = None) -> PreparedScan:
-    """Crop, sample and estimate normals of one scan (sensor frame, metres).
+    """Crop, sample and estimate normals of one scan (sensor frame, metres):
+    `scan_normals(sample_scan(crop_scan(points_full, config), config, rng), config)`.
 
     points_full: (N, 3) finite points. rng: the generator of the random sampling (an int
     seeds a new one). timings: if given, receives the wall time of the stages "crop",
@@ -143,49 +178,83 @@ def prepare_scan(points_full: np.ndarray, config: ICPConfig, rng: np.random.Gene
     cloud (the caller's checks), RegistrationFailed for fewer than normal_neighbours points
     left by the crop or fewer than min_correspondences samples with a normal."""
     clock = _StageClock(timings)
+    cropped = crop_scan(points_full, config)
+    rng = _generator(rng)
+    clock.lap("crop")
+    sampled = sample_scan(cropped, config, rng)
+    clock.lap("sample")
+    scan = scan_normals(sampled, config)
+    clock.lap("normals")
+    return scan
+
+
+def crop_scan(points_full: np.ndarray, config: ICPConfig, build_tree: bool = False) -> CroppedScan:
+    """The range crop of one scan (N, 3) [m], sensor frame; with `build_tree` also the
+    NeighbourTree of the cropped cloud (what the normals search; no random choice involved).
+    Raises ValueError for a malformed or non-finite cloud, RegistrationFailed for fewer than
+    normal_neighbours points in [min_range, max_range]."""
     points = np.asarray(points_full, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points_full must have shape (N, 3), got {points.shape}")
     if not np.isfinite(points).all():
         raise ValueError(f"points_full has {int((~np.isfinite(points).all(axis=1)).sum())} "
                          f"non-finite points")
-    rng = _generator(rng)
     kept = preprocess.crop_indices(points, config.min_range, config.max_range)
     if len(kept) < config.normal_neighbours:
         raise RegistrationFailed(f"{len(kept)} of {len(points)} points lie in the range "
                          f"[{config.min_range}, {config.max_range}] m, fewer than "
                          f"normal_neighbours={config.normal_neighbours}")
     cloud = np.ascontiguousarray(points.take(kept, axis=0))
-    clock.lap("crop")
-    samples = preprocess.sample_indices(len(cloud), config.num_samples, rng)
-    clock.lap("sample")
+    return CroppedScan(points, kept, cloud, preprocess.NeighbourTree(cloud) if build_tree else None)
+
+
+def sample_scan(cropped: CroppedScan, config: ICPConfig, rng: np.random.Generator | int) -> SampledScan:
+    """`config.num_samples` random points of the cropped cloud (all of them when it has no
+    more), drawn with `rng` (the only random choice of the chain)."""
+    samples = preprocess.sample_indices(len(cropped.cloud), config.num_samples, _generator(rng))
+    return SampledScan(cropped, samples, cropped.cloud[samples])
+
+
+def scan_normals(sampled: SampledScan, config: ICPConfig) -> PreparedScan:
+    """The normals at the samples from their normal_neighbours nearest points of the full
+    cropped cloud, oriented towards the sensor origin; a sample whose neighbourhood is
+    degenerate (preprocess.DEGENERATE_NEIGHBOURHOOD, or fewer than 3 neighbours within
+    normal_max_radius) is dropped. Raises RegistrationFailed for fewer than
+    min_correspondences samples left. No random choice and no shared state: it may run on a
+    worker thread (pykdtree and numpy release the GIL) while ICP runs on `sampled`."""
+    cloud, samples = sampled.cropped.cloud, sampled.samples
     neighbours, valid = preprocess.neighbourhoods(cloud, samples, config.normal_neighbours,
-                                                  config.normal_max_radius)
+                                                  config.normal_max_radius, sampled.cropped.tree)
     normals, ok = preprocess.normals_from_neighbourhoods(cloud[neighbours],
                                                          None if valid.all() else valid)
+    sample_points = sampled.points
     if not ok.all():
-        samples, normals = samples[ok], normals[ok]
+        samples, normals, sample_points = samples[ok], normals[ok], cloud[samples[ok]]
     if len(samples) < config.min_correspondences:
         raise RegistrationFailed(f"only {len(samples)} samples have a normal, fewer than "
                          f"min_correspondences={config.min_correspondences}")
-    sample_points = cloud[samples]
     normals = preprocess.orient_towards_origin(sample_points, normals)
-    clock.lap("normals")
-    return PreparedScan(sample_points, normals, kept[samples], len(cloud))
+    return PreparedScan(sample_points, normals, sampled.cropped.kept[samples], len(cloud))
 
 
-def register(reading: PreparedScan, reference: PreparedScan, T_init: np.ndarray,
+def register(reading: PreparedScan | SampledScan, reference: PreparedScan, T_init: np.ndarray,
              config: ICPConfig) -> RegistrationResult:
     """Point-to-plane ICP of `reading` (scan i+1) to `reference` (scan i) from `T_init`.
+
+    Of the reading only its points are read (the residuals use the reference's normals), so
+    a SampledScan, whose normals are still being computed, registers exactly as the
+    PreparedScan of the same points.
 
     Returns the RegistrationResult at T_hat (final correspondences, information, residual
     variance). Raises ValueError when a scan is not a PreparedScan or T_init is not a finite
     rigid transform (the caller's bugs); RegistrationFailed when a scan has fewer points
     than min_correspondences, an iteration has fewer than min_correspondences matches, or
     the estimate stops being finite."""
+    if not isinstance(reading, (PreparedScan, SampledScan)):
+        raise ValueError(f"reading must be a PreparedScan or SampledScan, got {type(reading).__name__}")
+    if not isinstance(reference, PreparedScan):
+        raise ValueError(f"reference must be a PreparedScan, got {type(reference).__name__}")
     for name, scan in (("reading", reading), ("reference", reference)):
-        if not isinstance(scan, PreparedScan):
-            raise ValueError(f"{name} must be a PreparedScan, got {type(scan).__name__}")
         if len(scan) < config.min_correspondences:
             raise RegistrationFailed(f"{name} has {len(scan)} points, fewer than "
                              f"min_correspondences={config.min_correspondences}")

@@ -45,17 +45,36 @@ def sample_indices(count: int, num_samples: int, rng: np.random.Generator) -> np
     return np.sort(rng.choice(count, size=num_samples, replace=False))
 
 
+class NeighbourTree:
+    """The exact nearest-neighbour search over one cloud (N, 3) [m]: a pykdtree k-d tree on
+    its float32 coordinates (KDTREE_LEAFSIZE-point leaves). Building it is the expensive part
+    of the normals; it does not depend on the sampling, so it can be built ahead (the replay
+    builds the next scan's while the current one registers). Attributes: points32 (N, 3)
+    float32, tree."""
+
+    def __init__(self, cloud: np.ndarray):
+        self.points32 = np.ascontiguousarray(cloud, dtype=np.float32)
+        self.tree = KDTree(self.points32, leafsize=KDTREE_LEAFSIZE)
+
+    def __len__(self) -> int:
+        return len(self.points32)
+
+
 def neighbourhoods(cloud: np.ndarray, query_indices: np.ndarray, k: int,
-                   max_radius: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+                   max_radius: float = np.inf, tree: NeighbourTree | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """The k nearest points of `cloud` (N, 3) to each `cloud[query_indices]`, the point
-    itself included (it comes first, at distance 0).
+    itself included (it comes first, at distance 0). `tree`: the NeighbourTree of this
+    cloud if already built (built here otherwise; the result is the same).
 
     Returns (indices (M, k) into cloud, valid (M, k) bool): a neighbour farther than
     `max_radius` (metres) is invalid and its index is set to the query itself."""
-    cloud32 = np.ascontiguousarray(cloud, dtype=np.float32)
-    tree = KDTree(cloud32, leafsize=KDTREE_LEAFSIZE)
+    if tree is None:
+        tree = NeighbourTree(cloud)
+    elif len(tree) != len(cloud):
+        raise ValueError(f"the neighbour tree holds {len(tree)} points, the cloud {len(cloud)}")
     upper = None if not np.isfinite(max_radius) else float(max_radius)
-    distances, indices = tree.query(cloud32[query_indices], k=k, distance_upper_bound=upper)
+    distances, indices = tree.tree.query(tree.points32[query_indices], k=k, distance_upper_bound=upper)
     indices = indices.astype(np.int64, copy=False)
     valid = np.isfinite(distances) & (indices < len(cloud))
     if not valid.all():

@@ -1,0 +1,117 @@
+"""The reading's normals computed beside ICP (LidarOdometry(overlap_normals=True), the node's
+and the replay's default) give bit-identical outputs to the sequential chain (normals, then
+ICP), on simulated street scans (Ouster OS1-64, about 58k points): every T_hat, filtered
+pair, information, covariance, pose and the reference kept for the next scan; also when
+duplicated points make samples degenerate (dropped: ICP runs again on the kept ones), when
+the normals fail the scan (the same preprocess drop), and with the next scan's crop and
+neighbour tree built ahead (`crop_ahead`).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dbicp_ros import se3
+from dbicp_ros.covariance.estimators import make_covariance_estimator
+from dbicp_ros.odometry import DROP_PREPROCESS_FAILED, LidarOdometry
+from dbicp_ros.registration import ICPConfig, crop_scan, prepare_scan, sample_scan
+
+T_BASE_SENSOR = se3.transform_from_xyz_rpy((0.4, -0.1, 1.73), (0.0, 0.02, 0.15))
+NUM_SCANS = 6
+
+
+@pytest.fixture(scope="module")
+def drive():
+    """(stamps (n,), scans [(N, 3)] sensor frame)."""
+    from dbicp_ros.sim import SENSORS, make_trajectory, make_world, simulate_scan
+
+    world = make_world("street", seed=11, length=100.0)
+    rng = np.random.default_rng(11)
+    trajectory = make_trajectory(world, NUM_SCANS, rng, speed_range=(3.0, 6.0), start_time=10.0)
+    return trajectory.stamps, [simulate_scan(world, SENSORS["os1_64"], T, rng) for T in trajectory.poses]
+
+
+def with_duplicates(points: np.ndarray, count: int, copies: int, seed: int) -> np.ndarray:
+    """The scan with `count` of its points repeated `copies` more times: a sample drawn on
+    one of them has a single-point neighbourhood (degenerate, its normal dropped)."""
+    chosen = np.random.default_rng(seed).choice(len(points), size=count, replace=False)
+    return np.concatenate([points, np.repeat(points[chosen], copies, axis=0)])
+
+
+def run(scans, stamps, overlap: bool, ahead: bool = False):
+    odometry = LidarOdometry(ICPConfig(), make_covariance_estimator("hessian"), T_BASE_SENSOR,
+                             overlap_normals=overlap)
+    outputs = []
+    for points, stamp in zip(scans, stamps):
+        cropped = odometry.crop_ahead(points) if ahead else None
+        update = odometry.process(points if cropped is None else cropped.points, stamp, ahead=cropped)
+        reference = odometry._reference
+        outputs.append((update, odometry.last_drop_reason, reference.points.copy(), reference.normals.copy(),
+                        reference.indices.copy()))
+    return outputs
+
+
+def assert_identical(first, second) -> None:
+    assert len(first) == len(second)
+    for (update_a, drop_a, *reference_a), (update_b, drop_b, *reference_b) in zip(first, second):
+        assert drop_a == drop_b
+        for a, b in zip(reference_a, reference_b):
+            np.testing.assert_array_equal(a, b)
+        assert (update_a is None) == (update_b is None)
+        if update_a is None:
+            continue
+        for name in ("T_rel_sensor", "cov_rel_sensor", "T_rel_base", "cov_rel_base", "T_odom_base",
+                     "cov_odom_base", "twist", "cov_twist"):
+            np.testing.assert_array_equal(getattr(update_a, name), getattr(update_b, name), err_msg=name)
+        for name in ("T_hat", "T_init", "reading_points", "reference_points", "reading_inliers",
+                     "reference_inliers", "reference_inlier_normals", "information"):
+            np.testing.assert_array_equal(getattr(update_a.result, name), getattr(update_b.result, name),
+                                          err_msg=name)
+        for name in ("fitness", "inlier_rmse", "num_iterations", "converged", "residual_variance"):
+            assert getattr(update_a.result, name) == getattr(update_b.result, name), name
+
+
+def test_normals_beside_icp_give_the_sequential_outputs(drive):
+    stamps, scans = drive
+    sequential = run(scans, stamps, overlap=False)
+    assert sum(update is not None for update, *_ in sequential) == NUM_SCANS - 1
+    overlapped = run(scans, stamps, overlap=True)
+    assert_identical(sequential, overlapped)
+    assert "reading_normals" in overlapped[1][0].timings_ms
+    assert "reading_normals" not in sequential[1][0].timings_ms
+
+
+def test_dropped_degenerate_samples_rerun_icp_on_the_kept_ones(drive):
+    stamps, scans = drive
+    scans = [with_duplicates(points, 1500, 12, seed) for seed, points in enumerate(scans)]
+    config = ICPConfig()
+    rng = np.random.default_rng(config.seed)
+    sampled = sample_scan(crop_scan(scans[0], config), config, rng)
+    prepared = prepare_scan(scans[0], config, np.random.default_rng(config.seed))
+    assert len(prepared) < len(sampled) == config.num_samples  # this drive drops samples
+    sequential = run(scans, stamps, overlap=False)
+    assert all(len(update.result.reading_points) < config.num_samples
+               for update, *_ in sequential[1:])
+    assert_identical(sequential, run(scans, stamps, overlap=True))
+
+
+def test_a_scan_whose_normals_fail_is_the_same_preprocess_drop(drive):
+    stamps, scans = drive
+    config = ICPConfig()
+    # Scan 2 is mostly copies of a few points: too few samples keep a normal.
+    few = scans[2][np.random.default_rng(3).choice(len(scans[2]), size=40, replace=False)]
+    broken = list(scans)
+    broken[2] = np.repeat(few, 200, axis=0)
+    with pytest.raises(Exception, match="samples have a normal"):
+        prepare_scan(broken[2], config, 0)
+    sequential = run(broken, stamps, overlap=False)
+    assert sequential[2][1] == DROP_PREPROCESS_FAILED
+    assert_identical(sequential, run(broken, stamps, overlap=True))
+
+
+def test_the_crop_and_tree_built_ahead_give_the_same_outputs(drive):
+    stamps, scans = drive
+    assert_identical(run(scans, stamps, overlap=True), run(scans, stamps, overlap=True, ahead=True))
+    # A cloud that cannot be cropped gives no crop ahead, and process drops it as before.
+    odometry = LidarOdometry(ICPConfig(), make_covariance_estimator("hessian"), T_BASE_SENSOR)
+    assert odometry.crop_ahead(np.full((200, 3), 0.1)) is None
