@@ -35,7 +35,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any, Callable, Iterator, Mapping
 
 import numpy as np
 
@@ -246,23 +246,30 @@ def _method_covariances(estimate: CovarianceEstimate, odometry_source: str, resu
     return covs, model_estimate
 
 
-def prefetched_scans(seq: ScanSequence, indices: range) -> Iterator[tuple[int, Any]]:
-    """(i, seq[i]) for i in indices, reading scan i+1 in a background thread while the
-    caller processes scan i (reading and decoding a cloud is a fifth of a scan's time on a
-    bag; registration and the model release the GIL most of the time). All reads of `seq`
-    happen in that one thread, one at a time; a reader error surfaces at its scan."""
+def prefetched_scans(seq: ScanSequence, indices: range,
+                     ahead: Callable[[Any], Any] | None = None) -> Iterator[tuple[int, Any, Any]]:
+    """(i, seq[i], ahead(seq[i]) or None) for i in indices, reading scan i+1 (and running
+    `ahead` on it) in a background thread while the caller processes scan i (reading and
+    decoding a cloud is a fifth of a scan's time on a bag, the crop and neighbour tree of
+    `LidarOdometry.crop_ahead` half of its preprocessing; registration and the model release
+    the GIL most of the time). All reads of `seq` happen in that one thread, one at a time;
+    a reader error surfaces at its scan."""
     from concurrent.futures import ThreadPoolExecutor
+
+    def read(i: int):
+        scan = seq[i]
+        return scan, None if ahead is None else ahead(scan)
 
     order = list(indices)
     if not order:
         return
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="scan-reader") as reader:
-        pending = reader.submit(seq.__getitem__, order[0])
+        pending = reader.submit(read, order[0])
         for position, i in enumerate(order):
-            scan = pending.result()
+            scan, prepared = pending.result()
             if position + 1 < len(order):
-                pending = reader.submit(seq.__getitem__, order[position + 1])
-            yield i, scan
+                pending = reader.submit(read, order[position + 1])
+            yield i, scan, prepared
 
 
 def replay(seq: ScanSequence, odometry: LidarOdometry, estimators: Estimators,
@@ -275,9 +282,18 @@ def replay(seq: ScanSequence, odometry: LidarOdometry, estimators: Estimators,
     `deskew` (the odometry's deskew settings, when it deskews): each scan's per-point times
     come from its `extra` arrays as the node reads them from the PointCloud2
     (registration.deskew.scan_times_from_extra); a first scan without the time field is an
-    InputError naming the fields there are, a later one is dropped (missing_point_times)."""
+    InputError naming the fields there are, a later one is dropped (missing_point_times).
+
+    Pipelined: scan i+1 is read, decoded, range-cropped and its neighbour tree built
+    (`LidarOdometry.crop_ahead`) on a background thread while scan i registers and its
+    covariance runs; `process` uses that crop only for the very cloud it prepares, so the
+    records are those of the sequential loop. Not ahead: the sampling (its random draw
+    depends on whether the scan passes its checks and on resets) and what follows it;
+    with deskewing on, only the reading (the cloud moves with the motion of the scan before).
+    """
     reference_index: int | None = None
-    for position, (i, scan) in enumerate(prefetched_scans(seq, indices)):
+    crop_ahead = None if odometry.deskew else (lambda scan: odometry.crop_ahead(scan.points))
+    for position, (i, scan, cropped) in enumerate(prefetched_scans(seq, indices, crop_ahead)):
         reanchors, resets = odometry.reanchors, odometry.resets
         point_times = None
         if deskew is not None and deskew.enabled:
@@ -286,7 +302,8 @@ def replay(seq: ScanSequence, odometry: LidarOdometry, estimators: Estimators,
             except InputError as error:
                 if position == 0:
                     raise InputError(f"{seq.name}: {error}") from None
-        update = odometry.process(scan.points, scan.stamp, point_times)
+        points = scan.points if cropped is None else cropped.points  # the same values, float64
+        update = odometry.process(points, scan.stamp, point_times, ahead=cropped)
         if update is None:
             # The scan became the reference: the first one, the first after a reset, or a
             # re-anchoring after a failed pair (dbicp_ros.odometry's recovery rules).

@@ -4,7 +4,9 @@ ICP), on simulated street scans (Ouster OS1-64, about 58k points): every T_hat, 
 pair, information, covariance, pose and the reference kept for the next scan; also when
 duplicated points make samples degenerate (dropped: ICP runs again on the kept ones), when
 the normals fail the scan (the same preprocess drop), and with the next scan's crop and
-neighbour tree built ahead (`crop_ahead`).
+neighbour tree built ahead (`crop_ahead`). The replay loop, which reads and crops scan i+1
+on a background thread while scan i registers (dbicp_ros.pipeline.replay), gives the
+records of the sequential loop.
 """
 from __future__ import annotations
 
@@ -14,7 +16,10 @@ import pytest
 from dbicp_ros import se3
 from dbicp_ros.covariance.estimators import make_covariance_estimator
 from dbicp_ros.odometry import DROP_PREPROCESS_FAILED, LidarOdometry
+from dbicp_ros.pipeline import build_estimators, make_odometry, replay
+from dbicp_ros.readers.scan import ScanSequence
 from dbicp_ros.registration import ICPConfig, crop_scan, prepare_scan, sample_scan
+from dbicp_ros.settings import load_settings
 
 T_BASE_SENSOR = se3.transform_from_xyz_rpy((0.4, -0.1, 1.73), (0.0, 0.02, 0.15))
 NUM_SCANS = 6
@@ -115,3 +120,49 @@ def test_the_crop_and_tree_built_ahead_give_the_same_outputs(drive):
     # A cloud that cannot be cropped gives no crop ahead, and process drops it as before.
     odometry = LidarOdometry(ICPConfig(), make_covariance_estimator("hessian"), T_BASE_SENSOR)
     assert odometry.crop_ahead(np.full((200, 3), 0.1)) is None
+
+
+class InMemoryScans(ScanSequence):
+    """A ScanSequence over arrays in memory (float32 points, as a PointCloud2 decodes)."""
+
+    def __init__(self, scans, stamps):
+        super().__init__(np.asarray(stamps), "os_sensor", "in-memory drive")
+        self.scans = [np.asarray(points, dtype=np.float32) for points in scans]
+
+    def _read_frame(self, k: int):
+        return self.scans[k], {}
+
+
+def test_the_pipelined_replay_gives_the_records_of_the_sequential_loop(drive, monkeypatch):
+    import dbicp_ros.odometry
+
+    crops_in_process = []
+
+    def counted_crop(points, config, build_tree=False):
+        if not build_tree:  # process cropping the scan itself, not crop_ahead
+            crops_in_process.append(len(points))
+        return crop_scan(points, config, build_tree)
+
+    monkeypatch.setattr(dbicp_ros.odometry, "crop_scan", counted_crop)
+    stamps, scans = drive
+    scans = list(scans)
+    scans[3] = scans[3][:50]  # too few points: dropped, the reference kept
+    seq = InMemoryScans(scans, stamps)
+    settings = load_settings(None, {"covariance_source": "hessian"})
+    estimators = build_estimators(settings, ("hessian", "censi"))
+    records = list(replay(seq, make_odometry(settings, estimators.odometry), estimators, range(len(seq))))
+    assert [record is None for record in records] == [True, False, False, True, False, False]
+    assert crops_in_process == []  # every scan's crop and tree came from the reader thread
+    sequential = LidarOdometry(settings.icp_config, estimators.odometry, settings.T_base_sensor,
+                               order=settings.odometry.compounding_order, min_points=settings.odometry.min_points,
+                               limits=settings.limits, overlap_normals=False)
+    for k, record in enumerate(records):
+        update = sequential.process(seq[k].points, seq[k].stamp)
+        assert (update is None) == (record is None)
+        if update is None:
+            continue
+        np.testing.assert_array_equal(record.T_hat, update.result.T_hat)
+        np.testing.assert_array_equal(record.covs["hessian"], update.cov_rel_sensor)
+        np.testing.assert_array_equal(record.covs["censi"], estimators.extra["censi"](update.result).cov)
+        for name in ("T_rel_base", "T_odom_base", "cov_odom_base", "twist", "cov_twist"):
+            np.testing.assert_array_equal(getattr(record, name), getattr(update, name), err_msg=name)
