@@ -122,26 +122,28 @@ def _target(value: float, limit: float) -> dict:
     return {"value": round(float(value), 3), "limit": limit, "pass": bool(value <= limit)}
 
 
-def judge_targets(runs: list[dict]) -> None:
+def judge_targets(runs: list[dict], latency=lambda run: run["stages_ms"]["total"]) -> None:
     """Add "targets" to every run (module docstring): hessian runs against TARGET_MEDIAN_MS,
-    model runs with N = MODEL_TARGET_SAMPLES against MODEL_TARGETS."""
+    model runs with N = MODEL_TARGET_SAMPLES against MODEL_TARGETS. `latency(run)` is the
+    run's summary() of the latency judged (here the pipeline's total; benchmarks/latency_node.py
+    passes the publish-to-odometry latency seen by an outside client)."""
     for run in runs:
         hessian = next((r for r in runs if r["covariance_source"] == "hessian"
-                        and r["reading_normals"] == run["reading_normals"]), None)
-        total = run["stages_ms"]["total"]
+                        and r.get("reading_normals") == run.get("reading_normals")), None)
+        total = latency(run)
         if run["covariance_source"] == "hessian":
             run["targets"] = {"median_ms": _target(total["median"], TARGET_MEDIAN_MS)}
         elif run["covariance_source"] == "model" and run["mc_samples"] == MODEL_TARGET_SAMPLES:
             targets = {"median_ms": _target(total["median"], MODEL_TARGETS["median_ms"]),
                        "p95_ms": _target(total["p95"], MODEL_TARGETS["p95_ms"])}
             if hessian is not None:
-                targets["over_hessian_median"] = _target(total["median"] / hessian["stages_ms"]["total"]["median"],
+                targets["over_hessian_median"] = _target(total["median"] / latency(hessian)["median"],
                                                          MODEL_TARGETS["over_hessian_median"])
             n1 = next((r for r in runs if r["covariance_source"] == "model" and r["mc_samples"] == 1
                        and r.get("model_runtime") == run.get("model_runtime")
-                       and r["reading_normals"] == run["reading_normals"]), None)
+                       and r.get("reading_normals") == run.get("reading_normals")), None)
             if n1 is not None:
-                targets["over_n1_median"] = _target(total["median"] / n1["stages_ms"]["total"]["median"],
+                targets["over_n1_median"] = _target(total["median"] / latency(n1)["median"],
                                                     MODEL_TARGETS["over_n1_median"])
             run["targets"] = targets
         else:

@@ -75,50 +75,113 @@ def rss_mib(pid: int) -> float:
     return float("nan")
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    import rclpy
-    from nav_msgs.msg import Odometry
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
-    from sensor_msgs.msg import PointCloud2  # noqa: F401  (the message type of the publisher)
-    from std_msgs.msg import Header
-
-    from dbicp_ros.pointcloud2 import create_cloud
-    from dbicp_ros.ros.conversions import seconds_to_stamp, stamp_to_seconds
-
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(args.domain_id),
+def node_environment(domain_id: int) -> dict:
+    """The environment of a node under test on ROS_DOMAIN_ID `domain_id` (localhost discovery,
+    Fast DDS with the shipped shared-memory profile); this process joins the same setup."""
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(domain_id),
                RMW_IMPLEMENTATION="rmw_fastrtps_cpp", FASTRTPS_DEFAULT_PROFILES_FILE=str(PROFILE),
                FASTDDS_DEFAULT_PROFILES_FILE=str(PROFILE), PYTHONUNBUFFERED="1")
     os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID", "RMW_IMPLEMENTATION",
                                            "FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")})
+    return env
+
+
+def start_node(env: dict, log_path: Path, *overrides: str) -> subprocess.Popen:
+    """The installed covariance_node with the shipped parameter file and `-p` overrides
+    ("name:=value"), its output in `log_path`."""
+    command = [str(EXECUTABLE), "--ros-args", "--params-file", str(CONFIG)]
+    for override in overrides:
+        command += ["-p", override]
+    return subprocess.Popen(command, env=env, stdout=open(log_path, "w"), stderr=subprocess.STDOUT)
+
+
+def stop_node(process: subprocess.Popen) -> int | None:
+    """SIGINT, then the exit code (None when it had to be killed after 20 s)."""
+    process.send_signal(2)
+    try:
+        return process.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        return None
+
+
+class OdometryClient:
+    """An rclpy node outside the covariance_node: publishes scans on /points (sensor-data
+    QoS, as a driver) and records, per stamp, the wall time (time.perf_counter of this
+    process) from its publish call to the arrival of the Odometry with that stamp.
+
+    Attributes: sent_at (stamp -> publish time), answered [(publish time, latency s)]."""
+
+    def __init__(self, name: str = "soak_probe"):
+        import rclpy
+        from nav_msgs.msg import Odometry
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+        from sensor_msgs.msg import PointCloud2
+
+        rclpy.init()
+        self.node = rclpy.create_node(name)
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        self.publisher = self.node.create_publisher(PointCloud2, "points", qos_profile_sensor_data)
+        self.sent_at: dict[float, float] = {}
+        self.answered: list[tuple[float, float]] = []
+        self.subscription = self.node.create_subscription(
+            Odometry, "/covariance_node/odom", self._on_odometry,
+            QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
+
+    def _on_odometry(self, msg) -> None:
+        from dbicp_ros.ros.conversions import stamp_to_seconds
+
+        stamp = round(stamp_to_seconds(msg.header.stamp), 6)
+        if stamp in self.sent_at:
+            self.answered.append((self.sent_at[stamp], time.perf_counter() - self.sent_at.pop(stamp)))
+
+    def wait_for_node(self, process: subprocess.Popen, timeout_s: float = 120.0) -> bool:
+        """Spin until the node subscribes to /points and its odometry reaches this client;
+        False when it exited or timed out."""
+        deadline = time.monotonic() + timeout_s
+        while self.publisher.get_subscription_count() < 1 or self.subscription.get_publisher_count() < 1:
+            if process.poll() is not None or time.monotonic() > deadline:
+                return False
+            self.executor.spin_once(timeout_sec=0.1)
+        return True
+
+    def spin_until(self, target: float) -> None:
+        """Handle arrivals until time.perf_counter() reaches `target`."""
+        while (now := time.perf_counter()) < target:
+            self.executor.spin_once(timeout_sec=min(target - now, 0.01))
+
+    def publish(self, msg, stamp: float) -> float:
+        """Publish the PointCloud2 `msg` stamped `stamp` (seconds, rounded to the microsecond
+        as the arrivals are matched); returns its publish time."""
+        self.sent_at[round(stamp, 6)] = sent = time.perf_counter()
+        self.publisher.publish(msg)
+        return sent
+
+    def close(self) -> None:
+        import rclpy
+
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.shutdown()
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from std_msgs.msg import Header
+
+    from dbicp_ros.pointcloud2 import create_cloud
+    from dbicp_ros.ros.conversions import seconds_to_stamp
+
+    env = node_environment(args.domain_id)
     scans = simulated_drive(args.scans, args.seed)
     log_path = Path(os.environ.get("TMPDIR", "/tmp")) / f"soak_node_{os.getpid()}.log"
-    node = subprocess.Popen([str(EXECUTABLE), "--ros-args", "--params-file", str(CONFIG),
-                             "-p", f"covariance_source:={args.covariance_source}",
-                             "-p", f"mc_samples:={args.mc_samples}"],
-                            env=env, stdout=open(log_path, "w"), stderr=subprocess.STDOUT)
-    rclpy.init()
-    probe = rclpy.create_node("soak_probe")
-    executor = SingleThreadedExecutor()
-    executor.add_node(probe)
-    publisher = probe.create_publisher(PointCloud2, "points", qos_profile_sensor_data)
-    sent_at: dict[float, float] = {}
-    answered: list[tuple[float, float]] = []  # (publish wall time, latency s)
-
-    def on_odometry(msg) -> None:
-        stamp = round(stamp_to_seconds(msg.header.stamp), 6)
-        if stamp in sent_at:
-            answered.append((sent_at[stamp], time.perf_counter() - sent_at.pop(stamp)))
-
-    probe.create_subscription(Odometry, "/covariance_node/odom", on_odometry,
-                              QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
-    deadline = time.monotonic() + 120.0
-    while publisher.get_subscription_count() < 1:
-        if node.poll() is not None or time.monotonic() > deadline:
-            print(json.dumps({"error": "covariance_node did not come up", "log": log_path.read_text()[-2000:]}))
-            return 1
-        executor.spin_once(timeout_sec=0.1)
+    node = start_node(env, log_path, f"covariance_source:={args.covariance_source}", f"mc_samples:={args.mc_samples}")
+    client = OdometryClient("soak_probe")
+    if not client.wait_for_node(node):
+        print(json.dumps({"error": "covariance_node did not come up", "log": log_path.read_text()[-2000:]}))
+        return 1
 
     period, start = 1.0 / args.rate, time.perf_counter()
     minutes: list[dict] = []
@@ -127,35 +190,23 @@ def main(argv=None) -> int:
     total = int(round(args.minutes * 60.0 * args.rate))
     minute_start, rss_samples = start, []
     for k in range(total):
-        target = start + k * period
-        while (now := time.perf_counter()) < target:
-            executor.spin_once(timeout_sec=min(target - now, 0.01))
+        client.spin_until(start + k * period)
         in_loop = k % scans_per_loop
         stamp = round(1000.0 + in_loop * period, 6)  # restarts every loop_s: a jump back
         points = scans[ping_pong(in_loop, len(scans))]
         msg = create_cloud(Header(stamp=seconds_to_stamp(stamp), frame_id="os1"), points)
-        sent_at[stamp] = time.perf_counter()
-        published_times.append(sent_at[stamp])
-        publisher.publish(msg)
+        published_times.append(client.publish(msg, stamp))
         if (k + 1) % int(round(10 * args.rate)) == 0:
             rss_samples.append(rss_mib(node.pid))
         if time.perf_counter() - minute_start >= 60.0 or k == total - 1:
-            end = time.perf_counter() + 1.0
-            while time.perf_counter() < end:  # let the last scans of the minute be answered
-                executor.spin_once(timeout_sec=0.01)
-            minutes.append(summarise(minute_start, time.perf_counter(), published_times, answered, rss_samples))
+            client.spin_until(time.perf_counter() + 1.0)  # let the last scans of the minute be answered
+            minutes.append(summarise(minute_start, time.perf_counter(), published_times, client.answered,
+                                     rss_samples))
             minute_start, published_times, rss_samples = time.perf_counter(), [], []
-            answered.clear()
-            sent_at = {s: t for s, t in sent_at.items() if t > time.perf_counter() - 2.0}
-    node.send_signal(2)
-    try:
-        exit_code = node.wait(timeout=20)
-    except subprocess.TimeoutExpired:
-        node.kill()
-        exit_code = None
-    executor.shutdown()
-    probe.destroy_node()
-    rclpy.shutdown()
+            client.answered.clear()
+            client.sent_at = {s: t for s, t in client.sent_at.items() if t > time.perf_counter() - 2.0}
+    exit_code = stop_node(node)
+    client.close()
     log = log_path.read_text(errors="replace")
     report = {
         "benchmark": "soak", "minutes": args.minutes, "rate_hz": args.rate, "loop_s": args.loop_s,
