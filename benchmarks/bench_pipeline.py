@@ -194,7 +194,8 @@ def run(args) -> dict:
         sources = [(args.covariance_source, None, None)]
     if learned:
         sources += [("model", n, runtime) for runtime in args.model_runtime for n in args.mc_samples]
-    specs = [(*source, normals) for normals in args.reading_normals for source in sources]
+    # Each configuration with every --reading-normals right after one another (a busy machine drifts).
+    specs = [(*source, normals) for source in sources for normals in args.reading_normals]
 
     rclpy.init(domain_id=args.domain_id)
     node = rclpy.create_node("bench_pipeline")

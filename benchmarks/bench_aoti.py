@@ -1,0 +1,192 @@
+"""torch.export + AOTInductor of the covariance network against the compiled TorchScript
+form the node runs (dbicp_ros/model/runtime.py), on one pair; printed as JSON.
+
+The shipped file is loaded and verified (dbicp_ros.model.load_model), its network rebuilt
+with BatchNorm folded (what `compile_for_inference` scripts), exported with `torch.export`
+for one N (the sample count is a Python int, so it is baked into the graph) and compiled
+ahead of time with AOTInductor (`torch._inductor.aoti_compile_and_package`, a C++ build: it
+needs a compiler). Then, on the same synthetic 2048 + 2048-point pair (bench_model.py's):
+
+The whole forward does not export (the sampler's data-dependent index count, recorded as
+"full_forward"); what is exported is `predict_with_levels` with both clouds' sampling and
+grouping given (the node computes them beside ICP or reuses the previous scan's), and both
+forms are timed on that same call.
+
+- outputs: with every dropout off (the deterministic function the masks act on) both forms
+  must give the same mean and aleatoric covariance (max relative difference reported); with
+  dropout on their masks come from different generators, so only the spread is compared;
+- time: median / p90 wall and calling-thread CPU ms of a call, one torch thread, for each N.
+
+Nothing is shipped by this script: it measures whether an AOTInductor artefact beside the
+TorchScript file would be worth it (docs/benchmarks.md, issue 12).
+
+    .venv/bin/python benchmarks/bench_aoti.py [--model models/realtime.pt] [--samples 1 20]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+import traceback
+import warnings
+from pathlib import Path
+
+import torch
+
+from bench_model import synthetic_pair, time_forward  # benchmarks/, beside this script
+from provenance import recorded_path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+class FullForward(torch.nn.Module):
+    """forward(reading, reference, T_hat) of the network, N fixed, no seed."""
+
+    def __init__(self, network: torch.nn.Module, num_samples: int):
+        super().__init__()
+        self.network, self.num_samples = network, int(num_samples)
+
+    def forward(self, reading: torch.Tensor, reference: torch.Tensor, T_hat: torch.Tensor):
+        return self.network(reading, reference, T_hat, self.num_samples, -1)
+
+
+class WithLevels(torch.nn.Module):
+    """predict_with_levels(reading, reference, T_hat, reading_levels, reference_levels) with
+    N fixed, no seed: everything after both clouds' sampling and grouping (`cloud_levels`,
+    which the node computes beside ICP or reuses from the scan before)."""
+
+    def __init__(self, network: torch.nn.Module, num_samples: int):
+        super().__init__()
+        self.network, self.num_samples = network, int(num_samples)
+
+    def forward(self, reading, reference, T_hat, reading_levels, reference_levels):
+        return self.network.predict_with_levels(reading, reference, T_hat, reading_levels, reference_levels,
+                                                self.num_samples, -1)
+
+
+def rebuilt_network(file_module, metadata):
+    """The file's weights in the package's network, BatchNorm folded, eval mode (the module
+    compile_for_inference scripts)."""
+    from dbicp_ros.model.layers import fold_batch_norm
+    from dbicp_ros.model.network import network_from_weights
+
+    network = network_from_weights(metadata["network_config"], file_module.state_dict(), only_known_keys=True)
+    network.eval()
+    fold_batch_norm(network)
+    return network
+
+
+def dropout_off(module) -> dict:
+    """Set p = 0 on every MCDropout of `module`; returns the saved probabilities."""
+    saved = {}
+    for name, layer in module.named_modules():
+        if getattr(layer, "original_name", type(layer).__name__) == "MCDropout":  # TorchScript or eager
+            saved[name], layer.p = layer.p, 0.0
+    return saved
+
+
+def restore_dropout(module, saved: dict) -> None:
+    for name, layer in module.named_modules():
+        if name in saved:
+            layer.p = saved[name]
+
+
+def build_aoti(wrapper: torch.nn.Module, inputs: tuple, package: Path):
+    """(the loaded AOTInductor module, seconds to export, seconds to compile)."""
+    start = time.perf_counter()
+    with torch.no_grad():
+        exported = torch.export.export(wrapper.eval(), inputs, strict=False)
+    exported_s = time.perf_counter() - start
+    start = time.perf_counter()
+    path = torch._inductor.aoti_compile_and_package(exported, package_path=str(package))
+    compiled_s = time.perf_counter() - start
+    return torch._inductor.aoti_load_package(path), exported_s, compiled_s
+
+
+def error_text(error: BaseException) -> str:
+    first = str(error).splitlines()[0] if str(error) else ""
+    return f"{type(error).__name__}: {first}"
+
+
+def relative_difference(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a.double() - b.double()).abs().max() / max(float(a.double().abs().max()), 1e-300))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", default=str(REPO_ROOT / "models" / "realtime.pt"))
+    parser.add_argument("--samples", nargs="+", type=int, default=[1, 20])
+    parser.add_argument("--repeats", type=int, default=30)
+    args = parser.parse_args(argv)
+    from dbicp_ros.model import load_model
+    from dbicp_ros.model.runtime import compile_for_inference
+
+    torch.set_num_threads(1)
+    warnings.filterwarnings("ignore", message=".*torch.jit.*deprecated.*")
+    file_module, metadata = load_model(args.model)
+    scripted = compile_for_inference(file_module, metadata)  # what the node runs
+    network = rebuilt_network(file_module, metadata)
+    pair = synthetic_pair()
+    report = {"benchmark": "bench_aoti", "torch": torch.__version__, "threads": torch.get_num_threads(),
+              "model": recorded_path(args.model), "sha256": metadata["model_sha256"],
+              "num_points": int(pair[0].shape[0]), "load_average_before": [round(v, 2) for v in os.getloadavg()],
+              "compilers": {name: next((str(Path(p) / name) for p in os.environ.get("PATH", "").split(os.pathsep)
+                                        if (Path(p) / name).exists()), None) for name in ("g++", "cc")},
+              "runs": {}}
+    with torch.no_grad():
+        levels = (scripted.compiled.cloud_levels(pair[0]), scripted.compiled.cloud_levels(pair[1]))
+    with_levels = (*pair, *levels)
+    with tempfile.TemporaryDirectory() as folder:
+        folder = Path(folder)
+        try:  # the whole forward, sampling and grouping included
+            build_aoti(FullForward(network, args.samples[-1]), pair, folder / "full.pt2")
+            report["full_forward"] = "builds"
+        except Exception as error:  # noqa: BLE001 - the measurement reports why it cannot build
+            report["full_forward"] = {"build_error": error_text(error),
+                                      "traceback_tail": traceback.format_exc().splitlines()[-6:-1]}
+        for n in args.samples:
+            entry: dict = {"graph": "predict_with_levels (both clouds' cloud_levels given, computed by "
+                                    "the TorchScript form)"}
+            try:
+                aoti, exported_s, compiled_s = build_aoti(WithLevels(network, n), with_levels, folder / f"n{n}.pt2")
+                saved_network, saved_script = dropout_off(network), dropout_off(scripted)
+                try:  # the deterministic function the masks act on
+                    aoti_off = build_aoti(WithLevels(network, n), with_levels, folder / f"off_n{n}.pt2")[0]
+                    with torch.no_grad():
+                        expected = scripted.compiled.predict_with_levels(*with_levels, n, 0)
+                        got = aoti_off(*with_levels)
+                finally:
+                    restore_dropout(network, saved_network)
+                    restore_dropout(scripted, saved_script)
+            except Exception as error:  # noqa: BLE001
+                entry["build_error"] = error_text(error)
+                entry["traceback_tail"] = traceback.format_exc().splitlines()[-6:-1]
+                report["runs"][f"N={n}"] = entry
+                continue
+            entry.update({"export_s": round(exported_s, 1), "aoti_compile_s": round(compiled_s, 1),
+                          "dropout_off_max_relative_difference": {
+                              "mean_xi": relative_difference(expected[0], got[0]),
+                              "cov_aleatoric": relative_difference(expected[1], got[1])}})
+            with torch.no_grad():
+                calls = {"torchscript": lambda: scripted.compiled.predict_with_levels(*with_levels, n, -1),
+                         "aoti": lambda: aoti(*with_levels)}
+                entry["median_std_of_total_cov_over_10_calls"] = {
+                    name: torch.stack([torch.diagonal(out[1] + out[2]) for out in (call() for _ in range(10))]
+                                      ).sqrt().median(0).values.tolist() for name, call in calls.items()}
+            entry["torchscript_compiled"] = time_forward(
+                lambda r, q, t, _n: scripted.compiled.predict_with_levels(r, q, t, *levels, n, -1), pair, n,
+                args.repeats, warmup=5)
+            entry["aoti"] = time_forward(lambda r, q, t, _n: aoti(r, q, t, *levels), pair, n, args.repeats,
+                                         warmup=5)
+            report["runs"][f"N={n}"] = entry
+    report["load_average_after"] = [round(v, 2) for v in os.getloadavg()]
+    json.dump(report, sys.stdout, indent=2)
+    print()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
