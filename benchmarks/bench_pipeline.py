@@ -33,9 +33,12 @@ same scans once per N and reports one entry of "runs" per N; `--model-runtime co
 times both forms of the model (dbicp_ros/model/runtime.py: the compiled form the node runs,
 and the file's TorchScript module as it is, the form before it; `compiled-sequential` is the
 compiled form without the reading's grouping computed beside ICP). `--with-hessian` times the
-Hessian-only pipeline on the same scans first, in the same run. `--reading-normals beside-icp
-sequential` repeats everything with the reading's normals computed beside ICP (the node's
-LidarOdometry default, overlap_normals) and before it (the sequential chain, the same outputs).
+Hessian-only pipeline on the same scans first, in the same run. `--reading-normals sequential
+beside-icp` times each configuration with the reading's normals before ICP (the sequential
+chain) and beside it (the node's LidarOdometry default, overlap_normals; the same outputs):
+one odometry per mode, every scan through each of them in turn (order alternating), so the
+modes see the same machine state, and "total_minus_sequential_ms" summarises the scan-by-scan
+difference of the totals.
 
 Targets (issue 12), judged per run in "targets" with the value, the limit and "pass":
 hessian: median total <= 30 ms; model with N = 20: median total <= 40 ms, p95 <= 60 ms, at
@@ -194,8 +197,6 @@ def run(args) -> dict:
         sources = [(args.covariance_source, None, None)]
     if learned:
         sources += [("model", n, runtime) for runtime in args.model_runtime for n in args.mc_samples]
-    # Each configuration with every --reading-normals right after one another (a busy machine drifts).
-    specs = [(*source, normals) for source in sources for normals in args.reading_normals]
 
     rclpy.init(domain_id=args.domain_id)
     node = rclpy.create_node("bench_pipeline")
@@ -222,57 +223,72 @@ def run(args) -> dict:
                                                                  update.cov_odom_base))
         return 1e3 * (time.perf_counter() - start)
 
-    def time_scans(odometry) -> tuple[list[dict], list[int], list[int]]:
-        rows, points, iterations = [], [], []
-        for k, cloud in enumerate(clouds):
-            clock.current = {}
-            start = time.perf_counter()
-            scan_points = read_xyz(cloud)
-            decode_ms = 1e3 * (time.perf_counter() - start)
-            update = odometry.process(scan_points, stamps[k])
-            if update is None:
-                if odometry.last_drop_reason is not None:
-                    raise RuntimeError(f"scan {k} dropped: {odometry.last_drop_detail}")
-                continue
-            quiet_ms = publish("quiet", update)
-            heard_ms = publish("heard", update)
-            stages = {"decode": decode_ms, **clock.current,
-                      **{stage: update.timings_ms[stage] for stage in ("preprocess", "covariance", "integration")},
-                      **update.covariance.timings_ms,
-                      "icp": update.timings_ms["registration"],
-                      "publish_no_subscriber": quiet_ms, "publish": heard_ms}
-            stages["total"] = (decode_ms + update.timings_ms["total"] + heard_ms)
-            for _ in range(4):  # deliver to the subscriber, outside the timed region
-                rclpy.spin_once(listener, timeout_sec=0.0)
-            if "reading_normals" in update.timings_ms:  # on the worker thread, beside ICP
-                stages["reading_normals"] = update.timings_ms["reading_normals"]
-            if k > args.warmup:
-                rows.append(stages)
-                points.append(len(scan_points))
-                iterations.append(update.result.num_iterations)
-        return rows, points, iterations
+    def time_scan(odometry, k: int, cloud) -> dict | None:
+        """The stages of one scan through `odometry`, None for the reference scan."""
+        clock.current = {}
+        start = time.perf_counter()
+        scan_points = read_xyz(cloud)
+        decode_ms = 1e3 * (time.perf_counter() - start)
+        update = odometry.process(scan_points, stamps[k])
+        if update is None:
+            if odometry.last_drop_reason is not None:
+                raise RuntimeError(f"scan {k} dropped: {odometry.last_drop_detail}")
+            return None
+        quiet_ms = publish("quiet", update)
+        heard_ms = publish("heard", update)
+        stages = {"decode": decode_ms, **clock.current,
+                  **{stage: update.timings_ms[stage] for stage in ("preprocess", "covariance", "integration")},
+                  **update.covariance.timings_ms,
+                  "icp": update.timings_ms["registration"],
+                  "publish_no_subscriber": quiet_ms, "publish": heard_ms}
+        stages["total"] = (decode_ms + update.timings_ms["total"] + heard_ms)
+        for _ in range(4):  # deliver to the subscriber, outside the timed region
+            rclpy.spin_once(listener, timeout_sec=0.0)
+        if "reading_normals" in update.timings_ms:  # on the worker thread, beside ICP
+            stages["reading_normals"] = update.timings_ms["reading_normals"]
+        stages["_points"], stages["_iterations"] = len(scan_points), update.result.num_iterations
+        return stages
 
-    runs, model = [], None
+    def time_scans(odometries: list) -> list[list[dict]]:
+        """Rows of every odometry, each scan through all of them one after the other (their
+        order alternating from scan to scan), so that they see the same machine state."""
+        rows: list[list[dict]] = [[] for _ in odometries]
+        for k, cloud in enumerate(clouds):
+            order = list(range(len(odometries)))
+            for which in (order if k % 2 == 0 else order[::-1]):
+                stages = time_scan(odometries[which], k, cloud)
+                if stages is not None and k > args.warmup:
+                    rows[which].append(stages)
+        return rows
+
+    runs, model, points, iterations = [], None, [], []
     try:
-        for source, mc_samples, runtime, normals in specs:
-            estimator = make_estimator(args, config, source, mc_samples, runtime)
-            if estimator.source == "model":
-                model = {k: v for k, v in estimator.describe().items() if k not in ("mc_samples", "runtime")}
+        for source, mc_samples, runtime in sources:
+            estimators = [make_estimator(args, config, source, mc_samples, runtime) for _ in args.reading_normals]
+            if estimators[0].source == "model":
+                model = {k: v for k, v in estimators[0].describe().items() if k not in ("mc_samples", "runtime")}
                 model["path"] = recorded_path(model["path"])  # identified by its sha256 beside it
-            odometry = LidarOdometry(config, estimator, overlap_normals=normals == "beside-icp")
-            rows, points, iterations = time_scans(odometry)
-            stage_names = ["decode", "crop_sampling", "normals", "preprocess", "icp", "covariance",
-                           *(["model_inference"] if source == "model" else []),
-                           *(["reading_normals"] if normals == "beside-icp" else []),
-                           "integration", "publish_no_subscriber", "publish", "total"]
-            stages_ms = {name: summary([row[name] for row in rows]) for name in stage_names}
-            run_entry = {"covariance_source": source, "mc_samples": mc_samples, "reading_normals": normals,
-                         "scans_timed": len(rows),
-                         "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()],
-                         "stages_ms": stages_ms}
-            if source == "model":
-                run_entry["model_runtime"] = runtime if estimator.runtime == "compiled" else estimator.runtime
-            runs.append(run_entry)
+            odometries = [LidarOdometry(config, estimator, overlap_normals=normals == "beside-icp")
+                          for estimator, normals in zip(estimators, args.reading_normals)]
+            all_rows = time_scans(odometries)
+            for normals, estimator, rows in zip(args.reading_normals, estimators, all_rows):
+                points += [row["_points"] for row in rows]
+                iterations += [row["_iterations"] for row in rows]
+                stage_names = ["decode", "crop_sampling", "normals", "preprocess", "icp", "covariance",
+                               *(["model_inference"] if source == "model" else []),
+                               *(["reading_normals"] if normals == "beside-icp" else []),
+                               "integration", "publish_no_subscriber", "publish", "total"]
+                stages_ms = {name: summary([row[name] for row in rows]) for name in stage_names}
+                run_entry = {"covariance_source": source, "mc_samples": mc_samples, "reading_normals": normals,
+                             "scans_timed": len(rows),
+                             "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()],
+                             "stages_ms": stages_ms}
+                if source == "model":
+                    run_entry["model_runtime"] = runtime if estimator.runtime == "compiled" else estimator.runtime
+                if len(all_rows) > 1 and rows is not all_rows[0]:  # scan by scan against the first mode
+                    run_entry["total_minus_" + args.reading_normals[0] + "_ms"] = summary(
+                        [row["total"] - first["total"] for row, first in zip(rows, all_rows[0])])
+                runs.append(run_entry)
         judge_targets(runs)
     finally:
         node.destroy_node()

@@ -267,7 +267,9 @@ class LidarOdometry:
             are needed for the next pair and to drop samples with degenerate
             neighbourhoods: when any is dropped, ICP runs again on the kept samples), so
             that every output is bit-identical to the sequential chain (False: normals,
-            then ICP), the normals' time hidden behind ICP when a core is free.
+            then ICP), the normals' time hidden behind ICP when a core is free. Not
+            for a scan whose crop and tree were built ahead (`crop_ahead`): the queries
+            left are a few milliseconds, not worth another thread.
 
     Counters (lifetime, they survive `reset`): `drop_counts` by reason, `resets` (time
     jumps back), `reanchors` (failed registrations that moved the reference on).
@@ -384,7 +386,9 @@ class LidarOdometry:
         if cropped is None:
             cropped = _dropping(RegistrationFailed, DROP_PREPROCESS_FAILED, crop_scan, points, self.config)
         sampled = sample_scan(cropped, self.config, self._rng)
-        beside_icp = self.overlap_normals and self._reference is not None
+        # Beside ICP when the tree is still to be built (what the overlap hides); a tree built
+        # ahead (the replay's reader thread) leaves only the queries, done here.
+        beside_icp = self.overlap_normals and self._reference is not None and cropped.tree is None
         if not beside_icp:
             scan = _dropping(RegistrationFailed, DROP_PREPROCESS_FAILED, scan_normals, sampled, self.config)
         timer.lap("preprocess")

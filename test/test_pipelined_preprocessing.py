@@ -98,6 +98,7 @@ def test_dropped_degenerate_samples_rerun_icp_on_the_kept_ones(drive):
     assert all(len(update.result.reading_points) < config.num_samples
                for update, *_ in sequential[1:])
     assert_identical(sequential, run(scans, stamps, overlap=True))
+    assert_identical(sequential, run(scans, stamps, overlap=True, ahead=True))
 
 
 def test_a_scan_whose_normals_fail_is_the_same_preprocess_drop(drive):
