@@ -7,6 +7,8 @@ an mcap bag. Then, with the same parameters (config/covariance_node.yaml: the sh
 - replay: `dbicp_ros.replay.run.run_replay` on the bag (reading, decoding, the node's
   LidarOdometry, every --methods covariance on the same registration), timed from the
   first scan read to the last record, model loading excluded (both load it once at start);
+  also its CPU time (this process, every thread: "cpu_ms_per_scan", what the work costs
+  whatever the overlap, less sensitive to a busy machine than the rate);
 - node: the installed `covariance_node` (its own process) fed the same clouds over DDS
   (reliable, localhost), one at a time: the next cloud is sent when the node's
   /diagnostics for the previous one arrives, so the rate is the node's processing rate.
@@ -58,11 +60,13 @@ def time_replay(bag: Path, mc_samples: int, methods: tuple[str, ...]) -> dict:
     options = ReplayOptions(params_file=CONFIG, overrides={"mc_samples": mc_samples}, methods=methods,
                             progress=False, plots=False)
     prepared = prepare(options)  # model loading, as the node does at start
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     run = run_replay(bag, options, prepared)
-    elapsed = time.perf_counter() - start
+    elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu_start
     return {"scans": run.scans, "pairs": len(run.records), "seconds": round(elapsed, 3),
-            "scans_per_second": round(run.scans / elapsed, 3), "methods": list(methods),
+            "scans_per_second": round(run.scans / elapsed, 3),
+            "cpu_seconds": round(cpu, 3), "cpu_ms_per_scan": round(1e3 * cpu / run.scans, 1),  # all threads
+            "methods": list(methods),
             "odometry_covariance_source": run.estimators.odometry_source}
 
 
