@@ -8,8 +8,12 @@ then goes through exactly what the node's callback runs:
     decode         dbicp_ros.pointcloud2.read_xyz
     crop_sampling  range crop and seeded random sampling   (inside prepare_scan)
     normals        k-d tree of the cropped cloud, 10-NN, normals at the samples (inside prepare_scan)
-    preprocess     the whole prepare_scan (crop_sampling + normals + copies and checks)
-    icp            register (point-to-plane ICP)
+    preprocess     the whole prepare_scan (crop_sampling + normals + copies and checks); with
+                   the reading's normals beside ICP (--reading-normals beside-icp, the node's
+                   default) only the crop and sampling: the normals then run on a worker
+                   thread while ICP runs ("normals" is their time there)
+    icp            register (point-to-plane ICP), with the normals beside it including the
+                   wait for them (and ICP again on the kept samples if any were dropped)
     covariance     the covariance estimator (--covariance-source)
     model_inference  (model only) the MC-dropout passes of the network, inside covariance
     integration    extrinsic, 4th-order compounding, twist
@@ -29,12 +33,18 @@ same scans once per N and reports one entry of "runs" per N; `--model-runtime co
 times both forms of the model (dbicp_ros/model/runtime.py: the compiled form the node runs,
 and the file's TorchScript module as it is, the form before it; `compiled-sequential` is the
 compiled form without the reading's grouping computed beside ICP). `--with-hessian` times the
-Hessian-only pipeline on the same scans first, in the same run.
+Hessian-only pipeline on the same scans first, in the same run. `--reading-normals sequential
+beside-icp` times each configuration with the reading's normals before ICP (the sequential
+chain) and beside it (the node's LidarOdometry default, overlap_normals; the same outputs):
+one odometry per mode, every scan through each of them in turn (order alternating), so the
+modes see the same machine state, and "total_minus_sequential_ms" summarises the scan-by-scan
+difference of the totals.
 
 Targets (issue 12), judged per run in "targets" with the value, the limit and "pass":
 hessian: median total <= 30 ms; model with N = 20: median total <= 40 ms, p95 <= 60 ms, at
 most 1.3 x the Hessian's median of the same run (with --with-hessian) and at most 1.3 x the
-median of N = 1 of the same run and runtime (when N = 1 is timed too). The machine's load
+median of N = 1 of the same run and runtime (when N = 1 is timed too), each with the same
+--reading-normals. The machine's load
 average is reported with every run (the CPU may be shared); "gpu" says whether a CUDA
 device was there (this benchmark times the CPU only).
 
@@ -115,24 +125,28 @@ def _target(value: float, limit: float) -> dict:
     return {"value": round(float(value), 3), "limit": limit, "pass": bool(value <= limit)}
 
 
-def judge_targets(runs: list[dict]) -> None:
+def judge_targets(runs: list[dict], latency=lambda run: run["stages_ms"]["total"]) -> None:
     """Add "targets" to every run (module docstring): hessian runs against TARGET_MEDIAN_MS,
-    model runs with N = MODEL_TARGET_SAMPLES against MODEL_TARGETS."""
-    hessian = next((r for r in runs if r["covariance_source"] == "hessian"), None)
+    model runs with N = MODEL_TARGET_SAMPLES against MODEL_TARGETS. `latency(run)` is the
+    run's summary() of the latency judged (here the pipeline's total; benchmarks/latency_node.py
+    passes the publish-to-odometry latency seen by an outside client)."""
     for run in runs:
-        total = run["stages_ms"]["total"]
+        hessian = next((r for r in runs if r["covariance_source"] == "hessian"
+                        and r.get("reading_normals") == run.get("reading_normals")), None)
+        total = latency(run)
         if run["covariance_source"] == "hessian":
             run["targets"] = {"median_ms": _target(total["median"], TARGET_MEDIAN_MS)}
         elif run["covariance_source"] == "model" and run["mc_samples"] == MODEL_TARGET_SAMPLES:
             targets = {"median_ms": _target(total["median"], MODEL_TARGETS["median_ms"]),
                        "p95_ms": _target(total["p95"], MODEL_TARGETS["p95_ms"])}
             if hessian is not None:
-                targets["over_hessian_median"] = _target(total["median"] / hessian["stages_ms"]["total"]["median"],
+                targets["over_hessian_median"] = _target(total["median"] / latency(hessian)["median"],
                                                          MODEL_TARGETS["over_hessian_median"])
             n1 = next((r for r in runs if r["covariance_source"] == "model" and r["mc_samples"] == 1
-                       and r.get("model_runtime") == run.get("model_runtime")), None)
+                       and r.get("model_runtime") == run.get("model_runtime")
+                       and r.get("reading_normals") == run.get("reading_normals")), None)
             if n1 is not None:
-                targets["over_n1_median"] = _target(total["median"] / n1["stages_ms"]["total"]["median"],
+                targets["over_n1_median"] = _target(total["median"] / latency(n1)["median"],
                                                     MODEL_TARGETS["over_n1_median"])
             run["targets"] = targets
         else:
@@ -178,11 +192,11 @@ def run(args) -> dict:
     instrument_preprocess(clock)
     config = ICPConfig.from_yaml(args.config) if args.config else ICPConfig()
     learned = args.covariance_source == "model"
-    specs = [("hessian", None, None)] if (args.with_hessian or not learned) else []
+    sources = [("hessian", None, None)] if (args.with_hessian or not learned) else []
     if not learned and args.covariance_source != "hessian":
-        specs = [(args.covariance_source, None, None)]
+        sources = [(args.covariance_source, None, None)]
     if learned:
-        specs += [("model", n, runtime) for runtime in args.model_runtime for n in args.mc_samples]
+        sources += [("model", n, runtime) for runtime in args.model_runtime for n in args.mc_samples]
 
     rclpy.init(domain_id=args.domain_id)
     node = rclpy.create_node("bench_pipeline")
@@ -209,52 +223,72 @@ def run(args) -> dict:
                                                                  update.cov_odom_base))
         return 1e3 * (time.perf_counter() - start)
 
-    def time_scans(odometry) -> tuple[list[dict], list[int], list[int]]:
-        rows, points, iterations = [], [], []
-        for k, cloud in enumerate(clouds):
-            clock.current = {}
-            start = time.perf_counter()
-            scan_points = read_xyz(cloud)
-            decode_ms = 1e3 * (time.perf_counter() - start)
-            update = odometry.process(scan_points, stamps[k])
-            if update is None:
-                if odometry.last_drop_reason is not None:
-                    raise RuntimeError(f"scan {k} dropped: {odometry.last_drop_detail}")
-                continue
-            quiet_ms = publish("quiet", update)
-            heard_ms = publish("heard", update)
-            stages = {"decode": decode_ms, **clock.current,
-                      **{stage: update.timings_ms[stage] for stage in ("preprocess", "covariance", "integration")},
-                      **update.covariance.timings_ms,
-                      "icp": update.timings_ms["registration"],
-                      "publish_no_subscriber": quiet_ms, "publish": heard_ms}
-            stages["total"] = (decode_ms + update.timings_ms["total"] + heard_ms)
-            for _ in range(4):  # deliver to the subscriber, outside the timed region
-                rclpy.spin_once(listener, timeout_sec=0.0)
-            if k > args.warmup:
-                rows.append(stages)
-                points.append(len(scan_points))
-                iterations.append(update.result.num_iterations)
-        return rows, points, iterations
+    def time_scan(odometry, k: int, cloud) -> dict | None:
+        """The stages of one scan through `odometry`, None for the reference scan."""
+        clock.current = {}
+        start = time.perf_counter()
+        scan_points = read_xyz(cloud)
+        decode_ms = 1e3 * (time.perf_counter() - start)
+        update = odometry.process(scan_points, stamps[k])
+        if update is None:
+            if odometry.last_drop_reason is not None:
+                raise RuntimeError(f"scan {k} dropped: {odometry.last_drop_detail}")
+            return None
+        quiet_ms = publish("quiet", update)
+        heard_ms = publish("heard", update)
+        stages = {"decode": decode_ms, **clock.current,
+                  **{stage: update.timings_ms[stage] for stage in ("preprocess", "covariance", "integration")},
+                  **update.covariance.timings_ms,
+                  "icp": update.timings_ms["registration"],
+                  "publish_no_subscriber": quiet_ms, "publish": heard_ms}
+        stages["total"] = (decode_ms + update.timings_ms["total"] + heard_ms)
+        for _ in range(4):  # deliver to the subscriber, outside the timed region
+            rclpy.spin_once(listener, timeout_sec=0.0)
+        if "reading_normals" in update.timings_ms:  # on the worker thread, beside ICP
+            stages["reading_normals"] = update.timings_ms["reading_normals"]
+        stages["_points"], stages["_iterations"] = len(scan_points), update.result.num_iterations
+        return stages
 
-    runs, model = [], None
+    def time_scans(odometries: list) -> list[list[dict]]:
+        """Rows of every odometry, each scan through all of them one after the other (their
+        order alternating from scan to scan), so that they see the same machine state."""
+        rows: list[list[dict]] = [[] for _ in odometries]
+        for k, cloud in enumerate(clouds):
+            order = list(range(len(odometries)))
+            for which in (order if k % 2 == 0 else order[::-1]):
+                stages = time_scan(odometries[which], k, cloud)
+                if stages is not None and k > args.warmup:
+                    rows[which].append(stages)
+        return rows
+
+    runs, model, points, iterations = [], None, [], []
     try:
-        for source, mc_samples, runtime in specs:
-            estimator = make_estimator(args, config, source, mc_samples, runtime)
-            if estimator.source == "model":
-                model = {k: v for k, v in estimator.describe().items() if k not in ("mc_samples", "runtime")}
+        for source, mc_samples, runtime in sources:
+            estimators = [make_estimator(args, config, source, mc_samples, runtime) for _ in args.reading_normals]
+            if estimators[0].source == "model":
+                model = {k: v for k, v in estimators[0].describe().items() if k not in ("mc_samples", "runtime")}
                 model["path"] = recorded_path(model["path"])  # identified by its sha256 beside it
-            rows, points, iterations = time_scans(LidarOdometry(config, estimator))
-            stage_names = ["decode", "crop_sampling", "normals", "preprocess", "icp", "covariance",
-                           *(["model_inference"] if source == "model" else []),
-                           "integration", "publish_no_subscriber", "publish", "total"]
-            stages_ms = {name: summary([row[name] for row in rows]) for name in stage_names}
-            run_entry = {"covariance_source": source, "mc_samples": mc_samples, "scans_timed": len(rows),
-                         "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()],
-                         "stages_ms": stages_ms}
-            if source == "model":
-                run_entry["model_runtime"] = runtime if estimator.runtime == "compiled" else estimator.runtime
-            runs.append(run_entry)
+            odometries = [LidarOdometry(config, estimator, overlap_normals=normals == "beside-icp")
+                          for estimator, normals in zip(estimators, args.reading_normals)]
+            all_rows = time_scans(odometries)
+            for normals, estimator, rows in zip(args.reading_normals, estimators, all_rows):
+                points += [row["_points"] for row in rows]
+                iterations += [row["_iterations"] for row in rows]
+                stage_names = ["decode", "crop_sampling", "normals", "preprocess", "icp", "covariance",
+                               *(["model_inference"] if source == "model" else []),
+                               *(["reading_normals"] if normals == "beside-icp" else []),
+                               "integration", "publish_no_subscriber", "publish", "total"]
+                stages_ms = {name: summary([row[name] for row in rows]) for name in stage_names}
+                run_entry = {"covariance_source": source, "mc_samples": mc_samples, "reading_normals": normals,
+                             "scans_timed": len(rows),
+                             "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()],
+                             "stages_ms": stages_ms}
+                if source == "model":
+                    run_entry["model_runtime"] = runtime if estimator.runtime == "compiled" else estimator.runtime
+                if len(all_rows) > 1 and rows is not all_rows[0]:  # scan by scan against the first mode
+                    run_entry["total_minus_" + args.reading_normals[0] + "_ms"] = summary(
+                        [row["total"] - first["total"] for row, first in zip(rows, all_rows[0])])
+                runs.append(run_entry)
         judge_targets(runs)
     finally:
         node.destroy_node()
@@ -277,7 +311,7 @@ def run(args) -> dict:
         "subscriber_messages_received": len(received),
         "gpu": gpu_note(),
     }
-    if learned:
+    if learned or len(runs) > 1:
         report.update({"model": model, "model_threads": args.model_threads,
                        "runs": [{k: v for k, v in r.items() if k != "scans_timed"} for r in runs]})
     else:
@@ -311,6 +345,10 @@ def main() -> None:
                         choices=("compiled", "compiled-sequential", "file"),
                         help="form of the model: compiled (what the node runs), compiled-sequential (the same "
                              "without the reading's levels computed beside ICP) and/or file (the file's own module)")
+    parser.add_argument("--reading-normals", nargs="+", default=["beside-icp"],
+                        choices=("beside-icp", "sequential"),
+                        help="the reading's normals on a worker thread beside ICP (the node's default) and/or "
+                             "before ICP (the sequential chain); one set of runs each, same scans")
     parser.add_argument("--with-hessian", action="store_true",
                         help="with --covariance-source model: time the Hessian-only pipeline first, same scans")
     parser.add_argument("--config", default="config/covariance_node.yaml",
