@@ -45,7 +45,8 @@ covariance_node:
     # package, else the source tree's models/), Monte-Carlo dropout passes per scan
     # (combined as in docs/architecture.md, "MC-dropout covariance"), torch CPU threads, and the optional
     # correction T_hat exp(predicted mean of xi) (beyond the paper; off by default).
-    model_path: realtime.pt
+    # v2.pt: model v2 (models/README.md); realtime.pt: the previous model, kept for comparison.
+    model_path: v2.pt
     mc_samples: 20
     model_threads: 1
     model_mean_correction: false

@@ -22,5 +22,7 @@ done
   > "$OUT/epistemic_ratio_$name.json"
 if [ -d ../shared/data/nuscenes_lidartop_39 ] && [ -d ../shared/data/livox_avia_hku_mb_457 ]; then
   bash scripts/evaluate_real_v2.sh "$MODEL" "$DATA/real"
-  cp "$DATA"/real/eval_*_"$name"*.{txt,json} "$OUT/"
+  for set in nuscenes livox; do
+    cp "$DATA/real/eval_${set}_$name".{txt,json} "$DATA/real/eval_${set}_${name}_converged".{txt,json} "$OUT/"
+  done
 fi

@@ -1,5 +1,5 @@
 """`dbicp info`: versions of the package and of the libraries it runs on, and whether the
-default model (the node's model_path, models/realtime.pt) was found and verified.
+default model (the node's model_path, models/v2.pt) was found and verified.
 
     dbicp info                     # versions and the shipped model
     dbicp info --model tuned.pt    # another model file (relative: the package's models folder)
@@ -22,9 +22,10 @@ import json
 import sys
 
 from dbicp_ros.commands.exit_codes import EXIT_OK, EXIT_USAGE
+from dbicp_ros.settings import CovarianceSettings
 
 # The node's default model_path (config/covariance_node.yaml; a test keeps them equal).
-DEFAULT_MODEL = "realtime.pt"
+DEFAULT_MODEL = CovarianceSettings().model_path
 LIBRARIES = ("numpy", "scipy", "torch", "open3d-cpu", "rosbags", "ros-jazzy-rclpy")
 
 
