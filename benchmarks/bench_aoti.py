@@ -17,8 +17,10 @@ forms are timed on that same call.
   dropout on their masks come from different generators, so only the spread is compared;
 - time: median / p90 wall and calling-thread CPU ms of a call, one torch thread, for each N.
 
-Nothing is shipped by this script: it measures whether an AOTInductor artefact beside the
-TorchScript file would be worth it (docs/benchmarks.md, issue 12).
+The artefact is built and checked by the library (dbicp_ros.model.aot.build_artefact, what
+`dbicp compile-model` runs: both point counts dynamic, a dropout-free twin for the load
+check) in a temporary folder, and loaded as the node loads it (load_artefact); nothing is
+kept (docs/benchmarks.md, issue 12).
 
     .venv/bin/python benchmarks/bench_aoti.py [--model models/realtime.pt] [--samples 1 20]
 """
@@ -53,57 +55,11 @@ class FullForward(torch.nn.Module):
         return self.network(reading, reference, T_hat, self.num_samples, -1)
 
 
-class WithLevels(torch.nn.Module):
-    """predict_with_levels(reading, reference, T_hat, reading_levels, reference_levels) with
-    N fixed, no seed: everything after both clouds' sampling and grouping (`cloud_levels`,
-    which the node computes beside ICP or reuses from the scan before)."""
-
-    def __init__(self, network: torch.nn.Module, num_samples: int):
-        super().__init__()
-        self.network, self.num_samples = network, int(num_samples)
-
-    def forward(self, reading, reference, T_hat, reading_levels, reference_levels):
-        return self.network.predict_with_levels(reading, reference, T_hat, reading_levels, reference_levels,
-                                                self.num_samples, -1)
-
-
-def rebuilt_network(file_module, metadata):
-    """The file's weights in the package's network, BatchNorm folded, eval mode (the module
-    compile_for_inference scripts)."""
-    from dbicp_ros.model.layers import fold_batch_norm
-    from dbicp_ros.model.network import network_from_weights
-
-    network = network_from_weights(metadata["network_config"], file_module.state_dict(), only_known_keys=True)
-    network.eval()
-    fold_batch_norm(network)
-    return network
-
-
-def dropout_off(module) -> dict:
-    """Set p = 0 on every MCDropout of `module`; returns the saved probabilities."""
-    saved = {}
-    for name, layer in module.named_modules():
-        if getattr(layer, "original_name", type(layer).__name__) == "MCDropout":  # TorchScript or eager
-            saved[name], layer.p = layer.p, 0.0
-    return saved
-
-
-def restore_dropout(module, saved: dict) -> None:
-    for name, layer in module.named_modules():
-        if name in saved:
-            layer.p = saved[name]
-
-
-def build_aoti(wrapper: torch.nn.Module, inputs: tuple, package: Path):
-    """(the loaded AOTInductor module, seconds to export, seconds to compile)."""
-    start = time.perf_counter()
+def build_full_forward(network: torch.nn.Module, num_samples: int, pair: tuple, package: Path) -> None:
+    """Export and compile the whole forward (raises: it does not export, see the docstring)."""
     with torch.no_grad():
-        exported = torch.export.export(wrapper.eval(), inputs, strict=False)
-    exported_s = time.perf_counter() - start
-    start = time.perf_counter()
-    path = torch._inductor.aoti_compile_and_package(exported, package_path=str(package))
-    compiled_s = time.perf_counter() - start
-    return torch._inductor.aoti_load_package(path), exported_s, compiled_s
+        exported = torch.export.export(FullForward(network, num_samples).eval(), pair, strict=False)
+    torch._inductor.aoti_compile_and_package(exported, package_path=str(package))
 
 
 def error_text(error: BaseException) -> str:
@@ -122,13 +78,13 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=30)
     args = parser.parse_args(argv)
     from dbicp_ros.model import load_model
-    from dbicp_ros.model.runtime import compile_for_inference
+    from dbicp_ros.model.aot import build_artefact, load_artefact
+    from dbicp_ros.model.runtime import compile_for_inference, dropout_layers, dropout_off, inference_network
 
     torch.set_num_threads(1)
     warnings.filterwarnings("ignore", message=".*torch.jit.*deprecated.*")
     file_module, metadata = load_model(args.model)
     scripted = compile_for_inference(file_module, metadata)  # what the node runs
-    network = rebuilt_network(file_module, metadata)
     pair = synthetic_pair()
     report = {"benchmark": "bench_aoti", "torch": torch.__version__, "threads": torch.get_num_threads(),
               "model": recorded_path(args.model), "sha256": metadata["model_sha256"],
@@ -142,31 +98,31 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
         try:  # the whole forward, sampling and grouping included
-            build_aoti(FullForward(network, args.samples[-1]), pair, folder / "full.pt2")
+            build_full_forward(inference_network(file_module, metadata), args.samples[-1], pair, folder / "full.pt2")
             report["full_forward"] = "builds"
         except Exception as error:  # noqa: BLE001 - the measurement reports why it cannot build
             report["full_forward"] = {"build_error": error_text(error),
                                       "traceback_tail": traceback.format_exc().splitlines()[-6:-1]}
         for n in args.samples:
             entry: dict = {"graph": "predict_with_levels (both clouds' cloud_levels given, computed by "
-                                    "the TorchScript form)"}
+                                    "the TorchScript form), point counts dynamic"}
             try:
-                aoti, exported_s, compiled_s = build_aoti(WithLevels(network, n), with_levels, folder / f"n{n}.pt2")
-                saved_network, saved_script = dropout_off(network), dropout_off(scripted)
-                try:  # the deterministic function the masks act on
-                    aoti_off = build_aoti(WithLevels(network, n), with_levels, folder / f"off_n{n}.pt2")[0]
-                    with torch.no_grad():
-                        expected = scripted.compiled.predict_with_levels(*with_levels, n, 0)
-                        got = aoti_off(*with_levels)
-                finally:
-                    restore_dropout(network, saved_network)
-                    restore_dropout(scripted, saved_script)
+                start = time.perf_counter()
+                sidecar = build_artefact(file_module, metadata, n, folder)
+                build_s = time.perf_counter() - start
+                ahead = load_artefact(scripted, metadata, n, [folder])
+                recorded = json.loads(sidecar.read_text())
+                twin = torch._inductor.aoti_load_package(str(folder / recorded["files"]["check"]["name"]))
+                with dropout_off(dropout_layers(scripted.compiled)), torch.no_grad():
+                    expected = scripted.compiled.predict_with_levels(*with_levels, n, 0)
+                    got = twin(*with_levels)
             except Exception as error:  # noqa: BLE001
                 entry["build_error"] = error_text(error)
                 entry["traceback_tail"] = traceback.format_exc().splitlines()[-6:-1]
                 report["runs"][f"N={n}"] = entry
                 continue
-            entry.update({"export_s": round(exported_s, 1), "aoti_compile_s": round(compiled_s, 1),
+            aoti = ahead.aot
+            entry.update({"build_and_check_s (both graphs)": round(build_s, 1),
                           "dropout_off_max_relative_difference": {
                               "mean_xi": relative_difference(expected[0], got[0]),
                               "cov_aleatoric": relative_difference(expected[1], got[1])}})

@@ -32,7 +32,9 @@ PATH, warmed up at load, torch threads --model-threads); `--mc-samples 1 10 20` 
 same scans once per N and reports one entry of "runs" per N; `--model-runtime compiled file`
 times both forms of the model (dbicp_ros/model/runtime.py: the compiled form the node runs,
 and the file's TorchScript module as it is, the form before it; `compiled-sequential` is the
-compiled form without the reading's grouping computed beside ICP). `--with-hessian` times the
+compiled form without the reading's grouping computed beside ICP; `aot` the AOTInductor
+artefact of dbicp_ros/model/aot.py, built beforehand for each N with `dbicp compile-model`).
+"cpu_total" is the process CPU time of a scan (every thread), beside the wall "total". `--with-hessian` times the
 Hessian-only pipeline on the same scans first, in the same run. `--reading-normals sequential
 beside-icp` times each configuration with the reading's normals before ICP (the sequential
 chain) and beside it (the node's LidarOdometry default, overlap_normals; the same outputs):
@@ -163,7 +165,8 @@ def make_estimator(args, config, source: str, mc_samples: int | None, runtime: s
               "constant": {"std": [0.02, 0.02, 0.02, 0.002, 0.002, 0.002]},
               "model": {"model_path": existing_model_file(args.model) if source == "model" else None,
                         "icp_config": config, "mc_samples": mc_samples, "seed": config.seed,
-                        "num_threads": args.model_threads, "compiled": runtime != "file"}}[source]
+                        "num_threads": args.model_threads,
+                        "model_runtime": {"compiled-sequential": "compiled"}.get(runtime, runtime)}}[source]
     estimator = make_covariance_estimator(source, **params)
     if runtime == "compiled-sequential":  # no announcement of the reading: its levels after ICP
         estimator.prepare_reading = None
@@ -226,7 +229,7 @@ def run(args) -> dict:
     def time_scan(odometry, k: int, cloud) -> dict | None:
         """The stages of one scan through `odometry`, None for the reference scan."""
         clock.current = {}
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         scan_points = read_xyz(cloud)
         decode_ms = 1e3 * (time.perf_counter() - start)
         update = odometry.process(scan_points, stamps[k])
@@ -242,6 +245,7 @@ def run(args) -> dict:
                   "icp": update.timings_ms["registration"],
                   "publish_no_subscriber": quiet_ms, "publish": heard_ms}
         stages["total"] = (decode_ms + update.timings_ms["total"] + heard_ms)
+        stages["cpu_total"] = 1e3 * (time.process_time() - cpu_start)  # every thread of the process
         for _ in range(4):  # deliver to the subscriber, outside the timed region
             rclpy.spin_once(listener, timeout_sec=0.0)
         if "reading_normals" in update.timings_ms:  # on the worker thread, beside ICP
@@ -277,14 +281,15 @@ def run(args) -> dict:
                 stage_names = ["decode", "crop_sampling", "normals", "preprocess", "icp", "covariance",
                                *(["model_inference"] if source == "model" else []),
                                *(["reading_normals"] if normals == "beside-icp" else []),
-                               "integration", "publish_no_subscriber", "publish", "total"]
+                               "integration", "publish_no_subscriber", "publish", "total", "cpu_total"]
                 stages_ms = {name: summary([row[name] for row in rows]) for name in stage_names}
                 run_entry = {"covariance_source": source, "mc_samples": mc_samples, "reading_normals": normals,
                              "scans_timed": len(rows),
                              "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()],
                              "stages_ms": stages_ms}
                 if source == "model":
-                    run_entry["model_runtime"] = runtime if estimator.runtime == "compiled" else estimator.runtime
+                    run_entry["model_runtime"] = runtime if estimator.runtime in ("compiled", "aot") \
+                        else estimator.runtime
                 if len(all_rows) > 1 and rows is not all_rows[0]:  # scan by scan against the first mode
                     run_entry["total_minus_" + args.reading_normals[0] + "_ms"] = summary(
                         [row["total"] - first["total"] for row, first in zip(rows, all_rows[0])])
@@ -342,9 +347,11 @@ def main() -> None:
                         help="MC-dropout samples of the model; several values time one run each")
     parser.add_argument("--model-threads", type=int, default=1, help="torch threads of the model")
     parser.add_argument("--model-runtime", nargs="+", default=["compiled"],
-                        choices=("compiled", "compiled-sequential", "file"),
-                        help="form of the model: compiled (what the node runs), compiled-sequential (the same "
-                             "without the reading's levels computed beside ICP) and/or file (the file's own module)")
+                        choices=("compiled", "compiled-sequential", "file", "aot"),
+                        help="form of the model: compiled (the TorchScript form), compiled-sequential (the same "
+                             "without the reading's levels computed beside ICP), file (the file's own module) "
+                             "and/or aot (the AOTInductor artefact `dbicp compile-model` built for each N; none "
+                             "usable: exit with its reason)")
     parser.add_argument("--reading-normals", nargs="+", default=["beside-icp"],
                         choices=("beside-icp", "sequential"),
                         help="the reading's normals on a worker thread beside ICP (the node's default) and/or "

@@ -49,6 +49,10 @@ covariance_node:
     mc_samples: 20
     model_threads: 1
     model_mean_correction: false
+    # What runs the model: auto (an AOTInductor artefact `dbicp compile-model` built on this
+    # machine for this model, N, torch and CPU when it passes its check, else compiled),
+    # aot (that artefact or exit 2), compiled, file.
+    model_runtime: auto
 
     # What the node reports: the INFO status line [s] and the input window of /diagnostics [s].
     status_period_s: 10.0

@@ -34,6 +34,7 @@ COMMANDS = (
     "dataset",
     "train",
     "export",
+    "compile_model",
     "evaluate",
     "replay",
     "calibrate",

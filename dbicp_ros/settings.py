@@ -13,7 +13,7 @@ Sections (`NodeSettings` fields) and their parameter names:
 - `frames` (FrameSettings): odom_frame, base_frame, base_to_sensor.xyz, base_to_sensor.rpy.
 - `odometry` (OdometrySettings): min_points, compounding_order.
 - `covariance` (CovarianceSettings): covariance_source, constant_covariance_std, model_path,
-  mc_samples, model_threads, model_mean_correction.
+  mc_samples, model_threads, model_mean_correction, model_runtime.
 - `monitoring` (MonitoringSettings): status_period_s, input_window_s, epistemic_share_warn.
 - `icp` (dbicp_ros.registration.ICPConfig): icp.<every ICPConfig field>.
 - `limits` (dbicp_ros.odometry.OdometryLimits): limits.<every field>: the recovery rules
@@ -171,6 +171,13 @@ class CovarianceSettings:
     model_mean_correction: bool = parameter(
         False, "", "Correct T_hat by the learned model's predicted mean of xi, T_hat exp(mean), "
         "before the extrinsic and compounding (beyond the paper; needs the model, else exit 2).")
+    model_runtime: str = parameter(
+        "auto", "", "What runs the learned model: auto (the AOTInductor artefact of this model "
+        "file, N, torch version and CPU capability when one built on this machine by `dbicp "
+        "compile-model` exists and passes its check at load, else the compiled TorchScript form; "
+        "the choice and why is logged and on /diagnostics as runtime), aot (that artefact; none "
+        "usable stops the node, exit 2), compiled (the TorchScript form compiled for inference), "
+        "file (the file's TorchScript module as it is).", choices=("auto", "aot", "compiled", "file"))
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -267,6 +274,10 @@ class NodeSettings:
     @property
     def model_mean_correction(self) -> bool:
         return self.covariance.model_mean_correction
+
+    @property
+    def model_runtime(self) -> str:
+        return self.covariance.model_runtime
 
     def to_parameters(self) -> dict[str, Any]:
         """Flat dotted parameter values (YAML/JSON-writable); settings_from_parameters reads

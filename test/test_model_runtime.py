@@ -158,7 +158,7 @@ def test_learned_covariance_compiled_against_the_file(tmp_path):
     source = _export(tmp_path, _trained_like())
     config = ICPConfig(num_samples=300)
     compiled = LearnedCovariance(source, config, mc_samples=1, warmup=False)
-    as_file = LearnedCovariance(source, config, mc_samples=1, warmup=False, compiled=False)
+    as_file = LearnedCovariance(source, config, mc_samples=1, warmup=False, model_runtime="file")
     assert compiled.runtime == "compiled" and as_file.runtime == "file"
     assert compiled.describe()["runtime"] == "compiled"
     reading, reference, T_hat = (x.numpy().astype(np.float64) for x in _pair(seed=4))
@@ -219,7 +219,7 @@ def test_the_shipped_model_compiles_and_keeps_its_covariance_in_distribution():
     path = existing_model_file("realtime.pt")
     config = ICPConfig()
     compiled = LearnedCovariance(path, config, mc_samples=100, warmup=False)
-    as_file = LearnedCovariance(path, config, mc_samples=100, warmup=False, compiled=False)
+    as_file = LearnedCovariance(path, config, mc_samples=100, warmup=False, model_runtime="file")
     assert compiled.runtime == "compiled"
     rng = np.random.default_rng(8)
     reference = np.c_[rng.uniform(-30, 30, (2048, 2)), rng.uniform(-1.7, 3.0, 2048)]

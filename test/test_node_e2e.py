@@ -365,7 +365,7 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
     stamps, scans, _ = drive
     process = start_node(ros_env, tmp_path / "node.log", "points_qos.reliability:=reliable",
                          "points_qos.depth:=50", "covariance_source:=model", f"model_path:={tiny_model}",
-                         f"mc_samples:={MODEL_MC_SAMPLES}", "model_mean_correction:=true")
+                         f"mc_samples:={MODEL_MC_SAMPLES}", "model_mean_correction:=true", "model_runtime:=auto")
     probe = Probe("model_probe")
     try:
         probe.spin_until(probe.discovered, DISCOVERY_TIMEOUT_S, process, "discovery")
@@ -391,6 +391,8 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
         assert values["model.mc_samples"] == str(MODEL_MC_SAMPLES) and values["model.threads"] == "1"
         assert values["model.mean_correction"] == "True"
         assert values["model.calibration_std_scale"] == " ".join(["1"] * 6)  # exported uncalibrated
+        # auto without an artefact built for this model: the compiled form, and why
+        assert values["model.runtime"].startswith("compiled (AOTInductor artefact not used: no AOTInductor artefact")
     assert last["dropped_scans_total"] == "0" and int(last["odometry_published"]) == MODEL_SCANS - 1
     aleatoric = float(last["aleatoric_cov_trace_translation_m2"]), float(last["aleatoric_cov_trace_rotation_rad2"])
     epistemic = float(last["epistemic_cov_trace_translation_m2"]), float(last["epistemic_cov_trace_rotation_rad2"])
@@ -443,7 +445,8 @@ def test_node_warns_when_the_epistemic_share_is_high(ros_env, tmp_path, drive, t
 @pytest.mark.parametrize("override, message", [
     ("model_path:=/nonexistent/absent.pt", "covariance_source 'model' needs an exported model file"),
     ("icp.num_samples:=1024", "icp.num_samples: node 1024, model 2048"),
-], ids=["missing_file", "icp_mismatch"])
+    ("model_runtime:=aot", "model_runtime aot: no AOTInductor artefact"),
+], ids=["missing_file", "icp_mismatch", "aot_without_artefact"])
 def test_node_refuses_a_model_it_cannot_use(ros_env, tmp_path, tiny_model, override, message):
     process = start_node(ros_env, tmp_path / "node.log", "covariance_source:=model",
                          f"model_path:={tiny_model}", override)

@@ -42,6 +42,8 @@ def add_source_arguments(parser: argparse.ArgumentParser) -> None:
     config.add_argument("--model", default=None, metavar="PT",
                         help="model file (sets model_path; relative names resolve as the node's)")
     config.add_argument("--mc-samples", type=int, default=None, metavar="N", help="MC-dropout passes per pair")
+    config.add_argument("--model-runtime", choices=("auto", "aot", "compiled", "file"), default=None,
+                        help="what runs the model (sets model_runtime; aot: the artefact `dbicp compile-model` built)")
     config.add_argument("--start", type=int, default=0, metavar="I", help="first scan index")
     config.add_argument("--end", type=int, default=None, metavar="J", help="scan index to stop before (exclusive)")
     config.add_argument("--stride", type=int, default=1, metavar="S", help="replay every S-th scan")
@@ -83,6 +85,8 @@ def options_from_args(args: argparse.Namespace, methods: tuple[str, ...] | None 
         overrides["model_path"] = str(Path(args.model).resolve()) if Path(args.model).exists() else args.model
     if args.mc_samples is not None:
         overrides["mc_samples"] = args.mc_samples
+    if getattr(args, "model_runtime", None) is not None:
+        overrides["model_runtime"] = args.model_runtime
     source = SourceOptions(points_topic=args.points_topic, gt_topic=args.gt_topic, gt_file=args.gt_file,
                            gt_format=args.gt_format, sequence=args.sequence, drop_uncovered=args.drop_uncovered)
     return ReplayOptions(source=source, params_file=args.params, overrides=overrides,

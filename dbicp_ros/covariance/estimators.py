@@ -31,7 +31,7 @@ from dbicp_ros.errors import ConfigError
 
 SOURCES = ("hessian", "censi", "constant", "model")
 
-_LEARNED_OPTIONS = ("mc_samples", "seed", "num_threads", "warmup", "mean_correction", "compiled")  # optional params of "model"
+_LEARNED_OPTIONS = ("mc_samples", "seed", "num_threads", "warmup", "mean_correction", "model_runtime")  # optional params of "model"
 
 
 @runtime_checkable
@@ -113,7 +113,8 @@ def make_covariance_estimator(source: str, **params) -> CovarianceEstimator:
             edge by dbicp_ros.model_files), `icp_config` (the ICPConfig the registrations
             use; must match the model's), optional `mc_samples` (20), `seed` (0),
             `num_threads` (None: torch's setting), `warmup` (True), `mean_correction`
-            (False), `compiled` (True: run dbicp_ros.model.runtime's compiled form). The model file is verified (sha256, manifest) and checked here.
+            (False), `model_runtime` ("compiled"; auto | aot | compiled | file, see
+            LearnedCovariance). The model file is verified (sha256, manifest) and checked here.
     Unknown sources or parameters raise ConfigError; a model that cannot be loaded,
     verified or used with icp_config raises ModelError.
     """

@@ -39,7 +39,10 @@ checked against the file's own output at load; a file whose compiled form does n
 reproduce it runs as it is (`runtime` says which and why). The compiled form draws its
 dropout masks with the package's mask generator, in batch order, where the file's forward
 uses torch.rand pass after pass: the same covariance in distribution, not in value for a
-given seed.
+given seed. With model_runtime aot (or auto when one is usable) the prediction after the
+levels runs an AOTInductor artefact of the file built on this machine for this N
+(dbicp_ros.model.aot: checked at load against the compiled form with dropout off, masks from
+inductor's generator).
 
 Dropout masks: each call draws a fresh seed from a numpy generator seeded with `seed`, so a
 replay of the same scans gives the same covariances while every scan gets new masks
@@ -66,6 +69,8 @@ from dbicp_ros.registration.config import FIELDS_NOT_LEARNED
 # TorchScript's profiling executor optimises a module during its first two calls (about
 # 0.6 s each for the realtime network here); running them at load keeps them off the scans.
 WARMUP_PASSES = 2
+# What runs the network (`model_runtime`; the node's parameter of the same name).
+MODEL_RUNTIMES = ("auto", "aot", "compiled", "file")
 WARMUP_SEED = 0
 WARMUP_HALF_WIDTH_M = 20.0
 
@@ -97,13 +102,18 @@ class LearnedCovariance:
         warmup: run WARMUP_PASSES passes on a synthetic pair now (see WARMUP_PASSES).
         mean_correction: the caller corrects T_hat by the predicted mean, so return the
             covariance of the residual xi - mean (its own calibration, see the module doc).
-        compiled: run the compiled form of the file (module doc); False runs the file's
-            TorchScript module as it is (the reference the compiled form is checked against).
+        model_runtime: what runs (MODEL_RUNTIMES): "compiled" the compiled form of the file
+            (module doc); "file" the file's TorchScript module as it is (the reference the
+            compiled form is checked against); "aot" the AOTInductor artefact of the file
+            for this N built on this machine (dbicp_ros.model.aot, `dbicp compile-model`),
+            checked at load, ModelError when there is none usable; "auto" that artefact when
+            usable, else the compiled form (`runtime` says why).
 
     Attributes: source ("model"), predicts_mean (True), mean_correction, path, name (file
     stem), sha256, config_name, num_parameters, metadata, mc_samples, last_seed, file_module
-    (the file's TorchScript module), module (what runs: the compiled form or file_module),
-    runtime ("compiled", "file", or "file (...why the compiled form was not used)").
+    (the file's TorchScript module), module (what runs: the AOTInductor form, the compiled
+    form or file_module), runtime ("aot", "compiled", "file", "compiled (...why the
+    AOTInductor artefact was not used)" or "file (...why the compiled form was not used)").
 
     Raises ModelError (naming the file) when the model cannot be loaded or verified or its
     ICP settings differ from `icp_config`, ConfigError on bad arguments. Calling it returns
@@ -116,7 +126,9 @@ class LearnedCovariance:
 
     def __init__(self, model_path, icp_config: ICPConfig, mc_samples: int = 20, seed: int | None = 0,
                  num_threads: int | None = None, warmup: bool = True, mean_correction: bool = False,
-                 compiled: bool = True):
+                 model_runtime: str = "compiled"):
+        if model_runtime not in MODEL_RUNTIMES:
+            raise ConfigError(f"model_runtime must be one of {', '.join(MODEL_RUNTIMES)}, got {model_runtime!r}")
         if not isinstance(icp_config, ICPConfig):
             raise ConfigError(f"icp_config must be an ICPConfig, got {type(icp_config).__name__}")
         if not _is_integer(mc_samples, minimum=1):
@@ -127,17 +139,12 @@ class LearnedCovariance:
             raise ConfigError(f"num_threads must be an integer >= 1 or None, got {num_threads!r}")
         self.path = Path(model_path)
         self.name = self.path.stem
-        self.file_module, self.metadata = _load_verified(self.path)
+        self.file_module, self.metadata = load_verified(self.path)
         self.sha256 = str(self.metadata["model_sha256"])
         self.config_name = str(self.metadata.get("config_name"))
         self.num_parameters = self.metadata.get("num_parameters")
         self._check_compatible(icp_config)
-        self.module, self.runtime = self.file_module, "file"
-        if compiled:
-            try:
-                self.module, self.runtime = compile_for_inference(self.file_module, self.metadata), "compiled"
-            except ModelError as error:
-                self.runtime = f"file (its compiled form was not used: {error})"
+        self.module, self.runtime = self._runtime_module(model_runtime, int(mc_samples))
         self.mean_correction = bool(mean_correction)
         self._rescale = (self.module.mean_corrected_rescale().double().numpy()
                          if self.mean_correction else np.ones(6))
@@ -195,6 +202,28 @@ class LearnedCovariance:
                 "runtime": self.runtime,
                 "calibration_std_scale": output.get("calibration_std_scale")}
 
+    def _runtime_module(self, model_runtime: str, mc_samples: int):
+        """(what runs, `runtime`) for `model_runtime` (class docstring)."""
+        if model_runtime == "file":
+            return self.file_module, "file"
+        try:
+            compiled = compile_for_inference(self.file_module, self.metadata)
+        except ModelError as error:
+            if model_runtime == "aot":
+                raise ModelError(f"model {self.path}: model_runtime aot needs the compiled form, which does not "
+                                 f"reproduce the file: {error}") from None
+            return self.file_module, f"file (its compiled form was not used: {error})"
+        if model_runtime == "compiled":
+            return compiled, "compiled"
+        from dbicp_ros.model.aot import load_or_reason
+
+        ahead, reason = load_or_reason(compiled, self.metadata, mc_samples, self.path)
+        if ahead is not None:
+            return ahead, "aot"
+        if model_runtime == "aot":
+            raise ModelError(f"model {self.path}: model_runtime aot: {reason}")
+        return compiled, f"compiled (AOTInductor artefact not used: {reason})"
+
     def _check_compatible(self, icp_config: ICPConfig) -> None:
         model_icp = self.metadata.get("icp_config")
         if model_icp is None:
@@ -227,7 +256,7 @@ class LearnedCovariance:
             self.predict(reading, reference, np.eye(4), WARMUP_SEED)
 
 
-def _load_verified(path: Path):
+def load_verified(path: Path):
     """load_model with the manifest beside the file required; errors as ModelError."""
     manifest = path.parent / DEFAULT_MANIFEST_NAME
     if not path.is_file():

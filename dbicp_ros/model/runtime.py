@@ -97,10 +97,18 @@ class InferenceNetwork(nn.Module):
         reading_levels = self._prepared_levels(reading_points)
         if reading_levels is None:
             reading_levels = self.compiled.cloud_levels(reading_points)
-        outputs = self.compiled.predict_with_levels(reading_points, reference_points, T_hat, reading_levels,
-                                                    reference_levels, num_samples, seed)
+        outputs = self._predict(reading_points, reference_points, T_hat, reading_levels, reference_levels,
+                                num_samples, seed)
         self._last_points, self._last_levels = reading_points, reading_levels
         return outputs
+
+    def _predict(self, reading_points: Tensor, reference_points: Tensor, T_hat: Tensor, reading_levels,
+                 reference_levels, num_samples: int, seed: int) -> Tuple[Tensor, Tensor, Tensor]:
+        """The prediction once the reading's levels are known (the reference's when reused,
+        else None): the compiled form's `predict_with_levels` (dbicp_ros.model.aot replaces it
+        with an AOTInductor artefact)."""
+        return self.compiled.predict_with_levels(reading_points, reference_points, T_hat, reading_levels,
+                                                 reference_levels, num_samples, seed)
 
     def mean_corrected_rescale(self) -> Tensor:
         return self.compiled.mean_corrected_rescale()
@@ -128,9 +136,7 @@ def compile_for_inference(module: torch.jit.ScriptModule, metadata: dict) -> Inf
     are what `load_model` returns. Raises ModelError when the file's weights do not fit the
     network of its metadata, or when the compiled network does not reproduce the file's
     output on the check pair (a file exported by code that computes something else)."""
-    network = network_from_weights(metadata["network_config"], module.state_dict(), only_known_keys=True)
-    network.eval()
-    fold_batch_norm(network)
+    network = inference_network(module, metadata)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*torch.jit.*deprecated.*")
         compiled = torch.jit.script(network)
@@ -139,43 +145,70 @@ def compile_for_inference(module: torch.jit.ScriptModule, metadata: dict) -> Inf
     return InferenceNetwork(compiled)
 
 
-def _check_same_function(file_module, compiled, metadata: dict) -> None:
-    """The compiled network is the file's: the same dropout layers and probabilities, and,
-    with every dropout switched off in both (the deterministic function the masks act on),
-    the same output on the check pair."""
-    file_dropout, compiled_dropout = _dropout_layers(file_module), _dropout_layers(compiled)
-    if {name: float(layer.p) for name, layer in file_dropout.items()} != \
-            {name: float(layer.p) for name, layer in compiled_dropout.items()}:
-        raise ModelError("the network rebuilt from the model's metadata does not reproduce the file's "
-                         "dropout layers: the file was exported by code that computes another function")
+def inference_network(module, metadata: dict) -> nn.Module:
+    """The file's weights in the package's network of its metadata, eval mode, BatchNorm
+    folded: the eager module `compile_for_inference` scripts (and dbicp_ros.model.aot exports)."""
+    network = network_from_weights(metadata["network_config"], module.state_dict(), only_known_keys=True)
+    network.eval()
+    fold_batch_norm(network)
+    return network
+
+
+def check_pair(metadata: dict) -> Tuple[Tensor, Tensor, Tensor]:
+    """The check pair (reading (n, 3), reference (n, 3) float32 metres, T_hat (4, 4) float64
+    identity): CHECK_POINTS noisy random points (clipped to the model's input range), seeded
+    with CHECK_SEED."""
     inputs = metadata.get("input") or {}
     count = int(np.clip(CHECK_POINTS, inputs.get("min_points", 1), inputs.get("max_points", CHECK_POINTS)))
     rng = np.random.default_rng(CHECK_SEED)
     reading = torch.from_numpy(rng.uniform(-20.0, 20.0, (count, 3)).astype(np.float32))
     reference = reading + torch.from_numpy(rng.normal(0.0, 0.05, (count, 3)).astype(np.float32))
-    T_hat = torch.eye(4, dtype=torch.float64)
-    with _dropout_off(file_dropout), _dropout_off(compiled_dropout), torch.no_grad():
-        expected = file_module(reading, reference, T_hat, 2, CHECK_SEED)
-        got = compiled(reading, reference, T_hat, 2, CHECK_SEED)
+    return reading, reference, torch.eye(4, dtype=torch.float64)
+
+
+def output_mismatch(expected, got) -> Optional[str]:
+    """None when got's mean_xi and cov_aleatoric (the first two outputs) equal expected's
+    to CHECK_RTOL (relative to each output's largest finite entry), else which differs and by
+    how much."""
     for name, a, b in zip(("mean_xi", "cov_aleatoric"), expected, got):
         scale = float(torch.nan_to_num(a, nan=0.0, posinf=0.0, neginf=0.0).abs().max())
+        if a.shape != b.shape:
+            return f"{name} has shape {tuple(b.shape)}, not {tuple(a.shape)}"
         if not torch.allclose(a, b, rtol=CHECK_RTOL, atol=CHECK_RTOL * scale + 1e-30, equal_nan=True):
-            raise ModelError(f"the network rebuilt from the model's weights does not reproduce the file's "
-                             f"{name} (max difference {float((a - b).abs().max()):.3g}, scale {scale:.3g}): "
-                             "the file was exported by code that computes another function")
+            return f"{name} (max difference {float((a - b).abs().max()):.3g}, scale {scale:.3g})"
+    return None
+
+
+def _check_same_function(file_module, compiled, metadata: dict) -> None:
+    """The compiled network is the file's: the same dropout layers and probabilities, and,
+    with every dropout switched off in both (the deterministic function the masks act on),
+    the same output on the check pair."""
+    file_dropout, compiled_dropout = dropout_layers(file_module), dropout_layers(compiled)
+    if {name: float(layer.p) for name, layer in file_dropout.items()} != \
+            {name: float(layer.p) for name, layer in compiled_dropout.items()}:
+        raise ModelError("the network rebuilt from the model's metadata does not reproduce the file's "
+                         "dropout layers: the file was exported by code that computes another function")
+    reading, reference, T_hat = check_pair(metadata)
+    with dropout_off(file_dropout), dropout_off(compiled_dropout), torch.no_grad():
+        expected = file_module(reading, reference, T_hat, 2, CHECK_SEED)
+        got = compiled(reading, reference, T_hat, 2, CHECK_SEED)
+    mismatch = output_mismatch(expected, got)
+    if mismatch is not None:
+        raise ModelError(f"the network rebuilt from the model's weights does not reproduce the file's "
+                         f"{mismatch}: the file was exported by code that computes another function")
     if not torch.allclose(file_module.mean_corrected_rescale(), compiled.mean_corrected_rescale(), rtol=1e-12):
         raise ModelError("the network rebuilt from the model's metadata has another mean-corrected calibration "
                          "than the file")
 
 
-def _dropout_layers(module) -> dict:
+def dropout_layers(module) -> dict:
     """The MCDropout layers of a network or TorchScript module, by name."""
     return {name: layer for name, layer in module.named_modules()
             if getattr(layer, "original_name", type(layer).__name__) == "MCDropout"}
 
 
 @contextmanager
-def _dropout_off(layers: dict):
+def dropout_off(layers: dict):
     """Every layer's probability p set to 0 (identity) inside the block, restored after."""
     saved = {name: float(layer.p) for name, layer in layers.items()}
     try:

@@ -124,7 +124,7 @@ class CovarianceNode(Node):
                 f"learned covariance model {learned.path} (config {learned.config_name}, sha256 "
                 f"{learned.sha256}, verified against its manifest), {learned.mc_samples} MC-dropout "
                 f"samples, {s.model_threads} torch thread(s), mean correction "
-                f"{'on' if s.model_mean_correction else 'off'}")
+                f"{'on' if s.model_mean_correction else 'off'}, runtime {learned.runtime}")
         self.get_logger().info(
             f"registering {self.points_subscription.topic_name} ({topics.points_reliability}, depth "
             f"{topics.points_depth}), covariance {self.covariance.source}, publishing "
@@ -313,6 +313,7 @@ class CovarianceNode(Node):
                            "model.mc_samples": learned.mc_samples,
                            "model.threads": self.settings.model_threads,
                            "model.mean_correction": self.settings.model_mean_correction,
+                           "model.runtime": learned.runtime,
                            "model.calibration_std_scale": " ".join(
                                f"{v:.4g}" for v in learned.describe()["calibration_std_scale"] or [])})
         return values
