@@ -290,6 +290,8 @@ def run(args) -> dict:
                 if source == "model":
                     run_entry["model_runtime"] = runtime if estimator.runtime in ("compiled", "aot") \
                         else estimator.runtime
+                    if estimator.runtime == "aot":  # calls the artefact handed to the TorchScript form
+                        run_entry["aot_fallbacks"] = estimator.module.aot_fallbacks
                 if len(all_rows) > 1 and rows is not all_rows[0]:  # scan by scan against the first mode
                     run_entry["total_minus_" + args.reading_normals[0] + "_ms"] = summary(
                         [row["total"] - first["total"] for row, first in zip(rows, all_rows[0])])

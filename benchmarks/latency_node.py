@@ -20,7 +20,7 @@ and <= 1.3 x N = 1's median of the same invocation). A run that left scans unans
 node keeps only the newest scan when it falls behind) says so in "answered_fraction".
 
     .venv/bin/python benchmarks/latency_node.py [--scans 100] [--rate 10] \
-        [--configs hessian model:1 model:20]
+        [--configs hessian model:1 model:20] [--model-runtime compiled aot]
 """
 from __future__ import annotations
 
@@ -28,6 +28,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import sys
 import tempfile
 import time
@@ -51,10 +52,12 @@ def parse_configuration(text: str) -> tuple[str, int | None]:
 
 
 def time_configuration(clouds: list, stamps: np.ndarray, source: str, mc_samples: int | None,
-                       args: argparse.Namespace, env: dict) -> dict:
-    """One node process fed every cloud at args.rate Hz; the run's latency summary."""
-    log_path = Path(tempfile.gettempdir()) / f"latency_node_{os.getpid()}_{source}_{mc_samples}.log"
-    overrides = [f"covariance_source:={source}"] + ([f"mc_samples:={mc_samples}"] if mc_samples else [])
+                       args: argparse.Namespace, env: dict, runtime: str | None = None) -> dict:
+    """One node process fed every cloud at args.rate Hz; the run's latency summary.
+    `runtime`: the node's model_runtime for a model configuration (None: the parameter file's)."""
+    log_path = Path(tempfile.gettempdir()) / f"latency_node_{os.getpid()}_{source}_{mc_samples}_{runtime}.log"
+    overrides = [f"covariance_source:={source}"] + ([f"mc_samples:={mc_samples}"] if mc_samples else []) + \
+        ([f"model_runtime:={runtime}"] if runtime and source == "model" else [])
     node = start_node(env, log_path, *overrides)
     client = OdometryClient("latency_client")
     try:
@@ -78,8 +81,9 @@ def time_configuration(clouds: list, stamps: np.ndarray, source: str, mc_samples
            "latency_ms": summary(timed) if timed else None,
            "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()],
            "node_exit_code": exit_code, "tracebacks_in_log": log.count("Traceback")}
-    if source == "model":
-        run["model_runtime"] = "compiled"  # what the node runs (dbicp_ros/model/runtime.py)
+    if source == "model":  # what the node ran, from its start log ("..., runtime X")
+        ran = re.search(r"mean correction \w+, runtime (.+)", log)
+        run["model_runtime"] = ran.group(1).strip() if ran else None
     return run
 
 
@@ -91,6 +95,9 @@ def main(argv=None) -> int:
     parser.add_argument("--configs", nargs="+", type=parse_configuration,
                         default=[("hessian", None), ("model", 1), ("model", 20)],
                         help="configurations, one node run each: hessian, censi, constant or model:N")
+    parser.add_argument("--model-runtime", nargs="+", default=[None], choices=("auto", "aot", "compiled", "file"),
+                        help="model_runtime of the node for each model configuration, one run each (default: "
+                             "the parameter file's)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--domain-id", type=int, default=79, help="ROS_DOMAIN_ID of the runs")
     args = parser.parse_args(argv)
@@ -105,7 +112,9 @@ def main(argv=None) -> int:
     xyz, extra, stamps = simulated_scans(args.warmup + args.scans, args.seed)
     clouds = [create_cloud(Header(stamp=seconds_to_stamp(s), frame_id="velodyne"), p, e)
               for p, e, s in zip(xyz, extra, stamps)]
-    runs = [time_configuration(clouds, stamps, source, samples, args, env) for source, samples in args.configs]
+    runs = [time_configuration(clouds, stamps, source, samples, args, env, runtime)
+            for source, samples in args.configs
+            for runtime in (args.model_runtime if source == "model" else [None])]
     judge_targets([run for run in runs if run["latency_ms"] is not None], latency=lambda run: run["latency_ms"])
     print(json.dumps({
         "benchmark": "latency_node", "definition": "client publish call to arrival of the Odometry of that stamp",

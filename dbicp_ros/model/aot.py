@@ -234,8 +234,9 @@ def load_artefact(inference: InferenceNetwork, metadata: dict, mc_samples: int,
 class AotInferenceNetwork(InferenceNetwork):
     """InferenceNetwork whose prediction after the levels runs the AOTInductor artefact
     (`aot`, built for N = `aot_samples`); the levels stay the TorchScript form's (reused,
-    prepared beside ICP, or computed). A call with another N, or inputs outside the shapes
-    the artefact accepts (`input_shapes` of its sidecar), runs the TorchScript form and is
+    prepared beside ICP, or computed). A call with another N, inputs outside the shapes the
+    artefact accepts (`input_shapes` of its sidecar), or one the artefact refuses (a
+    RuntimeError: a shape relation the export assumed) runs the TorchScript form and is
     counted in `aot_fallbacks`. `artefact` is the sidecar's path."""
 
     def __init__(self, compiled: torch.jit.ScriptModule, aot, aot_samples: int, input_shapes, artefact: str):
@@ -253,8 +254,12 @@ class AotInferenceNetwork(InferenceNetwork):
             return super()._predict(*inputs, num_samples, seed)
         if seed >= 0:
             torch.manual_seed(seed)
-        mean_xi, cov_aleatoric, cov_epistemic = self.aot(*inputs[:3], *(
-            {name: levels[name] for name in LEVEL_NAMES} for levels in inputs[3:]))
+        try:
+            mean_xi, cov_aleatoric, cov_epistemic = self.aot(*inputs[:3], *(
+                {name: levels[name] for name in LEVEL_NAMES} for levels in inputs[3:]))
+        except RuntimeError:  # a shape relation the export assumed and this pair breaks: the same function
+            self.aot_fallbacks += 1
+            return super()._predict(*inputs, num_samples, seed)
         return mean_xi, cov_aleatoric, cov_epistemic
 
 
