@@ -214,8 +214,9 @@ def load_artefact(inference: InferenceNetwork, metadata: dict, mc_samples: int,
             with dropout_off(dropout_layers(compiled)):
                 reference = compiled.predict_with_levels(*inputs, int(mc_samples), CHECK_SEED)
             twin = models["check"](*inputs)
-            torch.manual_seed(CHECK_SEED)
-            outputs = models["predict"](*inputs)
+            with torch.random.fork_rng(devices=[]):  # the caller's generator state is left as it was
+                torch.manual_seed(CHECK_SEED)
+                outputs = models["predict"](*inputs)
     except ModelError:
         raise
     except Exception as error:  # noqa: BLE001
