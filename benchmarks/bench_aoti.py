@@ -18,8 +18,8 @@ forms are timed on that same call.
 - time: median / p90 wall and calling-thread CPU ms of a call, one torch thread, for each N.
 
 The artefact is built and checked by the library (dbicp_ros.model.aot.build_artefact, what
-`dbicp compile-model` runs: both point counts dynamic, a dropout-free twin for the load
-check) in a temporary folder, and loaded as the node loads it (load_artefact); nothing is
+`dbicp compile-model` runs: a dropout-free twin for the load check; both clouds at the model's icp_config.num_samples points, static shapes) in a
+temporary folder, and loaded as the node loads it (load_artefact); nothing is
 kept (docs/benchmarks.md, issue 12).
 
     .venv/bin/python benchmarks/bench_aoti.py [--model models/realtime.pt] [--samples 1 20]
@@ -105,7 +105,7 @@ def main(argv=None) -> int:
                                       "traceback_tail": traceback.format_exc().splitlines()[-6:-1]}
         for n in args.samples:
             entry: dict = {"graph": "predict_with_levels (both clouds' cloud_levels given, computed by "
-                                    "the TorchScript form), point counts dynamic"}
+                                    "the TorchScript form), the point counts of the model's icp num_samples"}
             try:
                 start = time.perf_counter()
                 sidecar = build_artefact(file_module, metadata, n, folder)

@@ -64,7 +64,8 @@ def test_the_runtime_uses_the_artefact_and_computes_the_compiled_forms_function(
     compiled = LearnedCovariance(path, CONFIG, mc_samples=N, warmup=False, model_runtime="compiled")
     assert ahead.runtime == "aot" and ahead.describe()["runtime"] == "aot"
     assert isinstance(ahead.module, aot.AotInferenceNetwork) and compiled.runtime == "compiled"
-    reading, reference, T_hat = (x.numpy().astype(np.float64) for x in check_pair(ahead.metadata))
+    points = aot.artefact_points(ahead.metadata)  # icp num_samples 300: the shapes it is built for
+    reading, reference, T_hat = (x.numpy().astype(np.float64) for x in check_pair(ahead.metadata, points))
     # Dropout on (what runs): SPD, the same output for the same seed, another for another.
     one, again, other = (ahead.predict(reading, reference, T_hat, seed) for seed in (5, 5, 6))
     for estimate in (one, other):

@@ -5,9 +5,12 @@ ahead of time to a shared library on THIS machine, for one N.
 What is compiled: everything after both clouds' sampling and grouping (`cloud_levels`,
 which `InferenceNetwork` computes beside ICP or reuses from the scan before; the sampling
 itself has a data-dependent size and does not export). N (mc_samples) is a Python int of
-the graph, so it is baked in: one artefact per N. The point counts of both clouds are
-dynamic (within the ranges torch.export derived, recorded in the sidecar); a call outside
-them, with another N or other dtypes runs the TorchScript form (counted in `aot_fallbacks`).
+the graph, so it is baked in: one artefact per N. So are the point counts of both clouds:
+`artefact_points` (the model's icp_config.num_samples, what the node samples per scan).
+An export with dynamic point counts built, but computed another function at sizes other than
+its example's (max relative difference 0.23 at 2048 points for an export at 1024, dropout
+off), so the shapes are static; a call with other point counts, another N or other dtypes
+runs the TorchScript form (counted in `aot_fallbacks`).
 
 Why build on the target machine (`dbicp compile-model`, never shipped in git): the library
 is native code generated for the CPU capability of the machine that compiles it
@@ -27,8 +30,8 @@ STEM = aot-<sha256[:16]>-n<N>-torch<version>-<capability>:
 
 The load check (`load_artefact`): the sidecar matches this model, N, torch and CPU, both
 files have their recorded sha256, both load, and with dropout off the twin's mean and
-aleatoric covariance equal the compiled form's on the runtime's check pair (`check_pair`,
-CHECK_RTOL); the artefact itself must give finite outputs of the right shapes there. Any
+aleatoric covariance equal the compiled form's on the runtime's check pair (`check_pair`
+at `artefact_points` points, CHECK_RTOL); the artefact itself must give finite outputs of the right shapes there. Any
 failure is a ModelError naming the reason (the caller falls back or stops).
 
 Dropout masks: the artefact draws them with inductor's generator, seeded from torch's
@@ -52,7 +55,7 @@ import torch
 from torch import Tensor, nn
 
 from dbicp_ros.errors import ConfigError, ModelError
-from dbicp_ros.model.runtime import (CHECK_SEED, InferenceNetwork, check_pair, compile_for_inference,
+from dbicp_ros.model.runtime import (CHECK_POINTS, CHECK_SEED, InferenceNetwork, check_pair, compile_for_inference,
                                      dropout_layers, dropout_off, inference_network, output_mismatch)
 
 ARTEFACT_FORMAT = "dbicp_ros-aotinductor-1"
@@ -72,6 +75,16 @@ class WithLevels(nn.Module):
     def forward(self, reading, reference, T_hat, reading_levels, reference_levels):
         return self.network.predict_with_levels(reading, reference, T_hat, reading_levels, reference_levels,
                                                 self.num_samples, -1)
+
+
+def artefact_points(metadata: dict) -> int:
+    """The point count of both clouds the artefact is built for: the model's
+    icp_config.num_samples (the node's sampling; CHECK_POINTS when the metadata has none),
+    clipped to the model's input range."""
+    icp = metadata.get("icp_config") or {}
+    inputs = metadata.get("input") or {}
+    points = int(icp.get("num_samples") or CHECK_POINTS)
+    return int(min(max(points, inputs.get("min_points", 1)), inputs.get("max_points", points)))
 
 
 def cpu_capability() -> str:
@@ -133,7 +146,7 @@ def build_artefact(file_module, metadata: dict, mc_samples: int, folder) -> Path
     folder.mkdir(parents=True, exist_ok=True)
     inference = compile_for_inference(file_module, metadata)
     network = inference_network(file_module, metadata)
-    pair = check_pair(metadata)
+    pair = check_pair(metadata, artefact_points(metadata))
     with torch.no_grad():
         inputs = (*pair, inference.compiled.cloud_levels(pair[0]), inference.compiled.cloud_levels(pair[1]))
     stem = artefact_stem(str(metadata["model_sha256"]), mc_samples)
@@ -150,7 +163,8 @@ def build_artefact(file_module, metadata: dict, mc_samples: int, folder) -> Path
     sidecar = {"format": ARTEFACT_FORMAT, "model_sha256": str(metadata["model_sha256"]),
                "mc_samples": int(mc_samples), "torch": torch.__version__, "cpu_capability": cpu_capability(),
                "compiler": compiler, "build_s": round(time.perf_counter() - start, 1),
-               "graph": "predict_with_levels with both clouds' cloud_levels given", "files": files,
+               "graph": "predict_with_levels with both clouds' cloud_levels given",
+               "points": artefact_points(metadata), "files": files,
                "input_shapes": shapes}
     sidecar_path = folder / f"{stem}.json"
     temporary = sidecar_path.with_suffix(".json.tmp")
@@ -203,7 +217,7 @@ def load_artefact(inference: InferenceNetwork, metadata: dict, mc_samples: int,
         except Exception as error:  # noqa: BLE001 - a library that does not load is a reason, not a crash
             raise ModelError(f"AOTInductor artefact {path} does not load: {_first_line(error)}") from None
     shapes = sidecar.get("input_shapes")
-    pair = check_pair(metadata)
+    pair = check_pair(metadata, artefact_points(metadata))
     compiled = inference.compiled
     try:
         with torch.no_grad():
@@ -295,16 +309,13 @@ def _flat_inputs(inputs) -> list:
 
 def _export_and_compile(network: nn.Module, mc_samples: int, inputs: tuple, package: Path):
     """(the built package's path, the accepted input shapes): `WithLevels` exported with
-    every point count dynamic (torch.export.Dim.AUTO) and compiled by AOTInductor."""
-    auto = torch.export.Dim.AUTO
-    levels_dims = {name: {axis: auto for axis in range(inputs[3][name].dim())} for name in LEVEL_NAMES}
-    dynamic = ({0: auto}, {0: auto}, None, levels_dims, dict(levels_dims))
+    the shapes of `inputs` (static: see the module docstring) and compiled by AOTInductor."""
     ordered = (*inputs[:3], {n: inputs[3][n] for n in LEVEL_NAMES}, {n: inputs[4][n] for n in LEVEL_NAMES})
     try:
         with warnings.catch_warnings(), torch.no_grad():
             warnings.simplefilter("ignore")
             exported = torch.export.export(WithLevels(network, mc_samples).eval(), ordered,
-                                           dynamic_shapes=dynamic, strict=False)
+                                           strict=False)
             shapes = _input_shapes(exported)
             path = torch._inductor.aoti_compile_and_package(exported, package_path=str(package))
     except Exception as error:  # noqa: BLE001 - torch's export and build errors are many types

@@ -154,12 +154,12 @@ def inference_network(module, metadata: dict) -> nn.Module:
     return network
 
 
-def check_pair(metadata: dict) -> Tuple[Tensor, Tensor, Tensor]:
+def check_pair(metadata: dict, points: int = CHECK_POINTS) -> Tuple[Tensor, Tensor, Tensor]:
     """The check pair (reading (n, 3), reference (n, 3) float32 metres, T_hat (4, 4) float64
-    identity): CHECK_POINTS noisy random points (clipped to the model's input range), seeded
-    with CHECK_SEED."""
+    identity): `points` (CHECK_POINTS) noisy random points, clipped to the model's input
+    range, seeded with CHECK_SEED."""
     inputs = metadata.get("input") or {}
-    count = int(np.clip(CHECK_POINTS, inputs.get("min_points", 1), inputs.get("max_points", CHECK_POINTS)))
+    count = int(np.clip(points, inputs.get("min_points", 1), inputs.get("max_points", points)))
     rng = np.random.default_rng(CHECK_SEED)
     reading = torch.from_numpy(rng.uniform(-20.0, 20.0, (count, 3)).astype(np.float32))
     reference = reading + torch.from_numpy(rng.normal(0.0, 0.05, (count, 3)).astype(np.float32))
