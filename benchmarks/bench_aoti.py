@@ -18,9 +18,10 @@ forms are timed on that same call.
 - time: median / p90 wall and calling-thread CPU ms of a call, one torch thread, for each N.
 
 The artefact is built and checked by the library (dbicp_ros.model.aot.build_artefact, what
-`dbicp compile-model` runs: a dropout-free twin for the load check; both clouds at the model's icp_config.num_samples points, static shapes) in a
-temporary folder, and loaded as the node loads it (load_artefact); nothing is
-kept (docs/benchmarks.md, issue 12).
+`dbicp compile-model` runs: a dropout-free twin for the load check; static shapes, both
+clouds at the model's icp_config.num_samples points, which must be the bench pair's 2048)
+in a temporary folder, and loaded as the node loads it (load_artefact); nothing is kept
+(docs/benchmarks.md, issue 12).
 
     .venv/bin/python benchmarks/bench_aoti.py [--model models/realtime.pt] [--samples 1 20]
 """
