@@ -29,10 +29,10 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial.transform import Rotation
 
-from dbicp_ros.errors import ConfigError
 from dbicp_ros.sim.platforms import Platform
 from dbicp_ros.sim.terrain import path_arc_length
-from dbicp_ros.sim.trajectory import _FINE_RATE, _GUARD, Trajectory, _oscillation, _speed_limit
+from dbicp_ros.sim.trajectory import (_FINE_RATE, _GUARD, Trajectory, _oscillation, _speed_limit,
+                                      check_fits_path, sideways_wander)
 from dbicp_ros.sim.worlds import World
 
 _FULL_TURN_PROBABILITY = 0.2
@@ -65,22 +65,13 @@ def platform_trajectory(world: World, num_scans: int, rng: np.random.Generator, 
     level = np.abs(climb) < 0.05  # where a turn on the spot may start (not on the stairs)
     speed, s, turn_windows = _speed_profile(times, targets, target_times, turns, path_s, v_allowed, level,
                                             lo, hi, max_acceleration, rng)
-    if s[-1] > path_s[-1] - 1.0:
-        raise ConfigError(f"the trajectory needs {s[-1]:.0f} m but the {world.kind} world's path is "
-                          f"{path_s[-1]:.0f} m long: build the world with a larger length")
+    check_fits_path(s, path_s, world)
 
     # Position on the path plus a smooth sideways wander.
-    centre = np.column_stack([np.interp(s, path_s, world.path[:, i]) for i in range(2)])
-    path_heading = np.interp(s, path_s, heading)
-    left = np.stack([-np.sin(path_heading), np.cos(path_heading)], axis=1)
-    wavelengths = rng.uniform(30.0, 150.0, size=2)
-    phases = rng.uniform(0.0, 2.0 * np.pi, size=2)
     amplitude = world.lane_half_width / 2.0
     if spec.wander_max is not None:
         amplitude = min(amplitude, spec.wander_max / 2.0)
-    offset = sum(amplitude * np.sin(2 * np.pi * s / w + p) for w, p in zip(wavelengths, phases))
-    d_offset = sum(amplitude * 2 * np.pi / w * np.cos(2 * np.pi * s / w + p) for w, p in zip(wavelengths, phases))
-    xy = centre + offset[:, None] * left
+    xy, path_heading, d_offset = sideways_wander(rng, s, path_s, world.path, heading, amplitude)
 
     yaw = path_heading + np.arctan(d_offset) + _turn_offsets(times, turn_windows)
     pitch = np.zeros(len(times))

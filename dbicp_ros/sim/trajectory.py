@@ -169,20 +169,11 @@ def make_trajectory(world: World, num_scans: int, rng: np.random.Generator, *,
         limit = np.interp(s[k - 1], path_s, v_allowed)
         speed[k] = max(0.0, min(speed[k - 1] + dv, limit))
         s[k] = s[k - 1] + 0.5 * (speed[k] + speed[k - 1]) * dt
-    if s[-1] > path_s[-1] - 1.0:
-        raise ConfigError(f"the trajectory needs {s[-1]:.0f} m but the {world.kind} world's path is "
-                         f"{path_s[-1]:.0f} m long: build the world with a larger length")
+    check_fits_path(s, path_s, world)
 
     # Position: path point plus a smooth sideways offset.
-    centre = np.column_stack([np.interp(s, path_s, world.path[:, i]) for i in range(2)])
-    path_heading = np.interp(s, path_s, heading)
-    left = np.stack([-np.sin(path_heading), np.cos(path_heading)], axis=1)
-    wavelengths = rng.uniform(30.0, 150.0, size=2)
-    phases = rng.uniform(0.0, 2.0 * np.pi, size=2)
-    amplitude = world.lane_half_width / 2.0
-    offset = sum(amplitude * np.sin(2 * np.pi * s / w + p) for w, p in zip(wavelengths, phases))
-    d_offset = sum(amplitude * 2 * np.pi / w * np.cos(2 * np.pi * s / w + p) for w, p in zip(wavelengths, phases))
-    xy = centre + offset[:, None] * left
+    xy, path_heading, d_offset = sideways_wander(rng, s, path_s, world.path, heading,
+                                                 world.lane_half_width / 2.0)
     yaw = path_heading + np.arctan(d_offset)
 
     # Attitude: terrain slope, acceleration sway and small oscillations.
@@ -209,6 +200,29 @@ def make_trajectory(world: World, num_scans: int, rng: np.random.Generator, *,
                             fine_positions=positions, fine_quaternions=rotation.as_quat())
     trajectory.poses = trajectory.pose_at(stamps)
     return trajectory
+
+
+def check_fits_path(s: np.ndarray, path_s: np.ndarray, world: World) -> None:
+    """ConfigError when the arc lengths `s` (m) run past the end of the world's path."""
+    if s[-1] > path_s[-1] - 1.0:
+        raise ConfigError(f"the trajectory needs {s[-1]:.0f} m but the {world.kind} world's path is "
+                          f"{path_s[-1]:.0f} m long: build the world with a larger length")
+
+
+def sideways_wander(rng: np.random.Generator, s: np.ndarray, path_s: np.ndarray, path_xy: np.ndarray,
+                    heading: np.ndarray, amplitude: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points at arc lengths `s` (m) along the path (`path_xy` (K, 2) at arc lengths `path_s`,
+    headings `heading` rad) moved sideways by two sines of `amplitude` m each (wavelengths
+    30-150 m and phases drawn from `rng`, in that order): xy (len(s), 2) in the world frame,
+    the path's heading at s (rad) and the slope d offset / d s of the sideways offset."""
+    centre = np.column_stack([np.interp(s, path_s, path_xy[:, i]) for i in range(2)])
+    path_heading = np.interp(s, path_s, heading)
+    left = np.stack([-np.sin(path_heading), np.cos(path_heading)], axis=1)
+    wavelengths = rng.uniform(30.0, 150.0, size=2)
+    phases = rng.uniform(0.0, 2.0 * np.pi, size=2)
+    offset = sum(amplitude * np.sin(2 * np.pi * s / w + p) for w, p in zip(wavelengths, phases))
+    d_offset = sum(amplitude * 2 * np.pi / w * np.cos(2 * np.pi * s / w + p) for w, p in zip(wavelengths, phases))
+    return centre + offset[:, None] * left, path_heading, d_offset
 
 
 def _speed_limit(path_s, curvature, v_max, lateral_acceleration, acceleration) -> np.ndarray:
