@@ -30,9 +30,8 @@ from scipy.ndimage import gaussian_filter1d
 from scipy.spatial.transform import Rotation
 
 from dbicp_ros.sim.platforms import Platform
-from dbicp_ros.sim.terrain import path_arc_length
-from dbicp_ros.sim.trajectory import (_FINE_RATE, _GUARD, Trajectory, _oscillation, _speed_limit,
-                                      check_fits_path, sideways_wander)
+from dbicp_ros.sim.trajectory import (Trajectory, _oscillation, _speed_limit, check_fits_path,
+                                      fine_grid_and_path, sideways_wander)
 from dbicp_ros.sim.worlds import World
 
 _FULL_TURN_PROBABILITY = 0.2
@@ -45,12 +44,7 @@ def platform_trajectory(world: World, num_scans: int, rng: np.random.Generator, 
                         max_lateral_acceleration: float, sway_deg: float) -> Trajectory:
     """The trajectory of platform `spec` (arguments checked by make_trajectory)."""
     lo, hi = speed_range
-    dt = 1.0 / _FINE_RATE
-    t0 = start_time - _GUARD
-    times = t0 + dt * np.arange(int(np.ceil(((num_scans - 1) / rate + 2 * _GUARD) / dt)) + 1)
-    path_s = path_arc_length(world.path)
-    heading = np.unwrap(np.arctan2(*np.gradient(world.path, axis=0).T[::-1]))
-    curvature = np.gradient(heading, path_s)
+    dt, t0, times, path_s, heading, curvature = fine_grid_and_path(world, num_scans, rate, start_time)
     elevation = world.path_elevation(path_s)
     climb = np.gradient(elevation, path_s)
     yaw_rate_limit = np.deg2rad(spec.path_yaw_rate_deg) if spec.path_yaw_rate_deg else np.inf

@@ -148,12 +148,7 @@ def make_trajectory(world: World, num_scans: int, rng: np.random.Generator, *,
                                    max_lateral_acceleration=max_lateral_acceleration,
                                    sway_deg=sway_deg)
 
-    dt = 1.0 / _FINE_RATE
-    t0 = start_time - _GUARD
-    times = t0 + dt * np.arange(int(np.ceil(((num_scans - 1) / rate + 2 * _GUARD) / dt)) + 1)
-    path_s = path_arc_length(world.path)
-    heading = np.unwrap(np.arctan2(*np.gradient(world.path, axis=0).T[::-1]))
-    curvature = np.gradient(heading, path_s)
+    dt, t0, times, path_s, heading, curvature = fine_grid_and_path(world, num_scans, rate, start_time)
     v_allowed = _speed_limit(path_s, curvature, hi, max_lateral_acceleration, max_acceleration)
 
     # Speed and arc length on the fine grid.
@@ -200,6 +195,20 @@ def make_trajectory(world: World, num_scans: int, rng: np.random.Generator, *,
                             fine_positions=positions, fine_quaternions=rotation.as_quat())
     trajectory.poses = trajectory.pose_at(stamps)
     return trajectory
+
+
+def fine_grid_and_path(world: World, num_scans: int, rate: float, start_time: float):
+    """The fine time grid of a trajectory and the geometry of the world's path: (dt s, the
+    grid's first time t0 s, times (T,) s covering the scans at `rate` Hz from `start_time`
+    with a guard on both sides, the path's arc lengths (K,) m, headings (K,) rad
+    (unwrapped) and curvatures (K,) 1/m)."""
+    dt = 1.0 / _FINE_RATE
+    t0 = start_time - _GUARD
+    times = t0 + dt * np.arange(int(np.ceil(((num_scans - 1) / rate + 2 * _GUARD) / dt)) + 1)
+    path_s = path_arc_length(world.path)
+    heading = np.unwrap(np.arctan2(*np.gradient(world.path, axis=0).T[::-1]))
+    curvature = np.gradient(heading, path_s)
+    return dt, t0, times, path_s, heading, curvature
 
 
 def check_fits_path(s: np.ndarray, path_s: np.ndarray, world: World) -> None:
