@@ -13,6 +13,7 @@ import pytest
 import replay_inputs
 from dbicp_ros.cli import main as dbicp
 from dbicp_ros.commands.exit_codes import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
+from dbicp_ros.settings import MonitoringSettings
 
 pytestmark = [pytest.mark.usefixtures("one_torch_thread"),
               pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")]
@@ -174,7 +175,8 @@ def test_metrics_schema_plots_and_odometry_mcap_match_the_records(inputs, tiny_m
     expected = [np.trace(r.cov_epistemic[:3, :3]) / np.trace(r.covs["model"][:3, :3]) for r in run.records]
     np.testing.assert_allclose(share_t, expected, rtol=1e-5)
     share = meta["epistemic_share"]
-    assert share["translation"]["max"] == pytest.approx(max(expected), rel=1e-9) and share["threshold"] == 0.05
+    assert share["translation"]["max"] == pytest.approx(max(expected), rel=1e-9)
+    assert share["threshold"] == MonitoringSettings().epistemic_share_warn  # the node's default
     assert "Epistemic share" in (out / "report.md").read_text()
 
     with AnyReader([out / "odometry.mcap"]) as reader:
