@@ -129,6 +129,12 @@ class Probe:
             assert time.monotonic() < deadline, f"timed out after {timeout} s waiting for {what}"
             self.executor.spin_once(timeout_sec=0.02)
 
+    def play_one_by_one(self, stamps, scans, count: int, process: subprocess.Popen) -> None:
+        """Publish the first `count` scans, each after the node's diagnostics of the one before."""
+        for k in range(count):
+            self.points.publish(cloud(scans[k], stamps[k]))
+            self.spin_until(lambda: len(self.diagnostics) > k, SCAN_TIMEOUT_S, process, f"diagnostics of scan {k}")
+
     def discovered(self) -> bool:
         return (self.points.get_subscription_count() >= 1
                 and all(s.get_publisher_count() >= 1 for s in self.subscriptions))
@@ -369,9 +375,7 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
     probe = Probe("model_probe")
     try:
         probe.spin_until(probe.discovered, DISCOVERY_TIMEOUT_S, process, "discovery")
-        for k in range(MODEL_SCANS):
-            probe.points.publish(cloud(scans[k], stamps[k]))
-            probe.spin_until(lambda: len(probe.diagnostics) > k, SCAN_TIMEOUT_S, process, f"diagnostics of scan {k}")
+        probe.play_one_by_one(stamps, scans, MODEL_SCANS, process)
         probe.spin_until(lambda: len(probe.odom) >= MODEL_SCANS - 1, SCAN_TIMEOUT_S, process, "the last odometry")
         stop_cleanly(process)
     finally:
@@ -424,9 +428,7 @@ def test_node_warns_when_the_epistemic_share_is_high(ros_env, tmp_path, drive, t
     probe = Probe("epistemic_probe")
     try:
         probe.spin_until(probe.discovered, DISCOVERY_TIMEOUT_S, process, "discovery")
-        for k in range(3):
-            probe.points.publish(cloud(scans[k], stamps[k]))
-            probe.spin_until(lambda: len(probe.diagnostics) > k, SCAN_TIMEOUT_S, process, f"diagnostics of scan {k}")
+        probe.play_one_by_one(stamps, scans, 3, process)
         stop_cleanly(process)
     finally:
         stop(process)
@@ -469,9 +471,7 @@ def test_auto_falls_back_to_hessian_when_the_model_cannot_serve_the_icp_chain(ro
     probe = Probe("fallback_probe")
     try:
         probe.spin_until(probe.discovered, DISCOVERY_TIMEOUT_S, process, "discovery")
-        for k in range(2):
-            probe.points.publish(cloud(scans[k], stamps[k]))
-            probe.spin_until(lambda: len(probe.diagnostics) > k, SCAN_TIMEOUT_S, process, f"diagnostics {k}")
+        probe.play_one_by_one(stamps, scans, 2, process)
         stop_cleanly(process)
     finally:
         stop(process)
