@@ -31,7 +31,7 @@ from scipy.spatial.transform import Rotation
 
 from dbicp_ros.sim.platforms import Platform
 from dbicp_ros.sim.trajectory import (Trajectory, _oscillation, _speed_limit, check_fits_path,
-                                      fine_grid_and_path, sideways_wander)
+                                      fine_grid_and_path, sideways_wander, trajectory_from_fine_grid)
 from dbicp_ros.sim.worlds import World
 
 _FULL_TURN_PROBABILITY = 0.2
@@ -112,13 +112,7 @@ def platform_trajectory(world: World, num_scans: int, rng: np.random.Generator, 
     pivot = mount_height if spec.pivot_below_sensor is None else min(spec.pivot_below_sensor, mount_height)
     positions = (np.column_stack([xy, ground + mount_height - pivot + height])
                  + rotation.apply([0.0, 0.0, pivot]) + shake)
-
-    stamps = start_time + np.arange(num_scans) / rate
-    trajectory = Trajectory(stamps=stamps, poses=np.zeros((num_scans, 4, 4)),
-                            speeds=np.interp(stamps, times, speed), fine_times=times,
-                            fine_positions=positions, fine_quaternions=rotation.as_quat())
-    trajectory.poses = trajectory.pose_at(stamps)
-    return trajectory
+    return trajectory_from_fine_grid(start_time, num_scans, rate, times, speed, positions, rotation)
 
 
 def _braking_limit(path_s, limit, acceleration) -> np.ndarray:

@@ -188,7 +188,14 @@ def make_trajectory(world: World, num_scans: int, rng: np.random.Generator, *,
         ground = ground + world.path_elevation(s)
     # The sensor sits mount_height above the ground contact point along the body z axis.
     positions = np.column_stack([xy, ground]) + rotation.apply([0.0, 0.0, mount_height])
+    return trajectory_from_fine_grid(start_time, num_scans, rate, times, speed, positions, rotation)
 
+
+def trajectory_from_fine_grid(start_time: float, num_scans: int, rate: float, times: np.ndarray,
+                              speed: np.ndarray, positions: np.ndarray, rotation: Rotation) -> Trajectory:
+    """The Trajectory of `num_scans` stamps at `rate` Hz from `start_time` (s) whose motion is
+    given on the fine grid `times` (s): speeds (m/s), sensor positions (T, 3) m and
+    orientations `rotation` (T) in the world frame; the scans' poses interpolated from it."""
     stamps = start_time + np.arange(num_scans) / rate
     trajectory = Trajectory(stamps=stamps, poses=np.zeros((num_scans, 4, 4)),
                             speeds=np.interp(stamps, times, speed), fine_times=times,
