@@ -40,7 +40,6 @@ masks than the TorchScript form's for the same seed: the same covariance in dist
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import re
@@ -54,6 +53,7 @@ from typing import Optional, Sequence, Tuple
 import torch
 from torch import Tensor, nn
 
+from dbicp_ros.files import atomic_write_json, file_sha256
 from dbicp_ros.errors import ConfigError, ModelError
 from dbicp_ros.model.runtime import (CHECK_POINTS, CHECK_SEED, InferenceNetwork, check_pair, compile_for_inference,
                                      dropout_layers, dropout_off, inference_network, output_mismatch)
@@ -159,17 +159,14 @@ def build_artefact(file_module, metadata: dict, mc_samples: int, folder) -> Path
         for role, built in (("predict", predict), ("check", check)):
             name = f"{stem}.pt2" if role == "predict" else f"{stem}.check.pt2"
             os.replace(built, folder / name)
-            files[role] = {"name": name, "sha256": _sha256(folder / name)}
+            files[role] = {"name": name, "sha256": file_sha256(folder / name)}
     sidecar = {"format": ARTEFACT_FORMAT, "model_sha256": str(metadata["model_sha256"]),
                "mc_samples": int(mc_samples), "torch": torch.__version__, "cpu_capability": cpu_capability(),
                "compiler": compiler, "build_s": round(time.perf_counter() - start, 1),
                "graph": "predict_with_levels with both clouds' cloud_levels given",
                "points": artefact_points(metadata), "files": files,
                "input_shapes": shapes}
-    sidecar_path = folder / f"{stem}.json"
-    temporary = sidecar_path.with_suffix(".json.tmp")
-    temporary.write_text(json.dumps(sidecar, indent=2) + "\n")
-    os.replace(temporary, sidecar_path)
+    sidecar_path = atomic_write_json(folder / f"{stem}.json", sidecar)
     load_artefact(inference, metadata, mc_samples, [folder])  # the check the runtime makes
     return sidecar_path
 
@@ -207,7 +204,7 @@ def load_artefact(inference: InferenceNetwork, metadata: dict, mc_samples: int,
         path = folder / str(entry.get("name", ""))
         if not entry.get("name") or not path.is_file():
             raise ModelError(f"AOTInductor artefact {sidecar_path}: its {role} file {path.name or '?'} is missing")
-        if _sha256(path) != entry.get("sha256"):
+        if file_sha256(path) != entry.get("sha256"):
             raise ModelError(f"AOTInductor artefact {path} does not have the sha256 its sidecar records "
                              "(modified after the build); rebuild it with `dbicp compile-model`")
         try:
@@ -343,14 +340,6 @@ def _input_shapes(exported) -> list[dict]:
             sizes.append([lower, upper])
         shapes.append({"dtype": str(value.dtype), "shape": sizes})
     return shapes
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as stream:
-        for block in iter(lambda: stream.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _first_line(error: BaseException) -> str:
