@@ -6,21 +6,22 @@ with motion distortion as a real unrectified sensor gives), encoded once as Poin
 then goes through exactly what the node's callback runs:
 
     decode         dbicp_ros.pointcloud2.read_xyz
-    crop_sampling  range crop and seeded random sampling   (inside prepare_scan)
-    normals        k-d tree of the cropped cloud, 10-NN, normals at the samples (inside prepare_scan)
-    preprocess     the whole prepare_scan (crop_sampling + normals + copies and checks); with
-                   the reading's normals beside ICP (--reading-normals beside-icp, the node's
-                   default) only the crop and sampling: the normals then run on a worker
-                   thread while ICP runs ("normals" is their time there)
-    icp            register (point-to-plane ICP), with the normals beside it including the
-                   wait for them (and ICP again on the kept samples if any were dropped)
+    crop_sampling  range crop and seeded random sampling
+    preprocess     crop_sampling with its copies and checks
+    reference_wait waiting for the reference's normals, deferred from the scan before
+    icp            register (point-to-plane ICP) of the reading's samples
     covariance     the covariance estimator (--covariance-source)
     model_inference  (model only) the MC-dropout passes of the network, inside covariance
     integration    extrinsic, 4th-order compounding, twist
     publish        Odometry + PoseWithCovarianceStamped built and published with rclpy,
                    once on topics no one subscribes to (publish_no_subscriber) and once on
                    topics a subscriber of this process reads (publish, used in the total)
-    total          decode + preprocess + icp + covariance + integration + publish
+    total          decode + preprocess + reference_wait + icp + covariance + integration
+                   + publish (+ normals with --normals in-line)
+    normals        k-d tree of the cropped cloud, 10-NN, normals at the samples: with
+                   --normals deferred (the node's default) on the worker thread after the
+                   update, outside the total (the benchmark waits for them before the next
+                   scan, as the sensor's period does); in line, inside the total
 
 crop_sampling and normals are measured by timing the preprocess functions that prepare_scan
 calls (the real chain runs; nothing is re-implemented here). Reported per stage: median,
@@ -35,18 +36,17 @@ and the file's TorchScript module as it is, the form before it; `compiled-sequen
 compiled form without the reading's grouping computed beside ICP; `aot` the AOTInductor
 artefact of dbicp_ros/model/aot.py, built beforehand for each N with `dbicp compile-model`).
 "cpu_total" is the process CPU time of a scan (every thread), beside the wall "total". `--with-hessian` times the
-Hessian-only pipeline on the same scans first, in the same run. `--reading-normals sequential
-beside-icp` times each configuration with the reading's normals before ICP (the sequential
-chain) and beside it (the node's LidarOdometry default, overlap_normals; the same outputs):
-one odometry per mode, every scan through each of them in turn (order alternating), so the
-modes see the same machine state, and "total_minus_sequential_ms" summarises the scan-by-scan
-difference of the totals.
+Hessian-only pipeline on the same scans first, in the same run. `--normals deferred in-line`
+times each configuration with a scan's normals deferred (the node's LidarOdometry default,
+defer_normals) and in line (the same outputs): one odometry per mode, every scan through each
+of them in turn (order alternating), so the modes see the same machine state, and
+"total_minus_deferred_ms" summarises the scan-by-scan difference of the totals.
 
 Targets (issue 12), judged per run in "targets" with the value, the limit and "pass":
 hessian: median total <= 30 ms; model with N = 20: median total <= 40 ms, p95 <= 60 ms, at
 most 1.3 x the Hessian's median of the same run (with --with-hessian) and at most 1.3 x the
 median of N = 1 of the same run and runtime (when N = 1 is timed too), each with the same
---reading-normals. The machine's load
+--normals. The machine's load
 average is reported with every run (the CPU may be shared); "gpu" says whether a CUDA
 device was there (this benchmark times the CPU only).
 
@@ -134,7 +134,7 @@ def judge_targets(runs: list[dict], latency=lambda run: run["stages_ms"]["total"
     passes the publish-to-odometry latency seen by an outside client)."""
     for run in runs:
         hessian = next((r for r in runs if r["covariance_source"] == "hessian"
-                        and r.get("reading_normals") == run.get("reading_normals")), None)
+                        and r.get("normals") == run.get("normals")), None)
         total = latency(run)
         if run["covariance_source"] == "hessian":
             run["targets"] = {"median_ms": _target(total["median"], TARGET_MEDIAN_MS)}
@@ -146,7 +146,7 @@ def judge_targets(runs: list[dict], latency=lambda run: run["stages_ms"]["total"
                                                          MODEL_TARGETS["over_hessian_median"])
             n1 = next((r for r in runs if r["covariance_source"] == "model" and r["mc_samples"] == 1
                        and r.get("model_runtime") == run.get("model_runtime")
-                       and r.get("reading_normals") == run.get("reading_normals")), None)
+                       and r.get("normals") == run.get("normals")), None)
             if n1 is not None:
                 targets["over_n1_median"] = _target(total["median"] / latency(n1)["median"],
                                                     MODEL_TARGETS["over_n1_median"])
@@ -239,17 +239,20 @@ def run(args) -> dict:
             return None
         quiet_ms = publish("quiet", update)
         heard_ms = publish("heard", update)
+        cpu_end = time.process_time()
+        # Untimed: the deferred normals finish (at the sensor rate they run while the node
+        # waits for the next scan), so that their time lands in this scan's "normals".
+        odometry.reference_scan()
         stages = {"decode": decode_ms, **clock.current,
                   **{stage: update.timings_ms[stage] for stage in ("preprocess", "covariance", "integration")},
                   **update.covariance.timings_ms,
                   "icp": update.timings_ms["registration"],
                   "publish_no_subscriber": quiet_ms, "publish": heard_ms}
-        stages["total"] = (decode_ms + update.timings_ms["total"] + heard_ms)
-        stages["cpu_total"] = 1e3 * (time.process_time() - cpu_start)  # every thread of the process
+        stages["total"] = decode_ms + update.timings_ms["total"] + heard_ms
+        stages["cpu_total"] = 1e3 * (cpu_end - cpu_start)  # every thread of the process
+        stages["reference_wait"] = update.timings_ms["reference_wait"]
         for _ in range(4):  # deliver to the subscriber, outside the timed region
             rclpy.spin_once(listener, timeout_sec=0.0)
-        if "reading_normals" in update.timings_ms:  # on the worker thread, beside ICP
-            stages["reading_normals"] = update.timings_ms["reading_normals"]
         stages["_points"], stages["_iterations"] = len(scan_points), update.result.num_iterations
         return stages
 
@@ -268,22 +271,21 @@ def run(args) -> dict:
     runs, model, points, iterations = [], None, [], []
     try:
         for source, mc_samples, runtime in sources:
-            estimators = [make_estimator(args, config, source, mc_samples, runtime) for _ in args.reading_normals]
+            estimators = [make_estimator(args, config, source, mc_samples, runtime) for _ in args.normals]
             if estimators[0].source == "model":
                 model = {k: v for k, v in estimators[0].describe().items() if k not in ("mc_samples", "runtime")}
                 model["path"] = recorded_path(model["path"])  # identified by its sha256 beside it
-            odometries = [LidarOdometry(config, estimator, overlap_normals=normals == "beside-icp")
-                          for estimator, normals in zip(estimators, args.reading_normals)]
+            odometries = [LidarOdometry(config, estimator, defer_normals=normals == "deferred")
+                          for estimator, normals in zip(estimators, args.normals)]
             all_rows = time_scans(odometries)
-            for normals, estimator, rows in zip(args.reading_normals, estimators, all_rows):
+            for normals, estimator, rows in zip(args.normals, estimators, all_rows):
                 points += [row["_points"] for row in rows]
                 iterations += [row["_iterations"] for row in rows]
-                stage_names = ["decode", "crop_sampling", "normals", "preprocess", "icp", "covariance",
-                               *(["model_inference"] if source == "model" else []),
-                               *(["reading_normals"] if normals == "beside-icp" else []),
+                stage_names = ["decode", "crop_sampling", "normals", "preprocess", "reference_wait", "icp",
+                               "covariance", *(["model_inference"] if source == "model" else []),
                                "integration", "publish_no_subscriber", "publish", "total", "cpu_total"]
                 stages_ms = {name: summary([row[name] for row in rows]) for name in stage_names}
-                run_entry = {"covariance_source": source, "mc_samples": mc_samples, "reading_normals": normals,
+                run_entry = {"covariance_source": source, "mc_samples": mc_samples, "normals": normals,
                              "scans_timed": len(rows),
                              "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()],
                              "stages_ms": stages_ms}
@@ -293,7 +295,7 @@ def run(args) -> dict:
                     if estimator.runtime == "aot":  # calls the artefact handed to the TorchScript form
                         run_entry["aot_fallbacks"] = estimator.module.aot_fallbacks
                 if len(all_rows) > 1 and rows is not all_rows[0]:  # scan by scan against the first mode
-                    run_entry["total_minus_" + args.reading_normals[0] + "_ms"] = summary(
+                    run_entry["total_minus_" + args.normals[0] + "_ms"] = summary(
                         [row["total"] - first["total"] for row, first in zip(rows, all_rows[0])])
                 runs.append(run_entry)
         judge_targets(runs)
@@ -354,10 +356,9 @@ def main() -> None:
                              "without the reading's levels computed beside ICP), file (the file's own module) "
                              "and/or aot (the AOTInductor artefact `dbicp compile-model` built for each N; none "
                              "usable: exit with its reason)")
-    parser.add_argument("--reading-normals", nargs="+", default=["beside-icp"],
-                        choices=("beside-icp", "sequential"),
-                        help="the reading's normals on a worker thread beside ICP (the node's default) and/or "
-                             "before ICP (the sequential chain); one set of runs each, same scans")
+    parser.add_argument("--normals", nargs="+", default=["deferred"], choices=("deferred", "in-line"),
+                        help="a scan's normals on a worker thread after its update (deferred, the node's "
+                             "default) and/or in line before it returns; one set of runs each, same scans")
     parser.add_argument("--with-hessian", action="store_true",
                         help="with --covariance-source model: time the Hessian-only pipeline first, same scans")
     parser.add_argument("--config", default="config/covariance_node.yaml",

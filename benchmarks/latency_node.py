@@ -59,7 +59,7 @@ def time_configuration(clouds: list, stamps: np.ndarray, source: str, mc_samples
     overrides = [f"covariance_source:={source}"] + ([f"mc_samples:={mc_samples}"] if mc_samples else []) + \
         ([f"model_runtime:={runtime}"] if runtime and source == "model" else [])
     node = start_node(env, log_path, *overrides)
-    client = OdometryClient("latency_client")
+    client = OdometryClient("latency_client", record_node_latency=True)
     try:
         if not client.wait_for_node(node, timeout_s=180.0):
             raise RuntimeError(f"covariance_node did not come up: {log_path.read_text()[-2000:]}")
@@ -73,18 +73,40 @@ def time_configuration(clouds: list, stamps: np.ndarray, source: str, mc_samples
     finally:
         exit_code = stop_node(node)
         client.close()
-    timed = [1e3 * latency for sent, latency in client.answered if published[sent] >= args.warmup]
+    timed_answers = [(published[sent], 1e3 * latency) for sent, latency in client.answered
+                     if published[sent] >= args.warmup]
+    timed = [latency for _, latency in timed_answers]
     sent_timed = sum(k >= args.warmup for k in published.values())
     log = log_path.read_text(errors="replace")
     run = {"covariance_source": source, "mc_samples": mc_samples, "published_timed": sent_timed,
            "answered_timed": len(timed), "answered_fraction": round(len(timed) / max(sent_timed, 1), 4),
            "latency_ms": summary(timed) if timed else None,
            "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()],
-           "node_exit_code": exit_code, "tracebacks_in_log": log.count("Traceback")}
+           "node_exit_code": exit_code, "tracebacks_in_log": log.count("Traceback"),
+           "client_publish_call_ms": summary([1e3 * s for s in client.publish_call_s[args.warmup:]]),
+           **node_breakdown(timed_answers, stamps, client.node_latency_ms)}
     if source == "model":  # what the node ran, from its start log ("..., runtime X")
         ran = re.search(r"mean correction \w+, runtime (.+)", log)
         run["model_runtime"] = ran.group(1).strip() if ran else None
     return run
+
+
+def node_breakdown(timed_answers: list[tuple[int, float]], stamps: np.ndarray,
+                   node_latency_ms: dict[float, dict[str, float]]) -> dict:
+    """Where an answered scan's latency went: the node's own per-stage medians (ms, from
+    its /diagnostics; "total" from the processing thread's take, mailbox wait included, to
+    its publish calls) and, scan by scan, the outside latency minus the node's total: the
+    client's publish call, DDS both ways and the node's executor hand-off."""
+    rows = [(latency, node_latency_ms[round(float(stamps[k]), 6)]) for k, latency in timed_answers
+            if round(float(stamps[k]), 6) in node_latency_ms]
+    if not rows:
+        return {"node_latency_ms": None, "outside_minus_node_ms": None}
+    stages = sorted({stage for _, values in rows for stage in values})
+    return {"node_latency_ms": {stage: round(float(np.median([v[stage] for _, v in rows if stage in v])), 3)
+                                for stage in stages},
+            "outside_minus_node_ms": summary([latency - values["total"] for latency, values in rows
+                                              if "total" in values]),
+            "scans_with_node_latency": len(rows)}
 
 
 def main(argv=None) -> int:

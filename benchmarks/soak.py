@@ -110,9 +110,14 @@ class OdometryClient:
     QoS, as a driver) and records, per stamp, the wall time (time.perf_counter of this
     process) from its publish call to the arrival of the Odometry with that stamp.
 
-    Attributes: sent_at (stamp -> publish time), answered [(publish time, latency s)]."""
+    Attributes: sent_at (stamp -> publish time), answered [(publish time, latency s)],
+    publish_call_s (wall seconds of each publish call: the client's conversion and
+    serialisation of the scan), node_latency_ms (with `record_node_latency`: stamp -> the
+    node's own per-stage latencies in ms, `latency_ms.*` of its /diagnostics, where
+    "total" runs from the processing thread's take of the scan, its wait in the mailbox
+    included, to the end of the Odometry and pose publish calls)."""
 
-    def __init__(self, name: str = "soak_probe"):
+    def __init__(self, name: str = "soak_probe", record_node_latency: bool = False):
         import rclpy
         from nav_msgs.msg import Odometry
         from rclpy.executors import SingleThreadedExecutor
@@ -129,6 +134,14 @@ class OdometryClient:
         self.subscription = self.node.create_subscription(
             Odometry, "/covariance_node/odom", self._on_odometry,
             QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
+        self.publish_call_s: list[float] = []
+        self.node_latency_ms: dict[float, dict[str, float]] = {}
+        if record_node_latency:
+            from diagnostic_msgs.msg import DiagnosticArray
+
+            self.diagnostics_subscription = self.node.create_subscription(
+                DiagnosticArray, "/diagnostics", self._on_diagnostics,
+                QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
 
     def _on_odometry(self, msg) -> None:
         from dbicp_ros.ros.conversions import stamp_to_seconds
@@ -136,6 +149,15 @@ class OdometryClient:
         stamp = round(stamp_to_seconds(msg.header.stamp), 6)
         if stamp in self.sent_at:
             self.answered.append((self.sent_at[stamp], time.perf_counter() - self.sent_at.pop(stamp)))
+
+    def _on_diagnostics(self, msg) -> None:
+        from dbicp_ros.ros.conversions import stamp_to_seconds
+
+        for status in msg.status:
+            stages = {value.key[len("latency_ms."):]: float(value.value)
+                      for value in status.values if value.key.startswith("latency_ms.")}
+            if stages:
+                self.node_latency_ms[round(stamp_to_seconds(msg.header.stamp), 6)] = stages
 
     def wait_for_node(self, process: subprocess.Popen, timeout_s: float = 120.0) -> bool:
         """Spin until the node subscribes to /points and its odometry reaches this client;
@@ -157,6 +179,7 @@ class OdometryClient:
         as the arrivals are matched); returns its publish time."""
         self.sent_at[round(stamp, 6)] = sent = time.perf_counter()
         self.publisher.publish(msg)
+        self.publish_call_s.append(time.perf_counter() - sent)
         return sent
 
     def close(self) -> None:

@@ -8,7 +8,10 @@ Per scan i+1 (the reading) against scan i (the reference), see `LidarOdometry.pr
 
 - `T_hat` (sensor frame, maps scan i+1 into scan i) comes from point-to-plane ICP, started
   at a constant-velocity guess: the last relative motion scaled by dt / dt_prev through the
-  se(3) log and exp (identity before the first registration).
+  se(3) log and exp (identity before the first registration). The reading registers with
+  all its random samples (ICP reads only the reference's normals); the reference with those
+  of its samples that have a normal (a degenerate neighbourhood drops a sample,
+  registration.scan_normals): the filtered pair the covariance estimators read.
 - `cov_rel_sensor` is the covariance of `xi = log(T_hat^-1 T)^vee = [rho; phi]` (right
   perturbation, frame of scan i+1) from the covariance estimator.
 - Mean correction (optional, `mean_correction=True`, beyond the paper; needs an estimator
@@ -68,14 +71,17 @@ Recovery rules (thresholds in `OdometryLimits`, each a node parameter under `lim
   failed too, the newest scan becomes the reference instead (counted in `reanchors`).
   The pose is held over that pair (its motion is not measured: an EKF fusing the pose
   differentially or the twist sees no jump) and the last measured motion stays the
-  constant-velocity prior, so no failure poisons the scans after it.
+  constant-velocity prior, so no failure poisons the scans after it. A scan whose normals
+  fail once it is registered (too few samples with a normal; a reading registers with all
+  its samples and needs normals only as the next reference) cannot be the reference: the
+  scan after it becomes the reference in the same way (counted in `reanchors`).
 """
 from __future__ import annotations
 
 import dataclasses
 import time
 from collections import Counter
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -184,10 +190,11 @@ class OdometryUpdate:
             ((m/s)^2, (rad/s)^2).
         covariance: the estimator's full output for this registration (sensor frame).
         result: the RegistrationResult (T_init holds the constant-velocity guess).
-        timings_ms: wall time per stage (preprocess, registration, covariance,
-            integration, total), milliseconds; with `overlap_normals` preprocess is the
-            crop and sampling, registration includes waiting for the reading's normals,
-            and reading_normals is their time on the worker thread (beside ICP).
+        timings_ms: wall time per stage, milliseconds: preprocess (crop and sampling),
+            reference_wait (waiting for the reference's normals, deferred from the scan
+            before: about 0 when a core was free), registration, covariance, integration,
+            normals (this scan's own, computed in line: only with `defer_normals` off),
+            total (all of these).
     """
 
     stamp: float
@@ -262,17 +269,19 @@ class LidarOdometry:
         limits: thresholds of the recovery rules (OdometryLimits; defaults when None).
         deskew: deskew every scan with its per-point times before sampling (module
             docstring); `process` then needs `point_times`.
-        overlap_normals: compute the reading's normals on a worker thread while ICP
-            registers its samples (ICP reads only the reference's normals; the reading's
-            are needed for the next pair and to drop samples with degenerate
-            neighbourhoods: when any is dropped, ICP runs again on the kept samples), so
-            that every output is bit-identical to the sequential chain (False: normals,
-            then ICP), the normals' time hidden behind ICP when a core is free. Not
-            for a scan whose crop and tree were built ahead (`crop_ahead`): the queries
-            left are a few milliseconds, not worth another thread.
+        defer_normals: compute a scan's normals (the k-d tree of its full cropped cloud,
+            10-NN, eigenvectors: the largest preprocessing cost) on a worker thread once
+            its update is returned, i.e. while the caller publishes it and waits for the
+            next scan, instead of in line before returning (False). A reading registers
+            with all its samples (ICP reads only the reference's normals), so its normals
+            are needed only when it becomes the reference: the next scan waits for them
+            if they are not done ("reference_wait"). The outputs are the same either way
+            (test_deferred_normals.py).
 
     Counters (lifetime, they survive `reset`): `drop_counts` by reason, `resets` (time
-    jumps back), `reanchors` (failed registrations that moved the reference on).
+    jumps back), `reanchors` (failed registrations that moved the reference on, and
+    scans whose normals failed after their registration, which cannot be a reference: those
+    also in `lost_references`, `last_reanchor_detail` saying why).
 
     Invalid arguments raise ConfigError.
     """
@@ -280,7 +289,7 @@ class LidarOdometry:
     def __init__(self, icp_config: ICPConfig, covariance_estimator: CovarianceEstimator,
                  T_base_sensor: np.ndarray | None = None, order: int = 4, min_points: int = 100,
                  mean_correction: bool = False, limits: OdometryLimits | None = None,
-                 deskew: bool = False, overlap_normals: bool = True):
+                 deskew: bool = False, defer_normals: bool = True):
         limits = OdometryLimits() if limits is None else limits
         if not isinstance(limits, OdometryLimits):
             raise ConfigError(f"limits must be an OdometryLimits, got {type(limits).__name__}")
@@ -311,7 +320,7 @@ class LidarOdometry:
         self.mean_correction = bool(mean_correction)
         self.limits = limits
         self.deskew = bool(deskew)
-        self.overlap_normals = bool(overlap_normals)
+        self.defer_normals = bool(defer_normals)
         self._normals_worker: ThreadPoolExecutor | None = None
         self._Ad_base_sensor = se3.adjoint(T_base_sensor)
         self.drop_counts: Counter[str] = Counter()
@@ -320,13 +329,16 @@ class LidarOdometry:
         self.resets = 0
         self.reanchors = 0
         self.last_reset_detail: str | None = None
+        self.last_reanchor_detail: str | None = None
+        self.lost_references = 0
         self.reset()
 
     def reset(self) -> None:
         """Forget the reference scan, the motion model and the pose: the next scan starts a
         new odom frame. Drop counters are lifetime diagnostics and survive a reset."""
         self._rng = np.random.default_rng(self.config.seed)
-        self._reference: PreparedScan | None = None
+        # The reference scan, or the Future of its normals while they are computed.
+        self._reference: PreparedScan | Future | None = None
         self._reference_stamp: float | None = None
         self._T_rel_prev: np.ndarray | None = None
         self._dt_prev: float | None = None
@@ -386,30 +398,20 @@ class LidarOdometry:
         if cropped is None:
             cropped = _dropping(RegistrationFailed, DROP_PREPROCESS_FAILED, crop_scan, points, self.config)
         sampled = sample_scan(cropped, self.config, self._rng)
-        # Beside ICP when the tree is still to be built (what the overlap hides); a tree built
-        # ahead (the replay's reader thread) leaves only the queries, done here.
-        beside_icp = self.overlap_normals and self._reference is not None and cropped.tree is None
-        if not beside_icp:
-            scan = _dropping(RegistrationFailed, DROP_PREPROCESS_FAILED, scan_normals, sampled, self.config)
         timer.lap("preprocess")
-        if self._reference is None:
-            self._set_reference(scan, stamp)
+        reference = self.reference_scan()
+        timer.lap("reference_wait")
+        if reference is None:
+            self._set_reference(sampled, times, None, stamp, timer)
             return None
         T_init = constant_velocity_guess(self._T_rel_prev, self._dt_prev, dt, self.limits.max_gap_s)
-        outcome = None
-        if beside_icp:
-            scan, outcome, normals_ms = self._register_beside_normals(sampled, T_init)
-            timer.laps_ms["reading_normals"] = normals_ms
-        else:
-            self._announce_reading(scan.points)
+        self._announce_reading(sampled.points)
         try:
-            if isinstance(outcome, RegistrationFailed):
-                raise ScanDropped(DROP_REGISTRATION_FAILED, str(outcome)) from outcome
-            result = outcome if outcome is not None else _dropping(
-                RegistrationFailed, DROP_REGISTRATION_FAILED, register, scan, self._reference, T_init, self.config)
+            result = _dropping(RegistrationFailed, DROP_REGISTRATION_FAILED, register, sampled, reference,
+                               T_init, self.config)
             self._check_divergence(result, dt)
         except ScanDropped:
-            self._after_failed_registration(scan, stamp, dt)
+            self._after_failed_registration(sampled, times, stamp, dt, timer)
             raise
         timer.lap("registration")
         estimate = _dropping(CovarianceInvalid, DROP_COVARIANCE_INVALID, self.estimate_covariance, result)
@@ -417,10 +419,26 @@ class LidarOdometry:
         update = _dropping(CovarianceInvalid, DROP_COVARIANCE_INVALID, self._integrate, result, estimate,
                            stamp, dt)
         timer.lap("integration")
-        if times is not None:  # registered before any motion was known: deskew it with this one
-            scan = deskew_prepared_scan(scan, times, constant_velocity_twist(update.T_rel_sensor, dt))
-        self._commit(scan, update)
+        self._commit(sampled, times, update, timer)
         return dataclasses.replace(update, timings_ms=timer.finish())
+
+    def reference_scan(self) -> PreparedScan | None:
+        """The reference scan with its normals, waiting for them if they are still being
+        computed (`defer_normals`); None when there is none, or when its normals failed
+        (it cannot be a reference: the scan being processed becomes it, counted in
+        `reanchors`, the pose held over that pair as for a re-anchoring)."""
+        if isinstance(self._reference, Future):
+            try:
+                self._reference = self._reference.result()
+            except RegistrationFailed as error:
+                self._lose_reference(str(error))
+        return self._reference
+
+    def _lose_reference(self, detail: str) -> None:
+        self._reference = None
+        self.reanchors += 1
+        self.lost_references += 1
+        self.last_reanchor_detail = f"the reference scan's normals failed: {detail}"
 
     def _announce_reading(self, reading_points: np.ndarray) -> None:
         """Let the covariance estimator start its work on the reading alone (the learned
@@ -428,31 +446,6 @@ class LidarOdometry:
         prepare_reading = getattr(self.estimate_covariance, "prepare_reading", None)
         if prepare_reading is not None:
             prepare_reading(reading_points)
-
-    def _register_beside_normals(self, sampled: SampledScan, T_init: np.ndarray
-                                 ) -> tuple[PreparedScan, RegistrationResult | RegistrationFailed | None, float]:
-        """ICP of the reading's samples while their normals are computed on the worker
-        thread (`overlap_normals`). Returns (the prepared reading, ICP's result or its
-        RegistrationFailed, the normals' wall time in ms); the outcome is None when the
-        normals dropped samples, for the caller to register the kept ones (the sequential
-        chain's registration). A failure of the normals is the sequential chain's
-        preprocess drop (ScanDropped), whatever ICP did; any other error of ICP (a bug)
-        propagates once the normals are known not to have decided otherwise."""
-        if self._normals_worker is None:
-            self._normals_worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dbicp-normals")
-        pending = self._normals_worker.submit(_timed_ms, scan_normals, sampled, self.config)
-        self._announce_reading(sampled.points)
-        try:
-            outcome = register(sampled, self._reference, T_init, self.config)
-        except Exception as error:  # noqa: BLE001 - decided below, once the normals are in
-            outcome = error
-        scan, normals_ms = _dropping(RegistrationFailed, DROP_PREPROCESS_FAILED, pending.result)
-        if len(scan) != len(sampled):  # samples dropped: ICP runs again on the kept ones
-            self._announce_reading(scan.points)
-            return scan, None, normals_ms
-        if isinstance(outcome, Exception) and not isinstance(outcome, RegistrationFailed):
-            raise outcome
-        return scan, outcome, normals_ms
 
     def _deskewed(self, points: np.ndarray, point_times: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
         """The scan moved into the frame of its stamp under the last motion's twist, and None;
@@ -470,12 +463,13 @@ class LidarOdometry:
         if reason is not None:
             raise ScanDropped(DROP_REGISTRATION_DIVERGED, reason)
 
-    def _after_failed_registration(self, scan: PreparedScan, stamp: float, dt: float) -> None:
+    def _after_failed_registration(self, sampled: SampledScan, times: np.ndarray | None, stamp: float,
+                                   dt: float, timer: _StageTimer) -> None:
         """The re-anchoring rule (module docstring): keep the reference once, unless the
         pair spans a gap or the previous registration against it failed too."""
         self._failed_since_reference += 1
         if dt > self.limits.max_gap_s or self._failed_since_reference > 1:
-            self._set_reference(scan, stamp)
+            self._set_reference(sampled, times, None, stamp, timer)
             self.reanchors += 1
 
     def _check_input(self, points: np.ndarray, stamp: float) -> float | None:
@@ -494,8 +488,8 @@ class LidarOdometry:
                 raise ScanDropped(DROP_STAMP_NOT_INCREASING,
                                   f"stamp {stamp:.9f} s is not after the reference scan's "
                                   f"{self._reference_stamp:.9f} s")
-        finite = np.isfinite(points).all(axis=1)
-        if not finite.all():
+        if not np.isfinite(points).all():  # (the flat check; the per-point count only for the message)
+            finite = np.isfinite(points).all(axis=1)
             raise ScanDropped(DROP_NON_FINITE_POINTS,
                               f"{int((~finite).sum())} of {len(points)} points are not finite")
         if len(points) < self.min_points:
@@ -523,21 +517,43 @@ class LidarOdometry:
             twist=twist, cov_twist=ensure_spd(cov_twist, "twist covariance"),
             covariance=estimate, result=result)
 
-    def _set_reference(self, scan: PreparedScan, stamp: float) -> None:
-        self._reference, self._reference_stamp = scan, stamp
+    def _set_reference(self, sampled: SampledScan, times: np.ndarray | None, twist: np.ndarray | None,
+                       stamp: float, timer: _StageTimer) -> None:
+        """The scan becomes the reference: its normals (`reference_normals`) computed on the
+        worker thread (`defer_normals`) or here, timed as "normals"."""
+        self._reference_stamp = stamp
         self._failed_since_reference = 0
+        if self.defer_normals:
+            if self._normals_worker is None:
+                self._normals_worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dbicp-normals")
+            self._reference = self._normals_worker.submit(reference_normals, sampled, self.config, times, twist)
+            return
+        try:
+            self._reference = reference_normals(sampled, self.config, times, twist)
+        except RegistrationFailed as error:
+            self._lose_reference(str(error))
+        timer.lap("normals")
 
-    def _commit(self, scan: PreparedScan, update: OdometryUpdate) -> None:
-        self._set_reference(scan, update.stamp)
+    def _commit(self, sampled: SampledScan, times: np.ndarray | None, update: OdometryUpdate,
+                timer: _StageTimer) -> None:
+        # A scan registered before any motion was known (times given) is deskewed with this one.
+        twist = None if times is None else constant_velocity_twist(update.T_rel_sensor, update.dt)
+        self._set_reference(sampled, times, twist, update.stamp, timer)
         self._T_rel_prev, self._dt_prev = update.T_rel_sensor, update.dt
         self.T_odom_base, self.cov_odom_base = update.T_odom_base, update.cov_odom_base
 
 
-def _timed_ms(function, *args):
-    """(function(*args), its wall time in milliseconds)."""
-    start = time.perf_counter()
-    value = function(*args)
-    return value, 1e3 * (time.perf_counter() - start)
+def reference_normals(sampled: SampledScan, config: ICPConfig, times: np.ndarray | None = None,
+                      twist: np.ndarray | None = None) -> PreparedScan:
+    """What a scan needs to be the reference: the normals at its samples
+    (registration.scan_normals; samples with degenerate neighbourhoods dropped), deskewed
+    afterwards under `twist` with its per-point `times` when both are given
+    (deskew_prepared_scan). No random draw and no shared state: it runs on the worker
+    thread. Raises RegistrationFailed when too few samples have a normal."""
+    scan = scan_normals(sampled, config)
+    if times is not None and twist is not None:
+        scan = deskew_prepared_scan(scan, times, twist)
+    return scan
 
 
 def _dropping(error_type: type[Exception], reason: str, function, *args):

@@ -45,7 +45,7 @@ from dbicp_ros.covariance.estimators import CovarianceEstimator, make_covariance
 from dbicp_ros.errors import ConfigError, CovarianceInvalid, InputError, RegistrationFailed
 from dbicp_ros.odometry import LidarOdometry
 from dbicp_ros.readers.scan import ScanSequence
-from dbicp_ros.registration import prepare_scan, register
+from dbicp_ros.registration import PreparedScan, SampledScan, crop_and_sample, register, scan_normals
 from dbicp_ros.registration.deskew import DeskewSettings, deskewed_scan, scan_times_from_extra
 from dbicp_ros.settings import NodeSettings, load_settings
 
@@ -342,7 +342,8 @@ def replay_paper(seq: ScanSequence, settings: NodeSettings, estimators: Estimato
                  num_guesses: int, seed: int = 0) -> Iterator[PairRecord | None]:
     """The paper's protocol on consecutive scans of `indices`: K = num_guesses initial
     guesses per pair around the ground truth (PaperGuess, random stream seeded by `seed`),
-    ICP from each (the node's chain: prepare_scan, register), every method on each result.
+    ICP from each (the node's chain: crop_and_sample, register against the reference's
+    normals), every method on each result.
     Needs ground truth. Yields the K records of each pair, None for a failed registration
     (and for the first scan). No pose is compounded (T_odom_base etc. are None).
 
@@ -372,19 +373,19 @@ def replay_paper(seq: ScanSequence, settings: NodeSettings, estimators: Estimato
             except InputError as error:
                 raise InputError(f"{seq.name}: scan {i}: {error}") from None
         try:
-            prepared = prepare_scan(points, settings.icp_config, sampling_rng)
+            sampled = crop_and_sample(points, settings.icp_config, sampling_rng)
         except RegistrationFailed:
             yield None
             continue
         if reference is None:
-            reference, reference_index, reference_stamp = prepared, i, scan.stamp
+            reference, reference_index, reference_stamp = _reference_or_none(sampled, settings), i, scan.stamp
             yield None
             continue
         T_gt = ground_truth_motion(seq, reference_index, i)
         draw = strategy.sample(PairMotion(T_gt=T_gt), int(num_guesses), guess_rng)
         for k, T_init in enumerate(draw.T_init):
             try:
-                result = register(prepared, reference, T_init, settings.icp_config)
+                result = register(sampled, reference, T_init, settings.icp_config)
                 estimate = estimators.odometry(result)
                 covs, model_estimate = _method_covariances(estimate, estimators.odometry_source, result,
                                                            estimators)
@@ -400,4 +401,13 @@ def replay_paper(seq: ScanSequence, settings: NodeSettings, estimators: Estimato
                 T_rel_base=None, T_odom_base=None, cov_odom_base=None, twist=None, cov_twist=None,
                 guess=k, fitness=float(result.fitness), inlier_rmse=float(result.inlier_rmse),
                 iterations=int(result.num_iterations), converged=bool(result.converged))
-        reference, reference_index, reference_stamp = prepared, i, scan.stamp
+        reference, reference_index, reference_stamp = _reference_or_none(sampled, settings), i, scan.stamp
+
+
+def _reference_or_none(sampled: SampledScan, settings: NodeSettings) -> PreparedScan | None:
+    """A registered scan as the next reference (its normals), or None when they fail: the
+    scan after it becomes the reference (the odometry's rule)."""
+    try:
+        return scan_normals(sampled, settings.icp_config)
+    except RegistrationFailed:
+        return None

@@ -16,7 +16,7 @@ from dbicp_ros.model.gaussian import (covariance_to_ldl, gaussian_nll_ldl, ldl_t
 from dbicp_ros.model.inference import combine_mc_samples, mc_dropout_predict
 from dbicp_ros.model.layers import MCDropout, SetConv
 from dbicp_ros.model.neighbours import ball_query, gather, nearest_centre
-from dbicp_ros.model.network import (PAPER_CONFIG, REALTIME_CONFIG, STAGES, FlowEmbeddingSpec,
+from dbicp_ros.model.network import (PAPER_CONFIG, REALTIME_CONFIG, STAGES,
                                      NetworkConfig, SetConvSpec, UpConvSpec, build_model,
                                      network_config)
 

@@ -82,7 +82,7 @@ def test_pose_follows_the_ground_truth(drive):
         for cov in (update.cov_rel_sensor, update.cov_rel_base, update.cov_odom_base, update.cov_twist):
             assert_spd(cov)
         assert update.dt == pytest.approx(stamps[k] - stamps[k - 1])
-        assert set(update.timings_ms) == {"preprocess", "registration", "reading_normals", "covariance",
+        assert set(update.timings_ms) == {"preprocess", "reference_wait", "registration", "covariance",
                                           "integration", "total"}
     assert distance > 3.0
     assert odometry.dropped_total == 0

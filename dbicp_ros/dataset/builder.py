@@ -3,7 +3,8 @@
 For every consecutive pair (i, i+1) of every source, with ground truth
 `T_gt = inv(T_i) T_{i+1}` (maps scan i+1, the reading, into scan i, the reference), the
 builder draws K initial guesses (dataset.initial_guess), runs the project's ICP chain
-(registration.prepare_scan on both scans, registration.register from each guess) and stores
+(registration.prepare_scan on the reference, registration.crop_and_sample on the reading,
+which registers with all its samples, registration.register from each guess) and stores
 per registration what the network reads and learns (dataset.shards): the filtered pair,
 T_hat, T_gt, T_init, xi = se3.xi_error(T_hat, T_gt) = log(T_hat^-1 T_gt) in [rho; phi], the
 ICP diagnostics and the Hessian and Censi covariances.
@@ -14,7 +15,7 @@ each registration draws its own sampling of both scans, so the stored errors car
 sees the very points ICP used. With `resample="pair"` the K guesses of a pair share one
 sampling (only the guess varies). Either way each registration stores its `sampling_seed`:
 `rng = default_rng(sampling_seed)`, `reference = prepare_scan(scan_i, config, rng)`, then
-`reading = prepare_scan(scan_i+1, config, rng)`, reproduce it exactly. ICPConfig.seed is not
+`reading = crop_and_sample(scan_i+1, config, rng)`, reproduce it exactly. ICPConfig.seed is not
 used (it seeds the node's sampling); the data set's `seed` rules here.
 
 Determinism: shard s draws everything from `default_rng(SeedSequence(seed, spawn_key=(s,)))`
@@ -65,7 +66,7 @@ from dbicp_ros.files import file_sha256, temporary_pattern
 from dbicp_ros.dataset.sources import source_from_dict, source_scan_pattern
 from dbicp_ros.errors import ConfigError, CovarianceInvalid, InputError, RegistrationFailed
 from dbicp_ros.readers import relative_motion
-from dbicp_ros.registration import ICPConfig, prepare_scan, register
+from dbicp_ros.registration import ICPConfig, crop_and_sample, prepare_scan, register
 from dbicp_ros.registration.deskew import DeskewSettings, check_azimuth_applies, deskewed_scan
 
 LOGGER = logging.getLogger(__name__)
@@ -207,10 +208,11 @@ def scan_points(seq, scan, deskew: DeskewSettings | None) -> np.ndarray:
 
 def prepare_pair(reference_full: np.ndarray, reading_full: np.ndarray, config: ICPConfig,
                  sampling_seed: int) -> tuple:
-    """(reference, reading) PreparedScans of scan i (N,3) and scan i+1 (N',3), sensor frames,
-    sampled with default_rng(sampling_seed): the reference first, then the reading."""
+    """(reference PreparedScan, reading SampledScan) of scan i (N,3) and scan i+1 (N',3),
+    sensor frames, sampled with default_rng(sampling_seed): the reference first, then the
+    reading (the node's chain: a reading registers with all its samples)."""
     rng = np.random.default_rng(int(sampling_seed))
-    return prepare_scan(reference_full, config, rng), prepare_scan(reading_full, config, rng)
+    return prepare_scan(reference_full, config, rng), crop_and_sample(reading_full, config, rng)
 
 
 def _registration_record(reference, reading, T_init, T_gt, config, censi_noise_std) -> dict:

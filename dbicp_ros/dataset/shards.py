@@ -21,7 +21,7 @@ minor). Fields (SHARD_FIELDS), units metres and radians, frames as in docs/archi
     environment       (n,) unicode     environment label (e.g. "street", "kitti")
     guess_strategy    (n,) unicode     strategy that drew T_init ("paper", "constant-velocity")
     sampling_seed     (n,) uint64      seed of the random sampling: rng = default_rng(seed);
-                                       prepare_scan(scan i, rng) then prepare_scan(scan i+1, rng)
+                                       prepare_scan(scan i, rng) then crop_and_sample(scan i+1, rng)
     stamp_reference, stamp_reading (n,) float64  stamps of scans i and i+1, seconds
 
 Why .npz: one file per shard makes the atomic write (temporary file + rename) and the

@@ -84,14 +84,16 @@ def mc_dropout_predict(model, reading_points, reference_points, T_hat, num_sampl
     if seed is not None and (not isinstance(seed, (int, np.integer)) or seed < 0):
         raise ValueError(f"seed must be a non-negative integer or None, got {seed!r}")
     was_training = bool(model.training)
-    model.eval()
+    if was_training:  # (switching walks every submodule: about 1 ms each way, so only when needed)
+        model.eval()
     try:
         with torch.no_grad():
             mean_xi, cov_aleatoric, cov_epistemic = model(
                 torch.from_numpy(reading), torch.from_numpy(reference), torch.from_numpy(transform),
                 int(num_samples), -1 if seed is None else int(seed))
     finally:
-        model.train(was_training)
+        if was_training:
+            model.train(True)
     mean_np = mean_xi.double().numpy()
     aleatoric_np = cov_aleatoric.double().numpy()
     epistemic_np = cov_epistemic.double().numpy()

@@ -268,6 +268,9 @@ class RosbagSequence(ScanSequence):
                 names.append(f.name)
         values = pointcloud2.read_points(msg, field_names=tuple(names), skip_nonfinite=False)
         values = np.asarray(values, dtype=np.float64).reshape(-1, len(names))
+        if np.isfinite(values[:, :3]).all():  # the common case: plain column copies, no mask
+            return (np.ascontiguousarray(values[:, :3]),
+                    {name: np.ascontiguousarray(values[:, c]) for c, name in enumerate(names) if c >= 3})
         finite = np.all(np.isfinite(values[:, :3]), axis=1)
         extra = {name: values[finite, c] for c, name in enumerate(names) if c >= 3}
         return values[finite, :3], extra

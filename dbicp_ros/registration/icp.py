@@ -188,6 +188,13 @@ def prepare_scan(points_full: np.ndarray, config: ICPConfig, rng: np.random.Gene
     return scan
 
 
+def crop_and_sample(points_full: np.ndarray, config: ICPConfig, rng: np.random.Generator | int) -> SampledScan:
+    """`sample_scan(crop_scan(points_full, config), config, rng)`: a scan as a READING
+    registers (all its samples; `register` reads no normal of the reading), with the same
+    random draw as `prepare_scan`. Raises as crop_scan does."""
+    return sample_scan(crop_scan(points_full, config), config, rng)
+
+
 def crop_scan(points_full: np.ndarray, config: ICPConfig, build_tree: bool = False) -> CroppedScan:
     """The range crop of one scan (N, 3) [m], sensor frame; with `build_tree` also the
     NeighbourTree of the cropped cloud (what the normals search; no random choice involved).

@@ -98,6 +98,7 @@ class CovarianceNode(Node):
         self.updates_published = 0
         self.epistemic_warnings = 0  # scans whose epistemic share exceeded epistemic_share_warn
         self._resets_seen = 0
+        self._lost_references_seen = 0
         self._latencies_ms: deque[float] = deque(maxlen=LATENCY_HISTORY)
         self._status_since = (time.monotonic(), 0, 0)  # (time, scans received, published) at the last status line
         self.mailbox: LatestMailbox = LatestMailbox()
@@ -196,12 +197,17 @@ class CovarianceNode(Node):
         return True
 
     def _report_recovery(self) -> None:
-        """Warn once for each reset of the odometry (a jump back in the stamps)."""
+        """Warn once for each reset of the odometry (a jump back in the stamps) and each
+        reference lost to its normals (the scan after it became the reference)."""
         if self.odometry.resets > self._resets_seen:
             self._resets_seen = self.odometry.resets
             self.get_logger().warning(f"time jump back: {self.odometry.last_reset_detail}; odometry reset "
                                       f"(new {self.settings.frames.odom_frame} origin, reset "
                                       f"{self.odometry.resets})")
+        if self.odometry.lost_references > self._lost_references_seen:
+            self._lost_references_seen = self.odometry.lost_references
+            self.get_logger().warning(f"re-anchored: {self.odometry.last_reanchor_detail}; this scan is the new "
+                                      f"reference, the pose held over it (re-anchor {self.odometry.reanchors})")
 
     def _unknown_override_names(self) -> list[str]:
         """Names set by the parameter files and -p arguments of this node that it does not

@@ -1,12 +1,14 @@
-"""The reading's normals computed beside ICP (LidarOdometry(overlap_normals=True), the node's
-and the replay's default) give bit-identical outputs to the sequential chain (normals, then
-ICP), on simulated street scans (Ouster OS1-64, about 58k points): every T_hat, filtered
-pair, information, covariance, pose and the reference kept for the next scan; also when
-duplicated points make samples degenerate (dropped: ICP runs again on the kept ones), when
-the normals fail the scan (the same preprocess drop), and with the next scan's crop and
-neighbour tree built ahead (`crop_ahead`). The replay loop, which reads and crops scan i+1
-on a background thread while scan i registers (dbicp_ros.pipeline.replay), gives the
-records of the sequential loop.
+"""A scan's normals computed on a worker thread after its update is returned
+(LidarOdometry(defer_normals=True), the node's and the replay's default) give bit-identical
+outputs to computing them in line (defer_normals=False), on simulated street scans (Ouster
+OS1-64, about 58k points): every T_hat, filtered pair, information, covariance, pose and
+the reference kept for the next scan; also when duplicated points make samples degenerate
+(the reading registers with all its samples, the reference keeps those with a normal), when
+a scan's normals fail (it is registered, cannot be the reference, and the scan after it
+becomes the reference), and with the next scan's crop and neighbour tree built ahead
+(`crop_ahead`). The replay loop, which reads and crops scan i+1 on a background thread
+while scan i registers (dbicp_ros.pipeline.replay), gives the records of the sequential
+loop.
 """
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ import pytest
 
 from dbicp_ros import se3
 from dbicp_ros.covariance.estimators import make_covariance_estimator
-from dbicp_ros.odometry import DROP_PREPROCESS_FAILED, LidarOdometry
+from dbicp_ros.odometry import LidarOdometry
 from dbicp_ros.pipeline import build_estimators, make_odometry, replay
 from dbicp_ros.readers.scan import ScanSequence
 from dbicp_ros.registration import ICPConfig, crop_scan, prepare_scan, sample_scan
@@ -43,25 +45,29 @@ def with_duplicates(points: np.ndarray, count: int, copies: int, seed: int) -> n
     return np.concatenate([points, np.repeat(points[chosen], copies, axis=0)])
 
 
-def run(scans, stamps, overlap: bool, ahead: bool = False):
+def run(scans, stamps, defer: bool, ahead: bool = False):
     odometry = LidarOdometry(ICPConfig(), make_covariance_estimator("hessian"), T_BASE_SENSOR,
-                             overlap_normals=overlap)
+                             defer_normals=defer)
     outputs = []
     for points, stamp in zip(scans, stamps):
         cropped = odometry.crop_ahead(points) if ahead else None
         update = odometry.process(points if cropped is None else cropped.points, stamp, ahead=cropped)
-        reference = odometry._reference
-        outputs.append((update, odometry.last_drop_reason, reference.points.copy(), reference.normals.copy(),
-                        reference.indices.copy()))
+        reference = odometry.reference_scan()
+        kept = (None, None, None) if reference is None else (
+            reference.points.copy(), reference.normals.copy(), reference.indices.copy())
+        outputs.append((update, odometry.last_drop_reason, odometry.reanchors, *kept))
     return outputs
 
 
 def assert_identical(first, second) -> None:
     assert len(first) == len(second)
-    for (update_a, drop_a, *reference_a), (update_b, drop_b, *reference_b) in zip(first, second):
-        assert drop_a == drop_b
+    for (update_a, drop_a, reanchors_a, *reference_a), (update_b, drop_b, reanchors_b, *reference_b) in zip(
+            first, second):
+        assert (drop_a, reanchors_a) == (drop_b, reanchors_b)
         for a, b in zip(reference_a, reference_b):
-            np.testing.assert_array_equal(a, b)
+            assert (a is None) == (b is None)
+            if a is not None:
+                np.testing.assert_array_equal(a, b)
         assert (update_a is None) == (update_b is None)
         if update_a is None:
             continue
@@ -76,17 +82,17 @@ def assert_identical(first, second) -> None:
             assert getattr(update_a.result, name) == getattr(update_b.result, name), name
 
 
-def test_normals_beside_icp_give_the_sequential_outputs(drive):
+def test_deferred_normals_give_the_in_line_outputs(drive):
     stamps, scans = drive
-    sequential = run(scans, stamps, overlap=False)
-    assert sum(update is not None for update, *_ in sequential) == NUM_SCANS - 1
-    overlapped = run(scans, stamps, overlap=True)
-    assert_identical(sequential, overlapped)
-    assert "reading_normals" in overlapped[1][0].timings_ms
-    assert "reading_normals" not in sequential[1][0].timings_ms
+    in_line = run(scans, stamps, defer=False)
+    assert sum(update is not None for update, *_ in in_line) == NUM_SCANS - 1
+    deferred = run(scans, stamps, defer=True)
+    assert_identical(in_line, deferred)
+    assert "normals" in in_line[1][0].timings_ms and "reference_wait" in in_line[1][0].timings_ms
+    assert "normals" not in deferred[1][0].timings_ms and "reference_wait" in deferred[1][0].timings_ms
 
 
-def test_dropped_degenerate_samples_rerun_icp_on_the_kept_ones(drive):
+def test_a_reading_registers_with_all_its_samples_the_reference_with_those_with_a_normal(drive):
     stamps, scans = drive
     scans = [with_duplicates(points, 1500, 12, seed) for seed, points in enumerate(scans)]
     config = ICPConfig()
@@ -94,30 +100,39 @@ def test_dropped_degenerate_samples_rerun_icp_on_the_kept_ones(drive):
     sampled = sample_scan(crop_scan(scans[0], config), config, rng)
     prepared = prepare_scan(scans[0], config, np.random.default_rng(config.seed))
     assert len(prepared) < len(sampled) == config.num_samples  # this drive drops samples
-    sequential = run(scans, stamps, overlap=False)
-    assert all(len(update.result.reading_points) < config.num_samples
-               for update, *_ in sequential[1:])
-    assert_identical(sequential, run(scans, stamps, overlap=True))
-    assert_identical(sequential, run(scans, stamps, overlap=True, ahead=True))
+    in_line = run(scans, stamps, defer=False)
+    for k, (update, *_) in enumerate(in_line[1:], start=1):
+        assert len(update.result.reading_points) == config.num_samples
+        assert len(update.result.reference_points) < config.num_samples
+        # the filtered pair: the reference as the scan before kept it
+        np.testing.assert_array_equal(update.result.reference_points, in_line[k - 1][3])
+    assert_identical(in_line, run(scans, stamps, defer=True))
+    assert_identical(in_line, run(scans, stamps, defer=True, ahead=True))
 
 
-def test_a_scan_whose_normals_fail_is_the_same_preprocess_drop(drive):
+def test_a_scan_whose_normals_fail_is_registered_and_the_next_becomes_the_reference(drive):
     stamps, scans = drive
     config = ICPConfig()
     # Scan 2 is mostly copies of a few points: too few samples keep a normal.
     few = scans[2][np.random.default_rng(3).choice(len(scans[2]), size=40, replace=False)]
     broken = list(scans)
-    broken[2] = np.repeat(few, 200, axis=0)
+    broken[2] = np.concatenate([np.repeat(few, 200, axis=0), scans[2][::400]])
     with pytest.raises(Exception, match="samples have a normal"):
         prepare_scan(broken[2], config, 0)
-    sequential = run(broken, stamps, overlap=False)
-    assert sequential[2][1] == DROP_PREPROCESS_FAILED
-    assert_identical(sequential, run(broken, stamps, overlap=True))
+    in_line = run(broken, stamps, defer=False)
+    assert [update is not None for update, *_ in in_line] == [False, True, True, False, True, True]
+    assert [reanchors for _, _, reanchors, *_ in in_line] == [0, 0, 1, 1, 1, 1]
+    assert in_line[2][3] is None  # no reference after scan 2, scan 3 is the next
+    assert all(drop is None for _, drop, *_ in in_line)
+    # the pose is held over the pair 2 -> 3 (re-anchoring): scan 4 composes onto scan 2's pose
+    T_4 = in_line[2][0].T_odom_base @ in_line[4][0].T_rel_base
+    np.testing.assert_allclose(in_line[4][0].T_odom_base, T_4, atol=1e-12)
+    assert_identical(in_line, run(broken, stamps, defer=True))
 
 
 def test_the_crop_and_tree_built_ahead_give_the_same_outputs(drive):
     stamps, scans = drive
-    assert_identical(run(scans, stamps, overlap=True), run(scans, stamps, overlap=True, ahead=True))
+    assert_identical(run(scans, stamps, defer=True), run(scans, stamps, defer=True, ahead=True))
     # A cloud that cannot be cropped gives no crop ahead, and process drops it as before.
     odometry = LidarOdometry(ICPConfig(), make_covariance_estimator("hessian"), T_BASE_SENSOR)
     assert odometry.crop_ahead(np.full((200, 3), 0.1)) is None
@@ -156,7 +171,7 @@ def test_the_pipelined_replay_gives_the_records_of_the_sequential_loop(drive, mo
     assert crops_in_process == []  # every scan's crop and tree came from the reader thread
     sequential = LidarOdometry(settings.icp_config, estimators.odometry, settings.T_base_sensor,
                                order=settings.odometry.compounding_order, min_points=settings.odometry.min_points,
-                               limits=settings.limits, overlap_normals=False)
+                               limits=settings.limits, defer_normals=False)
     for k, record in enumerate(records):
         update = sequential.process(seq[k].points, seq[k].stamp)
         assert (update is None) == (record is None)
