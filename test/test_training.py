@@ -227,6 +227,36 @@ def test_export_round_trip_and_metadata(files, reference_run):
     assert rows[0] == rows[1]
 
 
+def test_export_moves_the_dropout_start_and_keeps_the_weights(files, reference_run, capsys):
+    """`dbicp export --dropout-start head`: the checkpoint's weights with MC dropout from the
+    head on (the tiny network trained with it from the regression layer), recorded in the
+    metadata; a stage that does not exist is a usage error."""
+    from dbicp_ros.model import NetworkConfig, network_from_weights
+
+    out = files["root"] / "models" / "moved.pt"
+    assert cli.main(["export", "--checkpoint", str(reference_run / "best.pt"), "--out", str(out),
+                     "--dropout-start", "head"]) == 0
+    module, metadata = load_model(out)
+    assert metadata["network_config"]["dropout_start"] == "head"
+    assert metadata["dropout"]["stochastic_stages"] == ["head"]
+    assert metadata["notes"]["training"]["dropout_start_moved"] == {"trained": "regression", "exported": "head"}
+    state = load_checkpoint(reference_run / "best.pt")
+    config = NetworkConfig.from_dict(state["network_config"])
+    moved = network_from_weights(config.replace(dropout_start="head"), state["model_state"]).eval()
+    trained = network_from_weights(config, state["model_state"]).eval()
+    pair = load_dataset(files["val"])[0]
+    inputs = (torch.from_numpy(pair["reading_points"]), torch.from_numpy(pair["reference_points"]),
+              torch.from_numpy(pair["T_hat"]))
+    for a, b in zip(module(*inputs, 5, 7), moved(*inputs, 5, 7)):
+        assert torch.equal(a, b)
+    # the same weights, other masks: the spread of the N means differs from the trained placement
+    assert not torch.equal(module(*inputs, 5, 7)[2], trained(*inputs, 5, 7)[2])
+    capsys.readouterr()
+    assert cli.main(["export", "--checkpoint", str(reference_run / "best.pt"), "--out", str(out),
+                     "--dropout-start", "nowhere"]) == 2
+    assert "dropout_start" in capsys.readouterr().err
+
+
 def test_bad_arguments_exit_2_and_missing_data_1(files, reference_run, capsys):
     missing = files["root"] / "nowhere"
     assert cli.main(train_args(files, files["root"] / "x", "--val", str(missing))) == 1

@@ -42,6 +42,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         help="MC-dropout samples per pair for the calibration fit")
     parser.add_argument("--calibration-max-pairs", type=int, default=None, metavar="N",
                         help="fit on N evenly spaced pairs (None: all)")
+    parser.add_argument("--dropout-start", default=None, metavar="STAGE",
+                        help="stage from which the exported network's MC dropout acts (sa1 ... regression, head; "
+                             "None: the training's); the weights stay the checkpoint's, a later start makes the "
+                             "N passes cheaper and changes the covariance: calibrate and evaluate the export")
     parser.add_argument("--threads", type=int, default=None, help="torch threads")
     parser.set_defaults(func=run)
 
@@ -54,6 +58,7 @@ def run(args: argparse.Namespace) -> int:
     summary = export_checkpoint(args.checkpoint, args.out, manifest, note=args.note,
                                 calibrate_on=args.calibrate_on,
                                 calibration_mc_samples=args.calibration_mc_samples,
-                                calibration_max_pairs=args.calibration_max_pairs)
+                                calibration_max_pairs=args.calibration_max_pairs,
+                                dropout_start=args.dropout_start)
     print(json.dumps(summary, indent=2))
     return EXIT_OK

@@ -115,14 +115,28 @@ def fit_calibration(model, data_dir, icp_config: dict | None, mc_samples: int = 
 
 def export_checkpoint(checkpoint, out, manifest_path=None, note: str | None = None,
                       calibrate_on=None, calibration_mc_samples: int = 20,
-                      calibration_max_pairs: int | None = None) -> dict:
+                      calibration_max_pairs: int | None = None, dropout_start: str | None = None) -> dict:
     """Export the network of `checkpoint` to `out` (.pt) via dbicp_ros.model.export_model,
     calibrated on `calibrate_on` when given (see the module docstring), recording both
     sha256 in the manifest at `manifest_path` (None: no manifest entry); returns a summary
-    (paths, sha256, calibration factors)."""
+    (paths, sha256, calibration factors).
+
+    dropout_start: a stage of dbicp_ros.model.network.STAGES from which the exported
+    network's MC dropout acts (None: where it acted in training). The weights are the
+    checkpoint's; a later start makes the N passes cheaper (the stages before it run once,
+    without dropout: their expected activations, since dropout scales the kept units by
+    1 / (1 - p) in training), and changes the predicted covariance, so calibrate the export
+    and measure it again. Recorded in notes.training.dropout_start_moved."""
     checkpoint = Path(checkpoint)
     state = load_checkpoint(checkpoint)
     config = NetworkConfig.from_dict(state["network_config"])
+    moved = None
+    if dropout_start is not None and dropout_start != config.dropout_start:
+        try:
+            moved = {"trained": config.dropout_start, "exported": dropout_start}
+            config = config.replace(dropout_start=dropout_start)
+        except ValueError as error:
+            raise ConfigError(f"--dropout-start: {error}") from None
     if config.calibration_std_scale != (1.0,) * 6 or config.calibration_std_scale_mean_corrected != (1.0,) * 6:
         raise ModelError(f"{checkpoint}: its network carries a calibration already; export the "
                          "uncalibrated training checkpoint")
@@ -147,6 +161,8 @@ def export_checkpoint(checkpoint, out, manifest_path=None, note: str | None = No
     if calibration is not None:
         metrics = {**(metrics or {}), "calibration": calibration}
     notes = {"training": training_notes(state, checkpoint)}
+    if moved is not None:
+        notes["training"]["dropout_start_moved"] = moved
     if note:
         notes["text"] = note
     exported = export_model(model, out, icp_config=state["icp_config"],
