@@ -61,7 +61,7 @@ covariance_node:
     # Out-of-distribution alarm [fraction]: WARN on /diagnostics when the learned model's
     # epistemic share of the covariance trace exceeds it (1 disables; the default is measured
     # in docs/node.md, "Epistemic share").
-    epistemic_share_warn: 0.35
+    epistemic_share_warn: 0.45
 
     # The ICP chain (dbicp_ros.registration.ICPConfig): range crop [m], random sampling,
     # normals from the nearest neighbours of the full cropped cloud, point-to-plane ICP.

@@ -275,7 +275,10 @@ class LidarOdometry:
             next scan, instead of in line before returning (False). A reading registers
             with all its samples (ICP reads only the reference's normals), so its normals
             are needed only when it becomes the reference: the next scan waits for them
-            if they are not done ("reference_wait"). The outputs are the same either way
+            if they are not done ("reference_wait"). Not for a scan whose crop and tree
+            were built ahead (`crop_ahead`, the replay's reader thread): the queries left
+            take a few milliseconds, less than handing them to a thread that shares the
+            cores with the reader. The outputs are the same either way
             (test_deferred_normals.py).
 
     Counters (lifetime, they survive `reset`): `drop_counts` by reason, `resets` (time
@@ -520,10 +523,11 @@ class LidarOdometry:
     def _set_reference(self, sampled: SampledScan, times: np.ndarray | None, twist: np.ndarray | None,
                        stamp: float, timer: _StageTimer) -> None:
         """The scan becomes the reference: its normals (`reference_normals`) computed on the
-        worker thread (`defer_normals`) or here, timed as "normals"."""
+        worker thread (`defer_normals`, unless its tree was built ahead) or here, timed as
+        "normals"."""
         self._reference_stamp = stamp
         self._failed_since_reference = 0
-        if self.defer_normals:
+        if self.defer_normals and sampled.cropped.tree is None:
             if self._normals_worker is None:
                 self._normals_worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dbicp-normals")
             self._reference = self._normals_worker.submit(reference_normals, sampled, self.config, times, twist)

@@ -197,7 +197,7 @@ class MonitoringSettings:
         "/diagnostics; the status is WARN while scans went missing in it.",
         minimum=0.0, minimum_exclusive=True)
     epistemic_share_warn: float = parameter(
-        0.35, "fraction", "Out-of-distribution alarm of the learned model: a scan whose epistemic "
+        0.45, "fraction", "Out-of-distribution alarm of the learned model: a scan whose epistemic "
         "share (trace of the epistemic covariance over the trace of the total, after the "
         "model's calibration, translation or rotation block) exceeds this is reported WARN "
         "on /diagnostics and counted (epistemic_warnings): the MC-dropout passes disagree, "

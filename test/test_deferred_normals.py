@@ -132,7 +132,9 @@ def test_a_scan_whose_normals_fail_is_registered_and_the_next_becomes_the_refere
 
 def test_the_crop_and_tree_built_ahead_give_the_same_outputs(drive):
     stamps, scans = drive
-    assert_identical(run(scans, stamps, defer=True), run(scans, stamps, defer=True, ahead=True))
+    ahead = run(scans, stamps, defer=True, ahead=True)
+    assert_identical(run(scans, stamps, defer=True), ahead)
+    assert "normals" in ahead[1][0].timings_ms  # a tree built ahead leaves the queries, run in line
     # A cloud that cannot be cropped gives no crop ahead, and process drops it as before.
     odometry = LidarOdometry(ICPConfig(), make_covariance_estimator("hessian"), T_BASE_SENSOR)
     assert odometry.crop_ahead(np.full((200, 3), 0.1)) is None

@@ -46,7 +46,7 @@ def test_parameter_names_and_defaults_stay_as_the_node_always_had_them():
     assert defaults["icp.normal_max_radius"] == np.inf and defaults["icp.num_samples"] == 2048
     assert defaults["model_runtime"] == "auto"
     assert set(defaults) == parameter_names() and len(defaults) == 31 + 7 + 3 + 7  # + the limits, monitoring and deskew sections
-    assert defaults["epistemic_share_warn"] == 0.35
+    assert defaults["epistemic_share_warn"] == 0.45
 
 
 def test_config_file_holds_exactly_the_declared_parameters_with_their_defaults():
