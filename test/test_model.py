@@ -127,6 +127,33 @@ def test_mc_dropout_stays_on_in_eval_and_shares_masks():
     assert not torch.equal(dropout(x), dropout(x))
 
 
+def test_channel_masks_are_shared_by_the_points_of_a_cloud():
+    """dropout_masks "channel": in the regression's and the head's point MLPs one mask per
+    pass and channel, the same at every point (element masks differ from point to point);
+    the config refuses other names, and the batched passes of the scripted module keep
+    one mask per pass."""
+    from dbicp_ros.model.layers import PointMLP
+
+    torch.manual_seed(0)
+    x = torch.ones(3, 40, 6)  # 3 passes, 40 points with the same features
+    for channel_masks, shared in ((True, True), (False, False)):
+        mlp = PointMLP(6, (12, 12), batch_norm=False, dropout_p=0.3, channel_masks=channel_masks).eval()
+        y = mlp(x)
+        assert bool((y == y[:, :1]).all()) == shared
+        assert not torch.equal(y[0], y[1])  # each pass its own masks
+    with pytest.raises(ValueError, match="dropout_masks"):
+        TINY.replace(dropout_masks="points")
+    model = build_model(TINY.replace(dropout_masks="channel")).eval()
+    assert model.regression.mlp.mask_shared_dim == 1 and model.head.point_mlp.mask_shared_dim == 1
+    assert build_model(TINY).regression.mlp.mask_shared_dim == -1
+    scripted = torch.jit.script(model)
+    pair = make_pair()
+    mean_a, _, epistemic_a = scripted(*pair, 8, 5)
+    mean_b, _, epistemic_b = model(*pair, 8, 5)
+    assert torch.allclose(mean_a, mean_b) and torch.allclose(epistemic_a, epistemic_b)
+    assert float(torch.trace(epistemic_a)) > 0.0
+
+
 def test_set_conv_fused_first_layer_equals_concat_then_linear():
     torch.manual_seed(0)
     conv = SetConv(5, 4, (7, 6), offset_scale=2.0, batch_norm=False, dropout_p=0.0)

@@ -60,6 +60,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     model.add_argument("--dropout-start", default=None, metavar="STAGE",
                        help="first stage with MC dropout (sa1, sa2, flow_embedding, sa3, sa4, up3, "
                             "up2, up1, fp0, regression, head; None: the config's)")
+    model.add_argument("--dropout-masks", default=None, choices=("element", "channel"),
+                       help="dropout masks per point and channel (element) or per channel, shared by the points "
+                            "of a cloud, in the regression layer's and the head's point MLPs (channel); None: "
+                            "the config's")
     model.add_argument("--grad-clip", type=float, default=10.0, metavar="NORM",
                        help="clip the gradient norm (0: off)")
     model.add_argument("--seed", type=int, default=0, help="seed of weights, order and dropout masks")
@@ -105,6 +109,7 @@ def settings_from_args(args: argparse.Namespace):
         data=tuple(args.data), val=args.val, out=args.out, config=args.config, epochs=args.epochs,
         batch_size=args.batch_size, lr=args.lr, lr_decay=args.lr_decay,
         weight_decay=args.weight_decay, dropout=args.dropout, dropout_start=args.dropout_start,
+        dropout_masks=args.dropout_masks,
         grad_clip=args.grad_clip,
         seed=args.seed, init_from=args.init_from, resume=args.resume, max_minutes=args.max_minutes,
         checkpoint_minutes=args.checkpoint_minutes, val_mc_samples=args.val_mc_samples,

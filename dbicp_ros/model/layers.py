@@ -114,9 +114,11 @@ class LinearBlock(nn.Module):
 
 class PointMLP(nn.Module):
     """A stack of LinearBlocks applied to every point (B, N, C_in) -> (B, N, mlp[-1]),
-    dropout masks per point and channel."""
+    dropout masks per point and channel, or per channel only, shared by the N points of a
+    cloud, when `channel_masks` (mask_shared_dim 1: the points dimension)."""
 
-    def __init__(self, c_in: int, mlp: Sequence[int], batch_norm: bool, dropout_p: float):
+    def __init__(self, c_in: int, mlp: Sequence[int], batch_norm: bool, dropout_p: float,
+                 channel_masks: bool = False):
         super().__init__()
         if len(mlp) == 0:
             raise ValueError("PointMLP needs at least one layer")
@@ -124,10 +126,11 @@ class PointMLP(nn.Module):
         self.blocks = nn.ModuleList(
             [LinearBlock(sizes[i], sizes[i + 1], batch_norm, dropout_p) for i in range(len(mlp))])
         self.out_channels = sizes[-1]
+        self.mask_shared_dim = 1 if channel_masks else -1
 
     def forward(self, x: Tensor) -> Tensor:
         for block in self.blocks:
-            x = block(x)
+            x = block(x, self.mask_shared_dim)
         return x
 
 
@@ -280,9 +283,10 @@ class FeaturePropagation(nn.Module):
 class FlowRegression(nn.Module):
     """FlowNet3D's regression layer: per-point MLP then a linear map to a 3-vector."""
 
-    def __init__(self, c_in: int, mlp: Sequence[int], batch_norm: bool, dropout_p: float):
+    def __init__(self, c_in: int, mlp: Sequence[int], batch_norm: bool, dropout_p: float,
+                 channel_masks: bool = False):
         super().__init__()
-        self.mlp = PointMLP(c_in, mlp, batch_norm, dropout_p)
+        self.mlp = PointMLP(c_in, mlp, batch_norm, dropout_p, channel_masks)
         self.out = nn.Linear(self.mlp.out_channels, 3)
 
     def forward(self, x: Tensor) -> Tensor:
@@ -298,11 +302,12 @@ class FlowRegression(nn.Module):
         first layer's dropout, the other layers, the 3-vector. The same masks in the same
         order as `forward`."""
         x = activation
+        shared = self.mlp.mask_shared_dim
         for i, block in enumerate(self.mlp.blocks):
             if i == 0:
-                x = block.act.dropout(x)
+                x = block.act.dropout(x, shared)
             else:
-                x = block(x)
+                x = block(x, shared)
         return self.out(x)
 
 
@@ -315,9 +320,9 @@ class GaussianHead(nn.Module):
     predicts a zero mean and a unit covariance in the network's scaled units."""
 
     def __init__(self, c_in: int, point_mlp: Sequence[int], fc: Sequence[int],
-                 num_outputs: int, batch_norm: bool, dropout_p: float):
+                 num_outputs: int, batch_norm: bool, dropout_p: float, channel_masks: bool = False):
         super().__init__()
-        self.point_mlp = PointMLP(c_in, point_mlp, batch_norm, dropout_p)
+        self.point_mlp = PointMLP(c_in, point_mlp, batch_norm, dropout_p, channel_masks)
         sizes: List[int] = [self.point_mlp.out_channels] + list(fc)
         self.fc = nn.ModuleList([LinearBlock(sizes[i], sizes[i + 1], False, dropout_p)
                                  for i in range(len(fc))])
@@ -341,12 +346,13 @@ class GaussianHead(nn.Module):
         """`forward` of the input [varying, fixed] given `first_layer_fixed(fixed, C)` for
         varying (B, N, C): the same function and the same masks in the same order."""
         x = varying
+        shared = self.point_mlp.mask_shared_dim
         for i, block in enumerate(self.point_mlp.blocks):
             if i == 0:
                 weight = block.linear.weight[:, :varying.shape[-1]]
-                x = block.act(torch.matmul(x, weight.t()) + fixed_term)
+                x = block.act(torch.matmul(x, weight.t()) + fixed_term, shared)
             else:
-                x = block(x)
+                x = block(x, shared)
         return self._pool_and_regress(x)
 
     def _pool_and_regress(self, point_features: Tensor) -> Tensor:

@@ -64,6 +64,8 @@ from dbicp_ros.model.neighbours import (ball_query, fixed_permutation, inverse_d
 
 STAGES = ("sa1", "sa2", "flow_embedding", "sa3", "sa4", "up3", "up2", "up1", "fp0",
           "regression", "head")
+# Dropout masks (NetworkConfig.dropout_masks): per point and channel, or per channel.
+DROPOUT_MASKS = ("element", "channel")
 _SA1, _SA2, _FE, _SA3, _SA4, _UP3, _UP2, _UP1, _FP0, _REG, _HEAD = range(len(STAGES))
 _NUM_STAGES = len(STAGES)
 
@@ -117,6 +119,10 @@ class NetworkConfig:
     set_convs: (sa1, sa2, sa3, sa4); flow_embedding after sa2; upconvs onto levels 3, 2 and
     optionally 1 (2 or 3 entries); feature_propagation: MLP of the interpolation onto the
     input points (needs 3 upconvs; empty for none). dropout_start: a name in `STAGES`.
+    dropout_masks: "element" (a mask per point and channel) or "channel" (in the per-point
+    MLPs of the regression layer and the head, one mask per channel shared by every point
+    of the cloud, so that a pass drops a feature everywhere rather than at scattered points,
+    which the head's max pooling would mostly hide); the set convs always use "element".
     xi_scale: per-component scale of xi (m, m, m, rad, rad, rad). log_d_min/log_d_max:
     bounds of the scaled log-variances. max_points: largest cloud accepted (size of the
     sampling permutation); min_points: smallest.
@@ -139,6 +145,7 @@ class NetworkConfig:
     head_reads_features: bool = False
     dropout_p: float = 0.1
     dropout_start: str = "sa1"
+    dropout_masks: str = "element"
     batch_norm: bool = True
     position_scale: float = 20.0
     xi_scale: Tuple[float, ...] = _DEFAULT_XI_SCALE
@@ -161,6 +168,8 @@ class NetworkConfig:
             raise ValueError(f"dropout_start must be one of {STAGES}, got {self.dropout_start!r}")
         if not 0.0 <= self.dropout_p < 1.0:
             raise ValueError(f"dropout_p must be in [0, 1), got {self.dropout_p}")
+        if self.dropout_masks not in DROPOUT_MASKS:
+            raise ValueError(f"dropout_masks must be one of {DROPOUT_MASKS}, got {self.dropout_masks!r}")
         if len(self.xi_scale) != 6 or min(self.xi_scale) <= 0.0:
             raise ValueError(f"xi_scale needs 6 positive entries, got {self.xi_scale}")
         if not self.log_d_max > self.log_d_min:
@@ -410,10 +419,11 @@ class CovarianceNet(nn.Module):
             channels = self.fp0.out_channels
         else:
             self.fp0 = None
-        self.regression = FlowRegression(channels, config.regression_mlp, bn, p(_REG))
+        channel_masks = config.dropout_masks == "channel"
+        self.regression = FlowRegression(channels, config.regression_mlp, bn, p(_REG), channel_masks)
         head_in = 6 + (channels if config.head_reads_features else 0)
         self.head = GaussianHead(head_in, config.head_point_mlp, config.head_fc,
-                                 NUM_GAUSSIAN_PARAMS, bn, p(_HEAD))
+                                 NUM_GAUSSIAN_PARAMS, bn, p(_HEAD), channel_masks)
 
     # ------------------------------------------------------------------ public methods
     def forward(self, reading_points: Tensor, reference_points: Tensor, T_hat: Tensor,

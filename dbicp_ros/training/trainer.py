@@ -52,7 +52,7 @@ import dbicp_ros
 from dbicp_ros.dataset import load_dataset
 from dbicp_ros.errors import ConfigError
 from dbicp_ros.evaluation.metrics import evaluate
-from dbicp_ros.model import (STAGES, NetworkConfig, build_model, gaussian_nll_ldl, network_config,
+from dbicp_ros.model import (DROPOUT_MASKS, STAGES, NetworkConfig, build_model, gaussian_nll_ldl, network_config,
                              network_from_weights)
 from dbicp_ros.training import distributed as dist_utils
 from dbicp_ros.training import runlog
@@ -86,6 +86,8 @@ class TrainSettings:
     dropout:        dropout probability replacing the config's (None: keep it).
     dropout_start:  first stochastic stage (a name in STAGES) replacing the config's (None:
                     keep it); dropout carries no weights, so a fine-tuning may move it.
+    dropout_masks:  'element' or 'channel' replacing the config's (None: keep it); see
+                    NetworkConfig.dropout_masks.
     grad_clip:      clip the gradient norm to this (0: no clipping).
     seed:           seed of the initial weights, the epoch orders and the dropout masks.
     init_from:      checkpoint or exported model whose weights start the run (fine-tuning).
@@ -112,6 +114,7 @@ class TrainSettings:
     weight_decay: float = 0.0
     dropout: float | None = None
     dropout_start: str | None = None
+    dropout_masks: str | None = None
     grad_clip: float = 10.0
     seed: int = 0
     init_from: str | None = None
@@ -131,7 +134,7 @@ class TrainSettings:
     # Settings a --resume must not change (the rest may: epochs, budget, device, logging).
     # The data sets themselves are compared by content (shard sha256), not by folder, so a
     # run resumes on a rebuilt copy of its data elsewhere.
-    FIXED_ON_RESUME = ("batch_size", "lr", "lr_decay", "weight_decay", "dropout", "dropout_start",
+    FIXED_ON_RESUME = ("batch_size", "lr", "lr_decay", "weight_decay", "dropout", "dropout_start", "dropout_masks",
                        "grad_clip", "seed", "init_from", "val_mc_samples", "val_max_pairs",
                        "best_metric", "exclude_environments")
 
@@ -167,6 +170,8 @@ class TrainSettings:
             raise ConfigError(f"dropout must be in [0, 1), got {self.dropout}")
         if self.dropout_start is not None and self.dropout_start not in STAGES:
             raise ConfigError(f"dropout_start must be one of {', '.join(STAGES)}, got {self.dropout_start!r}")
+        if self.dropout_masks is not None and self.dropout_masks not in DROPOUT_MASKS:
+            raise ConfigError(f"dropout_masks must be one of {', '.join(DROPOUT_MASKS)}, got {self.dropout_masks!r}")
         if self.max_minutes is not None and not self.max_minutes >= 0.0:
             raise ConfigError(f"max_minutes must be >= 0, got {self.max_minutes}")
         if self.best_metric not in BEST_METRICS:
@@ -223,7 +228,7 @@ def resolve_config(spec: str | None) -> NetworkConfig:
 
 # NetworkConfig fields that hold no weights: a fine-tuning may start from a network that
 # differs in them.
-WEIGHTLESS_FIELDS = ("dropout_p", "dropout_start", "calibration_std_scale",
+WEIGHTLESS_FIELDS = ("dropout_p", "dropout_start", "dropout_masks", "calibration_std_scale",
                      "calibration_std_scale_mean_corrected")
 
 
@@ -233,6 +238,8 @@ def _with_dropout(config: NetworkConfig, settings: "TrainSettings") -> NetworkCo
         config = config.replace(dropout_p=settings.dropout)
     if settings.dropout_start is not None:
         config = config.replace(dropout_start=settings.dropout_start)
+    if settings.dropout_masks is not None:
+        config = config.replace(dropout_masks=settings.dropout_masks)
     return config
 
 
