@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 import socket
+import sys
 from dataclasses import dataclass
 from datetime import timedelta
 from typing import Any, Callable
@@ -107,6 +108,13 @@ def _spawned_entry(rank: int, world_size: int, port: int, backend: str, target, 
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
                       WORLD_SIZE=str(world_size), LOCAL_RANK=str(rank))
     target(*args, DistContext(rank=rank, world_size=world_size, local_rank=rank), backend)
+    # Done (run folder written, process group destroyed): leave without the interpreter's
+    # teardown, which can race gloo's worker threads and abort the process ("terminate
+    # called without an active exception", SIGABRT: seen once in a CI run of the two-process
+    # test after a finished training). An exception above still reaches torch's spawn.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 # -- collectives (identity for a single process) --------------------------------------------
