@@ -1,4 +1,5 @@
-"""Shared fixtures: an isolated ROS 2 environment for each test that talks DDS."""
+"""Shared fixtures: an isolated ROS 2 environment for each test that talks DDS, and the
+simulated street and drive the simulator tests share (one per test module)."""
 from __future__ import annotations
 
 import itertools
@@ -53,3 +54,21 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def street():
+    """The simulated street world (seed 3, 300 m) of the simulator tests."""
+    from dbicp_ros.sim import make_world
+
+    return make_world("street", seed=3, length=300.0)
+
+
+@pytest.fixture(scope="module")
+def street_trajectory(street):
+    """A 30-scan car drive along `street` at 8-12 m/s."""
+    import numpy as np
+
+    from dbicp_ros.sim import make_trajectory
+
+    return make_trajectory(street, 30, np.random.default_rng(5), speed_range=(8.0, 12.0))

@@ -9,16 +9,6 @@ from dbicp_ros.sim import (SENSORS, WORLD_KINDS, make_trajectory, make_world, si
                            simulate_sweep)
 
 
-@pytest.fixture(scope="module")
-def street():
-    return make_world("street", seed=3, length=300.0)
-
-
-@pytest.fixture(scope="module")
-def street_trajectory(street):
-    return make_trajectory(street, 30, np.random.default_rng(5), speed_range=(8.0, 12.0))
-
-
 def _translation(x, y, z):
     T = np.eye(4)
     T[:3, 3] = (x, y, z)

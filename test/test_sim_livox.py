@@ -8,22 +8,12 @@ import json
 import numpy as np
 import pytest
 
-from dbicp_ros.sim import SENSORS, make_trajectory, make_world, simulate_sweep
+from dbicp_ros.sim import SENSORS, simulate_sweep
 from dbicp_ros.sim.sensors import randomised_sensor
 
 LIVOX = ("livox_avia", "livox_mid360")
 SPINNING = ("hdl32", "hdl64", "hesai_p64", "hesai_xt32", "os0_128", "os0_32", "os0_64", "os1_128",
             "os1_32", "os1_64", "os2_128", "os2_32", "os2_64", "vlp16", "vlp32c")
-
-
-@pytest.fixture(scope="module")
-def street():
-    return make_world("street", seed=3, length=300.0)
-
-
-@pytest.fixture(scope="module")
-def street_trajectory(street):
-    return make_trajectory(street, 30, np.random.default_rng(5), speed_range=(8.0, 12.0))
 
 
 def _sweep(world, sensor, trajectory, k, seed=0, moving=True):
