@@ -43,9 +43,9 @@ from dbicp_ros import se3
 from dbicp_ros.covariance.estimate import CovarianceEstimate
 from dbicp_ros.covariance.estimators import CovarianceEstimator, make_covariance_estimator
 from dbicp_ros.errors import ConfigError, CovarianceInvalid, InputError, RegistrationFailed
-from dbicp_ros.odometry import LidarOdometry
+from dbicp_ros.odometry import LidarOdometry, reference_normals
 from dbicp_ros.readers.scan import ScanSequence
-from dbicp_ros.registration import PreparedScan, SampledScan, crop_and_sample, register, scan_normals
+from dbicp_ros.registration import PreparedScan, SampledScan, crop_and_sample, register
 from dbicp_ros.registration.deskew import DeskewSettings, deskewed_scan, scan_times_from_extra
 from dbicp_ros.settings import NodeSettings, load_settings
 
@@ -405,9 +405,9 @@ def replay_paper(seq: ScanSequence, settings: NodeSettings, estimators: Estimato
 
 
 def _reference_or_none(sampled: SampledScan, settings: NodeSettings) -> PreparedScan | None:
-    """A registered scan as the next reference (its normals), or None when they fail: the
-    scan after it becomes the reference (the odometry's rule)."""
+    """A registered scan as the next reference (the odometry's `reference_normals`), or
+    None when its normals fail: the scan after it becomes the reference (the odometry's rule)."""
     try:
-        return scan_normals(sampled, settings.icp_config)
+        return reference_normals(sampled, settings.icp_config)
     except RegistrationFailed:
         return None
