@@ -180,7 +180,11 @@ def _as_covariance(cov, name: str) -> np.ndarray:
 
 def hat_so3(phi) -> np.ndarray:
     """Skew matrix of phi (..., 3) -> (..., 3, 3), ``hat_so3(a) @ b = cross(a, b)``."""
-    phi = _as_array(phi, "phi", (3,))
+    return _hat_so3(_as_array(phi, "phi", (3,)))
+
+
+def _hat_so3(phi: np.ndarray) -> np.ndarray:
+    """hat_so3 of a checked float64 array (the functions below check their input once)."""
     out = np.zeros(phi.shape[:-1] + (3, 3))
     x, y, z = phi[..., 0], phi[..., 1], phi[..., 2]
     out[..., 0, 1], out[..., 0, 2] = -z, y
@@ -191,7 +195,10 @@ def hat_so3(phi) -> np.ndarray:
 
 def vee_so3(Phi) -> np.ndarray:
     """Inverse of hat_so3: (..., 3, 3) -> (..., 3). Reads the antisymmetric part of Phi."""
-    Phi = _as_array(Phi, "Phi", (3, 3))
+    return _vee_so3(_as_array(Phi, "Phi", (3, 3)))
+
+
+def _vee_so3(Phi: np.ndarray) -> np.ndarray:
     return 0.5 * np.stack([Phi[..., 2, 1] - Phi[..., 1, 2],
                            Phi[..., 0, 2] - Phi[..., 2, 0],
                            Phi[..., 1, 0] - Phi[..., 0, 1]], axis=-1)
@@ -229,20 +236,51 @@ def small_adjoint(xi) -> np.ndarray:
 
 def _angle_coefficients(phi: np.ndarray, closed_form, series) -> np.ndarray:
     """closed_form(theta) where theta >= SERIES_ANGLE, the Taylor series below it."""
+    return _coefficient(_angle(phi), closed_form, series)
+
+
+def _angle(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(theta^2, theta or 1 where the series applies, whether it applies) of phi (..., 3)."""
     theta2 = np.sum(phi * phi, axis=-1)
     theta = np.sqrt(theta2)
     small = theta < SERIES_ANGLE
-    theta_safe = np.where(small, 1.0, theta)
+    return theta2, np.where(small, 1.0, theta), small
+
+
+def _coefficient(angle: tuple[np.ndarray, np.ndarray, np.ndarray], closed_form, series) -> np.ndarray:
+    """An angle function of `_angle`'s output. For one vector phi (3,) only the branch its
+    angle takes is evaluated, with the very operands the batched form gives it (the same
+    value to the bit, test_se3.py): exp and the Jacobians of single poses are on ICP's
+    per-iteration path."""
+    theta2, theta_safe, small = angle
+    if small.ndim == 0:
+        return _series(theta2, series) if small else closed_form(theta_safe)
     return np.where(small, _series(theta2, series), closed_form(theta_safe))
+
+
+def _sin_over_theta(t):
+    return np.sin(t) / t
+
+
+def _one_minus_cos_over_theta2(t):
+    return (1.0 - np.cos(t)) / t ** 2
+
+
+def _theta_minus_sin_over_theta3(t):
+    return (t - np.sin(t)) / t ** 3
+
+
+def _rodrigues(a: np.ndarray, b: np.ndarray, Phi: np.ndarray, PhiPhi: np.ndarray) -> np.ndarray:
+    """I + a Phi + b Phi^2 (..., 3, 3): exp_so3 and the SO(3) Jacobians."""
+    return np.eye(3) + a[..., None, None] * Phi + b[..., None, None] * PhiPhi
 
 
 def exp_so3(phi) -> np.ndarray:
     """Rotation matrix of the rotation vector phi (..., 3) [rad] -> R (..., 3, 3) (Rodrigues)."""
     phi = _as_array(phi, "phi", (3,))
-    a = _angle_coefficients(phi, lambda t: np.sin(t) / t, _A_SERIES)
-    b = _angle_coefficients(phi, lambda t: (1.0 - np.cos(t)) / t ** 2, _B_SERIES)
-    Phi = hat_so3(phi)
-    return np.eye(3) + a[..., None, None] * Phi + b[..., None, None] * (Phi @ Phi)
+    angle, Phi = _angle(phi), _hat_so3(phi)
+    return _rodrigues(_coefficient(angle, _sin_over_theta, _A_SERIES),
+                      _coefficient(angle, _one_minus_cos_over_theta2, _B_SERIES), Phi, Phi @ Phi)
 
 
 def log_so3(R) -> np.ndarray:
@@ -253,15 +291,23 @@ def log_so3(R) -> np.ndarray:
     from the symmetric part (R + R^T)/2 = cos(theta) I + (1 - cos(theta)) a a^T and its sign
     from vee(R - R^T). At exactly pi, phi and -phi are the same rotation; either is returned.
     """
-    R = _as_rotation(R)
-    w = 2.0 * vee_so3(R)                          # = 2 sin(theta) a
+    return _log_so3(_as_rotation(R))
+
+
+def _log_so3(R: np.ndarray) -> np.ndarray:
+    """log_so3 of checked rotations (one pose: only the branch its angle takes, as in
+    `_coefficient`)."""
+    w = 2.0 * _vee_so3(R)                         # = 2 sin(theta) a
     sin_theta = 0.5 * np.linalg.norm(w, axis=-1)
     cos_theta = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
     theta = np.arctan2(sin_theta, cos_theta)
     small = theta < SERIES_ANGLE
     theta_safe = np.where(small, 1.0, theta)
-    scale = np.where(small, _series(theta * theta, _LOG_SERIES),
-                     theta_safe / (2.0 * np.sin(theta_safe)))
+    if small.ndim == 0:
+        scale = _series(theta * theta, _LOG_SERIES) if small else theta_safe / (2.0 * np.sin(theta_safe))
+    else:
+        scale = np.where(small, _series(theta * theta, _LOG_SERIES),
+                         theta_safe / (2.0 * np.sin(theta_safe)))
     phi = scale[..., None] * w
     near_pi = theta > np.pi - NEAR_PI_ANGLE
     if np.any(near_pi):
@@ -282,10 +328,9 @@ def log_so3(R) -> np.ndarray:
 def left_jacobian_so3(phi) -> np.ndarray:
     """J_l(phi) (..., 3, 3) = I + (1 - cos t)/t^2 Phi + (t - sin t)/t^3 Phi^2, Phi = hat(phi)."""
     phi = _as_array(phi, "phi", (3,))
-    b = _angle_coefficients(phi, lambda t: (1.0 - np.cos(t)) / t ** 2, _B_SERIES)
-    c = _angle_coefficients(phi, lambda t: (t - np.sin(t)) / t ** 3, _C_SERIES)
-    Phi = hat_so3(phi)
-    return np.eye(3) + b[..., None, None] * Phi + c[..., None, None] * (Phi @ Phi)
+    angle, Phi = _angle(phi), _hat_so3(phi)
+    return _rodrigues(_coefficient(angle, _one_minus_cos_over_theta2, _B_SERIES),
+                      _coefficient(angle, _theta_minus_sin_over_theta3, _C_SERIES), Phi, Phi @ Phi)
 
 
 def right_jacobian_so3(phi) -> np.ndarray:
@@ -295,10 +340,14 @@ def right_jacobian_so3(phi) -> np.ndarray:
 
 def inverse_left_jacobian_so3(phi) -> np.ndarray:
     """J_l(phi)^-1 = I - Phi/2 + (1/t^2 - cot(t/2)/(2t)) Phi^2; valid for |phi| < 2 pi."""
-    phi = _as_array(phi, "phi", (3,))
+    return _inverse_left_jacobian_so3(_as_array(phi, "phi", (3,)))
+
+
+def _inverse_left_jacobian_so3(phi: np.ndarray) -> np.ndarray:
+    """inverse_left_jacobian_so3 of a checked phi."""
     f = _angle_coefficients(phi, lambda t: 1.0 / t ** 2 - 1.0 / (2.0 * t * np.tan(0.5 * t)),
                             _F_SERIES)
-    Phi = hat_so3(phi)
+    Phi = _hat_so3(phi)
     return np.eye(3) - 0.5 * Phi + f[..., None, None] * (Phi @ Phi)
 
 
@@ -313,7 +362,7 @@ def _q_block(xi: np.ndarray) -> np.ndarray:
     """Upper-right block Q(rho, phi) of the SE(3) left Jacobian (Barfoot, State Estimation for
     Robotics, eq. 7.86), i.e. sum_n (n+1)!^-1 sum_k phi^k rho phi^(n-1-k) in hat form."""
     rho, phi = xi[..., :3], xi[..., 3:]
-    c = _angle_coefficients(phi, lambda t: (t - np.sin(t)) / t ** 3, _C_SERIES)
+    c = _angle_coefficients(phi, _theta_minus_sin_over_theta3, _C_SERIES)
     d = _angle_coefficients(phi, lambda t: (t * t + 2.0 * np.cos(t) - 2.0) / (2.0 * t ** 4),
                             _D_SERIES)
     e = _angle_coefficients(
@@ -332,9 +381,13 @@ def exp(xi) -> np.ndarray:
     """Pose T = expm(hat(xi)) (..., 4, 4) of xi = [rho; phi] (..., 6) [m, rad]."""
     xi = _as_array(xi, "xi", (6,))
     phi = xi[..., 3:]
+    angle, Phi = _angle(phi), _hat_so3(phi)
+    PhiPhi = Phi @ Phi
+    b = _coefficient(angle, _one_minus_cos_over_theta2, _B_SERIES)
     T = np.zeros(xi.shape[:-1] + (4, 4))
-    T[..., :3, :3] = exp_so3(phi)
-    T[..., :3, 3] = np.einsum("...ij,...j->...i", left_jacobian_so3(phi), xi[..., :3])
+    T[..., :3, :3] = _rodrigues(_coefficient(angle, _sin_over_theta, _A_SERIES), b, Phi, PhiPhi)
+    J_l = _rodrigues(b, _coefficient(angle, _theta_minus_sin_over_theta3, _C_SERIES), Phi, PhiPhi)
+    T[..., :3, 3] = np.einsum("...ij,...j->...i", J_l, xi[..., :3])
     T[..., 3, 3] = 1.0
     return T
 
@@ -342,8 +395,8 @@ def exp(xi) -> np.ndarray:
 def log(T) -> np.ndarray:
     """xi = [rho; phi] (..., 6) with |phi| <= pi and exp(xi) = T, for poses T (..., 4, 4)."""
     T = _as_transform(T)
-    phi = log_so3(T[..., :3, :3])
-    rho = np.einsum("...ij,...j->...i", inverse_left_jacobian_so3(phi), T[..., :3, 3])
+    phi = _log_so3(T[..., :3, :3])
+    rho = np.einsum("...ij,...j->...i", _inverse_left_jacobian_so3(phi), T[..., :3, 3])
     return np.concatenate([rho, phi], axis=-1)
 
 

@@ -181,6 +181,26 @@ def test_exp_log_batched_shapes():
     assert se3.left_jacobian(xi).shape == (2, 3, 4, 6, 6)
 
 
+@pytest.mark.parametrize("angle", [0.0, 1e-9, 1e-4, 0.05, se3.SERIES_ANGLE * (1 - 1e-12),
+                                   se3.SERIES_ANGLE, 0.3, 2.0, np.pi - 1e-3])
+def test_one_pose_is_bit_for_bit_its_batched_value(angle):
+    """A single vector or pose takes only the branch of its angle (the ICP hot path); the
+    values must be those of the batched evaluation, which computes both branches and picks,
+    to the last bit: ICP's T_hat, and so every trained model, depend on them."""
+    rng = np.random.default_rng(11)
+    axis = rng.normal(size=3)
+    xi = np.concatenate([rng.normal(size=3), angle * axis / np.linalg.norm(axis)])
+    batch = np.stack([xi, np.zeros(6), np.r_[1.0, 2.0, 3.0, 0.0, 2.5, 0.0]])  # both branches
+    T = se3.exp(xi)
+    assert np.array_equal(T, se3.exp(batch)[0])
+    assert np.array_equal(se3.log(T), se3.log(se3.exp(batch))[0])
+    assert np.array_equal(se3.log_so3(T[:3, :3]), se3.log_so3(se3.exp(batch)[:, :3, :3])[0])
+    for function in (se3.exp_so3, se3.left_jacobian_so3, se3.inverse_left_jacobian_so3):
+        assert np.array_equal(function(xi[3:]), function(batch[:, 3:])[0])
+    for function in (se3.left_jacobian, se3.inverse_left_jacobian):
+        assert np.array_equal(function(xi), function(batch)[0])
+
+
 def test_inverse_and_xi_error():
     rng = np.random.default_rng(8)
     xi_hat, xi = random_xi(rng, 2, max_angle=2.0)
