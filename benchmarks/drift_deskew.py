@@ -16,6 +16,13 @@ hessian with deskew.mode azimuth (times derived from the azimuths).
     .venv/bin/python benchmarks/drift_deskew.py --simulate 101,102,103 --folder /tmp/drives \
         --no-motion-distortion --configurations hessian,model+mean
     .venv/bin/python benchmarks/drift_deskew.py --bags /tmp/drives/street_101/rosbag2 ...
+    .venv/bin/python benchmarks/drift_deskew.py --bags ... --configurations hessian \
+        --normal-neighbours 10 20 30 40
+
+`--normal-neighbours K ...` runs every configuration once per K with `icp.normal_neighbours`
+set to K (names `CONFIGURATION@nnK`). The shipped models were trained on registrations
+with the node's default (10), so a model configuration with another K stops at the model's
+ICP check (its ModelError is recorded in the JSON instead of a row).
 """
 from __future__ import annotations
 
@@ -95,7 +102,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="model file of the model configurations (default: the node's model_path)")
     parser.add_argument("--configurations", default=",".join(CONFIGURATIONS),
                         help="comma-separated subset of " + ", ".join(CONFIGURATIONS))
+    parser.add_argument("--normal-neighbours", type=int, nargs="+", default=None, metavar="K",
+                        help="run each configuration with icp.normal_neighbours = K, for each K")
     args = parser.parse_args(argv)
+    if args.normal_neighbours and min(args.normal_neighbours) < 3:
+        parser.error("--normal-neighbours must be at least 3 (a plane needs 3 points)")
     bags = list(args.bags)
     for seed in (int(s) for s in args.simulate.split(",") if s.strip()):
         bags.append(simulate(args.folder, seed, args.scans, args.min_speed, args.max_speed,
@@ -109,14 +120,25 @@ def main(argv: list[str] | None = None) -> int:
     results: dict = {"bags": [str(b) for b in bags], "mc_samples": args.mc_samples,
                      "model": str(args.model) if args.model else "the node's model_path",
                      "load_average": os.getloadavg(), "configurations": {}}
-    for name in names:
-        overrides, methods = CONFIGURATIONS[name]
-        rows = [replay_drift(bag, overrides, methods, args.mc_samples, args.model) for bag in bags]
+    from dbicp_ros.errors import ModelError
+
+    runs = [(name, name, CONFIGURATIONS[name][0]) for name in names]  # (label, configuration, overrides)
+    if args.normal_neighbours:
+        runs = [(f"{name}@nn{k}", name, {**overrides, "icp.normal_neighbours": k})
+                for _, name, overrides in runs for k in args.normal_neighbours]
+    for label, name, overrides in runs:
+        methods = CONFIGURATIONS[name][1]
+        try:
+            rows = [replay_drift(bag, overrides, methods, args.mc_samples, args.model) for bag in bags]
+        except ModelError as error:
+            results["configurations"][label] = {"overrides": overrides, "error": str(error)}
+            print(f"{label}: {error}", file=sys.stderr, flush=True)
+            continue
         drifts = [row["drift_pct"] for row in rows]
-        results["configurations"][name] = {"overrides": overrides, "per_bag": rows,
-                                           "mean_drift_pct": sum(drifts) / len(drifts),
-                                           "max_drift_pct": max(drifts)}
-        print(f"{name}: drift % {[round(d, 2) for d in drifts]}", file=sys.stderr, flush=True)
+        results["configurations"][label] = {"overrides": overrides, "per_bag": rows,
+                                            "mean_drift_pct": sum(drifts) / len(drifts),
+                                            "max_drift_pct": max(drifts)}
+        print(f"{label}: drift % {[round(d, 2) for d in drifts]}", file=sys.stderr, flush=True)
     print(json.dumps(results, indent=2))
     return 0
 
