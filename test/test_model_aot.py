@@ -73,7 +73,7 @@ def test_the_runtime_uses_the_artefact_and_computes_the_compiled_forms_function(
         assert np.linalg.eigvalsh(estimate.cov).min() > 0.0
     np.testing.assert_array_equal(one.cov, again.cov)
     assert not np.array_equal(one.cov, other.cov)
-    assert ahead.module.aot_fallbacks == 0
+    assert ahead.module.aot_fallbacks == 0 and ahead.runtime_fallbacks == 0
     # Dropout off: the runtime's path (levels reused from the previous reading) with the
     # artefact's dropout-free twin gives the compiled form's covariances.
     ahead.module.aot = torch._inductor.aoti_load_package(str(sidecar.parent / recorded["files"]["check"]["name"]))
@@ -87,7 +87,7 @@ def test_the_runtime_uses_the_artefact_and_computes_the_compiled_forms_function(
     # Another N, or a cloud outside the exported shapes: the TorchScript form, counted.
     small = [x.numpy().astype(np.float64) for x in _pair(n=100)]
     ahead.predict(*small, 2)
-    assert ahead.module.aot_fallbacks == 1
+    assert ahead.module.aot_fallbacks == 1 and ahead.runtime_fallbacks == 1  # on /diagnostics
 
 
 @needs_compiler
@@ -115,6 +115,7 @@ def test_an_artefact_of_another_model_or_n_is_refused(built, tmp_path):
     estimator = LearnedCovariance(path, CONFIG, mc_samples=N, warmup=False, model_runtime="auto")
     assert "does not match" in estimator.runtime and "model_sha256 '0000" in estimator.runtime
     assert estimator.runtime.startswith("compiled (") and estimator.module.__class__.__name__ == "InferenceNetwork"
+    assert estimator.runtime_fallbacks is None  # no artefact runs: nothing to count
 
 
 def test_aot_without_an_artefact_is_a_model_error_and_the_command_needs_a_model(tmp_path, capsys):

@@ -397,6 +397,7 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
         assert values["model.calibration_std_scale"] == " ".join(["1"] * 6)  # exported uncalibrated
         # auto without an artefact built for this model: the compiled form, and why
         assert values["model.runtime"].startswith("compiled (AOTInductor artefact not used: no AOTInductor artefact")
+        assert "model.aot_fallbacks" not in values  # only while an artefact runs
     assert last["dropped_scans_total"] == "0" and int(last["odometry_published"]) == MODEL_SCANS - 1
     aleatoric = float(last["aleatoric_cov_trace_translation_m2"]), float(last["aleatoric_cov_trace_rotation_rad2"])
     epistemic = float(last["epistemic_cov_trace_translation_m2"]), float(last["epistemic_cov_trace_rotation_rad2"])

@@ -193,6 +193,14 @@ class LearnedCovariance:
                                   cov_epistemic=cov_epistemic, mean=prediction.mean_xi,
                                   timings_ms={"model_inference": inference_ms})
 
+    @property
+    def runtime_fallbacks(self) -> int | None:
+        """Calls the AOTInductor artefact did not serve so far (another N, shapes outside
+        the artefact's, or a shape relation it refused; the TorchScript form answered
+        them), or None when the artefact is not in use."""
+        count = getattr(self.module, "aot_fallbacks", None)
+        return None if count is None else int(count)
+
     def describe(self) -> dict[str, Any]:
         """What identifies this model and its use (for logs and diagnostics)."""
         output = self.metadata.get("output") or {}

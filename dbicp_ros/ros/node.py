@@ -361,6 +361,8 @@ class CovarianceNode(Node):
                 "pose_cov_trace_rotation_rad2": f"{np.trace(cov_pose[3:, 3:]):.6g}",
             })
             values.update(_learned_diagnostics(update, shares))
+        if self.covariance.source == "model" and self.covariance.estimator.runtime_fallbacks is not None:
+            values["model.aot_fallbacks"] = self.covariance.estimator.runtime_fallbacks
         status = DiagnosticStatus()
         status.name = f"{self.get_name()}: lidar odometry"
         status.hardware_id = self.settings.frames.base_frame
