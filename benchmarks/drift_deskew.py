@@ -117,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
     unknown = sorted(set(names) - set(CONFIGURATIONS))
     if unknown:
         parser.error(f"unknown configuration(s) {unknown}")
-    results: dict = {"bags": [str(b) for b in bags], "mc_samples": args.mc_samples,
+    # Drives by their folder and name (street_950/rosbag2), never the machine's absolute path.
+    results: dict = {"bags": [f"{b.resolve().parent.name}/{b.name}" for b in bags], "mc_samples": args.mc_samples,
                      "model": str(args.model) if args.model else "the node's model_path",
                      "load_average": os.getloadavg(), "configurations": {}}
     from dbicp_ros.errors import ModelError
@@ -131,7 +132,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             rows = [replay_drift(bag, overrides, methods, args.mc_samples, args.model) for bag in bags]
         except ModelError as error:
-            results["configurations"][label] = {"overrides": overrides, "error": str(error)}
+            results["configurations"][label] = {"overrides": overrides,
+                                                "error": str(error).replace(f"{REPO_ROOT}/", "")}
             print(f"{label}: {error}", file=sys.stderr, flush=True)
             continue
         drifts = [row["drift_pct"] for row in rows]
