@@ -207,6 +207,38 @@ def test_model_trained_with_other_icp_settings_is_refused(files, capsys):
     assert "warning" in capsys.readouterr().err and "num_samples" in result["warnings"][0]
 
 
+def test_model_runtime_evaluates_the_form_the_node_runs(files, direct, capsys):
+    """--model-runtime compiled scores the compiled form (runtime.compile_for_inference) with
+    seed i for pair i, in pair order, exactly; the JSON says which form ran and keeps the
+    paths as given. aot without an artefact, and a runtime on CUDA, exit 2."""
+    from dbicp_ros.model.runtime import compile_for_inference
+
+    code, result = run_evaluate(files, "--model", str(files["model"]), "--mc-samples", str(MC),
+                                "--methods", "model", "--model-runtime", "compiled", json_name="compiled.json")
+    assert code == 0
+    assert result["model"]["runtime"] == "compiled" and result["model"]["path"] == str(files["model"])
+    assert result["data"] == str(files["data"])
+    compiled = compile_for_inference(*load_model(files["model"]))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    covs = np.stack([mc_dropout_predict(compiled, direct["reading_points"][i], direct["reference_points"][i],
+                                        direct["T_hat"][i], num_samples=MC, seed=i).cov_total
+                     for i in range(len(direct["xi"]))])
+    torch.set_num_threads(threads)
+    assert_row(result["methods"]["model"], evaluate(direct["xi"], covs))
+    assert not np.array_equal(covs, direct["cov_total"])  # other masks than the file's: another form ran
+    code, result = run_evaluate(files, "--model", str(files["model"]), "--mc-samples", str(MC),
+                                "--methods", "model", json_name="file.json")
+    assert code == 0 and result["model"]["runtime"] == "file"  # the default: the file as it is
+    capsys.readouterr()
+    code, _ = run_evaluate(files, "--model", str(files["model"]), "--mc-samples", str(MC),
+                           "--model-runtime", "aot", json_name="aot.json")
+    assert code == 2 and "no AOTInductor artefact" in capsys.readouterr().err
+    code, _ = run_evaluate(files, "--model", str(files["model"]), "--model-runtime", "compiled",
+                           "--device", "cuda", json_name="cuda.json")
+    assert code == 2 and "cuda" in capsys.readouterr().err.lower()
+
+
 def test_evaluate_dataset_is_what_the_command_prints(files, capsys):
     """The library call alone gives the command's JSON and printed table."""
     result = evaluate_dataset(files["data"], methods=["hessian", "constant-fit"],

@@ -72,6 +72,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         help="evaluate a model trained with other ICP settings (warning only)")
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
                         help="where the network runs")
+    parser.add_argument("--model-runtime", choices=("file", "compiled", "aot", "auto"), default="file",
+                        help="what runs an exported model: the file's TorchScript module as it is, or a "
+                             "form the node runs (compiled; aot: the artefact `dbicp compile-model` built "
+                             "for this N; auto: that artefact when usable, else compiled)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
@@ -87,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
         methods=args.methods, mean_corrected=args.mean_corrected, trajectories=args.trajectories,
         trajectory_guess=args.trajectory_guess, ood_environment=args.ood_environment,
         max_rotation_error_deg=args.max_rotation_error_deg, allow_icp_mismatch=args.allow_icp_mismatch,
-        device=args.device, progress=not args.no_progress,
+        device=args.device, model_runtime=args.model_runtime, progress=not args.no_progress,
         on_warning=lambda message: print(f"dbicp evaluate: warning: {message}", file=sys.stderr))
     print(format_evaluation(result))
     if args.json:

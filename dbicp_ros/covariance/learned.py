@@ -63,14 +63,12 @@ from dbicp_ros.errors import ConfigError, CovarianceInvalid, ModelError
 from dbicp_ros.model import load_model, mc_dropout_predict
 from dbicp_ros.model.calibration import apply_std_scale
 from dbicp_ros.model.export import DEFAULT_MANIFEST_NAME
-from dbicp_ros.model.runtime import compile_for_inference
+from dbicp_ros.model.runtime import MODEL_RUNTIMES, select_runtime
 from dbicp_ros.registration import ICPConfig
 from dbicp_ros.registration.config import FIELDS_NOT_LEARNED
 # TorchScript's profiling executor optimises a module during its first two calls (about
 # 0.6 s each for the realtime network here); running them at load keeps them off the scans.
 WARMUP_PASSES = 2
-# What runs the network (`model_runtime`; the node's parameter of the same name).
-MODEL_RUNTIMES = ("auto", "aot", "compiled", "file")
 WARMUP_SEED = 0
 WARMUP_HALF_WIDTH_M = 20.0
 
@@ -212,25 +210,7 @@ class LearnedCovariance:
 
     def _runtime_module(self, model_runtime: str, mc_samples: int):
         """(what runs, `runtime`) for `model_runtime` (class docstring)."""
-        if model_runtime == "file":
-            return self.file_module, "file"
-        try:
-            compiled = compile_for_inference(self.file_module, self.metadata)
-        except ModelError as error:
-            if model_runtime == "aot":
-                raise ModelError(f"model {self.path}: model_runtime aot needs the compiled form, which does not "
-                                 f"reproduce the file: {error}") from None
-            return self.file_module, f"file (its compiled form was not used: {error})"
-        if model_runtime == "compiled":
-            return compiled, "compiled"
-        from dbicp_ros.model.aot import load_or_reason
-
-        ahead, reason = load_or_reason(compiled, self.metadata, mc_samples, self.path)
-        if ahead is not None:
-            return ahead, "aot"
-        if model_runtime == "aot":
-            raise ModelError(f"model {self.path}: model_runtime aot: {reason}")
-        return compiled, f"compiled (AOTInductor artefact not used: {reason})"
+        return select_runtime(self.file_module, self.metadata, self.path, model_runtime, mc_samples)
 
     def _check_compatible(self, icp_config: ICPConfig) -> None:
         model_icp = self.metadata.get("icp_config")

@@ -51,23 +51,42 @@ def resolve_methods(requested: Sequence[str] | None, with_model: bool, mean_corr
     return methods
 
 
-def load_evaluation_network(model_path: str | os.PathLike, manifest_path=None, device: str = "cpu"):
+def load_evaluation_network(model_path: str | os.PathLike, manifest_path=None, device: str = "cpu",
+                            model_runtime: str = "file", mc_samples: int = 20):
     """The network of `model_path` (exported model or training checkpoint, see
-    dbicp_ros.training.weights) for prediction on `device` ("cpu" or "cuda"); ModelError
-    when it is missing, fails its sha256 check or cannot be loaded, ConfigError for an
-    unavailable device."""
+    dbicp_ros.training.weights) for prediction on `device` ("cpu" or "cuda"), and the
+    `runtime` text of what runs. model_runtime: "file" the stored network as it is (a
+    checkpoint's, or the exported file's TorchScript module); for an exported model on the
+    CPU also "compiled", "aot" or "auto", the forms the node runs for N = `mc_samples`
+    (`runtime.select_runtime`, the node's choice). ModelError when the model is missing,
+    fails its sha256 check, cannot be loaded or has no such form; ConfigError for an
+    unavailable device or a runtime the model or device cannot have."""
     import torch
 
+    from dbicp_ros.model import load_model
     from dbicp_ros.model.export import ModelIntegrityError
+    from dbicp_ros.model.runtime import MODEL_RUNTIMES, select_runtime
     from dbicp_ros.training.weights import load_network
 
     if device not in ("cpu", "cuda"):
         raise ConfigError(f"device must be 'cpu' or 'cuda', got {device!r}")
+    if model_runtime not in MODEL_RUNTIMES:
+        raise ConfigError(f"--model-runtime must be one of {', '.join(MODEL_RUNTIMES)}, got {model_runtime!r}")
     if device == "cuda" and not torch.cuda.is_available():
         raise ConfigError("device cuda: CUDA is not available here")
+    if model_runtime != "file" and device != "cpu":
+        raise ConfigError(f"--model-runtime {model_runtime} runs on the CPU only (the node's forms); "
+                          "use --model-runtime file with --device cuda")
     try:
         network = load_network(model_path, eager=False, manifest_path=manifest_path)
-    except ModelError:
+        if model_runtime != "file":
+            if network.kind != "exported":
+                raise ConfigError(f"--model-runtime {model_runtime} needs an exported model (models/NAME.pt); "
+                                  f"{model_path} is a training checkpoint")
+            module, metadata = load_model(model_path, manifest_path)
+            network.model, network.runtime = select_runtime(module, metadata, model_path, model_runtime,
+                                                            int(mc_samples))
+    except (ModelError, ConfigError):
         raise
     except (ModelIntegrityError, OSError) as error:
         raise ModelError(f"model {model_path}: {error}") from error
@@ -93,8 +112,8 @@ def evaluate_dataset(data_dir: str | os.PathLike, model_path: str | os.PathLike 
                      methods: Sequence[str] | None = None, mean_corrected: bool = False,
                      trajectories: bool = False, trajectory_guess: int = 0,
                      ood_environment: str | None = None, max_rotation_error_deg: float | None = None,
-                     allow_icp_mismatch: bool = False, device: str = "cpu", progress: bool = False,
-                     on_warning: Callable[[str], None] | None = None) -> dict:
+                     allow_icp_mismatch: bool = False, device: str = "cpu", model_runtime: str = "file",
+                     progress: bool = False, on_warning: Callable[[str], None] | None = None) -> dict:
     """Score every covariance method over the data set in `data_dir` (a `dbicp dataset`
     folder).
 
@@ -109,6 +128,8 @@ def evaluate_dataset(data_dir: str | os.PathLike, model_path: str | os.PathLike 
     max_rotation_error_deg: score only registrations whose true rotation error |phi| is at
                      most this many degrees (> 0), counting the others as left out.
     allow_icp_mismatch: evaluate a model trained with other ICP settings (a warning).
+    device, model_runtime: where and in which form the network runs (load_evaluation_network;
+                     the result's model.runtime says which form ran and why).
     on_warning:      called with each warning as soon as it is known (they are also in the
                      result's "warnings").
 
@@ -143,7 +164,7 @@ def evaluate_dataset(data_dir: str | os.PathLike, model_path: str | os.PathLike 
 
     network = None
     if model_path is not None:
-        network = load_evaluation_network(model_path, manifest_path, device)
+        network = load_evaluation_network(model_path, manifest_path, device, model_runtime, mc_samples)
         data_icp = dataset.icp_config.to_dict()
         if network.icp_config is None:
             warn(f"{model_path} records no ICP settings; cannot check them against the data")
@@ -184,7 +205,7 @@ def evaluate_dataset(data_dir: str | os.PathLike, model_path: str | os.PathLike 
                                     progress=progress, description="model")
     estimates = report.method_estimates(arrays, selected, prediction)
     environments = report.environment_rows(arrays["environment"])
-    result = {"data": str(data_dir.resolve()), "num_registrations": int(len(xi)),
+    result = {"data": str(data_dir), "num_registrations": int(len(xi)),
               "num_left_out": int(total - len(xi)), "max_rotation_error_deg": max_rotation_error_deg,
               "icp_config": dataset.icp_config.to_dict(),
               "methods": report.evaluate_methods(xi, estimates),
@@ -194,7 +215,8 @@ def evaluate_dataset(data_dir: str | os.PathLike, model_path: str | os.PathLike 
     if prediction is not None:
         parts = {"all": covariance_parts_summary(prediction)}
         parts.update({label: covariance_parts_summary(prediction, rows) for label, rows in environments.items()})
-        result["model"] = {**network.describe(), "mc_samples": int(mc_samples), "seed": int(seed),
+        result["model"] = {**network.describe(), "runtime": network.runtime, "mc_samples": int(mc_samples),
+                           "seed": int(seed),
                            "covariance_parts": parts}
         if ood_environment is not None:
             result["model"]["epistemic_ratio"] = report.epistemic_ratio(parts, ood_environment)

@@ -39,6 +39,8 @@ class LoadedNetwork:
     training_data:  the training data references recorded with it, None when unknown.
     parent_model:   its own parent (it was fine-tuned), None otherwise.
     metrics:        validation metrics recorded with it, None when unknown.
+    runtime:        the form `model` is in: "file" (as stored) unless an evaluation replaced
+                    it with a form the node runs (dbicp_ros.model.runtime.select_runtime).
     """
 
     model: torch.nn.Module
@@ -50,11 +52,12 @@ class LoadedNetwork:
     training_data: dict | None
     parent_model: dict | None
     metrics: dict | None
+    runtime: str = "file"
 
     def describe(self) -> dict:
         """The JSON-able record of this network as a parent model (fine-tuning) or as the
         model of an evaluation."""
-        return {"kind": self.kind, "path": str(self.path.resolve()), "sha256": self.sha256,
+        return {"kind": self.kind, "path": str(self.path), "sha256": self.sha256,  # as given: no machine paths
                 "config_name": self.network_config.get("name"),
                 "training_data": _summarise_data(self.training_data),
                 "parent_model": self.parent_model}
