@@ -20,7 +20,10 @@ and <= 1.3 x N = 1's median of the same invocation). A run that left scans unans
 node keeps only the newest scan when it falls behind) says so in "answered_fraction".
 
     .venv/bin/python benchmarks/latency_node.py [--scans 100] [--rate 10] \
-        [--configs hessian model:1 model:20] [--model-runtime compiled aot]
+        [--configs hessian model:1 model:20] [--model-runtime compiled aot] [--cpu-affinity 0 1]
+
+`--cpu-affinity P W` runs every node with its processing thread pinned to CPU P and its
+workers to CPU W (the node's cpu_affinity.* parameters, docs/node.md).
 """
 from __future__ import annotations
 
@@ -57,7 +60,9 @@ def time_configuration(clouds: list, stamps: np.ndarray, source: str, mc_samples
     `runtime`: the node's model_runtime for a model configuration (None: the parameter file's)."""
     log_path = Path(tempfile.gettempdir()) / f"latency_node_{os.getpid()}_{source}_{mc_samples}_{runtime}.log"
     overrides = [f"covariance_source:={source}"] + ([f"mc_samples:={mc_samples}"] if mc_samples else []) + \
-        ([f"model_runtime:={runtime}"] if runtime and source == "model" else [])
+        ([f"model_runtime:={runtime}"] if runtime and source == "model" else []) + \
+        ([f"cpu_affinity.processing:={args.cpu_affinity[0]}", f"cpu_affinity.workers:={args.cpu_affinity[1]}"]
+         if args.cpu_affinity else [])
     node = start_node(env, log_path, *overrides)
     client = OdometryClient("latency_client", record_node_latency=True)
     try:
@@ -120,6 +125,9 @@ def main(argv=None) -> int:
     parser.add_argument("--model-runtime", nargs="+", default=[None], choices=("auto", "aot", "compiled", "file"),
                         help="model_runtime of the node for each model configuration, one run each (default: "
                              "the parameter file's)")
+    parser.add_argument("--cpu-affinity", type=int, nargs=2, default=None, metavar=("PROCESSING", "WORKERS"),
+                        help="the node's cpu_affinity.processing and cpu_affinity.workers in every run "
+                             "(default: the parameter file's, not pinned)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--domain-id", type=int, default=79, help="ROS_DOMAIN_ID of the runs")
     args = parser.parse_args(argv)
@@ -144,6 +152,8 @@ def main(argv=None) -> int:
         "points_per_scan": {"median": int(np.median([len(p) for p in xyz])), "min": int(min(len(p) for p in xyz))},
         "rate_hz": args.rate, "scans_timed": args.scans, "warmup_scans": args.warmup,
         "transport": "Fast DDS, config/fastdds_shm.xml, localhost; sensor-data QoS publisher",
+        "cpu_affinity": ({"processing": args.cpu_affinity[0], "workers": args.cpu_affinity[1]}
+                         if args.cpu_affinity else "not pinned"),
         "runs": runs,
         "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                     "python": platform.python_version()},

@@ -103,3 +103,11 @@ covariance_node:
       scan_period: 0.1            # [s] one revolution (mode azimuth)
       stamp_azimuth: 0.0          # [rad] azimuth the head faces at header.stamp (mode azimuth)
       stamp_fraction: 0.5         # part of the sweep fired before header.stamp (mode azimuth)
+
+    # CPUs of the processing thread and of its workers (deferred normals, the model's grouping
+    # beside ICP), docs/node.md "CPU affinity". -1: the operating system places them. On a
+    # computer whose two cores run this node, processing 0 and workers 1 keep a worker off
+    # ICP's core (measured in docs/benchmarks.md, fifth round).
+    cpu_affinity:
+      processing: -1
+      workers: -1

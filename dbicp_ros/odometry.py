@@ -89,6 +89,7 @@ import numpy as np
 
 from dbicp_ros import se3
 from dbicp_ros.covariance.estimate import CovarianceEstimate, ensure_spd
+from dbicp_ros.cpu_affinity import worker_pool
 from dbicp_ros.covariance.estimators import CovarianceEstimator
 from dbicp_ros.errors import ConfigError, CovarianceInvalid, InputError, RegistrationFailed
 from dbicp_ros.parameters import check_fields, parameter
@@ -529,7 +530,7 @@ class LidarOdometry:
         self._failed_since_reference = 0
         if self.defer_normals and sampled.cropped.tree is None:
             if self._normals_worker is None:
-                self._normals_worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dbicp-normals")
+                self._normals_worker = worker_pool("dbicp-normals")
             self._reference = self._normals_worker.submit(reference_normals, sampled, self.config, times, twist)
             return
         try:

@@ -20,6 +20,8 @@ Sections (`NodeSettings` fields) and their parameter names:
   (time jumps, gaps, diverged registrations).
 - `deskew` (dbicp_ros.registration.deskew.DeskewSettings): deskew.<every field>: where the
   per-point times of constant-velocity deskewing come from (off by default).
+- `cpu_affinity` (CpuAffinitySettings): cpu_affinity.processing, cpu_affinity.workers: the
+  CPUs of the processing thread and its workers (not pinned by default).
 
 Entry points:
 
@@ -213,6 +215,34 @@ class MonitoringSettings:
 
 
 # (field of NodeSettings, section class), in the order of config/covariance_node.yaml.
+@dataclass(frozen=True)
+class CpuAffinitySettings:
+    """CPUs of the odometry's threads (dbicp_ros.cpu_affinity); -1 leaves a thread to the
+    operating system."""
+
+    PARAMETER_PREFIX: ClassVar[str] = "cpu_affinity."
+
+    processing: int = parameter(
+        -1, "CPU", "CPU of the processing thread (decoding, ICP, the learned model); -1: not "
+        "pinned. On a computer whose cores are this node's, e.g. 0 with workers 1 "
+        "(docs/node.md, CPU affinity).", minimum=-1)
+    workers: int = parameter(
+        -1, "CPU", "CPU of the worker threads (a scan's deferred normals, the learned model's "
+        "grouping of the reading beside ICP); -1: not pinned. A CPU this process may not run "
+        "on stops the node (exit 2).", minimum=-1)
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+    @property
+    def processing_cpu(self) -> int | None:
+        return None if self.processing < 0 else self.processing
+
+    @property
+    def worker_cpu(self) -> int | None:
+        return None if self.workers < 0 else self.workers
+
+
 SECTIONS: tuple[tuple[str, type], ...] = (
     ("topics", TopicSettings),
     ("frames", FrameSettings),
@@ -222,6 +252,7 @@ SECTIONS: tuple[tuple[str, type], ...] = (
     ("icp", ICPConfig),
     ("limits", OdometryLimits),
     ("deskew", DeskewSettings),
+    ("cpu_affinity", CpuAffinitySettings),
 )
 
 
@@ -241,6 +272,7 @@ class NodeSettings:
     icp: ICPConfig = dataclasses.field(default_factory=ICPConfig)
     limits: OdometryLimits = dataclasses.field(default_factory=OdometryLimits)
     deskew: DeskewSettings = dataclasses.field(default_factory=DeskewSettings)
+    cpu_affinity: CpuAffinitySettings = dataclasses.field(default_factory=CpuAffinitySettings)
 
     @property
     def icp_config(self) -> ICPConfig:

@@ -10,6 +10,7 @@ tmp_path (random weights: what is checked is the plumbing, not the covariance's 
 """
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import time
@@ -40,6 +41,7 @@ STEP_ROTATION_TOLERANCE_RAD = np.deg2rad(0.25)
 DRIFT_ROTATION_TOLERANCE_RAD = np.deg2rad(0.8)
 DISCOVERY_TIMEOUT_S = 90.0  # the node verifies, compiles and warms the model up before it subscribes
 SCAN_TIMEOUT_S = 10.0
+CPUS = sorted(os.sched_getaffinity(0))  # the CPUs the node may be pinned to
 
 
 # ----------------------------------------------------------------------------- launch file
@@ -369,14 +371,17 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
     from dbicp_ros.files import file_sha256
 
     stamps, scans, _ = drive
+    processing_cpu, worker_cpu = CPUS[0], CPUS[-1]  # pinned apart (cpu_affinity.*)
     process = start_node(ros_env, tmp_path / "node.log", "points_qos.reliability:=reliable",
                          "points_qos.depth:=50", "covariance_source:=model", f"model_path:={tiny_model}",
-                         f"mc_samples:={MODEL_MC_SAMPLES}", "model_mean_correction:=true", "model_runtime:=auto")
+                         f"mc_samples:={MODEL_MC_SAMPLES}", "model_mean_correction:=true", "model_runtime:=auto",
+                         f"cpu_affinity.processing:={processing_cpu}", f"cpu_affinity.workers:={worker_cpu}")
     probe = Probe("model_probe")
     try:
         probe.spin_until(probe.discovered, DISCOVERY_TIMEOUT_S, process, "discovery")
         probe.play_one_by_one(stamps, scans, MODEL_SCANS, process)
         probe.spin_until(lambda: len(probe.odom) >= MODEL_SCANS - 1, SCAN_TIMEOUT_S, process, "the last odometry")
+        thread_masks = [os.sched_getaffinity(int(task.name)) for task in Path(f"/proc/{process.pid}/task").iterdir()]
         stop_cleanly(process)
     finally:
         stop(process)
@@ -397,7 +402,11 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
         assert values["model.calibration_std_scale"] == " ".join(["1"] * 6)  # exported uncalibrated
         # auto without an artefact built for this model: the compiled form, and why
         assert values["model.runtime"].startswith("compiled (AOTInductor artefact not used: no AOTInductor artefact")
+        assert values["cpu_affinity"] == f"processing on CPU {processing_cpu}, workers on CPU {worker_cpu}"
         assert "model.aot_fallbacks" not in values  # only while an artefact runs
+    # The processing thread on its CPU; the normals and grouping workers (started by it) on theirs.
+    assert thread_masks.count({processing_cpu}) >= 1
+    assert thread_masks.count({worker_cpu}) >= (1 if worker_cpu == processing_cpu else 2)
     assert last["dropped_scans_total"] == "0" and int(last["odometry_published"]) == MODEL_SCANS - 1
     aleatoric = float(last["aleatoric_cov_trace_translation_m2"]), float(last["aleatoric_cov_trace_rotation_rad2"])
     epistemic = float(last["epistemic_cov_trace_translation_m2"]), float(last["epistemic_cov_trace_rotation_rad2"])
@@ -449,7 +458,8 @@ def test_node_warns_when_the_epistemic_share_is_high(ros_env, tmp_path, drive, t
     ("model_path:=/nonexistent/absent.pt", "covariance_source 'model' needs an exported model file"),
     ("icp.num_samples:=1024", "icp.num_samples: node 1024, model 2048"),
     ("model_runtime:=aot", "model_runtime aot: no AOTInductor artefact"),
-], ids=["missing_file", "icp_mismatch", "aot_without_artefact"])
+    (f"cpu_affinity.workers:={max(os.sched_getaffinity(0)) + 1}", "may run only on CPUs"),
+], ids=["missing_file", "icp_mismatch", "aot_without_artefact", "cpu_not_allowed"])
 def test_node_refuses_a_model_it_cannot_use(ros_env, tmp_path, tiny_model, override, message):
     process = start_node(ros_env, tmp_path / "node.log", "covariance_source:=model",
                          f"model_path:={tiny_model}", override)

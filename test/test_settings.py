@@ -45,7 +45,9 @@ def test_parameter_names_and_defaults_stay_as_the_node_always_had_them():
     assert (defaults["covariance_source"], defaults["model_path"], defaults["mc_samples"]) == ("auto", "v2.pt", 20)
     assert defaults["icp.normal_max_radius"] == np.inf and defaults["icp.num_samples"] == 2048
     assert defaults["model_runtime"] == "auto"
-    assert set(defaults) == parameter_names() and len(defaults) == 31 + 7 + 3 + 7  # + the limits, monitoring and deskew sections
+    # + the limits, monitoring, deskew and cpu_affinity sections
+    assert set(defaults) == parameter_names() and len(defaults) == 31 + 7 + 3 + 7 + 2
+    assert (defaults["cpu_affinity.processing"], defaults["cpu_affinity.workers"]) == (-1, -1)  # not pinned
     assert defaults["epistemic_share_warn"] == 0.45
 
 

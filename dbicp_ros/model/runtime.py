@@ -41,6 +41,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from dbicp_ros.cpu_affinity import worker_pool
 from dbicp_ros.errors import ModelError
 from dbicp_ros.model.layers import fold_batch_norm
 from dbicp_ros.model.network import network_from_weights
@@ -80,7 +81,7 @@ class InferenceNetwork(nn.Module):
         is the same either way (torch releases the GIL, so on a second core this takes the
         levels off the scan's critical path)."""
         if self._worker is None:
-            self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dbicp-levels")
+            self._worker = worker_pool("dbicp-levels")
         self._pending = (reading_points, self._worker.submit(self._levels_no_grad, reading_points))
 
     def _levels_no_grad(self, points: Tensor):

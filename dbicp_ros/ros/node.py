@@ -53,6 +53,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 
+from dbicp_ros import cpu_affinity
 from dbicp_ros.covariance.estimate import estimate_epistemic_shares
 from dbicp_ros.errors import ConfigError
 from dbicp_ros.latest_mailbox import LatestMailbox
@@ -89,9 +90,11 @@ class CovarianceNode(Node):
         self.settings = settings_from_parameters(
             {spec.name: self.get_parameter(spec.name).value for spec in parameter_specs()})
         s = self.settings
+        cpu_affinity.configure(s.cpu_affinity.processing_cpu, s.cpu_affinity.worker_cpu)  # before any pool
         self.covariance = resolve_covariance(s)
         self.odometry = make_odometry(s, self.covariance.estimator)
         self._covariance_values = self._covariance_diagnostics()
+        self._affinity_text = _affinity_text(s.cpu_affinity)
         self.node_drop_counts: Counter[str] = Counter()
         self._last_drop_warning: dict[str, float] = {}
         self.scans_processed = 0
@@ -130,7 +133,7 @@ class CovarianceNode(Node):
             f"registering {self.points_subscription.topic_name} ({topics.points_reliability}, depth "
             f"{topics.points_depth}), covariance {self.covariance.source}, publishing "
             f"{self.odom_publisher.topic_name} in {frames.odom_frame} -> {frames.base_frame}"
-            + _deskew_text(s.deskew))
+            + _deskew_text(s.deskew) + f", threads {self._affinity_text}")
 
     @property
     def scans_received(self) -> int:
@@ -150,6 +153,7 @@ class CovarianceNode(Node):
 
     def _process_loop(self) -> None:
         """The processing thread: the newest message, one at a time, until close()."""
+        cpu_affinity.pin_processing_thread()
         while True:
             taken = self.mailbox.take(timeout=WORKER_POLL_S)
             if taken is None:
@@ -346,6 +350,7 @@ class CovarianceNode(Node):
             "scans_missing_upstream_total": self.input_monitor.missing_total,
             "scans_missing_upstream_recent": missing_recent,
             "epistemic_warnings": self.epistemic_warnings,
+            "cpu_affinity": self._affinity_text,
             **{f"latency_ms.{stage}": f"{ms:.3f}" for stage, ms in latency_ms.items()},
         }
         if update is not None:
@@ -386,6 +391,15 @@ class CovarianceNode(Node):
         array.header = make_header(stamp_to_seconds(msg.header.stamp), self.settings.frames.base_frame)
         array.status = [status]
         return array
+
+
+def _affinity_text(affinity) -> str:
+    """"processing on CPU 0, workers on CPU 1", "not pinned" or a mix (cpu_affinity.*)."""
+    def where(cpu):
+        return "not pinned" if cpu is None else f"on CPU {cpu}"
+    if affinity.processing_cpu is None and affinity.worker_cpu is None:
+        return "not pinned"
+    return f"processing {where(affinity.processing_cpu)}, workers {where(affinity.worker_cpu)}"
 
 
 def _deskew_text(deskew) -> str:
