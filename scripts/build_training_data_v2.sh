@@ -9,13 +9,15 @@
 #   test       in distribution: 4 worlds x 4 training sensors, 10 Hz, 24 scans (seed 950)
 #   heldout    sensors never trained on: the wide field-of-view Ouster OS0 layouts and the
 #              16-beam VLP-16, 4 worlds, 10 Hz, 24 scans (seed 970)
+# CONFIG=FILE (environment; default config/covariance_node.yaml): the parameter file whose icp.*
+# settings the registrations are made with (a model for another chain needs its own data).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA="${1:-data_v2}"
 WORLDS=(street corridor plain forest)
 TRAIN_SENSORS=(hdl64 hdl32 vlp32c os1_64 os1_128 os2_64 hesai_xt32 hesai_p64)
 COMMON=(--sim-world "${WORLDS[@]}" --sim-randomise-noise --preset v2
-        --config config/covariance_node.yaml --workers 2)
+        --config "${CONFIG:-config/covariance_node.yaml}" --workers 2)
 run() { .venv/bin/dbicp dataset "$@" "${COMMON[@]}"; }
 run -o "$DATA/val" --sim-sensor hdl64 os1_128 hesai_p64 hdl32 --sim-scans 24 --sim-seed 900 --seed 1000
 k=0

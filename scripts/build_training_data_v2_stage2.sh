@@ -3,10 +3,12 @@
 # platforms and worlds beyond the car in a street (handheld, legged, indoor robot; campus,
 # construction site, indoor storey, parking garage, stairwell), domain-randomised, heavy-tailed
 # guesses (--preset v2). Usage: bash scripts/build_training_data_v2_stage2.sh [DATA_DIR]
+# CONFIG=FILE (environment; default config/covariance_node.yaml): the parameter file whose icp.*
+# settings the registrations are made with (a model for another chain needs its own data).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA="${1:-data_v2}"
-COMMON=(--sim-randomise-noise --preset v2 --config config/covariance_node.yaml --workers 2 --sim-scans 30)
+COMMON=(--sim-randomise-noise --preset v2 --config "${CONFIG:-config/covariance_node.yaml}" --workers 2 --sim-scans 30)
 run() { .venv/bin/dbicp dataset "${COMMON[@]}" "$@"; }
 run -o "$DATA/train2/livox_handheld" --sim-sensor livox_avia --sim-world street campus construction indoor \
     --sim-platform handheld --sim-seed 500 --seed 5000

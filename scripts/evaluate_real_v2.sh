@@ -6,6 +6,8 @@
 # fraction 0.3, 8 guesses per pair); Livox Avia (457 keyframes): the paper's protocol, 2
 # guesses per pair (912 registrations). Data sets are built once into WORK_DIR (git-ignored).
 # Both sets are for evaluation only (their READMEs): nothing here trains or calibrates.
+# CONFIG=FILE (environment; default config/covariance_node.yaml): the parameter file whose icp.*
+# settings the registrations are made with (a model for another chain needs its own data).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 MODEL="${1:-models/realtime.pt}"
@@ -16,7 +18,7 @@ mkdir -p "$WORK"
 build() {  # name source environment strategy-args...
   local out="$WORK/$1" source="$2" environment="$3"; shift 3
   [ -f "$out/manifest.json" ] || .venv/bin/dbicp dataset -o "$out" --source "$source" --environment "$environment" \
-    --config config/covariance_node.yaml --workers 2 --no-progress "$@" > /dev/null
+    --config "${CONFIG:-config/covariance_node.yaml}" --workers 2 --no-progress "$@" > /dev/null
 }
 build nuscenes "$SHARED/nuscenes_lidartop_39" nuscenes --strategy mixture --paper-fraction 0.3 --guesses 8 --seed 12
 build livox "$SHARED/livox_avia_hku_mb_457" livox --strategy paper --guesses 2 --seed 21

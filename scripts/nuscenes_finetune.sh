@@ -14,6 +14,8 @@
 # where ICP converged (true rotation error at most 2 degrees: *_converged.*, which also say
 # how many diverged); the fine-tuned model stays in
 # WORK_DIR/model (nuScenes is CC BY-NC-SA: derived weights are not shipped).
+# CONFIG=FILE (environment; default config/covariance_node.yaml): the parameter file whose icp.*
+# settings the registrations are made with (a model for another chain needs its own data).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 MODEL="${1:-models/realtime.pt}"
@@ -36,7 +38,7 @@ split() {  # name first last
 split fttrain 0 20
 split ftval 20 25
 split heldout 26 38
-COMMON=(--strategy mixture --paper-fraction 0.3 --guesses 8 --config config/covariance_node.yaml
+COMMON=(--strategy mixture --paper-fraction 0.3 --guesses 8 --config "${CONFIG:-config/covariance_node.yaml}"
         --environment nuscenes --workers 1 --no-progress)
 seed=12
 for name in fttrain ftval heldout; do
