@@ -7,8 +7,8 @@ network) and single-thread workers started from it: a scan's deferred normals
 (`LidarOdometry`) and the learned model's grouping of the reading beside ICP
 (`model.runtime.InferenceNetwork`). Both pools are made by `worker_pool`. Unpinned, on the
 2-core development machine, ICP's wall time exceeded its CPU time by 3.7 ms a scan in model
-mode. Pinned apart, the excess was 0.24 ms (docs/benchmarks.md, fifth round). The
-scheduler had run the grouping worker on ICP's CPU while the other core was free.
+mode. Pinned apart, the excess was 0.24 ms (docs/benchmarks.md, fifth round). Most likely
+the scheduler had run the grouping worker on ICP's CPU while the other core was free.
 
 `configure(processing_cpu, worker_cpu)` (the node, from its `cpu_affinity.*` parameters,
 before its processing thread starts) records the choice; the processing thread calls

@@ -89,8 +89,8 @@ import numpy as np
 
 from dbicp_ros import se3
 from dbicp_ros.covariance.estimate import CovarianceEstimate, ensure_spd
-from dbicp_ros.cpu_affinity import worker_pool
 from dbicp_ros.covariance.estimators import CovarianceEstimator
+from dbicp_ros.cpu_affinity import worker_pool
 from dbicp_ros.errors import ConfigError, CovarianceInvalid, InputError, RegistrationFailed
 from dbicp_ros.parameters import check_fields, parameter
 from dbicp_ros.registration import (CroppedScan, ICPConfig, PreparedScan, RegistrationResult, SampledScan, crop_scan,
