@@ -270,6 +270,10 @@ def _theta_minus_sin_over_theta3(t):
     return (t - np.sin(t)) / t ** 3
 
 
+def _theta_over_two_sin(t):
+    return t / (2.0 * np.sin(t))
+
+
 def _rodrigues(a: np.ndarray, b: np.ndarray, Phi: np.ndarray, PhiPhi: np.ndarray) -> np.ndarray:
     """I + a Phi + b Phi^2 (..., 3, 3): exp_so3 and the SO(3) Jacobians."""
     return np.eye(3) + a[..., None, None] * Phi + b[..., None, None] * PhiPhi
@@ -295,19 +299,13 @@ def log_so3(R) -> np.ndarray:
 
 
 def _log_so3(R: np.ndarray) -> np.ndarray:
-    """log_so3 of checked rotations (one pose: only the branch its angle takes, as in
-    `_coefficient`)."""
+    """log_so3 of checked rotations."""
     w = 2.0 * _vee_so3(R)                         # = 2 sin(theta) a
     sin_theta = 0.5 * np.linalg.norm(w, axis=-1)
     cos_theta = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
     theta = np.arctan2(sin_theta, cos_theta)
     small = theta < SERIES_ANGLE
-    theta_safe = np.where(small, 1.0, theta)
-    if small.ndim == 0:
-        scale = _series(theta * theta, _LOG_SERIES) if small else theta_safe / (2.0 * np.sin(theta_safe))
-    else:
-        scale = np.where(small, _series(theta * theta, _LOG_SERIES),
-                         theta_safe / (2.0 * np.sin(theta_safe)))
+    scale = _coefficient((theta * theta, np.where(small, 1.0, theta), small), _theta_over_two_sin, _LOG_SERIES)
     phi = scale[..., None] * w
     near_pi = theta > np.pi - NEAR_PI_ANGLE
     if np.any(near_pi):

@@ -214,7 +214,6 @@ class MonitoringSettings:
                               f"{self.epistemic_share_warn}")
 
 
-# (field of NodeSettings, section class), in the order of config/covariance_node.yaml.
 @dataclass(frozen=True)
 class CpuAffinitySettings:
     """CPUs of the odometry's threads (dbicp_ros.cpu_affinity); -1 leaves a thread to the
@@ -243,6 +242,7 @@ class CpuAffinitySettings:
         return None if self.workers < 0 else self.workers
 
 
+# (field of NodeSettings, section class), in the order of config/covariance_node.yaml.
 SECTIONS: tuple[tuple[str, type], ...] = (
     ("topics", TopicSettings),
     ("frames", FrameSettings),
