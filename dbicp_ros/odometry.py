@@ -426,6 +426,20 @@ class LidarOdometry:
         self._commit(sampled, times, update, timer)
         return dataclasses.replace(update, timings_ms=timer.finish())
 
+    def close(self) -> None:
+        """Finish the work still running on worker threads and stop them: the last scan's
+        deferred normals (kept: a later `process` still finds them) and the covariance
+        estimator's own workers (its `close`, when it has one). Call it before the process
+        tears its runtimes down (the node: before destroying itself), so that no worker is
+        inside native code then. Idempotent; `process` works after it (a pool is started
+        again when needed)."""
+        if self._normals_worker is not None:
+            self._normals_worker.shutdown(wait=True)
+            self._normals_worker = None
+        close_estimator = getattr(self.estimate_covariance, "close", None)
+        if close_estimator is not None:
+            close_estimator()
+
     def reference_scan(self) -> PreparedScan | None:
         """The reference scan with its normals, waiting for them if they are still being
         computed (`defer_normals`); None when there is none, or when its normals failed

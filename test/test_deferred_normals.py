@@ -184,3 +184,21 @@ def test_the_pipelined_replay_gives_the_records_of_the_sequential_loop(drive, mo
         np.testing.assert_array_equal(record.covs["censi"], estimators.extra["censi"](update.result).cov)
         for name in ("T_rel_base", "T_odom_base", "cov_odom_base", "twist", "cov_twist"):
             np.testing.assert_array_equal(getattr(record, name), getattr(update, name), err_msg=name)
+
+
+def test_close_finishes_the_last_normals_and_stops_the_worker(drive):
+    """LidarOdometry.close (the node calls it before tearing itself down): the last scan's
+    deferred normals are finished, no worker thread is left, and a later scan still
+    registers against that reference (a pool is started again when needed)."""
+    import threading
+
+    stamps, scans = drive
+    odometry = LidarOdometry(ICPConfig(), make_covariance_estimator("hessian"), T_BASE_SENSOR)
+    for points, stamp in zip(scans[:2], stamps[:2]):
+        odometry.process(points, stamp)
+    odometry.close()
+    assert not any(t.name.startswith("dbicp-normals") and t.is_alive() for t in threading.enumerate())
+    assert odometry.reference_scan() is not None  # finished, not cancelled
+    odometry.close()  # idempotent
+    assert odometry.process(scans[2], stamps[2]) is not None
+    odometry.close()

@@ -265,3 +265,12 @@ def test_odometry_announces_the_reading_before_registration(tmp_path):
         odometry.process(scene - [0.3 * k, 0.0, 0.0] + rng.normal(0, 0.01, scene.shape), 0.1 * k)
     assert odometry.dropped_total == 0
     assert estimator.module.levels_prepared == 2 and estimator.module.levels_reused == 1
+    # close() stops the levels worker with the normals worker; the next scan starts it again.
+    import threading
+
+    odometry.close()
+    assert not any(t.name.startswith(("dbicp-levels", "dbicp-normals")) and t.is_alive()
+                   for t in threading.enumerate())
+    assert odometry.process(scene - [0.9, 0.0, 0.0] + rng.normal(0, 0.01, scene.shape), 0.3) is not None
+    assert estimator.module.levels_prepared == 3
+    odometry.close()

@@ -47,6 +47,7 @@ class CovarianceEstimator(Protocol):
     Optional: `prepare_reading(points)`, told the reading cloud (the prepared scan's points)
     of the next call before registration starts, so that it can start work that needs
     only that cloud (LearnedCovariance does; LidarOdometry calls it when present).
+    Optional: `close()`, stop worker threads of its own (LidarOdometry.close calls it).
     """
 
     source: str

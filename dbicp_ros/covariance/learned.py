@@ -171,6 +171,12 @@ class LearnedCovariance:
             return
         prepare(torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32)))
 
+    def close(self) -> None:
+        """Stop the worker thread of the compiled form, if it has one (`InferenceNetwork.close`)."""
+        close = getattr(self.module, "close", None)
+        if close is not None:
+            close()
+
     def predict(self, reading_points: np.ndarray, reference_points: np.ndarray, T_hat: np.ndarray,
                 seed: int | None = None) -> CovarianceEstimate:
         """`mc_samples` MC-dropout passes on one pair (reading (N,3) and reference (M,3) in

@@ -84,6 +84,13 @@ class InferenceNetwork(nn.Module):
             self._worker = worker_pool("dbicp-levels")
         self._pending = (reading_points, self._worker.submit(self._levels_no_grad, reading_points))
 
+    def close(self) -> None:
+        """Wait for a prepared reading's levels still being computed and stop the worker
+        thread (a later `prepare_reading` starts it again)."""
+        if self._worker is not None:
+            self._worker.shutdown(wait=True)
+            self._worker = None
+
     def _levels_no_grad(self, points: Tensor):
         with torch.no_grad():
             return self.compiled.cloud_levels(points)

@@ -187,12 +187,12 @@ def run_replay(path: Path, options: ReplayOptions, prepared: tuple[NodeSettings,
     path = Path(path)
     check_azimuth_applies(settings.deskew, recorded_scan_pattern(path), str(path))
     seq = open_input(path, options.source)
+    odometry = None
     try:
         indices = scan_indices(len(seq), options.start, options.end, options.stride)
         if options.init == "paper":
             stream = replay_paper(seq, settings, estimators, indices, options.inits, options.seed)
             total = len(indices)
-            odometry = None
         else:
             odometry = make_odometry(settings, estimators.odometry)
             stream = replay(seq, odometry, estimators, indices, settings.deskew)
@@ -210,6 +210,8 @@ def run_replay(path: Path, options: ReplayOptions, prepared: tuple[NodeSettings,
             raise
         raise InputError(f"{path}: {error}") from None
     finally:
+        if odometry is not None:
+            odometry.close()  # the last scan's deferred normals, and the estimator's workers
         seq.close()
     return ReplayRun(input=path, records=records, settings=settings, estimators=estimators, options=options,
                      identity=input_identity(path), scans=len(indices), first_stamp=first_stamp,

@@ -147,9 +147,13 @@ class CovarianceNode(Node):
         self.mailbox.put(msg)
 
     def close(self) -> None:
-        """Stop the processing thread (the scan it is processing is finished first)."""
+        """Stop the processing thread (the scan it is processing is finished first), then
+        the odometry's worker threads (the last scan's deferred normals are finished too):
+        nothing runs in native code while the node and rclpy are torn down."""
         self.mailbox.close()
         self._worker.join(timeout=30.0)
+        if not self._worker.is_alive():
+            self.odometry.close()
 
     def _process_loop(self) -> None:
         """The processing thread: the newest message, one at a time, until close()."""
