@@ -244,23 +244,45 @@ def _check_xyz(layout: CloudLayout) -> None:
             raise ValueError(f"PointCloud2 field {name!r} has count {layout.field(name).count}, expected 1")
 
 
+def read_scalar_fields(msg: Any, field_names: Sequence[str]) -> dict[str, np.ndarray]:
+    """The scalar fields (``count == 1``) ``field_names`` as ``(N,)`` float64 arrays, one value
+    per point in the order of ``read_points(..., skip_nonfinite=False)``: each converted
+    straight from the message's buffer into its own contiguous array. ``MissingField`` for a
+    field the cloud lacks, ValueError for a malformed cloud or a field with ``count != 1``."""
+    layout, view = _stored_points(msg)
+    flat = view.reshape(-1)
+    columns = {}
+    for name in field_names:
+        if name not in layout.names:
+            raise MissingField(f"PointCloud2 has no field {name!r}; fields are {list(layout.names)}")
+        if layout.field(name).count != 1:
+            raise ValueError(f"PointCloud2 field {name!r} has count {layout.field(name).count}, expected 1")
+        columns[name] = flat[name].astype(np.float64)
+    return columns
+
+
+def read_xyz_and_fields(msg: Any, field_names: Sequence[str]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """``(N, 3)`` float64 x, y, z (as ``read_xyz``) and the ``(N,)`` float64 values of the
+    scalar fields ``field_names`` of the same points (``read_scalar_fields``), the points
+    with a non-finite coordinate removed from all of them."""
+    _check_xyz(CloudLayout.from_msg(msg))
+    columns = read_scalar_fields(msg, field_names)
+    xyz = read_points(msg, XYZ, skip_nonfinite=False)
+    if not np.isfinite(xyz).all():  # the flat check first: the per-point one costs more
+        finite = np.isfinite(xyz).all(axis=1)
+        xyz = np.compress(finite, xyz, axis=0)
+        columns = {name: np.compress(finite, values) for name, values in columns.items()}
+    return xyz, columns
+
+
 def read_xyz_and_field(msg: Any, name: str) -> tuple[np.ndarray, np.ndarray]:
     """``(N, 3)`` float64 x, y, z (as ``read_xyz``) and the ``(N,)`` float64 values of the
     scalar field ``name`` of the same points (e.g. per-point times), the points with a
     non-finite coordinate removed from both. ``MissingField`` (a ValueError naming the fields
     there are) when the cloud has no field ``name``; ValueError for a malformed cloud or a
     field with ``count != 1``."""
-    layout = CloudLayout.from_msg(msg)
-    if name not in layout.names:
-        raise MissingField(f"PointCloud2 has no field {name!r}; fields are {list(layout.names)}")
-    if layout.field(name).count != 1:
-        raise ValueError(f"PointCloud2 field {name!r} has count {layout.field(name).count}, expected 1")
-    _check_xyz(layout)
-    values = read_points(msg, (*XYZ, name), skip_nonfinite=False)
-    finite = np.isfinite(values[:, :3]).all(axis=1)
-    if not finite.all():
-        values = np.compress(finite, values, axis=0)
-    return np.ascontiguousarray(values[:, :3]), np.ascontiguousarray(values[:, 3])
+    xyz, columns = read_xyz_and_fields(msg, (name,))
+    return xyz, columns[name]
 
 
 class MissingField(ValueError):

@@ -180,6 +180,29 @@ def test_organized_cloud_with_nans():
     assert pc2.read_structured(msg, organized=True).shape == (height, width)
 
 
+def test_xyz_and_fields_are_the_finite_rows_of_read_points():
+    """read_xyz_and_fields (the bag reader's decoding): the x, y, z and scalar fields of the
+    points with finite coordinates, as read_points gives them, on clean and NaN clouds."""
+    rng = np.random.default_rng(5)
+    xyz = rng.normal(size=(50, 3))
+    extra = {"intensity": rng.uniform(size=50).astype(np.float32),
+             "ring": rng.integers(0, 64, 50).astype(np.uint16), "t": rng.uniform(size=50)}
+    for holes in ([], [3, 17, 49]):
+        cloud = xyz.copy()
+        cloud[holes, 1] = np.nan
+        msg = pc2.create_cloud(Header(frame_id="lidar"), cloud, extra, dtypes={"t": np.float64})
+        rows = pc2.read_points(msg, ("x", "y", "z", "intensity", "ring", "t"), skip_nonfinite=False)
+        finite = np.isfinite(rows[:, :3]).all(axis=1)
+        points, columns = pc2.read_xyz_and_fields(msg, ["intensity", "ring", "t"])
+        np.testing.assert_array_equal(points, rows[finite, :3])
+        for c, name in enumerate(("intensity", "ring", "t"), start=3):
+            assert columns[name].dtype == np.float64 and columns[name].flags.c_contiguous
+            np.testing.assert_array_equal(columns[name], rows[finite, c])
+        assert len(points) == 50 - len(holes)
+    with pytest.raises(pc2.MissingField, match="no field 'time'"):
+        pc2.read_scalar_fields(msg, ["time"])
+
+
 def test_big_endian_hand_built():
     fields = [("x", 0, 7, 1), ("y", 4, 7, 1), ("z", 8, 7, 1), ("ring", 12, 4, 1), ("t", 16, 6, 1)]
     points = [(1.5, -2.25, 1e-3, 7, 123456789), (100.0, 0.0, -7.75, 65535, 4294967295)]

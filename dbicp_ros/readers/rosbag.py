@@ -262,18 +262,9 @@ class RosbagSequence(ScanSequence):
 
     @staticmethod
     def _decode(msg) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        names = ["x", "y", "z"]
-        for f in msg.fields:
-            if f.name and f.name not in names and int(f.count) == 1:
-                names.append(f.name)
-        values = pointcloud2.read_points(msg, field_names=tuple(names), skip_nonfinite=False)
-        values = np.asarray(values, dtype=np.float64).reshape(-1, len(names))
-        if np.isfinite(values[:, :3]).all():  # the common case: plain column copies, no mask
-            return (np.ascontiguousarray(values[:, :3]),
-                    {name: np.ascontiguousarray(values[:, c]) for c, name in enumerate(names) if c >= 3})
-        finite = np.all(np.isfinite(values[:, :3]), axis=1)
-        extra = {name: values[finite, c] for c, name in enumerate(names) if c >= 3}
-        return values[finite, :3], extra
+        names = [f.name for f in msg.fields
+                 if f.name and f.name not in pointcloud2.XYZ and int(f.count) == 1]
+        return pointcloud2.read_xyz_and_fields(msg, list(dict.fromkeys(names)))
 
     # -- lifetime ----------------------------------------------------------------------------
     def close(self) -> None:
