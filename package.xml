@@ -22,6 +22,7 @@
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-pykdtree</exec_depend>
+  <exec_depend>python3-threadpoolctl</exec_depend>
   <exec_depend>python3-torch</exec_depend>
   <exec_depend>python3-open3d-pip</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>

@@ -180,6 +180,7 @@ def run(args) -> dict:
     from nav_msgs.msg import Odometry
     from std_msgs.msg import Header
 
+    from dbicp_ros import native_threads
     from dbicp_ros.odometry import LidarOdometry
     from dbicp_ros.pointcloud2 import create_cloud, read_xyz
     from dbicp_ros.registration import ICPConfig
@@ -191,6 +192,7 @@ def run(args) -> dict:
     clouds = [create_cloud(Header(stamp=seconds_to_stamp(s), frame_id="velodyne"), p, e)
               for p, e, s in zip(xyz, extra, stamps)]
 
+    native_threads.configure(args.library_threads)  # as the node, before the model
     clock = StageClock()
     instrument_preprocess(clock)
     config = ICPConfig.from_yaml(args.config) if args.config else ICPConfig()
@@ -318,6 +320,7 @@ def run(args) -> dict:
         "targets": {"hessian_median_total_ms": TARGET_MEDIAN_MS,
                     f"model_n{MODEL_TARGET_SAMPLES}": MODEL_TARGETS},
         "subscriber_messages_received": len(received),
+        "library_threads": args.library_threads,
         "gpu": gpu_note(),
     }
     if learned or len(runs) > 1:
@@ -350,6 +353,9 @@ def main() -> None:
     parser.add_argument("--mc-samples", type=int, nargs="+", default=[20], metavar="N",
                         help="MC-dropout samples of the model; several values time one run each")
     parser.add_argument("--model-threads", type=int, default=1, help="torch threads of the model")
+    parser.add_argument("--library-threads", type=int, default=1,
+                        help="the node's library_threads: threads of each OpenMP and BLAS pool "
+                             "(dbicp_ros.native_threads; 0: the libraries' defaults)")
     parser.add_argument("--model-runtime", nargs="+", default=["compiled"],
                         choices=("compiled", "compiled-sequential", "file", "aot"),
                         help="form of the model: compiled (the TorchScript form), compiled-sequential (the same "
@@ -370,6 +376,8 @@ def main() -> None:
         parser.error("--scans must be >= 1 and --warmup >= 0")
     if (args.covariance_source == "model") != (args.model is not None):
         parser.error("--model PATH goes with --covariance-source model, and only with it")
+    if args.library_threads < 0:
+        parser.error("--library-threads must be >= 0")
     if min(args.mc_samples) < 1 or args.model_threads < 1:
         parser.error("--mc-samples and --model-threads must be >= 1")
     print(json.dumps(run(args), indent=2))

@@ -54,10 +54,11 @@ def write_drive(folder: Path, scans: int, seed: int) -> Path:
     return path
 
 
-def time_replay(bag: Path, mc_samples: int, methods: tuple[str, ...]) -> dict:
+def time_replay(bag: Path, mc_samples: int, methods: tuple[str, ...], library_threads: int | None = None) -> dict:
     from dbicp_ros.replay.run import ReplayOptions, prepare, run_replay
 
-    options = ReplayOptions(params_file=CONFIG, overrides={"mc_samples": mc_samples}, methods=methods,
+    overrides = {"mc_samples": mc_samples, **({} if library_threads is None else {"library_threads": library_threads})}
+    options = ReplayOptions(params_file=CONFIG, overrides=overrides, methods=methods,
                             progress=False, plots=False)
     prepared = prepare(options)  # model loading, as the node does at start
     start, cpu_start = time.perf_counter(), time.process_time()
@@ -66,7 +67,7 @@ def time_replay(bag: Path, mc_samples: int, methods: tuple[str, ...]) -> dict:
     return {"scans": run.scans, "pairs": len(run.records), "seconds": round(elapsed, 3),
             "scans_per_second": round(run.scans / elapsed, 3),
             "cpu_seconds": round(cpu, 3), "cpu_ms_per_scan": round(1e3 * cpu / run.scans, 1),  # all threads
-            "methods": list(methods),
+            "methods": list(methods), "library_threads": run.settings.odometry.library_threads,
             "odometry_covariance_source": run.estimators.odometry_source}
 
 
@@ -132,13 +133,16 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=11)
     parser.add_argument("--domain-id", type=int, default=77)
     parser.add_argument("--no-node", action="store_true", help="time the replay only")
+    parser.add_argument("--library-threads", type=int, default=None, metavar="N",
+                        help="the replay's library_threads (default: the parameter file's, 1; 0: the native "
+                             "libraries' own thread counts)")
     args = parser.parse_args(argv)
     import torch
 
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as folder:
         bag = write_drive(Path(folder), args.scans, args.seed)
-        replay = time_replay(bag, args.mc_samples, tuple(args.methods.split(",")))
+        replay = time_replay(bag, args.mc_samples, tuple(args.methods.split(",")), args.library_threads)
         node = None if args.no_node else time_node(bag, args.mc_samples, args.domain_id)
     rate = replay["scans_per_second"]
     report = {"benchmark": "replay_throughput", "sensor": "hdl64", "mc_samples": args.mc_samples,

@@ -20,10 +20,12 @@ and <= 1.3 x N = 1's median of the same invocation). A run that left scans unans
 node keeps only the newest scan when it falls behind) says so in "answered_fraction".
 
     .venv/bin/python benchmarks/latency_node.py [--scans 100] [--rate 10] \
-        [--configs hessian model:1 model:20] [--model-runtime compiled aot] [--cpu-affinity 0 1]
+        [--configs hessian model:1 model:20] [--model-runtime compiled aot] [--cpu-affinity 0 1] \
+        [--library-threads 0]
 
 `--cpu-affinity P W` runs every node with its processing thread pinned to CPU P and its
-workers to CPU W (the node's cpu_affinity.* parameters, docs/node.md).
+workers to CPU W (the node's cpu_affinity.* parameters, docs/node.md); `--library-threads N`
+sets the node's library_threads (0: the native libraries' own thread counts).
 """
 from __future__ import annotations
 
@@ -62,7 +64,8 @@ def time_configuration(clouds: list, stamps: np.ndarray, source: str, mc_samples
     overrides = [f"covariance_source:={source}"] + ([f"mc_samples:={mc_samples}"] if mc_samples else []) + \
         ([f"model_runtime:={runtime}"] if runtime and source == "model" else []) + \
         ([f"cpu_affinity.processing:={args.cpu_affinity[0]}", f"cpu_affinity.workers:={args.cpu_affinity[1]}"]
-         if args.cpu_affinity else [])
+         if args.cpu_affinity else []) + \
+        ([f"library_threads:={args.library_threads}"] if args.library_threads is not None else [])
     node = start_node(env, log_path, *overrides)
     client = OdometryClient("latency_client", record_node_latency=True)
     try:
@@ -128,6 +131,9 @@ def main(argv=None) -> int:
     parser.add_argument("--cpu-affinity", type=int, nargs=2, default=None, metavar=("PROCESSING", "WORKERS"),
                         help="the node's cpu_affinity.processing and cpu_affinity.workers in every run "
                              "(default: the parameter file's, not pinned)")
+    parser.add_argument("--library-threads", type=int, default=None, metavar="N",
+                        help="the node's library_threads in every run (default: the parameter file's, 1; "
+                             "0: the native libraries' own defaults)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--domain-id", type=int, default=79, help="ROS_DOMAIN_ID of the runs")
     args = parser.parse_args(argv)
@@ -154,6 +160,7 @@ def main(argv=None) -> int:
         "transport": "Fast DDS, config/fastdds_shm.xml, localhost; sensor-data QoS publisher",
         "cpu_affinity": ({"processing": args.cpu_affinity[0], "workers": args.cpu_affinity[1]}
                          if args.cpu_affinity else "not pinned"),
+        "library_threads": args.library_threads if args.library_threads is not None else "parameter file's",
         "runs": runs,
         "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                     "python": platform.python_version()},

@@ -32,6 +32,9 @@ covariance_node:
     min_points: 100
     # Pose covariance compounding: 2 or 4 (Barfoot and Furgale 2014, 4th order).
     compounding_order: 4
+    # Threads of each OpenMP and BLAS pool (pykdtree's queries, numpy's OpenBLAS) in the
+    # odometry's threads; 0: the libraries' defaults (docs/node.md "Threads").
+    library_threads: 1
 
     # Covariance of each registration xi = [rho; phi]: auto | model | hessian | censi | constant.
     # auto (resolved at start, reported in /diagnostics): model when the file named by

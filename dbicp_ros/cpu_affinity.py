@@ -7,12 +7,12 @@ network) and single-thread workers started from it: a scan's deferred normals
 (`LidarOdometry`) and the learned model's grouping of the reading beside ICP
 (`model.runtime.InferenceNetwork`). Both pools are made by `worker_pool`. Unpinned, on the
 2-core development machine, ICP's wall time exceeded its CPU time by 3.7 ms a scan in model
-mode. Pinned apart, the excess was 0.24 ms (docs/benchmarks.md, fifth round). Most likely
-the scheduler had run the grouping worker on ICP's CPU while the other core was free.
+mode. Pinned apart, the excess was 0.24 ms (docs/benchmarks.md, fifth round). The threads
+starting here also limit their native libraries' pools (dbicp_ros.native_threads).
 
 `configure(processing_cpu, worker_cpu)` (the node, from its `cpu_affinity.*` parameters,
 before its processing thread starts) records the choice; the processing thread calls
-`pin_processing_thread()` first; every pool made by `worker_pool` afterwards pins its thread
+`start_processing_thread()` first; every pool made by `worker_pool` afterwards pins its thread
 when it starts. None leaves a thread where the operating system puts it. A worker is never
 left on a pinned processing thread's CPU only by inheritance: a thread inherits its
 creator's mask, so with only the processing thread pinned, workers get the process's whole
@@ -24,6 +24,7 @@ from __future__ import annotations
 import os
 from concurrent.futures import ThreadPoolExecutor
 
+from dbicp_ros import native_threads
 from dbicp_ros.errors import ConfigError
 
 _processing_cpus: frozenset[int] | None = None
@@ -51,17 +52,20 @@ def configure(processing_cpu: int | None, worker_cpu: int | None) -> None:
         _worker_cpus = allowed if processing_cpu is not None else None
 
 
-def pin_processing_thread() -> None:
-    """Pin the calling thread (the processing thread) as `configure` said; nothing if not."""
-    _pin(_processing_cpus)
+def start_processing_thread() -> None:
+    """Called first by the processing thread: pin it as `configure` said (nothing if not)
+    and limit its native libraries' pools (native_threads)."""
+    _start_thread(_processing_cpus)
 
 
 def worker_pool(thread_name_prefix: str) -> ThreadPoolExecutor:
-    """A one-thread pool whose thread pins itself as `configure` said when it starts."""
+    """A one-thread pool whose thread, when it starts, pins itself as `configure` said and
+    limits its native libraries' pools (native_threads)."""
     return ThreadPoolExecutor(max_workers=1, thread_name_prefix=thread_name_prefix,
-                              initializer=_pin, initargs=(_worker_cpus,))
+                              initializer=_start_thread, initargs=(_worker_cpus,))
 
 
-def _pin(cpus: frozenset[int] | None) -> None:
+def _start_thread(cpus: frozenset[int] | None) -> None:
     if cpus is not None:
         os.sched_setaffinity(0, cpus)
+    native_threads.limit_this_thread()

@@ -40,6 +40,7 @@ from typing import Any, Callable, Iterator, Mapping
 import numpy as np
 
 from dbicp_ros import se3
+from dbicp_ros.cpu_affinity import worker_pool
 from dbicp_ros.covariance.estimate import CovarianceEstimate
 from dbicp_ros.covariance.estimators import CovarianceEstimator, make_covariance_estimator
 from dbicp_ros.errors import ConfigError, CovarianceInvalid, InputError, RegistrationFailed
@@ -255,8 +256,6 @@ def prefetched_scans(seq: ScanSequence, indices: range,
     `LidarOdometry.crop_ahead` half of its preprocessing; registration and the model release
     the GIL most of the time). All reads of `seq` happen in that one thread, one at a time;
     a reader error surfaces at its scan."""
-    from concurrent.futures import ThreadPoolExecutor
-
     def read(i: int):
         scan = seq[i]
         return scan, None if ahead is None else ahead(scan)
@@ -264,7 +263,7 @@ def prefetched_scans(seq: ScanSequence, indices: range,
     order = list(indices)
     if not order:
         return
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="scan-reader") as reader:
+    with worker_pool("scan-reader") as reader:
         pending = reader.submit(read, order[0])
         for position, i in enumerate(order):
             scan, prepared = pending.result()

@@ -11,7 +11,7 @@ Sections (`NodeSettings` fields) and their parameter names:
 - `topics` (TopicSettings): points_topic, odom_topic, pose_topic, diagnostics_topic,
   points_qos.reliability, points_qos.depth: the ROS input and outputs.
 - `frames` (FrameSettings): odom_frame, base_frame, base_to_sensor.xyz, base_to_sensor.rpy.
-- `odometry` (OdometrySettings): min_points, compounding_order.
+- `odometry` (OdometrySettings): min_points, compounding_order, library_threads.
 - `covariance` (CovarianceSettings): covariance_source, constant_covariance_std, model_path,
   mc_samples, model_threads, model_mean_correction, model_runtime.
 - `monitoring` (MonitoringSettings): status_period_s, input_window_s, epistemic_share_warn.
@@ -138,6 +138,13 @@ class OdometrySettings:
     compounding_order: int = parameter(
         4, "", "Order of the pose covariance compounding (Barfoot and Furgale 2014).",
         choices=(2, 4))
+    library_threads: int = parameter(
+        1, "threads", "Threads of each OpenMP and BLAS pool (pykdtree's neighbour queries, "
+        "numpy's OpenBLAS) in the odometry's threads (dbicp_ros.native_threads); 0: the "
+        "libraries' defaults (every CPU). One keeps idle pool threads from spinning on the "
+        "cores ICP and the model need (docs/node.md, Threads of the native libraries). torch's "
+        "count is model_threads.",
+        minimum=0)
 
     def __post_init__(self) -> None:
         check_fields(self)

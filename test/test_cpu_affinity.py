@@ -22,12 +22,12 @@ def unpinned_afterwards():
 
 
 def masks_seen_by_a_processing_thread() -> tuple[set[int], set[int]]:
-    """(the mask of a new thread after pin_processing_thread, the mask of a worker_pool
+    """(the mask of a new thread after start_processing_thread, the mask of a worker_pool
     thread started from it), as the node's processing thread starts its workers."""
     seen = {}
 
     def processing():
-        cpu_affinity.pin_processing_thread()
+        cpu_affinity.start_processing_thread()
         seen["processing"] = os.sched_getaffinity(0)
         with cpu_affinity.worker_pool("test-worker") as pool:
             seen["worker"] = pool.submit(os.sched_getaffinity, 0).result()

@@ -403,6 +403,7 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
         # auto without an artefact built for this model: the compiled form, and why
         assert values["model.runtime"].startswith("compiled (AOTInductor artefact not used: no AOTInductor artefact")
         assert values["cpu_affinity"] == f"processing on CPU {processing_cpu}, workers on CPU {worker_cpu}"
+        assert values["library_threads"] == "1 thread per OpenMP and BLAS pool"  # the default
         assert "model.aot_fallbacks" not in values  # only while an artefact runs
     # The processing thread on its CPU; the normals and grouping workers (started by it) on theirs.
     assert thread_masks.count({processing_cpu}) >= 1
@@ -459,7 +460,8 @@ def test_node_warns_when_the_epistemic_share_is_high(ros_env, tmp_path, drive, t
     ("icp.num_samples:=1024", "icp.num_samples: node 1024, model 2048"),
     ("model_runtime:=aot", "model_runtime aot: no AOTInductor artefact"),
     (f"cpu_affinity.workers:={max(os.sched_getaffinity(0)) + 1}", "may run only on CPUs"),
-], ids=["missing_file", "icp_mismatch", "aot_without_artefact", "cpu_not_allowed"])
+    ("library_threads:=-1", "library_threads must be >= 0"),
+], ids=["missing_file", "icp_mismatch", "aot_without_artefact", "cpu_not_allowed", "negative_library_threads"])
 def test_node_refuses_a_model_it_cannot_use(ros_env, tmp_path, tiny_model, override, message):
     process = start_node(ros_env, tmp_path / "node.log", "covariance_source:=model",
                          f"model_path:={tiny_model}", override)

@@ -45,8 +45,9 @@ def test_parameter_names_and_defaults_stay_as_the_node_always_had_them():
     assert (defaults["covariance_source"], defaults["model_path"], defaults["mc_samples"]) == ("auto", "v2.pt", 20)
     assert defaults["icp.normal_max_radius"] == np.inf and defaults["icp.num_samples"] == 2048
     assert defaults["model_runtime"] == "auto"
-    # + the limits, monitoring, deskew and cpu_affinity sections
-    assert set(defaults) == parameter_names() and len(defaults) == 31 + 7 + 3 + 7 + 2
+    # + library_threads, the limits, monitoring, deskew and cpu_affinity sections
+    assert set(defaults) == parameter_names() and len(defaults) == 31 + 1 + 7 + 3 + 7 + 2
+    assert defaults["library_threads"] == 1  # one thread per OpenMP and BLAS pool
     assert (defaults["cpu_affinity.processing"], defaults["cpu_affinity.workers"]) == (-1, -1)  # not pinned
     assert defaults["epistemic_share_warn"] == 0.45
 

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from dbicp_ros import __version__ as PACKAGE_VERSION
+from dbicp_ros import __version__ as PACKAGE_VERSION, native_threads
 from dbicp_ros.errors import ConfigError, InputError
 from dbicp_ros.settings import NodeSettings
 from dbicp_ros.pipeline import (INIT_MODES, METHODS, MODEL_METHODS, Estimators, PairRecord,
@@ -172,6 +172,7 @@ def prepare(options: ReplayOptions) -> tuple[NodeSettings, Estimators]:
     if options.init not in INIT_MODES:
         raise ConfigError(f"--init must be one of {INIT_MODES}, got {options.init!r}")
     settings = settings_from_parameter_file(options.params_file, options.overrides)
+    native_threads.configure(settings.odometry.library_threads)  # as the node: before the model
     return settings, build_estimators(settings, tuple(options.methods))
 
 

@@ -53,7 +53,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 
-from dbicp_ros import cpu_affinity
+from dbicp_ros import cpu_affinity, native_threads
 from dbicp_ros.covariance.estimate import estimate_epistemic_shares
 from dbicp_ros.errors import ConfigError
 from dbicp_ros.latest_mailbox import LatestMailbox
@@ -91,10 +91,12 @@ class CovarianceNode(Node):
             {spec.name: self.get_parameter(spec.name).value for spec in parameter_specs()})
         s = self.settings
         cpu_affinity.configure(s.cpu_affinity.processing_cpu, s.cpu_affinity.worker_cpu)  # before any pool
+        native_threads.configure(s.odometry.library_threads)  # before torch sets model_threads
         self.covariance = resolve_covariance(s)
         self.odometry = make_odometry(s, self.covariance.estimator)
         self._covariance_values = self._covariance_diagnostics()
         self._affinity_text = _affinity_text(s.cpu_affinity)
+        self._library_threads_text = native_threads.describe()
         self.node_drop_counts: Counter[str] = Counter()
         self._last_drop_warning: dict[str, float] = {}
         self.scans_processed = 0
@@ -133,7 +135,7 @@ class CovarianceNode(Node):
             f"registering {self.points_subscription.topic_name} ({topics.points_reliability}, depth "
             f"{topics.points_depth}), covariance {self.covariance.source}, publishing "
             f"{self.odom_publisher.topic_name} in {frames.odom_frame} -> {frames.base_frame}"
-            + _deskew_text(s.deskew) + f", threads {self._affinity_text}")
+            + _deskew_text(s.deskew) + f", threads {self._affinity_text}, {self._library_threads_text}")
 
     @property
     def scans_received(self) -> int:
@@ -157,7 +159,7 @@ class CovarianceNode(Node):
 
     def _process_loop(self) -> None:
         """The processing thread: the newest message, one at a time, until close()."""
-        cpu_affinity.pin_processing_thread()
+        cpu_affinity.start_processing_thread()
         while True:
             taken = self.mailbox.take(timeout=WORKER_POLL_S)
             if taken is None:
@@ -355,6 +357,7 @@ class CovarianceNode(Node):
             "scans_missing_upstream_recent": missing_recent,
             "epistemic_warnings": self.epistemic_warnings,
             "cpu_affinity": self._affinity_text,
+            "library_threads": self._library_threads_text,
             **{f"latency_ms.{stage}": f"{ms:.3f}" for stage, ms in latency_ms.items()},
         }
         if update is not None:
