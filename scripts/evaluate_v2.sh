@@ -2,7 +2,8 @@
 # Every table of model v2's card (models/README.md, "Model v2"), for one model file, on the
 # data sets of scripts/build_training_data_v2.sh and the shared real sets. Usage:
 #   bash scripts/evaluate_v2.sh MODEL [DATA_DIR] [OUT_DIR]
-# Writes OUT_DIR/{test,heldout}_NAME.{txt,json} (in distribution; sensors never trained on),
+# Writes OUT_DIR/{test,heldout,test_worlds}_NAME.{txt,json} (in distribution; sensors never
+# trained on; in distribution on four worlds per environment),
 # OUT_DIR/epistemic_ratio_NAME.json (heldout over test), and through
 # scripts/evaluate_real_v2.sh the nuScenes and Livox results (direct, every registration and
 # the converged ones) into DATA_DIR/real/, copied to OUT_DIR.
@@ -14,7 +15,7 @@ OUT="${3:-docs/results/v2}"
 name="$(basename "$MODEL" .pt)"
 mkdir -p "$OUT"
 EVAL=(--model "$MODEL" --mc-samples 20 --mean-corrected --threads 1 --no-progress)
-for set in test heldout; do
+for set in test heldout test_worlds; do
   .venv/bin/dbicp evaluate --data "$DATA/$set" "${EVAL[@]}" --trajectories \
     --json "$OUT/${set}_$name.json" > "$OUT/${set}_$name.txt"
 done
