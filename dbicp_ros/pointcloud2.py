@@ -210,7 +210,12 @@ def read_points(
     if not field_names:
         raise ValueError("field_names is empty")
     layout, view = _stored_points(msg)
-    flat = view.reshape(-1)
+    return _point_rows(layout, view.reshape(-1), field_names, skip_nonfinite)
+
+
+def _point_rows(layout: CloudLayout, flat: np.ndarray, field_names: Sequence[str],
+                skip_nonfinite: bool) -> np.ndarray:
+    """``read_points`` on a validated layout and its flat structured view of the points."""
     fields = [layout.field(name) for name in field_names]
     points = np.empty((len(flat), sum(field.count for field in fields)), dtype=np.float64)
     finite = None
@@ -231,8 +236,9 @@ def read_points(
 
 def read_xyz(msg: Any) -> np.ndarray:
     """``(N, 3)`` float64 x, y, z in metres (frame ``msg.header.frame_id``), NaN/inf removed."""
-    _check_xyz(CloudLayout.from_msg(msg))
-    return read_points(msg, XYZ, skip_nonfinite=True)
+    layout, view = _stored_points(msg)
+    _check_xyz(layout)
+    return _point_rows(layout, view.reshape(-1), XYZ, skip_nonfinite=True)
 
 
 def _check_xyz(layout: CloudLayout) -> None:
@@ -244,13 +250,20 @@ def _check_xyz(layout: CloudLayout) -> None:
             raise ValueError(f"PointCloud2 field {name!r} has count {layout.field(name).count}, expected 1")
 
 
-def read_scalar_fields(msg: Any, field_names: Sequence[str]) -> dict[str, np.ndarray]:
-    """The scalar fields (``count == 1``) ``field_names`` as ``(N,)`` float64 arrays, one value
-    per point in the order of ``read_points(..., skip_nonfinite=False)``: each converted
-    straight from the message's buffer into its own contiguous array. ``MissingField`` for a
-    field the cloud lacks, ValueError for a malformed cloud or a field with ``count != 1``."""
+def read_xyz_and_fields(msg: Any, field_names: Sequence[str] | None = None
+                        ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """``(N, 3)`` float64 x, y, z (as ``read_xyz``) and the ``(N,)`` float64 values of the
+    scalar fields (``count == 1``) ``field_names`` of the same points, the points with a
+    non-finite coordinate removed from all of them. The cloud is parsed once, and each field
+    is converted straight from the message's buffer into its own contiguous array.
+    ``field_names`` None: every scalar field other than x, y, z, in the message's order.
+    ``MissingField`` for a field the cloud lacks, ValueError for a malformed cloud or a
+    requested field with ``count != 1``."""
     layout, view = _stored_points(msg)
+    _check_xyz(layout)
     flat = view.reshape(-1)
+    if field_names is None:
+        field_names = [field.name for field in layout.fields if field.count == 1 and field.name not in XYZ]
     columns = {}
     for name in field_names:
         if name not in layout.names:
@@ -258,16 +271,7 @@ def read_scalar_fields(msg: Any, field_names: Sequence[str]) -> dict[str, np.nda
         if layout.field(name).count != 1:
             raise ValueError(f"PointCloud2 field {name!r} has count {layout.field(name).count}, expected 1")
         columns[name] = flat[name].astype(np.float64)
-    return columns
-
-
-def read_xyz_and_fields(msg: Any, field_names: Sequence[str]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """``(N, 3)`` float64 x, y, z (as ``read_xyz``) and the ``(N,)`` float64 values of the
-    scalar fields ``field_names`` of the same points (``read_scalar_fields``), the points
-    with a non-finite coordinate removed from all of them."""
-    _check_xyz(CloudLayout.from_msg(msg))
-    columns = read_scalar_fields(msg, field_names)
-    xyz = read_points(msg, XYZ, skip_nonfinite=False)
+    xyz = _point_rows(layout, flat, XYZ, skip_nonfinite=False)
     if not np.isfinite(xyz).all():  # the flat check first: the per-point one costs more
         finite = np.isfinite(xyz).all(axis=1)
         xyz = np.compress(finite, xyz, axis=0)

@@ -199,8 +199,12 @@ def test_xyz_and_fields_are_the_finite_rows_of_read_points():
             assert columns[name].dtype == np.float64 and columns[name].flags.c_contiguous
             np.testing.assert_array_equal(columns[name], rows[finite, c])
         assert len(points) == 50 - len(holes)
+        every_scalar_field = pc2.read_xyz_and_fields(msg)[1]  # the bag reader's call
+        assert list(every_scalar_field) == ["intensity", "ring", "t"]
+        for name, values in every_scalar_field.items():
+            np.testing.assert_array_equal(values, columns[name])
     with pytest.raises(pc2.MissingField, match="no field 'time'"):
-        pc2.read_scalar_fields(msg, ["time"])
+        pc2.read_xyz_and_fields(msg, ["time"])
 
 
 def test_big_endian_hand_built():

@@ -262,9 +262,7 @@ class RosbagSequence(ScanSequence):
 
     @staticmethod
     def _decode(msg) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        names = [f.name for f in msg.fields
-                 if f.name and f.name not in pointcloud2.XYZ and int(f.count) == 1]
-        return pointcloud2.read_xyz_and_fields(msg, list(dict.fromkeys(names)))
+        return pointcloud2.read_xyz_and_fields(msg)  # x, y, z and every scalar field
 
     # -- lifetime ----------------------------------------------------------------------------
     def close(self) -> None:
