@@ -302,3 +302,39 @@ def test_bad_arguments_exit_2_and_unreadable_data_exits_1(files, capsys):
     # argparse rejects an unknown method: usage, then the one-line error
     assert cli.main(["evaluate", "--data", str(files["data"]), "--methods", "oracle"]) == 2
     assert "dbicp evaluate: error: argument --methods: invalid choice" in capsys.readouterr().err
+
+
+def test_by_source_scores_each_sequence_alone_beside_its_true_motion(files, direct, capsys):
+    code, result = run_evaluate(files, "--model", str(files["model"]), "--mc-samples", str(MC), "--by-source",
+                                json_name="by_source.json")
+    assert code == 0
+    text = capsys.readouterr().out
+    entries = result["by_source"]
+    assert [e["source_index"] for e in entries] == [0, 1]
+    assert [e["name"] for e in entries] == ["sim-street-vlp16-seed3", "sim-corridor-vlp16-seed4"]
+    assert [e["environment"] for e in entries] == ["street", "corridor"]
+    for entry in entries:
+        rows = direct["source_index"] == entry["source_index"]
+        assert entry["n"] == rows.sum()
+        xi = direct["xi"][rows]
+        assert_row(entry["methods"]["model"], evaluate(xi, direct["cov_total"][rows]))
+        assert_row(entry["methods"]["hessian"], evaluate(xi, direct["cov_hessian"][rows]))
+        assert_row(entry["methods"]["constant-fit"], evaluate(xi, fit_constant_covariance(xi)))
+        # The true motion, recomputed: |t| and the rotation angle of T_gt over the pair's span.
+        T_gt = direct["T_gt"][rows]
+        dt = direct["stamp_reading"][rows] - direct["stamp_reference"][rows]
+        angle = np.arccos(np.clip((np.trace(T_gt[:, :3, :3], axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0))
+        assert entry["speed_m_s"] == pytest.approx(np.median(np.linalg.norm(T_gt[:, :3, 3], axis=1) / dt))
+        assert entry["rotation_rate_deg_s"] == pytest.approx(np.degrees(np.median(angle / dt)), rel=1e-6)
+        assert entry["speed_m_s"] > 0.0
+        assert f"{entry['source_index']} {entry['name']}" in text
+    for method in ("hessian", "censi", "constant-fit", "model", "model-aleatoric"):
+        assert f"{method} by source (speed and rotation" in text
+    assert "by_source" not in run_evaluate(files, json_name="plain.json")[1]
+
+
+def test_source_motion_without_a_time_span_is_unknown():
+    T = np.stack([np.eye(4)] * 3)
+    assert report.source_motion(T, np.zeros(3)) == {"speed_m_s": None, "rotation_rate_deg_s": None}
+    T[:, 0, 3] = 2.0
+    assert report.source_motion(T, np.array([0.0, 0.5, np.nan]))["speed_m_s"] == pytest.approx(4.0)

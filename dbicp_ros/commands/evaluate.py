@@ -61,6 +61,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         help="trajectory D_M per source over consecutive pairs of one guess index")
     parser.add_argument("--trajectory-guess", type=int, default=0, metavar="K",
                         help="guess index whose registrations form the trajectories")
+    parser.add_argument("--by-source", action="store_true",
+                        help="also score every source (sequence) of the data set alone, beside the median "
+                             "speed and rotation rate of its true motion")
     parser.add_argument("--ood-environment", default=None, metavar="LABEL",
                         help="environment the model never trained on: report its mean epistemic "
                              "trace over the mean of the other environments' (the paper's Fig. 3 check)")
@@ -88,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
     set_torch_threads(args.threads)
     result = evaluate_dataset(
         args.data, args.model, manifest_path=args.manifest, mc_samples=args.mc_samples, seed=args.seed,
-        methods=args.methods, mean_corrected=args.mean_corrected, trajectories=args.trajectories,
+        methods=args.methods, mean_corrected=args.mean_corrected, trajectories=args.trajectories, by_source=args.by_source,
         trajectory_guess=args.trajectory_guess, ood_environment=args.ood_environment,
         max_rotation_error_deg=args.max_rotation_error_deg, allow_icp_mismatch=args.allow_icp_mismatch,
         device=args.device, model_runtime=args.model_runtime, progress=not args.no_progress,

@@ -110,7 +110,7 @@ def icp_mismatch_message(network, model_path, data_dir, data_icp: dict) -> str |
 def evaluate_dataset(data_dir: str | os.PathLike, model_path: str | os.PathLike | None = None, *,
                      manifest_path: str | os.PathLike | None = None, mc_samples: int = 20, seed: int = 0,
                      methods: Sequence[str] | None = None, mean_corrected: bool = False,
-                     trajectories: bool = False, trajectory_guess: int = 0,
+                     trajectories: bool = False, trajectory_guess: int = 0, by_source: bool = False,
                      ood_environment: str | None = None, max_rotation_error_deg: float | None = None,
                      allow_icp_mismatch: bool = False, device: str = "cpu", model_runtime: str = "file",
                      progress: bool = False, on_warning: Callable[[str], None] | None = None) -> dict:
@@ -123,6 +123,8 @@ def evaluate_dataset(data_dir: str | os.PathLike, model_path: str | os.PathLike 
     mc_samples:      MC-dropout samples per pair (>= 1); pair i uses the seed `seed + i`.
     methods:         rows (see resolve_methods); mean_corrected adds model-mean-corrected.
     trajectories:    also score chains of consecutive pairs of guess index trajectory_guess.
+    by_source:       also score every source (sequence) alone, with its true motion
+                     (report.evaluate_sources).
     ood_environment: an environment label the model never trained on: report its mean
                      epistemic trace over the other environments' (the paper's Fig. 3 check).
     max_rotation_error_deg: score only registrations whose true rotation error |phi| is at
@@ -138,7 +140,7 @@ def evaluate_dataset(data_dir: str | os.PathLike, model_path: str | os.PathLike 
     by_environment {label: {method: row}} (constant-fit fitted per label), warnings, and
     with a model "model" (its description, mc_samples, seed, covariance_parts per label,
     epistemic_ratio with ood_environment), with trajectories "trajectories" (see
-    report.evaluate_trajectories). report.format_evaluation prints it."""
+    report.evaluate_trajectories), with by_source "by_source" (report.evaluate_sources). report.format_evaluation prints it."""
     from dbicp_ros.dataset import load_dataset
     from dbicp_ros.training.predict import covariance_parts_summary, mc_predictions
 
@@ -182,6 +184,9 @@ def evaluate_dataset(data_dir: str | os.PathLike, model_path: str | os.PathLike 
         fields += ["reading_points", "reference_points"]
     if trajectories:
         fields += ["T_gt", "source_index", "pair_index", "guess_index"]
+    if by_source:
+        fields += ["T_gt", "source_index", "stamp_reference", "stamp_reading"]
+    fields = list(dict.fromkeys(fields))
     arrays = dataset.arrays(fields)
     total = len(arrays["xi"])
     if total == 0:
@@ -220,6 +225,22 @@ def evaluate_dataset(data_dir: str | os.PathLike, model_path: str | os.PathLike 
                            "covariance_parts": parts}
         if ood_environment is not None:
             result["model"]["epistemic_ratio"] = report.epistemic_ratio(parts, ood_environment)
+    if by_source:
+        result["by_source"] = report.evaluate_sources(arrays, estimates, _source_names(dataset.sources))
     if trajectories:
         result["trajectories"] = report.evaluate_trajectories(arrays, estimates, trajectory_guess)
     return result
+
+
+def _source_names(sources: list[dict]) -> dict[int, str]:
+    """{source index: its name} (a simulated source's world, sensor and seed; a recording's
+    file name) for every source description of the manifest that still parses."""
+    from dbicp_ros.dataset.sources import source_from_dict
+
+    names = {}
+    for index, spec in enumerate(sources):
+        try:
+            names[index] = source_from_dict(spec).name
+        except (ConfigError, InputError):  # an older or foreign description: the index names it
+            continue
+    return names

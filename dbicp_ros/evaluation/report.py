@@ -22,6 +22,10 @@ Column names are those of the replay tool's metrics.json (METRIC_KEYS maps each 
 of metrics.evaluate): nne_t, nne_r, dm_t, dm_r, dm_6 (full 6-dof D_M), cover95 (full 6-dof
 95% coverage), cover95_t, cover95_r, cover99, nll, anees, n.
 
+By source (`--by-source`): every method scored on each source (sequence) of the data set
+alone, beside the median speed and rotation rate of its true motion between the two scans
+of a pair: where calibration holds and where it does not.
+
 Trajectories: for every source, the registrations of one guess index in pair order form a
 chain of consecutive relative poses (split where a pair is missing); per method,
 metrics.trajectory_mahalanobis compounds them (4th order). Reported per chain: the RMS over
@@ -60,6 +64,9 @@ COVARIANCE_PART_COLUMNS = (("aleatoric trace t [m^2]", "trace_aleatoric_t"),
                            ("aleatoric trace r [rad^2]", "trace_aleatoric_r"),
                            ("epistemic trace r [rad^2]", "trace_epistemic_r"),
                            ("epistemic share r", "epistemic_share_r"))
+SOURCE_COLUMNS = (("speed [m/s]", "speed_m_s"), ("rotation [deg/s]", "rotation_rate_deg_s"),
+                  ("dm_t", "dm_t"), ("dm_r", "dm_r"), ("dm_6", "dm_full"), ("cover95", "coverage95_full"),
+                  ("cover99", "coverage99_full"), ("nll", "nll"), ("n", "n"))
 CONSTANT_FIT_NOTE = ("constant-fit: the best constant covariance fitted on the registrations of "
                      "each table itself (a reference, not a predictor)")
 
@@ -116,6 +123,37 @@ def evaluate_methods(xi: np.ndarray, estimates: dict, rows=None) -> dict:
 def environment_rows(environment: np.ndarray) -> dict:
     """{label: row indices} of every environment label, in sorted label order."""
     return {str(label): np.flatnonzero(environment == label) for label in sorted(set(environment.tolist()))}
+
+
+def source_motion(T_gt: np.ndarray, dt: np.ndarray) -> dict:
+    """The median speed (m/s, |translation| of T_gt over dt) and rotation rate (deg/s, the
+    angle of T_gt over dt) of true relative motions T_gt (n, 4, 4) spanning dt (n,) seconds
+    each; None where no pair spans a positive time."""
+    dt = np.asarray(dt, dtype=float)
+    moving = np.isfinite(dt) & (dt > 0.0)
+    if not moving.any():
+        return {"speed_m_s": None, "rotation_rate_deg_s": None}
+    T_gt, dt = np.asarray(T_gt)[moving], dt[moving]
+    angle = np.linalg.norm(se3.log(T_gt)[:, 3:], axis=1)
+    return {"speed_m_s": float(np.median(np.linalg.norm(T_gt[:, :3, 3], axis=1) / dt)),
+            "rotation_rate_deg_s": float(np.degrees(np.median(angle / dt)))}
+
+
+def evaluate_sources(arrays: dict, estimates: dict, names: dict) -> list[dict]:
+    """One entry per source (sequence) that has registrations, in source order:
+    source_index, name (names[index], else "source INDEX"), environment, n, its true motion
+    (source_motion: speed_m_s, rotation_rate_deg_s) and methods {method: metrics.evaluate
+    row} (constant-fit fitted on the source's registrations alone). arrays: xi,
+    environment, source_index, T_gt, stamp_reference, stamp_reading."""
+    entries = []
+    for index in sorted(set(arrays["source_index"].tolist())):
+        rows = np.flatnonzero(arrays["source_index"] == index)
+        dt = arrays["stamp_reading"][rows] - arrays["stamp_reference"][rows]
+        entries.append({"source_index": int(index), "name": names.get(int(index), f"source {index}"),
+                        "environment": str(arrays["environment"][rows[0]]), "n": int(rows.size),
+                        **source_motion(arrays["T_gt"][rows], dt),
+                        "methods": evaluate_methods(arrays["xi"], estimates, rows)})
+    return entries
 
 
 def trajectory_chains(source_index: np.ndarray, pair_index: np.ndarray, guess_index: np.ndarray,
@@ -244,7 +282,8 @@ def format_evaluation(result: dict) -> str:
     """The printed text of `dbicp evaluate` from the result of
     dbicp_ros.evaluation.dataset_evaluation.evaluate_dataset: the method table, one table
     per environment (each with its own constant-fit), the model's covariance parts, the
-    epistemic ratio and the trajectory tables, with the note on constant-fit."""
+    epistemic ratio, the tables by source and the trajectory tables, with the note on
+    constant-fit."""
     heading = f"{result['data']}: {result['num_registrations']} registrations"
     total = result["num_registrations"] + result["num_left_out"]
     if result["max_rotation_error_deg"] is not None:
@@ -270,6 +309,13 @@ def format_evaluation(result: dict) -> str:
             lines += ["", f"epistemic ratio, {ratio['environment']} over the mean of "
                           f"{', '.join(ratio['reference_environments'])}: translation "
                           f"{ratio['translation']:.3g}, rotation {ratio['rotation']:.3g}"]
+    if "by_source" in result:
+        for method in result["methods"]:
+            per_source = {f"{entry['source_index']} {entry['name']}": {**entry, **entry["methods"][method]}
+                          for entry in result["by_source"] if method in entry["methods"]}
+            lines += ["", format_table(per_source, SOURCE_COLUMNS, row_label="source",
+                                       title=f"{method} by source (speed and rotation: medians of the "
+                                             "true motion between the two scans)")]
     trajectories = result.get("trajectories")
     if trajectories is not None:
         chains = trajectories["chains"]
