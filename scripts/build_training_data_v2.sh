@@ -11,6 +11,8 @@
 #              16-beam VLP-16, 4 worlds, 10 Hz, 24 scans (seed 970)
 #   test_worlds in distribution on more worlds: the test sensors on four worlds per
 #              environment where test has one (seeds 951-954), 10 Hz, 12 scans
+#   heldout_worlds the heldout sensors on test_worlds' worlds, motion and guesses (the same
+#              seeds): heldout's one drive (seed 970) is slow, 3.2-3.7 m/s
 # CONFIG=FILE (environment; default config/covariance_node.yaml): the parameter file whose icp.*
 # settings the registrations are made with (a model for another chain needs its own data).
 set -euo pipefail
@@ -31,4 +33,6 @@ done
 run -o "$DATA/test" --sim-sensor os1_64 vlp32c hesai_xt32 os2_64 --sim-scans 24 --sim-seed 950 --seed 3000
 run -o "$DATA/heldout" --sim-sensor os0_32 os0_64 os0_128 vlp16 --sim-scans 24 --sim-seed 970 --seed 4000
 run -o "$DATA/test_worlds" --sim-sensor os1_64 vlp32c hesai_xt32 os2_64 --sim-scans 12 --sim-seed 951 \
+    --sim-sequences 4 --seed 3100
+run -o "$DATA/heldout_worlds" --sim-sensor os0_32 os0_64 os0_128 vlp16 --sim-scans 12 --sim-seed 951 \
     --sim-sequences 4 --seed 3100
