@@ -344,6 +344,26 @@ def test_node_exits_cleanly_when_stopped_during_start_up(ros_env, tmp_path, stop
     assert "Traceback" not in (tmp_path / "node.log").read_text()
 
 
+@pytest.mark.ros
+def test_a_stop_during_the_model_load_ends_the_start_up_at_once(ros_env, tmp_path):
+    """SIGTERM while the node loads and compiles the shipped model (seconds inside torch,
+    where no signal handler runs) stops the start-up without waiting for the load: exit 0,
+    the stop said in the log, no traceback."""
+    process = start_node(ros_env, tmp_path / "node.log", "model_runtime:=compiled")
+    try:
+        deadline = time.monotonic() + DISCOVERY_TIMEOUT_S
+        while "loading the covariance source" not in node_log(process):
+            assert process.poll() is None and time.monotonic() < deadline, node_log(process)
+            time.sleep(0.02)
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=15) == 0, node_log(process)
+    finally:
+        stop(process)
+    log = clean_log(tmp_path / "node.log")
+    assert "stopped during start-up, while running resolve_covariance" in log, log
+    assert "registering" not in log  # the start-up did not go on to subscribe
+
+
 # ----------------------------------------------------------------------------- learned covariance
 
 MODEL_SCANS = 5

@@ -30,6 +30,9 @@ Threads: the subscription callback only hands each message to a one-slot mailbox
 thread takes the newest message, so when scans arrive faster than they are processed the
 newest wins, the replaced ones are counted as `stale` drops, and the latency stays bounded
 by one scan's processing. The executor thread also runs the periodic INFO status line.
+At start, the covariance source (a learned model takes seconds to load and compile) is
+resolved on a start-up thread, so that a stop signal then ends the start-up at once
+(`_unless_stopped`).
 """
 from __future__ import annotations
 
@@ -92,7 +95,8 @@ class CovarianceNode(Node):
         s = self.settings
         cpu_affinity.configure(s.cpu_affinity.processing_cpu, s.cpu_affinity.worker_cpu)  # before any pool
         native_threads.configure(s.odometry.library_threads)  # before torch sets model_threads
-        self.covariance = resolve_covariance(s)
+        self.get_logger().info("loading the covariance source (a learned model takes seconds)")
+        self.covariance = _unless_stopped(resolve_covariance, s, context=self.context)
         self.odometry = make_odometry(s, self.covariance.estimator)
         self._covariance_values = self._covariance_diagnostics()
         self._affinity_text = _affinity_text(s.cpu_affinity)
@@ -462,6 +466,37 @@ def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
                                additional_constraints=spec.bounds, dynamic_typing=numeric)
 
 
+STARTUP_POLL_S = 0.05
+
+
+def _unless_stopped(function, *args, context):
+    """`function(*args)` run on a start-up thread while this thread watches `context`.
+
+    Loading and compiling a learned model takes seconds, inside native code that a signal
+    cannot interrupt. A SIGINT or SIGTERM in that time shuts the context down (rclpy's
+    handlers); the start-up then ends at once with ExternalShutdownException instead of
+    finishing the load first. The abandoned thread is a daemon and holds nothing to tear
+    down: `entry_point` leaves the process through os._exit. The function's own exception,
+    if it raises one, is raised here."""
+    outcome: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            outcome["value"] = function(*args)
+        except BaseException as error:  # noqa: BLE001 - handed to the waiting thread
+            outcome["error"] = error
+
+    thread = threading.Thread(target=run, name="dbicp_startup", daemon=True)
+    thread.start()
+    while thread.is_alive():
+        thread.join(timeout=STARTUP_POLL_S)
+        if thread.is_alive() and not rclpy.ok(context=context):
+            raise ExternalShutdownException(f"stopped during start-up, while running {function.__name__}")
+    if "error" in outcome:
+        raise outcome["error"]
+    return outcome["value"]
+
+
 def main(args: list[str] | None = None) -> int:
     """Entry point of the `covariance_node` executable; returns the exit code (0 after
     SIGINT or SIGTERM, 2 when the parameters are invalid).
@@ -478,8 +513,9 @@ def main(args: list[str] | None = None) -> int:
         node = CovarianceNode()
         executor.add_node(node)
         executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+    except (KeyboardInterrupt, ExternalShutdownException) as stop:
+        if node is None and str(stop):  # a logger of its own: the node's /rosout is gone with the context
+            rclpy.logging.get_logger(f"{NODE_NAME}.start_up").info(str(stop))
     except ConfigError as error:
         if not rclpy.ok():
             return 0
