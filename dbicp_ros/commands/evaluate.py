@@ -91,7 +91,8 @@ def run(args: argparse.Namespace) -> int:
     set_torch_threads(args.threads)
     result = evaluate_dataset(
         args.data, args.model, manifest_path=args.manifest, mc_samples=args.mc_samples, seed=args.seed,
-        methods=args.methods, mean_corrected=args.mean_corrected, trajectories=args.trajectories, by_source=args.by_source,
+        methods=args.methods, mean_corrected=args.mean_corrected, trajectories=args.trajectories,
+        by_source=args.by_source,
         trajectory_guess=args.trajectory_guess, ood_environment=args.ood_environment,
         max_rotation_error_deg=args.max_rotation_error_deg, allow_icp_mismatch=args.allow_icp_mismatch,
         device=args.device, model_runtime=args.model_runtime, progress=not args.no_progress,

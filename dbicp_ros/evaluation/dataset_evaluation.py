@@ -140,7 +140,8 @@ def evaluate_dataset(data_dir: str | os.PathLike, model_path: str | os.PathLike 
     by_environment {label: {method: row}} (constant-fit fitted per label), warnings, and
     with a model "model" (its description, mc_samples, seed, covariance_parts per label,
     epistemic_ratio with ood_environment), with trajectories "trajectories" (see
-    report.evaluate_trajectories), with by_source "by_source" (report.evaluate_sources). report.format_evaluation prints it."""
+    report.evaluate_trajectories), with by_source "by_source" (report.evaluate_sources).
+    report.format_evaluation prints it."""
     from dbicp_ros.dataset import load_dataset
     from dbicp_ros.training.predict import covariance_parts_summary, mc_predictions
 
