@@ -2,11 +2,17 @@
 casting, writers, preview and the `dbicp sim` command."""
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from dbicp_ros.sim import (SENSORS, WORLD_KINDS, make_trajectory, make_world, simulate_scan,
                            simulate_sweep)
+from dbicp_ros.sim.platforms import PLATFORMS
+from dbicp_ros.sim.terrain import Terrain
+from dbicp_ros.sim.trajectory import suspension_response, wheel_ground_attitude
 
 
 def _translation(x, y, z):
@@ -283,11 +289,60 @@ def test_trajectory_turns_in_the_street_and_follows_terrain():
     assert np.ptp(yaw) > np.radians(80)  # took at least one 90-degree corner
     forest = make_world("forest", 2, length=200.0)
     trajectory = make_trajectory(forest, 50, np.random.default_rng(2), mount_height=1.5)
-    # The ground contact point, 1.5 m below the sensor along the body z axis, is on the ground.
-    contact = trajectory.poses[:, :3, 3] - 1.5 * trajectory.poses[:, :3, 2]
-    ground = forest.terrain.height(contact[:, 0], contact[:, 1])
-    np.testing.assert_allclose(contact[:, 2], ground, atol=1e-9)
-    assert np.ptp(ground) > 0.2  # uneven ground
+    # The body's ground reference point, 1.5 m below the sensor along the body z axis, rides
+    # within the suspension's travel of the mean height under the four wheels, and follows
+    # the ground's hills.
+    car = PLATFORMS["car"]
+    reference = trajectory.poses[:, :3, 3] - 1.5 * trajectory.poses[:, :3, 2]
+    yaw = np.arctan2(trajectory.poses[:, 1, 0], trajectory.poses[:, 0, 0])
+    under_wheels, _, _ = wheel_ground_attitude(forest, reference[:, :2], yaw, car)
+    assert np.abs(reference[:, 2] - under_wheels).max() < 0.15
+    assert np.ptp(under_wheels) > 0.2  # uneven ground
+    assert np.corrcoef(reference[:, 2], under_wheels)[0, 1] > 0.9
+
+
+def test_wheels_on_a_tilted_plane_give_its_slope():
+    # A plane rising 0.1 m per metre along x: a car heading +x pitches nose up by
+    # arctan(0.1); heading +y it rolls left side down (the ground rises to its right).
+    plane = Terrain(amplitudes=np.array([1000.0]), wave_vectors=np.array([[1e-4, 0.0]]),
+                    phases=np.array([0.0]))
+    world = SimpleNamespace(terrain=plane)
+    car = PLATFORMS["car"]
+    xy = np.array([[0.0, 0.0], [0.0, 0.0]])
+    height, pitch, roll = wheel_ground_attitude(world, xy, np.array([0.0, np.pi / 2]), car)
+    np.testing.assert_allclose(height, 0.0, atol=1e-6)
+    np.testing.assert_allclose(pitch, [-np.arctan(0.1), 0.0], atol=1e-6)
+    np.testing.assert_allclose(roll, [0.0, -np.arctan(0.1)], atol=1e-6)
+
+
+def test_suspension_passes_slow_ground_and_soaks_up_fast_bumps():
+    dt = 1.0 / 200.0
+    t = np.arange(0.0, 20.0, dt)
+    car = PLATFORMS["car"]
+    ground = np.column_stack([np.sin(2 * np.pi * 0.1 * t), np.sin(2 * np.pi * 6.0 * t)])
+    body = suspension_response(ground, dt, car.suspension_frequency_hz, car.suspension_damping)
+    settled = t > 5.0
+    slow, fast = (np.ptp(body[settled, c]) / np.ptp(ground[settled, c]) for c in range(2))
+    assert 0.97 < slow < 1.03  # a hill: the body follows it
+    assert fast < 0.25  # 6 Hz bumps, 4.6 times the natural frequency
+    np.testing.assert_allclose(body[0], ground[0])  # starts at rest on the ground
+
+
+def test_the_car_slows_for_rough_ground_and_tilts_like_a_car():
+    # The forest's small terrain waves (4-15 m) tilted a car on one contact point at up to
+    # 170 deg/s; on its wheels, slowing for bumps, its pitch and roll rates stay those of a car.
+    car = PLATFORMS["car"]
+    for seed in (953, 954):
+        forest = make_world("forest", seed, length=400.0)
+        trajectory = make_trajectory(forest, 60, np.random.default_rng(seed))
+        times = np.linspace(trajectory.stamps[0], trajectory.stamps[-1], 600)
+        euler = Rotation.from_matrix(trajectory.pose_at(times)[:, :3, :3]).as_euler("ZYX")
+        tilt_rates = np.degrees(np.abs(np.diff(euler[:, 1:], axis=0)) / (times[1] - times[0]))
+        assert np.median(tilt_rates) < car.max_tilt_rate_deg
+        assert np.percentile(tilt_rates, 95) < 2.0 * car.max_tilt_rate_deg
+        assert np.median(trajectory.speeds) < 6.0  # slower than on the plain roads
+    plain = make_world("plain", 953, length=400.0)
+    assert np.median(make_trajectory(plain, 60, np.random.default_rng(953)).speeds) > 6.0
 
 
 def test_trajectory_rejects_bad_input(street):

@@ -23,7 +23,11 @@ FITTING_PLATFORM = PLATFORM_FOR_WORLD
 # Recorded before platforms, new worlds, moving objects and vegetation existed (commit
 # 872e9bf): make_world(kind, 11, 150) meshes, make_trajectory(world, 5, default_rng(4)) last
 # position, and make_simulated_sequence(kind, vlp16 at 360 columns, 3, 11): its last pose's
-# position, points per scan and the sum of each scan's points.
+# position, points per scan and the sum of each scan's points. The car rides on wheels and
+# a suspension since the car's attitude stopped following the slope at one point (the
+# forest pitched it at up to 170 deg/s): on the uneven ground of plain and forest its motion
+# changed on purpose, so only their meshes are checked; on the flat corridor and street it
+# is the same to the digit.
 BEFORE = {
     "corridor": {"mesh_sha256": "e372a9ac43215e53f4de2cced2f274cb72132514364525b69658e6691d4c240f", "triangles": 630,
                  "last_pose_t": [4.079798007725, -0.428518542345, 1.729946840774],
@@ -31,24 +35,14 @@ BEFORE = {
                  "points": [5564, 5566, 5576],
                  "sums": [[-61.21528496, -1054.345285396, 54.043708829], [-174.104762319, -1188.854569324, 35.091553586],
                           [-222.065585061, -1316.508590764, 25.911422079]]},
-    "plain": {"mesh_sha256": "1501b2ff908bf118b2b9adb6bc486f0e40d15317234c16d9d310854ccfb62e0e", "triangles": 61740,
-              "last_pose_t": [4.057767808792, -1.266021056411, 1.711229662781],
-              "seq_last_pose_t": [6.468913135398, 0.77144656631, 1.737205648654],
-              "points": [2581, 2594, 2593],
-              "sums": [[-5559.811240869, 1603.049558085, -4409.417968047], [-5289.329256167, 583.090623952, -4449.103852716],
-                       [-5146.821811199, 393.939132727, -4470.532587297]]},
+    "plain": {"mesh_sha256": "1501b2ff908bf118b2b9adb6bc486f0e40d15317234c16d9d310854ccfb62e0e", "triangles": 61740},
     "street": {"mesh_sha256": "d312ef78469dceff5db54a2d73df170ebc6707cf269481e135ca25ccde3aacf1", "triangles": 134894,
                "last_pose_t": [4.079811686322, -0.633576201382, 1.729946840774],
                "seq_last_pose_t": [6.489077911106, 0.383968777778, 1.729994908039],
                "points": [5023, 5057, 5040],
                "sums": [[184.664077361, 1723.691437074, 5402.684876632], [-1238.245778175, 2235.289493583, 5506.00218782],
                         [-3586.833576317, 1362.818202182, 5445.117032186]]},
-    "forest": {"mesh_sha256": "76a26e23ee7d16760ffd4ce0a0965434054b1274e32b477da142d8cae67931b0", "triangles": 222086,
-               "last_pose_t": [4.633254665845, -0.26349607582, -0.889521222284],
-               "seq_last_pose_t": [6.519181367256, 0.26523590045, -1.10669687592],
-               "points": [5467, 5477, 5484],
-               "sums": [[-15916.337122253, 4562.773399425, 1859.65284662], [-3605.994035035, -1871.046643378, 3413.880820535],
-                        [-1339.866823042, -8752.904119872, 3401.206492287]]},
+    "forest": {"mesh_sha256": "76a26e23ee7d16760ffd4ce0a0965434054b1274e32b477da142d8cae67931b0", "triangles": 222086},
 }
 
 
@@ -80,6 +74,8 @@ def test_original_worlds_and_car_give_the_same_scans_as_before(kind):
     before = BEFORE[kind]
     world = make_world(kind, 11, length=150.0)
     assert _mesh_sha256(world) == before["mesh_sha256"] and world.num_triangles == before["triangles"]
+    if "last_pose_t" not in before:
+        return
     trajectory = make_trajectory(world, 5, np.random.default_rng(4))
     np.testing.assert_allclose(trajectory.poses[-1][:3, 3], before["last_pose_t"], atol=1e-9)
     sequence = make_simulated_sequence(kind, SENSORS["vlp16"].replace(azimuth_steps=360), 3, 11)

@@ -5,8 +5,10 @@ turns into a trajectory. Speeds are m/s, rates deg/s (of the ZYX Euler angles ya
 and roll of T_world_sensor, REP 103 axes), lengths metres, frequencies Hz.
 
 - "car": the road vehicle of the original simulator (default): 0-15 m/s by default, up to
-  25 m/s allowed, pitch and roll from the ground slope and the accelerations, small sway;
-  sensor 1.73 m above the ground contact point (KITTI).
+  25 m/s allowed; pitch, roll and height from the ground under its four wheels (wheelbase
+  2.7 m, track 1.6 m) through a suspension (1.3 Hz, damping ratio 0.35), slowing where the
+  ground would tilt it faster than 25 deg/s, plus pitch and roll from the accelerations
+  and a small sway; sensor 1.73 m above the ground reference point (KITTI).
 - "handheld": a person walking with a hand-held scanner at 0.5-1.8 m/s: strong, fast
   rotations (yaw up to 90 deg/s: at most 30 deg/s from following the path's turns, a
   look-around of at most 50 deg/s, 8 deg/s of shake and 2 of sideways wander; pitch and
@@ -64,6 +66,15 @@ class Platform:
             rotates (None: the ground contact point, mount_height below).
         wander_max: largest amplitude of the sideways wander, metres (None: half the
             world's lane half width, the car's).
+        wheelbase: distance between the front and rear axles, metres (the car's; None for
+            the others): pitch from the ground follows the two axles' heights.
+        track: distance between the left and right wheels, metres (the car's): roll from
+            the ground follows the two sides' heights.
+        suspension_frequency_hz: natural frequency of the body on its springs, Hz (the
+            car's): bumps faster than about 1.4 times it are attenuated.
+        suspension_damping: damping ratio of the suspension (the car's).
+        max_tilt_rate_deg: the car slows where the ground under its wheels would tilt the
+            body faster than this, in pitch or roll, deg/s (a driver slowing for bumps).
     """
 
     name: str
@@ -86,6 +97,11 @@ class Platform:
     tilts_with_ground: bool = True
     pivot_below_sensor: float | None = None
     wander_max: float | None = None
+    wheelbase: float | None = None
+    track: float | None = None
+    suspension_frequency_hz: float | None = None
+    suspension_damping: float | None = None
+    max_tilt_rate_deg: float | None = None
 
     def peak_yaw_rate_deg(self) -> float:
         """Bound on |d yaw / dt|, deg/s, from the platform's own motion on a path whose
@@ -103,7 +119,9 @@ class Platform:
 
 PLATFORMS: dict[str, Platform] = {
     "car": Platform(name="car", speed_range=(0.0, 15.0), max_speed=25.0, mount_height=1.73,
-                    max_acceleration=2.0, max_lateral_acceleration=3.0, sway_deg=0.3),
+                    max_acceleration=2.0, max_lateral_acceleration=3.0, sway_deg=0.3,
+                    wheelbase=2.7, track=1.6, suspension_frequency_hz=1.3, suspension_damping=0.35,
+                    max_tilt_rate_deg=25.0),
     "handheld": Platform(
         name="handheld", speed_range=(0.5, 1.8), max_speed=1.8, mount_height=1.35,
         max_acceleration=1.0, max_lateral_acceleration=1.0, sway_deg=0.0, path_yaw_rate_deg=30.0,

@@ -5,14 +5,16 @@ hand-held scanner, a legged robot or an indoor wheeled robot (dbicp_ros.sim.plat
 their numbers, dbicp_ros.sim.platform_motion for how the last three move). The car follows
 the world's drivable path with a smooth sideways wander, a random speed profile (new target
 speeds every 2-6 s, acceleration limited, slowing for turns), sits on the terrain (pitch and
-roll from the ground slope) and sways a little (pitch from longitudinal and roll from
-lateral acceleration, plus small oscillations). The motion is
+roll from the ground under its four wheels, through a suspension; it slows for bumps that
+would tilt it too fast, as for turns) and sways a little (pitch from longitudinal and roll
+from lateral acceleration, plus small oscillations). The motion is
 first computed on a 200 Hz grid and `pose_at` interpolates it (linear position, spherical
 linear rotation). That interpolant *is* the trajectory: the simulator casts each column
 from it and the ground-truth pose of a scan is `pose_at(stamp)`, exact by construction.
 
 Poses are T_world_sensor (sensor points into the world frame "map"), 4x4 float64; the
-sensor sits `mount_height` metres above the vehicle's ground contact point (base_link),
+sensor sits `mount_height` metres above the vehicle's ground reference point (base_link; for
+the car, the body's centre at its wheels' mean ground height as the suspension carries it),
 axes aligned with the vehicle (x forward, y left, z up).
 """
 from __future__ import annotations
@@ -149,7 +151,8 @@ def make_trajectory(world: World, num_scans: int, rng: np.random.Generator, *,
                                    sway_deg=sway_deg)
 
     dt, t0, times, path_s, heading, curvature = fine_grid_and_path(world, num_scans, rate, start_time)
-    v_allowed = _speed_limit(path_s, curvature, hi, max_lateral_acceleration, max_acceleration)
+    v_allowed = _speed_limit(path_s, curvature, hi, max_lateral_acceleration, max_acceleration,
+                             cap=_rough_ground_limit(world, path_s, heading, spec))
 
     # Speed and arc length on the fine grid.
     target_times = np.cumsum(rng.uniform(2.0, 6.0, size=int((times[-1] - t0) / 2.0) + 2)) + t0
@@ -171,24 +174,71 @@ def make_trajectory(world: World, num_scans: int, rng: np.random.Generator, *,
                                                  world.lane_half_width / 2.0)
     yaw = path_heading + np.arctan(d_offset)
 
-    # Attitude: terrain slope, acceleration sway and small oscillations.
-    gx, gy = world.terrain.gradient(xy[:, 0], xy[:, 1])
-    slope_forward = gx * np.cos(yaw) + gy * np.sin(yaw)
-    slope_left = -gx * np.sin(yaw) + gy * np.cos(yaw)
+    # Attitude and height: the body rides on its four wheels through the suspension, plus
+    # acceleration sway and small oscillations.
+    heave, ground_pitch, ground_roll = wheel_ground_attitude(world, xy, yaw, spec)
+    heave, ground_pitch, ground_roll = suspension_response(
+        np.column_stack([heave, ground_pitch, ground_roll]), dt, spec.suspension_frequency_hz,
+        spec.suspension_damping).T
     acceleration = np.gradient(speed, dt)
     lateral_acceleration = speed ** 2 * np.interp(s, path_s, curvature)
     sway = np.deg2rad(sway_deg)
-    pitch = (-np.arctan(slope_forward) - np.deg2rad(0.4) * acceleration / max_acceleration
+    pitch = (ground_pitch - np.deg2rad(0.4) * acceleration / max_acceleration
              + sway * _oscillation(rng, times))
-    roll = (np.arctan(slope_left) - np.deg2rad(0.5) * lateral_acceleration / max_lateral_acceleration
+    roll = (ground_roll - np.deg2rad(0.5) * lateral_acceleration / max_lateral_acceleration
             + sway * _oscillation(rng, times))
     rotation = Rotation.from_euler("ZYX", np.column_stack([yaw, pitch, roll]))
-    ground = world.terrain.height(xy[:, 0], xy[:, 1])
+    ground = heave
     if world.path_height is not None:
         ground = ground + world.path_elevation(s)
-    # The sensor sits mount_height above the ground contact point along the body z axis.
+    # The sensor sits mount_height above the body's ground reference point along its z axis.
     positions = np.column_stack([xy, ground]) + rotation.apply([0.0, 0.0, mount_height])
     return trajectory_from_fine_grid(start_time, num_scans, rate, times, speed, positions, rotation)
+
+
+def wheel_ground_attitude(world: World, xy: np.ndarray, yaw: np.ndarray,
+                          spec: Platform) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where the terrain puts a four-wheeled body centred at `xy` (T, 2) m, heading `yaw`
+    (T,) rad, with `spec.wheelbase` and `spec.track` (m): the mean terrain height under its
+    wheels (T,) m, and its pitch and roll (T,) rad as ZYX Euler angles (REP 103: x forward,
+    y left): pitch = -arctan((front - rear) / wheelbase), so nose up where the front axle
+    is higher; roll = arctan((left - right) / track), the left side up where its wheels are
+    higher. Waves shorter than the wheelbase or track tilt it less than they tilt the ground
+    at one point."""
+    forward = np.column_stack([np.cos(yaw), np.sin(yaw)])
+    left = np.column_stack([-np.sin(yaw), np.cos(yaw)])
+    half_base, half_track = spec.wheelbase / 2.0, spec.track / 2.0
+    heights = {}
+    for name, along, across in (("fl", half_base, half_track), ("fr", half_base, -half_track),
+                                ("rl", -half_base, half_track), ("rr", -half_base, -half_track)):
+        wheel = xy + along * forward + across * left
+        heights[name] = world.terrain.height(wheel[:, 0], wheel[:, 1])
+    front, rear = (heights["fl"] + heights["fr"]) / 2.0, (heights["rl"] + heights["rr"]) / 2.0
+    left_side, right_side = (heights["fl"] + heights["rl"]) / 2.0, (heights["fr"] + heights["rr"]) / 2.0
+    heave = (front + rear) / 2.0
+    pitch = -np.arctan((front - rear) / spec.wheelbase)
+    roll = np.arctan((left_side - right_side) / spec.track)
+    return heave, pitch, roll
+
+
+def suspension_response(ground: np.ndarray, dt: float, frequency_hz: float,
+                        damping: float) -> np.ndarray:
+    """The body's response (T, C) to the ground's input `ground` (T, C) sampled every `dt`
+    seconds, for each column alone: a spring and damper between the wheels and the body,
+    x'' = w^2 (u - x) + 2 zeta w (u' - x'), natural frequency `frequency_hz` (Hz, w = 2 pi f)
+    and damping ratio `damping`; it starts at rest on the ground (x = u, x' = u'). Slow
+    ground changes pass, bumps above about 1.4 times the natural frequency are attenuated
+    (base excitation; semi-implicit Euler steps, stable for w dt << 1)."""
+    omega = 2.0 * np.pi * frequency_hz
+    rate = np.gradient(ground, dt, axis=0)
+    body = np.empty_like(ground)
+    position, velocity = ground[0].copy(), rate[0].copy()
+    for k in range(len(ground)):
+        body[k] = position
+        acceleration = omega ** 2 * (ground[k] - position) + 2.0 * damping * omega * (rate[k] - velocity)
+        velocity = velocity + acceleration * dt
+        position = position + velocity * dt
+    return body
 
 
 def trajectory_from_fine_grid(start_time: float, num_scans: int, rate: float, times: np.ndarray,
@@ -241,14 +291,38 @@ def sideways_wander(rng: np.random.Generator, s: np.ndarray, path_s: np.ndarray,
     return centre + offset[:, None] * left, path_heading, d_offset
 
 
-def _speed_limit(path_s, curvature, v_max, lateral_acceleration, acceleration) -> np.ndarray:
-    """Largest speed at each path point that respects the turn limit there and can brake
-    (at `acceleration`) in time for every turn ahead."""
+def _speed_limit(path_s, curvature, v_max, lateral_acceleration, acceleration, cap=None) -> np.ndarray:
+    """Largest speed at each path point that respects the turn limit there (and `cap`, m/s
+    per path point, if given) and can brake (at `acceleration`) in time for every turn ahead."""
     limit = np.minimum(v_max, np.sqrt(lateral_acceleration / np.maximum(np.abs(curvature), 1e-9)))
+    if cap is not None:
+        limit = np.minimum(limit, cap)
+    return braking_limit(path_s, limit, acceleration)
+
+
+def braking_limit(path_s, limit, acceleration) -> np.ndarray:
+    """`limit` (m/s at the path's arc lengths `path_s`, m) lowered so that the platform can
+    brake at `acceleration` (m/s^2) in time for every lower limit ahead."""
+    limit = np.array(limit, dtype=float)
     for k in range(len(limit) - 2, -1, -1):
         ds = path_s[k + 1] - path_s[k]
         limit[k] = min(limit[k], np.sqrt(limit[k + 1] ** 2 + 2.0 * acceleration * ds))
     return limit
+
+
+def _rough_ground_limit(world: World, path_s: np.ndarray, heading: np.ndarray,
+                        spec: Platform) -> np.ndarray:
+    """Speed at each path point (m/s) at which the ground under the wheels, on the path's
+    centre line, tilts the body at most `spec.max_tilt_rate_deg` deg/s in pitch and in roll:
+    a driver slows for bumps as for turns. The tilt per metre is the largest within one
+    wheelbase ahead or behind (the bump the driver sees coming)."""
+    _, pitch, roll = wheel_ground_attitude(world, world.path, heading, spec)
+    tilt_per_metre = np.maximum(np.abs(np.gradient(pitch, path_s)), np.abs(np.gradient(roll, path_s)))
+    spacing = max(float(np.median(np.diff(path_s))), 1e-9)
+    window = max(1, int(np.ceil(spec.wheelbase / spacing)))
+    padded = np.pad(tilt_per_metre, window, mode="edge")
+    worst = np.lib.stride_tricks.sliding_window_view(padded, 2 * window + 1).max(axis=1)
+    return np.deg2rad(spec.max_tilt_rate_deg) / np.maximum(worst, 1e-9)
 
 
 def _oscillation(rng, times) -> np.ndarray:
