@@ -21,7 +21,7 @@ node keeps only the newest scan when it falls behind) says so in "answered_fract
 
     .venv/bin/python benchmarks/latency_node.py [--scans 100] [--rate 10] \
         [--configs hessian model:1 model:20] [--model-runtime compiled aot] [--cpu-affinity 0 1] \
-        [--library-threads 0]
+        [--library-threads 0] [--model PT]
 
 `--cpu-affinity P W` runs every node with its processing thread pinned to CPU P and its
 workers to CPU W (the node's cpu_affinity.* parameters, docs/node.md); `--library-threads N`
@@ -65,7 +65,8 @@ def time_configuration(clouds: list, stamps: np.ndarray, source: str, mc_samples
         ([f"model_runtime:={runtime}"] if runtime and source == "model" else []) + \
         ([f"cpu_affinity.processing:={args.cpu_affinity[0]}", f"cpu_affinity.workers:={args.cpu_affinity[1]}"]
          if args.cpu_affinity else []) + \
-        ([f"library_threads:={args.library_threads}"] if args.library_threads is not None else [])
+        ([f"library_threads:={args.library_threads}"] if args.library_threads is not None else []) + \
+        ([f"model_path:={args.model}"] if args.model and source == "model" else [])
     node = start_node(env, log_path, *overrides)
     client = OdometryClient("latency_client", record_node_latency=True)
     try:
@@ -134,6 +135,9 @@ def main(argv=None) -> int:
     parser.add_argument("--library-threads", type=int, default=None, metavar="N",
                         help="the node's library_threads in every run (default: the parameter file's, 1; "
                              "0: the native libraries' own defaults)")
+    parser.add_argument("--model", default=None, metavar="PT",
+                        help="the node's model_path for the model configurations (None: the parameter "
+                             "file's, the shipped model); a file with its NAME.json and manifest.json beside it")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--domain-id", type=int, default=79, help="ROS_DOMAIN_ID of the runs")
     args = parser.parse_args(argv)
@@ -161,6 +165,7 @@ def main(argv=None) -> int:
         "cpu_affinity": ({"processing": args.cpu_affinity[0], "workers": args.cpu_affinity[1]}
                          if args.cpu_affinity else "not pinned"),
         "library_threads": args.library_threads if args.library_threads is not None else "parameter file's",
+        "model": args.model or "parameter file's (the shipped model)",
         "runs": runs,
         "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                     "python": platform.python_version()},

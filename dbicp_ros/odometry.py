@@ -409,7 +409,7 @@ class LidarOdometry:
             self._set_reference(sampled, times, None, stamp, timer)
             return None
         T_init = constant_velocity_guess(self._T_rel_prev, self._dt_prev, dt, self.limits.max_gap_s)
-        self._announce_reading(sampled.points)
+        self._announce_pair(sampled.points, reference.points, T_init)
         try:
             result = _dropping(RegistrationFailed, DROP_REGISTRATION_FAILED, register, sampled, reference,
                                T_init, self.config)
@@ -458,9 +458,15 @@ class LidarOdometry:
         self.lost_references += 1
         self.last_reanchor_detail = f"the reference scan's normals failed: {detail}"
 
-    def _announce_reading(self, reading_points: np.ndarray) -> None:
-        """Let the covariance estimator start its work on the reading alone (the learned
-        model's grouping) while ICP runs."""
+    def _announce_pair(self, reading_points: np.ndarray, reference_points: np.ndarray,
+                       T_init: np.ndarray) -> None:
+        """Let the covariance estimator start its work while ICP runs: on the pair and the
+        initial guess (a learned model that reads the pair through T_init predicts beside
+        ICP), or on the reading alone (the learned model's grouping)."""
+        prepare_pair = getattr(self.estimate_covariance, "prepare_pair", None)
+        if prepare_pair is not None:
+            prepare_pair(reading_points, reference_points, T_init)
+            return
         prepare_reading = getattr(self.estimate_covariance, "prepare_reading", None)
         if prepare_reading is not None:
             prepare_reading(reading_points)

@@ -69,7 +69,9 @@ def models(tmp_path_factory) -> dict[str, Path]:
             "nan": export_tiny(folder, "nan", non_finite=True),
             "calibrated": export_tiny(folder, "calibrated", config=TINY.replace(
                 calibration_std_scale=CALIBRATION,
-                calibration_std_scale_mean_corrected=CALIBRATION_MEAN_CORRECTED))}
+                calibration_std_scale_mean_corrected=CALIBRATION_MEAN_CORRECTED)),
+            "initial_guess": export_tiny(folder, "initial_guess", config=TINY.replace(
+                input_alignment="initial_guess"))}
 
 
 @pytest.fixture(scope="module")
@@ -84,6 +86,17 @@ def result(scans):
     reference = prepare_scan(scans[0], ICP, np.random.default_rng(0))
     reading = prepare_scan(scans[1], ICP, np.random.default_rng(1))
     return register(reading, reference, np.eye(4), ICP)
+
+
+@pytest.fixture(scope="module")
+def result_from_a_guess(scans):
+    """A registration started 0.3 m and 0.02 rad away from the identity: T_init and T_hat
+    differ by centimetres or more."""
+    reference = prepare_scan(scans[0], ICP, np.random.default_rng(0))
+    reading = prepare_scan(scans[1], ICP, np.random.default_rng(1))
+    result = register(reading, reference, se3.transform_from_xyz_rpy((0.3, 0.0, 0.0), (0.0, 0.0, 0.02)), ICP)
+    assert np.abs(result.T_init - result.T_hat).max() > 0.01
+    return result
 
 
 def model_estimator(path, mc_samples=MC_SAMPLES, **options):
@@ -315,6 +328,72 @@ def test_mean_correction_moves_the_relative_motion_by_exp_of_the_mean(models, sc
         with pytest.raises(ValueError, match="calibration must match"):
             LidarOdometry(ICP, model_estimator(models["tiny"], mean_correction=not odometry_flag),
                           mean_correction=odometry_flag)
+
+
+# ----------------------------------------------------------------- alignment by the initial guess
+
+def test_an_initial_guess_model_reads_the_pair_through_t_init(models, result_from_a_guess):
+    result = result_from_a_guess
+    estimator = model_estimator(models["initial_guess"], seed=4)
+    assert estimator.input_alignment == "initial_guess"
+    assert estimator.describe()["input_alignment"] == "initial_guess"
+    assert load_model(models["initial_guess"])[1]["input"]["alignment"] == "initial_guess"
+    estimate = estimator(result)
+    seed = estimator.last_seed
+    through_init = estimator.predict(result.reading_points, result.reference_points, result.T_init, seed)
+    through_hat = estimator.predict(result.reading_points, result.reference_points, result.T_hat, seed)
+    np.testing.assert_allclose(estimate.cov, through_init.cov, rtol=1e-12, atol=0)  # checked: symmetrised
+    # (a random tiny network hardly reads the alignment: 1e-7 relative here, against 1e-16 of rounding)
+    assert np.abs(estimate.cov - through_hat.cov).max() > 1e-9 * np.abs(estimate.cov).max()
+    # A model of the paper's alignment (every file exported before the option) reads T_hat.
+    plain = model_estimator(models["tiny"], seed=4)
+    assert plain.input_alignment == "estimate"
+    np.testing.assert_allclose(
+        plain(result).cov, plain.predict(result.reading_points, result.reference_points, result.T_hat,
+                                         plain.last_seed).cov, rtol=1e-12, atol=0)
+
+
+def test_a_prediction_prepared_beside_icp_is_the_one_made_after_it(models, result_from_a_guess):
+    result = result_from_a_guess
+    after = model_estimator(models["initial_guess"], seed=9)
+    expected = after(result)
+    beside = model_estimator(models["initial_guess"], seed=9)
+    beside.prepare_pair(result.reading_points, result.reference_points, result.T_init)
+    got = beside(result)
+    assert beside.pairs_prepared == 1 and beside.last_seed == after.last_seed
+    np.testing.assert_array_equal(got.cov, expected.cov)
+    np.testing.assert_array_equal(got.mean, expected.mean)
+    # Prepared for another pair (other points, or another guess): waited for, dropped, and
+    # the call predicts its own pair.
+    for other in ((result.reading_points.copy(), result.reference_points, result.T_init),
+                  (result.reading_points, result.reference_points, np.eye(4))):
+        beside.prepare_pair(*other)
+        fallback = beside(result)
+        assert beside.pairs_prepared == 1
+        np.testing.assert_allclose(
+            fallback.cov, beside.predict(result.reading_points, result.reference_points, result.T_init,
+                                         beside.last_seed).cov, rtol=1e-12, atol=0)
+    beside.close()
+
+
+def test_the_odometry_runs_an_initial_guess_model_beside_icp(models, scans):
+    estimator = model_estimator(models["initial_guess"], seed=2)
+    odometry = LidarOdometry(ICP, estimator, T_BASE_SENSOR)
+    updates = [odometry.process(points, 0.1 * k) for k, points in enumerate(scans)]
+    odometry.close()
+    assert updates[0] is None and all(update is not None for update in updates[1:])
+    assert estimator.pairs_prepared == len(scans) - 1
+    for update in updates[1:]:
+        assert np.all(np.linalg.eigvalsh(update.cov_rel_sensor) > 0.0)
+    # The same scans with the prediction made after ICP give the same covariances: the
+    # estimator's seed stream and inputs are the same either way.
+    sequential = model_estimator(models["initial_guess"], seed=2)
+    sequential.prepare_pair = None  # no preparation: LidarOdometry then calls prepare_reading
+    again = LidarOdometry(ICP, sequential, T_BASE_SENSOR)
+    repeated = [again.process(points, 0.1 * k) for k, points in enumerate(scans)]
+    assert sequential.pairs_prepared == 0
+    for first, second in zip(updates[1:], repeated[1:]):
+        np.testing.assert_array_equal(first.covariance.cov, second.covariance.cov)
 
 
 def test_mean_correction_uses_the_calibration_fitted_for_the_residual(models, result):

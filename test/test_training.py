@@ -410,3 +410,46 @@ def test_export_checkpoint_library_call(files, reference_run, tmp_path):
         fit_calibration(network, files["other"], state["icp_config"], mc_samples=1)
     with pytest.raises(ModelError, match="not a readable dbicp training checkpoint"):
         export_checkpoint(files["config"], tmp_path / "m.pt")
+
+
+def test_a_network_trained_through_the_initial_guess_is_validated_calibrated_and_evaluated_so(files, reference_run):
+    """--input-alignment initial_guess: the network reads each pair through its T_init in
+    training, validation, the export's calibration and `dbicp evaluate`; the metadata says so."""
+    from dbicp_ros.evaluation.dataset_evaluation import evaluate_dataset
+    from dbicp_ros.training.data import PairDataset
+
+    dataset = load_dataset(files["val"])
+    stored = dataset.arrays(["T_hat", "T_init"])
+    assert np.abs(stored["T_hat"] - stored["T_init"]).max() > 1e-3  # ICP moved every guess
+    np.testing.assert_array_equal(PairDataset([dataset], input_alignment="initial_guess").T_input, stored["T_init"])
+    np.testing.assert_array_equal(PairDataset([dataset]).T_input, stored["T_hat"])
+
+    out = files["root"] / "through-the-guess"
+    args = train_args(files, out, "--init-from", str(reference_run / "best.pt"), "--input-alignment",
+                      "initial_guess", epochs=1)
+    args.remove("--config")
+    args.remove(str(files["config"]))
+    assert cli.main(args) == 0
+    state = load_checkpoint(out / "best.pt")
+    assert state["network_config"]["input_alignment"] == "initial_guess"
+    network = load_network(out / "best.pt")
+    val = dataset.arrays(["reading_points", "reference_points", "T_init", "xi"])
+    torch.set_num_threads(1)
+    prediction = mc_predictions(network.model, val["reading_points"], val["reference_points"], val["T_init"], VAL_MC)
+    recorded = next(r for r in state["history"] if r["epoch"] == state["best"]["epoch"])
+    expected = evaluate(val["xi"], prediction["cov_aleatoric"] + prediction["cov_epistemic"])
+    assert recorded["val"]["nll"] == pytest.approx(expected["nll"], rel=1e-9)
+
+    exported = files["root"] / "models" / "through_the_guess.pt"
+    assert cli.main(["export", "--checkpoint", str(out / "best.pt"), "--out", str(exported),
+                     "--calibrate-on", str(files["val"]), "--calibration-mc-samples", str(VAL_MC)]) == 0
+    metadata = json.loads(exported.with_suffix(".json").read_text())
+    assert metadata["network_config"]["input_alignment"] == "initial_guess"
+    assert metadata["input"]["alignment"] == "initial_guess"
+    assert metadata["metrics"]["calibration"]["metrics_before"]["model"]["nll"] == pytest.approx(expected["nll"],
+                                                                                                 rel=1e-9)
+    report = evaluate_dataset(files["val"], exported, mc_samples=VAL_MC, methods=["model"])
+    module, _ = load_model(exported)
+    through_guess = mc_predictions(module, val["reading_points"], val["reference_points"], val["T_init"], VAL_MC)
+    scored = evaluate(val["xi"], through_guess["cov_aleatoric"] + through_guess["cov_epistemic"])
+    assert report["methods"]["model"]["nll"] == pytest.approx(scored["nll"], rel=1e-9)

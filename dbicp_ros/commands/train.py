@@ -64,6 +64,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="dropout masks per point and channel (element) or per channel, shared by the points "
                             "of a cloud, in the regression layer's and the head's point MLPs (channel); None: "
                             "the config's")
+    model.add_argument("--input-alignment", default=None, choices=("estimate", "initial_guess"),
+                       help="the transform the network reads each pair through: ICP's estimate T_hat "
+                            "(the paper) or the initial guess T_init, known before ICP runs, so that the "
+                            "node can run the network beside ICP; None: the config's, or the parent's "
+                            "when fine-tuning (estimate for files exported before the option)")
     model.add_argument("--grad-clip", type=float, default=10.0, metavar="NORM",
                        help="clip the gradient norm (0: off)")
     model.add_argument("--seed", type=int, default=0, help="seed of weights, order and dropout masks")
@@ -110,6 +115,7 @@ def settings_from_args(args: argparse.Namespace):
         batch_size=args.batch_size, lr=args.lr, lr_decay=args.lr_decay,
         weight_decay=args.weight_decay, dropout=args.dropout, dropout_start=args.dropout_start,
         dropout_masks=args.dropout_masks,
+        input_alignment=args.input_alignment,
         grad_clip=args.grad_clip,
         seed=args.seed, init_from=args.init_from, resume=args.resume, max_minutes=args.max_minutes,
         checkpoint_minutes=args.checkpoint_minutes, val_mc_samples=args.val_mc_samples,

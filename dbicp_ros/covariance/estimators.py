@@ -44,9 +44,12 @@ class CovarianceEstimator(Protocol):
         mean_correction: True when its covariances are those of the residual xi - mean,
             for a caller that corrects T_hat by the mean (only with predicts_mean).
 
-    Optional: `prepare_reading(points)`, told the reading cloud (the prepared scan's points)
-    of the next call before registration starts, so that it can start work that needs
-    only that cloud (LearnedCovariance does; LidarOdometry calls it when present).
+    Optional: `prepare_pair(reading_points, reference_points, T_init)`, told the next
+    call's pair (the prepared scans' points) and ICP's initial guess before registration
+    starts, so that it can start work that needs only those (LearnedCovariance does: the
+    whole prediction for a model that reads the pair through T_init, else the reading's
+    grouping). Without it, `prepare_reading(points)`, told the reading cloud alone.
+    LidarOdometry calls the one present.
     Optional: `close()`, stop worker threads of its own (LidarOdometry.close calls it).
     """
 

@@ -8,6 +8,14 @@ is the registration error `xi = log(T_hat^-1 T)^vee = [rho; phi]` itself (right
 perturbation, frame of scan i+1, metres and radians); all input and output scaling is
 inside the exported module.
 
+A model whose `input_alignment` is "initial_guess" (NetworkConfig.input_alignment, in its
+metadata's network_config) reads the pair through `T_init`, the guess ICP starts from,
+instead; it still describes `xi` about T_hat. Such a model can run while ICP does:
+`prepare_pair(reading, reference, T_init)` (the odometry calls it before ICP) starts the
+whole prediction on a worker thread (`cpu_affinity.worker_pool`), and the call with the
+RegistrationResult of that pair takes its result. A call for another pair (or with nothing
+prepared) predicts there and then, from `result.T_init`: the same covariance either way.
+
 What it returns: N = `mc_samples` stochastic passes with dropout on give means mu_1..N and
 covariances Sigma_1..N of xi, combined as in the paper by the model package
 (`dbicp_ros.model.mc_dropout_predict`, which calls `combine_mc_samples`):
@@ -60,7 +68,8 @@ import torch
 
 from dbicp_ros.covariance.estimate import CovarianceEstimate, check_estimate
 from dbicp_ros.errors import ConfigError, CovarianceInvalid, ModelError
-from dbicp_ros.model import load_model, mc_dropout_predict
+from dbicp_ros.cpu_affinity import worker_pool
+from dbicp_ros.model import aligning_transform, input_alignment, load_model, mc_dropout_predict
 from dbicp_ros.model.calibration import apply_std_scale
 from dbicp_ros.model.export import DEFAULT_MANIFEST_NAME
 from dbicp_ros.model.runtime import MODEL_RUNTIMES, select_runtime
@@ -108,7 +117,9 @@ class LearnedCovariance:
             usable, else the compiled form (`runtime` says why).
 
     Attributes: source ("model"), predicts_mean (True), mean_correction, path, name (file
-    stem), sha256, config_name, num_parameters, metadata, mc_samples, last_seed, file_module
+    stem), sha256, config_name, num_parameters, input_alignment ("estimate" or
+    "initial_guess", module docstring), pairs_prepared (calls answered by a `prepare_pair`
+    prediction made beside ICP), metadata, mc_samples, last_seed, file_module
     (the file's TorchScript module), module (what runs: the AOTInductor form, the compiled
     form or file_module), runtime ("aot", "compiled", "file", "compiled (...why the
     AOTInductor artefact was not used)" or "file (...why the compiled form was not used)").
@@ -141,6 +152,13 @@ class LearnedCovariance:
         self.sha256 = str(self.metadata["model_sha256"])
         self.config_name = str(self.metadata.get("config_name"))
         self.num_parameters = self.metadata.get("num_parameters")
+        try:
+            self.input_alignment = input_alignment(self.metadata)
+        except ValueError as error:
+            raise ModelError(f"model {self.path}: {error}") from None
+        self.pairs_prepared = 0
+        self._prepared = None
+        self._pair_worker = None
         self._check_compatible(icp_config)
         self.module, self.runtime = self._runtime_module(model_runtime, int(mc_samples))
         self.mean_correction = bool(mean_correction)
@@ -155,11 +173,37 @@ class LearnedCovariance:
             self._warm_up(icp_config)
 
     def __call__(self, result) -> CovarianceEstimate:
-        """The checked estimate for a RegistrationResult: its filtered pair and T_hat."""
-        seed = None if self._seeds is None else int(self._seeds.integers(0, 2 ** 31 - 1))
+        """The checked estimate for a RegistrationResult: its filtered pair read through its
+        T_hat (or its T_init, for an "initial_guess" model: the prediction `prepare_pair`
+        started for this pair, when there is one)."""
+        prepared = self._take_prepared(result)
+        if prepared is not None:
+            self.last_seed, future = prepared
+            self.pairs_prepared += 1
+            return check_estimate(future.result(), self.source)
+        seed = self._next_seed()
         self.last_seed = seed
-        estimate = self.predict(result.reading_points, result.reference_points, result.T_hat, seed)
+        estimate = self.predict(result.reading_points, result.reference_points,
+                                aligning_transform(self.metadata, result), seed)
         return check_estimate(estimate, self.source)
+
+    def prepare_pair(self, reading_points: np.ndarray, reference_points: np.ndarray,
+                     T_init: np.ndarray) -> None:
+        """The next call's pair and the guess ICP starts from are known (the odometry:
+        before ICP). An "initial_guess" model starts its whole prediction on a worker
+        thread now; the call whose RegistrationResult holds these very point arrays and
+        this T_init takes it. Any other model starts its per-cloud work on the reading
+        (`prepare_reading`)."""
+        if self.input_alignment != "initial_guess":
+            self.prepare_reading(reading_points)
+            return
+        self._wait_prepared()
+        if self._pair_worker is None:
+            self._pair_worker = worker_pool("dbicp-model")
+        seed = self._next_seed()
+        T_init = np.array(T_init, dtype=np.float64)
+        future = self._pair_worker.submit(self.predict, reading_points, reference_points, T_init, seed)
+        self._prepared = (reading_points, reference_points, T_init, seed, future)
 
     def prepare_reading(self, reading_points: np.ndarray) -> None:
         """The reading (N, 3) of the next call is known (the node: before ICP): let the
@@ -172,10 +216,39 @@ class LearnedCovariance:
         prepare(torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32)))
 
     def close(self) -> None:
-        """Stop the worker thread of the compiled form, if it has one (`InferenceNetwork.close`)."""
+        """Wait for a prediction `prepare_pair` started, stop its worker thread and that of
+        the compiled form, if it has one (`InferenceNetwork.close`)."""
+        self._wait_prepared()
+        if self._pair_worker is not None:
+            self._pair_worker.shutdown(wait=True)
+            self._pair_worker = None
         close = getattr(self.module, "close", None)
         if close is not None:
             close()
+
+    def _next_seed(self) -> int | None:
+        return None if self._seeds is None else int(self._seeds.integers(0, 2 ** 31 - 1))
+
+    def _take_prepared(self, result):
+        """(seed, future) of the prediction prepared for `result`'s pair, or None (none
+        prepared, or one for another pair: it is waited for and dropped, so that the module
+        never runs twice at once)."""
+        prepared, self._prepared = self._prepared, None
+        if prepared is None:
+            return None
+        reading, reference, T_init, seed, future = prepared
+        if (reading is result.reading_points and reference is result.reference_points
+                and np.array_equal(T_init, result.T_init)):
+            return seed, future
+        _wait(future)
+        return None
+
+    def _wait_prepared(self) -> None:
+        """Wait for a prepared prediction no call took (its registration was dropped) and
+        drop it."""
+        prepared, self._prepared = self._prepared, None
+        if prepared is not None:
+            _wait(prepared[4])
 
     def predict(self, reading_points: np.ndarray, reference_points: np.ndarray, T_hat: np.ndarray,
                 seed: int | None = None) -> CovarianceEstimate:
@@ -211,7 +284,7 @@ class LearnedCovariance:
         return {"name": self.name, "path": str(self.path), "sha256": self.sha256,
                 "config": self.config_name, "num_parameters": self.num_parameters,
                 "mc_samples": self.mc_samples, "mean_correction": self.mean_correction,
-                "runtime": self.runtime,
+                "runtime": self.runtime, "input_alignment": self.input_alignment,
                 "calibration_std_scale": output.get("calibration_std_scale")}
 
     def _runtime_module(self, model_runtime: str, mc_samples: int):
@@ -248,6 +321,14 @@ class LearnedCovariance:
             reading = rng.uniform(-WARMUP_HALF_WIDTH_M, WARMUP_HALF_WIDTH_M, size=(count, 3))
             reference = rng.uniform(-WARMUP_HALF_WIDTH_M, WARMUP_HALF_WIDTH_M, size=(count, 3))
             self.predict(reading, reference, np.eye(4), WARMUP_SEED)
+
+
+def _wait(future) -> None:
+    """Wait for `future`, whatever it raised (its result is not used)."""
+    try:
+        future.result()
+    except Exception:  # noqa: BLE001 - an unused prediction's failure has no one to reach
+        pass
 
 
 def load_verified(path: Path):

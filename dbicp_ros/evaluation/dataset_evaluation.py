@@ -143,6 +143,7 @@ def evaluate_dataset(data_dir: str | os.PathLike, model_path: str | os.PathLike 
     report.evaluate_trajectories), with by_source "by_source" (report.evaluate_sources).
     report.format_evaluation prints it."""
     from dbicp_ros.dataset import load_dataset
+    from dbicp_ros.model.network import INPUT_ALIGNMENTS, aligning_transform, input_alignment
     from dbicp_ros.training.predict import covariance_parts_summary, mc_predictions
 
     if isinstance(mc_samples, bool) or int(mc_samples) != mc_samples or mc_samples < 1:
@@ -179,10 +180,11 @@ def evaluate_dataset(data_dir: str | os.PathLike, model_path: str | os.PathLike 
                 warn(message)
 
     fields = ["xi", "cov_hessian", "cov_censi", "environment"]
-    if network is not None or trajectories:
+    if trajectories:
         fields += ["T_hat"]
     if network is not None:
-        fields += ["reading_points", "reference_points"]
+        aligned_by = INPUT_ALIGNMENTS[input_alignment(network.network_config)]
+        fields += ["reading_points", "reference_points", aligned_by]
     if trajectories:
         fields += ["T_gt", "source_index", "pair_index", "guess_index"]
     if by_source:
@@ -207,7 +209,8 @@ def evaluate_dataset(data_dir: str | os.PathLike, model_path: str | os.PathLike 
     prediction = None
     if network is not None:
         prediction = mc_predictions(network.model, arrays["reading_points"], arrays["reference_points"],
-                                    arrays["T_hat"], int(mc_samples), seed=int(seed),
+                                    aligning_transform(network.network_config, arrays), int(mc_samples),
+                                    seed=int(seed),
                                     progress=progress, description="model")
     estimates = report.method_estimates(arrays, selected, prediction)
     environments = report.environment_rows(arrays["environment"])

@@ -34,7 +34,7 @@ import torch
 from dbicp_ros import __version__ as DBICP_VERSION
 from dbicp_ros.errors import ModelError
 from dbicp_ros.files import atomic_write, atomic_write_text, file_sha256, utc_now
-from dbicp_ros.model.network import STAGES, CovarianceNet, count_parameters, network_from_weights
+from dbicp_ros.model.network import INPUT_ALIGNMENTS, STAGES, CovarianceNet, count_parameters, network_from_weights
 
 METADATA_FORMAT_VERSION = 1
 MANIFEST_FORMAT_VERSION = 1
@@ -103,8 +103,13 @@ def export_model(model: CovarianceNet, model_path, *, icp_config: Any = None,
         "input": {
             "reading_points": "filtered reading cloud (scan i+1), its sensor frame, metres",
             "reference_points": "filtered reference cloud (scan i), its sensor frame, metres",
-            "T_hat": "ICP estimate mapping reading points into the reference frame",
-            "network_frame": "reading sensor frame; reference mapped by T_hat^-1",
+            "T_hat": ("ICP estimate mapping reading points into the reference frame"
+                      if config.input_alignment == "estimate" else
+                      "pass the initial guess T_init ICP started from (network_config.input_alignment "
+                      "initial_guess), mapping reading points into the reference frame"),
+            "alignment": config.input_alignment,
+            "network_frame": ("reading sensor frame; reference mapped by the given transform's inverse "
+                              f"({INPUT_ALIGNMENTS[config.input_alignment]}^-1)"),
             "position_scale_m": config.position_scale,
             "offset_scale": "per layer: its radius in metres",
             "min_points": config.min_points,

@@ -72,6 +72,33 @@ _NUM_STAGES = len(STAGES)
 
 GROUPINGS = ("ball", "partition")
 
+# The transform the caller maps the reference through (NetworkConfig.input_alignment), by
+# the RegistrationResult and data set field that holds it: ICP's estimate T_hat (the
+# paper's input), or the initial guess T_init ICP started from, known before ICP runs.
+INPUT_ALIGNMENTS = {"estimate": "T_hat", "initial_guess": "T_init"}
+
+
+def aligning_transform(config, registration):
+    """The (4, 4) transform a network of `config` (see `input_alignment`) reads the pair of
+    `registration` through: its T_hat or its T_init (INPUT_ALIGNMENTS). `registration` is a
+    RegistrationResult, or a mapping of data set fields (then arrays over registrations)."""
+    field = INPUT_ALIGNMENTS[input_alignment(config)]
+    return registration[field] if isinstance(registration, dict) else getattr(registration, field)
+
+
+def input_alignment(config) -> str:
+    """`input_alignment` of `config`: a NetworkConfig, its `to_dict()`, or a model file's
+    metadata (its "network_config"); "estimate" where the field is absent (files exported
+    before it existed). ValueError for an unknown value."""
+    if isinstance(config, NetworkConfig):
+        return config.input_alignment
+    if "network_config" in config:
+        config = config["network_config"]
+    value = str(config.get("input_alignment", "estimate"))
+    if value not in INPUT_ALIGNMENTS:
+        raise ValueError(f"input_alignment must be one of {tuple(INPUT_ALIGNMENTS)}, got {value!r}")
+    return value
+
 
 @dataclass(frozen=True)
 class SetConvSpec:
@@ -126,6 +153,11 @@ class NetworkConfig:
     xi_scale: per-component scale of xi (m, m, m, rad, rad, rad). log_d_min/log_d_max:
     bounds of the scaled log-variances. max_points: largest cloud accepted (size of the
     sampling permutation); min_points: smallest.
+    input_alignment: what the caller maps the reference through (INPUT_ALIGNMENTS):
+    "estimate", ICP's T_hat (the paper, the default), or "initial_guess", the T_init ICP
+    started from, so that the network can run while ICP does. The target is xi =
+    log(T_hat^-1 T) either way; the network code is the same, only its input differs, so a
+    model is trained, calibrated, evaluated and run with one alignment.
     calibration_std_scale: per-component factors on the standard deviations of xi that
     `forward` applies to both covariance parts (cov * s s^T), fitted after training on
     validation data by `dbicp export --calibrate-on` (dbicp_ros/evaluation/calibration.py);
@@ -154,6 +186,7 @@ class NetworkConfig:
     max_points: int = 16384
     min_points: int = 32
     sampling_seed: int = 0
+    input_alignment: str = "estimate"
     calibration_std_scale: Tuple[float, ...] = (1.0,) * 6
     calibration_std_scale_mean_corrected: Tuple[float, ...] = (1.0,) * 6
 
@@ -170,6 +203,9 @@ class NetworkConfig:
             raise ValueError(f"dropout_p must be in [0, 1), got {self.dropout_p}")
         if self.dropout_masks not in DROPOUT_MASKS:
             raise ValueError(f"dropout_masks must be one of {DROPOUT_MASKS}, got {self.dropout_masks!r}")
+        if self.input_alignment not in INPUT_ALIGNMENTS:
+            raise ValueError(f"input_alignment must be one of {tuple(INPUT_ALIGNMENTS)}, "
+                             f"got {self.input_alignment!r}")
         if len(self.xi_scale) != 6 or min(self.xi_scale) <= 0.0:
             raise ValueError(f"xi_scale needs 6 positive entries, got {self.xi_scale}")
         if not self.log_d_max > self.log_d_min:

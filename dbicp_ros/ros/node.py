@@ -379,6 +379,9 @@ class CovarianceNode(Node):
             values.update(_learned_diagnostics(update, shares))
         if self.covariance.source == "model" and self.covariance.estimator.runtime_fallbacks is not None:
             values["model.aot_fallbacks"] = self.covariance.estimator.runtime_fallbacks
+        if self.covariance.source == "model":
+            values["model.input_alignment"] = self.covariance.estimator.input_alignment
+            values["model.pairs_predicted_beside_icp"] = self.covariance.estimator.pairs_prepared
         status = DiagnosticStatus()
         status.name = f"{self.get_name()}: lidar odometry"
         status.hardware_id = self.settings.frames.base_frame

@@ -3,8 +3,10 @@
 An item is what the network reads and learns, exactly as the data set stores it and as the
 exported model receives it in the node: the filtered pair `reading_points` (M, 3) (scan
 i+1, its sensor frame) and `reference_points` (M, 3) (scan i, its sensor frame), float32
-metres, `T_hat` (4, 4) float64 (maps the reading into the reference frame) and the target
-`xi` (6,) float64 = log(T_hat^-1 T_gt) in [rho; phi], metres and radians. Nothing is
+metres, the transform the network maps the reference through (4, 4) float64 (reading into
+the reference frame): `T_hat`, or `T_init` for a network whose `input_alignment` is
+"initial_guess", and the target `xi` (6,) float64 = log(T_hat^-1 T_gt) in [rho; phi], metres
+and radians. Nothing is
 normalised here: the network maps the reference into the reading frame, scales positions
 and offsets inside `CovarianceNet.predict_scaled`, and `CovarianceNet.scale_xi` gives the
 scaled target, so training and the exported model share one input preparation.
@@ -28,9 +30,16 @@ from dbicp_ros.dataset import IcpErrorDataset, load_dataset
 from dbicp_ros.dataset.manifest import MANIFEST_NAME
 from dbicp_ros.errors import ConfigError, InputError
 from dbicp_ros.files import file_sha256
+from dbicp_ros.model.network import INPUT_ALIGNMENTS
 from dbicp_ros.registration.config import FIELDS_NOT_LEARNED, ICPConfig
 
-PAIR_FIELDS = ("reading_points", "reference_points", "T_hat", "xi")
+def pair_fields(input_alignment: str = "estimate") -> tuple[str, ...]:
+    """The data set fields an item is made of, for a network of this `input_alignment`:
+    the two clouds, the aligning transform's field (INPUT_ALIGNMENTS: T_hat or T_init) and
+    xi."""
+    if input_alignment not in INPUT_ALIGNMENTS:
+        raise ConfigError(f"input_alignment must be one of {', '.join(INPUT_ALIGNMENTS)}, got {input_alignment!r}")
+    return ("reading_points", "reference_points", INPUT_ALIGNMENTS[input_alignment], "xi")
 
 
 def open_datasets(paths: Sequence[str | os.PathLike]) -> list[IcpErrorDataset]:
@@ -78,29 +87,35 @@ class PairDataset(torch.utils.data.Dataset):
     """The registrations of one or more data sets, concatenated in the order given.
 
     `dataset[i]` -> (reading_points (M,3) float32, reference_points (M,3) float32,
-    T_hat (4,4) float64, xi (6,) float64), torch tensors; `collate_pairs` stacks a batch.
+    T_input (4,4) float64, xi (6,) float64), torch tensors; `collate_pairs` stacks a batch.
+    T_input is each registration's T_hat, or its T_init when `input_alignment` is
+    "initial_guess" (the network's NetworkConfig.input_alignment).
     All data sets must share the ICP configuration (check_same_icp_config). Registrations
     whose environment label is in `exclude_environments` are left out (a model trained
     without one environment, to measure what its epistemic part sees there)."""
 
-    def __init__(self, datasets: Sequence[IcpErrorDataset], exclude_environments: Sequence[str] = ()):
+    def __init__(self, datasets: Sequence[IcpErrorDataset], exclude_environments: Sequence[str] = (),
+                 input_alignment: str = "estimate"):
         if not datasets:
             raise ConfigError("PairDataset needs at least one data set")
         check_same_icp_config(datasets)
+        fields = pair_fields(input_alignment)
+        transform_field = INPUT_ALIGNMENTS[input_alignment]
         excluded = set(exclude_environments)
         parts = []
         for dataset in datasets:
-            arrays = dataset.arrays(PAIR_FIELDS + ("environment",))
+            arrays = dataset.arrays(fields + ("environment",))
             keep = ~np.isin(arrays["environment"].astype(str), sorted(excluded))
-            parts.append({name: arrays[name][keep] for name in PAIR_FIELDS})
+            parts.append({name: arrays[name][keep] for name in fields})
         self.reading_points = np.concatenate([p["reading_points"] for p in parts]).astype(np.float32, copy=False)
         self.reference_points = np.concatenate([p["reference_points"] for p in parts]).astype(np.float32, copy=False)
-        self.T_hat = np.concatenate([p["T_hat"] for p in parts]).astype(np.float64, copy=False)
+        self.T_input = np.concatenate([p[transform_field] for p in parts]).astype(np.float64, copy=False)
         self.xi = np.concatenate([p["xi"] for p in parts]).astype(np.float64, copy=False)
         if len(self.xi) == 0:
             raise InputError("the training data sets hold no registrations")
-        for name in PAIR_FIELDS:
-            if not np.all(np.isfinite(getattr(self, name))):
+        for name, values in ((transform_field, self.T_input), ("reading_points", self.reading_points),
+                             ("reference_points", self.reference_points), ("xi", self.xi)):
+            if not np.all(np.isfinite(values)):
                 raise InputError(f"the data sets contain non-finite {name}")
 
     def __len__(self) -> int:
@@ -108,7 +123,7 @@ class PairDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, index: int):
         return (torch.from_numpy(self.reading_points[index]), torch.from_numpy(self.reference_points[index]),
-                torch.from_numpy(self.T_hat[index]), torch.from_numpy(self.xi[index]))
+                torch.from_numpy(self.T_input[index]), torch.from_numpy(self.xi[index]))
 
 
 def collate_pairs(items):

@@ -30,10 +30,10 @@ from dbicp_ros.errors import ConfigError, InputError, ModelError
 from dbicp_ros.evaluation.calibration import fit_block_std_scale
 from dbicp_ros.model.calibration import apply_std_scale
 from dbicp_ros.evaluation.metrics import evaluate
-from dbicp_ros.model import NetworkConfig, export_model, network_from_weights
+from dbicp_ros.model import NetworkConfig, aligning_transform, export_model, network_from_weights
 from dbicp_ros.model.export import DEFAULT_MANIFEST_NAME
 from dbicp_ros.training.checkpoint import load_checkpoint
-from dbicp_ros.training.data import dataset_reference, evenly_spaced, icp_mismatch
+from dbicp_ros.training.data import dataset_reference, evenly_spaced, icp_mismatch, pair_fields
 from dbicp_ros.training.predict import mc_predictions
 
 
@@ -88,10 +88,11 @@ def fit_calibration(model, data_dir, icp_config: dict | None, mc_samples: int = 
         if differing:
             raise ModelError(f"--calibrate-on {data_dir} was built with other ICP settings than the "
                              f"model's training data (differing: {', '.join(differing)})")
-    arrays = dataset.arrays(["xi", "T_hat", "reading_points", "reference_points"])
+    fields = pair_fields(model.config.input_alignment)
+    arrays = dataset.arrays(list(fields))
     rows = evenly_spaced(len(arrays["xi"]), max_pairs)
     prediction = mc_predictions(model, arrays["reading_points"][rows], arrays["reference_points"][rows],
-                                arrays["T_hat"][rows], int(mc_samples), seed=seed)
+                                aligning_transform(model.config, arrays)[rows], int(mc_samples), seed=seed)
     xi = arrays["xi"][rows]
     cov = prediction["cov_aleatoric"] + prediction["cov_epistemic"]
     mean = prediction["mean_xi"]

@@ -52,14 +52,14 @@ import dbicp_ros
 from dbicp_ros.dataset import load_dataset
 from dbicp_ros.errors import ConfigError
 from dbicp_ros.evaluation.metrics import evaluate
-from dbicp_ros.model import (DROPOUT_MASKS, STAGES, NetworkConfig, build_model, gaussian_nll_ldl, network_config,
-                             network_from_weights)
+from dbicp_ros.model import (DROPOUT_MASKS, INPUT_ALIGNMENTS, STAGES, NetworkConfig, build_model, gaussian_nll_ldl,
+                             network_config, network_from_weights)
 from dbicp_ros.training import distributed as dist_utils
 from dbicp_ros.training import runlog
 from dbicp_ros.files import utc_now
 from dbicp_ros.training.checkpoint import BEST_NAME, LAST_NAME, load_checkpoint, save_checkpoint
-from dbicp_ros.training.data import (PAIR_FIELDS, PairDataset, check_same_icp_config, collate_pairs,
-                                     dataset_reference, evenly_spaced, open_datasets)
+from dbicp_ros.training.data import (PairDataset, check_same_icp_config, collate_pairs, dataset_reference,
+                                     evenly_spaced, open_datasets, pair_fields)
 from dbicp_ros.training.distributed import SINGLE, DistContext
 from dbicp_ros.training.predict import covariance_parts_summary, mc_predictions
 from dbicp_ros.training.progress import progress_bar
@@ -88,6 +88,9 @@ class TrainSettings:
                     keep it); dropout carries no weights, so a fine-tuning may move it.
     dropout_masks:  'element' or 'channel' replacing the config's (None: keep it); see
                     NetworkConfig.dropout_masks.
+    input_alignment: 'estimate' or 'initial_guess' replacing the config's (None: keep
+                    it): the transform the pair is read through, each registration's
+                    T_hat or T_init (NetworkConfig.input_alignment).
     grad_clip:      clip the gradient norm to this (0: no clipping).
     seed:           seed of the initial weights, the epoch orders and the dropout masks.
     init_from:      checkpoint or exported model whose weights start the run (fine-tuning).
@@ -115,6 +118,7 @@ class TrainSettings:
     dropout: float | None = None
     dropout_start: str | None = None
     dropout_masks: str | None = None
+    input_alignment: str | None = None
     grad_clip: float = 10.0
     seed: int = 0
     init_from: str | None = None
@@ -135,7 +139,7 @@ class TrainSettings:
     # The data sets themselves are compared by content (shard sha256), not by folder, so a
     # run resumes on a rebuilt copy of its data elsewhere.
     FIXED_ON_RESUME = ("batch_size", "lr", "lr_decay", "weight_decay", "dropout", "dropout_start", "dropout_masks",
-                       "grad_clip", "seed", "init_from", "val_mc_samples", "val_max_pairs",
+                       "input_alignment", "grad_clip", "seed", "init_from", "val_mc_samples", "val_max_pairs",
                        "best_metric", "exclude_environments")
 
     def __post_init__(self) -> None:
@@ -172,6 +176,9 @@ class TrainSettings:
             raise ConfigError(f"dropout_start must be one of {', '.join(STAGES)}, got {self.dropout_start!r}")
         if self.dropout_masks is not None and self.dropout_masks not in DROPOUT_MASKS:
             raise ConfigError(f"dropout_masks must be one of {', '.join(DROPOUT_MASKS)}, got {self.dropout_masks!r}")
+        if self.input_alignment is not None and self.input_alignment not in INPUT_ALIGNMENTS:
+            raise ConfigError(f"input_alignment must be one of {', '.join(INPUT_ALIGNMENTS)}, "
+                              f"got {self.input_alignment!r}")
         if self.max_minutes is not None and not self.max_minutes >= 0.0:
             raise ConfigError(f"max_minutes must be >= 0, got {self.max_minutes}")
         if self.best_metric not in BEST_METRICS:
@@ -228,18 +235,21 @@ def resolve_config(spec: str | None) -> NetworkConfig:
 
 # NetworkConfig fields that hold no weights: a fine-tuning may start from a network that
 # differs in them.
-WEIGHTLESS_FIELDS = ("dropout_p", "dropout_start", "dropout_masks", "calibration_std_scale",
-                     "calibration_std_scale_mean_corrected")
+WEIGHTLESS_FIELDS = ("dropout_p", "dropout_start", "dropout_masks", "input_alignment",
+                     "calibration_std_scale", "calibration_std_scale_mean_corrected")
 
 
 def _with_dropout(config: NetworkConfig, settings: "TrainSettings") -> NetworkConfig:
-    """`config` with the dropout probability and start stage the settings override."""
+    """`config` with the dropout probability, start stage and masks and the input alignment
+    the settings override."""
     if settings.dropout is not None:
         config = config.replace(dropout_p=settings.dropout)
     if settings.dropout_start is not None:
         config = config.replace(dropout_start=settings.dropout_start)
     if settings.dropout_masks is not None:
         config = config.replace(dropout_masks=settings.dropout_masks)
+    if settings.input_alignment is not None:
+        config = config.replace(input_alignment=settings.input_alignment)
     return config
 
 
@@ -394,11 +404,14 @@ class _Run:
         self.training_data = {"train": [dataset_reference(d) for d in train_sets],
                               "val": dataset_reference(val_set)}
         self.strategy = train_sets[0].settings["strategy"]
-        self.train_data = PairDataset(train_sets, settings.exclude_environments)
+        alignment = plan.network_config.input_alignment
+        self.train_data = PairDataset(train_sets, settings.exclude_environments, alignment)
         self.training_data["excluded_environments"] = list(settings.exclude_environments)
         rows = evenly_spaced(len(val_set), settings.val_max_pairs)
-        arrays = val_set.arrays(PAIR_FIELDS)
-        self.val = {name: arrays[name][rows] for name in PAIR_FIELDS}
+        fields = pair_fields(alignment)
+        arrays = val_set.arrays(fields)
+        self.val = {name: arrays[name][rows] for name in fields}
+        self.val["T_input"] = self.val.pop(INPUT_ALIGNMENTS[alignment])
 
         torch.manual_seed(settings.seed)  # identical initial weights on every rank
         state = plan.resume_state
@@ -520,7 +533,7 @@ class _Run:
         count = len(val["xi"])
         mine = np.arange(context.rank, count, context.world_size)
         prediction = mc_predictions(self.model, val["reading_points"][mine], val["reference_points"][mine],
-                                    val["T_hat"][mine], self.settings.val_mc_samples, seed=0,
+                                    val["T_input"][mine], self.settings.val_mc_samples, seed=0,
                                     pair_ids=mine, progress=self.main and self.settings.progress,
                                     description="validation")
         parts = dist_utils.gather_objects(context, (mine, prediction))
