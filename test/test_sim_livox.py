@@ -2,7 +2,6 @@
 caster they share with the spinning sensors (dbicp_ros.sim.sensors, sim.raycast)."""
 from __future__ import annotations
 
-import hashlib
 import json
 
 import numpy as np
@@ -30,36 +29,56 @@ def _angles_deg(points):
 
 # --- the spinning sensors keep exactly what they gave before the patterns ----------------
 
-# sha256 (first 16 hex digits) of points, intensity, ring and time of one sweep per sensor,
-# computed with the code of main at the branch point of the pattern work (ad10248): every
-# sensor with randomised effects (randomised_sensor, default_rng(i)) at 180 columns with
-# motion distortion, the full HDL-64E without motion, the VLP-16 at 20 Hz.
-SPINNING_DIGESTS = {
-    "hdl32": "8b05bafc7743c105", "hdl64": "0cfcfe97ea741653", "hesai_p64": "6f7b6173ad7fcd15",
-    "hesai_xt32": "759b8296a5d6bb44", "os0_128": "3947a4df55b3cfcd", "os0_32": "76a09303e357082b",
-    "os0_64": "a9b33703d8c80687", "os1_128": "ebb1ef0fb27d4f28", "os1_32": "a8c34ba5fe7e13e7",
-    "os1_64": "5000d1d9fa890a6e", "os2_128": "b34c3b9db3fd9a94", "os2_32": "cf09eaa9c1f9947b",
-    "os2_64": "fd1cf2d0b739e843", "vlp16": "c5621c35a53e3346", "vlp32c": "a97fe566f3923654",
-    "hdl64_full_static": "07b81bdd1355e9e9", "vlp16_20hz": "c93358ce36f809fe",
+# One sweep per sensor, computed with the code of main at the branch point of the pattern
+# work (ad10248): every sensor with randomised effects (randomised_sensor, default_rng(i)) at
+# 180 columns with motion distortion, the full HDL-64E without motion, the VLP-16 at 20 Hz.
+# Per sweep: (returns, sum of x, y, z (m), sum of intensity, sum of ring, sum of time (s)).
+# They were sha256 digests first; with the same code, the OS0-64 sweep differed in its last
+# bits on another CPU (AMD EPYC, AVX-512, 2026-12-23), so the check compares these sums
+# (to a relative 1e-5, or 0.1 m over the whole sweep's x, y, z, 0.01 of intensity and 0.1 ms
+# of time, last-bit differences of float32 points summed) and the counts exactly.
+SPINNING_SUMS = {
+    "hdl32": (3250, (-1094.053902, 2696.78765, -708.037302), 575.7754853, 53033, -0.2749999961),
+    "hdl64": (8840, (-6309.168276, 2736.086576, -10136.44531), 1447.874621, 271708, 2.215000072),
+    "hesai_p64": (9206, (-15134.34098, 11759.74748, -3362.644086), 2326.111179, 292193, 2.202222225),
+    "hesai_xt32": (4753, (-5564.954919, 6791.905648, 4541.279491), 1079.514862, 73113, 3.62916668),
+    "os0_128": (15571, (-25158.00173, -3154.68981, 23137.07083), 2740.629403, 851375, 33.53805566),
+    "os0_32": (4228, (-7436.35076, -393.545728, 6377.843566), 740.1584442, 56141, 8.947777794),
+    "os0_64": (7084, (-12551.91644, -2147.17315, 11169.69919), 1320.242235, 196463, 17.36722224),
+    "os1_128": (13855, (-21643.75781, 19367.72087, 29861.59217), 3825.049421, 940452, 12.12583343),
+    "os1_32": (4796, (-7587.154163, 4257.831035, 7447.7828), 1159.438073, 71408, 3.883333388),
+    "os1_64": (8025, (-11730.7078, 5117.625911, 10936.2027), 2105.065439, 239172, 9.205277865),
+    "os2_128": (20089, (-44768.51115, 14030.47279, 17070.57033), 6689.674353, 1316826, 12.54416682),
+    "os2_32": (4161, (-8666.501761, -1348.405257, 2950.686901), 1341.93154, 64562, 0.6702778329),
+    "os2_64": (10449, (-19207.07521, -13071.57359, 6632.661342), 3372.997239, 327686, 3.613611149),
+    "vlp16": (2081, (-1323.452624, -3517.749724, 1543.975237), 650.2931061, 15124, 0.8091666891),
+    "vlp32c": (4573, (-2390.062247, -9375.667187, 637.9642966), 1561.07227, 72751, -0.7002777583),
+    "hdl64_full_static": (123997, (-123221.9005, 64994.53084, -149258.9645), 20034.92353, 3934837, 13.10134427),
+    "vlp16_20hz": (13270, (-18023.17628, 18294.05092, 13069.77491), 3094.632542, 96645, 4.520222228),
 }
 
 
-def _digest(scan) -> str:
-    digest = hashlib.sha256()
-    for array in (scan.points, scan.intensity, scan.ring, scan.time):
-        digest.update(np.ascontiguousarray(array).tobytes())
-    return digest.hexdigest()[:16]
+def _sums(scan) -> tuple:
+    return (len(scan.points), tuple(scan.points.astype(np.float64).sum(axis=0)),
+            float(np.sum(scan.intensity, dtype=np.float64)), int(np.sum(scan.ring, dtype=np.int64)),
+            float(np.sum(scan.time, dtype=np.float64)))
 
 
 def test_spinning_sensors_give_the_points_they_gave_before_the_patterns(street, street_trajectory):
-    digests = {}
+    sums = {}
     for i, name in enumerate(SPINNING):
         sensor = randomised_sensor(SENSORS[name], np.random.default_rng(i)).replace(azimuth_steps=180)
         assert sensor.spinning and sensor.scan_pattern == "spinning"
-        digests[name] = _digest(_sweep(street, sensor, street_trajectory, 4 + i, seed=i))
-    digests["hdl64_full_static"] = _digest(_sweep(street, SENSORS["hdl64"], street_trajectory, 7, 1, moving=False))
-    digests["vlp16_20hz"] = _digest(_sweep(street, SENSORS["vlp16"].at_rate(20.0), street_trajectory, 9, 2))
-    assert digests == SPINNING_DIGESTS
+        sums[name] = _sums(_sweep(street, sensor, street_trajectory, 4 + i, seed=i))
+    sums["hdl64_full_static"] = _sums(_sweep(street, SENSORS["hdl64"], street_trajectory, 7, 1, moving=False))
+    sums["vlp16_20hz"] = _sums(_sweep(street, SENSORS["vlp16"].at_rate(20.0), street_trajectory, 9, 2))
+    assert sums.keys() == SPINNING_SUMS.keys()
+    for name, (count, xyz, intensity, ring, time) in SPINNING_SUMS.items():
+        got = sums[name]
+        assert got[0] == count and got[3] == ring, name
+        np.testing.assert_allclose(got[1], xyz, rtol=1e-5, atol=0.1, err_msg=name)
+        np.testing.assert_allclose(got[2], intensity, rtol=1e-5, atol=0.01, err_msg=name)
+        np.testing.assert_allclose(got[4], time, rtol=1e-5, atol=1e-4, err_msg=name)
 
 
 # --- the Livox-class patterns ---------------------------------------------------------
