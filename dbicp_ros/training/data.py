@@ -6,10 +6,10 @@ i+1, its sensor frame) and `reference_points` (M, 3) (scan i, its sensor frame),
 metres, the transform the network maps the reference through (4, 4) float64 (reading into
 the reference frame): `T_hat`, or `T_init` for a network whose `input_alignment` is
 "initial_guess", and the target `xi` (6,) float64 = log(T_hat^-1 T_gt) in [rho; phi], metres
-and radians. Nothing is
-normalised here: the network maps the reference into the reading frame, scales positions
-and offsets inside `CovarianceNet.predict_scaled`, and `CovarianceNet.scale_xi` gives the
-scaled target, so training and the exported model share one input preparation.
+and radians. Nothing is normalised here: the network maps the reference into the reading
+frame, scales positions and offsets inside `CovarianceNet.predict_scaled`, and
+`CovarianceNet.scale_xi` gives the scaled target, so training and the exported model share
+one input preparation.
 
 No augmentation: every registration is used as stored (its sampling randomness is already
 drawn per registration by the data set builder).
@@ -33,12 +33,14 @@ from dbicp_ros.files import file_sha256
 from dbicp_ros.model.network import INPUT_ALIGNMENTS
 from dbicp_ros.registration.config import FIELDS_NOT_LEARNED, ICPConfig
 
+
 def pair_fields(input_alignment: str = "estimate") -> tuple[str, ...]:
     """The data set fields an item is made of, for a network of this `input_alignment`:
     the two clouds, the aligning transform's field (INPUT_ALIGNMENTS: T_hat or T_init) and
     xi."""
     if input_alignment not in INPUT_ALIGNMENTS:
-        raise ConfigError(f"input_alignment must be one of {', '.join(INPUT_ALIGNMENTS)}, got {input_alignment!r}")
+        raise ConfigError(f"input_alignment must be one of {', '.join(INPUT_ALIGNMENTS)}, "
+                          f"got {input_alignment!r}")
     return ("reading_points", "reference_points", INPUT_ALIGNMENTS[input_alignment], "xi")
 
 

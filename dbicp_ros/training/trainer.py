@@ -239,7 +239,7 @@ WEIGHTLESS_FIELDS = ("dropout_p", "dropout_start", "dropout_masks", "input_align
                      "calibration_std_scale", "calibration_std_scale_mean_corrected")
 
 
-def _with_dropout(config: NetworkConfig, settings: "TrainSettings") -> NetworkConfig:
+def _with_overrides(config: NetworkConfig, settings: "TrainSettings") -> NetworkConfig:
     """`config` with the dropout probability, start stage and masks and the input alignment
     the settings override."""
     if settings.dropout is not None:
@@ -290,7 +290,7 @@ def prepare_run(settings: TrainSettings, world_size: int = 1) -> RunPlan:
         config = NetworkConfig.from_dict(state["network_config"])
         if settings.config is not None:
             wanted = resolve_config(settings.config)
-            wanted = _with_dropout(wanted, settings)
+            wanted = _with_overrides(wanted, settings)
             if wanted.to_dict() != config.to_dict():
                 raise ConfigError(f"--resume: --config {settings.config} is not the network of the run "
                                  f"in {run_dir} ({config.name})")
@@ -312,7 +312,7 @@ def prepare_run(settings: TrainSettings, world_size: int = 1) -> RunPlan:
                                  f"{settings.init_from} ({config.name}); omit --config when fine-tuning")
     else:
         config = resolve_config(settings.config)
-    config = _with_dropout(config, settings)
+    config = _with_overrides(config, settings)
     return RunPlan(network_config=config, resume_state=None, parent=parent, icp_config=icp_config)
 
 
