@@ -184,11 +184,13 @@ def test_two_gloo_processes_end_with_identical_weights(files):
 def test_torchrun_launch(files):
     """The documented launcher: torchrun runs dbicp_ros.commands.train on every rank."""
     out = files["root"] / "torchrun"
-    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+    # --standalone: a rendezvous on a free local port (the default static one is 29500,
+    # which anything else on the machine may hold).
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
                "-m", "dbicp_ros.commands.train", *train_args(files, out, epochs=1)[1:]]
     result = subprocess.run(command, capture_output=True, text=True, timeout=120,
                             env={**os.environ, "OMP_NUM_THREADS": "1"})
-    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.returncode == 0, result.stderr[-8000:]
     run = summary(out)
     assert run["world_size"] == 2 and len(set(run["rank_state_sha256"])) == 1
     assert json.loads(result.stdout)["global_step"] == 5
