@@ -293,17 +293,11 @@ def sideways_wander(rng: np.random.Generator, s: np.ndarray, path_s: np.ndarray,
 
 def _speed_limit(path_s, curvature, v_max, lateral_acceleration, acceleration, cap=None) -> np.ndarray:
     """Largest speed at each path point that respects the turn limit there (and `cap`, m/s
-    per path point, if given) and can brake (at `acceleration`) in time for every turn ahead."""
+    per path point, if given) and can brake (at `acceleration`) in time for every lower
+    limit ahead."""
     limit = np.minimum(v_max, np.sqrt(lateral_acceleration / np.maximum(np.abs(curvature), 1e-9)))
     if cap is not None:
         limit = np.minimum(limit, cap)
-    return braking_limit(path_s, limit, acceleration)
-
-
-def braking_limit(path_s, limit, acceleration) -> np.ndarray:
-    """`limit` (m/s at the path's arc lengths `path_s`, m) lowered so that the platform can
-    brake at `acceleration` (m/s^2) in time for every lower limit ahead."""
-    limit = np.array(limit, dtype=float)
     for k in range(len(limit) - 2, -1, -1):
         ds = path_s[k + 1] - path_s[k]
         limit[k] = min(limit[k], np.sqrt(limit[k + 1] ** 2 + 2.0 * acceleration * ds))
