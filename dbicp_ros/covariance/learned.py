@@ -69,7 +69,7 @@ import torch
 from dbicp_ros.covariance.estimate import CovarianceEstimate, check_estimate
 from dbicp_ros.errors import ConfigError, CovarianceInvalid, ModelError
 from dbicp_ros.cpu_affinity import worker_pool
-from dbicp_ros.model import aligning_transform, input_alignment, load_model, mc_dropout_predict
+from dbicp_ros.model import INPUT_ALIGNMENTS, input_alignment, load_model, mc_dropout_predict
 from dbicp_ros.model.calibration import apply_std_scale
 from dbicp_ros.model.export import DEFAULT_MANIFEST_NAME
 from dbicp_ros.model.runtime import MODEL_RUNTIMES, select_runtime
@@ -153,9 +153,10 @@ class LearnedCovariance:
         self.config_name = str(self.metadata.get("config_name"))
         self.num_parameters = self.metadata.get("num_parameters")
         try:
-            self.input_alignment = input_alignment(self.metadata)
+            self.input_alignment = input_alignment(self.metadata.get("network_config") or {})
         except ValueError as error:
             raise ModelError(f"model {self.path}: {error}") from None
+        self._aligning_field = INPUT_ALIGNMENTS[self.input_alignment]  # T_hat or T_init
         self.pairs_prepared = 0
         self._prepared = None
         self._pair_worker = None
@@ -184,7 +185,7 @@ class LearnedCovariance:
         seed = self._next_seed()
         self.last_seed = seed
         estimate = self.predict(result.reading_points, result.reference_points,
-                                aligning_transform(self.metadata, result), seed)
+                                getattr(result, self._aligning_field), seed)
         return check_estimate(estimate, self.source)
 
     def prepare_pair(self, reading_points: np.ndarray, reference_points: np.ndarray,

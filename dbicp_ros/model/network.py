@@ -87,13 +87,11 @@ def aligning_transform(config, registration):
 
 
 def input_alignment(config) -> str:
-    """`input_alignment` of `config`: a NetworkConfig, its `to_dict()`, or a model file's
-    metadata (its "network_config"); "estimate" where the field is absent (files exported
-    before it existed). ValueError for an unknown value."""
+    """`input_alignment` of `config`, a NetworkConfig or its `to_dict()` (a model file's
+    metadata "network_config"); "estimate" where the field is absent (files exported before
+    it existed). ValueError for an unknown value."""
     if isinstance(config, NetworkConfig):
         return config.input_alignment
-    if "network_config" in config:
-        config = config["network_config"]
     value = str(config.get("input_alignment", "estimate"))
     if value not in INPUT_ALIGNMENTS:
         raise ValueError(f"input_alignment must be one of {tuple(INPUT_ALIGNMENTS)}, got {value!r}")
