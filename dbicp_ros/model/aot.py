@@ -264,9 +264,10 @@ class AotInferenceNetwork(InferenceNetwork):
         if num_samples != self.aot_samples or not accepts(self.input_shapes, inputs):
             self.aot_fallbacks += 1
             return super()._predict(*inputs, num_samples, seed)
-        if seed >= 0:
-            torch.manual_seed(seed)
+        if seed >= 0:  # the CPU generator alone: torch.manual_seed also queues CUDA, MPS and XPU
+            torch.default_generator.manual_seed(seed)  # seeding with a traceback each (0.6 ms a call)
         try:
+
             mean_xi, cov_aleatoric, cov_epistemic = self.aot(*inputs[:3], *(
                 {name: levels[name] for name in LEVEL_NAMES} for levels in inputs[3:]))
         except RuntimeError:  # a shape relation the export assumed and this pair breaks: the same function

@@ -73,6 +73,10 @@ class InferenceNetwork(nn.Module):
         self._last_levels = None
         self._pending: Optional[Tuple[Tensor, Future]] = None
         self._worker: Optional[ThreadPoolExecutor] = None
+        # In eval mode from the start, so that a caller that restores the train/eval flag
+        # (mc_dropout_predict) does not walk every submodule twice a call (about 0.9 ms).
+        self.eval()
+
 
     def prepare_reading(self, reading_points: Tensor) -> None:
         """Start computing the `cloud_levels` of the next call's reading (N, 3) float32 on a
