@@ -35,6 +35,9 @@ times both forms of the model (dbicp_ros/model/runtime.py: the compiled form the
 and the file's TorchScript module as it is, the form before it; `compiled-sequential` is the
 compiled form without the reading's grouping computed beside ICP; `aot` the AOTInductor
 artefact of dbicp_ros/model/aot.py, built beforehand for each N with `dbicp compile-model`).
+A model read through the initial guess predicts beside ICP in a process of its own
+(`--model-worker process`, the node's default) or on a thread (`--model-worker thread`).
+
 "cpu_total" is the process CPU time of a scan (every thread), beside the wall "total". `--with-hessian` times the
 Hessian-only pipeline on the same scans first, in the same run. `--normals deferred in-line`
 times each configuration with a scan's normals deferred (the node's LidarOdometry default,
@@ -166,7 +169,8 @@ def make_estimator(args, config, source: str, mc_samples: int | None, runtime: s
               "model": {"model_path": existing_model_file(args.model) if source == "model" else None,
                         "icp_config": config, "mc_samples": mc_samples, "seed": config.seed,
                         "num_threads": args.model_threads,
-                        "model_runtime": {"compiled-sequential": "compiled"}.get(runtime, runtime)}}[source]
+                        "model_runtime": {"compiled-sequential": "compiled"}.get(runtime, runtime),
+                        "worker": args.model_worker}}[source]
     estimator = make_covariance_estimator(source, **params)
     if runtime == "compiled-sequential":  # no announcement of the reading: its levels after ICP
         estimator.prepare_reading = None
@@ -294,13 +298,17 @@ def run(args) -> dict:
                 if source == "model":
                     run_entry["model_runtime"] = runtime if estimator.runtime in ("compiled", "aot") \
                         else estimator.runtime
+                    run_entry["model_worker"] = estimator.worker  # none: a model read through T_hat
                     if estimator.runtime == "aot":  # calls the artefact handed to the TorchScript form
                         run_entry["aot_fallbacks"] = estimator.module.aot_fallbacks
                 if len(all_rows) > 1 and rows is not all_rows[0]:  # scan by scan against the first mode
                     run_entry["total_minus_" + args.normals[0] + "_ms"] = summary(
                         [row["total"] - first["total"] for row, first in zip(rows, all_rows[0])])
                 runs.append(run_entry)
+            for odometry in odometries:  # its workers: threads, the model's process
+                odometry.close()
         judge_targets(runs)
+
     finally:
         node.destroy_node()
         listener.destroy_node()
@@ -362,6 +370,9 @@ def main() -> None:
                              "without the reading's levels computed beside ICP), file (the file's own module) "
                              "and/or aot (the AOTInductor artefact `dbicp compile-model` built for each N; none "
                              "usable: exit with its reason)")
+    parser.add_argument("--model-worker", default="process", choices=("process", "thread"),
+                        help="where a model read through the initial guess predicts beside ICP (the "
+                             "node's model_worker; no effect for a model read through T_hat)")
     parser.add_argument("--normals", nargs="+", default=["deferred"], choices=("deferred", "in-line"),
                         help="a scan's normals on a worker thread after its update (deferred, the node's "
                              "default) and/or in line before it returns; one set of runs each, same scans")

@@ -54,10 +54,12 @@ def write_drive(folder: Path, scans: int, seed: int) -> Path:
     return path
 
 
-def time_replay(bag: Path, mc_samples: int, methods: tuple[str, ...], library_threads: int | None = None) -> dict:
+def time_replay(bag: Path, mc_samples: int, methods: tuple[str, ...], library_threads: int | None = None,
+                model_overrides: dict | None = None) -> dict:
     from dbicp_ros.replay.run import ReplayOptions, prepare, run_replay
 
-    overrides = {"mc_samples": mc_samples, **({} if library_threads is None else {"library_threads": library_threads})}
+    overrides = {"mc_samples": mc_samples, **({} if library_threads is None else {"library_threads": library_threads}),
+                 **(model_overrides or {})}
     options = ReplayOptions(params_file=CONFIG, overrides=overrides, methods=methods,
                             progress=False, plots=False)
     prepared = prepare(options)  # model loading, as the node does at start
@@ -71,7 +73,7 @@ def time_replay(bag: Path, mc_samples: int, methods: tuple[str, ...], library_th
             "odometry_covariance_source": run.estimators.odometry_source}
 
 
-def time_node(bag: Path, mc_samples: int, domain_id: int) -> dict:
+def time_node(bag: Path, mc_samples: int, domain_id: int, model_overrides: dict | None = None) -> dict:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -89,7 +91,10 @@ def time_node(bag: Path, mc_samples: int, domain_id: int) -> dict:
     log = tempfile.TemporaryFile()
     process = subprocess.Popen([str(NODE), "--ros-args", "--params-file", str(CONFIG), "-p",
                                 "points_qos.reliability:=reliable", "-p", "points_qos.depth:=50", "-p",
-                                f"mc_samples:={mc_samples}"], env=env, stdout=log, stderr=subprocess.STDOUT)
+                                f"mc_samples:={mc_samples}",
+                                *[arg for name, value in (model_overrides or {}).items()
+                                  for arg in ("-p", f"{name}:={value}")]],
+                               env=env, stdout=log, stderr=subprocess.STDOUT)
     os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(domain_id))
     rclpy.init()
     node = rclpy.create_node("bench_replay_feeder")
@@ -136,16 +141,24 @@ def main(argv=None) -> int:
     parser.add_argument("--library-threads", type=int, default=None, metavar="N",
                         help="the replay's library_threads (default: the parameter file's, 1; 0: the native "
                              "libraries' own thread counts)")
+    parser.add_argument("--model", default=None, metavar="PT",
+                        help="model_path of the replay and the node (default: the parameter file's, the shipped model)")
+    parser.add_argument("--model-worker", default=None, choices=("process", "thread"),
+                        help="model_worker of the replay and the node (default: the parameter file's, process)")
     args = parser.parse_args(argv)
+    model_overrides = {**({"model_path": args.model} if args.model else {}),
+                       **({"model_worker": args.model_worker} if args.model_worker else {})}
     import torch
 
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as folder:
         bag = write_drive(Path(folder), args.scans, args.seed)
-        replay = time_replay(bag, args.mc_samples, tuple(args.methods.split(",")), args.library_threads)
-        node = None if args.no_node else time_node(bag, args.mc_samples, args.domain_id)
+        replay = time_replay(bag, args.mc_samples, tuple(args.methods.split(",")), args.library_threads,
+                             model_overrides)
+        node = None if args.no_node else time_node(bag, args.mc_samples, args.domain_id, model_overrides)
     rate = replay["scans_per_second"]
     report = {"benchmark": "replay_throughput", "sensor": "hdl64", "mc_samples": args.mc_samples,
+              "model_overrides": model_overrides,
               "replay": replay, "node": node,
               "replay_target": {"value": rate, "limit": TARGET_SCANS_PER_SECOND,
                                 "pass": bool(rate >= TARGET_SCANS_PER_SECOND),

@@ -21,7 +21,7 @@ node keeps only the newest scan when it falls behind) says so in "answered_fract
 
     .venv/bin/python benchmarks/latency_node.py [--scans 100] [--rate 10] \
         [--configs hessian model:1 model:20] [--model-runtime compiled aot] [--cpu-affinity 0 1] \
-        [--library-threads 0] [--model PT]
+        [--library-threads 0] [--model PT] [--model-worker process|thread]
 
 `--cpu-affinity P W` runs every node with its processing thread pinned to CPU P and its
 workers to CPU W (the node's cpu_affinity.* parameters, docs/node.md); `--library-threads N`
@@ -66,7 +66,8 @@ def time_configuration(clouds: list, stamps: np.ndarray, source: str, mc_samples
         ([f"cpu_affinity.processing:={args.cpu_affinity[0]}", f"cpu_affinity.workers:={args.cpu_affinity[1]}"]
          if args.cpu_affinity else []) + \
         ([f"library_threads:={args.library_threads}"] if args.library_threads is not None else []) + \
-        ([f"model_path:={args.model}"] if args.model and source == "model" else [])
+        ([f"model_path:={args.model}"] if args.model and source == "model" else []) + \
+        ([f"model_worker:={args.model_worker}"] if args.model_worker and source == "model" else [])
     node = start_node(env, log_path, *overrides)
     client = OdometryClient("latency_client", record_node_latency=True)
     try:
@@ -94,9 +95,10 @@ def time_configuration(clouds: list, stamps: np.ndarray, source: str, mc_samples
            "node_exit_code": exit_code, "tracebacks_in_log": log.count("Traceback"),
            "client_publish_call_ms": summary([1e3 * s for s in client.publish_call_s[args.warmup:]]),
            **node_breakdown(timed_answers, stamps, client.node_latency_ms)}
-    if source == "model":  # what the node ran, from its start log ("..., runtime X")
-        ran = re.search(r"mean correction \w+, runtime (.+)", log)
-        run["model_runtime"] = ran.group(1).strip() if ran else None
+    if source == "model":  # what the node ran, from its start log ("..., runtime X, input alignment A, W")
+        ran = re.search(r"mean correction \w+, runtime (.+), input alignment (\w+), (.+)", log)
+        run["model_runtime"], run["model_input_alignment"], run["model_worker"] = \
+            (ran.group(1).strip(), ran.group(2), ran.group(3).strip()) if ran else (None, None, None)
     return run
 
 
@@ -138,6 +140,9 @@ def main(argv=None) -> int:
     parser.add_argument("--model", default=None, metavar="PT",
                         help="the node's model_path for the model configurations (None: the parameter "
                              "file's, the shipped model); a file with its NAME.json and manifest.json beside it")
+    parser.add_argument("--model-worker", default=None, choices=("process", "thread"),
+                        help="the node's model_worker (None: the parameter file's, process): where a model "
+                             "read through the initial guess predicts beside ICP")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--domain-id", type=int, default=79, help="ROS_DOMAIN_ID of the runs")
     args = parser.parse_args(argv)

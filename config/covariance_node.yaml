@@ -48,8 +48,9 @@ covariance_node:
     # package, else the source tree's models/), Monte-Carlo dropout passes per scan
     # (combined as in docs/architecture.md, "MC-dropout covariance"), torch CPU threads, and the optional
     # correction T_hat exp(predicted mean of xi) (beyond the paper; off by default).
-    # v2.pt: model v2 (models/README.md); realtime.pt: the previous model, kept for comparison.
-    model_path: v2.pt
+    # v2_1.pt: model v2.1, read through the initial guess so it predicts beside ICP (models/README.md);
+    # v2.pt (model v2) and realtime.pt: the previous models, kept for comparison.
+    model_path: v2_1.pt
     mc_samples: 20
     model_threads: 1
     model_mean_correction: false
@@ -57,6 +58,10 @@ covariance_node:
     # machine for this model, N, torch and CPU when it passes its check, else compiled),
     # aot (that artefact or exit 2), compiled, file.
     model_runtime: auto
+    # Where a model read through ICP's initial guess predicts while ICP runs: process (a
+    # child process of its own, free of Python's interpreter lock) or thread.
+    model_worker: process
+
 
     # What the node reports: the INFO status line [s] and the input window of /diagnostics [s].
     status_period_s: 10.0

@@ -58,7 +58,14 @@ def start_processing_thread() -> None:
     _start_thread(_processing_cpus)
 
 
+def worker_cpus() -> frozenset[int] | None:
+    """The CPUs `configure` gave the workers (None: not pinned); the learned model's own
+    process (dbicp_ros.covariance.model_process) runs there too."""
+    return _worker_cpus
+
+
 def worker_pool(thread_name_prefix: str) -> ThreadPoolExecutor:
+
     """A one-thread pool whose thread, when it starts, pins itself as `configure` said and
     limits its native libraries' pools (native_threads)."""
     return ThreadPoolExecutor(max_workers=1, thread_name_prefix=thread_name_prefix,

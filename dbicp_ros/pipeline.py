@@ -85,7 +85,8 @@ def estimator_parameters(settings: NodeSettings, source: str) -> dict[str, Any]:
         return {"model_path": existing_model_file(settings.model_path), "icp_config": settings.icp_config,
                 "mc_samples": settings.mc_samples, "seed": settings.icp_config.seed,
                 "num_threads": settings.model_threads, "mean_correction": settings.model_mean_correction,
-                "model_runtime": settings.model_runtime}
+                "model_runtime": settings.model_runtime, "worker": settings.model_worker}
+
     return {"hessian": {},
             "censi": {"sensor_noise_std": settings.icp_config.sensor_noise_std},
             "constant": {"std": settings.constant_covariance_std}}[source]

@@ -13,7 +13,7 @@ Sections (`NodeSettings` fields) and their parameter names:
 - `frames` (FrameSettings): odom_frame, base_frame, base_to_sensor.xyz, base_to_sensor.rpy.
 - `odometry` (OdometrySettings): min_points, compounding_order, library_threads.
 - `covariance` (CovarianceSettings): covariance_source, constant_covariance_std, model_path,
-  mc_samples, model_threads, model_mean_correction, model_runtime.
+  mc_samples, model_threads, model_mean_correction, model_runtime, model_worker.
 - `monitoring` (MonitoringSettings): status_period_s, input_window_s, epistemic_share_warn.
 - `icp` (dbicp_ros.registration.ICPConfig): icp.<every ICPConfig field>.
 - `limits` (dbicp_ros.odometry.OdometryLimits): limits.<every field>: the recovery rules
@@ -168,7 +168,7 @@ class CovarianceSettings:
         "Standard deviations of xi = [rho; phi] for covariance_source constant.", length=6,
         minimum=0.0, minimum_exclusive=True)
     model_path: str = parameter(
-        "v2.pt", "", "Exported covariance model (NAME.pt with NAME.json and manifest.json "
+        "v2_1.pt", "", "Exported covariance model (NAME.pt with NAME.json and manifest.json "
         "beside it) for covariance_source model or auto; a relative path is looked up in the "
         "installed share/dbicp_ros/models (ament index), else the source tree's models/.")
     mc_samples: int = parameter(
@@ -187,6 +187,15 @@ class CovarianceSettings:
         "the choice and why is logged and on /diagnostics as runtime), aot (that artefact; none "
         "usable stops the node, exit 2), compiled (the TorchScript form compiled for inference), "
         "file (the file's TorchScript module as it is).", choices=("auto", "aot", "compiled", "file"))
+    model_worker: str = parameter(
+        "process", "", "Where a learned model that reads the pair through ICP's initial guess "
+        "(input_alignment initial_guess) predicts while ICP runs: process (a child process "
+        "holding the same model, started with the node: free of Python's global interpreter "
+        "lock; should it fail, the node predicts on a thread, logs it and reports WARN on "
+        "/diagnostics) or thread (a worker thread of the node). No effect for a model that "
+        "reads the pair through T_hat (docs/node.md, A model that runs beside ICP).",
+        choices=("process", "thread"))
+
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -317,6 +326,11 @@ class NodeSettings:
     @property
     def model_runtime(self) -> str:
         return self.covariance.model_runtime
+
+    @property
+    def model_worker(self) -> str:
+        return self.covariance.model_worker
+
 
     def to_parameters(self) -> dict[str, Any]:
         """Flat dotted parameter values (YAML/JSON-writable); settings_from_parameters reads

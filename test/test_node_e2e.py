@@ -275,9 +275,9 @@ def check_diagnostics(diagnostics) -> None:
 
     assert len(diagnostics) == NUM_SCANS + 2
     last = diagnostics[-1]
-    # The default `auto`: the shipped model when models/v2.pt is present, else hessian.
+    # The default `auto`: the shipped model when models/v2_1.pt is present, else hessian.
     assert last["covariance_source_requested"] == "auto"
-    assert last["covariance_source"] == resolve_covariance_source("auto", "v2.pt")[0]
+    assert last["covariance_source"] == resolve_covariance_source("auto", "v2_1.pt")[0]
     assert last["dropped_scans.decode_failed"] == "1"
     assert last["dropped_scans.too_few_points"] == "1"
     assert last["dropped_scans_total"] == "2"
@@ -447,9 +447,77 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
     assert "(0 epistemic warnings)" in log  # the shutdown summary
 
 
+def _model_processes(node_pid: int) -> list[int]:
+    """Process ids of the children of `node_pid` that run dbicp_ros.covariance.model_process."""
+    children = []
+    for task in Path(f"/proc/{node_pid}/task").iterdir():
+        children += [int(pid) for pid in (task / "children").read_text().split()]
+    return [pid for pid in children
+            if b"dbicp_ros.covariance.model_process" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+
+
+@pytest.mark.ros
+@pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
+def test_node_runs_an_initial_guess_model_in_its_own_process_and_survives_its_loss(ros_env, tmp_path, drive,
+                                                                                   tiny_model):
+    """A model read through the initial guess predicts in a child process of the node
+    (model_worker process, the default), pinned to the workers' CPU. Killed mid-run, the
+    node goes on, predicting on a thread (no new process): every scan published with an SPD
+    covariance, the loss logged once, counted and WARN on /diagnostics."""
+    import torch
+
+    from dbicp_ros.model import build_model, export_model
+    import tiny_network
+
+    stamps, scans, _ = drive
+    folder = tmp_path / "models"
+    torch.manual_seed(1)
+    model = export_model(build_model(tiny_network.TINY_2048.replace(input_alignment="initial_guess")),
+                         folder / "guess.pt", icp_config=ICPConfig.from_yaml(CONFIG),
+                         manifest_path=folder / "manifest.json").model_path
+    worker_cpu = CPUS[-1]
+    process = start_node(ros_env, tmp_path / "node.log", "points_qos.reliability:=reliable",
+                         "points_qos.depth:=50", "covariance_source:=model", f"model_path:={model}",
+                         f"mc_samples:={MODEL_MC_SAMPLES}", f"cpu_affinity.workers:={worker_cpu}")
+    probe = Probe("model_process_probe")
+    try:
+        probe.spin_until(probe.discovered, DISCOVERY_TIMEOUT_S, process, "discovery")
+        probe.play_one_by_one(stamps, scans, 3, process)
+        children = _model_processes(process.pid)
+        assert len(children) == 1, children
+        assert os.sched_getaffinity(children[0]) == {worker_cpu}
+        os.kill(children[0], signal.SIGKILL)
+        for k in (3, 4):
+            probe.points.publish(cloud(scans[k], stamps[k]))
+            probe.spin_until(lambda: len(probe.diagnostics) > k, SCAN_TIMEOUT_S, process, f"diagnostics of scan {k}")
+        assert _model_processes(process.pid) == []  # reaped, and none started again
+        stop_cleanly(process)
+    finally:
+        stop(process)
+        probe.close()
+    assert len(probe.odom) == 4
+    for msg in probe.odom:
+        np.linalg.cholesky(np.reshape(np.asarray(msg.pose.covariance), (6, 6)))
+    before, after = probe.diagnostics[1:3], probe.diagnostics[3:]
+    for values in before:
+        assert values["_level"] == 0 and values["model.worker"] == "process"
+        assert values["model.input_alignment"] == "initial_guess" and values["model.worker_failures"] == "0"
+    assert before[-1]["model.pairs_predicted_beside_icp"] == "2"
+    for values in after:
+        assert values["_level"] == 1 and "the learned model's process failed" in values["_message"]
+        assert values["model.worker"] == "thread" and values["model.worker_failures"] == "1"
+        assert str(children[0]) in values["model.last_worker_failure"]
+        assert values["dropped_scans_total"] == "0"
+    assert after[-1]["model.pairs_predicted_beside_icp"] == "4"  # still beside ICP, on a thread
+    log = clean_log(tmp_path / "node.log")
+    assert f"predicting beside ICP in process {children[0]}" in log
+    assert log.count("the learned model's process failed") == 1 and "Traceback" not in log
+
+
 @pytest.mark.ros
 @pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
 def test_node_warns_when_the_epistemic_share_is_high(ros_env, tmp_path, drive, tiny_model):
+
     """A threshold below the share of every scan (the tiny network's dropout always gives a
     non-zero epistemic part): each published scan is WARN, out of distribution, counted."""
     stamps, scans, _ = drive

@@ -42,11 +42,11 @@ def test_parameter_names_and_defaults_stay_as_the_node_always_had_them():
     assert defaults["points_qos.reliability"] == "best_effort" and defaults["points_qos.depth"] == 5
     assert defaults["base_to_sensor.xyz"] == [0.0, 0.0, 0.0]
     assert defaults["constant_covariance_std"] == [0.02, 0.02, 0.02, 0.002, 0.002, 0.002]
-    assert (defaults["covariance_source"], defaults["model_path"], defaults["mc_samples"]) == ("auto", "v2.pt", 20)
+    assert (defaults["covariance_source"], defaults["model_path"], defaults["mc_samples"]) == ("auto", "v2_1.pt", 20)
     assert defaults["icp.normal_max_radius"] == np.inf and defaults["icp.num_samples"] == 2048
-    assert defaults["model_runtime"] == "auto"
-    # + library_threads, the limits, monitoring, deskew and cpu_affinity sections
-    assert set(defaults) == parameter_names() and len(defaults) == 31 + 1 + 7 + 3 + 7 + 2
+    assert defaults["model_runtime"] == "auto" and defaults["model_worker"] == "process"
+    # + library_threads, the limits, monitoring, deskew and cpu_affinity sections, model_worker
+    assert set(defaults) == parameter_names() and len(defaults) == 31 + 1 + 7 + 3 + 7 + 2 + 1
     assert defaults["library_threads"] == 1  # one thread per OpenMP and BLAS pool
     assert (defaults["cpu_affinity.processing"], defaults["cpu_affinity.workers"]) == (-1, -1)  # not pinned
     assert defaults["epistemic_share_warn"] == 0.45
@@ -89,7 +89,7 @@ def test_settings_module_prints_and_writes_the_table(tmp_path):
     ("points_qos.reliability", "sometimes"), ("points_qos.depth", 0), ("points_topic", ""),
     ("covariance_source", "guess"), ("compounding_order", 3), ("min_points", 2.5),
     ("base_to_sensor.xyz", [0.0, 1.0]), ("base_to_sensor.rpy", [0.0, float("nan"), 0.0]),
-    ("mc_samples", 0), ("model_threads", 0), ("model_mean_correction", 1), ("model_runtime", "fast"),
+    ("mc_samples", 0), ("model_threads", 0), ("model_mean_correction", 1), ("model_runtime", "fast"), ("model_worker", "fork"),
     ("constant_covariance_std", [0.1] * 5), ("constant_covariance_std", [0.1] * 5 + [0.0]),
     ("icp.sensor_noise_std", -1.0), ("icp.max_iterations", 2.5), ("icp.max_range", float("inf")),
     ("odom_frame", 3),

@@ -31,7 +31,8 @@ from dbicp_ros.errors import ConfigError
 
 SOURCES = ("hessian", "censi", "constant", "model")
 
-_LEARNED_OPTIONS = ("mc_samples", "seed", "num_threads", "warmup", "mean_correction", "model_runtime")  # optional params of "model"
+_LEARNED_OPTIONS = ("mc_samples", "seed", "num_threads", "warmup", "mean_correction", "model_runtime",
+                    "worker")  # optional params of "model"
 
 
 @runtime_checkable
@@ -50,7 +51,9 @@ class CovarianceEstimator(Protocol):
     whole prediction for a model that reads the pair through T_init, else the reading's
     grouping). Without it, `prepare_reading(points)`, told the reading cloud alone.
     LidarOdometry calls the one present.
-    Optional: `close()`, stop worker threads of its own (LidarOdometry.close calls it).
+    Optional: `close()`, stop worker threads or processes of its own (LidarOdometry.close
+    calls it).
+
     """
 
     source: str
@@ -118,7 +121,8 @@ def make_covariance_estimator(source: str, **params) -> CovarianceEstimator:
             use; must match the model's), optional `mc_samples` (20), `seed` (0),
             `num_threads` (None: torch's setting), `warmup` (True), `mean_correction`
             (False), `model_runtime` ("compiled"; auto | aot | compiled | file, see
-            LearnedCovariance). The model file is verified (sha256, manifest) and checked here.
+            LearnedCovariance), `worker` ("thread"; process | thread: where a model read
+            through the initial guess predicts beside ICP). The model file is verified (sha256, manifest) and checked here.
     Unknown sources or parameters raise ConfigError; a model that cannot be loaded,
     verified or used with icp_config raises ModelError.
     """

@@ -12,9 +12,14 @@ A model whose `input_alignment` is "initial_guess" (NetworkConfig.input_alignmen
 metadata's network_config) reads the pair through `T_init`, the guess ICP starts from,
 instead; it still describes `xi` about T_hat. Such a model can run while ICP does:
 `prepare_pair(reading, reference, T_init)` (the odometry calls it before ICP) starts the
-whole prediction on a worker thread (`cpu_affinity.worker_pool`), and the call with the
-RegistrationResult of that pair takes its result. A call for another pair (or with nothing
-prepared) predicts there and then, from `result.T_init`: the same covariance either way.
+whole prediction beside ICP, and the call with the RegistrationResult of that pair takes its
+result. A call for another pair (or with nothing prepared) predicts there and then, from
+`result.T_init`: the same covariance either way. Where it runs (`worker`): "process", a
+child process holding the same model (dbicp_ros.covariance.model_process: free of Python's
+global interpreter lock, which made a thread wait for ICP and ICP for it), or "thread", a
+worker thread of this process (`cpu_affinity.worker_pool`). A child that fails while running
+is stopped, counted in `worker_failures` and replaced by the thread: the pair it held is
+predicted here, with the seed drawn for it, so no covariance is lost or changed.
 
 What it returns: N = `mc_samples` stochastic passes with dropout on give means mu_1..N and
 covariances Sigma_1..N of xi, combined as in the paper by the model package
@@ -68,7 +73,8 @@ import torch
 
 from dbicp_ros.covariance.estimate import CovarianceEstimate, check_estimate
 from dbicp_ros.errors import ConfigError, CovarianceInvalid, ModelError
-from dbicp_ros.cpu_affinity import worker_pool
+from dbicp_ros import cpu_affinity
+from dbicp_ros.covariance.model_process import ModelProcess, ModelProcessFailed
 from dbicp_ros.model import INPUT_ALIGNMENTS, input_alignment, load_model, mc_dropout_predict
 from dbicp_ros.model.calibration import apply_std_scale
 from dbicp_ros.model.export import DEFAULT_MANIFEST_NAME
@@ -80,6 +86,8 @@ from dbicp_ros.registration.config import FIELDS_NOT_LEARNED
 WARMUP_PASSES = 2
 WARMUP_SEED = 0
 WARMUP_HALF_WIDTH_M = 20.0
+# Where a model read through the initial guess predicts beside ICP (LearnedCovariance worker).
+WORKERS = ("process", "thread")
 
 
 def icp_mismatches(model_icp: Mapping[str, Any], icp_config: ICPConfig) -> list[str]:
@@ -115,11 +123,16 @@ class LearnedCovariance:
             for this N built on this machine (dbicp_ros.model.aot, `dbicp compile-model`),
             checked at load, ModelError when there is none usable; "auto" that artefact when
             usable, else the compiled form (`runtime` says why).
+        worker: where an "initial_guess" model predicts beside ICP (WORKERS, module doc):
+            "process" (a child process, started now and ready when this returns) or
+            "thread". Without effect for a model read through T_hat.
 
     Attributes: source ("model"), predicts_mean (True), mean_correction, path, name (file
     stem), sha256, config_name, num_parameters, input_alignment ("estimate" or
     "initial_guess", module docstring), pairs_prepared (calls answered by a `prepare_pair`
-    prediction made beside ICP), metadata, mc_samples, last_seed, file_module
+    prediction made beside ICP), worker ("process" or "thread", "thread" after the process
+    failed; "none" for a model read through T_hat), worker_failures (child processes that
+    failed while running), last_worker_failure (why the last one failed, or None), metadata, mc_samples, last_seed, file_module
     (the file's TorchScript module), module (what runs: the AOTInductor form, the compiled
     form or file_module), runtime ("aot", "compiled", "file", "compiled (...why the
     AOTInductor artefact was not used)" or "file (...why the compiled form was not used)").
@@ -135,7 +148,9 @@ class LearnedCovariance:
 
     def __init__(self, model_path, icp_config: ICPConfig, mc_samples: int = 20, seed: int | None = 0,
                  num_threads: int | None = None, warmup: bool = True, mean_correction: bool = False,
-                 model_runtime: str = "compiled"):
+                 model_runtime: str = "compiled", worker: str = "thread"):
+        if worker not in WORKERS:
+            raise ConfigError(f"worker must be one of {', '.join(WORKERS)}, got {worker!r}")
         if model_runtime not in MODEL_RUNTIMES:
             raise ConfigError(f"model_runtime must be one of {', '.join(MODEL_RUNTIMES)}, got {model_runtime!r}")
         if not isinstance(icp_config, ICPConfig):
@@ -160,7 +175,33 @@ class LearnedCovariance:
         self.pairs_prepared = 0
         self._prepared = None
         self._pair_worker = None
+        self.worker_failures = 0
+        self.last_worker_failure: str | None = None
         self._check_compatible(icp_config)
+        self.worker = worker if self.input_alignment == "initial_guess" else "none"
+        self._model_process = None
+        if self.worker == "process":  # it loads while this process does
+            self._model_process = ModelProcess(
+                self.path, icp_config, {"mc_samples": int(mc_samples),  # the threads this process uses
+                                        "num_threads": num_threads or torch.get_num_threads(),
+
+                                        "warmup": warmup, "mean_correction": bool(mean_correction),
+                                        "model_runtime": model_runtime},
+                cpus=cpu_affinity.worker_cpus())
+        try:
+            self._load_runtime(icp_config, model_runtime, mc_samples, seed, num_threads, warmup, mean_correction)
+            if self._model_process is not None:
+                self._model_process.wait_ready()
+        except ModelProcessFailed as failure:
+            self.close()
+            raise ModelError(f"model {self.path}: {failure}") from None
+        except BaseException:
+            self.close()
+            raise
+
+    def _load_runtime(self, icp_config, model_runtime, mc_samples, seed, num_threads, warmup,
+                      mean_correction) -> None:
+        """What runs here, its mean-corrected rescale, threads, seeds and warm-up."""
         self.module, self.runtime = self._runtime_module(model_runtime, int(mc_samples))
         self.mean_correction = bool(mean_correction)
         self._rescale = (self.module.mean_corrected_rescale().double().numpy()
@@ -199,11 +240,14 @@ class LearnedCovariance:
             self.prepare_reading(reading_points)
             return
         self._wait_prepared()
-        if self._pair_worker is None:
-            self._pair_worker = worker_pool("dbicp-model")
         seed = self._next_seed()
         T_init = np.array(T_init, dtype=np.float64)
-        future = self._pair_worker.submit(self.predict, reading_points, reference_points, T_init, seed)
+        if self._model_process is not None:
+            future = _ProcessPrediction(self, (reading_points, reference_points, T_init, seed))
+        else:
+            if self._pair_worker is None:
+                self._pair_worker = cpu_affinity.worker_pool("dbicp-model")
+            future = self._pair_worker.submit(self.predict, reading_points, reference_points, T_init, seed)
         self._prepared = (reading_points, reference_points, T_init, seed, future)
 
     def prepare_reading(self, reading_points: np.ndarray) -> None:
@@ -217,15 +261,44 @@ class LearnedCovariance:
         prepare(torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32)))
 
     def close(self) -> None:
-        """Wait for a prediction `prepare_pair` started, stop its worker thread and that of
-        the compiled form, if it has one (`InferenceNetwork.close`)."""
+        """Wait for a prediction `prepare_pair` started, stop its worker (thread or process)
+        and the compiled form's thread, if it has one (`InferenceNetwork.close`). Idempotent."""
         self._wait_prepared()
+        if self._model_process is not None:
+            self._model_process.close()
+            self._model_process = None
         if self._pair_worker is not None:
             self._pair_worker.shutdown(wait=True)
             self._pair_worker = None
-        close = getattr(self.module, "close", None)
+        close = getattr(getattr(self, "module", None), "close", None)
         if close is not None:
             close()
+
+    @property
+    def worker_pid(self) -> int | None:
+        """The process id of the model's process while it runs, else None."""
+        return None if self._model_process is None else self._model_process.pid
+
+    def worker_text(self) -> str:
+
+        """Where the prediction runs, for logs: "predicting after ICP" (a model read through
+        T_hat), "predicting beside ICP in process PID (runtime R)", "... on a thread"."""
+        if self.worker == "none":
+            return "predicting after ICP"
+        if self._model_process is not None:
+            return (f"predicting beside ICP in process {self._model_process.pid} "
+                    f"(runtime {self._model_process.runtime})")
+        failed = "" if self.last_worker_failure is None else f" (the model's process failed: {self.last_worker_failure})"
+        return "predicting beside ICP on a thread" + failed
+
+    def _process_failed(self, failure: ModelProcessFailed) -> None:
+
+        """The child failed while running: it is stopped (ModelProcess did); count it and
+        go on with the thread."""
+        self._model_process = None
+        self.worker_failures += 1
+        self.last_worker_failure = str(failure)
+        self.worker = "thread"
 
     def _next_seed(self) -> int | None:
         return None if self._seeds is None else int(self._seeds.integers(0, 2 ** 31 - 1))
@@ -286,6 +359,8 @@ class LearnedCovariance:
                 "config": self.config_name, "num_parameters": self.num_parameters,
                 "mc_samples": self.mc_samples, "mean_correction": self.mean_correction,
                 "runtime": self.runtime, "input_alignment": self.input_alignment,
+                "worker": self.worker,
+
                 "calibration_std_scale": output.get("calibration_std_scale")}
 
     def _runtime_module(self, model_runtime: str, mc_samples: int):
@@ -322,6 +397,32 @@ class LearnedCovariance:
             reading = rng.uniform(-WARMUP_HALF_WIDTH_M, WARMUP_HALF_WIDTH_M, size=(count, 3))
             reference = rng.uniform(-WARMUP_HALF_WIDTH_M, WARMUP_HALF_WIDTH_M, size=(count, 3))
             self.predict(reading, reference, np.eye(4), WARMUP_SEED)
+
+
+class _ProcessPrediction:
+    """A prediction sent to the model's process, read like a Future: `result()` is the
+    child's estimate, or, when the child failed, this process's own prediction of the same
+    pair with the same seed (the owner counts the failure)."""
+
+    def __init__(self, owner: LearnedCovariance, request: tuple):
+        self._owner = owner
+        self._request = request
+        self._process = owner._model_process
+        self._failure: ModelProcessFailed | None = None
+        try:
+            self._process.submit(*request)
+        except ModelProcessFailed as failure:
+            self._failure = failure
+
+    def result(self) -> CovarianceEstimate:
+        if self._failure is None:
+            try:
+                return self._process.result()
+            except ModelProcessFailed as failure:
+                self._failure = failure
+        if self._owner._model_process is self._process:
+            self._owner._process_failed(self._failure)
+        return self._owner.predict(*self._request)
 
 
 def _wait(future) -> None:

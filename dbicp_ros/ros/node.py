@@ -108,6 +108,7 @@ class CovarianceNode(Node):
         self.epistemic_warnings = 0  # scans whose epistemic share exceeded epistemic_share_warn
         self._resets_seen = 0
         self._lost_references_seen = 0
+        self._worker_failures_seen = 0
         self._latencies_ms: deque[float] = deque(maxlen=LATENCY_HISTORY)
         self._status_since = (time.monotonic(), 0, 0)  # (time, scans received, published) at the last status line
         self.mailbox: LatestMailbox = LatestMailbox()
@@ -134,7 +135,8 @@ class CovarianceNode(Node):
                 f"learned covariance model {learned.path} (config {learned.config_name}, sha256 "
                 f"{learned.sha256}, verified against its manifest), {learned.mc_samples} MC-dropout "
                 f"samples, {s.model_threads} torch thread(s), mean correction "
-                f"{'on' if s.model_mean_correction else 'off'}, runtime {learned.runtime}")
+                f"{'on' if s.model_mean_correction else 'off'}, runtime {learned.runtime}, "
+                f"input alignment {learned.input_alignment}, {learned.worker_text()}")
         self.get_logger().info(
             f"registering {self.points_subscription.topic_name} ({topics.points_reliability}, depth "
             f"{topics.points_depth}), covariance {self.covariance.source}, publishing "
@@ -218,6 +220,11 @@ class CovarianceNode(Node):
             self.get_logger().warning(f"time jump back: {self.odometry.last_reset_detail}; odometry reset "
                                       f"(new {self.settings.frames.odom_frame} origin, reset "
                                       f"{self.odometry.resets})")
+        learned = self.covariance.estimator if self.covariance.source == "model" else None
+        if learned is not None and learned.worker_failures > self._worker_failures_seen:
+            self._worker_failures_seen = learned.worker_failures
+            self.get_logger().warning(f"the learned model's process failed ({learned.last_worker_failure}); "
+                                      "it now predicts on a thread of this process (slower, the same covariance)")
         if self.odometry.lost_references > self._lost_references_seen:
             self._lost_references_seen = self.odometry.lost_references
             self.get_logger().warning(f"re-anchored: {self.odometry.last_reanchor_detail}; this scan is the new "
@@ -382,12 +389,18 @@ class CovarianceNode(Node):
         if self.covariance.source == "model":
             values["model.input_alignment"] = self.covariance.estimator.input_alignment
             values["model.pairs_predicted_beside_icp"] = self.covariance.estimator.pairs_prepared
+            values["model.worker"] = self.covariance.estimator.worker
+            values["model.worker_failures"] = self.covariance.estimator.worker_failures
+            values["model.last_worker_failure"] = self.covariance.estimator.last_worker_failure or ""
         status = DiagnosticStatus()
         status.name = f"{self.get_name()}: lidar odometry"
         status.hardware_id = self.settings.frames.base_frame
         warnings = []
         if out_of_distribution:
             warnings.append(_epistemic_share_text(shares, self.settings.monitoring.epistemic_share_warn))
+        if self.covariance.source == "model" and self.covariance.estimator.worker_failures:
+            warnings.append("the learned model's process failed: "
+                            f"{self.covariance.estimator.last_worker_failure}; predicting on a thread")
         if missing_recent:
             warnings.append(f"{missing_recent} scans missing upstream in the last "
                             f"{self.input_monitor.rate_window_s:g} s (see docs/troubleshooting.md)")
@@ -408,6 +421,7 @@ class CovarianceNode(Node):
 
 
 def _affinity_text(affinity) -> str:
+
     """"processing on CPU 0, workers on CPU 1", "not pinned" or a mix (cpu_affinity.*)."""
     def where(cpu):
         return "not pinned" if cpu is None else f"on CPU {cpu}"

@@ -1,0 +1,249 @@
+"""A learned model in a process of its own, so that its prediction runs beside ICP for real.
+
+Why a process: a model that reads the pair through the initial guess (input_alignment
+"initial_guess") can predict while ICP registers the pair. On a worker thread of the same
+process it did not get faster: ICP's many small numpy calls and the network call's Python
+glue wait for each other's hold on Python's global interpreter lock, so ICP went from 4.4 to
+9-10 ms a scan (docs/results/v2/experiments/initial_guess_alignment/README.md). A child
+process has its own interpreter and lock.
+
+`ModelProcess(model_path, icp_config, options, cpus)` starts the child as a fresh
+interpreter, `python -m dbicp_ros.covariance.model_process FD`, talking over one end of a
+socket pair (a multiprocessing Connection). Not a fork: forking a process that runs DDS
+threads is not safe. Not multiprocessing's spawn either: it imports the parent's main
+script again in the child, which breaks any script without a `__main__` guard. The child
+loads the same file as a LearnedCovariance with `options` (mc_samples, num_threads,
+mean_correction, model_runtime, warmup), so it runs the same form of the same network and
+verifies the same sha256, and answers one request at a time:
+
+    submit(reading_points, reference_points, T_init, seed)   # parent -> child, returns at once
+    result() -> CovarianceEstimate                           # waits for the child's answer
+
+The pair travels pickled through a pipe: two (N, 3) float64 arrays of the sampled clouds
+(2 x 48 KiB at 2048 points), T_init (4, 4) and the dropout seed the parent drew, so that the
+answer is the one `LearnedCovariance.predict` gives in the parent for that seed. The child
+returns the estimate unchecked; the caller checks it (check_estimate).
+
+Failures (never a crash of the caller): a pair the child's model refuses comes back as
+CovarianceInvalid, as it would in the parent. A child that exits, is killed, sends something
+else or does not answer within `reply_timeout_s` raises ModelProcessFailed; the process is
+then stopped and the caller predicts in its own process instead (LearnedCovariance does, and
+counts it). A child that cannot start (its LearnedCovariance raised, or no "ready" within
+`start_timeout_s`) raises ModelProcessFailed from `wait_ready`.
+
+Life: the child ignores SIGINT (Ctrl-C reaches the whole process group; the parent stops it
+in `close`, after its last request; it exits without the interpreter's teardown, about 1 s
+of torch's) and exits when the socket closes, which happens when the
+parent ends, even when it is killed. `cpus`: when given, the child's CPUs
+(os.sched_setaffinity), e.g. the node's worker CPU.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from dbicp_ros.errors import CovarianceInvalid
+
+START_TIMEOUT_S = 180.0  # import torch, load and compile the model, warm-up passes
+REPLY_TIMEOUT_S = 10.0   # one prediction takes milliseconds; this is a stuck or dead child
+STOP_TIMEOUT_S = 5.0
+
+
+class ModelProcessFailed(RuntimeError):
+    """The model's process is gone, did not start or did not answer."""
+
+
+class ModelProcess:
+    """A child process holding a LearnedCovariance of `model_path` (module docstring).
+
+    Args:
+        model_path: the model file (verified again in the child).
+        icp_config: the ICPConfig of the registrations (checked against the model's).
+        options: LearnedCovariance keyword arguments for the child (mc_samples,
+            num_threads, mean_correction, model_runtime, warmup); its seed is not used
+            (each request carries one).
+        cpus: CPUs for the child, or None to leave it where the parent's mask puts it.
+        reply_timeout_s: longest wait for one answer before the child counts as failed.
+
+    Attributes: pid, runtime (the child's `LearnedCovariance.runtime`, after `wait_ready`).
+    """
+
+    def __init__(self, model_path, icp_config, options: Mapping[str, Any], cpus: frozenset[int] | None = None,
+                 reply_timeout_s: float = REPLY_TIMEOUT_S):
+        parent_end, child_end = socket.socketpair()
+        try:
+            self._process = subprocess.Popen(
+                [sys.executable, "-m", __name__, str(child_end.fileno())], pass_fds=(child_end.fileno(),),
+                env=_child_environment(), stdin=subprocess.DEVNULL)
+        finally:
+            child_end.close()
+        self._connection = Connection(parent_end.detach())
+        self.pid = self._process.pid
+        self.runtime: str | None = None
+        self.reply_timeout_s = float(reply_timeout_s)
+        self._awaiting = False
+        self._closed = False
+        try:
+            self._connection.send((str(model_path), icp_config, dict(options),
+                                   None if cpus is None else sorted(cpus)))
+        except (OSError, ValueError) as error:
+            self._fail(f"sending the model's settings failed: {error}")
+
+    def wait_ready(self, timeout_s: float = START_TIMEOUT_S) -> str:
+        """Wait until the child has loaded its model; returns its runtime. ModelProcessFailed
+        (with the child's error when it sent one) when it did not start."""
+        kind, detail = self._receive(timeout_s, "start")
+        if kind != "ready":
+            self.close(force=True)
+            raise ModelProcessFailed(f"the model's process did not start: {detail}")
+        self.runtime = str(detail)
+        return self.runtime
+
+    def submit(self, reading_points: np.ndarray, reference_points: np.ndarray, T_init: np.ndarray,
+               seed: int | None) -> None:
+        """Send one pair; the answer is taken by `result`. At most one request is in
+        flight: a second `submit` first waits for the first's answer (and drops it)."""
+        if self._awaiting:
+            self.result()
+        try:
+            self._connection.send((reading_points, reference_points, T_init, seed))
+        except (OSError, ValueError) as error:  # BrokenPipeError, a closed connection
+            self._fail(f"sending the pair failed: {error}")
+        self._awaiting = True
+
+    def result(self):
+        """The CovarianceEstimate of the last submitted pair (unchecked); CovarianceInvalid
+        when the child's model refused the pair, ModelProcessFailed when the child failed."""
+        if not self._awaiting:
+            raise RuntimeError("ModelProcess.result called without a submitted pair")
+        self._awaiting = False
+        kind, detail = self._receive(self.reply_timeout_s, "prediction")
+        if kind == "estimate":
+            return detail
+        if kind == "invalid":
+            raise CovarianceInvalid(detail)
+        self._fail(f"unexpected answer {kind!r}")
+
+    @property
+    def alive(self) -> bool:
+        return not self._closed and self._process.poll() is None
+
+    def close(self, force: bool = False) -> None:
+        """Stop the child: ask it to exit, then terminate and kill it if it does not (with
+        `force`, kill it at once: a child that failed). Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        if not force:
+            try:
+                self._connection.send(None)
+            except (OSError, ValueError):
+                pass
+        for stop in ((self._process.kill,) if force else (None, self._process.terminate, self._process.kill)):
+            if stop is not None:
+                stop()
+            try:
+                self._process.wait(STOP_TIMEOUT_S)
+                break
+            except subprocess.TimeoutExpired:
+                continue
+        self._connection.close()
+
+    def _receive(self, timeout_s: float, what: str):
+        """The child's next (kind, detail) message; ModelProcessFailed when none comes."""
+        try:
+            if not self._connection.poll(timeout_s):
+                self._fail(f"no {what} answer within {timeout_s:g} s")
+            message = self._connection.recv()
+        except (EOFError, OSError, ValueError) as error:
+            code = self._wait_exit_code()
+            self._fail(f"it exited (exit code {code})" if code is not None else f"the pipe failed: {error!r}")
+        if not (isinstance(message, tuple) and len(message) == 2):
+            self._fail(f"unexpected message {type(message).__name__}")
+        return message
+
+    def _wait_exit_code(self) -> int | None:
+        """The child's exit code once it has ended (a moment after its end of the socket
+        closed), None while it runs."""
+        try:
+            return self._process.wait(0.5)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def _fail(self, reason: str):
+        self.close(force=True)
+        raise ModelProcessFailed(f"model process {self.pid}: {reason}")
+
+
+def _child_environment() -> dict[str, str]:
+    """This environment with the folder holding this dbicp_ros package first on PYTHONPATH,
+    so that the child imports the same code however this process found it."""
+    environment = dict(os.environ)
+    package_root = str(Path(__file__).resolve().parents[2])
+    paths = [package_root] + [p for p in environment.get("PYTHONPATH", "").split(os.pathsep) if p]
+    environment["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(paths))
+    return environment
+
+
+def _serve(connection: Connection) -> None:
+    """The child: take (model_path, icp_config, options, cpus), load the model, say
+    ("ready", runtime) or ("failed", why), then answer each (reading, reference, T_init,
+    seed) with ("estimate", CovarianceEstimate) or ("invalid", message) until None arrives
+    or the socket closes."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        model_path, icp_config, options, cpus = connection.recv()
+    except (EOFError, OSError):
+        return
+    if cpus:
+        os.sched_setaffinity(0, cpus)
+    from dbicp_ros.covariance.learned import LearnedCovariance
+
+    try:
+        estimator = LearnedCovariance(model_path, icp_config, worker="thread", **options)
+    except Exception as error:  # noqa: BLE001 - the parent reports why the child did not start
+        _send(connection, ("failed", f"{type(error).__name__}: {error}"))
+        return
+    if not _send(connection, ("ready", estimator.runtime)):
+        return
+    while True:
+        try:
+            request = connection.recv()
+        except (EOFError, OSError):
+            return
+        if request is None:
+            return
+        reading_points, reference_points, T_init, seed = request
+        try:
+            reply = ("estimate", estimator.predict(reading_points, reference_points, T_init, seed))
+        except CovarianceInvalid as error:
+            reply = ("invalid", str(error))
+        if not _send(connection, reply):
+            return
+
+
+def _send(connection: Connection, message) -> bool:
+    """Send `message` to the parent; False when it is gone (the child then just ends)."""
+    try:
+        connection.send(message)
+        return True
+    except OSError:  # BrokenPipeError, ConnectionResetError: the parent ended
+        return False
+
+
+if __name__ == "__main__":
+    _serve(Connection(int(sys.argv[1])))
+    # Nothing is left to save: skip the interpreter's teardown of torch and its libraries
+    # (about 1 s), so that the caller's close returns at once.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
+
