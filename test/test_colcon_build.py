@@ -5,6 +5,7 @@ cleanly on SIGINT."""
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -66,7 +67,10 @@ def test_installed_tree_has_ros2_run_layout(colcon_install: Path):
     assert sorted(p.name for p in (share / "models").iterdir()) == shipped_models
 
 
-def test_installed_covariance_node_starts_and_stops_cleanly(colcon_install: Path, ros_env):
+def test_installed_covariance_node_starts_and_stops_cleanly(colcon_install: Path, ros_env, tmp_path):
+    """The installed executable with the installed parameter file: it joins the graph, loads
+    the shipped model (read through the initial guess: predicted in a process of its own,
+    started from the installed package), subscribes, and stops on SIGINT with exit 0."""
     import rclpy
 
     env = dict(ros_env)
@@ -75,8 +79,10 @@ def test_installed_covariance_node_starts_and_stops_cleanly(colcon_install: Path
     env["AMENT_PREFIX_PATH"] = f"{colcon_install}{os.pathsep}{env.get('AMENT_PREFIX_PATH', '')}"
     executable = colcon_install / "lib" / PACKAGE / "covariance_node"
     params = colcon_install / "share" / PACKAGE / "config" / "covariance_node.yaml"
-    process = subprocess.Popen([str(executable), "--ros-args", "--params-file", str(params)],
-                               env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    log_path = tmp_path / "node.log"
+    with open(log_path, "w") as log:
+        process = subprocess.Popen([str(executable), "--ros-args", "--params-file", str(params)],
+                                   env=env, stdout=log, stderr=subprocess.STDOUT, text=True)
     rclpy.init()
     observer = rclpy.create_node("colcon_test_observer")
     try:
@@ -88,13 +94,21 @@ def test_installed_covariance_node_starts_and_stops_cleanly(colcon_install: Path
                 break
             rclpy.spin_once(observer, timeout_sec=0.1)
         assert seen, "installed covariance_node did not join the ROS graph"
+        deadline = time.monotonic() + 120.0  # the model's load and warm-up, here and in its process
+        while "registering" not in log_path.read_text() and process.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
         process.send_signal(signal.SIGINT)
-        output, _ = process.communicate(timeout=20)
+        process.wait(timeout=20)
+        output = log_path.read_text()
         assert process.returncode == 0, output
         assert "Traceback" not in output, output
+        started = re.search(r"predicting beside ICP in process (\d+)", output)
+        assert started, output
+        child_cmdline = Path(f"/proc/{started.group(1)}/cmdline")
+        assert not child_cmdline.exists() or b"model_process" not in child_cmdline.read_bytes()  # stopped
     finally:
         if process.poll() is None:
             process.kill()
-            process.communicate()
+            process.wait()
         observer.destroy_node()
         rclpy.shutdown()
