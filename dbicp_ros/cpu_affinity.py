@@ -65,7 +65,6 @@ def worker_cpus() -> frozenset[int] | None:
 
 
 def worker_pool(thread_name_prefix: str) -> ThreadPoolExecutor:
-
     """A one-thread pool whose thread, when it starts, pins itself as `configure` said and
     limits its native libraries' pools (native_threads)."""
     return ThreadPoolExecutor(max_workers=1, thread_name_prefix=thread_name_prefix,

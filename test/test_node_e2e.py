@@ -517,7 +517,6 @@ def test_node_runs_an_initial_guess_model_in_its_own_process_and_survives_its_lo
 @pytest.mark.ros
 @pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
 def test_node_warns_when_the_epistemic_share_is_high(ros_env, tmp_path, drive, tiny_model):
-
     """A threshold below the share of every scan (the tiny network's dropout always gives a
     non-zero epistemic part): each published scan is WARN, out of distribution, counted."""
     stamps, scans, _ = drive

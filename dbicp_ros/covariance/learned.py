@@ -130,11 +130,11 @@ class LearnedCovariance:
     Attributes: source ("model"), predicts_mean (True), mean_correction, path, name (file
     stem), sha256, config_name, num_parameters, input_alignment ("estimate" or
     "initial_guess", module docstring), pairs_prepared (calls answered by a `prepare_pair`
-    prediction made beside ICP), worker ("process" or "thread", "thread" after the process
-    failed; "none" for a model read through T_hat), worker_failures (child processes that
-    failed while running), last_worker_failure (why the last one failed, or None), metadata, mc_samples, last_seed, file_module
-    (the file's TorchScript module), module (what runs: the AOTInductor form, the compiled
-    form or file_module), runtime ("aot", "compiled", "file", "compiled (...why the
+    prediction made beside ICP), worker ("process" or "thread"; "thread" once the process
+    failed or was closed; "none" for a model read through T_hat), worker_failures (child
+    processes that failed while running), last_worker_failure (why the last one failed, or
+    None), metadata, mc_samples, last_seed, file_module (the file's TorchScript module),
+    module (what runs: the AOTInductor form, the compiled form or file_module), runtime ("aot", "compiled", "file", "compiled (...why the
     AOTInductor artefact was not used)" or "file (...why the compiled form was not used)").
 
     Raises ModelError (naming the file) when the model cannot be loaded or verified or its
@@ -184,7 +184,6 @@ class LearnedCovariance:
             self._model_process = ModelProcess(
                 self.path, icp_config, {"mc_samples": int(mc_samples),  # the threads this process uses
                                         "num_threads": num_threads or torch.get_num_threads(),
-
                                         "warmup": warmup, "mean_correction": bool(mean_correction),
                                         "model_runtime": model_runtime},
                 cpus=cpu_affinity.worker_cpus())
@@ -264,9 +263,10 @@ class LearnedCovariance:
         """Wait for a prediction `prepare_pair` started, stop its worker (thread or process)
         and the compiled form's thread, if it has one (`InferenceNetwork.close`). Idempotent."""
         self._wait_prepared()
-        if self._model_process is not None:
+        if self._model_process is not None:  # a later prepare_pair uses the thread
             self._model_process.close()
             self._model_process = None
+            self.worker = "thread"
         if self._pair_worker is not None:
             self._pair_worker.shutdown(wait=True)
             self._pair_worker = None
@@ -280,7 +280,6 @@ class LearnedCovariance:
         return None if self._model_process is None else self._model_process.pid
 
     def worker_text(self) -> str:
-
         """Where the prediction runs, for logs: "predicting after ICP" (a model read through
         T_hat), "predicting beside ICP in process PID (runtime R)", "... on a thread"."""
         if self.worker == "none":
@@ -292,7 +291,6 @@ class LearnedCovariance:
         return "predicting beside ICP on a thread" + failed
 
     def _process_failed(self, failure: ModelProcessFailed) -> None:
-
         """The child failed while running: it is stopped (ModelProcess did); count it and
         go on with the thread."""
         self._model_process = None
@@ -360,7 +358,6 @@ class LearnedCovariance:
                 "mc_samples": self.mc_samples, "mean_correction": self.mean_correction,
                 "runtime": self.runtime, "input_alignment": self.input_alignment,
                 "worker": self.worker,
-
                 "calibration_std_scale": output.get("calibration_std_scale")}
 
     def _runtime_module(self, model_runtime: str, mc_samples: int):

@@ -421,7 +421,6 @@ class CovarianceNode(Node):
 
 
 def _affinity_text(affinity) -> str:
-
     """"processing on CPU 0, workers on CPU 1", "not pinned" or a mix (cpu_affinity.*)."""
     def where(cpu):
         return "not pinned" if cpu is None else f"on CPU {cpu}"
