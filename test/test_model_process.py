@@ -102,10 +102,11 @@ def test_a_killed_process_is_counted_and_its_pair_predicted_here(guess_model, re
 
 def test_a_process_that_does_not_answer_is_stopped_and_reported(guess_model, result_from_a_guess):
     result = result_from_a_guess
-    process = ModelProcess(guess_model, ICP, {"mc_samples": 3, "warmup": False}, reply_timeout_s=1.0)
+    process = ModelProcess(guess_model, ICP, {"mc_samples": 3, "warmup": False})
     assert process.wait_ready() == "compiled" == process.runtime
     process.submit(result.reading_points, result.reference_points, result.T_init, 1)
-    assert process.result().cov.shape == (6, 6)
+    assert process.result().cov.shape == (6, 6)  # (TorchScript's first calls take a second)
+    process.reply_timeout_s = 1.0
     os.kill(process.pid, signal.SIGSTOP)  # alive, but it never answers
     process.submit(result.reading_points, result.reference_points, result.T_init, 2)
     with pytest.raises(ModelProcessFailed, match=r"no prediction answer within 1 s"):
