@@ -7,13 +7,14 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 import time
 
 import numpy as np
 import pytest
 
 from dbicp_ros.covariance.model_process import ModelProcess, ModelProcessFailed
-from dbicp_ros.errors import ConfigError
+from dbicp_ros.errors import ConfigError, ModelError
 from dbicp_ros.odometry import LidarOdometry
 
 from test_learned_covariance import ICP, T_BASE_SENSOR, TINY, export_tiny, model_estimator
@@ -122,6 +123,12 @@ def test_a_process_that_cannot_start_says_why(guess_model, tmp_path):
     assert _exited(missing.pid)
     with pytest.raises(ConfigError, match="worker must be one of process, thread"):
         model_estimator(guess_model, worker="fork")
+
+
+def test_a_model_whose_process_cannot_start_is_a_model_error(guess_model, monkeypatch):
+    monkeypatch.setattr(sys, "executable", "/bin/false")  # the child's interpreter exits at once, code 1
+    with pytest.raises(ModelError, match=r"did not start: model process \d+: it exited \(exit code 1\)"):
+        model_estimator(guess_model, worker="process")
 
 
 def test_a_model_read_through_t_hat_starts_no_process(plain_model, result_from_a_guess):

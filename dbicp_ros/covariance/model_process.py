@@ -100,7 +100,10 @@ class ModelProcess:
     def wait_ready(self, timeout_s: float = START_TIMEOUT_S) -> str:
         """Wait until the child has loaded its model; returns its runtime. ModelProcessFailed
         (with the child's error when it sent one) when it did not start."""
-        kind, detail = self._receive(timeout_s, "start")
+        try:
+            kind, detail = self._receive(timeout_s, "start")
+        except ModelProcessFailed as failure:  # it exited or never answered
+            raise ModelProcessFailed(f"the model's process did not start: {failure}") from None
         if kind != "ready":
             self.close(force=True)
             raise ModelProcessFailed(f"the model's process did not start: {detail}")
