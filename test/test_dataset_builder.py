@@ -283,6 +283,19 @@ def test_simulated_source_with_rate_and_randomised_noise_round_trips():
     assert source_from_dict(old).rate_hz == 10.0  # manifests written before these fields
 
 
+def test_simulated_source_with_a_randomised_layout_round_trips():
+    from dbicp_ros.dataset.sources import source_from_dict
+
+    source = SimulatedSource(world="corridor", sensor="os2_64", num_scans=3, seed=6, randomise_layout=True)
+    assert source_from_dict(json.loads(json.dumps(source.to_dict()))) == source
+    assert source.sensor_model().elevations_deg != SimulatedSource(world="corridor", sensor="os2_64",
+                                                                   seed=6).sensor_model().elevations_deg
+    assert source.open().sensor == source.sensor_model()  # the sequence scans with the drawn layout
+    assert source.name.endswith("-layout-seed6")
+    old = {key: value for key, value in source.to_dict().items() if key != "randomise_layout"}
+    assert source_from_dict(old).randomise_layout is False  # manifests written before the field
+
+
 # -- manifest, format, loader ------------------------------------------------------------------
 
 def test_manifest_describes_the_build(built):

@@ -200,6 +200,48 @@ def test_randomised_sensor_draws_every_effect_within_its_range():
     assert noise.min() < 0.012 and noise.max() > 0.04  # log-uniform over [0.5, 8] cm
 
 
+def test_randomised_layout_stretches_shifts_and_thins_a_spinning_sensor():
+    from dbicp_ros.sim.sensors import LayoutRanges, randomised_layout
+
+    ranges = LayoutRanges()
+    for name in ("hdl64", "os1_128", "hesai_xt32", "vlp16"):
+        base = SENSORS[name]
+        base_el = np.sort(base.elevations_deg)
+        draws = [randomised_layout(base, np.random.default_rng(seed)) for seed in range(40)]
+        assert randomised_layout(base, np.random.default_rng(7)) == draws[7]  # one draw per seed
+        spans = np.array([np.ptp(d.elevations_deg) for d in draws]) / np.ptp(base_el)
+        assert spans.min() >= ranges.fov_scale[0] - 1e-9 and spans.max() <= ranges.fov_scale[1] + 1e-9
+        assert spans.min() < 0.8 and spans.max() > 1.3  # the field of view does vary
+        counts = {len(d.elevations_deg) for d in draws}
+        if len(base_el) >= 2 * ranges.min_beams:
+            assert counts == {len(base_el), len(base_el) // 2}  # every second beam, from the lowest
+        else:
+            assert counts == {len(base_el)}  # never below min_beams
+        for d in draws:
+            assert np.all(np.abs(d.elevations_deg) <= ranges.max_elevation_deg)
+            assert np.all(np.diff(np.sort(d.elevations_deg)) > 0)  # distinct beams
+            assert 0.5 * base.azimuth_steps - 1 <= d.azimuth_steps <= 1.5 * base.azimuth_steps + 1
+            # the measurement effects are the sensor's own (randomised_sensor draws those)
+            assert (d.range_noise_std, d.calibration_seed, d.name) == (base.range_noise_std, base.calibration_seed, base.name)
+    assert randomised_layout(SENSORS["livox_avia"], np.random.default_rng(0)) == SENSORS["livox_avia"]
+
+
+def test_a_randomised_layout_sequence_scans_with_its_drawn_layout(tmp_path):
+    from dbicp_ros.sim.recording import record_simulation
+    from dbicp_ros.sim.sequence import sequence_sensor
+
+    recording = record_simulation(tmp_path / "out", "corridor", SENSORS["os1_64"], 2, 4, output_format="kitti",
+                                  randomise_layout=True, world_length=300.0)
+    drawn = sequence_sensor(SENSORS["os1_64"], 4, 10.0, randomise_layout=True)
+    assert recording.metadata["randomise_layout"] is True
+    assert recording.metadata["sensor"]["elevations_deg"] == pytest.approx(list(drawn.elevations_deg))
+    assert drawn.elevations_deg != SENSORS["os1_64"].elevations_deg
+    scan = np.fromfile(next((tmp_path / "out" / "kitti").rglob("*.bin")), dtype=np.float32).reshape(-1, 4)
+    elevation = np.degrees(np.arctan2(scan[:, 2], np.hypot(scan[:, 0], scan[:, 1])))
+    low, high = min(drawn.elevations_deg), max(drawn.elevations_deg)
+    assert np.percentile(elevation, 1) > low - 1.0 and np.percentile(elevation, 99) < high + 1.0
+
+
 def test_mixed_pixels_return_short_of_the_surface(street, street_trajectory):
     clean = SENSORS["hdl32"].noiseless()
     T = street_trajectory.poses[8]

@@ -92,6 +92,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     sources.add_argument("--sim-randomise-noise", action="store_true",
                          help="draw each simulated sequence's sensor noise, calibration, dropouts "
                               "and mixed pixels (domain randomisation, dbicp_ros.sim.sensors.NoiseRanges)")
+    sources.add_argument("--sim-randomise-layout", action="store_true",
+                         help="draw each simulated sequence's beam layout from its spinning sensor's: "
+                              "vertical field of view stretched and shifted, every second beam "
+                              "dropped or not, another column count (dbicp_ros.sim.sensors.LayoutRanges)")
     sources.add_argument("--sim-no-distortion", action="store_true",
                          help="simulate sweeps without motion distortion")
     guesses = parser.add_argument_group("initial guesses")
@@ -203,7 +207,8 @@ def settings_from_args(args: argparse.Namespace):
                             platform=platform,
                             moving_objects=args.sim_moving_objects if world in MOVING_OBJECT_WORLDS else 0,
                             vegetation=args.sim_vegetation if world in VEGETATION_WORLDS else 0,
-                            rate_hz=rate, randomise_noise=args.sim_randomise_noise))
+                            rate_hz=rate, randomise_noise=args.sim_randomise_noise,
+                            randomise_layout=args.sim_randomise_layout))
     if not sources:
         raise ConfigError("no sources: give --source PATH and/or --sim-world KIND")
     strategy_name = args.strategy or preset.strategy

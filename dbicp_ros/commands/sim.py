@@ -113,6 +113,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         help="draw every measurement effect of the sensor for this sequence "
                              "(domain randomisation, dbicp_ros.sim.sensors.NoiseRanges) instead of "
                              "the model's values and the overrides above")
+    parser.add_argument("--randomise-layout", action="store_true",
+                        help="draw the spinning sensor's beam layout for this sequence: vertical "
+                             "field of view stretched and shifted, every second beam dropped or not, "
+                             "another column count (dbicp_ros.sim.sensors.LayoutRanges)")
     parser.set_defaults(func=run)
 
 
@@ -133,6 +137,7 @@ def run(args: argparse.Namespace) -> int:
         moving_objects=args.moving_objects, vegetation=args.vegetation,
         motion_distortion=not args.no_motion_distortion, world_length=args.world_length,
         output_format=args.format, storage=args.storage, preview=args.preview,
-        preview_scan=args.preview_scan, progress=True, randomise_noise=args.randomise_noise)
+        preview_scan=args.preview_scan, progress=True, randomise_noise=args.randomise_noise,
+        randomise_layout=args.randomise_layout)
     print(json.dumps(recording.summary()))
     return EXIT_OK

@@ -112,6 +112,8 @@ class SimulatedSource:
     randomise_noise: the sensor's measurement effects drawn for this sequence
                  (dbicp_ros.sim.sequence.sequence_sensor, domain randomisation); the Censi
                  noise std is then the drawn range noise.
+    randomise_layout: a spinning sensor's beam layout drawn for this sequence
+                 (sequence_sensor, sensors.LayoutRanges).
     """
 
     world: str
@@ -127,6 +129,7 @@ class SimulatedSource:
     vegetation: int = 0
     rate_hz: float = SIM_RATE_HZ
     randomise_noise: bool = False
+    randomise_layout: bool = False
     kind: str = field(default="sim", init=False)
 
     def __post_init__(self) -> None:
@@ -160,6 +163,7 @@ class SimulatedSource:
             raise ConfigError(f"a simulated source needs a positive rate_hz, got {self.rate_hz}")
         object.__setattr__(self, "rate_hz", float(self.rate_hz))
         object.__setattr__(self, "randomise_noise", bool(self.randomise_noise))
+        object.__setattr__(self, "randomise_layout", bool(self.randomise_layout))
         if self.censi_noise_std is None:
             object.__setattr__(self, "censi_noise_std", float(self.sensor_model().range_noise_std))
         _check_noise(self.censi_noise_std)
@@ -169,11 +173,13 @@ class SimulatedSource:
         platform = "" if self.platform == "car" else f"-{self.platform}"
         rate = "" if self.rate_hz == SIM_RATE_HZ else f"-{self.rate_hz:g}hz"
         noise = "-randomised" if self.randomise_noise else ""
-        return f"sim-{self.world}-{self.sensor}{platform}{rate}{noise}-seed{self.seed}"
+        layout = "-layout" if self.randomise_layout else ""
+        return f"sim-{self.world}-{self.sensor}{platform}{rate}{noise}{layout}-seed{self.seed}"
 
     def sensor_model(self) -> LidarSensor:
         """The sensor model of this sequence (rate and, if on, the drawn effects applied)."""
-        return sequence_sensor(get_sensor(self.sensor), self.seed, self.rate_hz, self.randomise_noise)
+        return sequence_sensor(get_sensor(self.sensor), self.seed, self.rate_hz, self.randomise_noise,
+                               self.randomise_layout)
 
     def open(self) -> SimulatedSequence:
         return open_simulated(self)
@@ -193,7 +199,8 @@ class SimulatedSource:
                 "speed_range": list(self.speed_range), "motion_distortion": self.motion_distortion,
                 "environment": self.environment, "censi_noise_std": self.censi_noise_std}
         for name, default in (("platform", "car"), ("moving_objects", 0), ("vegetation", 0),
-                              ("rate_hz", SIM_RATE_HZ), ("randomise_noise", False)):
+                              ("rate_hz", SIM_RATE_HZ), ("randomise_noise", False),
+                              ("randomise_layout", False)):
             if getattr(self, name) != default:
                 spec[name] = getattr(self, name)
         if self.scan_pattern != "spinning":
@@ -216,7 +223,8 @@ def open_simulated(source: SimulatedSource) -> SimulatedSequence:
                                    mount_height=get_platform(source.platform).mount_height,
                                    motion_distortion=source.motion_distortion, platform=source.platform,
                                    moving_objects=source.moving_objects, vegetation=source.vegetation,
-                                   randomise_noise=source.randomise_noise)
+                                   randomise_noise=source.randomise_noise,
+                                   randomise_layout=source.randomise_layout)
 
 
 def source_from_dict(spec: dict) -> SequenceSource | SimulatedSource:

@@ -74,7 +74,7 @@ def record_simulation(out: str | os.PathLike, world: str, sensor: LidarSensor, s
                       storage: str = "sqlite3", preview: str | os.PathLike | None = None,
                       preview_scan: int = 0, progress: bool = False, platform: str = "car",
                       moving_objects: int = 0, vegetation: int = 0,
-                      randomise_noise: bool = False) -> SimulationRecording:
+                      randomise_noise: bool = False, randomise_layout: bool = False) -> SimulationRecording:
     """Simulate `scans` sweeps of `sensor` in the world kind `world` (seed `seed`) and write
     them under `out` (see the module docstring) as output_format "kitti", "rosbag2" or
     "both" (rosbag2 storage "sqlite3" or "mcap"); with `preview` also a bird's-eye PNG of
@@ -82,7 +82,7 @@ def record_simulation(out: str | os.PathLike, world: str, sensor: LidarSensor, s
     for the trajectory at the top speed, at least 300). platform, moving_objects,
     vegetation, speed_range (None: the platform's) and mount_height (None: the platform's):
     see make_simulated_sequence. randomise_noise: draw the sensor's measurement effects for
-    this sequence (make_simulated_sequence). ConfigError for bad settings or an output folder
+    this sequence, randomise_layout its beam layout (make_simulated_sequence). ConfigError for bad settings or an output folder
     that already holds a recording."""
     from dbicp_ros.sim.platforms import get_platform
 
@@ -107,7 +107,7 @@ def record_simulation(out: str | os.PathLike, world: str, sensor: LidarSensor, s
                                        mount_height=mount_height, motion_distortion=motion_distortion,
                                        world_length=length, platform=spec.name,
                                        moving_objects=moving_objects, vegetation=vegetation,
-                                       randomise_noise=randomise_noise)
+                                       randomise_noise=randomise_noise, randomise_layout=randomise_layout)
     sensor = sequence.sensor
     trajectory = sequence.trajectory
     twists = trajectory.twist_at(trajectory.stamps)
@@ -152,6 +152,7 @@ def record_simulation(out: str | os.PathLike, world: str, sensor: LidarSensor, s
                                                                  axis=1)))},
         "motion_distortion": motion_distortion,
         "randomise_noise": bool(randomise_noise),
+        "randomise_layout": bool(randomise_layout),
         "scan_seeds": f"numpy.random.default_rng([{seed}, index])",
         "frames": {"world": "map", "sensor": sensor.frame_id,
                    "bag_ground_truth": f"nav_msgs/Odometry map -> {sensor.frame_id}"},

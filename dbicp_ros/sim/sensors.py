@@ -37,7 +37,10 @@ Beam layouts (degrees, positive up):
   around the horizon (layouts approximated from the manuals, see the functions below).
 
 `randomised_sensor` draws every measurement effect of a sequence from `NoiseRanges` (domain
-randomisation for training data). `LidarSensor.at_rate` gives the 20 Hz variant (half the
+randomisation for training data); `randomised_layout` draws a spinning sensor's beam layout
+from `LayoutRanges` (its vertical field of view stretched and shifted, every second beam
+dropped or not, another column count), so that a network sees more layouts than the
+built-in models. `LidarSensor.at_rate` gives the 20 Hz variant (half the
 columns where the firing rate is fixed).
 
 Measurement effects of the built-in models (1 sigma): range noise 2-3 cm (datasheets: HDL-64E
@@ -510,6 +513,45 @@ def randomised_sensor(sensor: LidarSensor, rng: np.random.Generator,
             changes[field.name] = float(rng.uniform(low, high))
     changes["calibration_seed"] = int(rng.integers(0, 2 ** 31 - 1))
     return sensor.replace(**changes)
+
+
+@dataclass(frozen=True)
+class LayoutRanges:
+    """The ranges `randomised_layout` draws a spinning sensor's beam layout from: the
+    vertical field of view scaled about its centre by `fov_scale` (log-uniform) and shifted
+    by `centre_shift_deg` (uniform, degrees); every `keep_every` beam kept (a uniform choice,
+    so 2 drops every second beam), unless that leaves fewer than `min_beams`; the columns
+    per revolution scaled by `column_scale` (log-uniform). Elevations stay within
+    +-`max_elevation_deg`."""
+
+    fov_scale: tuple[float, float] = (0.6, 1.6)
+    centre_shift_deg: tuple[float, float] = (-4.0, 4.0)
+    keep_every: tuple[int, ...] = (1, 2)
+    min_beams: int = 16
+    column_scale: tuple[float, float] = (0.5, 1.5)
+    max_elevation_deg: float = 60.0
+
+
+def randomised_layout(sensor: LidarSensor, rng: np.random.Generator,
+                      ranges: LayoutRanges = LayoutRanges()) -> LidarSensor:
+    """`sensor` with its beam layout drawn from `ranges` by `rng` (one draw per sequence;
+    LayoutRanges says how). The draws come in the order scale, shift, decimation, columns.
+    A sensor with a non-repetitive pattern is returned as it is: its pattern is its layout."""
+    if not sensor.spinning:
+        return sensor
+    elevations = np.asarray(sensor.elevations_deg, dtype=float)
+    scale = float(np.exp(rng.uniform(*np.log(ranges.fov_scale))))
+    shift = float(rng.uniform(*ranges.centre_shift_deg))
+    keep_every = int(rng.choice(ranges.keep_every))
+    column_scale = float(np.exp(rng.uniform(*np.log(ranges.column_scale))))
+    centre = 0.5 * (elevations.min() + elevations.max())
+    drawn = np.clip(centre + shift + scale * (elevations - centre), -ranges.max_elevation_deg,
+                    ranges.max_elevation_deg)
+    if len(elevations) // keep_every >= ranges.min_beams:  # every keep_every-th beam from the lowest
+        kept = np.sort(np.argsort(elevations, kind="stable")[::keep_every])
+        drawn = drawn[kept]
+    return sensor.replace(elevations_deg=tuple(float(e) for e in drawn),
+                          azimuth_steps=max(16, int(round(sensor.azimuth_steps * column_scale))))
 
 
 def get_sensor(name: str) -> LidarSensor:

@@ -13,7 +13,7 @@ import numpy as np
 
 from dbicp_ros.readers.scan import ScanSequence
 from dbicp_ros.sim.raycast import Scan, simulate_sweep
-from dbicp_ros.sim.sensors import LidarSensor, randomised_sensor
+from dbicp_ros.sim.sensors import LidarSensor, randomised_layout, randomised_sensor
 from dbicp_ros.sim.trajectory import Trajectory
 from dbicp_ros.sim.worlds import World
 
@@ -55,10 +55,14 @@ class SimulatedSequence(ScanSequence):
 
 
 def sequence_sensor(sensor: LidarSensor, seed: int, rate: float = 10.0,
-                    randomise_noise: bool = False) -> LidarSensor:
-    """The sensor a simulated sequence of `seed` uses: `sensor` at `rate` Hz and, with
-    `randomise_noise`, its measurement effects drawn from default_rng([seed, 2])."""
+                    randomise_noise: bool = False, randomise_layout: bool = False) -> LidarSensor:
+    """The sensor a simulated sequence of `seed` uses: `sensor` at `rate` Hz; with
+    `randomise_layout`, its beam layout drawn from default_rng([seed, 3]) (a spinning
+    sensor's; `sensors.randomised_layout`); with `randomise_noise`, its measurement effects
+    drawn from default_rng([seed, 2])."""
     sensor = sensor.at_rate(rate)
+    if randomise_layout:
+        sensor = randomised_layout(sensor, np.random.default_rng([int(seed), 3]))
     if randomise_noise:
         sensor = randomised_sensor(sensor, np.random.default_rng([int(seed), 2]))
     return sensor
@@ -75,7 +79,7 @@ def make_simulated_sequence(world_kind: str, sensor: LidarSensor, num_scans: int
                             mount_height: float | None = None, motion_distortion: bool = True,
                             world_length: float | None = None, platform: str = "car",
                             moving_objects: int = 0, vegetation: int = 0,
-                            randomise_noise: bool = False) -> SimulatedSequence:
+                            randomise_noise: bool = False, randomise_layout: bool = False) -> SimulatedSequence:
     """The one construction of a simulated sequence, shared by `dbicp sim` and the data set
     builder so that both give the same scans for the same settings.
 
@@ -86,7 +90,8 @@ def make_simulated_sequence(world_kind: str, sensor: LidarSensor, num_scans: int
     (0, 15)), the sensor `mount_height` metres above the ground (None: the platform's, the
     car's 1.73); the sensor runs at `rate` (`LidarSensor.at_rate`). With `randomise_noise`
     every measurement effect of the sensor is drawn for this sequence by
-    `sensors.randomised_sensor(sensor, default_rng([seed, 2]))` (domain randomisation)."""
+    `sensors.randomised_sensor(sensor, default_rng([seed, 2]))` (domain randomisation), and
+    with `randomise_layout` its beam layout (`sequence_sensor`)."""
     from dbicp_ros.sim.platforms import get_platform
     from dbicp_ros.sim.trajectory import make_trajectory
     from dbicp_ros.sim.worlds import make_world
@@ -97,6 +102,6 @@ def make_simulated_sequence(world_kind: str, sensor: LidarSensor, num_scans: int
     world = make_world(world_kind, seed, length=length, moving_objects=moving_objects, vegetation=vegetation)
     trajectory = make_trajectory(world, num_scans, np.random.default_rng([seed, 1]), platform=spec,
                                  rate=rate, speed_range=speed_range, mount_height=mount_height)
-    sensor = sequence_sensor(sensor, seed, rate, randomise_noise)
+    sensor = sequence_sensor(sensor, seed, rate, randomise_noise, randomise_layout)
     return SimulatedSequence(world, sensor, trajectory,
                              seed=seed, motion_distortion=motion_distortion)
