@@ -16,6 +16,7 @@ from dbicp_ros.dataset import (BuildSettings, ConstantVelocityGuess, PairMotion,
                                make_strategy, merge_dataset, read_shard, strategy_from_dict)
 from dbicp_ros.dataset.builder import pair_motion, shard_rng
 from dbicp_ros.dataset.shards import SHARD_FIELDS, write_shard
+from dbicp_ros.errors import InputError
 from dbicp_ros.files import file_sha256
 from dbicp_ros.readers import relative_motion
 from dbicp_ros.readers.pose_files import write_kitti_poses
@@ -294,6 +295,34 @@ def test_simulated_source_with_a_randomised_layout_round_trips():
     assert source.name.endswith("-layout-seed6")
     old = {key: value for key, value in source.to_dict().items() if key != "randomise_layout"}
     assert source_from_dict(old).randomise_layout is False  # manifests written before the field
+
+
+def test_a_pair_stride_registers_scan_i_plus_s_to_scan_i(tmp_path, sim_sequence):
+    from dataclasses import replace
+
+    from dbicp_ros.evaluation.report import trajectory_chains
+
+    settings = replace(small_settings(), pair_stride=2)
+    build_dataset(tmp_path / "stride", settings, progress=False)
+    dataset = load_dataset(tmp_path / "stride")
+    assert dataset.pair_stride == 2 and BuildSettings.from_dict(dataset.settings) == settings
+    arrays = dataset.arrays(["T_gt", "T_init", "pair_index", "guess_index", "source_index",
+                             "stamp_reference", "stamp_reading"])
+    assert sorted(set(arrays["pair_index"].tolist())) == [0, 1, 2]  # 5 scans: (0, 2), (1, 3), (2, 4)
+    for k, pair in enumerate(arrays["pair_index"]):
+        np.testing.assert_allclose(arrays["T_gt"][k], relative_motion(sim_sequence, int(pair), int(pair) + 2),
+                                   atol=1e-12)
+        assert arrays["stamp_reading"][k] == pytest.approx(sim_sequence.stamps[int(pair) + 2])
+    # the prior of pair 2 is the motion of (0, 2): its constant-velocity guess extrapolates it
+    motion = pair_motion(sim_sequence, 2, 2)
+    np.testing.assert_allclose(motion.T_prev, relative_motion(sim_sequence, 0, 2), atol=1e-12)
+    assert motion.dt == pytest.approx(sim_sequence.stamps[4] - sim_sequence.stamps[2])
+    assert "pair_stride" not in small_settings().to_dict()  # stride 1: the manifests of before
+    # trajectories chain the pairs that meet: (0, 2) then (2, 4); (1, 3) alone is no chain
+    chains = trajectory_chains(arrays["source_index"], arrays["pair_index"], arrays["guess_index"], 0, stride=2)
+    assert [arrays["pair_index"][rows].tolist() for rows in chains] == [[0, 2]]
+    with pytest.raises(InputError, match="fewer than 6 scans"):
+        build_dataset(tmp_path / "too_far", replace(small_settings(), pair_stride=5), progress=False)
 
 
 # -- manifest, format, loader ------------------------------------------------------------------

@@ -121,6 +121,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     build.add_argument("--config", default=None, metavar="YAML",
                        help="ICP configuration (ICPConfig YAML, e.g. config/covariance_node.yaml; "
                             "None: the preset's, else ICPConfig())")
+    build.add_argument("--pair-stride", type=int, default=1, metavar="S",
+                       help="register scan i+S to scan i instead of i+1 (a slower key-frame rate from a "
+                            "sensor-rate recording, as nuScenes' 2 Hz key frames of a 20 Hz LiDAR: S = 10)")
     build.add_argument("--resample", choices=("guess", "pair"), default="guess",
                        help="re-sample the clouds for every guess, or once per pair")
     build.add_argument("--seed", type=int, default=0, help="base seed of the data set")
@@ -232,7 +235,7 @@ def settings_from_args(args: argparse.Namespace):
         config = ICPConfig.from_dict(preset.icp_config) if preset.icp_config else ICPConfig()
     return BuildSettings(icp_config=config, strategy=strategy, sources=tuple(sources),
                          guesses=guesses, pairs_per_shard=args.shard_size // guesses,
-                         resample=args.resample, seed=args.seed,
+                         resample=args.resample, seed=args.seed, pair_stride=args.pair_stride,
                          deskew=DeskewSettings(mode=args.deskew, time_field=args.deskew_time_field,
                                                time_unit=args.deskew_time_unit,
                                                time_reference=args.deskew_time_reference))

@@ -37,6 +37,13 @@ both scans of every pair are deskewed). A scan without the time field stops the 
 source whose sensor is known not to spin (a simulated Livox-class sensor, or a recording
 whose sim.json says so): use mode field, the simulator writes the `time` field.
 
+Pair stride (`pair_stride` s, default 1): the pairs are (i, i+s) instead, scan i+s the
+reading, so that a recording at the sensor's rate gives the pairs of a slower key-frame
+rate (nuScenes registers its 20 Hz sweeps at 2 Hz: s = 10): longer motions, less overlap,
+poorer constant-velocity guesses, each scan still distorted over one sweep. The motion
+before a pair (the constant-velocity prior) is then that of (i-s, i). "pair i" below and in
+the labels is the pair whose reference is scan i.
+
 Registrations that cannot be stored are skipped and listed in their shard's manifest entry
 with the reason (`skipped`): a scan with fewer than `num_samples` points after cropping
 (the network needs exactly num_samples points per cloud) or a ValueError from the ICP chain
@@ -87,6 +94,7 @@ class BuildSettings:
     resample:        "guess" (new sampling per registration) or "pair" (one per pair).
     seed:            base seed of every random draw.
     deskew:          DeskewSettings of the scans (module docstring) or None: not deskewed.
+    pair_stride:     s, the pairs are (i, i+s) (module docstring); 1: consecutive scans.
     """
 
     icp_config: ICPConfig
@@ -97,11 +105,12 @@ class BuildSettings:
     resample: str = "guess"
     seed: int = 0
     deskew: DeskewSettings | None = None
+    pair_stride: int = 1
 
     def __post_init__(self) -> None:
         if not self.sources:
             raise ConfigError("a data set needs at least one source")
-        for name in ("guesses", "pairs_per_shard"):
+        for name in ("guesses", "pairs_per_shard", "pair_stride"):
             value = getattr(self, name)
             if int(value) != value or value < 1:
                 raise ConfigError(f"{name} must be a positive integer, got {value}")
@@ -118,7 +127,8 @@ class BuildSettings:
 
     def to_dict(self) -> dict:
         deskew = {} if self.deskew is None else {"deskew": dataclasses.asdict(self.deskew)}
-        return {**deskew,
+        stride = {} if self.pair_stride == 1 else {"pair_stride": int(self.pair_stride)}  # older manifests stay valid
+        return {**deskew, **stride,
             "icp_config": self.icp_config.to_dict(),
             "strategy": self.strategy.to_dict(),
             "guesses": int(self.guesses),
@@ -136,7 +146,8 @@ class BuildSettings:
                    sources=tuple(source_from_dict(s) for s in spec["sources"]),
                    guesses=spec["guesses"], pairs_per_shard=spec["pairs_per_shard"],
                    resample=spec["resample"], seed=spec["seed"],
-                   deskew=DeskewSettings(**spec["deskew"]) if spec.get("deskew") else None)
+                   deskew=DeskewSettings(**spec["deskew"]) if spec.get("deskew") else None,
+                   pair_stride=spec.get("pair_stride", 1))
 
 
 @dataclass
@@ -162,7 +173,7 @@ class BuildReport:
 def plan_shards(num_pairs: list[int], guesses: int, pairs_per_shard: int) -> list[dict]:
     """The shard plan: per source, its pairs in chunks of pairs_per_shard, indexed globally.
 
-    num_pairs[s] is the number of consecutive pairs of source s (len(seq) - 1)."""
+    num_pairs[s] is the number of pairs of source s (len(seq) - pair_stride)."""
     plan = []
     for source_index, count in enumerate(num_pairs):
         for first in range(0, int(count), int(pairs_per_shard)):
@@ -179,15 +190,16 @@ def shard_rng(seed: int, shard_index: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(int(shard_index),)))
 
 
-def pair_motion(seq, pair: int) -> PairMotion:
-    """Ground truth of pair (pair, pair+1), the previous pair's and the stamps' intervals."""
+def pair_motion(seq, pair: int, stride: int = 1) -> PairMotion:
+    """Ground truth of pair (pair, pair+stride), the previous pair's (pair-stride, pair; none
+    for the first `stride` pairs) and the stamps' intervals."""
     stamps = seq.stamps
-    dt = float(stamps[pair + 1] - stamps[pair])
-    if pair == 0:
-        return PairMotion(T_gt=relative_motion(seq, pair, pair + 1), dt=dt)
-    return PairMotion(T_gt=relative_motion(seq, pair, pair + 1),
-                      T_prev=relative_motion(seq, pair - 1, pair), dt=dt,
-                      dt_prev=float(stamps[pair] - stamps[pair - 1]))
+    dt = float(stamps[pair + stride] - stamps[pair])
+    if pair < stride:
+        return PairMotion(T_gt=relative_motion(seq, pair, pair + stride), dt=dt)
+    return PairMotion(T_gt=relative_motion(seq, pair, pair + stride),
+                      T_prev=relative_motion(seq, pair - stride, pair), dt=dt,
+                      dt_prev=float(stamps[pair] - stamps[pair - stride]))
 
 
 def scan_points(seq, scan, deskew: DeskewSettings | None) -> np.ndarray:
@@ -266,16 +278,17 @@ def build_shard(settings: BuildSettings, entry: dict, output: str | os.PathLike,
     rng = shard_rng(settings.seed, entry["index"])
     records: list[dict] = []
     skipped: list[dict] = []
+    stride = int(settings.pair_stride)
     next_scan = None
     for pair in range(entry["first_pair"], entry["first_pair"] + entry["num_pairs"]):
-        motion = pair_motion(seq, pair)
+        motion = pair_motion(seq, pair, stride)
         draw = settings.strategy.sample(motion, K, rng)
         if settings.resample == "guess":
             seeds = rng.integers(0, np.iinfo(np.uint64).max, size=K, dtype=np.uint64, endpoint=True)
         else:
             seeds = np.repeat(rng.integers(0, np.iinfo(np.uint64).max, dtype=np.uint64, endpoint=True), K)
         reference_scan = next_scan if next_scan is not None and next_scan.index == pair else seq[pair]
-        reading_scan = seq[pair + 1]
+        reading_scan = seq[pair + stride]
         next_scan = reading_scan
         reference_points = scan_points(seq, reference_scan, settings.deskew)
         reading_points = scan_points(seq, reading_scan, settings.deskew)
@@ -346,10 +359,11 @@ def build_dataset(output: str | os.PathLike, settings: BuildSettings, *, workers
     output = Path(output)
     output.mkdir(parents=True, exist_ok=True)
     settings_dict = settings.to_dict()
-    num_pairs = [len(source.open()) - 1 for source in settings.sources]
+    stride = int(settings.pair_stride)
+    num_pairs = [len(source.open()) - stride for source in settings.sources]
     for source, count in zip(settings.sources, num_pairs):
         if count < 1:
-            raise InputError(f"source {source.name} has fewer than two scans")
+            raise InputError(f"source {source.name} has fewer than {stride + 1} scans (pair stride {stride})")
     plan = plan_shards(num_pairs, settings.guesses, settings.pairs_per_shard)
     manifest_path = output / manifest_io.manifest_name(job_index, job_count)
     manifest = _resume_or_new(manifest_path, settings_dict, plan, job_index, job_count, overwrite)

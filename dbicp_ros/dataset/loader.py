@@ -47,6 +47,11 @@ class IcpErrorDataset:
         return ICPConfig.from_dict(self.settings["icp_config"])
 
     @property
+    def pair_stride(self) -> int:
+        """s: the pairs are (i, i+s) (dataset.builder; 1 for manifests without the field)."""
+        return int(self.settings.get("pair_stride", 1))
+
+    @property
     def strategy(self):
         return strategy_from_dict(self.settings["strategy"])
 

@@ -232,7 +232,8 @@ def evaluate_dataset(data_dir: str | os.PathLike, model_path: str | os.PathLike 
     if by_source:
         result["by_source"] = report.evaluate_sources(arrays, estimates, _source_names(dataset.sources))
     if trajectories:
-        result["trajectories"] = report.evaluate_trajectories(arrays, estimates, trajectory_guess)
+        result["trajectories"] = report.evaluate_trajectories(arrays, estimates, trajectory_guess,
+                                                              dataset.pair_stride)
     return result
 
 

@@ -157,17 +157,21 @@ def evaluate_sources(arrays: dict, estimates: dict, names: dict) -> list[dict]:
 
 
 def trajectory_chains(source_index: np.ndarray, pair_index: np.ndarray, guess_index: np.ndarray,
-                      guess: int = 0) -> list[np.ndarray]:
+                      guess: int = 0, stride: int = 1) -> list[np.ndarray]:
     """Row indices of each chain of consecutive pairs (one source, guess index `guess`,
-    pairs in order; a missing pair starts a new chain). Chains shorter than 2 are dropped."""
+    pairs in order; a missing pair starts a new chain). Chains shorter than 2 are dropped.
+    With a data set's pair stride s (pairs (i, i+s)), a chain links pairs i, i+s, i+2s, ...:
+    one chain per residue of i modulo s."""
     chains = []
     for source in sorted(set(source_index.tolist())):
-        rows = np.flatnonzero((source_index == source) & (guess_index == guess))
-        rows = rows[np.argsort(pair_index[rows], kind="stable")]
-        if rows.size == 0:
-            continue
-        breaks = np.flatnonzero(np.diff(pair_index[rows]) != 1) + 1
-        chains.extend(chain for chain in np.split(rows, breaks) if chain.size >= 2)
+        for residue in range(int(stride)):
+            rows = np.flatnonzero((source_index == source) & (guess_index == guess)
+                                  & (pair_index % int(stride) == residue))
+            rows = rows[np.argsort(pair_index[rows], kind="stable")]
+            if rows.size == 0:
+                continue
+            breaks = np.flatnonzero(np.diff(pair_index[rows]) != int(stride)) + 1
+            chains.extend(chain for chain in np.split(rows, breaks) if chain.size >= 2)
     return chains
 
 
@@ -179,7 +183,7 @@ def _final_position_error(T_hats: np.ndarray, T_gts: np.ndarray) -> float:
     return float(np.linalg.norm(T_hat_total[:3, 3] - T_gt_total[:3, 3]))
 
 
-def evaluate_trajectories(arrays: dict, estimates: dict, guess: int = 0) -> dict:
+def evaluate_trajectories(arrays: dict, estimates: dict, guess: int = 0, stride: int = 1) -> dict:
     """Trajectory D_M per chain and pooled (see the module docstring). For a method with a
     mean (model-mean-corrected) each T_hat is first corrected to T_hat exp(mean_xi).
 
@@ -189,7 +193,8 @@ def evaluate_trajectories(arrays: dict, estimates: dict, guess: int = 0) -> dict
     dm_full_last[, final_position_error_m]}}}], "pooled": {method: {dm_t, dm_r, dm_full,
     steps[, final_position_error_m]}}}; a method's own final_position_error_m is there only
     for a method with a mean (the others keep T_hat, so theirs is the chain's)."""
-    chains = trajectory_chains(arrays["source_index"], arrays["pair_index"], arrays["guess_index"], guess)
+    chains = trajectory_chains(arrays["source_index"], arrays["pair_index"], arrays["guess_index"], guess,
+                               stride)
     if not chains:
         raise InputError(f"no chain of two or more consecutive pairs with guess index {guess}")
     out_chains = []
