@@ -403,7 +403,15 @@ def test_export_checkpoint_library_call(files, reference_run, tmp_path):
     np.testing.assert_allclose(ours["cov_aleatoric"], theirs["cov_aleatoric"], rtol=1e-6)
     state = load_checkpoint(reference_run / "best.pt")
     fit = fit_calibration(network, files["val"], state["icp_config"], mc_samples=2, max_pairs=2)
-    assert fit["data"]["num_pairs"] == 2 and len(fit["std_scale"]) == 6
+    assert fit["data"]["num_pairs"] == 2 and len(fit["std_scale"]) == 6 and "data_sets" not in fit
+    # several data sets are fitted together: the registrations of both, each listed
+    one = fit_calibration(network, files["val"], state["icp_config"], mc_samples=2, seed=5)
+    both = fit_calibration(network, [files["val"], files["train"]], state["icp_config"], mc_samples=2, seed=5)
+    sizes = [len(load_dataset(folder)) for folder in (files["val"], files["train"])]
+    assert [d["num_pairs"] for d in both["data_sets"]] == sizes and both["data"]["num_pairs"] == sum(sizes)
+    assert [d["path"] for d in both["data_sets"]] == [str(Path(f).resolve()) for f in (files["val"], files["train"])]
+    assert both["metrics_before"]["model"]["n"] == sum(sizes) and one["metrics_before"]["model"]["n"] == sizes[0]
+    assert both["std_scale"] != one["std_scale"]
     with pytest.raises(ConfigError):
         fit_calibration(network, files["val"], state["icp_config"], mc_samples=0)
     with pytest.raises(InputError):

@@ -35,9 +35,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         help="models manifest to update (None: manifest.json beside --out)")
     parser.add_argument("--no-manifest", action="store_true", help="do not write a manifest entry")
     parser.add_argument("--note", default=None, help="free text stored in the metadata notes")
-    parser.add_argument("--calibrate-on", default=None, metavar="DIR",
-                        help="ICP-error data set (validation, not test) to fit the covariance "
-                             "calibration on (None: export uncalibrated)")
+    parser.add_argument("--calibrate-on", default=None, nargs="+", metavar="DIR",
+                        help="ICP-error data set(s) (validation, not test) to fit the covariance "
+                             "calibration on, several fitted together (None: export uncalibrated)")
     parser.add_argument("--calibration-mc-samples", type=int, default=20, metavar="N",
                         help="MC-dropout samples per pair for the calibration fit")
     parser.add_argument("--calibration-max-pairs", type=int, default=None, metavar="N",

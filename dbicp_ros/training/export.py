@@ -25,6 +25,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import numpy as np
+
 from dbicp_ros.dataset import load_dataset
 from dbicp_ros.errors import ConfigError, InputError, ModelError
 from dbicp_ros.evaluation.calibration import fit_block_std_scale
@@ -71,47 +73,65 @@ def training_notes(state: dict, checkpoint: Path) -> dict:
 def fit_calibration(model, data_dir, icp_config: dict | None, mc_samples: int = 20,
                     max_pairs: int | None = None, seed: int = 0) -> dict:
     """Fit both calibrations of `model` (a CovarianceNet, uncalibrated) on the data set in
-    `data_dir`: {"std_scale", "std_scale_mean_corrected" (6 floats each), "data" (folder,
-    manifest sha256, pairs used), "mc_samples", "metrics_before", "metrics_after" (each with
-    rows "model" and "model-mean-corrected", dbicp_ros.evaluation.metrics.evaluate)}.
-    ModelError when the data set was built with other ICP settings than `icp_config`,
-    ConfigError for a bad option, InputError for a data set that cannot be read."""
+    `data_dir`, or on the registrations of several data sets together (a list of folders:
+    e.g. consecutive and key-frame pairs, whose builds differ): {"std_scale",
+    "std_scale_mean_corrected" (6 floats each), "data" (folder, manifest sha256, pairs used;
+    for several folders "data" is the first's and "data_sets" lists every one), "mc_samples",
+    "metrics_before", "metrics_after" (each with rows "model" and "model-mean-corrected",
+    dbicp_ros.evaluation.metrics.evaluate)}. `max_pairs` evenly spaced pairs of the
+    registrations of all the folders together. ModelError when a data set was built with
+    other ICP settings than `icp_config`, ConfigError for a bad option, InputError for a data
+    set that cannot be read."""
     if isinstance(mc_samples, bool) or int(mc_samples) != mc_samples or mc_samples < 1:
         raise ConfigError(f"calibration MC samples must be >= 1, got {mc_samples}")
     if max_pairs is not None and max_pairs < 1:
         raise ConfigError(f"calibration max pairs must be >= 1, got {max_pairs}")
-    if not Path(data_dir).is_dir():
-        raise InputError(f"--calibrate-on {data_dir}: no such data set folder")
-    dataset = load_dataset(data_dir)
-    if icp_config is not None:
-        differing = icp_mismatch(icp_config, dataset.icp_config.to_dict())
-        if differing:
-            raise ModelError(f"--calibrate-on {data_dir} was built with other ICP settings than the "
-                             f"model's training data (differing: {', '.join(differing)})")
+    folders = [data_dir] if isinstance(data_dir, (str, os.PathLike)) else list(data_dir)
+    if not folders:
+        raise ConfigError("--calibrate-on needs at least one data set folder")
     fields = pair_fields(model.config.input_alignment)
-    arrays = dataset.arrays(list(fields))
-    rows = evenly_spaced(len(arrays["xi"]), max_pairs)
-    prediction = mc_predictions(model, arrays["reading_points"][rows], arrays["reference_points"][rows],
-                                aligning_transform(model.config, arrays)[rows], int(mc_samples), seed=seed)
-    xi = arrays["xi"][rows]
+    parts, references = [], []
+    for folder in folders:
+        if not Path(folder).is_dir():
+            raise InputError(f"--calibrate-on {folder}: no such data set folder")
+        dataset = load_dataset(folder)
+        if icp_config is not None:
+            differing = icp_mismatch(icp_config, dataset.icp_config.to_dict())
+            if differing:
+                raise ModelError(f"--calibrate-on {folder} was built with other ICP settings than the "
+                                 f"model's training data (differing: {', '.join(differing)})")
+        arrays = dataset.arrays(list(fields))
+        parts.append({"reading_points": arrays["reading_points"], "reference_points": arrays["reference_points"],
+                      "aligning": aligning_transform(model.config, arrays), "xi": arrays["xi"]})
+        references.append((dataset_reference(dataset), len(arrays["xi"])))
+    joined = {name: np.concatenate([part[name] for part in parts]) for name in parts[0]}
+    rows = evenly_spaced(len(joined["xi"]), max_pairs)
+    prediction = mc_predictions(model, joined["reading_points"][rows], joined["reference_points"][rows],
+                                joined["aligning"][rows], int(mc_samples), seed=seed)
+    xi = joined["xi"][rows]
     cov = prediction["cov_aleatoric"] + prediction["cov_epistemic"]
     mean = prediction["mean_xi"]
     scale = fit_block_std_scale(xi, cov)
     scale_mean_corrected = fit_block_std_scale(xi, cov, mean)
-    reference = dataset_reference(dataset)
-    return {
+    used = np.bincount(np.searchsorted(np.cumsum([count for _, count in references]), rows, side="right"),
+                       minlength=len(references))
+    data_sets = [{"path": reference["path"], "manifest_sha256": reference["manifest_sha256"],
+                  "num_pairs": int(n)} for (reference, _), n in zip(references, used)]
+    result = {
         "method": "maximum-likelihood variance scaling, one factor for translation and one for "
                   "rotation (dbicp_ros.evaluation.calibration)",
         "std_scale": scale.tolist(),
         "std_scale_mean_corrected": scale_mean_corrected.tolist(),
-        "data": {"path": reference["path"], "manifest_sha256": reference["manifest_sha256"],
-                 "num_pairs": int(len(rows))},
+        "data": data_sets[0] if len(data_sets) == 1 else {**data_sets[0], "num_pairs": int(len(rows))},
         "mc_samples": int(mc_samples),
         "metrics_before": {"model": evaluate(xi, cov), "model-mean-corrected": evaluate(xi, cov, mean=mean)},
         "metrics_after": {"model": evaluate(xi, apply_std_scale(cov, scale)),
                           "model-mean-corrected": evaluate(xi, apply_std_scale(cov, scale_mean_corrected),
                                                            mean=mean)},
     }
+    if len(data_sets) > 1:
+        result["data_sets"] = data_sets
+    return result
 
 
 def export_checkpoint(checkpoint, out, manifest_path=None, note: str | None = None,

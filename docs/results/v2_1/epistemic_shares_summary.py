@@ -1,12 +1,13 @@
 """Epistemic shares of per_pair.csv files of `dbicp replay` runs (docs/node.md, \"Epistemic share\"), as JSON.
 
 The replays: `dbicp sim --world W --sensor hdl64 --scans 30 --seed 950 --format kitti --out sim_W`,
-`dbicp replay sim_W/kitti --methods model --no-plots --out /work/shares/replay_W` for W in street, forest,
-corridor, plain; nuScenes and Livox (`--end 40`) with `--init paper --inits 2`. Paths are those of the run."""
+`dbicp replay sim_W/kitti --methods model --no-plots --out shares/replay_W` for W in street, forest,
+corridor, plain; nuScenes and Livox (`--end 40`) with `--init paper --inits 2`. Usage: python3 epistemic_shares_summary.py [FOLDER]."""
 import csv, sys, numpy as np, json
+FOLDER = sys.argv[1] if len(sys.argv) > 1 else "shares"  # where the replays wrote replay_W/
 rows = {}
 for name in ["street", "forest", "corridor", "plain", "nuscenes", "livox"]:
-    path = f"/work/shares/replay_{name}/per_pair.csv"
+    path = f"{FOLDER}/replay_{name}/per_pair.csv"
     try:
         data = list(csv.DictReader(open(path)))
     except FileNotFoundError:
