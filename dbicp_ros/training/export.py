@@ -76,7 +76,8 @@ def fit_calibration(model, data_dir, icp_config: dict | None, mc_samples: int = 
     `data_dir`, or on the registrations of several data sets together (a list of folders:
     e.g. consecutive and key-frame pairs, whose builds differ): {"std_scale",
     "std_scale_mean_corrected" (6 floats each), "data" (folder, manifest sha256, pairs used;
-    for several folders "data" is the first's and "data_sets" lists every one), "mc_samples",
+    for several folders their "paths" and the pairs used in all, with "data_sets" listing
+    each folder as "data" does one), "mc_samples",
     "metrics_before", "metrics_after" (each with rows "model" and "model-mean-corrected",
     dbicp_ros.evaluation.metrics.evaluate)}. `max_pairs` evenly spaced pairs of the
     registrations of all the folders together. ModelError when a data set was built with
@@ -122,7 +123,8 @@ def fit_calibration(model, data_dir, icp_config: dict | None, mc_samples: int = 
                   "rotation (dbicp_ros.evaluation.calibration)",
         "std_scale": scale.tolist(),
         "std_scale_mean_corrected": scale_mean_corrected.tolist(),
-        "data": data_sets[0] if len(data_sets) == 1 else {**data_sets[0], "num_pairs": int(len(rows))},
+        "data": data_sets[0] if len(data_sets) == 1 else {"paths": [d["path"] for d in data_sets],
+                                                          "num_pairs": int(len(rows))},
         "mc_samples": int(mc_samples),
         "metrics_before": {"model": evaluate(xi, cov), "model-mean-corrected": evaluate(xi, cov, mean=mean)},
         "metrics_after": {"model": evaluate(xi, apply_std_scale(cov, scale)),
