@@ -16,9 +16,10 @@ from dbicp_ros.model.gaussian import (covariance_to_ldl, gaussian_nll_ldl, ldl_t
 from dbicp_ros.model.inference import combine_mc_samples, mc_dropout_predict
 from dbicp_ros.model.layers import MCDropout, SetConv
 from dbicp_ros.model.neighbours import ball_query, gather, nearest_centre
-from dbicp_ros.model.network import (PAPER_CONFIG, REALTIME_CONFIG, STAGES,
+from dbicp_ros.model.network import (MOTION_FEATURES, PAPER_CONFIG, REALTIME_CONFIG, STAGES,
                                      NetworkConfig, SetConvSpec, UpConvSpec, build_model,
-                                     network_config)
+                                     motion_features, network_config, network_from_weights,
+                                     widen_for_motion)
 
 import tiny_network
 
@@ -195,8 +196,10 @@ def test_outputs_are_unscaled_by_xi_scale():
     assert torch.allclose(model.scale_xi(mu[0].float()), mu_scaled[0])
 
 
-@pytest.mark.parametrize("config", [TINY, TINY_FULL, TINY.replace(dropout_start="regression")],
-                         ids=["tiny", "tiny_full", "tiny_regression"])
+@pytest.mark.parametrize("config", [TINY, TINY_FULL, TINY.replace(dropout_start="regression"),
+                                    TINY.replace(head_reads_motion=True),
+                                    TINY_FULL.replace(head_reads_motion=True)],
+                         ids=["tiny", "tiny_full", "tiny_regression", "tiny_motion", "tiny_full_motion"])
 def test_cached_backbone_equals_full_passes(config):
     """sample() runs the deterministic stages once; with the same seed its passes equal
     full forward passes drawing the same masks in the same order: one batch of 3 copies of
@@ -234,7 +237,7 @@ def test_network_reads_reference_mapped_into_reading_frame():
 
 def test_gradients_flow_to_every_parameter():
     torch.manual_seed(0)
-    model = build_model(TINY_FULL).train()
+    model = build_model(TINY_FULL.replace(head_reads_motion=True)).train()
     reading, reference, T_hat = make_pair()
     batch = [torch.stack([t, t, t]) for t in (reading, reference, T_hat)]
     mu, l_lower, log_d = model.predict_scaled(*batch)
@@ -246,6 +249,7 @@ def test_gradients_flow_to_every_parameter():
     assert float(model.sa1.first.weight.grad.abs().sum()) > 0
     assert float(model.flow_embedding.first.weight.grad.abs().sum()) > 0
     assert float(model.head.out.weight.grad.abs().sum()) > 0
+    assert float(model.head.context_map.weight.grad.abs().sum()) > 0
 
 
 def test_dropout_active_after_eval_and_seeded_repeat():
@@ -262,8 +266,12 @@ def test_dropout_active_after_eval_and_seeded_repeat():
 
 
 def test_config_round_trip_and_validation():
-    for config in (PAPER_CONFIG, REALTIME_CONFIG, TINY_FULL):
+    for config in (PAPER_CONFIG, REALTIME_CONFIG, TINY_FULL,
+                   TINY_FULL.replace(head_reads_motion=True, motion_scale=(2.0, 0.1))):
         assert NetworkConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
+    for bad in ((1.0,), (1.0, 0.0), (float("nan"), 0.05)):
+        with pytest.raises(ValueError, match="motion_scale"):
+            TINY.replace(motion_scale=bad)
     assert network_config("realtime") is REALTIME_CONFIG
     with pytest.raises(ValueError, match="unknown network config"):
         network_config("huge")
@@ -273,6 +281,43 @@ def test_config_round_trip_and_validation():
         TINY.replace(dropout_p=1.0)
     with pytest.raises(ValueError, match="feature_propagation needs 3 upconvs"):
         TINY.replace(feature_propagation=(8,))
+
+
+def test_motion_features_of_known_transforms():
+    """Translation over the metre scale, sin(angle) * axis over the radian scale, and both
+    norms; the identity gives zeros."""
+    angle = np.radians(20.0)
+    transform = np.eye(4)
+    transform[:3, :3] = [[np.cos(angle), 0.0, np.sin(angle)], [0.0, 1.0, 0.0], [-np.sin(angle), 0.0, np.cos(angle)]]
+    transform[:3, 3] = [1.0, 2.0, -2.0]
+    batch = torch.tensor(np.stack([np.eye(4), transform]))
+    features = motion_features(batch, 2.0, 0.1).double().numpy()
+    assert features.shape == (2, MOTION_FEATURES)
+    np.testing.assert_array_equal(features[0], 0.0)
+    s = np.sin(angle) / 0.1
+    np.testing.assert_allclose(features[1], [0.5, 1.0, -1.0, 0.0, s, 0.0, 1.5, s], rtol=1e-6)
+
+
+def test_a_parent_widened_for_the_motion_input_computes_what_it_did():
+    """widen_for_motion gives the new inputs zero weights: the widened network (eager and
+    scripted) returns the parent's prediction for the same seed; once those weights move,
+    the prediction follows the motion. A state that is not such a parent is refused."""
+    torch.manual_seed(3)
+    parent = build_model(TINY).eval()
+    config = TINY.replace(head_reads_motion=True)
+    widened = network_from_weights(config, widen_for_motion(parent.state_dict(), config)).eval()
+    pair = make_pair()
+    expected = parent(*pair, 5, 9)
+    for module in (widened, torch.jit.script(widened)):
+        for x, y in zip(expected, module(*pair, 5, 9)):
+            assert torch.equal(x, y)
+    with torch.no_grad():
+        widened.head.context_map.weight.normal_(0.0, 1.0)
+    assert not torch.allclose(widened(*pair, 5, 9)[1], expected[1])
+    with pytest.raises(ValueError, match="already holds"):
+        widen_for_motion(widened.state_dict(), config)
+    with pytest.raises(ValueError, match="head_reads_motion on"):
+        widen_for_motion(parent.state_dict(), TINY)
 
 
 def test_paper_config_runs_on_a_small_pair():

@@ -20,6 +20,7 @@ from dbicp_ros.model import aot
 from dbicp_ros.model.runtime import check_pair, dropout_layers, dropout_off
 from dbicp_ros.registration import ICPConfig
 from test_model_runtime import _export, _pair, _trained_like
+from tiny_network import TINY
 
 N = 3
 CONFIG = ICPConfig(num_samples=300)
@@ -34,9 +35,14 @@ needs_compiler = pytest.mark.skipif(COMPILER is None, reason=f"no C++ compiler: 
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
-    """(model path, sidecar path): a tiny model with its artefact for N beside it."""
+    """(model path, sidecar path): a tiny model with its artefact for N beside it. It reads
+    the pair's motion (head_reads_motion, weights drawn), so that the artefact is checked on
+    every input the network has."""
     folder = tmp_path_factory.mktemp("aot_model")
-    path = _export(folder, _trained_like())
+    network = _trained_like(TINY.replace(head_reads_motion=True))
+    with torch.no_grad():
+        network.head.context_map.weight.normal_(0.0, 1.0)
+    path = _export(folder, network)
     module, metadata = load_model(path)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -15,7 +15,7 @@ from dbicp_ros.errors import ModelError
 from dbicp_ros.model import build_model, combine_mc_samples, export_model, load_model, mc_dropout_predict
 from dbicp_ros.model.export import update_manifest
 from dbicp_ros.model.layers import fold_batch_norm
-from dbicp_ros.model.runtime import InferenceNetwork, compile_for_inference
+from dbicp_ros.model.runtime import InferenceNetwork, check_pair, compile_for_inference
 from dbicp_ros.registration import ICPConfig
 from tiny_network import TINY
 
@@ -139,6 +139,31 @@ def test_compiled_form_reproduces_the_file_and_reuses_the_reference_levels(tmp_p
     assert torch.equal(runtime.mean_corrected_rescale(), module.mean_corrected_rescale())
 
 
+def test_a_network_reading_the_motion_compiles_and_is_checked_on_a_moving_pair(tmp_path):
+    """The check pair moves (check_pair's T_hat is not the identity), so a compiled form
+    whose motion input differed from the file's would be refused; this one reproduces it."""
+    model = _trained_like(TINY.replace(head_reads_motion=True))
+    with torch.no_grad():
+        model.head.context_map.weight.normal_(0.0, 1.0)
+    path = _export(tmp_path, model)
+    module, metadata = load_model(path)
+    reading, reference, T_hat = check_pair(metadata)
+    assert float(torch.linalg.norm(T_hat[:3, 3])) > 0.1
+    runtime = compile_for_inference(module, metadata)
+    pair = _pair(seed=4, shift=1.5)
+    with torch.no_grad():
+        assert _close(module(*pair, 1, 7), runtime(*pair, 1, 7))
+    # Metadata claiming other motion scales than the file computes with.
+    metadata_path = path.with_suffix(".json")
+    stored = json.loads(metadata_path.read_text())
+    stored["network_config"]["motion_scale"] = [2.0, 0.1]
+    metadata_path.write_text(json.dumps(stored))
+    update_manifest(tmp_path / "manifest.json", path, metadata_path, "tiny", stored["exported_utc"])
+    module, metadata = load_model(path)
+    with pytest.raises(ModelError, match="does not reproduce"):
+        compile_for_inference(module, metadata)
+
+
 def test_a_file_its_metadata_does_not_describe_runs_as_it_is(tmp_path):
     path = _export(tmp_path, _trained_like())
     metadata_path = path.with_suffix(".json")
@@ -177,7 +202,8 @@ def test_learned_covariance_compiled_against_the_file(tmp_path):
 def test_passes_from_the_regression_layer_equal_the_batched_stages():
     """The shipped config's shortcut (deterministic parts of the regression and head's first
     layers computed once) is the batched stages' function with the same masks."""
-    for config in (TINY, TINY.replace(head_reads_features=True, regression_mlp=(16, 8))):
+    for config in (TINY, TINY.replace(head_reads_features=True, regression_mlp=(16, 8)),
+                   TINY.replace(head_reads_motion=True)):
         model = _trained_like(config)
         pair = _pair()
         with torch.no_grad():

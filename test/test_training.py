@@ -164,6 +164,36 @@ def test_finetuning_starts_from_the_given_weights(files, reference_run):
     assert metadata["notes"]["training"]["parent_model"]["training_data"]["train"][0]["path"] == str(files["train"])
 
 
+def test_finetuning_adds_the_motion_input_with_zero_weights(files, reference_run):
+    """--head-reads-motion from a parent without it: the head gets its motion weights
+    (context_map) starting at zero (network.widen_for_motion); in the first Adam step every
+    weight moves by at most lr, the new ones by up to 10 lr (--motion-lr-factor 10); the
+    export reads the motion and a --resume without the option is refused."""
+    from dbicp_ros.model.network import MOTION_FEATURES
+
+    lr = 1e-4
+    out = files["root"] / "finetune-motion"
+    args = train_args(files, out, "--init-from", str(reference_run / "best.pt"), "--head-reads-motion",
+                      "--motion-lr-factor", "10", "--max-minutes", "0")
+    args[args.index("--lr") + 1] = str(lr)
+    args.remove("--config")
+    args.remove(str(files["config"]))
+    assert cli.main(args) == 3
+    tuned = load_checkpoint(out / "last.pt")
+    assert tuned["network_config"]["head_reads_motion"] is True
+    parent_state = load_checkpoint(reference_run / "best.pt")["model_state"]
+    grown = tuned["model_state"]["head.context_map.weight"]
+    assert "head.context_map.weight" not in parent_state and grown.shape[1] == MOTION_FEATURES
+    assert 1.5 * lr < float(grown.abs().max()) <= 10 * lr * 1.001  # --motion-lr-factor 10
+    key = "head.fc.0.linear.weight"
+    assert float((tuned["model_state"][key] - parent_state[key]).abs().max()) <= lr * 1.001
+    exported = files["root"] / "models" / "motion.pt"
+    assert cli.main(["export", "--checkpoint", str(out / "last.pt"), "--out", str(exported)]) == 0
+    assert json.loads(exported.with_suffix(".json").read_text())["network_config"]["head_reads_motion"] is True
+    args.remove("--head-reads-motion")
+    assert cli.main(args + ["--resume"]) == 2
+
+
 def test_two_gloo_processes_end_with_identical_weights(files):
     out = files["root"] / "ddp"
     args = train_args(files, out, "--nproc", "2", "--backend", "gloo", epochs=1)

@@ -69,6 +69,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                             "(the paper) or the initial guess T_init, known before ICP runs, so that the "
                             "node can run the network beside ICP; None: the config's, or the parent's "
                             "when fine-tuning (estimate for files exported before the option)")
+    model.add_argument("--head-reads-motion", action="store_true",
+                       help="give the network the pair's motion (translation and rotation of the transform it "
+                            "reads the pair through) as an input of its fully connected head layers; a parent "
+                            "without it gets zero weights for it, so the fine-tuning starts from what the "
+                            "parent computes")
+    model.add_argument("--motion-lr-factor", type=float, default=1.0, metavar="F",
+                       help="learning rate of the motion weights (--head-reads-motion) over --lr: they "
+                            "start at zero while the rest starts trained")
     model.add_argument("--grad-clip", type=float, default=10.0, metavar="NORM",
                        help="clip the gradient norm (0: off)")
     model.add_argument("--seed", type=int, default=0, help="seed of weights, order and dropout masks")
@@ -115,7 +123,8 @@ def settings_from_args(args: argparse.Namespace):
         batch_size=args.batch_size, lr=args.lr, lr_decay=args.lr_decay,
         weight_decay=args.weight_decay, dropout=args.dropout, dropout_start=args.dropout_start,
         dropout_masks=args.dropout_masks,
-        input_alignment=args.input_alignment,
+        input_alignment=args.input_alignment, head_reads_motion=args.head_reads_motion,
+        motion_lr_factor=args.motion_lr_factor,
         grad_clip=args.grad_clip,
         seed=args.seed, init_from=args.init_from, resume=args.resume, max_minutes=args.max_minutes,
         checkpoint_minutes=args.checkpoint_minutes, val_mc_samples=args.val_mc_samples,

@@ -14,12 +14,14 @@ from dbicp_ros.model.gaussian import (covariance_to_ldl, gaussian_nll_ldl, ldl_t
 from dbicp_ros.model.inference import MCDropoutPrediction, combine_mc_samples, mc_dropout_predict
 from dbicp_ros.model.network import (CONFIGS, DROPOUT_MASKS, INPUT_ALIGNMENTS, PAPER_CONFIG, REALTIME_CONFIG, STAGES,
                                      CovarianceNet, NetworkConfig, aligning_transform, build_model, count_parameters,
-                                     input_alignment, network_config, network_from_weights)
+                                     input_alignment, motion_features, network_config, network_from_weights,
+                                     widen_for_motion)
 
 __all__ = [
     "ExportedModel", "ModelIntegrityError", "export_model", "load_eager_model", "load_model",
     "CONFIGS", "DROPOUT_MASKS", "INPUT_ALIGNMENTS", "PAPER_CONFIG", "REALTIME_CONFIG", "STAGES", "CovarianceNet",
     "MCDropoutPrediction", "NetworkConfig", "aligning_transform", "build_model", "combine_mc_samples",
     "count_parameters", "covariance_to_ldl", "gaussian_nll_ldl", "input_alignment", "ldl_to_covariance",
-    "mc_dropout_predict", "network_config", "network_from_weights", "unit_lower_triangular",
+    "mc_dropout_predict", "motion_features", "network_config", "network_from_weights", "unit_lower_triangular",
+    "widen_for_motion",
 ]

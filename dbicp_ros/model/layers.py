@@ -315,12 +315,19 @@ class GaussianHead(nn.Module):
     """The final MLP: per-point MLP over the regression output (and the point's position),
     max pooling over the points, fully connected layers (Linear -> ReLU -> MCDropout, no
     BatchNorm on the pooled vector) and a linear map to `num_outputs` numbers.
+    With `context_channels` > 0 the head also reads a per-pair input (B, context_channels),
+    the network's motion features, through its own linear map `context_map` (no bias)
+    added to the first fully connected layer's pre-activation (the output's when there are
+    no fully connected layers). `context_map` starts at zero: the head computes what it
+    would without the input until training moves it, and as a parameter of its own it can
+    be given its own learning rate.
 
     The output layer starts small (weights x 0.01, zero bias) so that an untrained head
     predicts a zero mean and a unit covariance in the network's scaled units."""
 
     def __init__(self, c_in: int, point_mlp: Sequence[int], fc: Sequence[int],
-                 num_outputs: int, batch_norm: bool, dropout_p: float, channel_masks: bool = False):
+                 num_outputs: int, batch_norm: bool, dropout_p: float, channel_masks: bool = False,
+                 context_channels: int = 0):
         super().__init__()
         self.point_mlp = PointMLP(c_in, point_mlp, batch_norm, dropout_p, channel_masks)
         sizes: List[int] = [self.point_mlp.out_channels] + list(fc)
@@ -330,10 +337,19 @@ class GaussianHead(nn.Module):
         with torch.no_grad():
             self.out.weight.mul_(0.01)
             self.out.bias.zero_()
+        self.context_channels = int(context_channels)
+        if self.context_channels > 0:
+            self.context_map: Optional[nn.Linear] = nn.Linear(
+                self.context_channels, sizes[1] if len(fc) > 0 else num_outputs, bias=False)
+            with torch.no_grad():
+                self.context_map.weight.zero_()
+        else:
+            self.context_map = None
 
-    def forward(self, x: Tensor) -> Tensor:
-        """x (B, N, c_in) -> (B, num_outputs)."""
-        return self._pool_and_regress(self.point_mlp(x))
+    def forward(self, x: Tensor, context: Optional[Tensor] = None) -> Tensor:
+        """x (B, N, c_in), context (B, context_channels), None when context_channels is 0
+        -> (B, num_outputs)."""
+        return self._pool_and_regress(self.point_mlp(x), context)
 
     def first_layer_fixed(self, fixed: Tensor, offset: int) -> Tensor:
         """The first point-MLP layer's linear map of the input channels from `offset` on
@@ -342,7 +358,8 @@ class GaussianHead(nn.Module):
         linear = self.point_mlp.blocks[0].linear
         return torch.nn.functional.linear(fixed, linear.weight[:, offset:], linear.bias)
 
-    def from_first_layer_fixed(self, varying: Tensor, fixed_term: Tensor) -> Tensor:
+    def from_first_layer_fixed(self, varying: Tensor, fixed_term: Tensor,
+                               context: Optional[Tensor] = None) -> Tensor:
         """`forward` of the input [varying, fixed] given `first_layer_fixed(fixed, C)` for
         varying (B, N, C): the same function and the same masks in the same order."""
         x = varying
@@ -353,13 +370,25 @@ class GaussianHead(nn.Module):
                 x = block.act(torch.matmul(x, weight.t()) + fixed_term, shared)
             else:
                 x = block(x, shared)
-        return self._pool_and_regress(x)
+        return self._pool_and_regress(x, context)
 
-    def _pool_and_regress(self, point_features: Tensor) -> Tensor:
+    def _pool_and_regress(self, point_features: Tensor, context: Optional[Tensor]) -> Tensor:
         pooled = point_features.amax(dim=1)
-        for block in self.fc:
-            pooled = block(pooled)
+        context_term: Optional[Tensor] = None
+        context_map = self.context_map
+        if context_map is not None:
+            if context is None or context.dim() != 2 or context.shape[1] != self.context_channels:
+                raise ValueError("the head reads a context (B, " + str(self.context_channels) + ")")
+            context_term = context_map(context.to(pooled.dtype))
+        for i, block in enumerate(self.fc):
+            if i == 0 and context_term is not None:
+                pooled = block.act(block.linear(pooled) + context_term, -1)
+            else:
+                pooled = block(pooled)
+        if len(self.fc) == 0 and context_term is not None:
+            return self.out(pooled) + context_term
         return self.out(pooled)
+
 
 
 def fold_batch_norm(model: nn.Module) -> nn.Module:

@@ -28,7 +28,10 @@ points [fp0], FlowNet3D's regression layer to a 3-vector per point [regression],
 final MLP [head]: per-point MLP over [regression output, position / position_scale,
 optionally the upsampled features], max pooling over the points (a permutation-invariant
 stand-in for the paper's flattened R^{3 x n}, which would tie the network to one point
-order and count), fully connected layers, 27 outputs.
+order and count), fully connected layers, 27 outputs. With `head_reads_motion` (beyond the
+paper) the fully connected layers also read the motion of the aligning transform
+(`motion_features`): the clouds only show the motion through what it leaves in them, and
+the error of a registration grows with it (docs/results/v2_1/experiments/motion_input/).
 
 Sampling and grouping (`neighbours.py`): fixed-seed random subsampling instead of farthest
 point sampling; ball query (nearest `nsample` within the radius) or, per set conv, the
@@ -71,6 +74,48 @@ _NUM_STAGES = len(STAGES)
 
 
 GROUPINGS = ("ball", "partition")
+
+# Channels of `motion_features`: translation (3), rotation (3) and their two norms.
+MOTION_FEATURES = 8
+# The state dict entry of the head's weights on them (GaussianHead.context_map).
+MOTION_WEIGHTS = "head.context_map.weight"
+
+
+def motion_features(transform: Tensor, translation_scale: float, rotation_scale: float) -> Tensor:
+    """(B, MOTION_FEATURES) float32 description of a batch of rigid transforms (B, 4, 4)
+    that map reading points into the reference frame (the motion of the reading sensor
+    over the pair, REP 103 axes): [t / translation_scale (3), s / rotation_scale (3),
+    |t| / translation_scale, |s| / rotation_scale], with t the translation (m) and
+    s = vee(R - R^T) / 2 = sin(angle) * axis (rad for small angles; monotone in the angle
+    up to 90 deg, more than any scan-to-scan rotation). No log map: the network needs a
+    smooth description of the motion's size and direction, not its exact coordinates."""
+    transform = transform.to(torch.float64)
+    t = transform[:, 0:3, 3]
+    r = transform[:, 0:3, 0:3]
+    s = 0.5 * torch.stack([r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], dim=1)
+    t = t / translation_scale
+    s = s / rotation_scale
+    norms = [t.norm(2, [1], True), s.norm(2, [1], True)]
+    return torch.cat([t, s] + norms, dim=1).to(torch.float32)
+
+
+def widen_for_motion(model_state: Dict[str, Tensor], config: "NetworkConfig") -> Dict[str, Tensor]:
+    """The state dict of a network that does not read the motion (`head_reads_motion`
+    off), completed for `config` (the same network with it on): the head's `context_map`
+    added with zero weights, so the widened network computes exactly what the parent did
+    and a fine-tuning learns the new weights from there. ValueError when `model_state` is
+    not such a parent of `config`."""
+    if not config.head_reads_motion:
+        raise ValueError("widen_for_motion needs a config with head_reads_motion on")
+    if MOTION_WEIGHTS in model_state:
+        raise ValueError(f"the state already holds {MOTION_WEIGHTS}: its network reads the motion")
+    width = config.head_fc[0] if config.head_fc else NUM_GAUSSIAN_PARAMS
+    first = "head.fc.0.linear.weight" if config.head_fc else "head.out.weight"
+    if first not in model_state:
+        raise ValueError(f"the state has no {first}: not a CovarianceNet")
+    state = dict(model_state)
+    state[MOTION_WEIGHTS] = model_state[first].new_zeros(width, MOTION_FEATURES)
+    return state
 
 # The transform the caller maps the reference through (NetworkConfig.input_alignment), by
 # the RegistrationResult and data set field that holds it: ICP's estimate T_hat (the
@@ -151,6 +196,10 @@ class NetworkConfig:
     xi_scale: per-component scale of xi (m, m, m, rad, rad, rad). log_d_min/log_d_max:
     bounds of the scaled log-variances. max_points: largest cloud accepted (size of the
     sampling permutation); min_points: smallest.
+    head_reads_motion: the head's fully connected layers also read `motion_features` of the
+    aligning transform (T_hat or T_init, see input_alignment), scaled by motion_scale
+    (metres, radians): (1.0, 0.05) puts a car's 10 Hz step (up to 2.5 m, 0.16 rad) at a
+    few units.
     input_alignment: what the caller maps the reference through (INPUT_ALIGNMENTS):
     "estimate", ICP's T_hat (the paper, the default), or "initial_guess", the T_init ICP
     started from, so that the network can run while ICP does. The target is xi =
@@ -173,6 +222,8 @@ class NetworkConfig:
     head_point_mlp: Tuple[int, ...]
     head_fc: Tuple[int, ...]
     head_reads_features: bool = False
+    head_reads_motion: bool = False
+    motion_scale: Tuple[float, float] = (1.0, 0.05)
     dropout_p: float = 0.1
     dropout_start: str = "sa1"
     dropout_masks: str = "element"
@@ -204,6 +255,8 @@ class NetworkConfig:
         if self.input_alignment not in INPUT_ALIGNMENTS:
             raise ValueError(f"input_alignment must be one of {tuple(INPUT_ALIGNMENTS)}, "
                              f"got {self.input_alignment!r}")
+        if len(self.motion_scale) != 2 or not all(math.isfinite(v) and v > 0.0 for v in self.motion_scale):
+            raise ValueError(f"motion_scale needs 2 positive finite entries (m, rad), got {self.motion_scale}")
         if len(self.xi_scale) != 6 or min(self.xi_scale) <= 0.0:
             raise ValueError(f"xi_scale needs 6 positive entries, got {self.xi_scale}")
         if not self.log_d_max > self.log_d_min:
@@ -237,7 +290,7 @@ class NetworkConfig:
         d["flow_embedding"] = FlowEmbeddingSpec(fe["nsample"], fe["offset_scale"], tuple(fe["mlp"]))
         d["upconvs"] = tuple(UpConvSpec(u["radius"], u["nsample"], tuple(u["mlp"]), tuple(u["mlp2"]))
                              for u in d["upconvs"])
-        for key in ("feature_propagation", "regression_mlp", "head_point_mlp", "head_fc", "xi_scale",
+        for key in ("feature_propagation", "regression_mlp", "head_point_mlp", "head_fc", "xi_scale", "motion_scale",
                     "calibration_std_scale", "calibration_std_scale_mean_corrected"):
             if key in d:
                 d[key] = tuple(d[key])
@@ -411,6 +464,9 @@ class CovarianceNet(nn.Module):
         self.num_upconvs = len(config.upconvs)
         self.use_fp0 = len(config.feature_propagation) > 0
         self.head_reads_features = bool(config.head_reads_features)
+        self.head_reads_motion = bool(config.head_reads_motion)
+        self.motion_translation_scale = float(config.motion_scale[0])
+        self.motion_rotation_scale = float(config.motion_scale[1])
         self.inv_position_scale = 1.0 / float(config.position_scale)
         self.log_d_min = float(config.log_d_min)
         self.log_d_max = float(config.log_d_max)
@@ -457,7 +513,8 @@ class CovarianceNet(nn.Module):
         self.regression = FlowRegression(channels, config.regression_mlp, bn, p(_REG), channel_masks)
         head_in = 6 + (channels if config.head_reads_features else 0)
         self.head = GaussianHead(head_in, config.head_point_mlp, config.head_fc,
-                                 NUM_GAUSSIAN_PARAMS, bn, p(_HEAD), channel_masks)
+                                 NUM_GAUSSIAN_PARAMS, bn, p(_HEAD), channel_masks,
+                                 MOTION_FEATURES if config.head_reads_motion else 0)
 
     # ------------------------------------------------------------------ public methods
     def forward(self, reading_points: Tensor, reference_points: Tensor, T_hat: Tensor,
@@ -573,7 +630,7 @@ class CovarianceNet(nn.Module):
         time of a loop, benchmarks/bench_model.py). Earlier dropout starts (the paper's sa1)
         run one pass per sample: a batch would hold num_samples copies of the dense levels."""
         if self.dropout_stage == 9 and num_samples > 1:
-            return self._passes_from_regression(cached, num_samples)
+            return self._passes_from_regression(g, cached, num_samples)
         if self.batch_passes and num_samples > 1:
             g_batch = {name: _repeat_batch(value, num_samples) for name, value in g.items()}
             f_batch = {name: _repeat_batch(value, num_samples) for name, value in cached.items()}
@@ -583,7 +640,8 @@ class CovarianceNet(nn.Module):
             outputs.append(self._run_stages(g, cached, self.dropout_stage, self.num_stages)["out"])
         return torch.cat(outputs, dim=0)
 
-    def _passes_from_regression(self, cached: Dict[str, Tensor], num_samples: int) -> Tensor:
+    def _passes_from_regression(self, g: Dict[str, Tensor], cached: Dict[str, Tensor],
+                                num_samples: int) -> Tensor:
         """`_stochastic_passes` for dropout from the regression layer on (the shipped
         `realtime` config), with what does not depend on the masks computed once: the
         regression's first layer up to its dropout, and the head's first linear map of
@@ -596,7 +654,10 @@ class CovarianceNet(nn.Module):
             parts.append(top)
         fixed_term = self.head.first_layer_fixed(torch.cat(parts, dim=-1), 3)
         flow = self.regression.from_first_activation(_repeat_batch(activation, num_samples))
-        return self.head.from_first_layer_fixed(flow, _repeat_batch(fixed_term, num_samples))
+        motion: Optional[Tensor] = None
+        if self.head_reads_motion:
+            motion = _repeat_batch(g["motion"], num_samples)
+        return self.head.from_first_layer_fixed(flow, _repeat_batch(fixed_term, num_samples), motion)
 
     def _geometry(self, reading: Tensor, reference: Tensor, T_hat: Tensor,
                   reading_levels: Optional[Dict[str, Tensor]],
@@ -613,6 +674,8 @@ class CovarianceNet(nn.Module):
         if reference_levels is None:
             reference_levels = self._cloud_levels(reference_own)
         g: Dict[str, Tensor] = {"xyz0_1": reading, "xyz0_2": reference}
+        if self.head_reads_motion:
+            g["motion"] = motion_features(T_hat, self.motion_translation_scale, self.motion_rotation_scale)
         for c, levels in [("1", reading_levels), ("2", reference_levels)]:
             xyz1 = g["xyz0_" + c].index_select(1, levels["order1"])
             g["xyz1_" + c] = xyz1
@@ -699,7 +762,11 @@ class CovarianceNet(nn.Module):
             parts = [f["flow"], f["top_xyz"] * self.inv_position_scale]
             if self.head_reads_features:
                 parts.append(f["top"])
-            f["out"] = self.head(torch.cat(parts, dim=-1))
+            motion: Optional[Tensor] = None
+            if self.head_reads_motion:
+                motion = g["motion"]
+            f["out"] = self.head(torch.cat(parts, dim=-1), motion)
+
         return f
 
 

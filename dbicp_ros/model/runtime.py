@@ -46,7 +46,8 @@ from dbicp_ros.errors import ModelError
 from dbicp_ros.model.layers import fold_batch_norm
 from dbicp_ros.model.network import network_from_weights
 
-# The check pair: two noisy random clouds (metres), identity T_hat, one pass with this seed.
+# The check pair: two noisy random clouds (metres), a fixed small motion as T_hat (so that a
+# network reading the motion is checked on it too), one pass with this seed.
 CHECK_POINTS = 1024
 CHECK_SEED = 12345
 CHECK_RTOL = 1e-4
@@ -203,15 +204,20 @@ def inference_network(module, metadata: dict) -> nn.Module:
 
 
 def check_pair(metadata: dict, points: int = CHECK_POINTS) -> Tuple[Tensor, Tensor, Tensor]:
-    """The check pair (reading (n, 3), reference (n, 3) float32 metres, T_hat (4, 4) float64
-    identity): `points` (CHECK_POINTS) noisy random points, clipped to the model's input
-    range, seeded with CHECK_SEED."""
+    """The check pair (reading (n, 3), reference (n, 3) float32 metres, T_hat (4, 4) float64:
+    0.5 m forward, 0.1 m left, 2 deg of yaw): `points` (CHECK_POINTS) noisy random points,
+    clipped to the model's input range, seeded with CHECK_SEED."""
     inputs = metadata.get("input") or {}
     count = int(np.clip(points, inputs.get("min_points", 1), inputs.get("max_points", points)))
     rng = np.random.default_rng(CHECK_SEED)
     reading = torch.from_numpy(rng.uniform(-20.0, 20.0, (count, 3)).astype(np.float32))
     reference = reading + torch.from_numpy(rng.normal(0.0, 0.05, (count, 3)).astype(np.float32))
-    return reading, reference, torch.eye(4, dtype=torch.float64)
+    yaw = np.radians(2.0)
+    T_hat = np.eye(4)
+    T_hat[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    T_hat[:3, 3] = [0.5, 0.1, 0.0]
+    return reading, reference, torch.from_numpy(T_hat)
+
 
 
 def output_mismatch(expected, got) -> Optional[str]:

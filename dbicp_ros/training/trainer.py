@@ -53,7 +53,8 @@ from dbicp_ros.dataset import load_dataset
 from dbicp_ros.errors import ConfigError
 from dbicp_ros.evaluation.metrics import evaluate
 from dbicp_ros.model import (DROPOUT_MASKS, INPUT_ALIGNMENTS, STAGES, NetworkConfig, build_model, gaussian_nll_ldl,
-                             network_config, network_from_weights)
+                             network_config, network_from_weights, widen_for_motion)
+from dbicp_ros.model.network import MOTION_WEIGHTS
 from dbicp_ros.training import distributed as dist_utils
 from dbicp_ros.training import runlog
 from dbicp_ros.files import utc_now
@@ -91,6 +92,12 @@ class TrainSettings:
     input_alignment: 'estimate' or 'initial_guess' replacing the config's (None: keep
                     it): the transform the pair is read through, each registration's
                     T_hat or T_init (NetworkConfig.input_alignment).
+    head_reads_motion: give the network the motion input (NetworkConfig.head_reads_motion);
+                    a parent without it is widened with zero weights for it
+                    (network.widen_for_motion), so the run starts from what the parent
+                    computes. False: keep the config's (a parent's motion input stays).
+    motion_lr_factor: the motion weights' learning rate over `lr` (they start at zero
+                    while the rest starts trained; 1: the same rate).
     grad_clip:      clip the gradient norm to this (0: no clipping).
     seed:           seed of the initial weights, the epoch orders and the dropout masks.
     init_from:      checkpoint or exported model whose weights start the run (fine-tuning).
@@ -119,6 +126,8 @@ class TrainSettings:
     dropout_start: str | None = None
     dropout_masks: str | None = None
     input_alignment: str | None = None
+    head_reads_motion: bool = False
+    motion_lr_factor: float = 1.0
     grad_clip: float = 10.0
     seed: int = 0
     init_from: str | None = None
@@ -139,7 +148,7 @@ class TrainSettings:
     # The data sets themselves are compared by content (shard sha256), not by folder, so a
     # run resumes on a rebuilt copy of its data elsewhere.
     FIXED_ON_RESUME = ("batch_size", "lr", "lr_decay", "weight_decay", "dropout", "dropout_start", "dropout_masks",
-                       "input_alignment", "grad_clip", "seed", "init_from", "val_mc_samples", "val_max_pairs",
+                       "input_alignment", "head_reads_motion", "motion_lr_factor", "grad_clip", "seed", "init_from", "val_mc_samples", "val_max_pairs",
                        "best_metric", "exclude_environments")
 
     def __post_init__(self) -> None:
@@ -162,7 +171,7 @@ class TrainSettings:
             _positive_int(self, "threads")
         if int(self.seed) != self.seed or self.seed < 0:
             raise ConfigError(f"seed must be a non-negative integer, got {self.seed}")
-        for name in ("lr", "lr_decay", "checkpoint_minutes"):
+        for name in ("lr", "lr_decay", "checkpoint_minutes", "motion_lr_factor"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(f"{name} must be a positive number, got {value}")
@@ -240,8 +249,10 @@ WEIGHTLESS_FIELDS = ("dropout_p", "dropout_start", "dropout_masks", "input_align
 
 
 def _with_overrides(config: NetworkConfig, settings: "TrainSettings") -> NetworkConfig:
-    """`config` with the dropout probability, start stage and masks and the input alignment
-    the settings override."""
+    """`config` with the dropout probability, start stage and masks, the input alignment
+    and the motion input the settings override."""
+    if settings.head_reads_motion:
+        config = config.replace(head_reads_motion=True)
     if settings.dropout is not None:
         config = config.replace(dropout_p=settings.dropout)
     if settings.dropout_start is not None:
@@ -318,7 +329,19 @@ def prepare_run(settings: TrainSettings, world_size: int = 1) -> RunPlan:
 
 # -- the network's differentiable pass as a module forward (for DDP) ------------------------
 
+def parameter_groups(model: nn.Module, motion_lr_factor: float) -> list:
+    """The optimizer's parameter groups: the motion weights (MOTION_WEIGHTS, when the
+    network has them) with lr_factor `motion_lr_factor`, every other parameter with 1."""
+    named = dict(model.named_parameters())
+    motion = [named.pop(MOTION_WEIGHTS)] if MOTION_WEIGHTS in named else []
+    groups = [{"params": list(named.values()), "lr_factor": 1.0}]
+    if motion:
+        groups.append({"params": motion, "lr_factor": float(motion_lr_factor)})
+    return groups
+
+
 class ScaledForward(nn.Module):
+
     """`forward` = CovarianceNet.predict_scaled: DistributedDataParallel synchronises the
     gradients of what runs through `forward`, so training calls the network through this."""
 
@@ -419,7 +442,11 @@ class _Run:
             self.model = network_from_weights(plan.network_config, state["model_state"])
             self.parent_model = state["parent_model"]
         elif plan.parent is not None:
-            self.model = network_from_weights(plan.network_config, plan.parent.model.state_dict())
+            parent_state = plan.parent.model.state_dict()
+            if plan.network_config.head_reads_motion and not plan.parent.network_config.get("head_reads_motion"):
+                parent_state = widen_for_motion(parent_state, plan.network_config)
+            self.model = network_from_weights(plan.network_config, parent_state)
+
             self.parent_model = plan.parent.describe()
         else:
             self.model = build_model(plan.network_config)
@@ -431,8 +458,8 @@ class _Run:
             device_ids = [self.device.index] if self.device.type == "cuda" else None
             forward = nn.parallel.DistributedDataParallel(forward, device_ids=device_ids)
         self.forward = forward
-        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=settings.lr,
-                                           weight_decay=settings.weight_decay)
+        self.optimizer = torch.optim.AdamW(parameter_groups(self.model, settings.motion_lr_factor),
+                                           lr=settings.lr, weight_decay=settings.weight_decay)
         self.sampler = torch.utils.data.DistributedSampler(
             self.train_data, num_replicas=context.world_size, rank=context.rank, shuffle=True,
             seed=settings.seed, drop_last=False)
@@ -572,7 +599,7 @@ class _Run:
         while self.epoch < settings.epochs:
             lr = settings.lr * settings.lr_decay ** self.epoch
             for group in self.optimizer.param_groups:
-                group["lr"] = lr
+                group["lr"] = lr * group.get("lr_factor", 1.0)  # (groups of runs saved before it: 1)
             self.sampler.set_epoch(self.epoch)
             order = list(self.sampler)[self.batch_in_epoch * settings.batch_size:]
             loader = torch.utils.data.DataLoader(
