@@ -48,9 +48,10 @@ covariance_node:
     # package, else the source tree's models/), Monte-Carlo dropout passes per scan
     # (combined as in docs/architecture.md, "MC-dropout covariance"), torch CPU threads, and the optional
     # correction T_hat exp(predicted mean of xi) (beyond the paper; off by default).
-    # v2_1.pt: model v2.1, read through the initial guess so it predicts beside ICP (models/README.md);
-    # v2.pt (model v2) and realtime.pt: the previous models, kept for comparison.
-    model_path: v2_1.pt
+    # v2_2.pt: model v2.2, v2.1 reading the pair's motion too (models/README.md); read through the
+    # initial guess, so it predicts beside ICP. v2_1.pt, v2.pt and realtime.pt: the previous
+    # models, kept for comparison.
+    model_path: v2_2.pt
     mc_samples: 20
     model_threads: 1
     model_mean_correction: false
