@@ -469,3 +469,21 @@ def test_pipeline_and_evaluation_modules_do_not_import_rclpy():
             "assert 'rclpy' not in sys.modules, 'rclpy imported'")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
+
+
+def test_default_methods_include_the_model_named_from_the_working_directory(tmp_path, monkeypatch):
+    """--model models/NAME.pt (a path from the working directory, as the model card's
+    commands give it) scores the model rows by default, as the replay runs that file; a
+    --model that names no file leaves them out."""
+    import argparse
+
+    from dbicp_ros.commands.replay import default_methods, model_argument
+    from dbicp_ros.pipeline import MODEL_METHODS
+
+    monkeypatch.chdir(REPO_ROOT)
+    args = argparse.Namespace(methods=None, model="models/realtime.pt", params=None)
+    assert model_argument(args.model) == str(REPO_ROOT / "models" / "realtime.pt")
+    assert set(MODEL_METHODS) <= set(default_methods(args))
+    monkeypatch.chdir(tmp_path)
+    assert not set(MODEL_METHODS) & set(default_methods(argparse.Namespace(methods=None, model="models/realtime.pt",
+                                                                           params=None)))

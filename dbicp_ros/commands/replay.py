@@ -82,7 +82,7 @@ def options_from_args(args: argparse.Namespace, methods: tuple[str, ...] | None 
 
     overrides = {}
     if args.model is not None:
-        overrides["model_path"] = str(Path(args.model).resolve()) if Path(args.model).exists() else args.model
+        overrides["model_path"] = model_argument(args.model)
     if args.mc_samples is not None:
         overrides["mc_samples"] = args.mc_samples
     if getattr(args, "model_runtime", None) is not None:
@@ -93,6 +93,13 @@ def options_from_args(args: argparse.Namespace, methods: tuple[str, ...] | None 
                          methods=methods or default_methods(args), start=args.start, end=args.end,
                          stride=args.stride, init=args.init, inits=args.inits, seed=args.seed,
                          progress=not args.no_progress, plots=not getattr(args, "no_plots", False))
+
+
+def model_argument(model: str) -> str:
+    """--model as the replay passes it on as model_path: a path that exists from the
+    working directory made absolute (models/NAME.pt in the source tree), anything else as
+    given (resolved as the node resolves model_path: the package's models folder)."""
+    return str(Path(model).resolve()) if Path(model).exists() else model
 
 
 def default_methods(args: argparse.Namespace) -> tuple[str, ...]:
@@ -107,7 +114,7 @@ def default_methods(args: argparse.Namespace) -> tuple[str, ...]:
         if unknown:
             raise ConfigError(f"--methods: unknown method(s) {unknown}; choose from {', '.join(METHODS)}")
         return methods
-    model_path = args.model
+    model_path = None if args.model is None else model_argument(args.model)
     if model_path is None:
         model_path = settings_from_parameter_file(args.params).model_path
     path = resolve_model_path(model_path)
