@@ -22,7 +22,7 @@ import torch
 from dbicp_ros.dataset import load_dataset
 from dbicp_ros.evaluation.metrics import evaluate
 from dbicp_ros.model import load_model
-from dbicp_ros.model.network import INPUT_ALIGNMENTS, input_alignment
+from dbicp_ros.model.network import INPUT_ALIGNMENTS, aligning_transform, input_alignment
 from dbicp_ros.training.predict import mc_predictions
 
 
@@ -52,8 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     alignment = INPUT_ALIGNMENTS[input_alignment(metadata["network_config"])]
     fields = ["reading_points", "reference_points", "xi", "T_hat"] + (["T_init"] if alignment == "T_init" else [])
     arrays = load_dataset(args.data).arrays(fields)
-    prediction = mc_predictions(module, arrays["reading_points"], arrays["reference_points"], arrays[alignment],
-                                args.mc_samples)
+    prediction = mc_predictions(module, arrays["reading_points"], arrays["reference_points"],
+                                aligning_transform(metadata["network_config"], arrays), args.mc_samples)
     cov = prediction["cov_aleatoric"] + prediction["cov_epistemic"]
     steps = np.linalg.norm(arrays["T_hat"][:, :3, 3], axis=1)
     rows = {"all": evaluate(arrays["xi"], cov)}

@@ -390,7 +390,6 @@ class GaussianHead(nn.Module):
         return self.out(pooled)
 
 
-
 def fold_batch_norm(model: nn.Module) -> nn.Module:
     """Fold every BatchNorm of `model` into the Linear in front of it, in place, for inference.
 

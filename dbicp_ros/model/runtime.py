@@ -41,6 +41,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from dbicp_ros import se3
 from dbicp_ros.cpu_affinity import worker_pool
 from dbicp_ros.errors import ModelError
 from dbicp_ros.model.layers import fold_batch_norm
@@ -212,12 +213,10 @@ def check_pair(metadata: dict, points: int = CHECK_POINTS) -> Tuple[Tensor, Tens
     rng = np.random.default_rng(CHECK_SEED)
     reading = torch.from_numpy(rng.uniform(-20.0, 20.0, (count, 3)).astype(np.float32))
     reference = reading + torch.from_numpy(rng.normal(0.0, 0.05, (count, 3)).astype(np.float32))
-    yaw = np.radians(2.0)
     T_hat = np.eye(4)
-    T_hat[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    T_hat[:3, :3] = se3.exp_so3([0.0, 0.0, np.radians(2.0)])
     T_hat[:3, 3] = [0.5, 0.1, 0.0]
     return reading, reference, torch.from_numpy(T_hat)
-
 
 
 def output_mismatch(expected, got) -> Optional[str]:

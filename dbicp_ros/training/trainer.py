@@ -148,8 +148,8 @@ class TrainSettings:
     # The data sets themselves are compared by content (shard sha256), not by folder, so a
     # run resumes on a rebuilt copy of its data elsewhere.
     FIXED_ON_RESUME = ("batch_size", "lr", "lr_decay", "weight_decay", "dropout", "dropout_start", "dropout_masks",
-                       "input_alignment", "head_reads_motion", "motion_lr_factor", "grad_clip", "seed", "init_from", "val_mc_samples", "val_max_pairs",
-                       "best_metric", "exclude_environments")
+                       "input_alignment", "head_reads_motion", "motion_lr_factor", "grad_clip", "seed", "init_from",
+                       "val_mc_samples", "val_max_pairs", "best_metric", "exclude_environments")
 
     def __post_init__(self) -> None:
         data = (self.data,) if isinstance(self.data, (str, os.PathLike)) else tuple(self.data)
@@ -341,7 +341,6 @@ def parameter_groups(model: nn.Module, motion_lr_factor: float) -> list:
 
 
 class ScaledForward(nn.Module):
-
     """`forward` = CovarianceNet.predict_scaled: DistributedDataParallel synchronises the
     gradients of what runs through `forward`, so training calls the network through this."""
 
@@ -446,7 +445,6 @@ class _Run:
             if plan.network_config.head_reads_motion and not plan.parent.network_config.get("head_reads_motion"):
                 parent_state = widen_for_motion(parent_state, plan.network_config)
             self.model = network_from_weights(plan.network_config, parent_state)
-
             self.parent_model = plan.parent.describe()
         else:
             self.model = build_model(plan.network_config)
