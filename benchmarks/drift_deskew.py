@@ -67,11 +67,12 @@ def simulate(folder: Path, seed: int, scans: int, min_speed: float, max_speed: f
 
 def replay_drift(bag: Path, overrides: dict, methods: tuple[str, ...], mc_samples: int,
                  model: Path | None = None) -> dict:
+    from dbicp_ros.commands.replay import model_argument
     from dbicp_ros.replay.run import ReplayOptions, prepare, run_replay, score
 
     overrides = {**overrides, "mc_samples": mc_samples}
     if model is not None and overrides.get("covariance_source") == "model":
-        overrides["model_path"] = str(model)
+        overrides["model_path"] = model_argument(str(model))
     options = ReplayOptions(params_file=CONFIG, overrides=overrides,
                             methods=methods, progress=False, plots=False)
     start = time.perf_counter()
@@ -99,7 +100,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="simulate the --simulate drives without motion distortion (the reference)")
     parser.add_argument("--mc-samples", type=int, default=20)
     parser.add_argument("--model", type=Path, default=None,
-                        help="model file of the model configurations (default: the node's model_path)")
+                        help="model file of the model configurations, a path from the working directory "
+                             "or a name in the package's models folder (default: the node's model_path)")
     parser.add_argument("--configurations", default=",".join(CONFIGURATIONS),
                         help="comma-separated subset of " + ", ".join(CONFIGURATIONS))
     parser.add_argument("--normal-neighbours", type=int, nargs="+", default=None, metavar="K",
