@@ -18,7 +18,7 @@ then goes through exactly what the node's callback runs:
                    topics a subscriber of this process reads (publish, used in the total)
     total          decode + preprocess + reference_wait + icp + covariance + integration
                    + publish (+ normals with --normals in-line)
-    normals        k-d tree of the cropped cloud, 10-NN, normals at the samples: with
+    normals        k-d tree of the cropped cloud, k-NN (icp.normal_neighbours), normals at the samples: with
                    --normals deferred (the node's default) on the worker thread after the
                    update, outside the total (the benchmark waits for them before the next
                    scan, as the sensor's period does); in line, inside the total

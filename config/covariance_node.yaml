@@ -48,10 +48,12 @@ covariance_node:
     # package, else the source tree's models/), Monte-Carlo dropout passes per scan
     # (combined as in docs/architecture.md, "MC-dropout covariance"), torch CPU threads, and the optional
     # correction T_hat exp(predicted mean of xi) (beyond the paper; off by default).
-    # v2_2.pt: model v2.2, v2.1 reading the pair's motion too (models/README.md); read through the
-    # initial guess, so it predicts beside ICP. v2_1.pt, v2.pt and realtime.pt: the previous
-    # models, kept for comparison.
-    model_path: v2_2.pt
+    # v2_3.pt: model v2.3, v2.2 fine-tuned for normals from 30 neighbours (models/README.md);
+    # read through the initial guess, so it predicts beside ICP. v2_2.pt, v2_1.pt, v2.pt and
+    # realtime.pt: the previous models, kept for comparison; they were trained with
+    # icp.normal_neighbours 10 and run only with it (the node refuses a model under other
+    # icp.* settings than its training data's).
+    model_path: v2_3.pt
     mc_samples: 20
     model_threads: 1
     model_mean_correction: false
@@ -78,7 +80,7 @@ covariance_node:
       min_range: 1.0
       max_range: 100.0
       num_samples: 2048
-      normal_neighbours: 10
+      normal_neighbours: 30       # the paper's 10 drifts about 4 % on streets (docs/results/drift_normals)
       normal_max_radius: .inf     # [m] neighbours farther away are not used for a normal
       max_correspondence_distance: 1.0
       max_iterations: 50

@@ -271,7 +271,7 @@ class LidarOdometry:
         deskew: deskew every scan with its per-point times before sampling (module
             docstring); `process` then needs `point_times`.
         defer_normals: compute a scan's normals (the k-d tree of its full cropped cloud,
-            10-NN, eigenvectors: the largest preprocessing cost) on a worker thread once
+            k-NN, eigenvectors: the largest preprocessing cost) on a worker thread once
             its update is returned, i.e. while the caller publishes it and waits for the
             next scan, instead of in line before returning (False). A reading registers
             with all its samples (ICP reads only the reference's normals), so its normals

@@ -168,7 +168,7 @@ class CovarianceSettings:
         "Standard deviations of xi = [rho; phi] for covariance_source constant.", length=6,
         minimum=0.0, minimum_exclusive=True)
     model_path: str = parameter(
-        "v2_2.pt", "", "Exported covariance model (NAME.pt with NAME.json and manifest.json "
+        "v2_3.pt", "", "Exported covariance model (NAME.pt with NAME.json and manifest.json "
         "beside it) for covariance_source model or auto; a relative path is looked up in the "
         "installed share/dbicp_ros/models (ament index), else the source tree's models/.")
     mc_samples: int = parameter(

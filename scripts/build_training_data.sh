@@ -10,10 +10,11 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA="${1:-data_local}"
-# --preset realtime: mixture strategy, paper fraction 0.3, 4 guesses per pair
-# (dbicp_ros/dataset/presets.py); --config pins the node's ICP settings explicitly.
+# --preset realtime: mixture strategy, paper fraction 0.3, 4 guesses per pair, and
+# realtime.pt's ICP chain: the node's settings with normals from 10 neighbours, the default
+# before model v2.3 (dbicp_ros/dataset/presets.py).
 COMMON=(--sim-world street corridor plain forest --sim-sensor hdl64 --sim-scans 200
-        --preset realtime --config config/covariance_node.yaml --workers 2)
+        --preset realtime --workers 2)
 .venv/bin/dbicp dataset -o "$DATA/train" "${COMMON[@]}" --sim-seed 100 --sim-sequences 5 --seed 0
 .venv/bin/dbicp dataset -o "$DATA/val" "${COMMON[@]}" --sim-seed 900 --sim-sequences 1 --seed 1
 .venv/bin/dbicp dataset -o "$DATA/test" "${COMMON[@]}" --sim-seed 950 --sim-sequences 1 --seed 2

@@ -10,7 +10,7 @@
 # settings the registrations are made with (a model for another chain needs its own data).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-MODEL="${1:-models/realtime.pt}"
+MODEL="${1:-models/v2_3.pt}"
 WORK="${2:-data_v2/real}"
 SHARED="${3:-../shared/data}"
 name="$(basename "$MODEL" .pt)"

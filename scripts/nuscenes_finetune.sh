@@ -3,7 +3,8 @@
 # nuscenes_lidartop_39, 39 keyframes, not part of this repository), directly and after
 # fine-tuning on its first part. Usage:
 #   bash scripts/nuscenes_finetune.sh [MODEL] [WORK_DIR] [NUSCENES_DIR]
-# defaults: models/realtime.pt, data_local/nuscenes, ../shared/data/nuscenes_lidartop_39.
+# defaults: models/v2_3.pt, data_local/nuscenes, ../shared/data/nuscenes_lidartop_39.
+# A model of the 10-neighbour chain (v2.2 and older) needs CONFIG with icp.normal_neighbours 10.
 # Split (scan indices; each set registers its consecutive pairs, 8 initial guesses each,
 # the mixture strategy of the training data):
 #   fttrain  scans 0-20   (20 pairs, 160 registrations)  fine-tuning
@@ -18,7 +19,7 @@
 # settings the registrations are made with (a model for another chain needs its own data).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-MODEL="${1:-models/realtime.pt}"
+MODEL="${1:-models/v2_3.pt}"
 WORK="${2:-data_local/nuscenes}"
 NUSCENES="${3:-../shared/data/nuscenes_lidartop_39}"
 if [ ! -d "$NUSCENES/clouds" ]; then

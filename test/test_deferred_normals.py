@@ -94,8 +94,9 @@ def test_deferred_normals_give_the_in_line_outputs(drive):
 
 def test_a_reading_registers_with_all_its_samples_the_reference_with_those_with_a_normal(drive):
     stamps, scans = drive
-    scans = [with_duplicates(points, 1500, 12, seed) for seed, points in enumerate(scans)]
     config = ICPConfig()
+    copies = config.normal_neighbours + 2  # more copies than a neighbourhood holds
+    scans = [with_duplicates(points, 600, copies, seed) for seed, points in enumerate(scans)]
     rng = np.random.default_rng(config.seed)
     sampled = sample_scan(crop_scan(scans[0], config), config, rng)
     prepared = prepare_scan(scans[0], config, np.random.default_rng(config.seed))

@@ -44,7 +44,7 @@ def room_registration(room_pair):
 
 def test_config_defaults_follow_the_paper():
     config = ICPConfig()
-    assert (config.num_samples, config.normal_neighbours) == (2048, 10)
+    assert (config.num_samples, config.normal_neighbours) == (2048, 30)
     assert config.max_correspondence_distance == 1.0 and config.max_iterations == 50
     assert math.isinf(config.normal_max_radius)
 
@@ -143,7 +143,7 @@ def test_normals_at_samples_equal_open3d_on_the_full_cloud(room_pair):
     kept = preprocess.crop_indices(points, config.min_range, config.max_range)
     assert scan.num_cropped == len(kept) < len(points)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[kept]))
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=10))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=config.normal_neighbours))
     expected = np.asarray(cloud.normals)[np.searchsorted(kept, scan.indices)]
     cosine = np.abs(np.einsum("ij,ij->i", scan.normals, expected))
     assert cosine.min() > 1.0 - 1e-9
@@ -260,9 +260,10 @@ def test_iteration_limit_reports_not_converged(room_registration):
 def test_limit_cycle_stops_early_at_its_best_state():
     """A case (found by search) where the correspondences circle through four sets from
     iteration 4 on: register stops when a set recurs (iteration 8) instead of running to
-    max_iterations, and returns the cycle's state with the lowest inlier RMSE (the 7th)."""
+    max_iterations, and returns the cycle's state with the lowest inlier RMSE (the 7th). The
+    search used normals from 10 neighbours (the default before v2.3)."""
     points_i, points_j, T = scan_pair(room_scene(), T_WORLD_I, T_WORLD_J, 40_000, 0.01, seed=15)
-    config = ICPConfig()
+    config = ICPConfig(normal_neighbours=10)
     reference, reading = prepare_scan(points_i, config, 1), prepare_scan(points_j, config, 2)
     T_init = T @ se3.exp(GUESS_ERROR)
     result = register(reading, reference, T_init, config)

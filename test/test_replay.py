@@ -5,6 +5,7 @@ replay on a sequence whose noise the shipped model under-states."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -431,9 +432,12 @@ def test_calibrate_then_replay_brings_dm_towards_one(over_confident_model, tmp_p
 
     drive = replay_inputs.simulate(16, seed=5)
     bag = replay_inputs.write_bag(tmp_path / "drive", drive, "mcap")
+    # realtime.pt's chain: the node's parameters with normals from 10 neighbours
+    params = tmp_path / "params_nn10.yaml"
+    params.write_text(re.sub(r"normal_neighbours: \d+", "normal_neighbours: 10", CONFIG.read_text()))
     new_model = tmp_path / "models" / "mine.pt"
     code = dbicp(["calibrate", str(bag), "--out", str(new_model), "--end", "10", "--mc-samples", "4",
-                  "--model", str(over_confident_model), "--no-progress"])
+                  "--model", str(over_confident_model), "--params", str(params), "--no-progress"])
     assert code == EXIT_OK, capsys.readouterr().err
     metadata = json.loads(new_model.with_suffix(".json").read_text())
     fit = metadata["metrics"]["calibration"]
@@ -442,11 +446,12 @@ def test_calibrate_then_replay_brings_dm_towards_one(over_confident_model, tmp_p
     assert json.loads((new_model.parent / "manifest.json").read_text())["models"]["mine.pt"]["sha256"] == \
         sha256_file(new_model)
     load_model(new_model)  # verified against the manifest beside it
-    LearnedCovariance(new_model, ICPConfig.from_yaml(CONFIG), mc_samples=2)
+    LearnedCovariance(new_model, ICPConfig.from_yaml(params), mc_samples=2)
     assert fit["excluded_pairs"]["reading_indices"] == []
     # failed registrations can be left out of the fit; leaving out all but a few is refused
     code = dbicp(["calibrate", str(bag), "--out", str(tmp_path / "none.pt"), "--end", "10", "--mc-samples", "1",
-                  "--model", str(over_confident_model), "--max-error-m", "1e-6", "--no-progress"])
+                  "--model", str(over_confident_model), "--params", str(params), "--max-error-m", "1e-6",
+                  "--no-progress"])
     assert code == EXIT_FAILURE and "at least 6" in capsys.readouterr().err
     assert not (tmp_path / "none.pt").exists()
 
@@ -454,7 +459,7 @@ def test_calibrate_then_replay_brings_dm_towards_one(over_confident_model, tmp_p
     for name, model in (("base", str(over_confident_model)), ("calibrated", str(new_model))):
         out = tmp_path / name
         assert dbicp(["replay", str(bag), "--out", str(out), "--start", "9", "--model", model, "--mc-samples", "4",
-                      "--methods", "model", "--no-progress", "--no-plots"]) == EXIT_OK
+                      "--params", str(params), "--methods", "model", "--no-progress", "--no-plots"]) == EXIT_OK
         dm[name] = json.loads((out / "metrics.json").read_text())["model"]["dm_6"]
     assert dm["base"] > 1.5, dm
     assert abs(np.log(dm["calibrated"])) < 0.5 * abs(np.log(dm["base"])), dm

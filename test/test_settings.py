@@ -42,7 +42,7 @@ def test_parameter_names_and_defaults_stay_as_the_node_always_had_them():
     assert defaults["points_qos.reliability"] == "best_effort" and defaults["points_qos.depth"] == 5
     assert defaults["base_to_sensor.xyz"] == [0.0, 0.0, 0.0]
     assert defaults["constant_covariance_std"] == [0.02, 0.02, 0.02, 0.002, 0.002, 0.002]
-    assert (defaults["covariance_source"], defaults["model_path"], defaults["mc_samples"]) == ("auto", "v2_2.pt", 20)
+    assert (defaults["covariance_source"], defaults["model_path"], defaults["mc_samples"]) == ("auto", "v2_3.pt", 20)
     assert defaults["icp.normal_max_radius"] == np.inf and defaults["icp.num_samples"] == 2048
     assert defaults["model_runtime"] == "auto" and defaults["model_worker"] == "process"
     # + library_threads, the limits, monitoring, deskew and cpu_affinity sections, model_worker

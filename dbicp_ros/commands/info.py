@@ -1,5 +1,5 @@
 """`dbicp info`: versions of the package and of the libraries it runs on, and whether the
-default model (the node's model_path, models/v2_2.pt) was found and verified.
+default model (the node's model_path, models/v2_3.pt) was found and verified.
 
     dbicp info                     # versions and the shipped model
     dbicp info --model tuned.pt    # another model file (relative: the package's models folder)

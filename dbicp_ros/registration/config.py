@@ -2,8 +2,9 @@
 
 One dataclass read by the node (ROS parameters `icp.*`), the replay tool, training and the
 benchmarks, so that all of them register scans the same way. Defaults follow the paper's
-setup (after Landry et al. 2019): 2048 random points, normals from the 10 nearest points of
-the full cloud, point-to-plane ICP.
+setup (after Landry et al. 2019): 2048 random points, normals from the nearest points of the
+full cloud, point-to-plane ICP; but normals from 30 neighbours instead of the paper's 10
+since model v2.3 (docs/results/drift_normals: the chain's drift on streets 3.94 % -> 1.02 %).
 
 YAML shapes accepted by `ICPConfig.from_yaml` (and `from_mapping`):
 
@@ -57,8 +58,9 @@ class ICPConfig:
         2048, "points", "Points drawn at random, without replacement, from each cropped scan "
         "(seeded); a scan with fewer keeps them all.", minimum=7)
     normal_neighbours: int = parameter(
-        10, "points", "Nearest points of the full cropped cloud (the sample itself included) "
-        "whose covariance gives each sample's normal.", minimum=3)
+        30, "points", "Nearest points of the full cropped cloud (the sample itself included) "
+        "whose covariance gives each sample's normal (the paper used 10; 30 removes most of "
+        "the chain's drift on streets, docs/results/drift_normals).", minimum=3)
     normal_max_radius: float = parameter(
         math.inf, "m", "Neighbours farther than this from the sample are not used for its "
         "normal; a sample left with fewer than 3 is dropped. .inf keeps all normal_neighbours "

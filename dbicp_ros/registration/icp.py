@@ -1,8 +1,9 @@
 """The ICP chain of dbicp_ros: `prepare_scan` once per scan, `register` per pair.
 
 Paper setup (Deep Bayesian ICP, after Landry et al. 2019): range crop, 2048 random points,
-normals from the 10 nearest points of the full cropped cloud, point-to-plane ICP of the
-reading (scan i+1) to the reference (scan i). The node prepares each scan once and uses it
+normals from the nearest points of the full cropped cloud (`normal_neighbours`: the paper's
+10, the default 30 since model v2.3), point-to-plane ICP of the reading (scan i+1) to the
+reference (scan i). The node prepares each scan once and uses it
 as the reading now and as the reference at the next scan.
 
 Conventions (docs/architecture.md): `T_hat` maps reading points into the reference frame;
