@@ -36,7 +36,7 @@ import torch
 from scipy.stats import mannwhitneyu, spearmanr
 
 from dbicp_ros.dataset import load_dataset
-from dbicp_ros.model.gaussian import ldl_to_covariance
+from dbicp_ros.evaluation.metrics import mahalanobis_squared
 from dbicp_ros.model.network import INPUT_ALIGNMENTS, input_alignment, network_from_weights
 from dbicp_ros.training.weights import load_network
 
@@ -67,13 +67,11 @@ def head_vectors(network, aligned_by: str, data_dir: str) -> dict[str, np.ndarra
         with torch.no_grad():
             for start in range(0, len(arrays["xi"]), BATCH):
                 rows = slice(start, start + BATCH)
-                _, l_lower, log_d = network.predict_scaled(
+                scaled = network.predict_scaled(
                     torch.from_numpy(arrays["reading_points"][rows]).float(),
                     torch.from_numpy(arrays["reference_points"][rows]).float(),
                     torch.from_numpy(arrays[aligned_by][rows]).float())
-                scale = network.xi_scale.to(torch.float64)
-                cov = ldl_to_covariance(l_lower.double(), log_d.double()) * scale.unsqueeze(-1) * scale
-                covariances.append(cov.numpy())
+                covariances.append(network.to_physical(*scaled)[1].numpy())
     finally:
         for hook in hooks:
             hook.remove()
@@ -115,11 +113,10 @@ def main() -> None:
     distances, rows = {}, {}
     for set_name, folder in sets.items():
         data = head_vectors(network, aligned_by, folder)
-        residual = data["xi"]
-        nees = np.einsum("ni,nij,nj->n", residual, np.linalg.inv(data["cov"]), residual)
+        nees = mahalanobis_squared(data["xi"], data["cov"])
         translation_error = np.linalg.norm(data["xi"][:, :3], axis=1)
         distances[set_name] = {name: fits[name].distance(data[name]) for name in VECTORS}
-        rows[set_name] = {"num_registrations": int(len(residual))}
+        rows[set_name] = {"num_registrations": int(len(data["xi"]))}
         for name in VECTORS:
             d = distances[set_name][name]
             rows[set_name][name] = {
