@@ -1,7 +1,7 @@
 """torch.export + AOTInductor of the covariance network against the compiled TorchScript
 form the node runs (dbicp_ros/model/runtime.py), on one pair; printed as JSON.
 
-The shipped file is loaded and verified (dbicp_ros.model.load_model), its network rebuilt
+The shipped file is loaded and verified (dbicp_ros.model.loader.load_network), its network rebuilt
 with BatchNorm folded (what `compile_for_inference` scripts), exported with `torch.export`
 for one N (the sample count is a Python int, so it is baked into the graph) and compiled
 ahead of time with AOTInductor (`torch._inductor.aoti_compile_and_package`, a C++ build: it
@@ -78,13 +78,14 @@ def main(argv=None) -> int:
     parser.add_argument("--samples", nargs="+", type=int, default=[1, 20])
     parser.add_argument("--repeats", type=int, default=30)
     args = parser.parse_args(argv)
-    from dbicp_ros.model import load_model
+    from dbicp_ros.model.loader import load_network
     from dbicp_ros.model.aot import build_artefact, load_artefact
     from dbicp_ros.model.runtime import compile_for_inference, dropout_layers, dropout_off, inference_network
 
     torch.set_num_threads(1)
     warnings.filterwarnings("ignore", message=".*torch.jit.*deprecated.*")
-    file_module, metadata = load_model(args.model)
+    stored = load_network(args.model, exported_only=True)
+    file_module, metadata = stored.model, stored.metadata
     scripted = compile_for_inference(file_module, metadata)  # what the node runs
     pair = synthetic_pair()
     report = {"benchmark": "bench_aoti", "torch": torch.__version__, "threads": torch.get_num_threads(),

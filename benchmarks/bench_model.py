@@ -104,11 +104,12 @@ def main(argv=None) -> int:
               "num_points": int(pair[0].shape[0]), "scripted": not args.eager,
               "loadavg_before": [round(v, 2) for v in os.getloadavg()], "configs": {}}
     for path in args.model or []:
-        from dbicp_ros.model import load_model
+        from dbicp_ros.model.loader import load_network
 
         from dbicp_ros.model.runtime import compile_for_inference
 
-        file_module, metadata = load_model(path)
+        stored = load_network(path, exported_only=True)
+        file_module, metadata = stored.model, stored.metadata
         entry = {"file": recorded_path(path), "sha256": metadata["model_sha256"], "config": metadata["config_name"],
                  "parameters": metadata["num_parameters"], "dropout_start": metadata["dropout"]["start"],
                  "dropout_p": metadata["dropout"]["p"]}

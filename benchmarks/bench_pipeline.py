@@ -162,7 +162,7 @@ def judge_targets(runs: list[dict], latency=lambda run: run["stages_ms"]["total"
 def make_estimator(args, config, source: str, mc_samples: int | None, runtime: str | None):
     """The covariance estimator of `source` (the node's factory)."""
     from dbicp_ros.covariance.estimators import make_covariance_estimator
-    from dbicp_ros.model_files import existing_model_file
+    from dbicp_ros.model_paths import existing_model_file
 
     params = {"hessian": {}, "censi": {"sensor_noise_std": config.sensor_noise_std},
               "constant": {"std": [0.02, 0.02, 0.02, 0.002, 0.002, 0.002]},

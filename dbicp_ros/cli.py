@@ -24,8 +24,7 @@ import argparse
 import importlib
 import sys
 
-from dbicp_ros.commands.exit_codes import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
-from dbicp_ros.errors import ConfigError, InputError
+from dbicp_ros.commands.exit_codes import EXIT_OK, EXIT_USAGE, run_command
 
 # Subcommand modules, in the order `dbicp --help` lists them.
 COMMANDS = (
@@ -74,30 +73,6 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return EXIT_OK
     return run_command(args.func, args, f"dbicp {args.command}")
-
-
-def run_command(func, args: argparse.Namespace, prog: str) -> int:
-    """Call a command's `func(args)` and turn the typed errors into the exit codes of the
-    convention (see the module docstring); `prog` prefixes the one-line message."""
-    try:
-        return int(func(args) or EXIT_OK)
-    except ConfigError as error:  # ModelError included
-        _report(prog, error)
-        return EXIT_USAGE
-    except InputError as error:
-        _report(prog, error)
-        return EXIT_FAILURE
-    except OSError as error:
-        _report(prog, error)
-        return EXIT_FAILURE
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
-
-
-def _report(prog: str, error: BaseException) -> None:
-    message = " ".join(str(error).split()) or type(error).__name__
-    print(f"{prog}: error: {message}", file=sys.stderr)
 
 
 if __name__ == "__main__":

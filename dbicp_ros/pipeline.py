@@ -80,7 +80,7 @@ def estimator_parameters(settings: NodeSettings, source: str) -> dict[str, Any]:
     """The make_covariance_estimator parameters of `source` under these settings (the model
     file resolved at this edge: relative names in the package's models folder)."""
     if source == "model":
-        from dbicp_ros.model_files import existing_model_file
+        from dbicp_ros.model_paths import existing_model_file
 
         return {"model_path": existing_model_file(settings.model_path), "icp_config": settings.icp_config,
                 "mc_samples": settings.mc_samples, "seed": settings.icp_config.seed,
@@ -103,7 +103,7 @@ def resolve_covariance(settings: NodeSettings) -> ResolvedCovariance:
 
     model_mean_correction without the model is a ConfigError."""
     from dbicp_ros.errors import ModelError
-    from dbicp_ros.model_files import AUTO, AUTO_FALLBACK, resolve_covariance_source
+    from dbicp_ros.model_paths import AUTO, AUTO_FALLBACK, resolve_covariance_source
 
     source, reason = resolve_covariance_source(settings.covariance_source, settings.model_path)
     if source == "model" and settings.covariance_source == AUTO:

@@ -53,7 +53,7 @@ import numpy as np
 import yaml
 
 from dbicp_ros import se3
-from dbicp_ros.model_files import SOURCE_CHOICES
+from dbicp_ros.model_paths import SOURCE_CHOICES
 from dbicp_ros.errors import ConfigError
 from dbicp_ros.parameters import (ParameterInfo, check_fields, info_of, kind_of, parameter,
                                   parameter_name, ros_value)

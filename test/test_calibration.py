@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dbicp_ros.evaluation.calibration import fit_block_std_scale
-from dbicp_ros.model.calibration import apply_std_scale
+from dbicp_ros.evaluation.calibration import apply_std_scale, fit_block_std_scale
 from dbicp_ros.evaluation.metrics import evaluate
 
 

@@ -14,7 +14,7 @@ import yaml
 
 from dbicp_ros import cli
 from dbicp_ros.commands import info
-from dbicp_ros.commands.exit_codes import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
+from dbicp_ros.commands.exit_codes import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, run_command
 from dbicp_ros.errors import ConfigError, InputError, ModelError
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
@@ -36,7 +36,7 @@ def raising(error: BaseException):
     (KeyboardInterrupt(), EXIT_INTERRUPTED),
 ])
 def test_typed_errors_become_exit_codes_with_one_line(error, code, capsys):
-    assert cli.run_command(raising(error), None, "dbicp demo") == code
+    assert run_command(raising(error), None, "dbicp demo") == code
     err = capsys.readouterr().err
     assert err.count("\n") == 1
     expected = "dbicp demo: interrupted" if code == EXIT_INTERRUPTED else "dbicp demo: error: "
@@ -48,12 +48,12 @@ def test_typed_errors_become_exit_codes_with_one_line(error, code, capsys):
 @pytest.mark.parametrize("bug", [ValueError("a bug"), TypeError("a bug"), KeyError("a bug")])
 def test_any_other_exception_is_a_bug_and_surfaces(bug):
     with pytest.raises(type(bug)):
-        cli.run_command(raising(bug), None, "dbicp demo")
+        run_command(raising(bug), None, "dbicp demo")
 
 
 def test_return_values_pass_through():
-    assert cli.run_command(lambda args: None, None, "dbicp demo") == EXIT_OK
-    assert cli.run_command(lambda args: 3, None, "dbicp demo") == 3
+    assert run_command(lambda args: None, None, "dbicp demo") == EXIT_OK
+    assert run_command(lambda args: 3, None, "dbicp demo") == 3
 
 
 @pytest.mark.parametrize("command, argv", [

@@ -17,7 +17,7 @@ from dbicp_ros import cli
 from dbicp_ros.dataset import BuildSettings, SimulatedSource, build_dataset, load_dataset, make_strategy
 from dbicp_ros.errors import ConfigError, InputError, ModelError
 from dbicp_ros.evaluation import report
-from dbicp_ros.evaluation.dataset_evaluation import evaluate_dataset
+from dbicp_ros.training.dataset_evaluation import evaluate_dataset
 from dbicp_ros.evaluation.metrics import evaluate, fit_constant_covariance, trajectory_mahalanobis
 from dbicp_ros.model import build_model, export_model, load_model, mc_dropout_predict
 from dbicp_ros.registration import ICPConfig

@@ -18,7 +18,7 @@ import torch
 
 from dbicp_ros import se3
 from dbicp_ros.covariance.estimators import make_covariance_estimator
-from dbicp_ros.model_files import models_directory, resolve_covariance_source, resolve_model_path
+from dbicp_ros.model_paths import models_directory, resolve_covariance_source, resolve_model_path
 from dbicp_ros.files import file_sha256
 from dbicp_ros.model import build_model, combine_mc_samples, export_model, load_model
 from dbicp_ros.odometry import DROP_COVARIANCE_INVALID, LidarOdometry
@@ -423,7 +423,7 @@ def test_the_nodes_runtime_path_imports_neither_evaluation_nor_scipy_optimize(mo
         "from pathlib import Path\n"
         "import dbicp_ros.ros.node\n"
         "from dbicp_ros.covariance.estimators import make_covariance_estimator\n"
-        "from dbicp_ros.model_files import existing_model_file\n"
+        "from dbicp_ros.model_paths import existing_model_file\n"
         "from dbicp_ros.odometry import LidarOdometry\n"
         "from dbicp_ros.registration import ICPConfig\n"
         "estimator = make_covariance_estimator('model', model_path=existing_model_file(sys.argv[1]),\n"
@@ -452,7 +452,7 @@ def test_every_source_is_a_covariance_estimator(models):
 
 def test_load_time_failures_are_typed(models, tmp_path):
     from dbicp_ros.errors import ConfigError, ModelError
-    from dbicp_ros.model_files import existing_model_file
+    from dbicp_ros.model_paths import existing_model_file
 
     with pytest.raises(ModelError, match="icp.num_samples"):
         model_estimator(models["other_icp"])

@@ -9,8 +9,9 @@ import pytest
 import scipy.stats
 import torch
 
-from dbicp_ros.model import export as export_module
-from dbicp_ros.model.export import ModelIntegrityError, export_model, load_eager_model, load_model
+from dbicp_ros.model import model_file as export_module
+from dbicp_ros.model.loader import load_network
+from dbicp_ros.model.model_file import ModelIntegrityError, export_model, load_model
 from dbicp_ros.model.gaussian import (covariance_to_ldl, gaussian_nll_ldl, ldl_to_covariance,
                                       soft_clamp, unit_lower_triangular)
 from dbicp_ros.model.inference import combine_mc_samples, mc_dropout_predict
@@ -416,7 +417,7 @@ def test_export_load_round_trip(exported):
     assert not torch.equal(a[0], b[0])  # dropout on in the exported module
     prediction = mc_dropout_predict(module, *pair, num_samples=5, seed=42)
     np.testing.assert_allclose(prediction.mean_xi, model(*pair, 5, 42)[0].double().numpy(), rtol=1e-6)
-    eager, _ = load_eager_model(record.model_path)
+    eager = load_network(record.model_path, eager=True).model
     for x, y in zip(eager.eval()(*pair, 3, 8), model(*pair, 3, 8)):
         assert torch.equal(x, y)
 
@@ -525,7 +526,7 @@ def test_calibration_scales_both_covariance_parts_in_the_exported_module(tmp_pat
     for x, y in zip(module(*pair, 5, 3), calibrated(*pair, 5, 3)):
         assert torch.equal(x, y)
     torch.testing.assert_close(module.mean_corrected_rescale(), calibrated.mean_corrected_rescale())
-    eager, _ = load_eager_model(record.model_path)
+    eager = load_network(record.model_path, eager=True).model
     for x, y in zip(eager.eval()(*pair, 5, 3), calibrated(*pair, 5, 3)):
         assert torch.equal(x, y)
 

@@ -13,7 +13,7 @@ import torch
 from dbicp_ros.covariance.learned import LearnedCovariance
 from dbicp_ros.errors import ModelError
 from dbicp_ros.model import build_model, combine_mc_samples, export_model, load_model, mc_dropout_predict
-from dbicp_ros.model.export import update_manifest
+from dbicp_ros.model.model_file import update_manifest
 from dbicp_ros.model.layers import fold_batch_norm
 from dbicp_ros.model.runtime import InferenceNetwork, check_pair, compile_for_inference
 from dbicp_ros.registration import ICPConfig
@@ -240,7 +240,7 @@ def test_masks_keep_units_with_the_effective_probability_and_repeat_with_the_see
 def test_the_shipped_model_compiles_and_keeps_its_covariance_in_distribution():
     """models/realtime.pt passes the check; its covariance from another mask stream is the
     file's to the sampling noise of N = 100 passes (seed to seed about 10-20% per variance)."""
-    from dbicp_ros.model_files import existing_model_file
+    from dbicp_ros.model_paths import existing_model_file
 
     path = existing_model_file("realtime.pt")
     config = ICPConfig(normal_neighbours=10)  # realtime.pt's chain (the node's before v2.3)

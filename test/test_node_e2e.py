@@ -271,7 +271,7 @@ def check_pose_messages(poses, odom) -> None:
 
 
 def check_diagnostics(diagnostics) -> None:
-    from dbicp_ros.model_files import resolve_covariance_source
+    from dbicp_ros.model_paths import resolve_covariance_source
 
     assert len(diagnostics) == NUM_SCANS + 2
     last = diagnostics[-1]

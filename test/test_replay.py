@@ -409,9 +409,10 @@ def over_confident_model(tmp_path_factory) -> Path:
     """The shipped model with its standard deviations divided by 4 (exported with a
     manifest): a model that under-states the noise of every sequence by a factor of 4."""
     from dbicp_ros.model import build_model, export_model
-    from dbicp_ros.model.export import load_eager_model
+    from dbicp_ros.model.loader import load_network
 
-    base, metadata = load_eager_model(REPO_ROOT / "models" / "realtime.pt")
+    loaded = load_network(REPO_ROOT / "models" / "realtime.pt", eager=True)
+    base, metadata = loaded.model, loaded.metadata
     config = base.config
     shrunk = build_model(config.replace(
         calibration_std_scale=tuple(v / 4.0 for v in config.calibration_std_scale),

@@ -3,6 +3,7 @@ exact resume, time budget, fine-tuning, two gloo processes, export round trip, b
 arguments. Tiny simulated data sets (the project's builder) and a tiny network config."""
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import subprocess
@@ -19,9 +20,9 @@ from dbicp_ros.files import file_sha256
 from dbicp_ros.evaluation.metrics import evaluate
 from dbicp_ros.model import build_model, load_model
 from dbicp_ros.registration import ICPConfig
-from dbicp_ros.training.checkpoint import load_checkpoint
+from dbicp_ros.model.checkpoint import load_checkpoint
 from dbicp_ros.training.predict import mc_predictions
-from dbicp_ros.training.weights import load_network
+from dbicp_ros.model.loader import load_network
 
 import tiny_network
 
@@ -240,10 +241,17 @@ def test_export_round_trip_and_metadata(files, reference_run):
     train = load_dataset(files["train"])
     assert metadata["icp_config"] == train.icp_config.to_dict()
     assert metadata["initial_guess_strategy"] == train.settings["strategy"]
-    reference = metadata["training_data_manifest"]["train"][0]
-    assert reference["manifest_sha256"] == file_sha256(files["train"] / "manifest.json")
-    assert [s["sha256"] for s in reference["shards"]] == [s["sha256"] for s in train.shards]
     state = load_checkpoint(reference_run / "best.pt")
+    # The metadata carries a compact reference to the training data: the sha256 of the
+    # checkpoint's full references (every shard's sha256 among them) and each set's manifest.
+    compact = metadata["training_data_manifest"]
+    full = json.dumps(state["training_data"], sort_keys=True, separators=(",", ":"), default=str)
+    assert compact["sha256"] == hashlib.sha256(full.encode()).hexdigest()
+    assert [s["sha256"] for s in state["training_data"]["train"][0]["shards"]] == [s["sha256"] for s in train.shards]
+    reference = compact["splits"]["train"][0]
+    assert reference["manifest_sha256"] == file_sha256(files["train"] / "manifest.json")
+    assert reference["name"] == Path(files["train"]).name and reference["num_registrations"] == len(train)
+    assert len(json.dumps(metadata)) < 20 * 1024
     assert metadata["metrics"]["val"]["nll"] == pytest.approx(state["best"]["value"])
     assert metadata["notes"]["training"]["training_seconds"] > 0.0
     assert metadata["notes"]["training"]["run_total"]["epochs"] == 3
@@ -326,7 +334,7 @@ def test_resume_of_a_run_saved_before_a_setting_existed(files, reference_run, tm
     """A checkpoint that does not record exclude_environments resumes as if it were ()."""
     import shutil
 
-    from dbicp_ros.training.checkpoint import save_checkpoint
+    from dbicp_ros.model.checkpoint import save_checkpoint
 
     run = tmp_path / "old_run"
     shutil.copytree(reference_run, run)
@@ -356,8 +364,7 @@ def test_export_calibrated_on_validation_data(files, reference_run, capsys):
     prediction on that data (recomputed here), the exported module applies them, the fit
     lowers the NLL on its own data, `dbicp evaluate` scores the mean-corrected row with the
     mean-corrected factors, and fine-tuning from it starts uncalibrated."""
-    from dbicp_ros.evaluation.calibration import fit_block_std_scale
-    from dbicp_ros.model.calibration import apply_std_scale
+    from dbicp_ros.evaluation.calibration import apply_std_scale, fit_block_std_scale
 
     out = files["root"] / "models" / "calibrated.pt"
     assert cli.main(["export", "--checkpoint", str(reference_run / "best.pt"), "--out", str(out),
@@ -455,7 +462,7 @@ def test_export_checkpoint_library_call(files, reference_run, tmp_path):
 def test_a_network_trained_through_the_initial_guess_is_validated_calibrated_and_evaluated_so(files, reference_run):
     """--input-alignment initial_guess: the network reads each pair through its T_init in
     training, validation, the export's calibration and `dbicp evaluate`; the metadata says so."""
-    from dbicp_ros.evaluation.dataset_evaluation import evaluate_dataset
+    from dbicp_ros.training.dataset_evaluation import evaluate_dataset
     from dbicp_ros.training.data import PairDataset
 
     dataset = load_dataset(files["val"])

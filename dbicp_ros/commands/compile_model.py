@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     from dbicp_ros.covariance.learned import load_verified
     from dbicp_ros.errors import ConfigError
     from dbicp_ros.model.aot import build_artefact, cache_folder, find_cpp_compiler
-    from dbicp_ros.model_files import existing_model_file
+    from dbicp_ros.model_paths import existing_model_file
 
     if args.mc_samples < 1:
         raise ConfigError(f"--mc-samples must be >= 1, got {args.mc_samples}")

@@ -1,5 +1,5 @@
 """`dbicp evaluate`: the calibration table of every covariance method over one data set
-(argument parsing and printing; dbicp_ros.evaluation.dataset_evaluation.evaluate_dataset
+(argument parsing and printing; dbicp_ros.training.dataset_evaluation.evaluate_dataset
 computes, dbicp_ros.evaluation.report formats).
 
     dbicp evaluate --data data/test                                   # analytic baselines
@@ -85,7 +85,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dbicp_ros.evaluation.dataset_evaluation import evaluate_dataset
+    from dbicp_ros.training.dataset_evaluation import evaluate_dataset
     from dbicp_ros.evaluation.report import format_evaluation
 
     set_torch_threads(args.threads)

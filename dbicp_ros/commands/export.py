@@ -1,6 +1,6 @@
 """`dbicp export`: a training checkpoint to a TorchScript model with its metadata and its
 sha256 in the models manifest (argument parsing and printing;
-dbicp_ros.training.export.export_checkpoint exports, dbicp_ros.model.export writes).
+dbicp_ros.training.export.export_checkpoint exports, dbicp_ros.model.model_file writes).
 
     dbicp export --checkpoint runs/realtime/best.pt --out models/realtime.pt \
         --calibrate-on data/val
@@ -35,6 +35,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         help="models manifest to update (None: manifest.json beside --out)")
     parser.add_argument("--no-manifest", action="store_true", help="do not write a manifest entry")
     parser.add_argument("--note", default=None, help="free text stored in the metadata notes")
+    parser.add_argument("--recipe", default=None, metavar="YAML",
+                        help="the recipe that rebuilds the training data and this model (e.g. "
+                             "scripts/recipes/v2_3.yaml), recorded beside the training data's sha256")
     parser.add_argument("--calibrate-on", default=None, nargs="+", metavar="DIR",
                         help="ICP-error data set(s) (validation, not test) to fit the covariance "
                              "calibration on, several fitted together (None: export uncalibrated)")
@@ -59,6 +62,6 @@ def run(args: argparse.Namespace) -> int:
                                 calibrate_on=args.calibrate_on,
                                 calibration_mc_samples=args.calibration_mc_samples,
                                 calibration_max_pairs=args.calibration_max_pairs,
-                                dropout_start=args.dropout_start)
+                                dropout_start=args.dropout_start, recipe=args.recipe)
     print(json.dumps(summary, indent=2))
     return EXIT_OK

@@ -61,8 +61,10 @@ def library_versions() -> dict:
 def model_status(model_path: str) -> dict:
     """Where `model_path` resolves, whether the file is there and whether it verifies
     (see the module docstring); never raises for a missing or bad model, it reports it."""
-    from dbicp_ros.model_files import resolve_model_path
-    from dbicp_ros.model.export import DEFAULT_MANIFEST_NAME, ModelIntegrityError, load_model
+    from dbicp_ros.model_paths import resolve_model_path
+    from dbicp_ros.errors import ModelError
+    from dbicp_ros.model.loader import load_network
+    from dbicp_ros.model.model_file import DEFAULT_MANIFEST_NAME
 
     path = resolve_model_path(model_path)
     status = {"name": str(model_path), "path": None if path is None else str(path),
@@ -75,10 +77,9 @@ def model_status(model_path: str) -> dict:
     manifest = path.parent / DEFAULT_MANIFEST_NAME
     status["manifest"] = str(manifest) if manifest.is_file() else None
     try:
-        _, metadata = load_model(path)
-    except (ModelIntegrityError, OSError, ValueError, RuntimeError) as error:
-        # What load_model raises for a file it cannot verify or load (torch: RuntimeError).
-        status["error"] = " ".join(f"{type(error).__name__}: {error}".split())
+        metadata = load_network(path, exported_only=True).metadata
+    except ModelError as error:
+        status["error"] = " ".join(str(error).split())
         return status
     config = metadata.get("network_config", {})
     status.update(verified=True, sha256=metadata.get("model_sha256"), config=metadata.get("config_name"),

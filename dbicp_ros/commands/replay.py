@@ -104,7 +104,7 @@ def model_argument(model: str) -> str:
 
 def default_methods(args: argparse.Namespace) -> tuple[str, ...]:
     """--methods, or every method (the model ones only when the model file exists)."""
-    from dbicp_ros.model_files import resolve_model_path
+    from dbicp_ros.model_paths import resolve_model_path
     from dbicp_ros.errors import ConfigError
     from dbicp_ros.pipeline import METHODS, MODEL_METHODS, settings_from_parameter_file
 

@@ -26,8 +26,7 @@ import argparse
 import json
 import sys
 
-from dbicp_ros import cli
-from dbicp_ros.commands.exit_codes import EXIT_OK, EXIT_STOPPED
+from dbicp_ros.commands.exit_codes import EXIT_OK, EXIT_STOPPED, run_command
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -147,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="dbicp train", description=__doc__.splitlines()[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     add_arguments(parser)
-    return cli.run_command(run, parser.parse_args(argv), "dbicp train")
+    return run_command(run, parser.parse_args(argv), "dbicp train")
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ Sources, one class each:
 
 `make_covariance_estimator(source, **params)` builds one by name for the node and the CLI.
 Finding the model file and resolving `covariance_source auto` happen at the edge
-(dbicp_ros/model_files.py); the "model" source takes a resolved, existing file.
+(dbicp_ros/model_paths.py); the "model" source takes a resolved, existing file.
 """
 from __future__ import annotations
 
@@ -117,7 +117,7 @@ def make_covariance_estimator(source: str, **params) -> CovarianceEstimator:
         "censi": CensiCovariance(sensor_noise_std) (m, > 0).
         "constant": ConstantCovariance(std) (6 values: m, m, m, rad, rad, rad, all > 0).
         "model": LearnedCovariance: `model_path` (an existing model file, resolved at the
-            edge by dbicp_ros.model_files), `icp_config` (the ICPConfig the registrations
+            edge by dbicp_ros.model_paths), `icp_config` (the ICPConfig the registrations
             use; must match the model's), optional `mc_samples` (20), `seed` (0),
             `num_threads` (None: torch's setting), `warmup` (True), `mean_correction`
             (False), `model_runtime` ("compiled"; auto | aot | compiled | file, see

@@ -75,10 +75,9 @@ from dbicp_ros.covariance.estimate import CovarianceEstimate, check_estimate
 from dbicp_ros.errors import ConfigError, CovarianceInvalid, ModelError
 from dbicp_ros import cpu_affinity
 from dbicp_ros.covariance.model_process import ModelProcess, ModelProcessFailed
-from dbicp_ros.model import INPUT_ALIGNMENTS, input_alignment, load_model, mc_dropout_predict
-from dbicp_ros.model.calibration import apply_std_scale
-from dbicp_ros.model.export import DEFAULT_MANIFEST_NAME
-from dbicp_ros.model.runtime import MODEL_RUNTIMES, select_runtime
+from dbicp_ros.model import INPUT_ALIGNMENTS, input_alignment, mc_dropout_predict
+from dbicp_ros.evaluation.calibration import apply_std_scale
+from dbicp_ros.model.loader import MODEL_RUNTIMES, load_network, select_runtime
 from dbicp_ros.registration import ICPConfig
 from dbicp_ros.registration.config import FIELDS_NOT_LEARNED
 # TorchScript's profiling executor optimises a module during its first two calls (about
@@ -163,7 +162,8 @@ class LearnedCovariance:
             raise ConfigError(f"num_threads must be an integer >= 1 or None, got {num_threads!r}")
         self.path = Path(model_path)
         self.name = self.path.stem
-        self.file_module, self.metadata = load_verified(self.path)
+        network = load_network(self.path, require_manifest=True, exported_only=True)
+        self.file_module, self.metadata = network.model, network.metadata
         self.sha256 = str(self.metadata["model_sha256"])
         self.config_name = str(self.metadata.get("config_name"))
         self.num_parameters = self.metadata.get("num_parameters")
@@ -428,22 +428,6 @@ def _wait(future) -> None:
         future.result()
     except Exception:  # noqa: BLE001 - an unused prediction's failure has no one to reach
         pass
-
-
-def load_verified(path: Path):
-    """load_model with the manifest beside the file required; errors as ModelError."""
-    manifest = path.parent / DEFAULT_MANIFEST_NAME
-    if not path.is_file():
-        raise ModelError(f"model file not found: {path}")
-    if not manifest.is_file():
-        raise ModelError(f"model {path} has no {DEFAULT_MANIFEST_NAME} beside it, so its sha256 "
-                         "cannot be verified; export it with `dbicp export` (which writes the manifest)")
-    try:
-        return load_model(path, manifest)
-    except (FileNotFoundError, ValueError) as error:  # ModelIntegrityError, format versions
-        raise ModelError(str(error)) from None
-    except (torch.jit.Error, RuntimeError) as error:
-        raise ModelError(f"model {path} cannot be loaded: {_last_line(error)}") from None
 
 
 def _is_integer(value, minimum: int) -> bool:

@@ -1,46 +1,17 @@
-"""A learned model in a process of its own, so that its prediction runs beside ICP for real.
+"""The parent's side of a learned model in a process of its own, so that the model predicts
+beside ICP without sharing Python's interpreter lock with it.
 
-Why a process: a model that reads the pair through the initial guess (input_alignment
-"initial_guess") can predict while ICP registers the pair. On a worker thread of the same
-process it did not get faster: ICP's many small numpy calls and the network call's Python
-glue wait for each other's hold on Python's global interpreter lock, so ICP went from 4.4 to
-9-10 ms a scan (docs/results/v2/experiments/initial_guess_alignment/README.md). A child
-process has its own interpreter and lock.
-
-`ModelProcess(model_path, icp_config, options, cpus)` starts the child as a fresh
-interpreter, `python -m dbicp_ros.covariance.model_process FD`, talking over one end of a
-socket pair (a multiprocessing Connection). Not a fork: forking a process that runs DDS
-threads is not safe. Not multiprocessing's spawn either: it imports the parent's main
-script again in the child, which breaks any script without a `__main__` guard. The child
-loads the same file as a LearnedCovariance with `options` (mc_samples, num_threads,
-mean_correction, model_runtime, warmup), so it runs the same form of the same network and
-verifies the same sha256, and answers one request at a time:
-
-    submit(reading_points, reference_points, T_init, seed)   # parent -> child, returns at once
-    result() -> CovarianceEstimate                           # waits for the child's answer
-
-The pair travels pickled through a pipe: two (N, 3) float64 arrays of the sampled clouds
-(2 x 48 KiB at 2048 points), T_init (4, 4) and the dropout seed the parent drew, so that the
-answer is the one `LearnedCovariance.predict` gives in the parent for that seed. The child
-returns the estimate unchecked; the caller checks it (check_estimate).
-
-Failures (never a crash of the caller): a pair the child's model refuses comes back as
-CovarianceInvalid, as it would in the parent. A child that exits, is killed, sends something
-else or does not answer within `reply_timeout_s` raises ModelProcessFailed; the process is
-then stopped and the caller predicts in its own process instead (LearnedCovariance does, and
-counts it). A child that cannot start (its LearnedCovariance raised, or no "ready" within
-`start_timeout_s`) raises ModelProcessFailed from `wait_ready`.
-
-Life: the child ignores SIGINT (Ctrl-C reaches the whole process group; the parent stops it
-in `close`, after its last request; it exits without the interpreter's teardown, about 1 s
-of torch's) and exits when the socket closes, which happens when the
-parent ends, even when it is killed. `cpus`: when given, the child's CPUs
-(os.sched_setaffinity), e.g. the node's worker CPU.
+`ModelProcess(model_path, icp_config, options, cpus)` starts
+`python -m dbicp_ros.covariance.model_server FD` (a fresh interpreter, not a fork: forking
+a process that runs DDS threads is unsafe) and talks to it over a socket pair:
+`submit(reading_points, reference_points, T_init, seed)` returns at once, `result()` waits
+for the CovarianceEstimate. A child that dies, hangs or does not start raises
+ModelProcessFailed; the caller then predicts in its own process. docs/architecture.md has
+the protocol and the life cycle.
 """
 from __future__ import annotations
 
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -55,6 +26,7 @@ from dbicp_ros.errors import CovarianceInvalid
 START_TIMEOUT_S = 180.0  # import torch, load and compile the model, warm-up passes
 REPLY_TIMEOUT_S = 10.0   # one prediction takes milliseconds; this is a stuck or dead child
 STOP_TIMEOUT_S = 5.0
+SERVER_MODULE = "dbicp_ros.covariance.model_server"  # the child's entry point
 
 
 class ModelProcessFailed(RuntimeError):
@@ -81,7 +53,7 @@ class ModelProcess:
         parent_end, child_end = socket.socketpair()
         try:
             self._process = subprocess.Popen(
-                [sys.executable, "-m", __name__, str(child_end.fileno())], pass_fds=(child_end.fileno(),),
+                [sys.executable, "-m", SERVER_MODULE, str(child_end.fileno())], pass_fds=(child_end.fileno(),),
                 env=_child_environment(), stdin=subprocess.DEVNULL)
         finally:
             child_end.close()
@@ -194,59 +166,3 @@ def _child_environment() -> dict[str, str]:
     paths = [package_root] + [p for p in environment.get("PYTHONPATH", "").split(os.pathsep) if p]
     environment["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(paths))
     return environment
-
-
-def _serve(connection: Connection) -> None:
-    """The child: take (model_path, icp_config, options, cpus), load the model, say
-    ("ready", runtime) or ("failed", why), then answer each (reading, reference, T_init,
-    seed) with ("estimate", CovarianceEstimate) or ("invalid", message) until None arrives
-    or the socket closes."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        model_path, icp_config, options, cpus = connection.recv()
-    except (EOFError, OSError):
-        return
-    if cpus:
-        os.sched_setaffinity(0, cpus)
-    from dbicp_ros.covariance.learned import LearnedCovariance
-
-    try:
-        estimator = LearnedCovariance(model_path, icp_config, worker="thread", **options)
-    except Exception as error:  # noqa: BLE001 - the parent reports why the child did not start
-        _send(connection, ("failed", f"{type(error).__name__}: {error}"))
-        return
-    if not _send(connection, ("ready", estimator.runtime)):
-        return
-    while True:
-        try:
-            request = connection.recv()
-        except (EOFError, OSError):
-            return
-        if request is None:
-            return
-        reading_points, reference_points, T_init, seed = request
-        try:
-            reply = ("estimate", estimator.predict(reading_points, reference_points, T_init, seed))
-        except CovarianceInvalid as error:
-            reply = ("invalid", str(error))
-        if not _send(connection, reply):
-            return
-
-
-def _send(connection: Connection, message) -> bool:
-    """Send `message` to the parent; False when it is gone (the child then just ends)."""
-    try:
-        connection.send(message)
-        return True
-    except OSError:  # BrokenPipeError, ConnectionResetError: the parent ended
-        return False
-
-
-if __name__ == "__main__":
-    _serve(Connection(int(sys.argv[1])))
-    # Nothing is left to save: skip the interpreter's teardown of torch and its libraries
-    # (about 1 s), so that the caller's close returns at once.
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(0)
-

@@ -17,7 +17,9 @@ q_tt + 2 q_tr + q_rr, the NLL of the scaled covariance is, up to a constant,
 a smooth function of (log a, log b) minimised numerically. One block at a time (no cross
 term) the optimum is a = mean(q_tt) / 3: the D_M of that block becomes exactly 1 on the
 fitting data. Units: covariances of xi = [rho; phi] in metres and radians; the factors have
-no unit. Applying the factors (`apply_std_scale`) is dbicp_ros/model/calibration.py's job.
+no unit. `apply_std_scale` applies the factors (cov * s s^T, one factor per component of
+xi): the exported network applies its `calibration_std_scale` inside `forward`, and the
+learned covariance source rescales by `mean_corrected_rescale()` the same way.
 """
 from __future__ import annotations
 
@@ -29,6 +31,15 @@ from scipy.optimize import minimize
 # the truth (wrong data set, broken model): refuse rather than ship them.
 MIN_STD_SCALE = 1e-2
 MAX_STD_SCALE = 1e2
+
+
+def apply_std_scale(cov: np.ndarray, std_scale) -> np.ndarray:
+    """cov (.., 6, 6) multiplied by s s^T (s: (6,) standard-deviation factors, finite > 0;
+    ValueError otherwise)."""
+    s = np.asarray(std_scale, dtype=np.float64)
+    if s.shape != (6,) or not np.all(np.isfinite(s)) or np.any(s <= 0.0):
+        raise ValueError(f"std_scale must be 6 positive finite numbers, got {std_scale}")
+    return np.asarray(cov, dtype=np.float64) * (s[:, None] * s[None, :])
 
 
 def _residual_quadratic_blocks(xi: np.ndarray, cov: np.ndarray, mean: np.ndarray | None):

@@ -43,7 +43,7 @@ import numpy as np
 
 from dbicp_ros import se3
 from dbicp_ros.errors import ConfigError, InputError
-from dbicp_ros.model.calibration import apply_std_scale
+from dbicp_ros.evaluation.calibration import apply_std_scale
 from dbicp_ros.evaluation.metrics import evaluate, fit_constant_covariance, trajectory_mahalanobis
 
 ANALYTIC_METHODS = ("hessian", "censi", "constant-fit")
@@ -285,7 +285,7 @@ def format_table(rows: dict, columns=TABLE_COLUMNS, title: str | None = None,
 
 def format_evaluation(result: dict) -> str:
     """The printed text of `dbicp evaluate` from the result of
-    dbicp_ros.evaluation.dataset_evaluation.evaluate_dataset: the method table, one table
+    dbicp_ros.training.dataset_evaluation.evaluate_dataset: the method table, one table
     per environment (each with its own constant-fit), the model's covariance parts, the
     epistemic ratio, the tables by source and the trajectory tables, with the note on
     constant-fit."""

@@ -159,42 +159,6 @@ def compile_for_inference(module: torch.jit.ScriptModule, metadata: dict) -> Inf
     return InferenceNetwork(compiled)
 
 
-# What runs the network: the node's parameter `model_runtime`, `dbicp replay` and `dbicp evaluate --model-runtime`.
-MODEL_RUNTIMES = ("auto", "aot", "compiled", "file")
-
-
-def select_runtime(file_module: torch.jit.ScriptModule, metadata: dict, model_path, model_runtime: str,
-                   mc_samples: int) -> Tuple[nn.Module, str]:
-    """(the module that runs, a `runtime` text saying which and why) for the node's
-    `model_runtime` choice: "file" the file's module as it is; "compiled" its compiled form
-    (`compile_for_inference`; the file's own module, said so, when that form does not
-    reproduce it); "aot" the AOTInductor artefact of this model and N (dbicp_ros.model.aot,
-    looked up beside `model_path` and in the cache) or ModelError; "auto" the artefact when
-    one is usable, else the compiled form, saying why. `file_module` and `metadata` are what
-    `load_model` returned."""
-    if model_runtime not in MODEL_RUNTIMES:
-        raise ModelError(f"model_runtime must be one of {MODEL_RUNTIMES}, got {model_runtime!r}")
-    if model_runtime == "file":
-        return file_module, "file"
-    try:
-        compiled = compile_for_inference(file_module, metadata)
-    except ModelError as error:
-        if model_runtime == "aot":
-            raise ModelError(f"model {model_path}: model_runtime aot needs the compiled form, which does not "
-                             f"reproduce the file: {error}") from None
-        return file_module, f"file (its compiled form was not used: {error})"
-    if model_runtime == "compiled":
-        return compiled, "compiled"
-    from dbicp_ros.model.aot import load_or_reason
-
-    ahead, reason = load_or_reason(compiled, metadata, mc_samples, model_path)
-    if ahead is not None:
-        return ahead, "aot"
-    if model_runtime == "aot":
-        raise ModelError(f"model {model_path}: model_runtime aot: {reason}")
-    return compiled, f"compiled (AOTInductor artefact not used: {reason})"
-
-
 def inference_network(module, metadata: dict) -> nn.Module:
     """The file's weights in the package's network of its metadata, eval mode, BatchNorm
     folded: the eager module `compile_for_inference` scripts (and dbicp_ros.model.aot exports)."""

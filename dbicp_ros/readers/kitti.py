@@ -22,7 +22,7 @@ import numpy as np
 
 from dbicp_ros import se3
 from dbicp_ros.errors import InputError
-from dbicp_ros.readers.files import read_stamps, sorted_frames
+from dbicp_ros.readers.frame_folders import read_stamps, sorted_frames
 from dbicp_ros.readers.ground_truth import attach_per_scan_poses
 from dbicp_ros.readers.pose_files import pose_from_12, read_kitti_poses
 from dbicp_ros.readers.scan import ScanSequence

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from dbicp_ros.errors import ConfigError, InputError
-from dbicp_ros.readers.files import read_stamps, sorted_frames
+from dbicp_ros.readers.frame_folders import read_stamps, sorted_frames
 from dbicp_ros.readers.ground_truth import attach_per_scan_poses
 from dbicp_ros.readers.pcd import read_pcd
 from dbicp_ros.readers.pose_files import pose_from_12

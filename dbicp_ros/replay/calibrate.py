@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dbicp_ros.errors import ConfigError, InputError, ModelError
+from dbicp_ros.errors import ConfigError, InputError
 from dbicp_ros.replay.run import ReplayRun
 
 
@@ -33,11 +33,11 @@ def calibrate_from_replay(run: ReplayRun, out: Path, max_error_m: float | None =
     of a fast recording where the constant-velocity prior still starts from rest): a
     variance factor describes noise, and a few metre-sized failures would inflate it for
     every other pair. They are counted and listed in the fit; None keeps every pair."""
-    from dbicp_ros.evaluation.calibration import fit_block_std_scale
-    from dbicp_ros.model.calibration import apply_std_scale
+    from dbicp_ros.evaluation.calibration import apply_std_scale, fit_block_std_scale
     from dbicp_ros.evaluation.metrics import evaluate
     from dbicp_ros.model import build_model, export_model
-    from dbicp_ros.model.export import DEFAULT_MANIFEST_NAME, load_eager_model
+    from dbicp_ros.model.loader import load_network
+    from dbicp_ros.model.model_file import DEFAULT_MANIFEST_NAME
 
     out = Path(out)
     if out.suffix != ".pt":
@@ -57,10 +57,8 @@ def calibrate_from_replay(run: ReplayRun, out: Path, max_error_m: float | None =
         records = [r for r in records if float(np.linalg.norm(r.xi[:3])) <= max_error_m]
     if len(records) < 6:
         raise InputError(f"{run.input}: {len(records)} registered pairs; at least 6 are needed to fit a calibration")
-    try:
-        base_model, metadata = load_eager_model(base_path)
-    except (ValueError, FileNotFoundError) as error:
-        raise ModelError(f"base model {base_path}: {error}") from None
+    base = load_network(base_path, eager=True, exported_only=True)
+    base_model, metadata = base.model, base.metadata
     config = base_model.config
     mean_correction = run.settings.model_mean_correction
     used = np.asarray(config.calibration_std_scale_mean_corrected if mean_correction

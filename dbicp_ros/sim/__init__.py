@@ -24,8 +24,10 @@ rosbag2; `dbicp sim` is the command line.
 from dbicp_ros.sim.platforms import PLATFORMS, Platform, get_platform
 from dbicp_ros.sim.raycast import Scan, simulate_scan, simulate_sweep
 from dbicp_ros.sim.sensors import SENSORS, LidarSensor, get_sensor
-from dbicp_ros.sim.trajectory import Trajectory, make_trajectory
-from dbicp_ros.sim.worlds import WORLD_KINDS, World, make_world
+from dbicp_ros.sim.motion import Trajectory
+from dbicp_ros.sim.trajectory import make_trajectory
+from dbicp_ros.sim.world import World
+from dbicp_ros.sim.worlds import WORLD_KINDS, make_world
 
 __all__ = [
     "PLATFORMS", "SENSORS", "WORLD_KINDS", "LidarSensor", "Platform", "Scan", "Trajectory", "World",

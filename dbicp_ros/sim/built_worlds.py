@@ -26,7 +26,7 @@ from scipy.spatial import cKDTree
 
 from dbicp_ros.sim import meshes
 from dbicp_ros.sim.terrain import Terrain, path_arc_length, resample_polyline, rounded_polyline
-from dbicp_ros.sim.worlds import World
+from dbicp_ros.sim.world import World
 
 _RASTER = 0.1  # metres, floor-plan raster of the indoor world
 

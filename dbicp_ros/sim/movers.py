@@ -28,7 +28,7 @@ class Mover:
     """One moving object.
 
     Attributes:
-        material: reflectivity key (dbicp_ros.sim.worlds.REFLECTIVITY).
+        material: reflectivity key (dbicp_ros.sim.world.REFLECTIVITY).
         mesh: (vertices (V,3), triangles (F,3)) in the object's frame, metres.
         route: (P, 2) polyline in the world frame, metres.
         route_height: (P,) ground height along the route, metres.

@@ -21,7 +21,7 @@ from scipy.spatial import cKDTree
 
 from dbicp_ros.sim import meshes
 from dbicp_ros.sim.terrain import Terrain, curvy_path, path_arc_length, resample_polyline
-from dbicp_ros.sim.worlds import World, away_from, ground_mesh
+from dbicp_ros.sim.world import World, away_from, ground_mesh
 
 
 class _Placer:

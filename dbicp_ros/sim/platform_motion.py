@@ -30,9 +30,9 @@ from scipy.ndimage import gaussian_filter1d
 from scipy.spatial.transform import Rotation
 
 from dbicp_ros.sim.platforms import Platform
-from dbicp_ros.sim.trajectory import (Trajectory, _oscillation, _speed_limit, check_fits_path,
-                                      fine_grid_and_path, sideways_wander, trajectory_from_fine_grid)
-from dbicp_ros.sim.worlds import World
+from dbicp_ros.sim.motion import (Trajectory, check_fits_path, fine_grid_and_path, oscillation, sideways_wander,
+                                  speed_limit, trajectory_from_fine_grid)
+from dbicp_ros.sim.world import World
 
 _FULL_TURN_PROBABILITY = 0.2
 _TURN_ANGLE_DEG = (60.0, 180.0)
@@ -49,7 +49,7 @@ def platform_trajectory(world: World, num_scans: int, rng: np.random.Generator, 
     climb = np.gradient(elevation, path_s)
     yaw_rate_limit = np.deg2rad(spec.path_yaw_rate_deg) if spec.path_yaw_rate_deg else np.inf
     cap = np.minimum(hi / np.sqrt(1.0 + climb ** 2), yaw_rate_limit / np.maximum(np.abs(curvature), 1e-9))
-    v_allowed = _speed_limit(path_s, curvature, hi, max_lateral_acceleration, max_acceleration, cap=cap)
+    v_allowed = speed_limit(path_s, curvature, hi, max_lateral_acceleration, max_acceleration, cap=cap)
 
     duration = times[-1] - t0
     target_times = np.cumsum(rng.uniform(2.0, 6.0, size=int(duration / 2.0) + 2)) + t0
@@ -81,8 +81,8 @@ def platform_trajectory(world: World, num_scans: int, rng: np.random.Generator, 
         pitch += -np.arctan(slope_forward)
         roll += np.arctan(slope_left)
     sway = np.deg2rad(sway_deg)
-    pitch += sway * _oscillation(rng, times)
-    roll += sway * _oscillation(rng, times)
+    pitch += sway * oscillation(rng, times)
+    roll += sway * oscillation(rng, times)
     if spec.look_yaw_rate_deg > 0:
         yaw = yaw + _bounded_oscillation(rng, times, np.deg2rad(spec.look_yaw_rate_deg), (0.15, 0.6))
     if spec.look_tilt_rate_deg[1] > 0:

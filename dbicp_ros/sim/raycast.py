@@ -29,7 +29,7 @@ import numpy as np
 
 from dbicp_ros import se3
 from dbicp_ros.sim.sensors import LidarSensor
-from dbicp_ros.sim.worlds import World
+from dbicp_ros.sim.world import World
 
 
 @dataclass

@@ -14,8 +14,8 @@ import numpy as np
 from dbicp_ros.readers.scan import ScanSequence
 from dbicp_ros.sim.raycast import Scan, simulate_sweep
 from dbicp_ros.sim.sensors import LidarSensor, randomised_layout, randomised_sensor
-from dbicp_ros.sim.trajectory import Trajectory
-from dbicp_ros.sim.worlds import World
+from dbicp_ros.sim.motion import Trajectory
+from dbicp_ros.sim.world import World
 
 
 class SimulatedSequence(ScanSequence):

@@ -3,8 +3,6 @@
     data.py        PairDataset: registrations of ICP-error data sets as torch tensors
     trainer.py     TrainSettings, prepare_run, train (loop, validation, checkpoints, resume)
     distributed.py torch.distributed set-up (torchrun or spawned processes), collectives
-    checkpoint.py  the checkpoint file (save / load)
-    weights.py     load_network: a network from a checkpoint or an exported model
     predict.py     MC-dropout predictions over many pairs (validation, dbicp evaluate)
     export.py      export_checkpoint (`dbicp export`): a checkpoint to an exported model,
                    optionally calibrated on validation data (fit_calibration)

@@ -22,6 +22,8 @@ bad calibration option; InputError for calibration data that cannot be read.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 from pathlib import Path
 
@@ -29,12 +31,11 @@ import numpy as np
 
 from dbicp_ros.dataset import load_dataset
 from dbicp_ros.errors import ConfigError, InputError, ModelError
-from dbicp_ros.evaluation.calibration import fit_block_std_scale
-from dbicp_ros.model.calibration import apply_std_scale
+from dbicp_ros.evaluation.calibration import apply_std_scale, fit_block_std_scale
 from dbicp_ros.evaluation.metrics import evaluate
 from dbicp_ros.model import NetworkConfig, aligning_transform, export_model, network_from_weights
-from dbicp_ros.model.export import DEFAULT_MANIFEST_NAME
-from dbicp_ros.training.checkpoint import load_checkpoint
+from dbicp_ros.model.model_file import DEFAULT_MANIFEST_NAME
+from dbicp_ros.model.checkpoint import load_checkpoint
 from dbicp_ros.training.data import dataset_reference, evenly_spaced, icp_mismatch, pair_fields
 from dbicp_ros.training.predict import mc_predictions
 
@@ -68,6 +69,23 @@ def training_notes(state: dict, checkpoint: Path) -> dict:
         notes["run_total"] = {"epochs": final["epoch"], "global_step": final["global_step"],
                               "training_seconds": final["elapsed_seconds"]}
     return notes
+
+
+def compact_training_data(training_data: dict | None, recipe: str | None = None) -> dict | None:
+    """The training-data reference an exported model carries: the sha256 of the full
+    references (`data.dataset_reference` per split, as the training checkpoint keeps them;
+    JSON with sorted keys and no spaces), the recipe that rebuilds them, and per split each
+    data set's folder name, manifest sha256 and size. None stays None."""
+    if training_data is None:
+        return None
+    canonical = json.dumps(training_data, sort_keys=True, separators=(",", ":"), default=str)
+    splits = {}
+    for split, refs in training_data.items():
+        refs = refs if isinstance(refs, list) else [refs] if refs else []
+        splits[split] = [{"name": Path(str(ref.get("path", ""))).name or None,
+                          "manifest_sha256": ref.get("manifest_sha256"),
+                          "num_registrations": ref.get("num_registrations")} for ref in refs]
+    return {"sha256": hashlib.sha256(canonical.encode()).hexdigest(), "recipe": recipe, "splits": splits}
 
 
 def fit_calibration(model, data_dir, icp_config: dict | None, mc_samples: int = 20,
@@ -138,7 +156,8 @@ def fit_calibration(model, data_dir, icp_config: dict | None, mc_samples: int = 
 
 def export_checkpoint(checkpoint, out, manifest_path=None, note: str | None = None,
                       calibrate_on=None, calibration_mc_samples: int = 20,
-                      calibration_max_pairs: int | None = None, dropout_start: str | None = None) -> dict:
+                      calibration_max_pairs: int | None = None, dropout_start: str | None = None,
+                      recipe: str | None = None) -> dict:
     """Export the network of `checkpoint` to `out` (.pt) via dbicp_ros.model.export_model,
     calibrated on `calibrate_on` when given (see the module docstring), recording both
     sha256 in the manifest at `manifest_path` (None: no manifest entry); returns a summary
@@ -149,7 +168,10 @@ def export_checkpoint(checkpoint, out, manifest_path=None, note: str | None = No
     checkpoint's; a later start makes the N passes cheaper (the stages before it run once,
     without dropout: their expected activations, since dropout scales the kept units by
     1 / (1 - p) in training), and changes the predicted covariance, so calibrate the export
-    and measure it again. Recorded in notes.training.dropout_start_moved."""
+    and measure it again. Recorded in notes.training.dropout_start_moved.
+
+    recipe: the recipe that rebuilds the training data and the model, recorded in the
+    metadata's compact training-data reference (`compact_training_data`)."""
     checkpoint = Path(checkpoint)
     state = load_checkpoint(checkpoint)
     config = NetworkConfig.from_dict(state["network_config"])
@@ -190,7 +212,7 @@ def export_checkpoint(checkpoint, out, manifest_path=None, note: str | None = No
         notes["text"] = note
     exported = export_model(model, out, icp_config=state["icp_config"],
                             initial_guess_strategy=state["initial_guess_strategy"],
-                            training_manifest=state["training_data"], metrics=metrics,
+                            training_manifest=compact_training_data(state["training_data"], recipe), metrics=metrics,
                             manifest_path=manifest_path, notes=notes)
     return {"model": str(exported.model_path), "metadata": str(exported.metadata_path),
             "sha256": exported.sha256, "manifest": str(manifest_path) if manifest_path else None,

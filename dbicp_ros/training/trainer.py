@@ -58,13 +58,13 @@ from dbicp_ros.model.network import MOTION_WEIGHTS
 from dbicp_ros.training import distributed as dist_utils
 from dbicp_ros.training import runlog
 from dbicp_ros.files import utc_now
-from dbicp_ros.training.checkpoint import BEST_NAME, LAST_NAME, load_checkpoint, save_checkpoint
+from dbicp_ros.model.loader import LoadedNetwork, load_network
+from dbicp_ros.model.checkpoint import BEST_NAME, LAST_NAME, load_checkpoint, save_checkpoint
 from dbicp_ros.training.data import (PairDataset, check_same_icp_config, collate_pairs, dataset_reference,
                                      evenly_spaced, open_datasets, pair_fields)
 from dbicp_ros.training.distributed import SINGLE, DistContext
 from dbicp_ros.training.predict import covariance_parts_summary, mc_predictions
 from dbicp_ros.training.progress import progress_bar
-from dbicp_ros.training.weights import LoadedNetwork, load_network
 
 BEST_METRICS = ("nll", "nll_mean_corrected")
 STATE_FINISHED = "finished"

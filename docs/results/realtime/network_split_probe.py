@@ -10,7 +10,7 @@ flow embedding to up2. The rest of the call is the N passes from the regression 
     PYTHONPATH=. .venv/bin/python docs/results/realtime/network_split_probe.py
 """
 import time, json, numpy as np, torch
-from dbicp_ros.model.export import load_model
+from dbicp_ros.model.model_file import load_model
 from dbicp_ros.model.runtime import inference_network
 torch.set_num_threads(1)
 module, meta = load_model("models/v2.pt")

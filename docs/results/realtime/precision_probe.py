@@ -12,7 +12,7 @@ method (TypeError), so it was not timed.
     PYTHONPATH=. .venv/bin/python docs/results/realtime/precision_probe.py
 """
 import time, numpy as np, torch, json
-from dbicp_ros.model.export import load_model
+from dbicp_ros.model.model_file import load_model
 from dbicp_ros.model.runtime import inference_network
 torch.set_num_threads(1)
 module, meta = load_model("models/v2_1.pt")

@@ -20,7 +20,7 @@ from scipy.optimize import minimize
 from dbicp_ros import se3
 from dbicp_ros.dataset import load_dataset
 from dbicp_ros.evaluation import metrics
-from dbicp_ros.evaluation.dataset_evaluation import load_evaluation_network
+from dbicp_ros.training.dataset_evaluation import load_evaluation_network
 from dbicp_ros.training.predict import mc_predictions
 
 CACHE = os.environ.get("PREDICTIONS_CACHE", "data_v2/predictions_cache")  # N = 20 predictions, reused

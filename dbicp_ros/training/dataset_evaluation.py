@@ -53,20 +53,17 @@ def resolve_methods(requested: Sequence[str] | None, with_model: bool, mean_corr
 
 def load_evaluation_network(model_path: str | os.PathLike, manifest_path=None, device: str = "cpu",
                             model_runtime: str = "file", mc_samples: int = 20):
-    """The network of `model_path` (exported model or training checkpoint, see
-    dbicp_ros.training.weights) for prediction on `device` ("cpu" or "cuda"), and the
+    """The network of `model_path` (exported model or training checkpoint, read by
+    dbicp_ros.model.loader) for prediction on `device` ("cpu" or "cuda"), and the
     `runtime` text of what runs. model_runtime: "file" the stored network as it is (a
     checkpoint's, or the exported file's TorchScript module); for an exported model on the
     CPU also "compiled", "aot" or "auto", the forms the node runs for N = `mc_samples`
-    (`runtime.select_runtime`, the node's choice). ModelError when the model is missing,
+    (`loader.select_runtime`, the node's choice). ModelError when the model is missing,
     fails its sha256 check, cannot be loaded or has no such form; ConfigError for an
     unavailable device or a runtime the model or device cannot have."""
     import torch
 
-    from dbicp_ros.model import load_model
-    from dbicp_ros.model.export import ModelIntegrityError
-    from dbicp_ros.model.runtime import MODEL_RUNTIMES, select_runtime
-    from dbicp_ros.training.weights import load_network
+    from dbicp_ros.model.loader import MODEL_RUNTIMES, load_network, select_runtime
 
     if device not in ("cpu", "cuda"):
         raise ConfigError(f"device must be 'cpu' or 'cuda', got {device!r}")
@@ -77,19 +74,13 @@ def load_evaluation_network(model_path: str | os.PathLike, manifest_path=None, d
     if model_runtime != "file" and device != "cpu":
         raise ConfigError(f"--model-runtime {model_runtime} runs on the CPU only (the node's forms); "
                           "use --model-runtime file with --device cuda")
-    try:
-        network = load_network(model_path, eager=False, manifest_path=manifest_path)
-        if model_runtime != "file":
-            if network.kind != "exported":
-                raise ConfigError(f"--model-runtime {model_runtime} needs an exported model (models/NAME.pt); "
-                                  f"{model_path} is a training checkpoint")
-            module, metadata = load_model(model_path, manifest_path)
-            network.model, network.runtime = select_runtime(module, metadata, model_path, model_runtime,
-                                                            int(mc_samples))
-    except (ModelError, ConfigError):
-        raise
-    except (ModelIntegrityError, OSError) as error:
-        raise ModelError(f"model {model_path}: {error}") from error
+    network = load_network(model_path, manifest_path=manifest_path)
+    if model_runtime != "file":
+        if network.kind != "exported":
+            raise ConfigError(f"--model-runtime {model_runtime} needs an exported model (models/NAME.pt); "
+                              f"{model_path} is a training checkpoint")
+        network.model, network.runtime = select_runtime(network.model, network.metadata, model_path,
+                                                        model_runtime, int(mc_samples))
     if device == "cuda":
         network.model.to("cuda")
     return network

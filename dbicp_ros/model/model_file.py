@@ -34,7 +34,7 @@ import torch
 from dbicp_ros import __version__ as DBICP_VERSION
 from dbicp_ros.errors import ModelError
 from dbicp_ros.files import atomic_write, atomic_write_text, file_sha256, utc_now
-from dbicp_ros.model.network import INPUT_ALIGNMENTS, STAGES, CovarianceNet, count_parameters, network_from_weights
+from dbicp_ros.model.network import INPUT_ALIGNMENTS, STAGES, CovarianceNet, count_parameters
 
 METADATA_FORMAT_VERSION = 1
 MANIFEST_FORMAT_VERSION = 1
@@ -198,13 +198,6 @@ def load_model(model_path, manifest_path=None) -> Tuple[torch.jit.ScriptModule, 
     module = torch.jit.load(str(model_path), map_location="cpu")
     module.eval()
     return module, metadata
-
-
-def load_eager_model(model_path, manifest_path=None) -> Tuple[CovarianceNet, dict]:
-    """An exported model as a trainable CovarianceNet (for fine-tuning): the network rebuilt
-    from the metadata's config with the exported weights, and the metadata."""
-    module, metadata = load_model(model_path, manifest_path)
-    return network_from_weights(metadata["network_config"], module.state_dict(), only_known_keys=True), metadata
 
 
 def _verify_against_manifest(manifest_path: Path, model_path: Path, metadata_path: Path,
