@@ -2,22 +2,12 @@
 worker threads to CPUs (Linux `sched_setaffinity`; CPU numbers as `os.sched_getaffinity`
 lists them).
 
-The odometry has one processing thread (the node's `dbicp_processing`: decoding, ICP, the
-network) and single-thread workers started from it: a scan's deferred normals
-(`LidarOdometry`) and the learned model's grouping of the reading beside ICP
-(`model.runtime.InferenceNetwork`). Both pools are made by `worker_pool`. Unpinned, on the
-2-core development machine, ICP's wall time exceeded its CPU time by 3.7 ms a scan in model
-mode. Pinned apart, the excess was 0.24 ms (docs/benchmarks.md, fifth round). The threads
-starting here also limit their native libraries' pools (dbicp_ros.native_threads).
-
-`configure(processing_cpu, worker_cpu)` (the node, from its `cpu_affinity.*` parameters,
-before its processing thread starts) records the choice; the processing thread calls
-`start_processing_thread()` first; every pool made by `worker_pool` afterwards pins its thread
-when it starts. None leaves a thread where the operating system puts it. A worker is never
-left on a pinned processing thread's CPU only by inheritance: a thread inherits its
-creator's mask, so with only the processing thread pinned, workers get the process's whole
-mask back. Nothing is pinned unless `configure` was called (the replay, the tests, the data
-set builder), and the process's own mask is never changed.
+Pinned apart, the processing thread (decoding, ICP, the network) and its single-thread
+workers (deferred normals, the model's grouping beside ICP) stop competing for one core.
+`configure(processing_cpu, worker_cpu)` records the choice, the processing thread calls
+`start_processing_thread()`, and every pool made by `worker_pool` pins its thread when it
+starts. Nothing is pinned unless `configure` was called; the process's own mask is never
+changed.
 """
 from __future__ import annotations
 

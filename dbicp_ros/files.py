@@ -7,8 +7,8 @@ writes, the UTC time stamp written into records.
   match `.<name>.tmp-*`), which then replaces `path` by `os.replace` (readers see the old
   file or the new one, never a partial one); the temporary file is removed on failure.
   The result is world-readable (0644). `atomic_write_text(path, text)` for text.
-- `utc_now()`: the current time as ISO 8601 UTC with seconds, e.g.
-  "2026-12-16T22:13:34+00:00".
+- `utc_now()`: the current time as ISO 8601 UTC with seconds,
+  "YYYY-MM-DDTHH:MM:SS+00:00".
 """
 from __future__ import annotations
 

@@ -1,80 +1,14 @@
 """ROS-free LiDAR odometry: consecutive-scan ICP with propagated 6x6 covariances.
 
-Frames (REP 105): `odom` is the pose of `base_link` at the first scan; `base_link` is the
-robot; the scans are in the sensor frame, fixed on the robot at `T_base_sensor` (4x4, maps
-sensor points into base_link). Units: metres, radians, seconds.
-
-Per scan i+1 (the reading) against scan i (the reference), see `LidarOdometry.process`:
-
-- `T_hat` (sensor frame, maps scan i+1 into scan i) comes from point-to-plane ICP, started
-  at a constant-velocity guess: the last relative motion scaled by dt / dt_prev through the
-  se(3) log and exp (identity before the first registration). The reading registers with
-  all its random samples (ICP reads only the reference's normals); the reference with those
-  of its samples that have a normal (a degenerate neighbourhood drops a sample,
-  registration.scan_normals): the filtered pair the covariance estimators read.
-- `cov_rel_sensor` is the covariance of `xi = log(T_hat^-1 T)^vee = [rho; phi]` (right
-  perturbation, frame of scan i+1) from the covariance estimator.
-- Mean correction (optional, `mean_correction=True`, beyond the paper; needs an estimator
-  that predicts the mean of xi, the learned model): since `T = T_hat exp(xi)`, the
-  estimate `T_hat exp(E[xi])` replaces `T_hat` before everything below
-  (`mean_corrected_transform`). Its covariance is the estimator's covariance of the
-  residual xi - m (the model's mean-corrected calibration: build the estimator with
-  mean_correction=True too, which is checked here): the error about the corrected
-  estimate is `log(exp(-m) exp(xi)) = J_r(m) (xi - m) + O(|xi - m|^2)` for the mean m,
-  and J_r(m) = I + O(|m|) with |m| of a few centimetres and hundredths of a degree, so no
-  Jacobian is applied. The corrected
-  motion is also what the constant-velocity guess of the next scan extrapolates.
-- The base-frame motion is `T_rel_base = T_bs T_hat T_bs^-1`; since
-  `T_bs T_hat exp(xi) T_bs^-1 = T_rel_base exp(Ad(T_bs) xi)`, its covariance is
-  `Ad(T_bs) cov Ad(T_bs)^T` (right perturbation, base frame of scan i+1).
-- The pose `T_odom_base` is compounded, `T_odom_base <- T_odom_base T_rel_base`, with
-  `se3.compose_uncertain` (2nd or 4th order, right perturbation, base frame).
-- The twist, in the child frame (base_link), is the constant body velocity that produces
-  the motion in dt: `twist = vee(log(T_rel_base)) / dt` ([v; w], m/s and rad/s). Since
-  `log(T_rel_base exp(xi)) = log(T_rel_base) + J_r^-1 xi + O(|xi|^2)`, its covariance is
-  `J_r^-1 cov_rel_base J_r^-T / dt^2` (J_r the right Jacobian at log(T_rel_base)); for the
-  small motions between scans J_r^-1 is close to identity and this is about cov / dt^2.
-
-Deskewing (optional, `deskew=True`; dbicp_ros.registration.deskew): each scan comes with
-per-point times (seconds from its stamp) and is moved, before sampling, into the sensor
-frame of its stamp under the constant body twist of the last relative motion,
-`log(T_rel_prev)^vee / dt_prev` (the motion the constant-velocity guess extrapolates).
-Before any motion is known (after a start or reset) the scan is registered as it is and
-deskewed afterwards with the motion just measured, so that both scans of every later pair
-are deskewed. Everything below then refers to the stamps.
-
-Dropped scans: bad input (too few points, non-finite points or stamp, a stamp not after the
-reference's, per-point times missing or invalid when deskewing), a preprocessing or
-registration step that raises RegistrationFailed, or a covariance that raises
-CovarianceInvalid (not symmetric positive definite, or a model that refuses the pair) is
-dropped with a reason and counted in `drop_counts`; `process` returns
-None and the pose is left as it was (only the sampling generator has moved on). Bad input
-keeps the reference scan: the next good scan registers across the hole to the last good
-one, with the constant-velocity guess scaled to the longer dt. Any other exception (a
-ValueError or TypeError of no such type) is a bug and propagates.
-
-Recovery rules (thresholds in `OdometryLimits`, each a node parameter under `limits.`):
-
-- Time jump back: a stamp earlier than the reference's by more than
-  `time_jump_back_s` (a bag replayed in a loop, a restarted driver) resets the odometry:
-  new odom origin at this scan, fresh motion model; counted in `resets`. Smaller
-  reorderings and duplicate stamps are dropped as `stamp_not_increasing`.
-- Gap: a pair more than `max_gap_s` apart is registered from the last motion unscaled
-  (the velocity is not extrapolated over the gap), and a motion measured over a gap is not
-  rescaled for the next pair either.
-- Divergence: a registration with fitness below `min_fitness`, inlier RMSE above
-  `max_inlier_rmse`, a base motion faster than `max_speed` or `max_angular_speed`, or
-  that ran to `icp.max_iterations` without converging (`reject_unconverged`) is dropped as
-  `registration_diverged`: it never reaches the pose nor the published messages.
-- Re-anchoring: a failed or diverged registration keeps the reference once (the next scan
-  tries it again, as for bad input); when the pair spanned a gap, or the previous pair
-  failed too, the newest scan becomes the reference instead (counted in `reanchors`).
-  The pose is held over that pair (its motion is not measured: an EKF fusing the pose
-  differentially or the twist sees no jump) and the last measured motion stays the
-  constant-velocity prior, so no failure poisons the scans after it. A scan whose normals
-  fail once it is registered (too few samples with a normal; a reading registers with all
-  its samples and needs normals only as the next reference) cannot be the reference: the
-  scan after it becomes the reference in the same way (counted in `reanchors`).
+`LidarOdometry.process` registers each scan (the reading, i+1) to the one before it (the
+reference, i) with point-to-plane ICP from a constant-velocity guess, estimates the
+covariance of the registration, and compounds the pose, its covariance and the twist.
+Bad input, failed or diverged registrations and invalid covariances drop the scan with a
+reason (`drop_counts`); time jumps back reset the odometry, and gaps and repeated failures
+re-anchor it (thresholds in `OdometryLimits`, node parameters under `limits.`).
+Frames (REP 105): odom, base_link, and the sensor at `T_base_sensor`; metres, radians,
+seconds; right-perturbation covariances. Conventions, covariance propagation, deskewing
+and recovery rules: docs/architecture.md.
 """
 from __future__ import annotations
 

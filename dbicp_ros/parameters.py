@@ -1,22 +1,12 @@
 """Parameter metadata: each configuration field declared once, with its meaning and bounds.
 
-A configuration section is a frozen dataclass whose fields are made by `parameter(...)`:
-default, unit, description and bounds in one place. From that one declaration come
-
-- validation (`check_fields`, called by each section's `__post_init__`; it converts the
-  value to the field's type and raises `dbicp_ros.errors.ConfigError` naming the parameter),
-- the parameter name, default and description the ROS node declares
-  (`dbicp_ros.settings.parameter_specs`),
-- config/covariance_node.yaml and the parameter table of docs/node.md, which tests check
-  against the metadata.
-
-Field types (the annotation of the dataclass field): `str`, `bool`, `int`, `float` and
-`tuple[float, ...]` (a fixed number of numbers, `length`). Integers accept integral floats
-(`5.0`), numbers accept integers (`1` for `1.0`); booleans are never numbers.
-
-A section names its parameters `PARAMETER_PREFIX + field name` (e.g. `icp.` + `min_range`)
-unless a field gives its own `name` (`base_to_sensor.xyz` for the field
-`base_to_sensor_xyz`). This module is a leaf: it imports nothing from dbicp_ros but errors.
+A configuration section is a frozen dataclass whose fields are made by `parameter(...)`
+(default, unit, description, bounds). From that one declaration come validation
+(`check_fields`, raising ConfigError naming the parameter), the parameters the ROS node
+declares, config/covariance_node.yaml and docs/node.md's parameter table. Field types:
+`str`, `bool`, `int`, `float`, `tuple[float, ...]`; a parameter is named
+`PARAMETER_PREFIX + field name` unless the field gives its own `name`. This module is a
+leaf: it imports nothing from dbicp_ros but errors.
 """
 from __future__ import annotations
 

@@ -1,35 +1,13 @@
 """The offline pipeline of the node's own code: ScanSequence -> LidarOdometry.process -> one
 record per scan, with every covariance method evaluated on the same registration.
 
-The node (dbicp_ros/ros/node.py) and `replay` build the same `LidarOdometry` from the same
-settings (`resolve_covariance`, `make_odometry`) and call its `process` per scan; nothing of
-the odometry is written twice. What `replay` adds is what the
-node cannot know: the ground truth of each pair, the registration error
-`xi = log(T_hat^-1 T)^vee = [rho; phi]` (right perturbation, frame of the reading scan i+1,
-metres and radians; T_hat is ICP's `result.T_hat`) and the covariance of that xi from every
-requested method, computed on `update.result` so that ICP runs once per pair and methods
-differ only in their covariance:
-
-- `model`: the learned network with MC dropout, total covariance (aleatoric + epistemic);
-- `model-aleatoric`: its aleatoric part only (the same estimate, not a second run);
-- `hessian`, `censi`, `constant`: the analytic sources (dbicp_ros/covariance/analytic.py).
-
-When the odometry itself runs the model (covariance_source model, or auto with the model
-file present) the model's estimate is the odometry's own `update.covariance`; otherwise the
-model runs once more on the same result.
-
-Two initial-guess modes:
-- "constant-velocity" (`replay`): exactly the node: LidarOdometry with its
-  constant-velocity prior, extrinsic, compounding and recovery rules; a dropped scan keeps
-  the reference (or re-anchors, see dbicp_ros.odometry), and the ground truth of each pair
-  is taken between the scans the odometry actually registered.
-- "paper" (`replay_paper`): the paper's protocol: for each consecutive pair K guesses
-  drawn around the ground truth (dbicp_ros.dataset.initial_guess.PaperGuess), ICP from
-  each; no trajectory.
-
-Ground truth: `seq.gt_poses` are T_world_lidar (sensor frame), so the ground-truth motion
-of a pair (ref, read) is `inv(T_world_lidar[ref]) T_world_lidar[read]` (sensor frame of the
-reference), the T of xi.
+The node and `replay` build the same `LidarOdometry` from the same settings
+(`resolve_covariance`, `make_odometry`); `replay` adds what the node cannot know: the
+ground truth of each pair, the registration error `xi = log(T_hat^-1 T)^vee = [rho; phi]`
+(right perturbation, frame of the reading scan i+1) and its covariance from every requested
+method on the one ICP result. Initial guesses: "constant-velocity" (`replay`, exactly the
+node) or "paper" (`replay_paper`, K guesses per pair around the ground truth, no
+trajectory). Ground truth: `seq.gt_poses` are T_world_lidar (sensor frame).
 """
 from __future__ import annotations
 

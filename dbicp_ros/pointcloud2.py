@@ -1,21 +1,11 @@
 """PointCloud2 codec in numpy: any field layout to arrays and back.
 
-Decoding is duck-typed. ``msg`` is anything with the ``sensor_msgs/msg/PointCloud2``
-attributes ``height, width, fields, is_bigendian, point_step, row_step, data, is_dense``,
-each field having ``name, offset, datatype, count``. That covers rclpy messages (``data`` is an
-``array.array('B')``), rosbags messages (``data`` is a numpy ``uint8`` array) and hand-built
-objects (``data`` as ``bytes``, ``bytearray``, ``memoryview`` or numpy arrays).
-
-Points are returned as they are stored: coordinates in the frame ``msg.header.frame_id``
-(the sensor frame of the scan), in metres (REP 103). Organized clouds (``height > 1``) are
-flattened row by row (row-major, ``index = row * width + column``).
-
-Only numpy is imported here. ``create_cloud`` imports ``sensor_msgs`` (rclpy) when called;
-``create_cloud_rosbags`` uses the rosbags typestore handed to it. The replay and training tools
-can therefore use this module on rosbags messages without a ROS installation.
-
-The byte layout is read with one numpy structured dtype built from the fields (offsets,
-``point_step`` as item size, ``row_step`` as row stride); no Python loop runs over points.
+Decoding is duck-typed: anything with the ``sensor_msgs/msg/PointCloud2`` attributes
+(rclpy messages, rosbags messages, hand-built objects). Points are returned as stored: in
+the frame ``msg.header.frame_id``, metres (REP 103); organized clouds are flattened row by
+row. The bytes are read with one numpy structured dtype, no Python loop over points. Only
+numpy is imported here (``create_cloud`` imports ``sensor_msgs`` when called), so replay
+and training use this module without a ROS installation.
 """
 from __future__ import annotations
 

@@ -1,34 +1,12 @@
 """SE(3) and SO(3) for dbicp_ros: hat/vee, exp/log, adjoint, Jacobians, quaternions and the
 compounding of uncertain poses.
 
-Conventions (docs/architecture.md):
-
-- A pose is a 4x4 homogeneous float64 matrix ``T = [[R, t], [0, 1]]``; ``T_a_b`` maps points of
-  frame b into frame a. Metres and radians.
-- A tangent vector is ``xi = [rho; phi]`` (translation part first, then rotation), and
-  ``hat(xi) = [[hat_so3(phi), rho], [0, 0]]``. ``exp(xi) = expm(hat(xi))``; so ``rho`` is *not*
-  the translation of ``exp(xi)`` (that is ``J_l(phi) rho``).
-- Uncertain poses use the RIGHT perturbation ``T = T_bar exp(xi)``, ``xi ~ N(0, cov)``:
-  the noise lives in the frame the pose maps *from* (for a registration, the frame of scan
-  i+1). ``cov_right_to_left`` / ``cov_left_to_right`` convert to and from the left
-  perturbation ``T = exp(xi_l) T_bar`` of Barfoot and Furgale (2014).
-- Jacobians: ``exp(xi + d) ~= exp(J_l(xi) d) exp(xi) ~= exp(xi) exp(J_r(xi) d)``.
-
-Functions taking vectors or matrices are batched over leading dimensions where they say so
-(``exp``, ``log``, ``exp_so3``, ``log_so3``, ``hat*``/``vee*``, ``inverse``, ``adjoint``,
-the Jacobians, the quaternion conversions). Bad input raises ``ValueError``.
-
-Pose checks: ``check_transform`` / ``check_rotation`` are the package's one pose check
-(one tolerance, ``ORTHONORMAL_TOL``), used wherever a pose is taken in. Poses read from
-files or messages carry a few significant digits (KITTI: 6-7), so readers pass them
-through ``nearest_rotation`` / ``orthonormalised`` first, which also keeps the round-off of
-long compounded chains far below the tolerance.
-
-Why our own implementation (numpy only): it sits on the odometry node's hot path, it is
-native in the ``[rho; phi]`` order every covariance in the package uses, and it adds no
-runtime dependency (rosdep has no key for pytransform3d). scipy's ``RigidTransform`` and
-``pytransform3d.uncertainty`` order rotation first; the tests use them, after reordering,
-as independent oracles.
+A pose is a 4x4 float64 ``T_a_b`` mapping points of frame b into frame a (metres, radians);
+a tangent vector is ``xi = [rho; phi]``, translation first; uncertain poses use the right
+perturbation ``T = T_bar exp(xi)``. Functions are batched over leading dimensions where they
+say so and raise ``ValueError`` on bad input. ``check_transform`` / ``check_rotation`` are
+the package's one pose check (``ORTHONORMAL_TOL``). numpy only, so the node's hot path has
+no extra runtime dependency. Conventions and design: docs/architecture.md.
 """
 from __future__ import annotations
 

@@ -1,44 +1,14 @@
 """The configuration of the LiDAR odometry pipeline: one typed section per concern, ROS-free.
 
-Every setting is declared ONCE, as a field of a section below with its default, unit,
-description and bounds (dbicp_ros.parameters). The node (dbicp_ros.ros.node) declares its
-ROS parameters from this metadata; config/covariance_node.yaml and the parameter table of
-docs/node.md are checked against it (test/test_settings.py); the offline tools read the same
-parameter file into the same settings.
-
-Sections (`NodeSettings` fields) and their parameter names:
-
-- `topics` (TopicSettings): points_topic, odom_topic, pose_topic, diagnostics_topic,
-  points_qos.reliability, points_qos.depth: the ROS input and outputs.
-- `frames` (FrameSettings): odom_frame, base_frame, base_to_sensor.xyz, base_to_sensor.rpy.
-- `odometry` (OdometrySettings): min_points, compounding_order, library_threads.
-- `covariance` (CovarianceSettings): covariance_source, constant_covariance_std, model_path,
-  mc_samples, model_threads, model_mean_correction, model_runtime, model_worker.
-- `monitoring` (MonitoringSettings): status_period_s, input_window_s, epistemic_share_warn.
-- `icp` (dbicp_ros.registration.ICPConfig): icp.<every ICPConfig field>.
-- `limits` (dbicp_ros.odometry.OdometryLimits): limits.<every field>: the recovery rules
-  (time jumps, gaps, diverged registrations).
-- `deskew` (dbicp_ros.registration.deskew.DeskewSettings): deskew.<every field>: where the
-  per-point times of constant-velocity deskewing come from (off by default).
-- `cpu_affinity` (CpuAffinitySettings): cpu_affinity.processing, cpu_affinity.workers: the
-  CPUs of the processing thread and its workers (not pinned by default).
-
-Entry points:
-
-- `load_settings(path, overrides)`: the node's parameter YAML (+ overrides) -> validated
-  NodeSettings, in one call (what `--params FILE` of an offline tool does).
-- `read_parameter_file(path)`: that YAML as flat dotted values (`icp.min_range: 1.0`).
-- `flatten_parameters(mapping)`: nested and/or dotted parameters as flat dotted values.
-- `merge_parameters(*layers)`: flat values, later layers win.
-- `settings_from_parameters(values)`: flat values -> NodeSettings (missing names keep their
-  defaults; names that are not parameters are ignored, as ROS ignores them).
-- `parameter_specs()`, `parameter_names()`, `default_parameters()`: every parameter with
-  its metadata, the set of known names, the defaults as flat values.
-- `parameter_table()`: the markdown table of docs/node.md; `python -m dbicp_ros.settings`
-  prints it (`--write docs/node.md` replaces the table there).
-
-Invalid values raise dbicp_ros.errors.ConfigError naming the parameter. Units: metres,
-radians, seconds; frames follow REP 105.
+Every setting is declared once, as a field of a section with its default, unit, description
+and bounds (dbicp_ros.parameters). The node declares its ROS parameters from this metadata,
+config/covariance_node.yaml and docs/node.md's parameter table are checked against it, and
+the offline tools read the same parameter file into the same `NodeSettings`.
+Entry points: `load_settings(path, overrides)` (YAML -> validated settings),
+`read_parameter_file`, `flatten_parameters`, `merge_parameters`, `settings_from_parameters`,
+`parameter_specs`, and `parameter_table` (`python -m dbicp_ros.settings [--write FILE]`).
+Invalid values raise ConfigError naming the parameter. Units: metres, radians, seconds;
+frames follow REP 105.
 """
 from __future__ import annotations
 

@@ -2,20 +2,10 @@
 
 ROS-free, fed one call per received scan message (before it is decoded), so that scans lost
 upstream (a DDS transport that drops large messages, a stalled driver) are visible even
-though the node never saw them:
-
-- `period_s`: the sensor's scan period, the median of the last `window` positive steps
-  between consecutive stamps (seconds); None until two stamps were seen.
-- `missing_total`: scans the stamps say were sent but never arrived: a step of k periods
-  (k >= `gap_factor`, rounded) between consecutive stamps counts k - 1 missing scans.
-- `input_rate_hz`: messages received per second of the observer's clock over the last
-  `rate_window_s` seconds (arrival times, not stamps).
-- `missing_recent`: missing scans counted in the last `rate_window_s` seconds; a caller
-  reports WARN while it is non-zero.
-
-Stamps that do not increase (duplicates, reorderings, a bag restarting its loop) are not
-steps of the sensor: they count in `non_increasing_total` and restart the step history at
-the new stamp.
+though the node never saw them: `period_s` (median step between stamps), `missing_total`
+and `missing_recent` (a step of k periods counts k - 1 missing scans), `input_rate_hz`
+(arrivals per second of the observer's clock). Stamps that do not increase count in
+`non_increasing_total` and restart the step history.
 """
 from __future__ import annotations
 

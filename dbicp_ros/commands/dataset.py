@@ -1,32 +1,14 @@
 """`dbicp dataset`: build the ICP-error data set (argument parsing and printing;
 dbicp_ros.dataset.builder builds, dbicp_ros.dataset.presets holds the named recipes).
 
-Examples:
-
-    # every simulated environment with the shipped model's recipe (mixture strategy,
-    # paper fraction 0.3, K = 4 guesses, the node's ICP settings)
-    dbicp dataset --output data/train --sim-world street corridor plain forest \\
-        --sim-sensor hdl64 --sim-scans 100 --sim-sequences 2 --sim-seed 3 \\
-        --preset realtime --workers 2
-
-    # a recorded sequence (any layout dbicp_ros.readers reads)
+    dbicp dataset --output data/train --sim-world street corridor --sim-sensor hdl64 \\
+        --sim-scans 100 --preset realtime --workers 2
     dbicp dataset --output data/kitti00 --source /data/kitti/sequences/00 --environment kitti
 
-    # a bag written by `dbicp sim`: its only pose topic is the ground truth and the
-    # environment label comes from the sim.json beside it
-    dbicp dataset --output data/sim --source sim_out/rosbag2 --preset realtime
-
-    # split over 4 cluster jobs, then merge
-    dbicp dataset ... --shard 2/4
-    dbicp dataset --output data/train --merge-manifests
-
-Defaults without --preset: the constant-velocity strategy (the node's prior), K = 2 guesses
-per pair, ICPConfig() (mixture: paper fraction 0.5). Explicit options override a preset.
-
-Exit codes: 0 built (or merged); 1 a source that cannot be read (missing path, corrupt bag,
-no ground truth, a missing topic); 2 bad arguments or settings (also: the folder holds a
-data set of other settings, pass --overwrite); 130 interrupted (finished shards are kept,
-the same command resumes).
+Defaults without --preset: the constant-velocity strategy, K = 2 guesses per pair,
+ICPConfig(); explicit options override a preset. Exit codes: 0 built (or merged); 1 a
+source that cannot be read; 2 bad arguments or settings (or a folder holding a data set of
+other settings); 130 interrupted (finished shards are kept, the same command resumes).
 """
 from __future__ import annotations
 
@@ -100,10 +82,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                          help="simulate sweeps without motion distortion")
     guesses = parser.add_argument_group("initial guesses")
     guesses.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                         help="named recipe: realtime = the shipped model's (mixture strategy, "
-                              "paper fraction 0.3, --guesses 4, ICPConfig() = the node's ICP "
-                              "settings); v2 = model v2's (the same with 10%% heavy-tailed wide "
-                              "guesses, paper fraction 0.25); explicit options override it")
+                         help="named recipe: realtime = the shipped realtime model's (mixture "
+                              "strategy, paper fraction 0.3, --guesses 4, the node's ICP settings "
+                              "with normals from 10 neighbours, the paper's); v2 = the same with "
+                              "10%% heavy-tailed wide guesses and paper fraction 0.25; explicit "
+                              "options override it")
     guesses.add_argument("--strategy", choices=("paper", "constant-velocity", "mixture", "wide"),
                          default=None,
                          help="initial-guess strategy (constant-velocity is the node's prior; "

@@ -3,23 +3,12 @@
 computes, dbicp_ros.evaluation.report formats).
 
     dbicp evaluate --data data/test                                   # analytic baselines
-    dbicp evaluate --data data/test --model models/realtime.pt --mc-samples 20 \\
-        --mean-corrected --trajectories --json results/test.json
+    dbicp evaluate --data data/test --model models/realtime.pt --mc-samples 20 --trajectories
 
-Rows: hessian, censi, constant-fit (the best constant covariance fitted on the evaluated
-registrations themselves, again for each environment table) and, with --model, model
-(combined MC-dropout covariance), model-aleatoric and optionally model-mean-corrected;
-columns with the names of the replay tool's metrics.json: nne_t, nne_r, dm_t, dm_r, dm_6,
-cover95 (full 6-dof), cover95_t, cover95_r, cover99, nll, anees, n. Then the same per
-environment label, the model's aleatoric and epistemic mean traces (with --ood-environment
-LABEL also the epistemic ratio of that environment to the others), and with --trajectories
-the trajectory D_M per method.
-
-Exit codes (dbicp_ros.commands.exit_codes): 0 done; 1 the data set cannot be read (a
-missing folder, a corrupt shard); 2 bad arguments, or a model that cannot be loaded or
-verified, or was trained with other ICP settings than the data set's (ICPConfig, ignoring
-its `seed`: its covariances describe another ICP chain's errors; --allow-icp-mismatch
-evaluates anyway, with a warning); 130 interrupted.
+Rows and columns as in dbicp_ros.evaluation.report. Exit codes: 0 done; 1 the data set
+cannot be read; 2 bad arguments, or a model that cannot be loaded or verified, or that was
+trained with other ICP settings than the data set's (--allow-icp-mismatch evaluates
+anyway, with a warning); 130 interrupted.
 """
 from __future__ import annotations
 

@@ -2,16 +2,11 @@
 (argument parsing and printing; dbicp_ros.sim.recording.record_simulation simulates and
 writes).
 
-Output folder layout (--out DIR):
-    DIR/kitti/     KITTI odometry sequence (velodyne/*.bin, calib.txt, poses.txt, times.txt)
-    DIR/rosbag2/   rosbag2 with /points (PointCloud2) and /ground_truth (Odometry)
-    DIR/sim.json   everything needed to regenerate the sequence (world, sensor, trajectory
-                   settings, seed), the world pose of the first scan and the environment
-                   label; `dbicp dataset --source DIR/rosbag2` finds the ground-truth topic
-                   and takes the label from it
-
-Exit codes: 0 written; 1 a file that cannot be written; 2 bad arguments or an output
-folder that already holds a recording; 130 interrupted.
+Output folder (--out DIR): DIR/kitti/ (a KITTI odometry sequence), DIR/rosbag2/ (/points
+and /ground_truth) and DIR/sim.json (everything needed to regenerate the sequence, the
+world pose of the first scan and the environment label, which `dbicp dataset --source
+DIR/rosbag2` reads). Exit codes: 0 written; 1 a file that cannot be written; 2 bad
+arguments or an output folder that already holds a recording; 130 interrupted.
 """
 from __future__ import annotations
 

@@ -1,35 +1,12 @@
 """Analytic covariances of the registration error xi = log(T_hat^-1 T)^vee = [rho; phi].
 
 Right perturbation (T = T_hat exp(xi)), reading frame (scan i+1), metres and radians; every
-function returns a symmetric positive definite 6x6 matrix in the [rho; phi] order.
-
-Point-to-plane cost of a RegistrationResult, with p_k the reading inliers (reading frame),
-q_k their reference matches and n_k the reference normals (reference frame, held fixed):
-
-    J(xi, z) = sum_k r_k^2,   r_k = n_k . (T_hat exp(xi) p_k - q_k),
-    dr_k/dxi = J_k = n_k^T R_hat [I, -hat(p_k)] = [m_k^T, (p_k x m_k)^T],  m_k = R_hat^T n_k.
-
-- Hessian (`hessian_covariance`): the Gauss-Newton least-squares covariance
-  s^2 (J^T J)^-1, s^2 = sum r_k^2 / (C - 6) the residual variance.
-- Censi 2007 (`censi_covariance`): the first-order effect of noise on the points z = {p_k,
-  q_k} through the optimality condition dJ/dxi = 0 of the estimate,
-
-      cov(xi) = (d2J/dxi2)^-1 (d2J/dz dxi) cov(z) (d2J/dz dxi)^T (d2J/dxi2)^-1,
-
-  with cov(z) = sigma^2 I (isotropic sensor noise of std sigma on every matched point) and
-  the Gauss-Newton d2J/dxi2 = 2 J^T J. From dJ/dxi = 2 sum_k r_k J_k^T:
-
-      d2J/dp_k dxi = 2 (J_k^T m_k^T + r_k dJ_k^T/dp_k),  dJ_k^T/dp_k = [0; -hat(m_k)]  (6x3)
-      d2J/dq_k dxi = -2 J_k^T n_k^T                                               (6x3)
-
-  (|m_k| = 1, so the first terms alone give 2 sigma^2 (J^T J)^-1: each residual has
-  variance 2 sigma^2; the r_k term adds rotation uncertainty where the fit is poor.)
-
-Near-singular information (a corridor, a plane): the eigenvalues of J^T J below
-INFORMATION_FLOOR times its mean translational information are raised to that floor, as if pseudo-observations
-with the noise of a real residual were added along those directions; the covariance along
-them is then large (residual variance / floor) but finite. `information_condition_number`
-gives the unregularised condition number for logging (it depends on the units: m vs rad).
+function returns a symmetric positive definite 6x6 matrix in the [rho; phi] order, from the
+point-to-plane cost of a RegistrationResult: `hessian_covariance` (residual variance times
+the inverse Gauss-Newton information) and `censi_covariance` (Censi 2007: isotropic point
+noise through the optimality condition of the estimate). Near-singular information (a
+corridor, a plane) is raised to INFORMATION_FLOOR, so the covariance along a degenerate
+direction is large but finite. Derivation: docs/architecture.md.
 """
 from __future__ import annotations
 
@@ -40,7 +17,7 @@ from dbicp_ros.registration.icp import (RegistrationResult, point_to_plane_jacob
 
 # Eigenvalues of the information J^T J are floored at this fraction of its mean translational
 # information trace(J^T J[:3, :3]) / 3 (about C / 3 for C unit-normal residuals). A real
-# corridor scan's weakest direction measured ~1e-2 of that, so only exact or numerical
+# corridor scan's weakest direction has about 1e-2 of that, so only exact or numerical
 # degeneracy is touched; an unconstrained direction then gets a variance of about
 # 3e9 s^2 / C (20 m std for s = 1 cm and C = 600), large but finite.
 INFORMATION_FLOOR = 1e-9

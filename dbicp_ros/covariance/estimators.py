@@ -1,22 +1,12 @@
 """One interface over every covariance source: the `CovarianceEstimator` protocol.
 
-An estimator is called with a RegistrationResult and returns a checked CovarianceEstimate
-(dbicp_ros/covariance/estimate.py) of the registration error `xi = log(T_hat^-1 T)^vee =
-[rho; phi]` (right perturbation, frame of the reading scan i+1, metres and radians, 6x6):
-finite, symmetric and positive definite, or CovarianceInvalid, so the caller can drop the
-scan and count it instead of publishing a broken covariance.
-
-Sources, one class each:
-- "hessian": HessianCovariance, residual variance times the inverse Gauss-Newton information;
-- "censi": CensiCovariance, Censi 2007 point-to-plane closed form (sensor noise std, m);
-- "constant": ConstantCovariance, diag(std^2);
-- "model": dbicp_ros.covariance.learned.LearnedCovariance, the learned Deep Bayesian ICP
-  network with Monte-Carlo dropout (total covariance, its aleatoric and epistemic parts
-  and the predicted mean of xi); torch is imported only when it is built.
-
-`make_covariance_estimator(source, **params)` builds one by name for the node and the CLI.
-Finding the model file and resolving `covariance_source auto` happen at the edge
-(dbicp_ros/model_files.py); the "model" source takes a resolved, existing file.
+An estimator is called with a RegistrationResult and returns a checked CovarianceEstimate of
+the registration error `xi = log(T_hat^-1 T)^vee = [rho; phi]` (right perturbation, frame of
+the reading scan i+1, metres and radians, 6x6), or raises CovarianceInvalid so the caller can
+drop the scan. Sources: "hessian", "censi", "constant" (classes here) and "model"
+(dbicp_ros.covariance.learned.LearnedCovariance, torch imported only when built).
+`make_covariance_estimator(source, **params)` builds one by name; finding the model file
+and resolving `covariance_source auto` happen at the edge (dbicp_ros/model_files.py).
 """
 from __future__ import annotations
 

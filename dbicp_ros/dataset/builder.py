@@ -1,53 +1,14 @@
 """Build the ICP-error data set: registrations of consecutive scans from drawn initial guesses.
 
-For every consecutive pair (i, i+1) of every source, with ground truth
-`T_gt = inv(T_i) T_{i+1}` (maps scan i+1, the reading, into scan i, the reference), the
-builder draws K initial guesses (dataset.initial_guess), runs the project's ICP chain
-(registration.prepare_scan on the reference, registration.crop_and_sample on the reading,
-which registers with all its samples, registration.register from each guess) and stores
-per registration what the network reads and learns (dataset.shards): the filtered pair,
-T_hat, T_gt, T_init, xi = se3.xi_error(T_hat, T_gt) = log(T_hat^-1 T_gt) in [rho; phi], the
-ICP diagnostics and the Hessian and Censi covariances.
-
-Random sampling: the clouds are re-sampled for every guess (`resample="guess"`, default):
-each registration draws its own sampling of both scans, so the stored errors carry the
-"intrinsic randomness" of the sampling the paper lists as an error source, and the network
-sees the very points ICP used. With `resample="pair"` the K guesses of a pair share one
-sampling (only the guess varies). Either way each registration stores its `sampling_seed`:
-`rng = default_rng(sampling_seed)`, `reference = prepare_scan(scan_i, config, rng)`, then
-`reading = crop_and_sample(scan_i+1, config, rng)`, reproduce it exactly. ICPConfig.seed is not
-used (it seeds the node's sampling); the data set's `seed` rules here.
-
-Determinism: shard s draws everything from `default_rng(SeedSequence(seed, spawn_key=(s,)))`
-in a fixed order (per pair: the K guesses, then the sampling seeds), so a shard's content
-depends only on the settings and s, not on the worker, the job split or what was built
-before. Work items are whole shards; a shard holds `pairs_per_shard` consecutive pairs of
-one source (K registrations each), the last shard of a source fewer.
-
-Resuming: a shard whose file exists and whose sha256 matches the manifest is kept; shards
-are written atomically (temporary file + rename) and the manifest is rewritten after each
-one, so an interrupted build continues where it stopped.
-
-Deskewing (`deskew`, DeskewSettings, off unless given): every scan is deskewed before
-sampling as the node deskews it (registration.deskew.deskewed_scan), under the twist of the
-ground-truth motion between the two scans before it (the node's constant-velocity prior
-with a perfect previous registration; scans 0 and 1 under the motion between them, so that
-both scans of every pair are deskewed). A scan without the time field stops the build
-(InputError naming the fields there are). Mode azimuth is refused (ConfigError) for a
-source whose sensor is known not to spin (a simulated Livox-class sensor, or a recording
-whose sim.json says so): use mode field, the simulator writes the `time` field.
-
-Pair stride (`pair_stride` s, default 1): the pairs are (i, i+s) instead, scan i+s the
-reading, so that a recording at the sensor's rate gives the pairs of a slower key-frame
-rate (nuScenes registers its 20 Hz sweeps at 2 Hz: s = 10): longer motions, less overlap,
-poorer constant-velocity guesses, each scan still distorted over one sweep. The motion
-before a pair (the constant-velocity prior) is then that of (i-s, i). "pair i" below and in
-the labels is the pair whose reference is scan i.
-
-Registrations that cannot be stored are skipped and listed in their shard's manifest entry
-with the reason (`skipped`): a scan with fewer than `num_samples` points after cropping
-(the network needs exactly num_samples points per cloud) or a ValueError from the ICP chain
-or a covariance.
+For every pair (i, i+s) of every source (s = `pair_stride`, default 1), with ground truth
+`T_gt = inv(T_i) T_{i+s}` (maps the reading into the reference), the builder draws K initial
+guesses (dataset.initial_guess), runs the project's ICP chain from each, and stores what the
+network reads and learns (dataset.shards): the filtered pair, T_hat, T_gt, T_init,
+xi = log(T_hat^-1 T_gt) = [rho; phi], the ICP diagnostics and the analytic covariances.
+Shard s draws everything from `SeedSequence(seed, spawn_key=(s,))`, so its content depends
+only on the settings; shards are written atomically and a build resumes where it stopped.
+Optional deskewing follows the node's. Sampling, determinism, deskewing, stride and
+skipped registrations: docs/architecture.md.
 """
 from __future__ import annotations
 
@@ -127,7 +88,7 @@ class BuildSettings:
 
     def to_dict(self) -> dict:
         deskew = {} if self.deskew is None else {"deskew": dataclasses.asdict(self.deskew)}
-        stride = {} if self.pair_stride == 1 else {"pair_stride": int(self.pair_stride)}  # older manifests stay valid
+        stride = {} if self.pair_stride == 1 else {"pair_stride": int(self.pair_stride)}  # none: stride 1
         return {**deskew, **stride,
             "icp_config": self.icp_config.to_dict(),
             "strategy": self.strategy.to_dict(),

@@ -1,61 +1,13 @@
 """Initial guesses for the ICP-error data set: where ICP starts for each training pair.
 
 Every strategy draws, for one consecutive pair (i, i+1) with ground truth `T_gt` (maps scan
-i+1 into scan i), K initial transforms `T_init` (K,4,4). Perturbations are right
-perturbations in se(3), `T_init = T_ref exp(delta^)`, `delta = [rho; phi]` in metres and
-radians, expressed in the frame of scan i+1 (the project's convention, docs/architecture.md).
-Sensor axes are REP 103: x forward, y left, z up.
-
-Strategies (`make_strategy(name, **params)`; every one round-trips through `to_dict()`):
-
-- `paper` (PaperGuess): the paper's guesses "from a non-zero mean normal distribution
-  N(N(T, a T), b T), a = 0.25, b = 0.2" (De Maio and Lacroix, Sec. V-A). Read as: let
-  `xi_T = log(T_gt)` be the motion in se(3) and `s = max(|xi_T|, floor)` its per-component
-  magnitude, with a floor of 0.05 m on each translation component and 0.005 rad (0.29 deg)
-  on each rotation component. Once per pair a bias `m ~ N(0, diag((a s)^2))` is drawn (the
-  inner N(T, a T): a mean guess around T whose spread is a times the motion); then each of
-  the K guesses draws `delta_k ~ N(m, diag((b s)^2))` (the outer N(., b T)) and
-  `T_init_k = T_gt exp(delta_k)`. Hence `log(T_gt^-1 T_init)` has, over pairs with the same
-  motion, mean 0 and per-component std `sqrt(a^2 + b^2) s`; within one pair its mean is the
-  non-zero bias m and its std `b s`.
-  Why this reading: "a T" has to be a spread of the same unit as the motion, so it is a
-  standard deviation proportional to the motion, applied in the Lie algebra (adding noise to
-  the matrix entries would leave SE(3)); per component, because "a T" scales T itself, not
-  its norm (a 1 m forward step should not get 25 cm of vertical noise). A bias drawn per
-  pair and shared by its K guesses is what makes the nested normal differ from a single
-  normal; drawn per guess it would collapse to N(T, (a^2 + b^2) T^2). The floor keeps a
-  zero motion component (a standing vehicle, no roll) from getting an exact guess, which no
-  real prior delivers; its size is below the KITTI ICP error spread (about 2 cm, 0.1 deg).
-- `constant-velocity` (ConstantVelocityGuess): the node's own prior, the previous relative
-  motion `T_{i-1,i}` replayed over the next interval, `T_prior = exp(r log(T_{i-1,i}))` with
-  the time ratio `r = dt / dt_prev` (dt = t_{i+1} - t_i, dt_prev = t_i - t_{i-1}); identity
-  for the first pair of a sequence, as the node starts from rest. The previous motion is the
-  source's ground truth, so the accelerations and turns the source really has are in the
-  guess error already. On top of it, `T_init = T_prior exp(delta)`,
-  `delta ~ N(0, diag(sigma^2))` with, per component,
-  `sigma^2 = (accel_std * dt_mid * dt)^2 + estimate_std^2`, `dt_mid = (dt_prev + dt) / 2`:
-    * an unmodelled change of velocity between the two intervals, a = accel_std
-      (m/s^2 along x, y, z; rad/s^2 about x, y, z), shifts the displacement over dt by
-      a * dt_mid * dt (the interval midpoints are dt_mid apart). Defaults 1.0, 0.5, 0.5 m/s^2
-      (braking/acceleration of a car, lateral slip, suspension bumps) and 0.5, 0.5, 0.5
-      rad/s^2 (roll and pitch from bumps and braking, yaw-rate changes entering and leaving
-      turns): at 10 Hz 1.0, 0.5, 0.5 cm and 0.29 deg on each axis. They cover sources whose
-      trajectories are smoother than real driving (the simulator);
-    * the node replays its previous *estimate* T_hat, not the ground truth, so the previous
-      ICP error enters too: estimate_std defaults to 2, 1, 1 cm and 0.002, 0.001, 0.001 rad,
-      the ICP error spread on KITTI street scans (issue 3: 2.2, 1.0, 0.8 cm, 0.10, 0.05,
-      0.06 deg).
-- `wide` (WideGuess): the heavy tail, `T_init = T_gt exp(delta)` with
-  `delta ~ N(0, diag((u std)^2))`, `u` log-uniform in [min_fraction, 1] drawn per guess:
-  initial errors from a few centimetres up to about `std` (default 0.8, 0.4, 0.2 m and
-  0.02, 0.02, 0.08 rad: a lost prior, a wheel slip, a relocalisation), where ICP converges
-  far from the truth or to a wrong minimum; the covariance of such registrations must be
-  large, so the training data must hold them.
-- `mixture` (MixtureGuess): each guess independently comes from `paper` with probability
-  `paper_fraction`, from `wide` with probability `wide_fraction`, otherwise from
-  `constant-velocity`. The paper and constant-velocity parts are always drawn, so the random
-  stream does not depend on which one is kept; the wide part is drawn after them, and only
-  when `wide_fraction` > 0 (a mixture without it draws what it drew before).
+i+1 into scan i), K initial transforms `T_init` (K,4,4) as right perturbations in se(3),
+`T_init = T_ref exp(delta^)`, `delta = [rho; phi]` in metres and radians, frame of scan
+i+1; sensor axes REP 103. Strategies (`make_strategy(name, **params)`, each round-trips
+through `to_dict()`): `paper` (the paper's nested normal around the ground truth),
+`constant-velocity` (the node's own prior plus acceleration and estimate noise), `wide`
+(a heavy tail of large initial errors) and `mixture` of the three. How each is drawn and
+why: docs/architecture.md.
 """
 from __future__ import annotations
 

@@ -8,7 +8,6 @@ evaluation.
     dataset.arrays(["xi", "cov_censi"])  fields concatenated over all shards (in shard order)
     dataset.iter_shards(fields)          one shard's arrays at a time (bounded memory)
     dataset[i]                           registration i as a dict of arrays
-
 Field meanings, units and frames: dataset.shards.SHARD_FIELDS.
 """
 from __future__ import annotations

@@ -1,30 +1,11 @@
 """manifest.json of an ICP-error data set: what was built, from what, how, and its checksums.
 
-Layout (JSON object):
-
-    format, format_version   "dbicp-icp-error-dataset", 1
-    package_version          dbicp_ros.__version__ of the build
-    created, updated         ISO 8601 UTC times
-    settings                 everything that determines the shard contents; a resumed build
-                             or a merge must match it exactly:
-        icp_config           ICPConfig.to_dict()
-        strategy             initial-guess strategy and its parameters (to_dict())
-        guesses              K, initial guesses per pair
-        pairs_per_shard      pairs per shard (a shard holds pairs_per_shard * K
-                             registrations, the last shard of a source fewer)
-        resample             "guess" or "pair" (when the clouds are re-sampled)
-        seed                 base seed; shard s uses SeedSequence(seed, spawn_key=(s,))
-        seed_derivation      that rule, in words
-        sources              list of source descriptions (sources.SourceSpec.to_dict())
-    plan                     num_shards, num_registrations, shards: the planned shard list
-                             [{index, file, source_index, first_pair, num_pairs,
-                               num_registrations}]
-    job                      {"index": i, "count": n} of the `--shard i/n` job that wrote the
-                             file (0/1 for a complete build or a merge)
-    shards                   built shards: plan entries plus sha256, sorted by index
-
-A `--shard i/n` job writes `manifest-i-of-n.json`; `merge_manifests` joins the parts into
-`manifest.json` once every planned shard is present.
+The manifest holds the format and package version, the build times, the `settings` that
+determine the shard contents (ICP config, initial-guess strategy, K, pairs per shard,
+resampling, seed and sources; a resumed build or a merge must match them exactly), the
+shard `plan`, the `job` that wrote it and the built `shards` with their sha256 (layout:
+docs/architecture.md). A `--shard i/n` job writes `manifest-i-of-n.json`;
+`merge_manifests` joins the parts into `manifest.json` once every planned shard is present.
 """
 from __future__ import annotations
 

@@ -1,34 +1,11 @@
 """Shard files of the ICP-error data set: one .npz per shard, readable with numpy alone.
 
-A shard holds `n` registrations, each array's first axis indexing them (pair-major, guess-
-minor). Fields (SHARD_FIELDS), units metres and radians, frames as in docs/architecture.md:
-
-    reading_points    (n,M,3) float32  filtered scan i+1 exactly as ICP and the network
-                                       read it (RegistrationResult.reading_points), frame of
-                                       scan i+1
-    reference_points  (n,M,3) float32  filtered scan i (RegistrationResult.reference_points),
-                                       frame of scan i
-    T_hat, T_gt, T_init (n,4,4) float64  ICP estimate, ground truth, initial guess; all map
-                                       scan i+1 into scan i
-    xi                (n,6) float64    log(T_hat^-1 T_gt) = [rho; phi] (se3.xi_error)
-    fitness, inlier_rmse (n,) float64  ICP diagnostics (inlier fraction, metres)
-    num_iterations    (n,) int32
-    converged         (n,) bool
-    cov_hessian, cov_censi (n,6,6) float64  analytic covariances of xi
-    source_index      (n,) int32       position of the source in the manifest's `sources`
-    pair_index        (n,) int32       i of the pair (i, i+1) in that source's sequence
-    guess_index       (n,) int32       k of the K guesses of the pair
-    environment       (n,) unicode     environment label (e.g. "street", "kitti")
-    guess_strategy    (n,) unicode     strategy that drew T_init ("paper", "constant-velocity")
-    sampling_seed     (n,) uint64      seed of the random sampling: rng = default_rng(seed);
-                                       prepare_scan(scan i, rng) then crop_and_sample(scan i+1, rng)
-    stamp_reference, stamp_reading (n,) float64  stamps of scans i and i+1, seconds
-
-Why .npz: one file per shard makes the atomic write (temporary file + rename) and the
-sha256 in the manifest trivial, and `numpy.load` reads it with no other dependency and no
-pickle (text fields are fixed-width unicode arrays). Members are stored uncompressed
-(float32 point coordinates barely compress) and with a fixed zip timestamp, so the same
-arrays give byte-identical files and identical checksums across builds.
+A shard holds `n` registrations, each array's first axis indexing them (pair-major,
+guess-minor); `SHARD_FIELDS` lists the fields (the filtered pair, T_hat, T_gt, T_init, xi,
+ICP diagnostics, analytic covariances, indices, labels, sampling seeds, stamps), in metres
+and radians, frames as in docs/architecture.md. Members are stored uncompressed, without
+pickle and with a fixed zip timestamp, so the same arrays give byte-identical files and
+checksums; the layout table: docs/architecture.md.
 """
 from __future__ import annotations
 

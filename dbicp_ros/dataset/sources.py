@@ -1,27 +1,12 @@
 """Where the scans of an ICP-error data set come from: recorded sequences or the simulator.
 
 A source description is a small JSON-able object, written into the manifest, that any
-process can re-open by itself (the builder's workers open their own copy):
-
-- SequenceSource: anything `dbicp_ros.readers.open_sequence(path, **options)` reads (KITTI
-  folder, PCD folder such as the shared nuScenes layout, rosbag2 / ROS 1 bag) with ground
-  truth.
-- SimulatedSource: a sequence generated on the fly by dbicp_ros.sim, from (world kind,
-  seed, sensor, number of scans) alone, built exactly as `dbicp sim --world W --seed S
-  --sensor X --scans N --max-speed V --sim-platform P` builds it (world make_world(W, S,
-  length) with length = max(300, 1.1 N V / 10 + 50) m, trajectory make_trajectory(world, N,
-  default_rng([S, 1]), platform=P) at 10 Hz, the platform's mount height, 1.73 m for the
-  car): the data set of a simulated source and the sequence that command writes to disk are
-  the same scans. The platform, moving objects and vegetation are written into the
-  source's description (the manifest) only when they are not the defaults (car, 0, 0), so
-  the manifests of data sets built before they existed still describe their sources. Scans are simulated
-  lazily by dbicp_ros.sim.sequence.SimulatedSequence (scan j from default_rng([S, j])),
-  so a scan is the same whichever worker simulates it, in whatever order.
-
-Both carry `environment` (the label stored with every registration) and
-`censi_noise_std` (metres, the sensor noise std given to the Censi covariance): for the
-simulator the sensor model's range noise, for a recorded sequence None unless given, which
-means ICPConfig.sensor_noise_std (what the node uses).
+process can re-open by itself (the builder's workers open their own copy): SequenceSource
+(anything `dbicp_ros.readers.open_sequence` reads, with ground truth) or SimulatedSource
+(scans simulated lazily from world kind, seed, sensor and number of scans, exactly as
+`dbicp sim` builds them). Both carry `environment` (the label stored with every
+registration) and `censi_noise_std` (metres; None: ICPConfig.sensor_noise_std).
+Construction details: docs/architecture.md.
 """
 from __future__ import annotations
 

@@ -1,16 +1,11 @@
 """Calibration metrics of predicted registration covariances: the one implementation that
 training validation, the model card, the replay tool and `dbicp evaluate` call.
 
-Inputs (docs/architecture.md): errors ``xi`` (N, 6) = log(T_hat^-1 T)^vee in [rho; phi]
-(metres, radians; right perturbation, frame of scan i+1) and predicted covariances ``cov``
-(N, 6, 6) of that xi, same order and units. A single (6, 6) covariance is accepted wherever
-(N, 6, 6) is, and stands for the same covariance for every sample (a constant model).
-
-Parts: "full" is all 6 components, "translation" is xi[:3] with the marginal block
-cov[:3, :3], "rotation" is xi[3:] with cov[3:, 3:].
-
-Linear algebra goes through Cholesky factors (solves and log-determinants), so a covariance
-that is not symmetric positive definite raises ValueError naming the sample.
+Inputs: errors ``xi`` (N, 6) = log(T_hat^-1 T)^vee in [rho; phi] (metres, radians; right
+perturbation, frame of scan i+1) and covariances ``cov`` (N, 6, 6) of that xi, or one
+(6, 6) for every sample. Parts: "full" (6 dof), "translation" (xi[:3], cov[:3, :3]) and
+"rotation" (xi[3:], cov[3:, 3:]). Linear algebra goes through Cholesky factors, so a
+covariance that is not symmetric positive definite raises ValueError naming the sample.
 """
 from __future__ import annotations
 

@@ -1,18 +1,12 @@
 """The figures of a replay report (PNG, matplotlib's Agg backend, no display needed).
 
-- `plot_errors`: per-dof registration error xi (x, y, z in cm; roll, pitch, yaw in degrees)
-  against the scan index with the +-3 sigma band of each method; for the model the
-  aleatoric part and the total (aleatoric + epistemic) are shaded apart (the paper's Fig. 3).
-- `plot_trajectory`: top view (x, y in metres, odom frame) of the estimated base_link
-  trajectory against the ground truth, with 2-sigma ellipses of the compounded position
-  covariance (the paper's Fig. 4).
-- `plot_nees`: NEES of each pair (6 dof, xi^T S^-1 xi) over the scan index per method, with
-  the two-sided 95% chi-square(6) bounds, log scale.
-- `plot_calibration`: expected against observed coverage of the chi-square(6) ellipsoids
-  for levels 0.1-0.99, per method (calibrated: the diagonal; below: over-confident).
-
-Each function writes one file through a temporary name in the same folder and returns its
-path. Colours are fixed per method so figures of different runs compare.
+`plot_errors` (per-dof error xi with each method's +-3 sigma band, the paper's Fig. 3),
+`plot_trajectory` (top view of the base_link trajectory in the odom frame against the
+ground truth with 2-sigma position ellipses, the paper's Fig. 4), `plot_nees` (NEES per
+pair with the 95% chi-square(6) bounds) and `plot_calibration` (expected against observed
+coverage of the chi-square(6) ellipsoids). Each writes one file atomically and returns its
+path; colours are fixed per method so figures of different runs compare. Units and
+details: docs/architecture.md.
 """
 from __future__ import annotations
 

@@ -2,28 +2,12 @@
 metrics module (dbicp_ros.evaluation.metrics), and along the trajectory, with ATE / RPE from
 `evo` (the standard odometry evaluation package).
 
-Inputs are arrays of the pairs of a replay (dbicp_ros.pipeline.PairRecord): errors xi
-(N, 6) = log(T_hat^-1 T)^vee [rho; phi] (m, rad; right perturbation, frame of the reading
-scan) and, per method, covariances (N, 6, 6) of that xi.
-
-Row keys (the schema of metrics.json, docs/replay.md; mapped from metrics.evaluate):
-nne_t, nne_r, dm_t, dm_r, dm_6 (= dm_full), cover95 (= coverage95_full), cover95_t,
-cover95_r, cover99 (= coverage99_full), nll, anees (per degree of freedom, 6 dof), n, and
-anees_band95 (the two-sided 95% chi-square acceptance interval of ANEES for these n pairs,
-Bar-Shalom's credibility test).
-
-`constant-fit` is the best constant covariance fitted on the replayed errors themselves
-(metrics.fit_constant_covariance): the reference a per-pair covariance must beat.
-
-Trajectory (constant-velocity mode): the estimates T_rel_base (base frame) with each
-method's covariance mapped to the base frame (Ad(T_base_sensor) cov Ad^T), compounded to
-4th order (metrics.trajectory_mahalanobis) against the ground-truth base motion:
-dm_t, dm_r (single-sample D_M of the compounded pose at the end), dm_t_path, dm_r_path (RMS
-over the path), nees_window_{1,10,50} (mean normalised relative-pose NEES over windows of
-1, 10 and 50 scans, metrics.relative_pose_nees; null when the path is shorter), drift_pct
-(final translation error in % of the path length), ate_m (evo APE translation RMSE, no
-alignment, both trajectories starting at the first scan's pose), rpe_m (evo RPE translation
-RMSE between consecutive scans).
+Inputs are the pairs of a replay (dbicp_ros.pipeline.PairRecord): errors xi (N, 6) =
+log(T_hat^-1 T)^vee [rho; phi] (m, rad; right perturbation, frame of the reading scan) and,
+per method, covariances (N, 6, 6) of that xi; `constant-fit` is the best constant
+covariance fitted on the replayed errors, the reference a per-pair covariance must beat.
+Trajectory metrics compound the base-frame motions to 4th order against the ground truth.
+Row keys (the schema of metrics.json): docs/replay.md and docs/architecture.md.
 """
 from __future__ import annotations
 

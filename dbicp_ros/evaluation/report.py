@@ -2,38 +2,12 @@
 scored with dbicp_ros.evaluation.metrics (one `evaluate` row per method), and the plain-text
 tables it prints (`format_table`, `format_evaluation`).
 
-Methods (covariances of xi = log(T_hat^-1 T_gt)^vee ordered [rho; phi], right perturbation,
-frame of the reading scan; metres and radians):
-
-    hessian               the stored Hessian covariance (cov_hessian)
-    censi                 the stored Censi covariance (cov_censi)
-    constant-fit          metrics.fit_constant_covariance fitted on the evaluated
-                          registrations themselves (each table row, e.g. one environment,
-                          gets its own fit): the best constant covariance, the reference a
-                          per-pair estimate must beat; it sees the errors it is scored on
-    model                 the network's combined MC-dropout covariance
-                          cov_aleatoric + cov_epistemic, zero mean (what the node publishes)
-    model-aleatoric       its aleatoric part alone
-    model-mean-corrected  the combined covariance of the residual xi - mean_xi (T_hat
-                          corrected by the predicted mean), with the network's calibration
-                          for that residual (cov * r r^T, r = mean_corrected_rescale)
-
-Column names are those of the replay tool's metrics.json (METRIC_KEYS maps each to the key
-of metrics.evaluate): nne_t, nne_r, dm_t, dm_r, dm_6 (full 6-dof D_M), cover95 (full 6-dof
-95% coverage), cover95_t, cover95_r, cover99, nll, anees, n.
-
-By source (`--by-source`): every method scored on each source (sequence) of the data set
-alone, beside the median speed and rotation rate of its true motion between the two scans
-of a pair: where calibration holds and where it does not.
-
-Trajectories: for every source, the registrations of one guess index in pair order form a
-chain of consecutive relative poses (split where a pair is missing); per method,
-metrics.trajectory_mahalanobis compounds them (4th order). Reported per chain: the RMS over
-its steps of the single-sample D_M (t, r, full) and the D_M of the last step; the final
-position error (metres) of the composed T_hat is one number per chain, shared by every
-method that keeps T_hat, and a method with a mean (model-mean-corrected) reports its own
-from the corrected poses. Pooled: the RMS over all steps of all chains and the mean final
-position error.
+Methods (covariances of xi = log(T_hat^-1 T_gt)^vee [rho; phi], right perturbation, frame
+of the reading scan; metres and radians): hessian, censi, constant-fit, model,
+model-aleatoric and model-mean-corrected. Columns are those of the replay tool's
+metrics.json (METRIC_KEYS). `--by-source` scores each source alone; trajectories compound
+the registrations of one guess index per source (4th order). Methods, columns and the
+trajectory metrics: docs/architecture.md.
 """
 from __future__ import annotations
 

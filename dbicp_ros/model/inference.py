@@ -1,16 +1,10 @@
 """Monte-Carlo dropout inference: N stochastic passes combined into the paper's covariance.
 
-With dropout kept on, N passes give means mu_1..N and covariances Sigma_1..N of `xi`
-(metres and radians, [rho; phi], the right perturbation of T_hat in the reading frame). The
-paper's Eq. (integrated covariance):
-
-    mean_xi       = (1/N) sum mu_n
-    cov_epistemic = (1/N) sum (mu_n - mean_xi)(mu_n - mean_xi)^T      (1/N, not 1/(N-1))
-    cov_aleatoric = (1/N) sum Sigma_n
-    cov_total     = cov_epistemic + cov_aleatoric
-
-`combine_mc_samples` is the one implementation of this formula; the network's TorchScript
-`forward` calls it too.
+With dropout kept on, N passes give means mu_n and covariances Sigma_n of `xi` (metres and
+radians, [rho; phi], right perturbation of T_hat in the reading frame); the total
+covariance is the epistemic spread of the means (1/N) plus the mean aleatoric covariance
+(docs/architecture.md). `combine_mc_samples` is the one implementation of this formula;
+the network's TorchScript `forward` calls it too.
 """
 from __future__ import annotations
 
@@ -84,7 +78,7 @@ def mc_dropout_predict(model, reading_points, reference_points, T_hat, num_sampl
     if seed is not None and (not isinstance(seed, (int, np.integer)) or seed < 0):
         raise ValueError(f"seed must be a non-negative integer or None, got {seed!r}")
     was_training = bool(model.training)
-    if was_training:  # (switching walks every submodule: about 1 ms each way, so only when needed)
+    if was_training:  # (switching walks every submodule, so only when needed)
         model.eval()
     try:
         with torch.no_grad():

@@ -1,21 +1,11 @@
 """Building blocks of the FlowNet3D-style network: always-on dropout, shared MLPs, set conv
 (also the flow embedding), set upconv, feature propagation.
 
-Tensors are channels-last: point features (B, N, C), grouped features (B, S, K, C) for S
-centres with K neighbours each. Positions are metres; a block divides neighbour offsets
-`x_j - x_i` by its `offset_scale` (its radius) so that the MLP sees numbers of order one.
-
-Every MLP layer is Linear -> BatchNorm (optional) -> ReLU -> MCDropout, the paper's
-"Linear-BatchNorm-ReLU stacked with Dropout". `MCDropout` is active in train() and eval()
-alike (Monte-Carlo dropout). On grouped tensors its mask is drawn per centre and channel and
-shared by the K neighbours (one mask per point); the mask of a group's last layer is applied
-after max pooling, which is the same thing (a non-negative per-channel factor shared over K
-commutes with the max) at 1/K of the cost.
-
-Neighbour indices come from `neighbours.py`; these modules only gather and compute.
-
-`fold_batch_norm` turns a network into its inference form: every BatchNorm (eval mode, running
-statistics) folded into the Linear before it, the same function with one op less per layer.
+Tensors are channels-last ((B, N, C) points, (B, S, K, C) groups); positions are metres and
+a block divides neighbour offsets by its radius. Every MLP layer is Linear -> BatchNorm
+(optional) -> ReLU -> MCDropout, active in train() and eval() alike (Monte-Carlo dropout),
+with one mask per point on grouped tensors. Neighbour indices come from `neighbours.py`.
+`fold_batch_norm` turns a network into its inference form.
 """
 from __future__ import annotations
 
@@ -29,8 +19,8 @@ from dbicp_ros.model.neighbours import gather
 
 # Dropout masks compare 16-bit uniform integers with a threshold, three of them from each
 # 64-bit draw of torch's generator (`random_` on int64 fills 63 uniform bits; the low 48 are
-# used): about twice as fast on a CPU as `torch.rand(...) < keep`, and the masks were the
-# largest part of the MC passes (benchmarks/bench_model.py). The drop probability is p
+# used): faster on a CPU than `torch.rand(...) < keep`, and the masks are a large part of
+# the MC passes (benchmarks/bench_model.py). The drop probability is p
 # rounded to a multiple of 2^-16 (`effective_keep`, within 2^-17 of 1 - p).
 # (TorchScript cannot read module globals: the functions below spell 16 and 2^16 = 65536.)
 MASK_BITS = 16

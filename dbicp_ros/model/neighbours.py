@@ -1,21 +1,11 @@
 """Sampling and neighbour search for the point network, in plain torch ops.
 
-Clouds are batched `(B, N, 3)` float tensors in metres. All indices returned here are int64
-positions into the searched cloud along dimension 1. None of these functions has learned
-parameters or randomness of its own, so the network computes them once per pair and reuses
-them for every Monte-Carlo dropout sample.
-
-Sampling: instead of farthest point sampling (slow on a CPU), a level keeps a fixed-seed
-random subset. The network stores one random permutation of 0..max_points-1 drawn once with
-a fixed seed; a cloud of n points is visited in the order of that permutation's entries
-below n (`sample_order`) and a level keeps the first m of them. The next coarser level keeps
-the first entries of the previous one, so coarse levels are subsets of finer ones.
-
-Neighbours: `ball_query` returns the `nsample` nearest points within `radius` (computed from
-the full distance matrix, `torch.cdist`, and `topk`); slots without a point inside the radius repeat
-the nearest point, which keeps max pooling unchanged (PointNet++ pads the same way).
-`nearest_centre` is the cheaper alternative grouping a set conv can use instead: every point
-joins its nearest centre only (a partition, no cap, each point read once).
+Clouds are batched `(B, N, 3)` float tensors in metres; indices are int64 positions into
+the searched cloud along dimension 1. Nothing here is learned or random, so the network
+computes the indices once per pair and reuses them for every Monte-Carlo dropout sample.
+Sampling keeps a fixed-seed random subset per level (coarse levels are subsets of finer
+ones); `ball_query` gives the `nsample` nearest points within `radius`, `nearest_centre`
+the cheaper partition grouping. Details: docs/architecture.md.
 """
 from __future__ import annotations
 

@@ -1,51 +1,13 @@
-"""The Deep Bayesian ICP covariance network (FlowNet3D-style), configs `paper` and `realtime`.
+"""The Deep Bayesian ICP covariance network (FlowNet3D-style), configs `paper`, `realtime`
+and `fast`.
 
-What the network reads. The filtered pair exactly as the ICP chain outputs it
-(`RegistrationResult.reading_points`, `.reference_points`, each in its own sensor frame,
-metres) and `T_hat`. The reference cloud is mapped into the *reading* frame by `T_hat^-1`;
-the reading cloud stays where it is. If `T = T_hat exp(xi^)` is the true transform, a point
-p of the reading cloud appears in the mapped reference cloud at `T_hat^-1 T p = exp(xi^) p`:
-the residual misalignment the network sees is exactly `xi`, in the frame `xi` is expressed in
-(scan i+1), so no adjoint has to be learned. Positions stay in metres for the ball queries
-(radii in metres); as features, absolute positions are divided by `position_scale` and
-neighbour offsets by the layer's radius.
-
-What it predicts. One stochastic pass gives 27 numbers in scaled units: the mean of
-`xi / xi_scale` (6), the 15 strictly-lower entries of a unit lower-triangular L and the 6
-log-diagonal entries of D, `Sigma_scaled = L D L^T` (`gaussian.py`). The log-diagonal is
-soft-clamped to (log_d_min, log_d_max) = (-12, 10) by default: standard deviations from
-exp(-6) to exp(5) times xi_scale (25 um to 1.5 m, 1e-4 to 7 degrees), which keeps D's
-condition number below exp(22). Physical units: `mu = xi_scale * mu_scaled`,
-`Sigma = S Sigma_scaled S` with `S = diag(xi_scale)` (metres, radians), computed in float64.
-`xi_scale` is a buffer, so exported modules return metres and radians. Training on scaled targets
-`xi / xi_scale` with `gaussian_nll_ldl` gives the physical NLL minus sum(log xi_scale).
-
-Topology (FlowNet3D with the paper's Table of layers; stage names in brackets): two set
-convs shared by both clouds [sa1, sa2], a flow embedding from reading to reference at the
-sa2 level [flow_embedding], two set convs on the reading cloud [sa3, sa4], set upconvs back
-to level 3, 2 and optionally 1 [up3, up2, up1], optional feature propagation to the input
-points [fp0], FlowNet3D's regression layer to a 3-vector per point [regression], and the
-final MLP [head]: per-point MLP over [regression output, position / position_scale,
-optionally the upsampled features], max pooling over the points (a permutation-invariant
-stand-in for the paper's flattened R^{3 x n}, which would tie the network to one point
-order and count), fully connected layers, 27 outputs. With `head_reads_motion` (beyond the
-paper) the fully connected layers also read the motion of the aligning transform
-(`motion_features`): the clouds only show the motion through what it leaves in them, and
-the error of a registration grows with it (docs/results/v2_1/experiments/motion_input/).
-
-Sampling and grouping (`neighbours.py`): fixed-seed random subsampling instead of farthest
-point sampling; ball query (nearest `nsample` within the radius) or, per set conv, the
-cheaper "partition" grouping (each point joins its nearest centre).
-
-MC dropout. Every MLP layer from the stage `dropout_start` on carries an `MCDropout` with
-probability `dropout_p`, active in train() and eval(). Sampling and neighbour indices and
-every stage before `dropout_start` are deterministic: `sample` computes them once and runs
-only the stochastic stages N times (as one batch of N copies when dropout starts at up3 or
-later, see `_stochastic_passes`).
-
-Configs. `paper`: the paper's network, dropout from sa1 on (about 0.3 s a pass on 2 cores).
-`realtime`: the same topology sized for the node (see its comment and
-benchmarks/bench_model.py).
+It reads the filtered pair as the ICP chain outputs it, with the reference mapped into the
+reading frame by `T_hat^-1`, so the misalignment it sees is exactly `xi` (right
+perturbation, frame of scan i+1) and no adjoint has to be learned. One stochastic pass
+predicts 27 numbers: the mean of `xi / xi_scale` and an LDL^T covariance (`gaussian.py`),
+returned in metres and radians. Every MLP layer from `dropout_start` on carries an
+always-on `MCDropout`; the stages before it and the neighbour indices (`neighbours.py`) run
+once per pair. Topology, units and the MC-dropout scheme: docs/architecture.md.
 """
 from __future__ import annotations
 
@@ -148,7 +110,7 @@ class SetConvSpec:
     """A set conv: ball `radius` (m), sampling `ratio` of the previous level's points,
     `nsample` neighbours at most, MLP channel sizes. grouping "ball": the nsample nearest
     points within the radius (FlowNet3D); "partition": every point joins its nearest centre
-    only (no cap, each point read once, radius only scales the offsets; 4 x cheaper at
+    only (no cap, each point read once, radius only scales the offsets; much cheaper at
     sa1, see benchmarks/bench_model.py)."""
 
     radius: float
@@ -321,8 +283,8 @@ PAPER_CONFIG = NetworkConfig(
     dropout_start="sa1",
 )
 
-# Sized for the node's time budget (20 MC samples per scan; measured times per N and per
-# dropout start in docs/benchmarks.md, by benchmarks/bench_model.py). The paper's topology
+# Sized for the node's time budget (20 MC samples per scan; times per N and per dropout
+# start: benchmarks/bench_model.py, see docs/benchmarks.md). The paper's topology
 # and radii with 512 / 128 / 32 / 8 points per level, partition grouping at sa1 (the ball
 # query over 2048 points cost more than the rest of the backbone), kNN 16 in the flow
 # embedding, upsampling back to the sa2 level only, and the head also reading the upsampled
@@ -347,7 +309,7 @@ REALTIME_CONFIG = NetworkConfig(
     dropout_start="regression",
 )
 
-# Model v2 (issue 10/12): the realtime topology with about a quarter of its multiply-adds
+# The realtime topology with about a quarter of its multiply-adds
 # ahead of the dropout point (half the channels at sa1-sa4, flow embedding kNN 8 with two
 # 64-channel layers), so that dropout can act earlier for the same time per scan
 # (measured per dropout start by benchmarks/bench_model.py --configs fast).
@@ -625,9 +587,9 @@ class CovarianceNet(nn.Module):
 
         With dropout from up3 on (the sparse levels: 128 points or fewer in the shipped
         configs) all passes run as one batch of num_samples copies of the pair: every copy
-        draws its own dropout masks, so the passes are independent samples as before, in a
-        few large ops instead of num_samples x as many small ones (N = 20: about half the
-        time of a loop, benchmarks/bench_model.py). Earlier dropout starts (the paper's sa1)
+        draws its own dropout masks, so the passes are independent samples as in a loop, in a
+        few large ops instead of num_samples x as many small ones (faster than a loop,
+        benchmarks/bench_model.py). Earlier dropout starts (the paper's sa1)
         run one pass per sample: a batch would hold num_samples copies of the dense levels."""
         if self.dropout_stage == 9 and num_samples > 1:
             return self._passes_from_regression(g, cached, num_samples)

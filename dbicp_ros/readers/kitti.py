@@ -1,17 +1,14 @@
 """KITTI odometry reader.
 
-Layout (one sequence XX):
-    sequences/XX/velodyne/NNNNNN.bin   float32 x, y, z, intensity per point, LiDAR frame
-    sequences/XX/calib.txt             "Tr:" 12 numbers, T_cam0_velo (LiDAR -> cam0), 3x4
-    sequences/XX/times.txt             one stamp per scan, seconds from the sequence start
-    poses/XX.txt or sequences/XX/poses.txt
-                                       12 numbers per line: T_world_cam0_i, 3x4 row-major,
-                                       world = cam0 of scan 0
+Layout (one sequence XX): sequences/XX/velodyne/NNNNNN.bin (float32 x, y, z, intensity,
+LiDAR frame), sequences/XX/calib.txt ("Tr:", T_cam0_velo, 3x4), sequences/XX/times.txt
+(seconds from the sequence start), and poses/XX.txt or sequences/XX/poses.txt
+(T_world_cam0_i, 3x4 row-major, world = cam0 of scan 0).
 
 Ground truth is converted to the LiDAR frame, T_lidar_i = Tr^-1 T_cam_i Tr: the pose of the
-LiDAR of scan i in the frame of the LiDAR of scan 0 (so gt_poses[0] is the identity when
-T_cam_0 is). Sequences without a pose file (11-21) have gt_poses None. Without times.txt
-the stamps are index x 0.1 s (the 10 Hz Velodyne rate), with a logged warning.
+LiDAR of scan i in the frame of the LiDAR of scan 0. Sequences without a pose file (11-21)
+have gt_poses None. Without times.txt the stamps are index x 0.1 s (the 10 Hz Velodyne
+rate), with a logged warning.
 """
 from __future__ import annotations
 

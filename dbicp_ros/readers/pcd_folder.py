@@ -1,12 +1,9 @@
 """Folder of PCD clouds with optional per-scan pose files (the shared nuScenes layout).
 
-Layout (../shared/data/nuscenes_lidartop_39):
-    clouds/N.pcd   one scan per file, points in the LiDAR frame (any PCD field set with
-                   x, y, z; DATA ascii or binary), N = 0, 1, 2, ... sorted numerically
-    poses/N.txt    12 numbers, row-major 3x4 [R|t]: T_world_lidar of scan N, already in the
-                   LiDAR frame (for nuScenes: relative to scan 0, so poses[0] = identity)
-    times.txt      optional, one stamp per scan (seconds)
-A folder that holds *.pcd files directly (no clouds/ subfolder) is read the same way.
+Layout: clouds/N.pcd (one scan per file in the LiDAR frame, any PCD field set with x, y,
+z, DATA ascii or binary, N = 0, 1, 2, ... sorted numerically), poses/N.txt (12 numbers,
+row-major 3x4 T_world_lidar of scan N) and an optional times.txt (seconds). A folder that
+holds *.pcd files directly is read the same way.
 
 The nuScenes data carries no stamps: without times.txt the stamps are nominal,
 index / rate_hz with rate_hz = 2.0 (the nuScenes keyframe rate), so they only order the

@@ -1,29 +1,13 @@
 """rosbag2 (sqlite3, mcap) and ROS 1 bag reader, through rosbags.highlevel.AnyReader.
 
 Scans come from one sensor_msgs/PointCloud2 topic, decoded by dbicp_ros.pointcloud2;
-ground truth, optionally, from a nav_msgs/Odometry, geometry_msgs/PoseStamped or
-geometry_msgs/PoseWithCovarianceStamped topic, interpolated to the scan stamps (linear in
-translation, slerp in rotation) by dbicp_ros.readers.ground_truth.
-
-Types: rosbag2 messages are read with the definitions stored in the bag, or with the ROS 2
-Jazzy typestore when the bag stores none (old bags); ROS 1 messages with the bag's own
-definitions.
-
-Stamps: header stamps by default (stamp_source="header"), the bag's receive times with
-stamp_source="bag"; the same choice applies to the ground-truth topic.
-
-Frames: the ground truth is T_world_gt with world = the pose messages' header.frame_id and
-gt = Odometry.child_frame_id (PoseStamped and PoseWithCovarianceStamped name no body: their
-pose is taken as the LiDAR pose). When the body is not the cloud's frame, pass the fixed
-extrinsic T_gtframe_lidar (4x4); an Odometry whose child_frame_id differs from the cloud
-frame_id without it is refused (pass numpy.eye(4) if the frames coincide physically).
-
-Laziness: opening the bag reads every cloud message once to index it (bag timestamp and
-header stamp, nothing kept but these integers) and reads the small ground-truth topic
-fully. seq[i] then fetches one message by its bag timestamp, which the storage resolves
-through its own index (sqlite3 timestamp index, mcap chunk index, ROS 1 chunk index), so
-memory stays at one cloud whatever the size of the bag. The bag stays open after the first
-read until close(); a pickled sequence (for worker processes) reopens it on first use.
+ground truth, optionally, from an Odometry, PoseStamped or PoseWithCovarianceStamped topic,
+interpolated to the scan stamps (dbicp_ros.readers.ground_truth). Stamps are header
+stamps (or the bag's receive times, stamp_source="bag"). The ground truth is T_world_gt;
+when its body is not the cloud's frame, pass the extrinsic T_gtframe_lidar. Opening the
+bag indexes the cloud messages (stamps only) and reads the ground-truth topic; seq[i]
+fetches one message through the storage's index, so memory stays at one cloud. Types,
+frames and laziness in full: docs/architecture.md.
 """
 from __future__ import annotations
 

@@ -1,21 +1,12 @@
 """The one interface of every data source: a sequence of LiDAR scans with optional poses.
 
-Every reader (KITTI, PCD folder, rosbag2 / ROS 1 bag) is a `ScanSequence`:
-
-    len(seq)            number of scans
-    seq[i]              Scan: points (N,3) float64 in the sensor (LiDAR) frame, stamp in
-                        seconds, index i, extra per-point arrays (e.g. "intensity")
-    seq.stamps          (len,) float64 seconds, without reading any cloud
-    seq.gt_poses        (len,4,4) float64 T_world_lidar_i (pose of the LiDAR frame of scan i
-                        in a fixed frame) or None
-    seq.frame_id        name of the sensor frame
-
-`relative_motion(seq, i, j) = inv(T_i) @ T_j` maps points of scan j into the frame of scan
-i; for j = i + 1 it is the `T` of the project's convention (docs/architecture.md).
-
-Scans are read lazily, one per `seq[i]`. A sequence may drop source frames (for example
-scans outside the ground-truth time range); `Scan.index` is the position in the sequence and
-`Scan.source_index` the frame number in the source (file order, message order).
+Every reader (KITTI, PCD folder, rosbag2 / ROS 1 bag) is a `ScanSequence`: `len(seq)`,
+`seq[i]` (a Scan: points (N,3) float64 in the sensor frame, stamp in seconds, extra
+per-point arrays), `seq.stamps`, `seq.gt_poses` ((len,4,4) T_world_lidar_i or None) and
+`seq.frame_id`. `relative_motion(seq, i, j) = inv(T_i) @ T_j` maps points of scan j into
+the frame of scan i (for j = i + 1, the `T` of the project's convention). Scans are read
+lazily, one per `seq[i]`; a sequence may drop source frames, so `Scan.index` is the
+position in the sequence and `Scan.source_index` the frame number in the source.
 """
 from __future__ import annotations
 

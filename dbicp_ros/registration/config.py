@@ -3,19 +3,10 @@
 One dataclass read by the node (ROS parameters `icp.*`), the replay tool, training and the
 benchmarks, so that all of them register scans the same way. Defaults follow the paper's
 setup (after Landry et al. 2019): 2048 random points, normals from the nearest points of the
-full cloud, point-to-plane ICP; but normals from 30 neighbours instead of the paper's 10
-since model v2.3 (docs/results/drift_normals: the chain's drift on streets 3.94 % -> 1.02 %).
-
-YAML shapes accepted by `ICPConfig.from_yaml` (and `from_mapping`):
-
-- flat: ``{min_range: 1.0, num_samples: 2048, ...}``
-- sectioned: ``{icp: {min_range: 1.0, ...}, other_section: ...}`` (only `icp` is read)
-- the node's ROS 2 parameter file:
-  ``covariance_node: {ros__parameters: {icp: {min_range: 1.0, ...}, ...}}``
-  (nested under `icp`, or as dotted names ``icp.min_range`` directly under ros__parameters)
-
-Invalid values and unknown keys raise ConfigError (a ValueError) naming the key; `to_dict`
-gives the flat mapping to write next to results.
+full cloud, point-to-plane ICP; but normals from 30 neighbours instead of the paper's 10:
+the chain drifts far less on street scans. `ICPConfig.from_yaml` (and `from_mapping`)
+accepts a flat mapping, an `icp:` section or the node's ROS 2 parameter file; invalid
+values and unknown keys raise ConfigError naming the key; `to_dict` gives the flat mapping.
 """
 from __future__ import annotations
 
@@ -59,8 +50,8 @@ class ICPConfig:
         "(seeded); a scan with fewer keeps them all.", minimum=7)
     normal_neighbours: int = parameter(
         30, "points", "Nearest points of the full cropped cloud (the sample itself included) "
-        "whose covariance gives each sample's normal (the paper used 10; 30 removes most of "
-        "the chain's drift on streets, docs/results/drift_normals).", minimum=3)
+        "whose covariance gives each sample's normal (the paper used 10; with 30 the chain "
+        "drifts far less on street scans).", minimum=3)
     normal_max_radius: float = parameter(
         math.inf, "m", "Neighbours farther than this from the sample are not used for its "
         "normal; a sample left with fewer than 3 is dropped. .inf keeps all normal_neighbours "

@@ -1,37 +1,14 @@
 """Constant-velocity deskewing of a LiDAR sweep: every point moved into the sensor frame of
 the scan's stamp.
 
-A spinning (or solid-state) LiDAR measures its points over a sweep (0.1 s at 10 Hz); each
-point is reported in the sensor frame of ITS OWN firing instant, but the cloud is used as if
-every point had been taken at one instant, the scan's stamp. While the sensor moves this
-distorts the cloud (motion distortion; 1.5 m of smear at 15 m/s and 10 Hz) and biases ICP.
-
-Per-point times (`point_times`): seconds of each point's firing relative to the scan's
-stamp (header.stamp), negative before it. They come from a PointCloud2 field as drivers
-publish them (`scan_point_times`, unit and reference from DeskewSettings) or, for spinning
-sensors without one, from each point's azimuth (`azimuth_point_times`).
-
-Motion model: a constant body twist `twist = [v; w]` (m/s, rad/s, sensor frame) over the
-sweep, `T(stamp)^-1 T(stamp + tau) = exp(tau twist)`. The odometry takes it from the last
-relative motion, `twist = log(T_rel_prev)^vee / dt_prev` (`constant_velocity_twist`; the
-same motion the constant-velocity initial guess extrapolates), so a point p measured at
-time tau is, in the frame of the stamp,
-
-    p' = exp(tau twist) p     (`deskew_points`).
-
-Both scans of a pair must be deskewed, or neither: a distorted scan registered to a
-deskewed one is off by the whole distortion, while two scans distorted by the same constant
-velocity are distorted alike and register nearly without bias. So the scan that is
-registered before any motion is known (the second after a start or reset) is deskewed
-afterwards with the motion just measured (`deskew_prepared_scan`), before it becomes the
-reference of the next pair.
-
-The scan's stamp is therefore the instant its deskewed cloud, its registration and its
-pose refer to; the ground truth of a pair stays the poses at the stamps.
-
-Settings: DeskewSettings, the `deskew.` section of the node's parameters (dbicp_ros.settings).
-Units: metres, radians, seconds. Bad times raise InputError (the odometry drops the scan as
-`invalid_point_times`); settings that cannot work raise ConfigError.
+Each point of a sweep is reported in the sensor frame of its own firing instant; while the
+sensor moves this distorts the cloud and biases ICP. With per-point times (`point_times`,
+seconds from the stamp, from a PointCloud2 field or from the azimuth of a spinning sensor)
+and a constant body twist `[v; w]` (sensor frame, from the last relative motion), a point
+p at time tau becomes `p' = exp(tau twist) p` (`deskew_points`). Both scans of a pair are
+deskewed, or neither. Settings: DeskewSettings (the `deskew.` parameters); metres, radians,
+seconds. Bad times raise InputError, unusable settings ConfigError. Details:
+docs/architecture.md.
 """
 from __future__ import annotations
 

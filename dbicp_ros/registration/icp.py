@@ -2,34 +2,12 @@
 
 Paper setup (Deep Bayesian ICP, after Landry et al. 2019): range crop, 2048 random points,
 normals from the nearest points of the full cropped cloud (`normal_neighbours`: the paper's
-10, the default 30 since model v2.3), point-to-plane ICP of the reading (scan i+1) to the
-reference (scan i). The node prepares each scan once and uses it
-as the reading now and as the reference at the next scan.
-
-Conventions (docs/architecture.md): `T_hat` maps reading points into the reference frame;
-the registration error is xi = log(T_hat^-1 T)^vee = [rho; phi], a right perturbation
-(T = T_hat exp(xi)) in the reading frame, metres and radians.
-
-Point-to-plane Gauss-Newton. For a reading point p matched to the reference sample q with
-unit normal n, the residual at T_hat exp(xi) is r = n . (T_hat exp(xi) p - q), and
-
-    dr/dxi at xi = 0:  J = n^T R_hat [I, -hat(p)] = [m^T, (p x m)^T],  m = R_hat^T n.
-
-Each iteration matches every reading point to its nearest reference sample closer than
-max_correspondence_distance, solves (J^T J) delta = -J^T r (pseudo-inverse: directions the
-data do not constrain are left unchanged), sets T_hat <- T_hat exp(delta), and matches
-again. It stops when the fitness and the inlier RMSE both change by less than their
-relative tolerances (converged True), or, with converged False, after max_iterations or
-on a limit cycle: when a set of correspondences seen before recurs after a different one,
-the estimate is circling through a few nearby solutions (2- and 4-cycles seen, microns to
-a few millimetres apart) that the tolerances never separate and further iterations would
-only repeat; the state of the cycle with the lowest inlier RMSE is returned.
-
-Implemented in numpy with scipy's cKDTree; correspondences are re-queried only for the
-reading points whose match could have changed (`_NearestReference`, exact), which saves a
-third of the ICP time. Open3D's legacy point-to-plane ICP reaches the same T_hat (1e-9)
-at a similar speed (docs/benchmarks.md) but reports no iteration count, updates on the
-left, and runs a 2-cycle to max_iterations.
+10, the default 30), point-to-plane Gauss-Newton ICP of the reading (scan i+1) to the
+reference (scan i). The node prepares each scan once and uses it as the reading now and as
+the reference at the next scan. `T_hat` maps reading points into the reference frame; the
+registration error is xi = log(T_hat^-1 T)^vee = [rho; phi], a right perturbation in the
+reading frame, metres and radians. ICP stops on converged tolerances, max_iterations or a
+limit cycle. Derivation and stopping rules: docs/architecture.md.
 """
 from __future__ import annotations
 

@@ -3,16 +3,9 @@
 All in the sensor frame of the scan, metres. The normals of the samples come from their
 nearest neighbours in the FULL cropped cloud (paper: "normals ... using the 10 nearest
 points before subsampling"), but are computed only at the samples: the result is the one
-of estimating normals everywhere and then sampling, for a small part of the work.
-
-Speed: the k-d tree over the full cloud is the expensive part. pykdtree (C, OpenMP
-queries) built on float32 coordinates with 32-point leaves was the fastest exact search
-measured, ahead of scipy's cKDTree, open3d's KDTreeFlann and open3d.core.nns, and of a
-voxel-hash pre-selection of the cloud around the samples (the blocks of voxels that certify
-an exact 10-NN cover a quarter to a half of a scan, so selecting costs more than it saves);
-the figures are in docs/benchmarks.md. The search is exact: test_registration.py checks it
-against scipy's cKDTree in float64. float32 coordinates are exact to about 4 micrometres at
-100 m, far below the neighbour spacing.
+of estimating normals everywhere and then sampling, for a small part of the work. The
+neighbour search is exact, with pykdtree on float32 coordinates, the fastest exact search
+of those compared (see docs/benchmarks.md and docs/architecture.md).
 """
 from __future__ import annotations
 

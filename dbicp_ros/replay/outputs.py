@@ -2,12 +2,10 @@
 then renamed), only under the output folder:
 
 - metrics.json: method -> row (+ trajectory), meta (replay_metrics, docs/replay.md);
-- per_pair.csv: one line per registered pair: reading and reference index, stamp (s), guess,
-  xi (m, rad; empty without ground truth), per method the 6 standard deviations of xi
-  (m, m, m, rad, rad, rad) and D_M (full 6 dof), ICP diagnostics (fitness, inlier RMSE in m,
-  iterations, converged) and, with the learned model, its epistemic shares
-  (model_epistemic_share_t, _r: fractions of the covariance trace, covariance.estimate.
-  epistemic_shares; the node's out-of-distribution alarm on /diagnostics);
+- per_pair.csv: one line per registered pair: indices, stamp (s), guess, xi (m, rad; empty
+  without ground truth), per method the 6 standard deviations of xi and D_M (full 6 dof),
+  ICP diagnostics and, with the learned model, its epistemic shares
+  (covariance.estimate.epistemic_shares, the node's out-of-distribution alarm);
 - estimate.tum, ground_truth.tum: base_link trajectories from the first scan's pose (TUM:
   stamp tx ty tz qx qy qz qw), for `evo_ape tum ground_truth.tum estimate.tum`.
 """

@@ -1,27 +1,12 @@
 """numpy <-> ROS 2 messages, and the covariance conventions of those messages.
 
-Internal convention (docs/architecture.md): a pose estimate `T_hat` (4x4, `T_a_b` maps
-points of frame b into frame a) carries the covariance of the right perturbation
-`xi = [rho; phi]` with `T = T_hat exp(xi^)`: the error is expressed in the body frame b,
-metres and radians, 6x6.
-
-ROS conventions (geometry_msgs, nav_msgs):
-
-- `PoseWithCovariance.covariance`: 36 floats, row-major, of (x, y, z, rotation about X,
-  rotation about Y, rotation about Z). Position and orientation are treated as decoupled
-  (R^3 x SO(3)) and both errors are about the axes of the HEADER frame a (`odom`):
-  `delta_p = p - p_hat` and `delta_theta = log(R R_hat^T)^vee`.
-  With `T = T_hat exp(xi)`, `p = p_hat + R_hat J_l(phi) rho` and `R R_hat^T = exp(R_hat phi)`,
-  so `delta_theta = R_hat phi` exactly and `delta_p = R_hat rho` to first order. Hence
-
-      cov_ros = G cov_xi G^T,   G = blkdiag(R_hat, R_hat).
-
-  The neglected terms (`J_l(phi) = I + phi^/2 + ...`) change the translation block by a
-  relative amount of order |phi|^2 / 4 and add no first-order position-orientation
-  coupling; test/test_ros_conversions.py checks the relation by Monte Carlo.
-- `Odometry.twist.covariance`: 36 floats, row-major, of (vx, vy, vz, wx, wy, wz) in the
-  CHILD frame (`child_frame_id`, base_link). The twist of this package is already a
-  body-frame quantity ordered [v; w], the same order as [rho; phi], so it is written as is.
+Internally a pose estimate `T_hat` (`T_a_b` maps points of frame b into frame a) carries
+the 6x6 covariance of the right perturbation `xi = [rho; phi]`, `T = T_hat exp(xi^)`, in
+the body frame b (metres, radians). `PoseWithCovariance.covariance` is about the axes of
+the header frame (odom), (x, y, z, rotation about X, Y, Z): `cov_ros = G cov_xi G^T`,
+`G = blkdiag(R_hat, R_hat)` (first order). `Odometry.twist.covariance` is in the child
+frame, ordered [v; w] like [rho; phi], and is written as is. Derivation:
+docs/architecture.md.
 """
 from __future__ import annotations
 

@@ -1,38 +1,14 @@
 """covariance_node: PointCloud2 scans in, covariance-annotated LiDAR odometry out (rclpy).
 
 A thin adapter over dbicp_ros.odometry.LidarOdometry: decode the scan, call the core,
-convert and publish. Topics (names are parameters; `~` is the node's namespace):
-
-- subscribes `points` (sensor_msgs/PointCloud2, sensor frame; sensor-data QoS with
-  configurable reliability and depth; with `deskew.mode` field also its per-point time
-  field, and each scan is deskewed before sampling, dbicp_ros.registration.deskew),
-- publishes `~/odom` (nav_msgs/Odometry, header.frame_id = odom_frame, child_frame_id =
-  base_frame, stamped with the scan's stamp), `~/pose` (PoseWithCovarianceStamped of the
-  same pose) and `/diagnostics` (diagnostic_msgs/DiagnosticArray, one status per scan).
-
-Covariance conventions of the messages: dbicp_ros/ros/conversions.py and docs/node.md.
-Covariance source: `covariance_source` auto (default) resolves at start to model when the
-model file named by `model_path` exists and can serve the icp.* settings, else to hessian
-(`dbicp_ros.pipeline.resolve_covariance`, shared with the replay tool); the
-learned model is verified (sha256 against the manifest beside it) and checked against the
-icp.* parameters, and runs `mc_samples` MC-dropout passes per scan
-(dbicp_ros/covariance/learned.py). Its epistemic share (covariance.estimate.epistemic_shares)
-is on /diagnostics; above `epistemic_share_warn` the scan is WARN (out of distribution)
-and counted in `epistemic_warnings`.
-Every parameter is declared from the metadata of dbicp_ros.settings (description, unit and
-bounds; read-only), validated there, and listed in docs/node.md; config/covariance_node.yaml
-holds the defaults in the standard `covariance_node: {ros__parameters: {...}}` form. Names
-given in a parameter file or on the command line that are not parameters are warned about,
-with the closest known name.
-
-Threads: the subscription callback only hands each message to a one-slot mailbox
-(dbicp_ros.latest_mailbox) and records its stamp (dbicp_ros.stamp_monitor); a processing
-thread takes the newest message, so when scans arrive faster than they are processed the
-newest wins, the replaced ones are counted as `stale` drops, and the latency stays bounded
-by one scan's processing. The executor thread also runs the periodic INFO status line.
-At start, the covariance source (a learned model takes seconds to load and compile) is
-resolved on a start-up thread, so that a stop signal then ends the start-up at once
-(`_unless_stopped`).
+convert and publish. Subscribes `points` (sensor_msgs/PointCloud2, sensor frame);
+publishes `~/odom` (nav_msgs/Odometry, odom_frame -> base_frame, stamped with the scan's
+stamp), `~/pose` (PoseWithCovarianceStamped) and `/diagnostics`. Every parameter is
+declared from dbicp_ros.settings; `covariance_source` auto resolves at start to the
+learned model when its file exists and fits the icp.* settings, else to hessian. A
+processing thread takes the newest scan from a one-slot mailbox, so latency stays bounded
+by one scan's processing. Topics, covariance source and threads: docs/node.md and
+docs/architecture.md.
 """
 from __future__ import annotations
 

@@ -1,17 +1,12 @@
 """Moving objects of a world: cars on the roads, pedestrians on the sidewalks and walkways.
 
 A `Mover` is a rigid triangle mesh in its own frame (x forward, z up, origin on the ground
-under its centre) that travels along a route (a polyline in the world frame "map") at a
-constant speed, turning with the route; past the route's end it starts again from the
-beginning (closed routes loop; the street's open road routes run across the whole world, so
-the jump happens beyond the sensor's range). Its pose is a function of time alone, so the
-same stamp gives the same scene in every process.
-
-The ray caster places every mover at its pose at the sweep's reference stamp and casts the
-whole sweep against it: motion of the movers within a sweep is ignored (at 10 Hz a
-pedestrian moves 15 cm, a car about 1 m in one sweep). A mover that would contain the
-sensor (a collision the simulator does not model) is left out of that sweep. The ground
-truth stays the sensor's pose: movers are what odometry must ignore.
+under its centre) that travels along a route in the world frame "map" at a constant speed,
+looping past the route's end; its pose is a function of time alone, so the same stamp gives
+the same scene in every process. The ray caster places every mover at its pose at the
+sweep's reference stamp (motion within a sweep is ignored) and leaves out one that would
+contain the sensor. The ground truth stays the sensor's pose: movers are what odometry
+must ignore.
 """
 from __future__ import annotations
 

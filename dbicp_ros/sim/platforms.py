@@ -2,27 +2,11 @@
 
 A `Platform` holds the motion character that `dbicp_ros.sim.trajectory.make_trajectory`
 turns into a trajectory. Speeds are m/s, rates deg/s (of the ZYX Euler angles yaw, pitch
-and roll of T_world_sensor, REP 103 axes), lengths metres, frequencies Hz.
-
-- "car": the road vehicle of the original simulator (default): 0-15 m/s by default, up to
-  25 m/s allowed; pitch, roll and height from the ground under its four wheels (wheelbase
-  2.7 m, track 1.6 m) through a suspension (1.3 Hz, damping ratio 0.35), slowing where the
-  ground would tilt it faster than 25 deg/s, plus pitch and roll from the accelerations
-  and a small sway; sensor 1.73 m above the ground reference point (KITTI).
-- "handheld": a person walking with a hand-held scanner at 0.5-1.8 m/s: strong, fast
-  rotations (yaw up to 90 deg/s: at most 30 deg/s from following the path's turns, a
-  look-around of at most 50 deg/s, 8 deg/s of shake and 2 of sideways wander; pitch and
-  roll each up to a per-sequence cap drawn in 30-60 deg/s, shake included), a walking bob
-  (1-2.5 cm at 1.6-2.2 Hz) and hand shake (4-9 Hz, 1.5 mm); the hand does not tilt with the
-  ground; sensor 1.35 m above the ground.
-- "legged": a quadruped walking or trotting at 0.3-1.5 m/s: body oscillation at its gait
-  frequency (strides of 1.5-2.5 Hz; twice per stride) in height (1-3 cm) and in pitch and roll (0.5-2 deg, at most
-  37 deg/s with the sway on level ground), tilting with the ground (and with the stairs),
-  stopping every 10-30 s to turn on the spot (at most 60 deg/s); sensor 0.65 m above the
-  ground.
-- "indoor": a slow wheeled robot at 0.2-1.2 m/s, planar (pitch and roll only from the
-  ground and a 0.05 deg vibration), rotating on the spot every 15-40 s (at most 45 deg/s);
-  sensor 0.45 m above the floor. Path turns: at most 30 deg/s for the three.
+and roll of T_world_sensor, REP 103 axes), lengths metres, frequencies Hz. Built in:
+"car" (the default road vehicle on a suspension, sensor 1.73 m up as in KITTI),
+"handheld" (a walking person: strong, fast rotations, bob and hand shake), "legged" (a
+quadruped's gait oscillation, turning on the spot) and "indoor" (a slow planar wheeled
+robot). Their figures: docs/architecture.md.
 """
 from __future__ import annotations
 

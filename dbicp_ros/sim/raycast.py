@@ -1,24 +1,12 @@
 """Simulate one LiDAR sweep by ray casting a `World` with open3d's RaycastingScene.
 
-A sweep fires C = `sensor.azimuth_steps` firings of B = `sensor.num_beams` rays, whose
-nominal directions and times the sensor gives (`LidarSensor.firing_pattern(stamp)`, (C, B)
-each: a spinning head's fixed grid of columns, or a non-repetitive pattern's rays at their
-absolute times), cast at the world's meshes and its moving objects at their poses at
-`stamp` (World.cast_rays). Without motion, every ray starts at the reference pose
-`T_world_sensor`. With `pose_at`, each firing is cast from the sensor pose at its own time
-(`stamp + time`; one pose per firing when its lasers fire together, else one per ray), and,
-as in a real sensor without de-skewing, each return is reported in the sensor frame of
-its own firing instant but stacked as if all were taken at the reference pose: this is
-motion distortion. A column's reported point is `range * nominal direction`, so ranges
-carry the noise, and beam jitter and elevation bias move points off the surface, as in
-a real device. Per-laser calibration errors (`LidarSensor.beam_errors`) are fixed for
-the unit and drawn from no generator.
-
-Random effects, drawn from `rng` in a fixed order whatever their magnitudes (so that two
-sensors differing only in one effect see the same draws of the others): elevation jitter,
-azimuth jitter, range noise, dropout, mixed pixel, mixed-pixel range. A return's intensity
-(reflectivity x |cos incidence|) also sets its low-intensity dropout
-(`LidarSensor.low_intensity_dropout_prob`).
+A sweep's rays (directions and times from `LidarSensor.firing_pattern(stamp)`) are cast at
+the world's meshes and its moving objects at `stamp`. With `pose_at`, each firing is cast
+from the sensor pose at its own time and reported in the sensor frame of that instant,
+stacked as if taken at the reference pose: motion distortion, as a real sensor without
+deskewing gives. Ranges carry the noise; jitter and elevation bias move points off the
+surface. Random effects are drawn from `rng` in a fixed order whatever their magnitudes,
+so sensors differing in one effect see the same draws of the others.
 """
 from __future__ import annotations
 

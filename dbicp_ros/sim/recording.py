@@ -1,18 +1,12 @@
 """Record a simulated LiDAR sequence to disk (what `dbicp sim` runs).
 
-Output folder layout (`out`):
-    out/kitti/     KITTI odometry sequence (velodyne/*.bin, calib.txt, poses.txt, times.txt)
-    out/rosbag2/   rosbag2 with /points (PointCloud2) and /ground_truth (Odometry map ->
-                   the sensor frame)
-    out/sim.json   everything needed to regenerate the sequence (world, sensor, trajectory
-                   settings, seed), the world pose of the first scan, the environment
-                   label (the world kind) that `dbicp dataset --source` reads and the
-                   sensor's `scan_pattern` ("spinning", or "rosette" / "spiral" for the
-                   Livox-class sensors, which azimuth deskewing must refuse)
-
-The sequence is dbicp_ros.sim.sequence.make_simulated_sequence, the construction the data
-set builder's simulated sources use, so the files hold the scans a SimulatedSource of the
-same settings yields. Units: metres, seconds, m/s, Hz; poses T_map_sensor.
+Output folder `out`: out/kitti/ (a KITTI odometry sequence), out/rosbag2/ (/points and
+/ground_truth, map -> the sensor frame) and out/sim.json (everything needed to regenerate
+the sequence, the world pose of the first scan, the environment label that `dbicp dataset
+--source` reads and the sensor's `scan_pattern`, which azimuth deskewing checks). The
+sequence is dbicp_ros.sim.sequence.make_simulated_sequence, the construction the data set
+builder's simulated sources use, so the files hold the scans a SimulatedSource of the same
+settings yields. Units: metres, seconds, m/s, Hz; poses T_map_sensor.
 """
 from __future__ import annotations
 

@@ -1,75 +1,13 @@
 """LiDAR models: beam layout or scan pattern, sweep timing and measurement effects.
 
-Two kinds of sensor share one model (`LidarSensor`) and one ray caster (sim/raycast.py),
-which asks the sensor for the nominal direction and firing time of every (firing, laser)
-ray of a sweep (`LidarSensor.firing_pattern`, arrays (C, B)):
-
-- spinning heads (Velodyne, Ouster, Hesai; `pattern` None): a grid of `azimuth_steps`
-  columns of `num_beams` lasers at fixed elevations, the same grid every sweep;
-- non-repetitive solid-state scanners of the Livox kind (`pattern` a RosettePattern or a
-  SpiralPattern): `num_beams` lasers fired together `azimuth_steps` times per sweep at a
-  fixed rate, their directions steered along a curve that never closes. The pattern's
-  phase follows the absolute time, so consecutive sweeps cover different parts of the
-  field of view and the coverage grows with the integration time. The azimuth of a point
-  says nothing about its time: deskewing needs the per-point `time` field
-  (registration.deskew mode field), never mode azimuth.
-
-Sensor frame (REP 103): x forward, y left, z up, origin at the optical centre. A beam's
-elevation is its angle above the x-y plane (positive up); azimuth is measured from +x
-towards +y. The head spins clockwise seen from above (azimuth decreasing), as Velodyne
-and Ouster heads do. A sweep lasts `sweep_period` seconds and is centred on the scan's
-reference time: the rear-facing column (azimuth +pi) fires first, at -sweep_period / 2,
-the forward-facing column (azimuth 0) at the reference time, as in KITTI, where the
-scan is stamped when the head faces forward.
-
-Beam layouts (degrees, positive up):
-
-- HDL-64E (KITTI): upper block of 32 lasers from +2.0 to -8.33 at 1/3 deg, lower block of
-  32 lasers from -8.87 to -24.87 at about 0.52 deg. This is an approximation of the
-  per-unit calibration (Velodyne states +2 to -24.8 deg, 1/3 deg and 1/2 deg spacing).
-- HDL-32E (nuScenes): 32 lasers from -30.67 to +10.67 at 4/3 deg (user manual table).
-- VLP-16: 16 lasers from -15 to +15 at 2 deg (datasheet).
-- OS1-64: 64 lasers uniform over +-22.5 deg (Ouster OS1 rev6 45 deg field of view).
-- Ouster OS0 / OS1 / OS2 at 32, 64 and 128 beams (os0_32 ... os2_128): uniform over +-45,
-  +-22.5 and +-11.25 deg, 1024 columns at 10 and 20 Hz.
-- VLP-32C: 32 lasers from -25 to +15 deg, 1/3 deg around the horizon; Hesai XT32: 32 lasers
-  from -16 to +15 deg at 1 deg; Hesai Pandar64: 64 lasers from -25 to +15 deg, 0.167 deg
-  around the horizon (layouts approximated from the manuals, see the functions below).
-
-`randomised_sensor` draws every measurement effect of a sequence from `NoiseRanges` (domain
-randomisation for training data); `randomised_layout` draws a spinning sensor's beam layout
-from `LayoutRanges` (its vertical field of view stretched and shifted, every second beam
-dropped or not, another column count), so that a network sees more layouts than the
-built-in models. `LidarSensor.at_rate` gives the 20 Hz variant (half the
-columns where the firing rate is fixed).
-
-Measurement effects of the built-in models (1 sigma): range noise 2-3 cm (datasheets: HDL-64E
-< 2 cm, HDL-32E +-2 cm, VLP-16 +-3 cm, OS1 1.5-5 cm; 3 cm for the HDL-64E, as KITTI's scans
-are noisier than the datasheet), beam jitter 0.01 deg, per-laser calibration residuals of
-0.05 deg (Ouster 0.03 deg) in elevation and 1 cm in range, fixed per unit, random dropout
-3-6 % and up to 30 % more at maximum range. With these, the HDL-64E street under the paper's
-protocol gives ICP errors close to those reported for KITTI (see the project notes).
-
-Horizontal resolutions are those at 10 Hz: HDL-64E 2083 columns (0.173 deg, about 120k
-returns in a street), HDL-32E 1084 (0.33 deg), VLP-16 1800 (0.2 deg), OS1-64 1024
-(0.35 deg).
-
-Livox-class scanners (figures rounded from the datasheets; the patterns are approximations
-of the real ones, which Livox does not publish):
-
-- livox_avia (Avia / Mid-70 class): 6 lasers fired together 40,000 times a second (240,000
-  points/s, 24,000 per 0.1 s frame), a Risley-prism rosette facing +x over about 70.4 deg
-  (azimuth) x 77.2 deg (elevation), range 0.5-190 m (190 m is the datasheet's range at
-  10 % reflectivity), 2 cm range precision, 0.05 deg angular precision. In 0.1 s the rosette
-  draws about 50 petal strokes, a coverage like a 32-line spinning sensor's; it fills the
-  field of view within about a second.
-- livox_mid360 (Mid-360 class): 4 lasers fired together 50,000 times a second (200,000
-  points/s, 20,000 per 0.1 s frame), 360 deg in azimuth x -7 to +52 deg in elevation, the
-  elevation weaving non-repetitively while the head turns; range 0.1-70 m (70 m at 80 %
-  reflectivity), 2 cm range precision, 0.15 deg angular precision.
-
-Both run at a fixed point rate (`fixed_columns` False): at 20 Hz a frame holds half the
-points.
+One model (`LidarSensor`) covers spinning heads (Velodyne, Ouster, Hesai: a fixed grid of
+columns and lasers) and non-repetitive Livox-class scanners (a rosette or spiral pattern
+whose phase follows the absolute time); the ray caster asks it for the direction and
+firing time of every ray (`firing_pattern`). Sensor frame REP 103 (x forward, y left,
+z up); a spinning head turns clockwise seen from above, and a sweep is centred on the
+scan's stamp with the forward column firing at it, as in KITTI. `randomised_sensor` and
+`randomised_layout` draw measurement effects and layouts for training data. Layouts,
+noise figures and patterns of the built-in models: docs/architecture.md.
 """
 from __future__ import annotations
 
@@ -430,7 +368,7 @@ def _ouster(family: str, beams: int, half_fov_deg: float, min_range: float, max_
 # The Ouster families (uniform beam spacing, 1024 columns in the 1024x10 and 1024x20 modes):
 # OS0 +-45 deg (short range), OS1 +-22.5 deg, OS2 +-11.25 deg (long range), 32 / 64 / 128
 # beams. Ranges and precision rounded from the datasheets (OS0 about 50 m, OS1 120 m, OS2
-# 200 m at the reflectivities a scene has; 2-4 cm precision). os1_64 above stays as it was.
+# 200 m at the reflectivities a scene has; 2-4 cm precision). The os1_64 defined above keeps its own figures.
 for _family, _half_fov, _min_range, _max_range, _noise in (
         ("os0", 45.0, 0.3, 50.0, 0.03), ("os1", 22.5, 0.3, 120.0, 0.03), ("os2", 11.25, 1.0, 200.0, 0.04)):
     for _beams in (32, 64, 128):

@@ -1,25 +1,12 @@
 """Write simulated sweeps as a KITTI odometry sequence folder or as a rosbag2.
 
-KITTI folder (readable by `dbicp_ros.readers.kitti.KittiSequence`):
-
-    velodyne/NNNNNN.bin   float32 x, y, z, intensity per point, LiDAR frame, metres
-    calib.txt             P0..P3 (KITTI-like camera projections) and Tr = T_cam0_lidar
-    poses.txt             T_cam0(scan 0)_cam0(scan i), 3x4 row-major: the LiDAR poses
-                          T_lidar0_lidari converted with T_cam = Tr T_lidar Tr^-1, so the
-                          first pose is the identity as in KITTI
-    times.txt             seconds since the first scan
-
-rosbag2 (sqlite3 or mcap storage, ROS 2 Jazzy types, CDR):
-
-    /points        sensor_msgs/msg/PointCloud2, header.frame_id = the sensor frame
-                   (e.g. "velodyne"), fields x, y, z, intensity (float32), ring (uint16),
-                   time (float32, seconds from header.stamp), one message per sweep
-    /ground_truth  nav_msgs/msg/Odometry at the same stamps: header.frame_id "map" (the
-                   simulator's world frame), child_frame_id the sensor frame; pose =
-                   T_map_sensor, twist = sensor-frame velocity [v; omega]; covariances zero
-                   (exact ground truth)
-
-Message log times equal the header stamps (nanoseconds).
+KITTI folder (readable by `dbicp_ros.readers.kitti.KittiSequence`): velodyne/NNNNNN.bin
+(float32 x, y, z, intensity, LiDAR frame, metres), calib.txt (Tr = T_cam0_lidar),
+poses.txt (the LiDAR poses in KITTI's camera convention, first pose the identity) and
+times.txt. rosbag2 (sqlite3 or mcap, ROS 2 Jazzy types): /points (PointCloud2 in the
+sensor frame with x, y, z, intensity, ring, time) and /ground_truth (Odometry, pose
+T_map_sensor, sensor-frame twist, zero covariances) at the same stamps; message log times
+equal the header stamps. Layouts in full: docs/architecture.md.
 """
 from __future__ import annotations
 

@@ -1,22 +1,12 @@
 """Training data: the registrations of ICP-error data sets as a torch Dataset.
 
 An item is what the network reads and learns, exactly as the data set stores it and as the
-exported model receives it in the node: the filtered pair `reading_points` (M, 3) (scan
-i+1, its sensor frame) and `reference_points` (M, 3) (scan i, its sensor frame), float32
-metres, the transform the network maps the reference through (4, 4) float64 (reading into
-the reference frame): `T_hat`, or `T_init` for a network whose `input_alignment` is
-"initial_guess", and the target `xi` (6,) float64 = log(T_hat^-1 T_gt) in [rho; phi], metres
-and radians. Nothing is normalised here: the network maps the reference into the reading
-frame, scales positions and offsets inside `CovarianceNet.predict_scaled`, and
-`CovarianceNet.scale_xi` gives the scaled target, so training and the exported model share
-one input preparation.
-
-No augmentation: every registration is used as stored (its sampling randomness is already
-drawn per registration by the data set builder).
-
-The arrays of every data set are loaded into memory once (about 49 kB a registration for
-2048-point clouds: 10 000 registrations take 0.5 GB; each training process holds its own
-copy).
+exported model receives it in the node: the filtered pair (float32 metres, each cloud in
+its sensor frame), the transform the network maps the reference through (`T_hat`, or
+`T_init` for `input_alignment` "initial_guess") and the target `xi` = log(T_hat^-1 T_gt)
+in [rho; phi]. Nothing is normalised or augmented here, so training and the exported model
+share one input preparation. The arrays of every data set are loaded into memory once per
+training process. Details: docs/architecture.md.
 """
 from __future__ import annotations
 

@@ -2,15 +2,12 @@
 few collectives the trainer needs.
 
 Two ways to start N processes, both running `trainer.train` with DistributedDataParallel:
-
-- `torchrun --nproc_per_node N -m dbicp_ros.commands.train ...` (or a cluster launcher
-  that sets RANK, WORLD_SIZE, LOCAL_RANK, MASTER_ADDR, MASTER_PORT): `context_from_env`
-  reads the variables and `init_process_group` joins with init_method "env://".
-- `dbicp train --nproc N`: `spawn` starts N local processes ('spawn' start method) on a free
-  localhost port.
-
-Backend "auto": NCCL when training on CUDA, gloo otherwise (CPU). Only rank 0 writes files;
-every rank computes the same validation metrics from predictions gathered from all ranks.
+`torchrun --nproc_per_node N -m dbicp_ros.commands.train ...` (or a cluster launcher that
+sets RANK, WORLD_SIZE, LOCAL_RANK, MASTER_ADDR, MASTER_PORT; `context_from_env` reads them,
+init_method "env://"), or `dbicp train --nproc N` (`spawn` starts N local processes on a
+free localhost port). Backend "auto": NCCL when training on CUDA, gloo otherwise. Only rank
+0 writes files; every rank computes the same validation metrics from predictions gathered
+from all ranks.
 """
 from __future__ import annotations
 

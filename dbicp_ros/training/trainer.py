@@ -2,35 +2,12 @@
 AdamW, validation with MC dropout each epoch, checkpoints, exact resume, time budget,
 fine-tuning and multi-process DistributedDataParallel.
 
-Loss. For a batch of registrations the network's differentiable single pass
-`CovarianceNet.predict_scaled` gives (mu_scaled, l_lower, log_d) and the loss is
-`model.gaussian.gaussian_nll_ldl(model.scale_xi(xi), mu_scaled, l_lower, log_d).mean()`:
-the NLL of the scaled target with the predicted mean (the paper's bias term) and covariance.
-Logged training NLLs are converted to physical units (metres, radians) by adding
-sum(log xi_scale), so they compare with the validation NLL of `evaluation.metrics`.
-
-Validation, after every epoch: the network's MC-dropout prediction
-(training.predict.mc_predictions, `val_mc_samples` passes, default N = 8, pair i seeded
-with i so that epochs compare on the same masks) over the validation set (or
-`val_max_pairs` evenly spaced pairs of it), scored with `evaluation.metrics.evaluate` for
-the combined covariance (cov_aleatoric + cov_epistemic, zero mean: what the node
-publishes), the aleatoric part alone and the mean-corrected residual xi - mean_xi. The best
-checkpoint is the one with the lowest validation `nll` (or `nll_mean_corrected`).
-
-Determinism and resume. Epoch e visits the training set in the order of
-DistributedSampler(seed, epoch e) (one process: a plain seeded permutation), dropout masks
-come from torch's generator, seeded per rank from (seed, rank). A checkpoint stores the
-model, optimizer, position in the epoch, every rank's generator state and the epoch's
-running loss, so a resumed run takes exactly the steps an uninterrupted run takes.
-Checkpoints: `last.pt` after every epoch and every `checkpoint_minutes` in an epoch,
-`best.pt` when validation improves. `max_minutes`: after the first step past the budget the
-run writes `last.pt` and stops (state "stopped"); `--resume` continues it.
-
-Distributed. Every process trains on its DistributedSampler share with
-DistributedDataParallel (gradients averaged: the effective batch is batch_size x
-processes); BatchNorm statistics are copied from rank 0 at the end of every epoch;
-validation pairs are split over the ranks and the predictions gathered, so all ranks
-compute the same metrics and take the same best-checkpoint decision. Only rank 0 writes.
+The loss is the NLL of the scaled target `xi / xi_scale` under the network's single-pass
+mean and covariance (`gaussian_nll_ldl`); logged NLLs are in physical units (metres,
+radians). Each epoch ends with MC-dropout validation scored by `evaluation.metrics`; the
+best checkpoint has the lowest validation NLL. Checkpoints hold every generator state, so a
+resumed run takes exactly the steps an uninterrupted one takes; only rank 0 writes. Loss,
+validation, determinism and the distributed scheme: docs/architecture.md.
 """
 from __future__ import annotations
 
