@@ -1,9 +1,14 @@
-# Convenience aliases for the two README commands.
-.PHONY: setup test demo
+# Convenience aliases for the two README commands, and the fast lane.
+.PHONY: setup test test-fast lint demo
 setup:
 	bash scripts/setup.sh
 test:
 	bash scripts/test.sh
+# The unit tests without DDS, colcon or a shipped model (test/unit, not slow, not shipped_model).
+test-fast:
+	bash scripts/test.sh test/unit -m "not slow and not shipped_model" -q
+lint:
+	.venv/bin/python -m ruff check dbicp_ros
 
 # The demo (docs/replay.md): simulate a short street drive into an mcap bag (no download),
 # replay it through the node's pipeline with the shipped model and the analytic covariances,

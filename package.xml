@@ -24,11 +24,13 @@
   <exec_depend>python3-pykdtree</exec_depend>
   <exec_depend>python3-threadpoolctl</exec_depend>
   <exec_depend>python3-torch</exec_depend>
-  <exec_depend>python3-open3d-pip</exec_depend>
-  <exec_depend>python3-matplotlib</exec_depend>
-  <exec_depend>python3-tqdm</exec_depend>
 
+  <!-- The replay, simulator and training tools (dbicp) need more: requirements/*.txt. -->
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-hypothesis</test_depend>
+  <test_depend>python3-matplotlib</test_depend>
+  <test_depend>python3-tqdm</test_depend>
+  <test_depend>python3-open3d-pip</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -2,13 +2,30 @@
 
 `colcon build` installs the executables into lib/dbicp_ros (see setup.cfg) so that
 `ros2 run dbicp_ros covariance_node` finds them; `pip install -e .` puts the same entry
-points into the virtual environment's bin/.
+points into the virtual environment's bin/. The Python dependencies are the files in
+requirements/ (node, replay, sim, train, test), offered as extras: `pip install
+'.[replay]'`; in a ROS workspace the node's come from package.xml through rosdep.
 """
 from glob import glob
+from pathlib import Path
 
 from setuptools import find_packages, setup
 
 PACKAGE = "dbicp_ros"
+REQUIREMENTS = Path(__file__).resolve().parent / "requirements"
+
+
+def requirements(name: str) -> list[str]:
+    """The requirement lines of requirements/NAME.txt, following its `-r` includes."""
+    lines = []
+    for line in (REQUIREMENTS / f"{name}.txt").read_text().splitlines():
+        line = line.split("#", 1)[0].strip()
+        if line.startswith("-r "):
+            lines += requirements(Path(line[3:].strip()).stem)
+        elif line:
+            lines.append(line)
+    return list(dict.fromkeys(lines))
+
 
 setup(
     name=PACKAGE,
@@ -22,6 +39,7 @@ setup(
         (f"share/{PACKAGE}/models", glob("models/*.*")),
     ],
     install_requires=["setuptools"],
+    extras_require={name: requirements(name) for name in ("node", "replay", "sim", "train", "test")},
     zip_safe=False,
     maintainer="dbicp_ros maintainers",
     maintainer_email="dbicp-ros@example.org",

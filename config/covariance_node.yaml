@@ -48,11 +48,11 @@ covariance_node:
     # package, else the source tree's models/), Monte-Carlo dropout passes per scan
     # (combined as in docs/architecture.md, "MC-dropout covariance"), torch CPU threads, and the optional
     # correction T_hat exp(predicted mean of xi) (beyond the paper; off by default).
-    # v2_3.pt: model v2.3, v2.2 fine-tuned for normals from 30 neighbours (models/README.md);
-    # read through the initial guess, so it predicts beside ICP. v2_2.pt, v2_1.pt, v2.pt and
-    # realtime.pt: the previous models, kept for comparison; they were trained with
-    # icp.normal_neighbours 10 and run only with it (the node refuses a model under other
-    # icp.* settings than its training data's).
+    # v2_3.pt: the default model, trained for normals from 30 neighbours (models/v2_3.md);
+    # it reads the pair through the initial guess, so it predicts beside ICP. realtime.pt:
+    # the paper-faithful baseline (models/realtime.md), trained with icp.normal_neighbours
+    # 10 and run only with it (the node refuses a model under other icp.* settings than its
+    # training data's).
     model_path: v2_3.pt
     mc_samples: 20
     model_threads: 1
@@ -80,7 +80,7 @@ covariance_node:
       min_range: 1.0
       max_range: 100.0
       num_samples: 2048
-      normal_neighbours: 30       # the paper's 10 drifts about 4 % on streets (docs/results/drift_normals)
+      normal_neighbours: 30       # the paper used 10; with 30 the chain drifts less (docs/results.md)
       normal_max_radius: .inf     # [m] neighbours farther away are not used for a normal
       max_correspondence_distance: 1.0
       max_iterations: 50

@@ -5,18 +5,10 @@ Each subcommand lives in its own module under `dbicp_ros.commands` and exposes
 takes the parsed arguments, calls the library and prints, and returns an exit code. The
 core libraries never import this.
 
-Exit codes, the same for every command (dbicp_ros.commands.exit_codes), decided here:
-
-- EXIT_OK (0): done (or what the command returned: `dbicp train` returns 3 when it
-  stopped at its time budget).
-- EXIT_USAGE (2): an argparse error (usage, then `dbicp <cmd>: error: ...`), a
-  dbicp_ros.errors.ConfigError or ModelError (bad
-  option, bad configuration, a model that cannot be loaded, verified or used); one line
-  `dbicp <cmd>: error: ...` on stderr, nothing was run.
-- EXIT_FAILURE (1): a dbicp_ros.errors.InputError (unusable input data) or an OSError
-  (a file that cannot be read or written); one line on stderr.
-- EXIT_INTERRUPTED (130): Ctrl-C; what was written so far is valid.
-Any other exception is a bug and surfaces with its traceback.
+Exit codes, the same for every command (dbicp_ros.commands.exit_codes.run_command): 0 done
+(`dbicp train` also 3: stopped at its time budget); 2 an argparse error, a ConfigError or
+a ModelError, nothing was run; 1 an InputError or OSError; 130 Ctrl-C, what was written so
+far is valid. Any other exception is a bug and surfaces with its traceback.
 """
 from __future__ import annotations
 

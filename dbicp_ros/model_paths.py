@@ -1,16 +1,11 @@
 """Where exported covariance models are found, and what `covariance_source auto` becomes.
 
 Used at the edge only (the node, the `dbicp` commands): a covariance estimator receives a
-resolved, existing model file and never looks anything up itself.
-
-Model files (`resolve_model_path`): an absolute path is used as given; a relative one is
-looked up in the package's models folder, `share/dbicp_ros/models` of the installed package
-(ament_index_python's `get_package_share_directory("dbicp_ros")`) when the ament index
-knows the package, else `models/` of the source tree this module was imported from.
-
-`covariance_source auto` (`resolve_covariance_source`) is not a source but a choice made at
-start: "model" when the model file exists, else "hessian". Importing this module imports
-neither torch nor the model package.
+resolved, existing model file and never looks anything up itself. An absolute model path is
+used as given; a relative one is looked up in the package's models folder
+(`share/dbicp_ros/models` of the installed package, else `models/` of the source tree).
+`covariance_source auto` is a choice made at start: "model" when the model file exists,
+else "hessian". Importing this module imports neither torch nor the model package.
 """
 from __future__ import annotations
 

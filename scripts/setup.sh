@@ -17,8 +17,9 @@ PYTHON="${PYTHON:-python3}"
 VPIP=".venv/bin/python -m pip"
 $VPIP install -q --upgrade pip setuptools wheel
 # torch first and pinned: the CPU build; any unpinned request could pull a CUDA build.
+# requirements/: node.txt (what the node imports), replay.txt, sim.txt, train.txt, test.txt.
 $VPIP install -q "torch==2.13.0"
-$VPIP install -q -r requirements.txt
+$VPIP install -q -r requirements/all.txt
 # The package itself, editable, so that .venv/bin holds covariance_node and dbicp.
 $VPIP install -q --no-build-isolation -e .
 echo "setup done: source .venv/bin/activate (or call .venv/bin/dbicp --help)"

@@ -1,14 +1,24 @@
 """Shared fixtures: an isolated ROS 2 environment for each test that talks DDS, and the
-simulated street and drive the simulator tests share (one per test module)."""
+simulated street and drive the simulator tests share (one per test module).
+
+Layout: test/unit/<subpackage>/ mirrors dbicp_ros/ (no DDS, no colcon), test/integration/
+holds the tests over real DDS and colcon, test/fixtures/ the helper modules and data the
+tests share (importable by name: this file puts the folder on sys.path). Every test under
+integration/ is marked `integration`; `make test-fast` runs the unit tests that are neither
+`slow` nor `shipped_model`."""
 from __future__ import annotations
 
 import itertools
 import os
+import sys
 from pathlib import Path
 
 import pytest
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+TEST_ROOT = Path(__file__).resolve().parent
+REPO_ROOT = TEST_ROOT.parent
+FIXTURES_DIR = TEST_ROOT / "fixtures"
+sys.path.insert(0, str(FIXTURES_DIR))
 SHARED_DIR = REPO_ROOT.parent / "shared"
 NUSCENES_DIR = SHARED_DIR / "data" / "nuscenes_lidartop_39"
 FASTDDS_PROFILE = REPO_ROOT / "config" / "fastdds_shm.xml"
@@ -72,3 +82,11 @@ def street_trajectory(street):
     from dbicp_ros.sim import make_trajectory
 
     return make_trajectory(street, 30, np.random.default_rng(5), speed_range=(8.0, 12.0))
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark every test under test/integration/ `integration`."""
+    integration = TEST_ROOT / "integration"
+    for item in items:
+        if integration in Path(str(item.fspath)).parents:
+            item.add_marker(pytest.mark.integration)

@@ -37,7 +37,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """The command; errors become exit codes in dbicp_ros.cli.run_command (ConfigError 2,
+    """The command; errors become exit codes in dbicp_ros.commands.exit_codes.run_command (ConfigError 2,
     InputError 1, Ctrl-C 130)."""
     from dbicp_ros.replay.calibrate import calibrate_from_replay
     from dbicp_ros.replay.run import prepare, run_replay

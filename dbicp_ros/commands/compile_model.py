@@ -4,16 +4,11 @@ on this machine (dbicp_ros.model.aot builds and checks it; this parses and print
     dbicp compile-model --model models/realtime.pt --mc-samples 20            # the cache folder
     dbicp compile-model --model models/realtime.pt --mc-samples 20 --out models/
 
-The artefact is native code for this machine's CPU capability and torch build, so it is
-built where it runs, never shipped: the node (model_runtime auto or aot) uses it only when
-its sidecar records this model's sha256, this N, this torch version and this CPU
-capability and it passes its check at load. The runtime looks beside the model, then in the
-cache folder ($DBICP_AOT_CACHE, else $XDG_CACHE_HOME or ~/.cache, /dbicp_ros/aot), the
-default of --out. Prints the sidecar as JSON.
-
-Exit codes: 0 built and checked; 1 files that cannot be written; 2 bad arguments, no C++
-compiler, a model that cannot be loaded or verified, or a build that fails or does not pass
-its check; 130 interrupted.
+The artefact is native code for this machine's CPU and torch build: built where it runs,
+never shipped. The runtime looks for it beside the model, then in the cache folder (the
+default of --out). Prints the sidecar as JSON. Exit codes: 0 built and checked; 1 files that
+cannot be written; 2 bad arguments, no C++ compiler, a model that cannot be loaded or
+verified, or a build that fails or does not pass its check; 130 interrupted.
 """
 from __future__ import annotations
 

@@ -1,17 +1,14 @@
 """`dbicp export`: a training checkpoint to a TorchScript model with its metadata and its
-sha256 in the models manifest (argument parsing and printing;
-dbicp_ros.training.export.export_checkpoint exports, dbicp_ros.model.model_file writes).
+sha256 in the models manifest (dbicp_ros.training.export exports; this parses and prints).
 
-    dbicp export --checkpoint runs/realtime/best.pt --out models/realtime.pt \
-        --calibrate-on data/val
-    # writes models/realtime.pt, models/realtime.json and updates models/manifest.json
+    dbicp export --checkpoint runs/realtime/best.pt --out models/realtime.pt \\
+        --calibrate-on data/val    # realtime.pt, realtime.json, manifest.json updated
 
 --calibrate-on DIR fits the post-hoc covariance calibration on that data set (validation,
-never the test set; see dbicp_ros.training.export) and bakes it into the exported network.
-
-Exit codes: 0 exported; 1 unreadable calibration data or files that cannot be written;
-2 bad arguments, a checkpoint that cannot be read or is calibrated already, calibration data
-of other ICP settings; 130 interrupted.
+never the test set) and bakes it into the exported network; --recipe names the recipe that
+rebuilds the training data. Exit codes: 0 exported; 1 unreadable calibration data or files
+that cannot be written; 2 bad arguments, a checkpoint that cannot be read or is calibrated
+already, calibration data of other ICP settings; 130 interrupted.
 """
 from __future__ import annotations
 

@@ -1,19 +1,14 @@
 """`dbicp info`: versions of the package and of the libraries it runs on, and whether the
-default model (the node's model_path, models/v2_3.pt) was found and verified.
+default model (the node's model_path) was found and verified.
 
     dbicp info                     # versions and the shipped model
     dbicp info --model tuned.pt    # another model file (relative: the package's models folder)
 
-The model is resolved as the node resolves model_path (relative names against
-share/dbicp_ros/models of the installed package, else the source tree's models/) and
-loaded as the node loads it (dbicp_ros.model.load_model: the sha256 in its metadata and in
-the manifest.json beside it). Printed as JSON under "model": name, path, found, verified,
-sha256, manifest, config, calibration factors (calibration_std_scale,
-calibration_std_scale_mean_corrected: [s_t]*3 + [s_r]*3 standard-deviation factors) and
-the error when it failed.
-
-Exit codes: 0 the model verified, or there is none (the node's auto source then uses the
-Hessian covariance); 2 a model file that fails its verification or cannot be loaded.
+The model is resolved as the node resolves model_path and loaded as the node loads it
+(dbicp_ros.model.loader: the sha256 in its metadata and in the manifest.json beside it);
+printed as JSON under "model" with its calibration factors, or the error. Exit codes: 0 the
+model verified, or there is none (the node's auto source then uses the Hessian
+covariance); 2 a model file that fails its verification or cannot be loaded.
 """
 from __future__ import annotations
 

@@ -124,7 +124,7 @@ def default_methods(args: argparse.Namespace) -> tuple[str, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
-    """The command; errors become exit codes in dbicp_ros.cli.run_command (ConfigError 2,
+    """The command; errors become exit codes in dbicp_ros.commands.exit_codes.run_command (ConfigError 2,
     InputError 1, Ctrl-C 130)."""
     from dbicp_ros.evaluation.replay_report import summary_text
     from dbicp_ros.replay.fleet import parse_shard, replay_fleet, shard_inputs

@@ -1,24 +1,14 @@
 """`dbicp train`: train or fine-tune the covariance network (see dbicp_ros.training.trainer).
 
-Examples:
-
-    # the shipped realtime model, in chunks of at most 50 minutes (same command every time)
     dbicp train --data data/train --val data/val --config realtime --out runs/realtime \\
         --epochs 30 --batch-size 8 --lr 1e-3 --max-minutes 50 --resume
-
-    # fine-tune on another data set (the paper's KITTI-to-ETH step)
-    dbicp train --data data/nuscenes_train --val data/nuscenes_val --out runs/nuscenes \\
-        --init-from models/realtime.pt --epochs 10 --lr 2e-4
-
-    # two processes (DistributedDataParallel, gloo on CPU, NCCL on GPUs)
-    dbicp train ... --nproc 2
-    torchrun --nproc_per_node 2 -m dbicp_ros.commands.train ...
+    dbicp train ... --init-from models/realtime.pt --epochs 10 --lr 2e-4   # fine-tune
+    dbicp train ... --nproc 2     # or: torchrun --nproc_per_node 2 -m dbicp_ros.commands.train ...
 
 Exit codes (dbicp_ros.commands.exit_codes): 0 all epochs done, 3 (EXIT_STOPPED) stopped at
-the --max-minutes budget after writing the checkpoint (run the same command with --resume to
-continue), 2 bad arguments, configuration, data settings or model, 1 unreadable data,
-130 interrupted (the last checkpoint written is valid). A failure during training is a bug
-and surfaces with its traceback.
+the --max-minutes budget after writing the checkpoint (the same command with --resume
+continues), 2 bad arguments, configuration, data settings or model, 1 unreadable data, 130
+interrupted (the last checkpoint written is valid). A failure during training is a bug.
 """
 from __future__ import annotations
 
@@ -67,7 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="the transform the network reads each pair through: ICP's estimate T_hat "
                             "(the paper) or the initial guess T_init, known before ICP runs, so that the "
                             "node can run the network beside ICP; None: the config's, or the parent's "
-                            "when fine-tuning (estimate for files exported before the option)")
+                            "when fine-tuning (estimate for a parent whose metadata names none)")
     model.add_argument("--head-reads-motion", action="store_true",
                        help="give the network the pair's motion (translation and rotation of the transform it "
                             "reads the pair through) as an input of its fully connected head layers; a parent "

@@ -1,66 +1,14 @@
 """The learned covariance source: an exported Deep Bayesian ICP network run with MC dropout.
 
-What the network reads (dbicp_ros/model/network.py): the filtered pair exactly as the ICP
-chain outputs it, `RegistrationResult.reading_points` (scan i+1) and `.reference_points`
-(scan i), each in its own sensor frame in metres, and `T_hat`. Inside the module the
-reference cloud is mapped into the reading frame by `T_hat^-1`, so the misalignment it sees
-is the registration error `xi = log(T_hat^-1 T)^vee = [rho; phi]` itself (right
-perturbation, frame of scan i+1, metres and radians); all input and output scaling is
-inside the exported module.
-
-A model whose `input_alignment` is "initial_guess" (NetworkConfig.input_alignment, in its
-metadata's network_config) reads the pair through `T_init`, the guess ICP starts from,
-instead; it still describes `xi` about T_hat. Such a model can run while ICP does:
-`prepare_pair(reading, reference, T_init)` (the odometry calls it before ICP) starts the
-whole prediction beside ICP, and the call with the RegistrationResult of that pair takes its
-result. A call for another pair (or with nothing prepared) predicts there and then, from
-`result.T_init`: the same covariance either way. Where it runs (`worker`): "process", a
-child process holding the same model (dbicp_ros.covariance.model_process: free of Python's
-global interpreter lock, which made a thread wait for ICP and ICP for it), or "thread", a
-worker thread of this process (`cpu_affinity.worker_pool`). A child that fails while running
-is stopped, counted in `worker_failures` and replaced by the thread: the pair it held is
-predicted here, with the seed drawn for it, so no covariance is lost or changed.
-
-What it returns: N = `mc_samples` stochastic passes with dropout on give means mu_1..N and
-covariances Sigma_1..N of xi, combined as in the paper by the model package
-(`dbicp_ros.model.mc_dropout_predict`, which calls `combine_mc_samples`):
-
-    mean           = 1/N sum mu_n
-    cov_epistemic  = 1/N sum (mu_n - mean)(mu_n - mean)^T        (cov(mu_1..N))
-    cov_aleatoric  = 1/N sum Sigma_n                             (mean(Sigma_1..N))
-    cov            = cov_epistemic + cov_aleatoric
-
-both parts multiplied inside the module by the calibration fitted at export (the model's
-`calibration_std_scale`, metadata output.calibration_std_scale). With `mean_correction` on
-(the caller corrects T_hat by the mean), both parts are rescaled by r r^T with
-r = `module.mean_corrected_rescale()`, the calibration fitted for the residual xi - mean.
-
-Checks when a model is loaded (each failure is a ModelError naming the file):
-- integrity: `dbicp_ros.model.load_model` compares the file's sha256 with its metadata and
-  with `manifest.json` beside it, which must exist (`dbicp export` writes it);
-- ICP settings: the metadata's `icp_config` (the registrations the model was trained on)
-  must equal the given ICPConfig in every field that shapes the registration error or the
-  network's input, i.e. in all but dbicp_ros.registration.config.FIELDS_NOT_LEARNED
-  (`ICPConfig.differences`, the rule `dbicp export --calibrate-on` applies too);
-- size: `icp_config.num_samples` must not exceed the model's `max_points`.
-
-What runs: with `compiled` on (the default) the file's weights compiled for inference by
-`dbicp_ros.model.runtime.compile_for_inference` (BatchNorm folded, the N passes batched, a
-scan's sampling and grouping computed once although it is the reading of one pair and the
-reference of the next, and the reading's computed beside ICP after `prepare_reading`),
-checked against the file's own output at load; a file whose compiled form does not
-reproduce it runs as it is (`runtime` says which and why). The compiled form draws its
-dropout masks with the package's mask generator, in batch order, where the file's forward
-uses torch.rand pass after pass: the same covariance in distribution, not in value for a
-given seed. With model_runtime aot (or auto when one is usable) the prediction after the
-levels runs an AOTInductor artefact of the file built on this machine for this N
-(dbicp_ros.model.aot: checked at load against the compiled form with dropout off, masks from
-inductor's generator).
-
-Dropout masks: each call draws a fresh seed from a numpy generator seeded with `seed`, so a
-replay of the same scans gives the same covariances while every scan gets new masks
-(`last_seed` holds the seed of the last call). The module seeds torch's global generator
-with it (dbicp_ros.model.CovarianceNet.sample).
+`LearnedCovariance(model_path, icp_config, ...)` loads a model file through
+dbicp_ros.model.loader and checks it (sha256 against its metadata and the manifest.json
+beside it; ICP settings equal to `icp_config` but for FIELDS_NOT_LEARNED; num_samples within
+the model's max_points; ModelError otherwise). Called with a RegistrationResult it returns
+the combined MC-dropout covariance of xi (aleatoric + epistemic, calibrated), its parts and
+the predicted mean. What runs is the file's compiled form or its AOTInductor artefact
+(`model_runtime`, loader.select_runtime). A model read through T_init predicts beside ICP
+(`prepare_pair`) in a child process (dbicp_ros.covariance.model_process) or on a worker
+thread. The formulas, the checks and the dropout seeds: docs/architecture.md.
 """
 from __future__ import annotations
 
@@ -80,8 +28,8 @@ from dbicp_ros.evaluation.calibration import apply_std_scale
 from dbicp_ros.model.loader import MODEL_RUNTIMES, load_network, select_runtime
 from dbicp_ros.registration import ICPConfig
 from dbicp_ros.registration.config import FIELDS_NOT_LEARNED
-# TorchScript's profiling executor optimises a module during its first two calls (about
-# 0.6 s each for the realtime network here); running them at load keeps them off the scans.
+# TorchScript's profiling executor optimises a module during its first two calls, which are
+# far slower than the others; running them at load keeps them off the scans.
 WARMUP_PASSES = 2
 WARMUP_SEED = 0
 WARMUP_HALF_WIDTH_M = 20.0
@@ -115,26 +63,27 @@ class LearnedCovariance:
             process (one thread is the robust choice on a shared CPU).
         warmup: run WARMUP_PASSES passes on a synthetic pair now (see WARMUP_PASSES).
         mean_correction: the caller corrects T_hat by the predicted mean, so return the
-            covariance of the residual xi - mean (its own calibration, see the module doc).
+            covariance of the residual xi - mean (its own calibration, docs/architecture.md).
         model_runtime: what runs (MODEL_RUNTIMES): "compiled" the compiled form of the file
-            (module doc); "file" the file's TorchScript module as it is (the reference the
+            (dbicp_ros.model.runtime); "file" the file's TorchScript module as it is (the reference the
             compiled form is checked against); "aot" the AOTInductor artefact of the file
             for this N built on this machine (dbicp_ros.model.aot, `dbicp compile-model`),
             checked at load, ModelError when there is none usable; "auto" that artefact when
             usable, else the compiled form (`runtime` says why).
-        worker: where an "initial_guess" model predicts beside ICP (WORKERS, module doc):
+        worker: where an "initial_guess" model predicts beside ICP (WORKERS, docs/architecture.md):
             "process" (a child process, started now and ready when this returns) or
             "thread". Without effect for a model read through T_hat.
 
     Attributes: source ("model"), predicts_mean (True), mean_correction, path, name (file
     stem), sha256, config_name, num_parameters, input_alignment ("estimate" or
-    "initial_guess", module docstring), pairs_prepared (calls answered by a `prepare_pair`
+    "initial_guess", docs/architecture.md), pairs_prepared (calls answered by a `prepare_pair`
     prediction made beside ICP), worker ("process" or "thread"; "thread" once the process
     failed or was closed; "none" for a model read through T_hat), worker_failures (child
     processes that failed while running), last_worker_failure (why the last one failed, or
     None), metadata, mc_samples, last_seed, file_module (the file's TorchScript module),
-    module (what runs: the AOTInductor form, the compiled form or file_module), runtime ("aot", "compiled", "file", "compiled (...why the
-    AOTInductor artefact was not used)" or "file (...why the compiled form was not used)").
+    module (what runs: the AOTInductor form, the compiled form or file_module), runtime
+    ("aot", "compiled", "file", "compiled (...why the AOTInductor artefact was not used)"
+    or "file (...why the compiled form was not used)").
 
     Raises ModelError (naming the file) when the model cannot be loaded or verified or its
     ICP settings differ from `icp_config`, ConfigError on bad arguments. Calling it returns

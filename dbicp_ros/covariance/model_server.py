@@ -1,6 +1,6 @@
 """The child's side of ModelProcess: `python -m dbicp_ros.covariance.model_server FD` loads
 the model as a LearnedCovariance and answers one pair at a time over the socket FD
-(the protocol is in dbicp_ros.covariance.model_process)."""
+(the protocol: docs/architecture.md)."""
 from __future__ import annotations
 
 import os

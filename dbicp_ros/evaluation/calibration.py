@@ -1,25 +1,13 @@
 """Post-hoc calibration of predicted covariances: one factor for the translation block and
 one for the rotation block, fitted on validation data by maximum likelihood.
 
-A network trained by Gaussian NLL is calibrated on its training data but can be
-over-confident on worlds it never saw (the validation set's). Variance scaling (the
-regression analogue of temperature scaling) corrects that without touching the weights:
-
     cov' = D cov D,   D = diag(s_t, s_t, s_t, s_r, s_r, s_r)
 
-with the two standard-deviation factors s_t, s_r chosen to minimise the mean Gaussian NLL of
-the validation residuals r = xi - mean (mean = 0 for the covariance about T_hat, which is
-what the node publishes by default). With q = r^T cov^-1 r split into its blocks
-q_tt + 2 q_tr + q_rr, the NLL of the scaled covariance is, up to a constant,
-
-    1/2 (q_tt / a + 2 q_tr / sqrt(a b) + q_rr / b) + 3/2 log a + 3/2 log b,   a = s_t^2, b = s_r^2
-
-a smooth function of (log a, log b) minimised numerically. One block at a time (no cross
-term) the optimum is a = mean(q_tt) / 3: the D_M of that block becomes exactly 1 on the
-fitting data. Units: covariances of xi = [rho; phi] in metres and radians; the factors have
-no unit. `apply_std_scale` applies the factors (cov * s s^T, one factor per component of
-xi): the exported network applies its `calibration_std_scale` inside `forward`, and the
-learned covariance source rescales by `mean_corrected_rescale()` the same way.
+`fit_block_std_scale(xi, cov, mean=None)` chooses the standard-deviation factors s_t, s_r
+that minimise the mean Gaussian NLL of the residuals xi - mean (mean = 0 for the covariance
+about T_hat); `apply_std_scale(cov, s)` applies them (cov * s s^T). Covariances of
+xi = [rho; phi] in metres and radians; the factors have no unit. numpy and scipy only; the
+derivation is in docs/architecture.md.
 """
 from __future__ import annotations
 

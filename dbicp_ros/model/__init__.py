@@ -1,14 +1,14 @@
 """The Deep Bayesian ICP covariance network: definition, LDL Gaussian, MC-dropout inference,
-TorchScript export.
+the model files and the forms the node runs.
 
-    network.py    CovarianceNet, NetworkConfig, configs `paper` and `realtime`
+    network.py    CovarianceNet, NetworkConfig, configs `paper`, `realtime` and `fast`
     layers.py     set conv / flow embedding / set upconv / feature propagation, MCDropout
     neighbours.py fixed-seed sampling, ball query, kNN, gather (torch ops)
     gaussian.py   LDL <-> covariance, Gaussian NLL
     inference.py  mc_dropout_predict and the paper's combined covariance
-    model_file.py the exported model file: TorchScript save / load with metadata and the sha256 manifest
+    model_file.py the exported model file: TorchScript save / load, metadata, sha256 manifest
     checkpoint.py the training checkpoint file
-    loader.py     load_network: the one way a stored network is read; select_runtime
+    loader.py     load_network, the one way a stored network is read; select_runtime
     runtime.py    the compiled form the node runs; aot.py its AOTInductor artefact
 """
 from dbicp_ros.model.model_file import ExportedModel, ModelIntegrityError, export_model, load_model

@@ -2,41 +2,14 @@
 `predict_with_levels` (dbicp_ros/model/runtime.py) exported with `torch.export` and compiled
 ahead of time to a shared library on THIS machine, for one N.
 
-What is compiled: everything after both clouds' sampling and grouping (`cloud_levels`,
-which `InferenceNetwork` computes beside ICP or reuses from the scan before; the sampling
-itself has a data-dependent size and does not export). N (mc_samples) is a Python int of
-the graph, so it is baked in: one artefact per N. So are the point counts of both clouds:
-`artefact_points` (the model's icp_config.num_samples, what the node samples per scan).
-An export with dynamic point counts built, but computed another function at sizes other than
-its example's (max relative difference 0.23 at 2048 points for an export at 1024, dropout
-off), so the shapes are static; a call with other point counts, another N or other dtypes
-runs the TorchScript form (counted in `aot_fallbacks`).
-
-Why build on the target machine (`dbicp compile-model`, never shipped in git): the library
-is native code generated for the CPU capability of the machine that compiles it
-(torch.backends.cpu.get_cpu_capability(), e.g. AVX2 / AVX512) and linked against one torch
-build; a library built for another CPU can die with an illegal instruction. Hence the
-artefact's name and its JSON sidecar record the model's sha256, N, the torch version and
-the CPU capability, and the runtime uses only an artefact that matches all four.
-
-Files (in a folder: beside the model, or the cache folder `artefact_folders` lists), with
-STEM = aot-<sha256[:16]>-n<N>-torch<version>-<capability>:
-
-- STEM.pt2: the artefact (dropout on, as the node runs it);
-- STEM.check.pt2: its twin with every dropout off (the deterministic function the masks act
-  on), which the load check compares with the compiled TorchScript form;
-- STEM.json: the sidecar (format, model_sha256, mc_samples, torch, cpu_capability,
-  compiler, both files' sha256, the accepted input shapes).
-
-The load check (`load_artefact`): the sidecar matches this model, N, torch and CPU, both
-files have their recorded sha256, both load, and with dropout off the twin's mean and
-aleatoric covariance equal the compiled form's on the runtime's check pair (`check_pair`
-at `artefact_points` points, CHECK_RTOL); the artefact itself must give finite outputs of the right shapes there. Any
-failure is a ModelError naming the reason (the caller falls back or stops).
-
-Dropout masks: the artefact draws them with inductor's generator, seeded from torch's
-global generator, so `seed >= 0` (torch.manual_seed first) repeats them; they are other
-masks than the TorchScript form's for the same seed: the same covariance in distribution.
+Everything after both clouds' sampling and grouping is compiled, with N and the point counts
+(`artefact_points`) static; other inputs run the TorchScript form (`aot_fallbacks`). The
+library is native code for this CPU's capability and torch build, so it is built where it
+runs (`dbicp compile-model`) and never shipped; its sidecar (STEM.json) records the model's
+sha256, N, the torch version and the CPU capability, and `load_artefact` uses it only when
+all four match, both files have their sha256 and its dropout-free twin (STEM.check.pt2)
+reproduces the compiled form on the check pair (ModelError otherwise). Files, the load
+check and the dropout masks: docs/architecture.md.
 """
 from __future__ import annotations
 
@@ -265,7 +238,7 @@ class AotInferenceNetwork(InferenceNetwork):
             self.aot_fallbacks += 1
             return super()._predict(*inputs, num_samples, seed)
         if seed >= 0:  # the CPU generator alone: torch.manual_seed also queues CUDA, MPS and XPU
-            torch.default_generator.manual_seed(seed)  # seeding with a traceback each (0.6 ms a call)
+            torch.default_generator.manual_seed(seed)  # seeding with a traceback each
         try:
 
             mean_xi, cov_aleatoric, cov_epistemic = self.aot(*inputs[:3], *(

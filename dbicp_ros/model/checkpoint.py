@@ -1,27 +1,13 @@
-"""Training checkpoints: one file holding everything a run needs to continue exactly.
+"""The training checkpoint file: one file holding everything a run needs to continue exactly.
 
 A checkpoint (`RUN_DIR/last.pt`, `RUN_DIR/best.pt`) is a `torch.save`d dict of tensors and
-plain Python values only, so it loads with `torch.load(weights_only=True)`:
-
-    format, format_version     "dbicp-training-checkpoint", 1
-    network_config             NetworkConfig.to_dict() of the network
-    model_state                CovarianceNet.state_dict()
-    optimizer_state            the AdamW state_dict
-    epoch                      the epoch in progress (0-based); batch_in_epoch batches of it
-    batch_in_epoch             are done (0 and epoch = E: E epochs completed)
-    global_step                optimizer steps done since the run began
-    world_size                 training processes of the run
-    rank_states                per rank: torch (and CUDA) generator state, the running sum
-                               and count of the epoch's training loss
-    best                       {"metric", "value", "epoch"} of the best validation so far
-    history                    one record per completed epoch (train and validation metrics)
-    settings                   the run settings that must not change on --resume
-    training_data              data set references (training.data.dataset_reference)
-    icp_config, initial_guess_strategy   of the training data
-    parent_model               what --init-from loaded (fine-tuning), or None
-    elapsed_seconds            wall time spent training, summed over sessions
-    sessions                   number of sessions (--resume runs) so far
-    package_version, torch_version, saved_utc
+plain Python values only, so it loads with `torch.load(weights_only=True)`: format and
+format_version ("dbicp-training-checkpoint", 1), the network config and state, the optimizer
+state, the position in the run (epoch, batch_in_epoch, global_step), every rank's generator
+state and running loss, the best validation and the history, the run settings, the training
+data references, ICP settings and initial-guess strategy, the parent model, the time spent
+and the versions. `save_checkpoint` writes it atomically, `load_checkpoint` reads it
+(ModelError otherwise). The field list is in docs/architecture.md.
 """
 from __future__ import annotations
 

@@ -1,23 +1,14 @@
-"""TorchScript export of a CovarianceNet with its metadata, and verified loading.
+"""The exported model file: TorchScript export of a CovarianceNet with its metadata, and
+verified loading.
 
-An export writes three things:
-
-- `<name>.pt`: the `torch.jit.script` module (eval mode). Its `forward(reading_points (N,3),
-  reference_points (M,3), T_hat (4,4), num_samples=20, seed=-1)` returns `(mean_xi (6,),
-  cov_aleatoric (6,6), cov_epistemic (6,6))` in metres and radians, dropout on (MC dropout),
-  all input and output scaling and the covariance calibration inside; `sample`,
-  `predict_scaled` and `mean_corrected_rescale` are exported too.
-- `<name>.json`: the metadata (format version `METADATA_FORMAT_VERSION`): network config,
-  input and output conventions and scaling, dropout, parameter count, versions, and what
-  the caller supplies: ICP settings, initial-guess strategy, training data manifest,
-  metrics (null until training fills them).
-- an entry in the models manifest (`models/manifest.json` for shipped models):
-  `{"format_version": 1, "models": {"<name>.pt": {"sha256", "metadata", "metadata_sha256",
-  "config", "exported_utc"}}}`, keys relative to the manifest's folder.
-
+`export_model` writes `<name>.pt` (the `torch.jit.script` module: forward(reading, reference,
+T_hat, num_samples, seed) -> (mean_xi, cov_aleatoric, cov_epistemic), metres and radians,
+scaling and calibration inside), `<name>.json` (the metadata, METADATA_FORMAT_VERSION) and
+the file's entry in the models manifest (`manifest.json`: the sha256 of both files).
 `load_model` checks the metadata format version, the sha256 recorded in the metadata and,
-where a manifest exists, the sha256 of both files against it; any mismatch raises
-`ModelIntegrityError` naming the file.
+where a manifest exists, both files against it; a mismatch raises ModelIntegrityError
+naming the file. dbicp_ros.model.loader is the way callers read a model; the file layout is
+in docs/architecture.md.
 """
 from __future__ import annotations
 

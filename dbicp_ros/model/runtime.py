@@ -1,34 +1,15 @@
 """The form of an exported model that the node runs: the verified file's weights, compiled
 for inference with the package's network code.
 
-`compile_for_inference(module, metadata)` rebuilds the network of the file's metadata
-(`network_config`) with the file's weights (`network_from_weights`, the one way a stored
-network is rebuilt), folds every BatchNorm into the linear layer in front of it
-(`layers.fold_batch_norm`), scripts it and checks it against the file before it is used:
-the same dropout layers with the same probabilities, and with dropout switched off in both
-(the deterministic function the masks act on) the file's mean and covariance on a fixed
-synthetic pair to a relative 1e-4; `mean_corrected_rescale` must be the file's. The file stays the model (its sha256 is what `load_model` verified); this is the same
-function evaluated faster:
-
-- BatchNorm folded: one op less per layer;
-- the N Monte-Carlo passes as one batch (`CovarianceNet._stochastic_passes`, for dropout
-  starting at up3 or later, as in the shipped `realtime` config);
-- a scan's sampling and sa1 / sa2 grouping computed once: the reading of one pair is the
-  reference of the next, and those indices do not depend on the frame the cloud is seen in
-  (`InferenceNetwork` keeps the last reading's `cloud_levels`), and the reading's computed on a
-  worker thread while ICP runs when the caller announces it (`prepare_reading`).
-
-What changes against the file's own `forward`: the dropout masks come from the package's
-mask generator (`layers.keep_mask`, 16-bit, p within 2^-17) in the batched order, where the
-file draws them with torch.rand one pass after the other: independent masks either way, so
-the covariance is the same in distribution, not in value for a given seed
-(docs/benchmarks.md has the accuracy before and after); and float rounding (folding) of
-order 1e-7 relative. The reference cloud's grouping
-is computed in its own frame rather than after the mapping by T_hat^-1, the same distances
-up to float rounding.
-
-TorchScript freezing (`torch.jit.freeze`, `optimize_for_inference`) was measured and made the
-module slower on this CPU (benchmarks/bench_model.py --runtime), so it is not applied.
+`compile_for_inference(module, metadata)` rebuilds the network of the file's metadata with
+the file's weights (`network_from_weights`), folds every BatchNorm into the linear layer in
+front of it, scripts it and checks it against the file before it is used: the same dropout
+layers, and with dropout off the file's mean and covariance on a fixed check pair to a
+relative 1e-4. The file stays the model; this is the same function evaluated faster (the N
+Monte-Carlo passes as one batch, a scan's sampling and grouping computed once and, with
+`prepare_reading`, beside ICP). Its dropout masks come from the package's mask generator,
+so a given seed gives other masks than the file's: the same covariance in distribution.
+Details: docs/architecture.md.
 """
 from __future__ import annotations
 
@@ -76,7 +57,7 @@ class InferenceNetwork(nn.Module):
         self._pending: Optional[Tuple[Tensor, Future]] = None
         self._worker: Optional[ThreadPoolExecutor] = None
         # In eval mode from the start, so that a caller that restores the train/eval flag
-        # (mc_dropout_predict) does not walk every submodule twice a call (about 0.9 ms).
+        # (mc_dropout_predict) does not walk every submodule twice a call.
         self.eval()
 
 

@@ -1,18 +1,14 @@
 """`dbicp calibrate`: fit a model's covariance calibration on a replayed recording and write
 the calibrated copy, verified like any exported model.
 
-The replay (dbicp_ros/replay/run.py, constant-velocity by default) gives the errors xi
-(N, 6) of the recording's registrations and the model's covariances of them. Those carry
-the base model's calibration s0 (cov = cov_raw s0 s0^T; with mean correction on, the
-mean-corrected factors), so the fit runs on cov_raw and gives the new factors directly:
-one standard-deviation factor for translation and one for rotation by maximum likelihood
-(dbicp_ros.evaluation.calibration.fit_block_std_scale), for the covariance about T_hat and
-for the mean-corrected residual xi - mean. The network is rebuilt with the new factors and
-the base weights and exported with dbicp_ros.model.export_model: NEW.pt, NEW.json (the base
-metadata's ICP settings, initial-guess strategy and training data; `metrics.calibration`
-names the recording by sha256, the scan range, the factors and the metrics before and
-after) and its entry in manifest.json beside NEW.pt, so that
-`covariance_node -p model_path:=/abs/NEW.pt` loads it verified.
+The replay (dbicp_ros/replay/run.py) gives the errors xi of the recording's registrations
+and the model's covariances of them; with the base model's calibration divided out, one
+standard-deviation factor for translation and one for rotation are fitted by maximum
+likelihood (dbicp_ros.evaluation.calibration), for the covariance about T_hat and for the
+mean-corrected residual. The network is rebuilt with the new factors and the base weights
+and exported (dbicp_ros.model.model_file): NEW.pt, NEW.json and its entry in manifest.json
+beside it, so that `covariance_node -p model_path:=/abs/NEW.pt` loads it verified. Details:
+docs/architecture.md.
 """
 from __future__ import annotations
 

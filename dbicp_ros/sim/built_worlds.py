@@ -1,23 +1,15 @@
-"""Procedural worlds inside buildings: "indoor", "stairwell" and "garage" (make_world).
+"""Procedural worlds inside buildings: "indoor", "stairwell" and "garage" (built by
+dbicp_ros.sim.worlds.make_world, returned as dbicp_ros.sim.world.World).
 
 World frame "map": metres, z up, the path starts at the origin heading +x.
 
-- "indoor": one storey of offices: corridors (1.6-2.6 m wide) along the path, which walks a
-  grid of 8-12 m with 90-degree turns; the blocks between corridors hold 1-4 rooms each
-  (one block in seven an open-plan hall without walls), with doorways (0.9-1.2 m, lintel at
-  2.05 m) to the corridor and between rooms, tables and cabinets inside; a floor and a
-  ceiling 2.6-3.2 m up. Walls are the boundaries of a 0.1 m floor-plan raster, merged into
-  panels.
-- "stairwell": a switch-back staircase in a closed shaft: flights of 8-11 steps (rise
-  0.16-0.18 m, tread 0.26-0.30 m, 1.0-1.4 m wide) with solid balustrades on the well side,
-  landings of 1.3-1.8 m at both ends. The path climbs: up a flight, a half turn on the
-  landing, up the next; `World.path_height` holds its height (linear along a flight, level
-  on the landings).
-- "garage": one parking level: drive aisles 6-7.5 m wide on a grid with bays of 4.8-5.5 m
-  on both sides, 70 % of them holding a parked car, a pillar grid along the back line of
-  the bays every three bays, ceiling 2.3-2.7 m with beams on the pillar lines, outer walls,
-  and a ramp beside one aisle rising through an opening in the ceiling to the level above
-  (the path stays on this level).
+- "indoor": one storey of offices: corridors along a grid path with 90-degree turns, rooms
+  with doorways, tables and cabinets, a floor and a ceiling;
+- "stairwell": a switch-back staircase in a closed shaft; the path climbs
+  (`World.path_height`);
+- "garage": one parking level: drive aisles, bays with parked cars, pillars, beams and a
+  ramp to the level above.
+Their dimensions are in docs/architecture.md.
 """
 from __future__ import annotations
 

@@ -1,18 +1,14 @@
-"""Procedural outdoor worlds for walking platforms: "campus" and "construction" (make_world).
+"""Procedural outdoor worlds for walking platforms: "campus" and "construction" (built by
+dbicp_ros.sim.worlds.make_world, returned as dbicp_ros.sim.world.World).
 
 World frame "map": metres, z up, the path starts at the origin heading +x.
 
-- "campus": gently rolling lawns (waves of 0.05-0.4 m over 60-200 m) with a paved walkway
-  (2.5-4 m wide, 5 cm above the lawn) along a winding path (radius >= 15 m), spaced
-  buildings (footprints 12-40 m, 6-25 m tall, some L-shaped, 8 m or more from the path, each
-  with a straight walkway to the main one), trees along the walkway and on the lawns,
-  benches at the walkway's edge and lamp posts. Its walkways are the routes of the moving
-  pedestrians (`moving_objects`) and its lawns take vegetation clutter.
-- "construction": uneven ground (waves of 0.2-0.8 m over 20-60 m and 0.05-0.15 m bumps
-  over 5-12 m) along a haul road (radius >= 20 m) among shipping containers (6.06 or
-  12.19 m long, in rows, stacked up to three), gravel piles (irregular cones), stacks of
-  material and pipes, site fences (solid hoarding or posts with rails), excavators and a
-  tower crane; everything 4 m or more from the path.
+- "campus": rolling lawns with a paved walkway along a winding path, spaced buildings, trees,
+  benches and lamp posts; its walkways are the routes of the moving pedestrians
+  (`moving_objects`) and its lawns take vegetation clutter;
+- "construction": uneven ground along a haul road among stacked shipping containers, gravel
+  piles, material stacks, site fences, excavators and a tower crane.
+Their dimensions are in docs/architecture.md.
 """
 from __future__ import annotations
 

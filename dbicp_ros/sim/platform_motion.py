@@ -1,24 +1,11 @@
 """The motion of the walking and slow platforms (handheld, legged, indoor) along a world's
 path; `dbicp_ros.sim.trajectory.make_trajectory` calls it for every platform but the car.
 
-Like the car, the platform follows the path with a random speed profile (targets every
-2-6 s, acceleration limited) and a smooth sideways wander, on a 200 Hz grid that the
-returned Trajectory interpolates. On top of that (dbicp_ros.sim.platforms holds the
-numbers):
-
-- the speed in turns is limited so that following the path turns the platform at most
-  `path_yaw_rate_deg`; on slopes (the stairwell's flights) so that the speed along the
-  slope stays within the speed range;
-- platforms with `turn_rate_deg` stop every `turn_interval_s` seconds (on level ground,
-  never on a flight of stairs) and turn on the spot:
-  out by 60-180 deg and back (sin^2 profile), or a full turn (1 in 5), at a peak yaw rate
-  of `turn_rate_deg`, then walk on;
-- oscillations, each a sum of sinusoids scaled to its peak rate over the sequence:
-  look-around in yaw, pitch and roll, hand shake (rotation and translation), gait bob in
-  height and gait rock in pitch and roll (amplitudes grow with the speed), small sway;
-- pitch and roll follow the ground slope (and the path's climb) only if the platform
-  tilts with the ground; the attitude rotates about a pivot `pivot_below_sensor` below the
-  sensor (the hand holds the scanner at the sensor, a legged body rocks about its centre).
+Like the car, the platform follows the path with a random speed profile and a smooth
+sideways wander on the fine grid of dbicp_ros.sim.motion; on top of that it slows for turns
+and slopes, may stop to turn on the spot, and oscillates (look-around, hand shake, gait bob
+and rock, sway), tilting with the ground only if the platform does
+(dbicp_ros.sim.platforms holds the numbers; the rules are in docs/architecture.md).
 
 Rates are those of the ZYX Euler angles (yaw, pitch, roll) of T_world_sensor, rad/s inside,
 deg/s in the platform table; positions metres, world frame "map".

@@ -1,21 +1,14 @@
 """Platform trajectories through a world: continuous in time, sampled at the sensor rate.
 
-`make_trajectory(..., platform=...)` moves a car (default, below), a person with a
-hand-held scanner, a legged robot or an indoor wheeled robot (dbicp_ros.sim.platforms for
-their numbers, dbicp_ros.sim.platform_motion for how the last three move). The car follows
-the world's drivable path with a smooth sideways wander, a random speed profile (new target
-speeds every 2-6 s, acceleration limited, slowing for turns), sits on the terrain (pitch and
-roll from the ground under its four wheels, through a suspension; it slows for bumps that
-would tilt it too fast, as for turns) and sways a little (pitch from longitudinal and roll
-from lateral acceleration, plus small oscillations). The motion is
-first computed on a 200 Hz grid and `pose_at` interpolates it (linear position, spherical
-linear rotation). That interpolant *is* the trajectory: the simulator casts each column
-from it and the ground-truth pose of a scan is `pose_at(stamp)`, exact by construction.
-
-Poses are T_world_sensor (sensor points into the world frame "map"), 4x4 float64; the
-sensor sits `mount_height` metres above the vehicle's ground reference point (base_link; for
-the car, the body's centre at its wheels' mean ground height as the suspension carries it),
-axes aligned with the vehicle (x forward, y left, z up).
+`make_trajectory(world, num_scans, rng, platform=...)` moves a car (default, here), a person
+with a hand-held scanner, a legged robot or an indoor wheeled robot
+(dbicp_ros.sim.platform_motion). The car follows the world's drivable path with a random
+speed profile and a sideways wander, sits on the terrain through a suspension and sways a
+little. The motion is computed on a fine grid and interpolated (dbicp_ros.sim.motion's
+Trajectory): that interpolant is the trajectory, so the ground-truth pose of a scan is
+`pose_at(stamp)`, exact by construction. Poses are T_world_sensor (world frame "map"),
+4x4 float64, the sensor `mount_height` metres above the vehicle's ground reference point.
+Details: docs/architecture.md.
 """
 from __future__ import annotations
 
@@ -47,7 +40,7 @@ def make_trajectory(world: World, num_scans: int, rng: np.random.Generator, *,
         num_scans: number of scan stamps (>= 1).
         rng: source of the speed profile, sideways wander and every oscillation.
         platform: a key of dbicp_ros.sim.platforms.PLATFORMS (car, handheld, legged,
-            indoor) or a Platform; "car" is the original vehicle motion, unchanged.
+            indoor) or a Platform; "car" is the road vehicle (module docstring).
         rate: sensor rate, Hz.
         speed_range: (min, max) target speeds, m/s, 0 <= min <= max <= the platform's
             max_speed (None: the platform's speed_range; the car's is (0, 15)).

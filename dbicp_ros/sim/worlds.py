@@ -1,28 +1,14 @@
-"""Procedural, seeded worlds of triangle meshes for the ray caster.
+"""Procedural, seeded worlds of triangle meshes for the ray caster: `make_world(kind, seed,
+length)` and the builders of "corridor", "plain", "street" and "forest".
 
 World frame ("map"): metres, z up, the drivable centre line (`World.path`) starts at the
-origin heading +x. Nine kinds (WORLD_KINDS):
-
-- "corridor": a straight tunnel or corridor along +x (rectangular or arched cross-section,
-  4-8 m wide), perfectly smooth walls, floor and ceiling: no feature along the axis, so
-  ICP is under-constrained there.
-- "plain": a wide, gently undulating plain (waves of 0.05-0.3 m over 60-250 m) with a few
-  sparse objects (posts, rocks, bushes), one every few thousand square metres.
-- "street": a Manhattan grid of city blocks: roads, raised sidewalks with kerbs, building
-  rows with facade pilasters and gaps (urban edges: facades at the sidewalk; residential
-  edges: front yards with hedges and bushes), parked cars, street lights and trees; the path
-  drives through the grid with 90-degree turns.
-- "forest": an off-road track through uneven ground (waves of 0.3-1.5 m over 50-150 m
-  plus 0.05-0.2 m bumps) among conifer and broadleaf trees.
-- "indoor", "stairwell", "garage": inside buildings (dbicp_ros.sim.built_worlds);
-  "campus", "construction": outdoors for walking platforms (dbicp_ros.sim.outdoor_worlds).
-
-Options: moving cars and pedestrians (`moving_objects`, street and campus,
-dbicp_ros.sim.movers) and vegetation clutter (`vegetation`, forest, campus and plain,
-dbicp_ros.sim.vegetation), both off by default.
-
-Each world is generated from (kind, seed, length) alone and is large enough for the path
-of `length` metres plus the sensor's range on every side of it.
+origin heading +x. Nine kinds (WORLD_KINDS): these four, "indoor", "stairwell" and "garage"
+(dbicp_ros.sim.built_worlds), "campus" and "construction" (dbicp_ros.sim.outdoor_worlds).
+Options: moving cars and pedestrians (`moving_objects`, dbicp_ros.sim.movers) and
+vegetation clutter (`vegetation`, dbicp_ros.sim.vegetation), both off by default. Each
+world is generated from (kind, seed, length, options) alone and is large enough for the
+path of `length` metres plus the sensor's range on every side of it; World and the helpers
+the builders share are in dbicp_ros.sim.world. The worlds: docs/architecture.md.
 """
 from __future__ import annotations
 

@@ -5,16 +5,10 @@ model's covariance parts and, on request, along trajectories.
     result = evaluate_dataset("data/test", model_path="models/realtime.pt", mc_samples=20)
     print(report.format_evaluation(result))
 
-The methods and the metrics are those of dbicp_ros.evaluation.report (covariances of
-xi = log(T_hat^-1 T_gt)^vee ordered [rho; phi], metres and radians, right perturbation,
-frame of the reading scan). A model trained on data of other ICP settings than the data
-set's (ICPConfig, ignoring its `seed`) is refused with ModelError: its covariances describe
-another ICP chain's errors; allow_icp_mismatch evaluates anyway and records a warning.
-
-Errors: ConfigError for a bad option (no such method, an environment label not in the
-data, a model row without a model), ModelError for a model that cannot be loaded, verified
-or used with the data's ICP settings, InputError for a data set that cannot be read or
-leaves nothing to score.
+The methods and metrics are those of dbicp_ros.evaluation.report; the model is read by
+dbicp_ros.model.loader and predicts with training.predict. A model trained on data of other
+ICP settings is refused (ModelError) unless allow_icp_mismatch. ConfigError for a bad
+option, InputError for a data set that cannot be read or leaves nothing to score.
 """
 from __future__ import annotations
 
@@ -237,6 +231,6 @@ def _source_names(sources: list[dict]) -> dict[int, str]:
     for index, spec in enumerate(sources):
         try:
             names[index] = source_from_dict(spec).name
-        except (ConfigError, InputError):  # an older or foreign description: the index names it
+        except (ConfigError, InputError):  # a description this code cannot read: the index names it
             continue
     return names

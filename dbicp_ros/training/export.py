@@ -1,24 +1,15 @@
 """A training checkpoint to an exported TorchScript model (what `dbicp export` runs):
 `export_checkpoint` writes NAME.pt, NAME.json (metadata) and the models manifest entry
-through dbicp_ros.model.export_model, optionally after `fit_calibration`.
+through dbicp_ros.model.model_file, optionally after `fit_calibration`.
 
-Calibration (calibrate_on=DATA_DIR): the post-hoc covariance calibration of
-dbicp_ros/evaluation/calibration.py (one standard-deviation factor for translation, one for
-rotation, maximum likelihood) fitted on that data set's MC-dropout predictions, for the
-covariance of xi about T_hat and for the mean-corrected residual xi - mean_xi, baked into
-the exported network's config (calibration_std_scale, calibration_std_scale_mean_corrected);
-the metadata records the factors, the data set and its metrics before and after. Use
-validation data, never the test set the model card reports.
-
-The metadata records, besides what the model package writes (network config, input and
-output scaling, dropout): the ICP settings and the initial-guess strategy of the training
-data, the training and validation data sets (paths, manifest sha256, every shard's sha256),
-the validation metrics of the checkpoint's epoch, and under notes.training the training
-time, epochs, steps, hyper-parameters and the parent model of a fine-tuning.
-
-Errors: ModelError for a checkpoint that cannot be read or is calibrated already, or for
-calibration data built with other ICP settings than the training data; ConfigError for a
-bad calibration option; InputError for calibration data that cannot be read.
+`fit_calibration` fits the post-hoc calibration of dbicp_ros.evaluation.calibration on a
+data set's MC-dropout predictions (validation data, never the test set), for the covariance
+about T_hat and for the mean-corrected residual, and bakes both into the network's config.
+The metadata references the training data compactly (`compact_training_data`: a sha256 of
+the full references, the recipe that rebuilds them, each split's data sets by name,
+manifest sha256 and size). ModelError for a checkpoint that cannot be read or is
+calibrated already, or calibration data of other ICP settings; ConfigError for a bad
+option; InputError for calibration data that cannot be read.
 """
 from __future__ import annotations
 

@@ -19,7 +19,7 @@ from dbicp_ros.settings import MonitoringSettings
 pytestmark = [pytest.mark.usefixtures("one_torch_thread"),
               pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")]
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[3]
 CONFIG = REPO_ROOT / "config" / "covariance_node.yaml"
 NUM_SCANS = 8
 ANALYTIC = "hessian,censi,constant"

@@ -1,4 +1,4 @@
-"""`dbicp evaluate` and the library behind it (evaluation.dataset_evaluation.evaluate_dataset,
+"""`dbicp evaluate` and the library behind it (training.dataset_evaluation.evaluate_dataset,
 evaluation.report): the table of every method, its JSON against evaluation.metrics computed
 directly (the model rows through the model package's mc_dropout_predict), per-environment
 rows with their own constant-fit, trajectories, the ICP-settings check and the exit codes
@@ -346,7 +346,7 @@ def test_calibration_by_motion_scores_each_step_bin_as_evaluate_does(files, dire
     seeded with i, as `dbicp evaluate`)."""
     import importlib.util
 
-    path = Path(__file__).resolve().parents[1] / "scripts" / "calibration_by_motion.py"
+    path = Path(__file__).resolve().parents[3] / "scripts" / "calibration_by_motion.py"
     spec = importlib.util.spec_from_file_location("calibration_by_motion", path)
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)

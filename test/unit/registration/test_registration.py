@@ -16,7 +16,7 @@ from dbicp_ros.registration import (ICPConfig, PreparedScan, point_to_plane_resi
 from dbicp_ros.registration import preprocess
 from structured_scene import corridor_scene, pose, room_scene, scan_pair, structured_scene
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[3]
 
 # 1 m forward, 3 degrees of yaw between the scans; the guess is off by 20 cm and 1 degree.
 T_WORLD_I = pose(z=1.5)

@@ -19,7 +19,7 @@ from dbicp_ros.errors import ConfigError, InputError, ModelError
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning")
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 
 
 def raising(error: BaseException):

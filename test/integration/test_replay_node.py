@@ -43,7 +43,7 @@ def tiny_model(tmp_path_factory) -> Path:
 
     folder = tmp_path_factory.mktemp("models")
     torch.manual_seed(0)
-    config = Path(__file__).resolve().parents[1] / "config" / "covariance_node.yaml"
+    config = Path(__file__).resolve().parents[2] / "config" / "covariance_node.yaml"
     return export_model(build_model(tiny_network.TINY_2048), folder / "tiny.pt", icp_config=ICPConfig.from_yaml(config),
                         manifest_path=folder / "manifest.json").model_path
 

@@ -30,7 +30,7 @@ from structured_scene import pose, scan_from_pose, structured_scene
 pytestmark = [pytest.mark.filterwarnings("ignore:.*torch.jit.*deprecated:DeprecationWarning"),
               pytest.mark.usefixtures("one_torch_thread")]
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[3]
 CONFIG = REPO_ROOT / "config" / "covariance_node.yaml"
 T_BASE_SENSOR = se3.transform_from_xyz_rpy((0.4, -0.1, 1.73), (0.0, 0.02, 0.15))
 ICP = ICPConfig()

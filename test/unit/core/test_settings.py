@@ -20,7 +20,7 @@ from dbicp_ros.settings import (SECTIONS, TABLE_BEGIN, TABLE_END, NodeSettings, 
                                 parameter_specs, parameter_table, read_parameter_file,
                                 replace_parameter_table, settings_from_parameters)
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[3]
 CONFIG = REPO_ROOT / "config" / "covariance_node.yaml"
 NODE_DOC = REPO_ROOT / "docs" / "node.md"
 

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-PAGES = [REPO_ROOT / "README.md", *sorted((REPO_ROOT / "docs").glob("*.md")),
-         REPO_ROOT / "models" / "README.md", REPO_ROOT / "checkpoints" / "README.md"]
+REPO_ROOT = Path(__file__).resolve().parents[3]
+PAGES = [REPO_ROOT / "README.md", REPO_ROOT / "CHANGELOG.md", *sorted((REPO_ROOT / "docs").glob("*.md")),
+         *sorted((REPO_ROOT / "models").glob("*.md")), REPO_ROOT / "checkpoints" / "README.md"]
 LINK = re.compile(r"\]\(([^)\s]+)\)")
 
 

@@ -22,7 +22,7 @@ import pytest
 from dbicp_ros import se3
 from dbicp_ros.registration import ICPConfig
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]
 EXECUTABLE = REPO_ROOT / ".venv" / "bin" / "covariance_node"
 CONFIG = REPO_ROOT / "config" / "covariance_node.yaml"
 LAUNCH_FILE = REPO_ROOT / "launch" / "covariance_node.launch.py"

@@ -16,8 +16,8 @@ import pytest
 
 from large_cloud_peer import CloudCounter
 
-TEST_DIR = Path(__file__).resolve().parent
-PEER = TEST_DIR / "large_cloud_peer.py"
+TEST_DIR = Path(__file__).resolve().parents[1]
+PEER = TEST_DIR / "fixtures" / "large_cloud_peer.py"
 FASTDDS_PROFILE = TEST_DIR.parent / "config" / "fastdds_shm.xml"
 NUM_CLOUDS = 10
 NUM_POINTS = 100_000  # x, y, z, intensity float32 + 4 padding bytes: 2.0 MB per cloud

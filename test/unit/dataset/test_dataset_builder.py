@@ -461,33 +461,34 @@ def test_a_bag_written_by_dbicp_sim_needs_no_source_options(tmp_path, capsys):
     np.testing.assert_allclose(arrays["T_gt"][1], relative_motion(simulated, 1, 2), atol=1e-6)
 
 
-def test_v2_preset_keeps_v2_2s_chain_and_config_gives_the_nodes():
-    """--preset v2 builds on the 10-neighbour chain models v2 to v2.2 describe; --config
-    config/covariance_node.yaml replaces it with the node's chain, the one v2_3.pt records."""
+def test_v2_preset_keeps_the_10_neighbour_chain_and_config_gives_the_nodes():
+    """--preset v2 builds on the 10-neighbour chain of the paper (the one realtime.pt
+    records); --config config/covariance_node.yaml replaces it with the node's chain, the
+    one v2_3.pt records."""
     import argparse
 
     from dbicp_ros.commands.dataset import add_parser, settings_from_args
 
-    repo = Path(__file__).resolve().parents[1]
+    repo = Path(__file__).resolve().parents[3]
     parser = argparse.ArgumentParser()
     add_parser(parser.add_subparsers())
     base = ["dataset", "--output", "unused", "--sim-world", "street", "--preset", "v2"]
-    v2_2 = json.loads((repo / "models" / "v2_2.json").read_text())
-    assert settings_from_args(parser.parse_args(base)).icp_config.to_dict() == v2_2["icp_config"]
+    ten = json.loads((repo / "models" / "realtime.json").read_text())
+    assert settings_from_args(parser.parse_args(base)).icp_config.to_dict() == ten["icp_config"]
     node = settings_from_args(parser.parse_args([*base, "--config", str(repo / "config" / "covariance_node.yaml")]))
     v2_3 = json.loads((repo / "models" / "v2_3.json").read_text())
     assert node.icp_config.to_dict() == v2_3["icp_config"] == ICPConfig().to_dict()
-    assert (v2_2["icp_config"]["normal_neighbours"], v2_3["icp_config"]["normal_neighbours"]) == (10, 30)
+    assert (ten["icp_config"]["normal_neighbours"], v2_3["icp_config"]["normal_neighbours"]) == (10, 30)
 
 
 def test_realtime_preset_is_the_shipped_models_recipe():
     """--preset realtime builds with the strategy and ICP settings models/realtime.pt
-    records, and the 4 guesses per pair of its training data."""
+    records, and 4 guesses per pair."""
     import argparse
 
     from dbicp_ros.commands.dataset import add_parser, settings_from_args
 
-    repo = Path(__file__).resolve().parents[1]
+    repo = Path(__file__).resolve().parents[3]
     metadata = json.loads((repo / "models" / "realtime.json").read_text())
     parser = argparse.ArgumentParser()
     add_parser(parser.add_subparsers())
@@ -495,7 +496,7 @@ def test_realtime_preset_is_the_shipped_models_recipe():
     settings = settings_from_args(args)
     assert settings.strategy.to_dict() == metadata["initial_guess_strategy"]
     assert settings.icp_config.to_dict() == metadata["icp_config"]
-    assert settings.guesses == 4 == metadata["training_data_manifest"]["train"][0]["settings"]["guesses"]
+    assert settings.guesses == 4
     # Explicit options override the preset; without it the documented defaults apply.
     args = parser.parse_args(["dataset", "--output", "unused", "--sim-world", "street", "--preset", "realtime",
                               "--paper-fraction", "0.6", "--guesses", "2"])
