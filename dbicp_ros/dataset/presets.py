@@ -1,21 +1,20 @@
-"""Named recipes of `dbicp dataset`: the initial-guess strategy, guesses per pair and ICP
-settings a data set is built with, so a recipe lives in one place rather than in a script.
+"""Named build presets of `dbicp dataset`: the initial-guess strategy, guesses per pair and
+ICP settings a data set is built with, so that they live in one place.
 
 - DEFAULT (no --preset): the node's constant-velocity prior, K = 2 guesses per pair, the
   default ICPConfig() (equal to the icp section of config/covariance_node.yaml, the node's
   settings: normals from 30 neighbours).
-- "realtime": the recipe of the shipped model models/realtime.pt (its metadata records the
-  same strategy and ICP settings; scripts/build_training_data.sh uses it): the mixture
-  strategy, a guess drawn from the paper strategy with probability 0.3 and from the
-  constant-velocity prior otherwise (default parameters of both), K = 4 guesses per pair,
-  ICPConfig() with normals from 10 neighbours (the paper's, the node's default before
-  v2.3). The sources (worlds, sensors, scans, seeds) stay the caller's choice.
-- "v2": the recipe of model v2 (issue 10): the mixture with a heavy tail, a guess from the
-  paper strategy with probability 0.25, from the wide strategy (initial errors up to
-  decimetres and degrees, dbicp_ros.dataset.initial_guess.WideGuess) with probability 0.1,
-  else the constant-velocity prior; K = 4, normals from 10 neighbours as v2, v2.1 and v2.2
-  were trained. Model v2.3's data is this recipe with `--config
-  config/covariance_node.yaml` (normals from 30 neighbours, scripts/train_v2_3.sh).
+- "realtime": the data of models/realtime.pt (its metadata records the same strategy and ICP
+  settings; scripts/recipes/realtime.yaml): the mixture strategy, a guess drawn from the
+  paper strategy with probability 0.3 and from the constant-velocity prior otherwise
+  (default parameters of both), K = 4 guesses per pair, ICPConfig() with normals from 10
+  neighbours (the paper's). The sources (worlds, sensors, scans, seeds) stay the caller's.
+- "v2": the mixture with a heavy tail, a guess from the paper strategy with probability
+  0.25, from the wide strategy (initial errors up to decimetres and degrees,
+  dbicp_ros.dataset.initial_guess.WideGuess) with probability 0.1, else the
+  constant-velocity prior; K = 4, normals from 10 neighbours. models/v2_3.pt's lineage is
+  trained on it (scripts/recipes/v2_3.yaml), its last stages with `--config
+  config/covariance_node.yaml` (normals from 30 neighbours).
 
 Explicit options override a preset's values (--config replaces its ICP settings).
 """
@@ -39,7 +38,7 @@ class BuildPreset:
     icp_config: dict = field(default_factory=dict)
 
 
-PAPER_NORMALS = {"normal_neighbours": 10}  # the ICP settings of models realtime, v2, v2.1 and v2.2
+PAPER_NORMALS = {"normal_neighbours": 10}  # the paper's ICP normals (presets realtime and v2)
 DEFAULT = BuildPreset(name="default", strategy="constant-velocity", guesses=2)
 PRESETS = {
     "realtime": BuildPreset(name="realtime", strategy="mixture", guesses=4,
