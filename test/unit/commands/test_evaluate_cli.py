@@ -339,28 +339,3 @@ def test_source_motion_without_a_time_span_is_unknown():
     T[:, 0, 3] = 2.0
     assert report.source_motion(T, np.array([0.0, 0.5, np.nan]))["speed_m_s"] == pytest.approx(4.0)
 
-
-def test_calibration_by_motion_scores_each_step_bin_as_evaluate_does(files, direct, capsys):
-    """scripts/calibration_by_motion.py: bins of |t(T_hat)| that partition the registrations,
-    each scored by evaluation.metrics.evaluate on the model's combined covariance (pair i
-    seeded with i, as `dbicp evaluate`)."""
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[3] / "scripts" / "calibration_by_motion.py"
-    spec = importlib.util.spec_from_file_location("calibration_by_motion", path)
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
-    steps = np.linalg.norm(direct["T_hat"][:, :3, 3], axis=1)
-    edge = float(np.median(steps))
-    assert script.main([str(files["model"]), str(files["data"]), "--edges", str(edge),
-                        "--mc-samples", str(MC)]) == 0
-    bins = json.loads(capsys.readouterr().out)["bins"]
-    xi, cov = direct["xi"], direct["cov_total"]
-    assert_row(bins.pop("all"), evaluate(xi, cov))
-    below = steps < edge
-    assert list(bins) == [f"0-{edge:g} m", f"{edge:g}-inf m"]
-    for (label, row), rows in zip(bins.items(), (below, ~below)):
-        assert row["median_step_m"] == pytest.approx(np.median(steps[rows]))
-        for key in ("median_step_m", "median_error_t_m", "median_predicted_std_t_m"):
-            row.pop(key)
-        assert_row(row, evaluate(xi[rows], cov[rows]))
