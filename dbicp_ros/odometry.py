@@ -214,7 +214,7 @@ class LidarOdometry:
             were built ahead (`crop_ahead`, the replay's reader thread): the queries left
             take a few milliseconds, less than handing them to a thread that shares the
             cores with the reader. The outputs are the same either way
-            (test_deferred_normals.py).
+            (test/unit/core/test_deferred_normals.py).
 
     Counters (lifetime, they survive `reset`): `drop_counts` by reason, `resets` (time
     jumps back), `reanchors` (failed registrations that moved the reference on, and

@@ -228,7 +228,7 @@ def _angle(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def _coefficient(angle: tuple[np.ndarray, np.ndarray, np.ndarray], closed_form, series) -> np.ndarray:
     """An angle function of `_angle`'s output. For one vector phi (3,) only the branch its
     angle takes is evaluated, with the very operands the batched form gives it (the same
-    value to the bit, test_se3.py): exp and the Jacobians of single poses are on ICP's
+    value to the bit, test/unit/core/test_se3.py): exp and the Jacobians of single poses are on ICP's
     per-iteration path."""
     theta2, theta_safe, small = angle
     if small.ndim == 0:

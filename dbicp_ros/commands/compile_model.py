@@ -38,16 +38,17 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dbicp_ros.covariance.learned import load_verified
     from dbicp_ros.errors import ConfigError
     from dbicp_ros.model.aot import build_artefact, cache_folder, find_cpp_compiler
+    from dbicp_ros.model.loader import load_network
     from dbicp_ros.model_paths import existing_model_file
 
     if args.mc_samples < 1:
         raise ConfigError(f"--mc-samples must be >= 1, got {args.mc_samples}")
     find_cpp_compiler()  # before loading anything
     path = Path(args.model).resolve() if Path(args.model).is_file() else Path(existing_model_file(args.model))
-    file_module, metadata = load_verified(path)
+    stored = load_network(path, require_manifest=True, exported_only=True)
+    file_module, metadata = stored.model, stored.metadata
     sidecar = build_artefact(file_module, metadata, args.mc_samples, args.out or cache_folder())
     print(json.dumps({"sidecar": str(sidecar), **json.loads(sidecar.read_text())}, indent=2))
     return EXIT_OK

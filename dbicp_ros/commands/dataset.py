@@ -60,7 +60,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                          help="grass tufts and bushes per 100 square metres in each forest, campus and "
                               "plain sequence (other worlds have none; recorded per source)")
     sources.add_argument("--sim-sensor", nargs="+", default=["hdl64"], metavar="NAME",
-                         help="simulated sensors (dbicp_ros.sim.SENSORS: hdl64, hdl32, vlp16, vlp32c, os0_32 ... os2_128, hesai_xt32, hesai_p64, os1_64, livox_avia, livox_mid360); every world with every sensor")
+                         help="simulated sensors (dbicp_ros.sim.SENSORS: hdl64, hdl32, vlp16, vlp32c, "
+                              "os0_32 ... os2_128, hesai_xt32, hesai_p64, os1_64, livox_avia, livox_mid360); "
+                              "every world with every sensor")
     sources.add_argument("--sim-scans", type=int, default=100, help="scans per simulated sequence")
     sources.add_argument("--sim-seed", type=int, default=0,
                          help="seed of the first simulated sequence of each world and sensor")

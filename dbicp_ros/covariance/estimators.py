@@ -112,7 +112,8 @@ def make_covariance_estimator(source: str, **params) -> CovarianceEstimator:
             `num_threads` (None: torch's setting), `warmup` (True), `mean_correction`
             (False), `model_runtime` ("compiled"; auto | aot | compiled | file, see
             LearnedCovariance), `worker` ("thread"; process | thread: where a model read
-            through the initial guess predicts beside ICP). The model file is verified (sha256, manifest) and checked here.
+            through the initial guess predicts beside ICP). The model file is verified (sha256,
+            manifest) and checked here.
     Unknown sources or parameters raise ConfigError; a model that cannot be loaded,
     verified or used with icp_config raises ModelError.
     """

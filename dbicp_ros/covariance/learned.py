@@ -24,7 +24,7 @@ from dbicp_ros.errors import ConfigError, CovarianceInvalid, ModelError
 from dbicp_ros import cpu_affinity
 from dbicp_ros.covariance.model_process import ModelProcess, ModelProcessFailed
 from dbicp_ros.model import INPUT_ALIGNMENTS, input_alignment, mc_dropout_predict
-from dbicp_ros.evaluation.calibration import apply_std_scale
+from dbicp_ros.covariance.calibration import apply_std_scale
 from dbicp_ros.model.loader import MODEL_RUNTIMES, load_network, select_runtime
 from dbicp_ros.registration import ICPConfig
 from dbicp_ros.registration.config import FIELDS_NOT_LEARNED
@@ -204,7 +204,8 @@ class LearnedCovariance:
         Nothing for the file's module as it is, or for malformed points (the call reports)."""
         prepare = getattr(self.module, "prepare_reading", None)
         points = np.asarray(reading_points)
-        if prepare is None or points.ndim != 2 or points.shape[1:] != (3,) or not np.issubdtype(points.dtype, np.floating):
+        if (prepare is None or points.ndim != 2 or points.shape[1:] != (3,)
+                or not np.issubdtype(points.dtype, np.floating)):
             return
         prepare(torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32)))
 
@@ -236,7 +237,8 @@ class LearnedCovariance:
         if self._model_process is not None:
             return (f"predicting beside ICP in process {self._model_process.pid} "
                     f"(runtime {self._model_process.runtime})")
-        failed = "" if self.last_worker_failure is None else f" (the model's process failed: {self.last_worker_failure})"
+        failed = ("" if self.last_worker_failure is None
+                  else f" (the model's process failed: {self.last_worker_failure})")
         return "predicting beside ICP on a thread" + failed
 
     def _process_failed(self, failure: ModelProcessFailed) -> None:

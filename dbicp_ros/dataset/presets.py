@@ -1,22 +1,15 @@
 """Named build presets of `dbicp dataset`: the initial-guess strategy, guesses per pair and
 ICP settings a data set is built with, so that they live in one place.
 
-- DEFAULT (no --preset): the node's constant-velocity prior, K = 2 guesses per pair, the
-  default ICPConfig() (equal to the icp section of config/covariance_node.yaml, the node's
-  settings: normals from 30 neighbours).
-- "realtime": the data of models/realtime.pt (its metadata records the same strategy and ICP
-  settings; scripts/recipes/realtime.yaml): the mixture strategy, a guess drawn from the
-  paper strategy with probability 0.3 and from the constant-velocity prior otherwise
-  (default parameters of both), K = 4 guesses per pair, ICPConfig() with normals from 10
-  neighbours (the paper's). The sources (worlds, sensors, scans, seeds) stay the caller's.
-- "v2": the mixture with a heavy tail, a guess from the paper strategy with probability
-  0.25, from the wide strategy (initial errors up to decimetres and degrees,
-  dbicp_ros.dataset.initial_guess.WideGuess) with probability 0.1, else the
-  constant-velocity prior; K = 4, normals from 10 neighbours. models/v2_3.pt's lineage is
-  trained on it (scripts/recipes/v2_3.yaml), its last stages with `--config
-  config/covariance_node.yaml` (normals from 30 neighbours).
-
-Explicit options override a preset's values (--config replaces its ICP settings).
+- DEFAULT (no --preset): the node's constant-velocity prior, 2 guesses per pair, the node's
+  ICP settings (ICPConfig(): normals from 30 neighbours).
+- "realtime": the data of models/realtime.pt (scripts/recipes/realtime.yaml): a mixture of
+  the paper strategy (0.3) and the constant-velocity prior, 4 guesses, 10-neighbour normals.
+- "v2": the mixture with a heavy tail (paper 0.25, wide 0.1, else constant velocity), 4
+  guesses, 10-neighbour normals; models/v2_3.pt's lineage (scripts/recipes/v2_3.yaml), its
+  last stages with `--config config/covariance_node.yaml`.
+Explicit options override a preset's values (--config replaces its ICP settings); the
+strategies are in docs/architecture.md's module notes.
 """
 from __future__ import annotations
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from dbicp_ros import se3
 from dbicp_ros.errors import ConfigError, InputError
-from dbicp_ros.evaluation.calibration import apply_std_scale
+from dbicp_ros.covariance.calibration import apply_std_scale
 from dbicp_ros.evaluation.metrics import evaluate, fit_constant_covariance, trajectory_mahalanobis
 
 ANALYTIC_METHODS = ("hessian", "censi", "constant-fit")

@@ -52,7 +52,7 @@ def mc_dropout_predict(model, reading_points, reference_points, T_hat, num_sampl
     """Run N Monte-Carlo dropout passes of `model` on one registered pair.
 
     Args:
-        model: a `CovarianceNet` or the TorchScript module `export.load_model` returns
+        model: a `CovarianceNet` or the TorchScript module `model_file.load_model` returns
             (anything with its `forward(reading, reference, T_hat, num_samples, seed)`).
             It runs in eval mode (BatchNorm running statistics; dropout stays on anyway);
             its train/eval flag is restored afterwards.

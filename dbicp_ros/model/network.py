@@ -169,7 +169,7 @@ class NetworkConfig:
     model is trained, calibrated, evaluated and run with one alignment.
     calibration_std_scale: per-component factors on the standard deviations of xi that
     `forward` applies to both covariance parts (cov * s s^T), fitted after training on
-    validation data by `dbicp export --calibrate-on` (dbicp_ros/evaluation/calibration.py);
+    validation data by `dbicp export --calibrate-on` (dbicp_ros/covariance/calibration.py);
     ones = uncalibrated. calibration_std_scale_mean_corrected: the same, fitted for the
     covariance of the residual xi - mean_xi (a node with mean correction on). Neither
     touches the weights or `predict_scaled`, so training never sees them.

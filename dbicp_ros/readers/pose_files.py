@@ -2,7 +2,8 @@
 
 KITTI: each line is the row-major 3x4 [R|t] of a pose T_world_body, one line per scan, no
 stamps; files carry 6-7 significant digits, so each rotation is re-orthonormalised as it is
-read (se3.orthonormalised: the nearest rotation, entries moved by about the rounding). TUM: `timestamp tx ty tz qx qy qz qw` (seconds, metres, Hamilton unit quaternion,
+read (se3.orthonormalised: the nearest rotation, entries moved by about the rounding).
+TUM: `timestamp tx ty tz qx qy qz qw` (seconds, metres, Hamilton unit quaternion,
 scalar last), lines starting with '#' and blank lines are ignored; quaternions within
 QUATERNION_NORM_TOLERANCE of unit norm are normalised (se3.pose_from_quaternion). Both give 4x4 float64
 poses T_world_body; which body (camera, base_link, LiDAR) is the caller's business.

@@ -4,7 +4,7 @@ the calibrated copy, verified like any exported model.
 The replay (dbicp_ros/replay/run.py) gives the errors xi of the recording's registrations
 and the model's covariances of them; with the base model's calibration divided out, one
 standard-deviation factor for translation and one for rotation are fitted by maximum
-likelihood (dbicp_ros.evaluation.calibration), for the covariance about T_hat and for the
+likelihood (dbicp_ros.covariance.calibration), for the covariance about T_hat and for the
 mean-corrected residual. The network is rebuilt with the new factors and the base weights
 and exported (dbicp_ros.model.model_file): NEW.pt, NEW.json and its entry in manifest.json
 beside it, so that `covariance_node -p model_path:=/abs/NEW.pt` loads it verified. Details:
@@ -29,7 +29,7 @@ def calibrate_from_replay(run: ReplayRun, out: Path, max_error_m: float | None =
     of a fast recording where the constant-velocity prior still starts from rest): a
     variance factor describes noise, and a few metre-sized failures would inflate it for
     every other pair. They are counted and listed in the fit; None keeps every pair."""
-    from dbicp_ros.evaluation.calibration import apply_std_scale, fit_block_std_scale
+    from dbicp_ros.covariance.calibration import apply_std_scale, fit_block_std_scale
     from dbicp_ros.evaluation.metrics import evaluate
     from dbicp_ros.model import build_model, export_model
     from dbicp_ros.model.loader import load_network
@@ -72,7 +72,7 @@ def calibrate_from_replay(run: ReplayRun, out: Path, max_error_m: float | None =
     reference = mean if mean_correction else None
     fit = {
         "method": "maximum-likelihood variance scaling, one factor for translation and one for rotation "
-                  "(dbicp_ros.evaluation.calibration), fitted on a replayed recording (dbicp calibrate)",
+                  "(dbicp_ros.covariance.calibration), fitted on a replayed recording (dbicp calibrate)",
         "recording": run.identity,
         "scan_range": {"start": run.options.start, "end": run.options.end, "stride": run.options.stride},
         "init": run.options.init,

@@ -328,7 +328,7 @@ def write_replay_outputs(run: ReplayRun, out: Path) -> tuple[dict[str, Path], di
     from dbicp_ros.evaluation import plots
     from dbicp_ros.evaluation.metrics import calibration_curve, mahalanobis_squared
     from dbicp_ros.evaluation.replay_report import report_markdown
-    from dbicp_ros.replay.odometry_bag import write_odometry_mcap
+    from dbicp_ros.ros.odometry_bag import write_odometry_mcap
     from dbicp_ros.replay.outputs import per_pair_csv, write_json, write_text, write_tum
 
     out = Path(out)
@@ -348,7 +348,8 @@ def write_replay_outputs(run: ReplayRun, out: Path) -> tuple[dict[str, Path], di
         write_tum(out / "ground_truth.tum", trajectory["stamps"], trajectory["ground_truth"])
         written["estimate.tum"], written["ground_truth.tum"] = out / "estimate.tum", out / "ground_truth.tum"
         params = run.settings.to_parameters()
-        write_odometry_mcap(out / "odometry.mcap", run.records, run.settings.frames.odom_frame, run.settings.frames.base_frame,
+        frames = run.settings.frames
+        write_odometry_mcap(out / "odometry.mcap", run.records, frames.odom_frame, frames.base_frame,
                             params.get("odom_topic", "~/odom"), params.get("pose_topic", "~/pose"))
         written["odometry.mcap"] = out / "odometry.mcap"
     images: dict[str, str] = {}

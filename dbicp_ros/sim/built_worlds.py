@@ -106,8 +106,10 @@ def indoor(rng: np.random.Generator, seed: int, length: float) -> World:
     doors, furniture = [], []
     blocks = {(i + di, j + dj) for edge in edges for (i, j) in edge for di in (-1, 0) for dj in (-1, 0)}
     for i, j in sorted(blocks):
-        sides = {"bottom": frozenset({(i, j), (i + 1, j)}) in edges, "top": frozenset({(i, j + 1), (i + 1, j + 1)}) in edges,
-                 "left": frozenset({(i, j), (i, j + 1)}) in edges, "right": frozenset({(i + 1, j), (i + 1, j + 1)}) in edges}
+        sides = {"bottom": frozenset({(i, j), (i + 1, j)}) in edges,
+                 "top": frozenset({(i, j + 1), (i + 1, j + 1)}) in edges,
+                 "left": frozenset({(i, j), (i, j + 1)}) in edges,
+                 "right": frozenset({(i + 1, j), (i + 1, j + 1)}) in edges}
         if not any(sides.values()):
             continue
         x0, y0 = i * pitch[0], j * pitch[1]
@@ -136,7 +138,8 @@ def indoor(rng: np.random.Generator, seed: int, length: float) -> World:
     for mesh in furniture:
         collector.add("furniture", mesh)
     collector.add("wall", plan.walls(height))
-    collector.add("floor", meshes.quad([[lo[0], lo[1], 0.0], [hi[0], lo[1], 0.0], [hi[0], hi[1], 0.0], [lo[0], hi[1], 0.0]]))
+    collector.add("floor", meshes.quad([[lo[0], lo[1], 0.0], [hi[0], lo[1], 0.0],
+                                        [hi[0], hi[1], 0.0], [lo[0], hi[1], 0.0]]))
     collector.add("ceiling", meshes.quad([[lo[0], lo[1], height], [hi[0], lo[1], height], [hi[0], hi[1], height],
                                           [lo[0], hi[1], height]]))
     return World("indoor", seed, path, Terrain(), collector.merged(), lane_half_width=0.2,
@@ -148,7 +151,8 @@ def _room_doors(rng, room, sides, a, b, na, nb, shrink, wall) -> list[tuple[floa
     it touches (at least one), and to the next room of its block."""
     x0, y0, x1, y1 = room
     doors = []
-    touching = [side for side, on in (("left", a == 0), ("right", a == na - 1), ("bottom", b == 0), ("top", b == nb - 1))
+    touching = [side for side, on in (("left", a == 0), ("right", a == na - 1),
+                                      ("bottom", b == 0), ("top", b == nb - 1))
                 if on and sides[side]]
     chosen = [side for side in touching if rng.random() < 0.6] or touching[:1]
     for side in chosen:
@@ -285,7 +289,8 @@ def garage(rng: np.random.Generator, seed: int, length: float) -> World:
         rx0 = a[0] + aisle / 2 + rng.uniform(0.0, max(0.0, b[0] - a[0] - aisle - ramp_length))
         ramp = (rx0, a[1] + aisle / 2 + 0.5, rx0 + ramp_length, a[1] + aisle / 2 + bay_depth - 0.3)
         x0, y0, x1, y1 = ramp
-        vertices = np.array([[x0, y0, 0.0], [x1, y0, 0.0], [x1, y0, height], [x0, y1, 0.0], [x1, y1, 0.0], [x1, y1, height]])
+        vertices = np.array([[x0, y0, 0.0], [x1, y0, 0.0], [x1, y0, height],
+                             [x0, y1, 0.0], [x1, y1, 0.0], [x1, y1, height]])
         triangles = np.array([[0, 1, 2], [3, 5, 4], [0, 2, 5], [0, 5, 3], [1, 4, 5], [1, 5, 2], [0, 3, 4], [0, 4, 1]])
         collector.add("concrete", (vertices, triangles))
     tree = cKDTree(path)
@@ -326,11 +331,13 @@ def garage(rng: np.random.Generator, seed: int, length: float) -> World:
                 collector.add("concrete", meshes.box((px, py, height / 2), (pillar, pillar, height)))
     outline = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]], [lo[0], lo[1]]])
     collector.add("wall", meshes.wall_panels(outline[:-1], outline[1:], 0.0, height))
-    collector.add("floor", meshes.quad([[lo[0], lo[1], 0.0], [hi[0], lo[1], 0.0], [hi[0], hi[1], 0.0], [lo[0], hi[1], 0.0]]))
+    collector.add("floor", meshes.quad([[lo[0], lo[1], 0.0], [hi[0], lo[1], 0.0],
+                                        [hi[0], hi[1], 0.0], [lo[0], hi[1], 0.0]]))
     hole = ramp if ramp is not None else (hi[0], hi[1], hi[0], hi[1])
     for x0, y0, x1, y1 in ((lo[0], lo[1], hole[0], hi[1]), (hole[2], lo[1], hi[0], hi[1]),
                            (hole[0], lo[1], hole[2], hole[1]), (hole[0], hole[3], hole[2], hi[1])):
         if x1 > x0 and y1 > y0:
-            collector.add("ceiling", meshes.quad([[x0, y0, height], [x1, y0, height], [x1, y1, height], [x0, y1, height]]))
+            collector.add("ceiling", meshes.quad([[x0, y0, height], [x1, y0, height],
+                                                  [x1, y1, height], [x0, y1, height]]))
     return World("garage", seed, path, Terrain(), collector.merged(), lane_half_width=0.6,
                  max_curvature=1.0 / 4.0)

@@ -74,7 +74,8 @@ def campus(rng: np.random.Generator, seed: int, length: float) -> World:
         centre, yaw = _beside_path(rng, path, heading, (16.0, 45.0))
         size = np.array([rng.uniform(12.0, 40.0), rng.uniform(10.0, 25.0)])
         radius = 0.5 * np.linalg.norm(size)
-        if not placer.fits(*centre, radius - 0.5 * size.min() + 8.0) or not placer.fits(*centre, 0.5 * size.min() + 6.0):
+        if (not placer.fits(*centre, radius - 0.5 * size.min() + 8.0)
+                or not placer.fits(*centre, 0.5 * size.min() + 6.0)):
             continue
         if any(np.hypot(*(centre - c[:2])) < radius + c[2] + 6.0 for c in placer.circles):
             continue
@@ -86,7 +87,8 @@ def campus(rng: np.random.Generator, seed: int, length: float) -> World:
             along = np.array([np.cos(yaw), np.sin(yaw)])
             wing = centre + along * size[0] * 0.35 + np.array([-along[1], along[0]]) * size[1] * 0.6
             wing_height = rng.uniform(4.0, building_height)
-            collector.add("building", meshes.box((*wing, floor + wing_height / 2), (0.3 * size[0], 0.6 * size[1], wing_height), yaw))
+            collector.add("building", meshes.box((*wing, floor + wing_height / 2),
+                                                 (0.3 * size[0], 0.6 * size[1], wing_height), yaw))
         placer.take(*centre, radius + 2.0)
         # A straight walkway from the main walkway to the building.
         nearest = path[placer.tree.query(centre)[1]]
@@ -157,7 +159,8 @@ def construction(rng: np.random.Generator, seed: int, length: float) -> World:
 
     def ground_under(centre, size, yaw):
         c, s = np.cos(yaw), np.sin(yaw)
-        corners = centre + np.array([[a * size[0] / 2, b * size[1] / 2] for a in (-1, 1) for b in (-1, 1)]) @ np.array([[c, s], [-s, c]])
+        half_extents = np.array([[a * size[0] / 2, b * size[1] / 2] for a in (-1, 1) for b in (-1, 1)])
+        corners = centre + half_extents @ np.array([[c, s], [-s, c]])
         return float(terrain(corners[:, 0], corners[:, 1]).min()) - 0.05
 
     for _ in range(int(path_length / 8.0)):  # container rows
@@ -175,9 +178,10 @@ def construction(rng: np.random.Generator, seed: int, length: float) -> World:
         for i in range(count):
             xy = centre + across * i * (size[1] + 0.3)
             z = ground_under(xy, size, yaw)
-            for level in range(int(rng.integers(1, 4))):
+            for _level in range(int(rng.integers(1, 4))):
                 height = 2.59 if rng.random() < 0.7 else 2.9
-                collector.add("container", meshes.box((*xy, z + height / 2), (*size, height), yaw + rng.normal(0.0, 0.01)))
+                collector.add("container", meshes.box((*xy, z + height / 2), (*size, height),
+                                                      yaw + rng.normal(0.0, 0.01)))
                 z += height
     for _ in range(int(path_length / 12.0)):  # gravel and sand piles
         centre, _ = _beside_path(rng, path, heading, (6.0, 35.0))

@@ -76,7 +76,8 @@ def record_simulation(out: str | os.PathLike, world: str, sensor: LidarSensor, s
     for the trajectory at the top speed, at least 300). platform, moving_objects,
     vegetation, speed_range (None: the platform's) and mount_height (None: the platform's):
     see make_simulated_sequence. randomise_noise: draw the sensor's measurement effects for
-    this sequence, randomise_layout its beam layout (make_simulated_sequence). ConfigError for bad settings or an output folder
+    this sequence, randomise_layout its beam layout (make_simulated_sequence). ConfigError for bad
+    settings or an output folder
     that already holds a recording."""
     from dbicp_ros.sim.platforms import get_platform
 

@@ -139,7 +139,8 @@ def _forest(rng, seed, length) -> World:
         crown_base = rng.uniform(2.0, 0.5 * tree_height)
         crown_radius = rng.uniform(1.5, 4.0)
         if rng.random() < 0.5:  # conifer
-            collector.add("canopy", meshes.cone((x, y, z + crown_base), crown_radius, tree_height - crown_base + 1.0, 8))
+            collector.add("canopy", meshes.cone((x, y, z + crown_base), crown_radius,
+                                                tree_height - crown_base + 1.0, 8))
         else:  # broadleaf
             half_height = 0.5 * (tree_height - crown_base)
             collector.add("canopy", meshes.ellipsoid((x, y, z + crown_base + half_height),

@@ -2,7 +2,7 @@
 `export_checkpoint` writes NAME.pt, NAME.json (metadata) and the models manifest entry
 through dbicp_ros.model.model_file, optionally after `fit_calibration`.
 
-`fit_calibration` fits the post-hoc calibration of dbicp_ros.evaluation.calibration on a
+`fit_calibration` fits the post-hoc calibration of dbicp_ros.covariance.calibration on a
 data set's MC-dropout predictions (validation data, never the test set), for the covariance
 about T_hat and for the mean-corrected residual, and bakes both into the network's config.
 The metadata references the training data compactly (`compact_training_data`: a sha256 of
@@ -22,7 +22,7 @@ import numpy as np
 
 from dbicp_ros.dataset import load_dataset
 from dbicp_ros.errors import ConfigError, InputError, ModelError
-from dbicp_ros.evaluation.calibration import apply_std_scale, fit_block_std_scale
+from dbicp_ros.covariance.calibration import apply_std_scale, fit_block_std_scale
 from dbicp_ros.evaluation.metrics import evaluate
 from dbicp_ros.model import NetworkConfig, aligning_transform, export_model, network_from_weights
 from dbicp_ros.model.model_file import DEFAULT_MANIFEST_NAME
@@ -129,7 +129,7 @@ def fit_calibration(model, data_dir, icp_config: dict | None, mc_samples: int = 
                   "num_pairs": int(n)} for (reference, _), n in zip(references, used)]
     result = {
         "method": "maximum-likelihood variance scaling, one factor for translation and one for "
-                  "rotation (dbicp_ros.evaluation.calibration)",
+                  "rotation (dbicp_ros.covariance.calibration)",
         "std_scale": scale.tolist(),
         "std_scale_mean_corrected": scale_mean_corrected.tolist(),
         "data": data_sets[0] if len(data_sets) == 1 else {"paths": [d["path"] for d in data_sets],

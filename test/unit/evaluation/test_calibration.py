@@ -1,11 +1,11 @@
-"""Post-hoc covariance calibration (dbicp_ros.evaluation.calibration): the fit recovers a
+"""Post-hoc covariance calibration (dbicp_ros.covariance.calibration): the fit recovers a
 known block scaling, with and without a mean, and refuses bad input."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from dbicp_ros.evaluation.calibration import apply_std_scale, fit_block_std_scale
+from dbicp_ros.covariance.calibration import apply_std_scale, fit_block_std_scale
 from dbicp_ros.evaluation.metrics import evaluate
 
 

@@ -124,16 +124,21 @@ def test_no_subpackage_imports_itself_back(import_graph):
 
 
 def test_only_the_ros_edge_imports_rclpy():
-    offenders = []
-    for path in PACKAGE.rglob("*.py"):
+    """rclpy only in dbicp_ros/ros/; the core never reaches into dbicp_ros.ros either, only
+    the tools that write the node's messages (replay's odometry.mcap) and the command line."""
+    tools = (PACKAGE / "replay", PACKAGE / "commands")
+    rclpy_users, ros_users = [], []
+    for path in sorted(PACKAGE.rglob("*.py")):
         if (PACKAGE / "ros") in path.parents:
             continue
         for node in ast.walk(ast.parse(path.read_text())):
             names = ([a.name for a in node.names] if isinstance(node, ast.Import)
                      else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
-            if any(n.split(".")[0] in ("rclpy", "dbicp_ros.ros") or n.startswith("dbicp_ros.ros") for n in names):
-                offenders.append(str(path.relative_to(REPO_ROOT)))
-    assert offenders == []
+            if any(n.split(".")[0] == "rclpy" for n in names):
+                rclpy_users.append(str(path.relative_to(REPO_ROOT)))
+            if any(n.startswith("dbicp_ros.ros") for n in names) and not any(t in path.parents for t in tools):
+                ros_users.append(str(path.relative_to(REPO_ROOT)))
+    assert rclpy_users == [] and ros_users == []
 
 
 def test_docs_hold_only_markdown_and_images_within_the_limit():
@@ -198,10 +203,15 @@ def test_the_node_imports_only_what_package_xml_declares():
             "import dbicp_ros.ros.node, dbicp_ros.covariance.learned, dbicp_ros.covariance.model_server\n"
             "import dbicp_ros.model.loader\n"
             "print(json.dumps(sorted({m.split('.')[0] for m in sys.modules})))")
-    loaded = set(json.loads(subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
-                                           text=True, cwd=REPO_ROOT).stdout))
+    def top_level_modules(source: str) -> set[str]:
+        return set(json.loads(subprocess.run([sys.executable, "-c", source], check=True, capture_output=True,
+                                             text=True, cwd=REPO_ROOT).stdout))
+
+    loaded = top_level_modules(code)
+    # What torch itself pulls in (some builds import tqdm) is torch's, not ours.
+    by_torch = top_level_modules("import sys, json, torch\nprint(json.dumps(sorted({m.split('.')[0] for m in sys.modules})))")
     tool_only = {"open3d", "matplotlib", "tqdm", "evo", "rosbags", "gtsam", "pytransform3d", "hypothesis"}
-    assert loaded & tool_only == set()
+    assert (loaded - by_torch) & tool_only == set()
     assert declared == set(import_names)
     assert {import_names[d] for d in declared} <= loaded
 

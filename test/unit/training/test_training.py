@@ -364,7 +364,7 @@ def test_export_calibrated_on_validation_data(files, reference_run, capsys):
     prediction on that data (recomputed here), the exported module applies them, the fit
     lowers the NLL on its own data, `dbicp evaluate` scores the mean-corrected row with the
     mean-corrected factors, and fine-tuning from it starts uncalibrated."""
-    from dbicp_ros.evaluation.calibration import apply_std_scale, fit_block_std_scale
+    from dbicp_ros.covariance.calibration import apply_std_scale, fit_block_std_scale
 
     out = files["root"] / "models" / "calibrated.pt"
     assert cli.main(["export", "--checkpoint", str(reference_run / "best.pt"), "--out", str(out),

@@ -12,7 +12,6 @@ derivation is in docs/architecture.md.
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import minimize
 
 
 # Calibration factors outside this range mean the covariances are not a scaled version of
@@ -59,6 +58,7 @@ def fit_block_std_scale(xi: np.ndarray, cov: np.ndarray, mean: np.ndarray | None
 
     Raises ValueError on bad shapes, non-finite or singular input, or factors outside
     [MIN_STD_SCALE, MAX_STD_SCALE]."""
+    from scipy.optimize import minimize  # only when fitting: the node applies factors, never fits
     q_tt, q_tr, q_rr = _residual_quadratic_blocks(xi, cov, mean)
 
     def nll(log_ab: np.ndarray) -> float:
