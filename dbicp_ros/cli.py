@@ -38,6 +38,7 @@ COMMANDS = (
     "evaluate",
     "replay",
     "calibrate",
+    "fuse",
 )
 
 EPILOG = ("exit codes: 0 done; 1 unusable input data or a file that cannot be read or written; "
@@ -49,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     """Return the top-level parser with every subcommand registered."""
     parser = argparse.ArgumentParser(
         prog="dbicp",
-        description="dbicp_ros tools: simulate, build data sets, train, replay, evaluate, bench.",
+        description="dbicp_ros tools: simulate, build data sets, train, replay, evaluate, fuse, bench.",
         epilog=EPILOG)
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:

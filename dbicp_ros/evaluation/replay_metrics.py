@@ -56,14 +56,19 @@ def method_rows(xi: np.ndarray, covs: Mapping[str, np.ndarray]) -> tuple[dict[st
     """Rows of every method plus `constant-fit` (when there are >= 6 pairs spanning 6 dof),
     and the fitted constant covariance (or None)."""
     rows = {method: method_row(xi, cov) for method, cov in covs.items()}
-    fitted = None
-    try:
-        fitted = metrics.fit_constant_covariance(xi)
-    except ValueError:
-        pass
+    fitted = fitted_constant(xi)
     if fitted is not None:
         rows[CONSTANT_FIT] = method_row(xi, fitted)
     return rows, fitted
+
+
+def fitted_constant(xi: np.ndarray) -> np.ndarray | None:
+    """The `constant-fit` covariance (6, 6) of errors xi (N, 6) (metrics.fit_constant_covariance),
+    None for fewer than 6 pairs or errors that do not span 6 dof."""
+    try:
+        return metrics.fit_constant_covariance(xi)
+    except ValueError:
+        return None
 
 
 def ground_truth_base_motions(T_gts: Sequence[np.ndarray], T_base_sensor: np.ndarray) -> np.ndarray:

@@ -9,7 +9,20 @@ then renamed), only under the output folder:
   (model_epistemic_share_t, _r: fractions of the covariance trace, covariance.estimate.
   epistemic_shares; the node's out-of-distribution alarm on /diagnostics);
 - estimate.tum, ground_truth.tum: base_link trajectories from the first scan's pose (TUM:
-  stamp tx ty tz qx qy qz qw), for `evo_ape tum ground_truth.tum estimate.tum`.
+  stamp tx ty tz qx qy qz qw), for `evo_ape tum ground_truth.tum estimate.tum`;
+- pairs.npz (constant-velocity mode; numpy `np.load`, no pickles; what `dbicp fuse` reads),
+  float64 unless noted. Per scan the records name (M, sorted): `scan_index` (M,) int64
+  (position in the sequence), `scan_stamp` (M,) s, `scan_T_world_sensor` (M, 4, 4) the
+  ground-truth pose of the sensor. Per registered pair (N, in replay order): `index`,
+  `reference_index` (N,) int64 (scan positions), `stamp` (N,) s (the reading's),
+  `T_hat` (N, 4, 4) ICP's reading -> reference motion (sensor frame), `T_gt` (N, 4, 4) its
+  ground truth, `xi` (N, 6) log(T_hat^-1 T_gt)^vee [rho; phi] (m, rad), `converged`
+  (N,) bool and `fitness` (N,) (ICP's), and per method `cov_<method>` (N, 6, 6) the
+  covariance of xi (m, rad; [rho; phi]; `constant-fit` included when it can be fitted).
+  `methods` (K,) str names them in order; `T_base_sensor` (4, 4) the extrinsic. The
+  records are the pairs the node published: failed registrations were dropped and counted
+  (metrics.json meta.dropped); where it re-anchored, a record's reference scan is not the
+  reading of an earlier record.
 """
 from __future__ import annotations
 
@@ -93,6 +106,45 @@ def per_pair_csv(records: Sequence[PairRecord], methods: Sequence[str]) -> str:
             row += [f"{v:.6g}" for v in shares[k]]
         writer.writerow(row)
     return buffer.getvalue()
+
+
+def pairs_arrays(records: Sequence[PairRecord], methods: Sequence[str], scan_truth: dict,
+                 T_base_sensor: np.ndarray) -> dict[str, np.ndarray]:
+    """The arrays of pairs.npz (see the module docstring) of records that all have ground
+    truth; `scan_truth` is the replay's {"scan_index", "stamp", "T_world_sensor"}."""
+    from dbicp_ros.evaluation.replay_metrics import CONSTANT_FIT, fitted_constant
+
+    xi = np.stack([r.xi for r in records]).astype(float)
+    covs = {m: np.stack([r.covs[m] for r in records]).astype(float) for m in methods}
+    fitted = fitted_constant(xi)
+    if fitted is not None:
+        covs[CONSTANT_FIT] = np.broadcast_to(fitted, (len(records), 6, 6)).copy()
+    arrays = {
+        "scan_index": np.asarray(scan_truth["scan_index"], dtype=np.int64),
+        "scan_stamp": np.asarray(scan_truth["stamp"], dtype=float),
+        "scan_T_world_sensor": np.asarray(scan_truth["T_world_sensor"], dtype=float),
+        "index": np.array([r.index for r in records], dtype=np.int64),
+        "reference_index": np.array([r.reference_index for r in records], dtype=np.int64),
+        "stamp": np.array([r.stamp for r in records], dtype=float),
+        "T_hat": np.stack([r.T_hat for r in records]).astype(float),
+        "T_gt": np.stack([r.T_gt for r in records]).astype(float),
+        "xi": xi,
+        "converged": np.array([r.converged for r in records], dtype=bool),
+        "fitness": np.array([r.fitness for r in records], dtype=float),
+        "methods": np.array(list(covs), dtype=str),
+        "T_base_sensor": np.asarray(T_base_sensor, dtype=float),
+    }
+    arrays.update({f"cov_{m}": c for m, c in covs.items()})
+    return arrays
+
+
+def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """`arrays` as a compressed .npz, atomically."""
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as handle:
+            np.savez_compressed(handle, **arrays)
+
+    atomic_write(Path(path), write)
 
 
 def write_tum(path: Path, stamps: np.ndarray, poses: np.ndarray) -> None:

@@ -3,7 +3,8 @@ every covariance method (evaluation.replay_metrics) and write the report folder.
 
 `run_replay(input, options)` returns the records in memory (what `dbicp calibrate` fits
 on); `write_replay_outputs(run, out)` writes metrics.json, per_pair.csv, estimate.tum,
-ground_truth.tum, odometry.mcap, the plots and report.md under `out` and nothing elsewhere.
+ground_truth.tum, odometry.mcap, pairs.npz (what `dbicp fuse` reads), the plots and
+report.md under `out` and nothing elsewhere.
 Ctrl-C during the replay stops it after the current scan: the pairs replayed so far are a
 valid, smaller replay (`ReplayRun.interrupted`), written like a complete one.
 
@@ -74,7 +75,9 @@ class ReplayOptions:
 @dataclass
 class ReplayRun:
     """A finished (or interrupted) replay: the records of the registered pairs, the settings
-    and estimators used, the input's identity, drop counts, scan count, timing."""
+    and estimators used, the input's identity, drop counts, scan count, timing, and
+    `scan_truth`: the scans the records name (reference and reading), {"scan_index" (M,),
+    "stamp" (M,) s, "T_world_sensor" (M, 4, 4) ground truth}, or None."""
 
     input: Path
     records: list[PairRecord]
@@ -88,6 +91,7 @@ class ReplayRun:
     interrupted: bool
     run_time_s: float
     frame_id: str = ""
+    scan_truth: dict | None = None
 
 
 def input_identity(path: Path) -> dict:
@@ -206,6 +210,7 @@ def run_replay(path: Path, options: ReplayOptions, prepared: tuple[NodeSettings,
         if records:
             first_stamp = float(seq.stamps[records[0].reference_index])
         frame_id = seq.frame_id
+        scan_truth = scan_ground_truth(seq, records)
     except ValueError as error:
         if isinstance(error, (ConfigError, InputError)):
             raise
@@ -217,7 +222,17 @@ def run_replay(path: Path, options: ReplayOptions, prepared: tuple[NodeSettings,
     return ReplayRun(input=path, records=records, settings=settings, estimators=estimators, options=options,
                      identity=input_identity(path), scans=len(indices), first_stamp=first_stamp,
                      drop_counts=drops, interrupted=interrupted, run_time_s=time.perf_counter() - started,
-                     frame_id=frame_id)
+                     frame_id=frame_id, scan_truth=scan_truth)
+
+
+def scan_ground_truth(seq: ScanSequence, records: list[PairRecord]) -> dict | None:
+    """The ReplayRun.scan_truth of the scans the records name (sorted positions in the
+    sequence), None without records or ground truth."""
+    if not records or seq.gt_poses is None:
+        return None
+    used = np.array(sorted({r.reference_index for r in records} | {r.index for r in records}), dtype=np.int64)
+    return {"scan_index": used, "stamp": np.asarray(seq.stamps, float)[used],
+            "T_world_sensor": np.asarray(seq.gt_poses, float)[used]}
 
 
 def _collect(stream, total: int, options: ReplayOptions, name: str) -> tuple[list[PairRecord], bool]:
@@ -318,7 +333,8 @@ def meta(run: ReplayRun, fitted: np.ndarray | None) -> dict:
 
 # ----------------------------------------------------------------------------- writing
 
-OUTPUT_FILES = ("metrics.json", "per_pair.csv", "estimate.tum", "ground_truth.tum", "odometry.mcap", "report.md")
+OUTPUT_FILES = ("metrics.json", "per_pair.csv", "estimate.tum", "ground_truth.tum", "odometry.mcap", "pairs.npz",
+                "report.md")
 IMAGES = {"errors": "errors.png", "trajectory": "trajectory.png", "nees": "nees.png",
           "calibration": "calibration.png"}
 
@@ -330,7 +346,7 @@ def write_replay_outputs(run: ReplayRun, out: Path) -> tuple[dict[str, Path], di
     from dbicp_ros.evaluation.metrics import calibration_curve, mahalanobis_squared
     from dbicp_ros.evaluation.replay_report import report_markdown
     from dbicp_ros.replay.odometry_bag import write_odometry_mcap
-    from dbicp_ros.replay.outputs import per_pair_csv, write_json, write_text, write_tum
+    from dbicp_ros.replay.outputs import pairs_arrays, per_pair_csv, write_json, write_npz, write_text, write_tum
 
     out = Path(out)
     try:
@@ -352,6 +368,9 @@ def write_replay_outputs(run: ReplayRun, out: Path) -> tuple[dict[str, Path], di
         write_odometry_mcap(out / "odometry.mcap", run.records, run.settings.frames.odom_frame, run.settings.frames.base_frame,
                             params.get("odom_topic", "~/odom"), params.get("pose_topic", "~/pose"))
         written["odometry.mcap"] = out / "odometry.mcap"
+        if run.scan_truth is not None:
+            write_npz(out / "pairs.npz", pairs_arrays(run.records, methods, run.scan_truth, run.settings.T_base_sensor))
+            written["pairs.npz"] = out / "pairs.npz"
     images: dict[str, str] = {}
     if run.options.plots:
         xi, covs = stacked(run.records, methods)
