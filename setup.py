@@ -3,7 +3,7 @@
 `colcon build` installs the executables into lib/dbicp_ros (see setup.cfg) so that
 `ros2 run dbicp_ros covariance_node` finds them; `pip install -e .` puts the same entry
 points into the virtual environment's bin/. The Python dependencies are the files in
-requirements/ (node, replay, sim, train, test), offered as extras: `pip install
+requirements/ (node, replay, fusion, sim, train, test), offered as extras: `pip install
 '.[replay]'`; in a ROS workspace the node's come from package.xml through rosdep.
 """
 from glob import glob
@@ -39,7 +39,7 @@ setup(
         (f"share/{PACKAGE}/models", glob("models/*.*")),
     ],
     install_requires=["setuptools"],
-    extras_require={name: requirements(name) for name in ("node", "replay", "sim", "train", "test")},
+    extras_require={name: requirements(name) for name in ("node", "replay", "fusion", "sim", "train", "test")},
     zip_safe=False,
     maintainer="dbicp_ros maintainers",
     maintainer_email="dbicp-ros@example.org",
