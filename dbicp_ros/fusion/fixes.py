@@ -1,19 +1,10 @@
 """Position fixes simulated from the ground truth, with outages (stretches without fixes).
 
-Schedule: fix times t0 + k / rate_hz (k = 0, 1, ...) up to the last scan, t0 the first
-scan's stamp. Each fix time goes to the first scan at or after it; a scan gets at most one
-fix (the first time that maps to it). A fix measures that scan's true LiDAR position
-(T_first_sensor translation, metres) plus N(0, std_m^2 I3) noise.
-
-Draws: one generator `numpy.random.default_rng(seed)`, one 3-vector per fix time of the
-schedule in order, whether or not the time falls into an outage or shares its scan, so
-the fixes depend on (seed, std_m, rate_hz, the stamps, the ground truth) only and are the
-same for every covariance method and every run; an outage removes fixes, it does not
-change the others.
-
-Outages: `parse_outage("START,END")`, both fractions of the recording's duration (plain
-numbers in [0, 1]) or both seconds from its first stamp (suffix `s`: "20s,45s"); `none`
-for no outage. A scan lies in an outage when start <= stamp - t0 <= end; it gets no fix.
+Fix times t0 + k / rate_hz go to the first scan at or after them; a fix is that scan's true
+LiDAR position plus N(0, std_m^2 I3). One generator draws one 3-vector per scheduled time,
+in or out of an outage, so the fixes are the same for every method and run with the same
+seed. `parse_outage("START,END")`: fractions of the duration, or seconds with suffix `s`;
+`none` for no outage. Details: docs/fusion.md ("Implementation notes").
 """
 from __future__ import annotations
 

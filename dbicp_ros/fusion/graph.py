@@ -1,23 +1,11 @@
 """The pose graph of one covariance method, and its batch and incremental solutions.
 
-Variables: X(i), the Pose3 T_first_sensor of node i (fusion.inputs). Factors:
-
-- PriorFactorPose3 on X(0) at the first node's ground truth (the identity: the start pose
-  is known, as both trajectories of the replay's ATE start at the first scan's pose),
-  standard deviations `anchor_std_m`, `anchor_std_rad`;
-- BetweenFactorPose3(X(ref), X(read), T_rel) per edge, noise model the edge's covariance of
-  [rho; phi] reordered to GTSAM's [omega; v] (fusion.conventions);
-- GPSFactor(X(i), fix) per position fix, isotropic `std_m` (the fix measures the LiDAR's
-  position, no lever arm).
-
-Batch: Levenberg-Marquardt from the odometry chain (every node composed from the anchor
-along its edge), then `Marginals` of every pose. iSAM2: the nodes in time order, one
-update per node with its edges and fix (and `isam2_extra_updates` more without new factors);
-the online solution is each pose as iSAM2 had it
-right after that update, with its marginal covariance then (what a robot has at that
-time); `final` is iSAM2's estimate after the last update.
-
-Covariances returned are of [rho; phi] about the estimate, right perturbation (m, rad).
+X(i) is the Pose3 T_first_sensor of node i; a PriorFactorPose3 anchors X(0) at the ground
+truth, a BetweenFactorPose3 per edge carries the edge's covariance reordered to GTSAM's
+[omega; v], a GPSFactor per fix (isotropic std_m). Batch: Levenberg-Marquardt from the
+odometry chain, then Marginals. iSAM2: one update per node in time order; the online
+solution is each pose right after its own update. Covariances returned are of [rho; phi]
+about the estimate (right perturbation, m, rad). Details: docs/fusion.md.
 """
 from __future__ import annotations
 

@@ -1,26 +1,11 @@
-"""What `dbicp fuse` reads: a replay folder's pairs.npz (dbicp_ros/replay/outputs.py) as a
-`FusionInput`: the graph's nodes (the scans the replay's pairs name) and edges (one per
-published pair, plus one per pose the node held over a re-anchoring).
+"""What `dbicp fuse` reads: a replay folder's pairs.npz as a `FusionInput`, the graph's nodes
+(scans) and edges (published pairs, and identity edges where the node held its pose over
+a re-anchoring, flagged `held`).
 
-Frames and units: node poses are T_first_sensor, the pose of the LiDAR in the frame of the
-first node's LiDAR (ground truth re-expressed: inv(T_world_sensor[0]) T_world_sensor[i]);
-metres, radians, seconds. An edge's motion maps the reading scan into the reference scan's
-frame (T_ref_read, sensor frame), its covariance is that of xi = log(T_hat^-1 T)^vee in
-[rho; phi] (right perturbation, frame of the reading scan).
-
-A pair goes in as the node published it (T_hat, whether or not ICP converged). Where the
-node re-anchored after failed registrations, it held its pose from the last scan it had
-registered to the new reference; that hold is an identity edge whose covariance is the one
-of the first pair registered against the new reference (the graph needs one; the node
-publishes none), flagged `held`.
-
-`fixed`: the fixed diagonal covariance KISS-ICP's ROS node publishes with every odometry
-message (parameters position_covariance and orientation_covariance, both 0.1 by default:
-variances in m^2 and rad^2), used here as every pair's covariance.
-
-Every problem with the folder is a ConfigError (the command exits 2): no pairs.npz, no
-ground truth, a requested method without covariances, inconsistent or non-finite arrays,
-a covariance that is not symmetric positive definite.
+Node poses are T_first_sensor (metres, radians, seconds); an edge maps the reading scan into
+the reference's frame, its covariance is that of xi = log(T_hat^-1 T)^vee in [rho; phi].
+`fixed` is KISS-ICP's ROS node's fixed diagonal (0.1 m^2 and rad^2). Every problem with the
+folder is a ConfigError (exit 2). Details: docs/fusion.md.
 """
 from __future__ import annotations
 

@@ -1,17 +1,7 @@
-"""The files of a fusion report (docs/fusion.md):
-
-- fusion.json: per method the batch row (fusion.scoring: ate_m, ate_outage_m, nees,
-  nees_outage, cover95, cover95_outage, final_error_m, max_error_m, n, n_outage,
-  lm_iterations) with the online iSAM2 row under `isam2` (and iSAM2's final estimate's
-  position scores under `isam2.final`); `meta`: the replay, the fix options and seed, the
-  outages in seconds, the fixed diagonal, the anchor and solver settings, the odometry
-  chain's own position scores, GTSAM's version, times;
-- fixes.csv: one line per fix: scan (position in the recording), stamp_s, the measured
-  x, y, z and the true x, y, z (m, frame of the first scan's LiDAR);
-- report.md: the table and the meta;
-- fusion.png: top view of the ground truth, the fixes and each method's fused (batch)
-  trajectory with the outage stretches marked, and each method's position error over
-  time with the outages shaded.
+"""The files of a fusion report: fusion.json (per method the batch scores, the online iSAM2
+scores under `isam2`, and `meta`), fixes.csv (one line per fix: measured and true
+position), report.md and fusion.png (top view with the outages marked, and each method's
+position error over time). The schema is in docs/fusion.md.
 """
 from __future__ import annotations
 

@@ -1,26 +1,11 @@
 """The files of a replay folder, each written atomically (temporary file in the same folder,
-then renamed), only under the output folder:
-
-- metrics.json: method -> row (+ trajectory), meta (replay_metrics, docs/replay.md);
-- per_pair.csv: one line per registered pair: indices, stamp (s), guess, xi (m, rad; empty
-  without ground truth), per method the 6 standard deviations of xi and D_M (full 6 dof),
-  ICP diagnostics and, with the learned model, its epistemic shares
-  (covariance.estimate.epistemic_shares, the node's out-of-distribution alarm);
-- estimate.tum, ground_truth.tum: base_link trajectories from the first scan's pose (TUM:
-  stamp tx ty tz qx qy qz qw), for `evo_ape tum ground_truth.tum estimate.tum`;
-- pairs.npz (constant-velocity mode; numpy `np.load`, no pickles; what `dbicp fuse` reads),
-  float64 unless noted. Per scan the records name (M, sorted): `scan_index` (M,) int64
-  (position in the sequence), `scan_stamp` (M,) s, `scan_T_world_sensor` (M, 4, 4) the
-  ground-truth pose of the sensor. Per registered pair (N, in replay order): `index`,
-  `reference_index` (N,) int64 (scan positions), `stamp` (N,) s (the reading's),
-  `T_hat` (N, 4, 4) ICP's reading -> reference motion (sensor frame), `T_gt` (N, 4, 4) its
-  ground truth, `xi` (N, 6) log(T_hat^-1 T_gt)^vee [rho; phi] (m, rad), `converged`
-  (N,) bool and `fitness` (N,) (ICP's), and per method `cov_<method>` (N, 6, 6) the
-  covariance of xi (m, rad; [rho; phi]; `constant-fit` included when it can be fitted).
-  `methods` (K,) str names them in order; `T_base_sensor` (4, 4) the extrinsic. The
-  records are the pairs the node published: failed registrations were dropped and counted
-  (metrics.json meta.dropped); where it re-anchored, a record's reference scan is not the
-  reading of an earlier record.
+then renamed), only under the output folder: metrics.json (method -> row, meta),
+per_pair.csv (one line per registered pair: indices, stamp, xi, per method the standard
+deviations of xi and D_M, ICP diagnostics, the model's epistemic shares), estimate.tum and
+ground_truth.tum (base_link trajectories, TUM), and pairs.npz (what `dbicp fuse` reads:
+per scan the ground-truth sensor pose, per pair T_hat, T_gt, xi = log(T_hat^-1 T_gt)^vee
+[rho; phi] and every method's covariance of xi, m and rad). The schema of each is in
+docs/replay.md ("Outputs").
 """
 from __future__ import annotations
 

@@ -2,15 +2,11 @@
 every covariance method (evaluation.replay_metrics) and write the report folder.
 
 `run_replay(input, options)` returns the records in memory (what `dbicp calibrate` fits
-on); `write_replay_outputs(run, out)` writes metrics.json, per_pair.csv, estimate.tum,
-ground_truth.tum, odometry.mcap, pairs.npz (what `dbicp fuse` reads), the plots and
-report.md under `out` and nothing elsewhere.
-Ctrl-C during the replay stops it after the current scan: the pairs replayed so far are a
-valid, smaller replay (`ReplayRun.interrupted`), written like a complete one.
-
-Errors: InputError for the data (missing topic, listing the topics there are; no ground
-truth; ground truth that does not cover the scans; a corrupt bag or cloud), ConfigError for
-settings and arguments, ModelError for a model that cannot be loaded or verified.
+on); `write_replay_outputs(run, out)` writes metrics.json, per_pair.csv, the TUM
+trajectories, odometry.mcap, pairs.npz, the plots and report.md under `out` only. Ctrl-C
+stops after the current scan: the pairs so far are a valid, smaller replay, written like a
+complete one. Errors: InputError for the data, ConfigError for settings and arguments,
+ModelError for a model that cannot be loaded or verified.
 """
 from __future__ import annotations
 
