@@ -448,12 +448,12 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
 
 
 def _model_processes(node_pid: int) -> list[int]:
-    """Process ids of the children of `node_pid` that run dbicp_ros.covariance.model_process."""
+    """Process ids of the children of `node_pid` that run the model process (dbicp_ros.covariance.model_server)."""
     children = []
     for task in Path(f"/proc/{node_pid}/task").iterdir():
         children += [int(pid) for pid in (task / "children").read_text().split()]
     return [pid for pid in children
-            if b"dbicp_ros.covariance.model_process" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+            if b"dbicp_ros.covariance.model_server" in Path(f"/proc/{pid}/cmdline").read_bytes()]
 
 
 @pytest.mark.ros
