@@ -471,7 +471,7 @@ class LidarOdometry:
             stamp=stamp, dt=dt,
             T_rel_sensor=T_rel_sensor, cov_rel_sensor=estimate.cov,
             T_rel_base=T_rel_base, cov_rel_base=cov_rel_base,
-            T_odom_base=T_odom_base, cov_odom_base=ensure_spd(cov_odom_base, "pose covariance"),
+            T_odom_base=T_odom_base, cov_odom_base=ensure_spd(se3.nearest_psd(cov_odom_base), "pose covariance"),
             twist=twist, cov_twist=ensure_spd(cov_twist, "twist covariance"),
             covariance=estimate, result=result)
 

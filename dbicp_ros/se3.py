@@ -140,6 +140,10 @@ def orthonormalised(T, what: str = "T") -> np.ndarray:
     return T
 
 
+# nearest_psd's floor on the eigenvalues, relative to the largest one.
+PSD_FLOOR = 1e-12
+
+
 def _as_covariance(cov, name: str) -> np.ndarray:
     """A single 6x6 covariance: finite, symmetric (then symmetrised), positive semidefinite."""
     a = _as_array(cov, name, (6, 6))
@@ -152,6 +156,22 @@ def _as_covariance(cov, name: str) -> np.ndarray:
     if np.linalg.eigvalsh(a).min() < -1e-9 * scale:
         raise ValueError(f"{name} is not positive semidefinite")
     return a
+
+
+def nearest_psd(cov, floor: float = PSD_FLOOR) -> np.ndarray:
+    """The symmetric positive definite matrix next to `cov` (n, n): its symmetric part with
+    every eigenvalue below `floor` times the largest raised to that (the nearest such matrix
+    in the Frobenius norm). Compounding many or large covariances to 4th order can leave
+    truncation and round-off error of either sign; this projection keeps an accumulated
+    covariance a covariance. A matrix already above the floor is returned symmetrised."""
+    a = np.asarray(cov, dtype=np.float64)
+    a = 0.5 * (a + a.T)
+    values, vectors = np.linalg.eigh(a)
+    lowest = floor * max(float(values[-1]), np.finfo(float).tiny)
+    if values[0] >= lowest:
+        return a
+    projected = (vectors * np.maximum(values, lowest)) @ vectors.T
+    return 0.5 * (projected + projected.T)
 
 
 # ----------------------------------------------------------------------------- hat / vee
@@ -646,7 +666,9 @@ def compose_uncertain_chain(poses_and_covs: Sequence[tuple[np.ndarray, np.ndarra
     poses_and_covs: [(T_01, cov_01), (T_12, cov_12), ...], each T_k-1,k (4, 4) with the
     covariance (6, 6) of its right perturbation. Returns [(T_01, cov_01), (T_02, cov_02), ...]
     of the same length: T_0k = T_01 ... T_k-1,k and the covariance of its right perturbation
-    (frame k), compounded step by step with compose_uncertain(order). An empty input gives [].
+    (frame k), compounded step by step with compose_uncertain(order), each step's covariance
+    projected onto the positive semidefinite cone (`nearest_psd`), as the odometry does with
+    the pose it publishes. An empty input gives [].
     """
     if order not in (2, 4):
         raise ValueError(f"order must be 2 or 4, got {order!r}")
@@ -664,9 +686,10 @@ def compose_uncertain_chain(poses_and_covs: Sequence[tuple[np.ndarray, np.ndarra
             continue
         T_prev, cov_prev = out[-1]
         try:
-            out.append(compose_uncertain(T_prev, cov_prev, T, cov, order=order))
+            T_next, cov_next = compose_uncertain(T_prev, cov_prev, T, cov, order=order)
         except ValueError as exc:
             raise ValueError(f"poses_and_covs[{k}]: {exc}") from exc
+        out.append((T_next, nearest_psd(cov_next)))
     return out
 
 

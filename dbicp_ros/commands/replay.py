@@ -13,6 +13,7 @@ Ctrl-C (the report of the scans replayed so far is written).
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -53,6 +54,8 @@ def add_source_arguments(parser: argparse.ArgumentParser) -> None:
     config.add_argument("--inits", type=int, default=4, metavar="K", help="guesses per pair with --init paper")
     config.add_argument("--seed", type=int, default=0, help="seed of the --init paper guesses")
     config.add_argument("--no-progress", action="store_true", help="no progress bar")
+    config.add_argument("--failure-threshold", type=failure_threshold, default="0.3,3", metavar="M,DEG",
+                        help="a pair whose error exceeds M metres or DEG degrees failed (metrics.json's failures)")
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -92,7 +95,19 @@ def options_from_args(args: argparse.Namespace, methods: tuple[str, ...] | None 
     return ReplayOptions(source=source, params_file=args.params, overrides=overrides,
                          methods=methods or default_methods(args), start=args.start, end=args.end,
                          stride=args.stride, init=args.init, inits=args.inits, seed=args.seed,
-                         progress=not args.no_progress, plots=not getattr(args, "no_plots", False))
+                         progress=not args.no_progress, plots=not getattr(args, "no_plots", False),
+                         failure_threshold=args.failure_threshold)
+
+
+def failure_threshold(text: str) -> tuple[float, float]:
+    """`M,DEG` as (metres, degrees), both finite and > 0; argparse reports anything else."""
+    try:
+        metres, degrees = (float(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected M,DEG (e.g. 0.3,3), got {text!r}") from None
+    if not (math.isfinite(metres) and math.isfinite(degrees) and metres > 0 and degrees > 0):
+        raise argparse.ArgumentTypeError(f"both bounds must be finite and > 0, got {text!r}")
+    return metres, degrees
 
 
 def model_argument(model: str) -> str:

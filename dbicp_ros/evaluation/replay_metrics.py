@@ -19,6 +19,10 @@ from dbicp_ros import se3
 from dbicp_ros.evaluation import metrics
 
 CONSTANT_FIT = "constant-fit"
+# A registration whose error exceeds either bound failed (metres, degrees).
+FAILURE_THRESHOLD = (0.3, 3.0)
+# A failed pair is flagged by a method whose per-pair D_M (sqrt(d^2 / 6)) is at most this.
+FLAG_DM = 2.0
 NEES_WINDOWS = (1, 10, 50)
 ROW_KEYS = ("nne_t", "nne_r", "dm_t", "dm_r", "dm_6", "cover95", "cover95_t", "cover95_r",
             "cover99", "nll", "anees", "n")
@@ -44,6 +48,37 @@ def method_rows(xi: np.ndarray, covs: Mapping[str, np.ndarray]) -> tuple[dict[st
     if fitted is not None:
         rows[CONSTANT_FIT] = method_row(xi, fitted)
     return rows, fitted
+
+
+def failed_pairs(xi: np.ndarray, threshold: tuple[float, float] = FAILURE_THRESHOLD) -> np.ndarray:
+    """(N,) bool: the pairs whose error xi (N, 6) [rho; phi] exceeds threshold[0] metres in
+    translation or threshold[1] degrees in rotation (norms of the blocks)."""
+    xi = np.asarray(xi, dtype=float)
+    return ((np.linalg.norm(xi[:, :3], axis=1) > threshold[0])
+            | (np.degrees(np.linalg.norm(xi[:, 3:], axis=1)) > threshold[1]))
+
+
+def failure_summary(xi: np.ndarray, covs: Mapping[str, np.ndarray], indices: Sequence[int],
+                    threshold: tuple[float, float] = FAILURE_THRESHOLD) -> dict:
+    """The `failures` object of metrics.json: the threshold, how many pairs failed and which
+    (the reading scan's index), and per method the rows of the failed and of the good pairs
+    apart (method_row; None where a group is empty) with, over the failed pairs, the
+    per-pair D_M (median, max) and how many the method flagged (per-pair D_M <= FLAG_DM)."""
+    failed = failed_pairs(xi, threshold)
+    indices = np.asarray(indices)
+    by_method = {}
+    for method, cov in covs.items():
+        cov = np.broadcast_to(np.asarray(cov, float), (len(xi), 6, 6))
+        entry = {"failed": method_row(xi[failed], cov[failed]) if failed.any() else None,
+                 "good": method_row(xi[~failed], cov[~failed]) if (~failed).any() else None}
+        if failed.any():
+            dm = np.sqrt(metrics.mahalanobis_squared(xi[failed], cov[failed]) / 6.0)
+            entry.update(failed_dm_median=float(np.median(dm)), failed_dm_max=float(dm.max()),
+                         flagged=int(np.sum(dm <= FLAG_DM)))
+        by_method[method] = entry
+    return {"threshold_m": float(threshold[0]), "threshold_deg": float(threshold[1]),
+            "count": int(failed.sum()), "pairs": int(len(xi)), "indices": indices[failed].tolist(),
+            "flag_dm": FLAG_DM, "methods": by_method}
 
 
 def fitted_constant(xi: np.ndarray) -> np.ndarray | None:
@@ -106,12 +141,18 @@ def trajectory_rows(stamps: np.ndarray, T_rel_base: Sequence[np.ndarray], T_gt_b
     drift = 100.0 * final_error_m / path_m if path_m > 0.0 else None
     rows, per_step = {}, {}
     for method, covs in covs_base.items():
-        dm = metrics.trajectory_mahalanobis(list(T_rel_base), list(covs), list(T_gt_base), order=order)
+        shared_row = {"drift_pct": drift, **errors, "final_error_m": final_error_m, "path_m": path_m}
+        try:
+            dm = metrics.trajectory_mahalanobis(list(T_rel_base), list(covs), list(T_gt_base), order=order)
+            nees = {}
+            for window in NEES_WINDOWS:
+                values = metrics.relative_pose_nees(list(T_rel_base), list(covs), list(T_gt_base), window, order)
+                nees[f"nees_window_{window}"] = float(np.mean(values)) if values.size else None
+        except (ValueError, np.linalg.LinAlgError) as error:
+            # Scoring never loses a replay: the metric that cannot be computed says why.
+            rows[method] = {"error": f"the compounded covariance cannot be scored: {error}", **shared_row}
+            continue
         per_step[method] = dm
-        nees = {}
-        for window in NEES_WINDOWS:
-            values = metrics.relative_pose_nees(list(T_rel_base), list(covs), list(T_gt_base), window, order)
-            nees[f"nees_window_{window}"] = float(np.mean(values)) if values.size else None
         rows[method] = {
             "dm_t": float(dm["translation"][-1]), "dm_r": float(dm["rotation"][-1]),
             "dm_t_path": float(np.sqrt(np.mean(dm["translation"] ** 2))),

@@ -30,10 +30,14 @@ def _number(value) -> str:
     return f"{value:.3f}" if abs(value) < 1e4 else f"{value:.3g}"
 
 
+# The keys of a metrics.json document that are not method rows.
+NOT_METHODS = ("meta", "inputs", "failures")
+
+
 def method_names(document: Mapping) -> list[str]:
-    """The method rows of a metrics.json document, in its order (everything but meta and
-    the per-input table)."""
-    return [key for key, value in document.items() if key not in ("meta", "inputs") and isinstance(value, dict)]
+    """The method rows of a metrics.json document, in its order (everything but meta, the
+    failures block and the per-input table)."""
+    return [key for key, value in document.items() if key not in NOT_METHODS and isinstance(value, dict)]
 
 
 def pairs_table(document: Mapping) -> str:
@@ -68,6 +72,27 @@ def trajectory_table(document: Mapping) -> str | None:
     return "\n".join(lines)
 
 
+def failures_table(document: Mapping) -> str | None:
+    """The failed pairs (metrics.json's `failures`) and every method's D_M and coverage on
+    the failed and the good pairs apart, or None when the document has no such block."""
+    failures = document.get("failures")
+    if not failures:
+        return None
+    head = (f"{failures['count']} of {failures['pairs']} pairs failed (error above {failures['threshold_m']:g} m "
+            f"or {failures['threshold_deg']:g} deg)")
+    head += f": scans {', '.join(str(i) for i in failures['indices'])}." if failures["count"] else "."
+    lines = [head, "", "| method | failed D_M t | failed D_M r | failed cover95 | per-pair D_M median | "
+             f"flagged (D_M <= {failures['flag_dm']:g}) | good D_M t | good D_M r | good cover95 |",
+             "|---" * 9 + "|"]
+    for method, entry in failures["methods"].items():
+        bad, good = entry.get("failed") or {}, entry.get("good") or {}
+        flagged = f"{entry['flagged']} of {failures['count']}" if "flagged" in entry else "-"
+        lines.append(f"| {method} | {_number(bad.get('dm_t'))} | {_number(bad.get('dm_r'))} | "
+                     f"{_number(bad.get('cover95'))} | {_number(entry.get('failed_dm_median'))} | {flagged} | "
+                     f"{_number(good.get('dm_t'))} | {_number(good.get('dm_r'))} | {_number(good.get('cover95'))} |")
+    return "\n".join(lines)
+
+
 def summary_text(document: Mapping) -> str:
     """Both tables with one line on what the columns mean, for the terminal and report.md."""
     meta = document.get("meta", {})
@@ -77,6 +102,10 @@ def summary_text(document: Mapping) -> str:
              "Per registration (D_M 1 = calibrated, > 1 over-confident; cover95 ideal 0.95; constant-fit is "
              "fitted on these pairs themselves, the reference to beat):",
              "", pairs_table(document)]
+    failures = failures_table(document)
+    if failures:
+        parts += ["", "Failed registrations, and each method on the failed and the good pairs apart (an EKF "
+                      "needs to hear about a failed pair most):", "", failures]
     trajectory = trajectory_table(document)
     if trajectory:
         parts += ["", "Along the trajectory (4th-order compounding; NEES per dof over windows of 1, 10 and "

@@ -53,13 +53,14 @@ def _replay_one(job: tuple[Path, Path, ReplayOptions]) -> dict:
     xi = np.stack([r.xi for r in run.records])
     covs = {m: np.stack([r.covs[m] for r in run.records]) for m in run.estimators.methods}
     return {"input": str(path), "folder": out.name, "xi": xi, "covs": covs, "document": document,
-            "interrupted": run.interrupted}
+            "indices": np.array([r.index for r in run.records]), "interrupted": run.interrupted}
 
 
 def replay_fleet(inputs: Sequence[Path], out: Path, options: ReplayOptions, workers: int = 1) -> dict:
     """Replay every input into out/<name>/ and write the pooled out/metrics.json; returns
     the pooled document. Workers > 1 run inputs in parallel processes (spawned)."""
-    from dbicp_ros.evaluation.replay_metrics import method_rows
+    from dbicp_ros.evaluation.replay_metrics import failure_summary, method_rows
+    from dbicp_ros.evaluation.replay_report import method_names
     from dbicp_ros.replay.outputs import write_json
 
     if workers < 1:
@@ -80,10 +81,13 @@ def replay_fleet(inputs: Sequence[Path], out: Path, options: ReplayOptions, work
     for row in rows.values():
         row["trajectory"] = None
     document = dict(rows)
+    failure_covs = dict(covs) if fitted is None else {**covs, "constant-fit": fitted}
+    document["failures"] = failure_summary(xi, failure_covs, np.concatenate([r["indices"] for r in results]),
+                                           options.failure_threshold)
     document["inputs"] = [
         {"input": r["input"], "folder": r["folder"], "pairs": int(len(r["xi"])), "interrupted": r["interrupted"],
          **{m: {k: r["document"][m][k] for k in ("dm_6", "cover95", "nll")}
-            for m in r["document"] if m not in ("meta",)}}
+            for m in method_names(r["document"])}}
         for r in results]
     document["meta"] = {**results[0]["document"]["meta"], "input": [r["input"] for r in results],
                         "pairs": int(len(xi)), "pooled_inputs": len(results),

@@ -21,6 +21,7 @@ import numpy as np
 
 from dbicp_ros import __version__ as PACKAGE_VERSION, native_threads
 from dbicp_ros.errors import ConfigError, InputError
+from dbicp_ros.evaluation.replay_metrics import FAILURE_THRESHOLD
 from dbicp_ros.settings import NodeSettings
 from dbicp_ros.pipeline import (INIT_MODES, METHODS, MODEL_METHODS, Estimators, PairRecord,
                                 build_estimators, make_odometry, replay, replay_paper, scan_indices,
@@ -52,7 +53,8 @@ class ReplayOptions:
     overrides (node parameter name -> value, e.g. model_path, mc_samples), methods, the scan
     range start / end (exclusive; None: all) / stride, init ("constant-velocity" or "paper"),
     inits (K guesses per pair for paper), seed (of the paper guesses), progress (a tqdm bar
-    on stderr) and plots."""
+    on stderr), plots, and failure_threshold ((metres, degrees): a pair whose error exceeds
+    either failed; metrics.json's `failures`)."""
 
     source: SourceOptions = SourceOptions()
     params_file: Path | None = None
@@ -66,6 +68,7 @@ class ReplayOptions:
     seed: int = 0
     progress: bool = True
     plots: bool = True
+    failure_threshold: tuple[float, float] = FAILURE_THRESHOLD
 
 
 @dataclass
@@ -264,8 +267,8 @@ def stacked(records: list[PairRecord], methods: tuple[str, ...]) -> tuple[np.nda
 
 def score(run: ReplayRun) -> tuple[dict, dict | None]:
     """The metrics.json document of a run and the shared trajectory data (or None)."""
-    from dbicp_ros.evaluation.replay_metrics import (base_frame_covariances, ground_truth_base_motions,
-                                                      method_rows, trajectory_rows)
+    from dbicp_ros.evaluation.replay_metrics import (base_frame_covariances, failure_summary,
+                                                      ground_truth_base_motions, method_rows, trajectory_rows)
 
     records = run.records
     if not records:
@@ -274,6 +277,10 @@ def score(run: ReplayRun) -> tuple[dict, dict | None]:
     methods = run.estimators.methods
     xi, covs = stacked(records, methods)
     rows, fitted = method_rows(xi, covs)
+    failure_covs = dict(covs)
+    if fitted is not None:
+        failure_covs["constant-fit"] = fitted
+    failures = failure_summary(xi, failure_covs, [r.index for r in records], run.options.failure_threshold)
     trajectory = None
     if run.options.init == "constant-velocity":
         T_bs = run.settings.T_base_sensor
@@ -290,6 +297,7 @@ def score(run: ReplayRun) -> tuple[dict, dict | None]:
         for row in rows.values():
             row["trajectory"] = None
     document = dict(rows)
+    document["failures"] = failures
     document["meta"] = meta(run, fitted)
     return document, trajectory
 
