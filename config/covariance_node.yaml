@@ -95,12 +95,38 @@ covariance_node:
     # dropped and the reference re-anchored.
     limits:
       time_jump_back_s: 0.5       # [s] a larger step back in the stamps resets the odometry
-      max_gap_s: 0.5              # [s] pairs farther apart are gaps
+      gap_periods: 3.0            # pairs more than this many input periods apart are gaps
+      max_gap_s: .inf             # [s] and pairs farther apart than this, whatever the period
       min_fitness: 0.2            # registrations matching less of the reading diverged
       max_inlier_rmse: 0.5        # [m]
       max_speed: 40.0             # [m/s]
       max_angular_speed: 4.0      # [rad/s]
       reject_unconverged: true    # ran to icp.max_iterations without converging: diverged
+
+    # A second hypothesis (dbicp_ros.registration.hypotheses): a registration that fits worse
+    # than the recent ones is registered again from the identity and coarse-to-fine, and the
+    # best is kept (ranked by fitness - rmse_weight * inlier RMSE).
+    hypotheses:
+      enabled: true
+      history: 20                 # recent registrations judged against
+      min_history: 5              # until this many are known, every pair is tried again
+      suspect_fitness_ratio: 0.92 # fitness below this times the recent median: suspect
+      suspect_rmse_ratio: 1.3     # inlier RMSE above this times the recent median: suspect
+      coarse_factor: 3.0          # the coarse pass matches within this times the correspondence distance
+      rmse_weight: 2.0            # [1/m]
+
+    # The covariance that knows how ICP ended (dbicp_ros.covariance.outcome): the probability
+    # that a registration failed, from its statistics against the recent ones (a logistic
+    # model fitted in simulation, `dbicp fit-outcome`), grows the published covariance by
+    # that share of the failure covariance (the prior's recent spread, grown, and a floor);
+    # when every hypothesis diverged the prior's motion is published with the failure covariance.
+    outcome:
+      enabled: true
+      bias: -6.0
+      weights: [-12.0, 6.0, 4.0]  # log fitness ratio, log RMSE ratio, hypothesis disagreement
+      prior_spread_factor: 2.0
+      failure_floor_std: [0.1, 0.1, 0.05, 0.01, 0.01, 0.02]  # [m, m, m, rad, rad, rad]
+      spread_history: 20          # recent registrations whose prior errors make the spread
 
     # Constant-velocity deskewing before sampling (dbicp_ros.registration.deskew, docs/node.md
     # "Deskewing"). Off by default: the shipped model was trained on scans not deskewed.

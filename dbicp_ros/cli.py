@@ -29,6 +29,7 @@ COMMANDS = (
     "evaluate",
     "replay",
     "calibrate",
+    "fit_outcome",
     "fuse",
 )
 

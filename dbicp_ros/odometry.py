@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections import Counter
+from collections import Counter, deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import ClassVar
@@ -24,13 +24,17 @@ import numpy as np
 from dbicp_ros import se3
 from dbicp_ros.covariance.estimate import CovarianceEstimate, ensure_spd
 from dbicp_ros.covariance.estimators import CovarianceEstimator
+from dbicp_ros.covariance.outcome import (OutcomeFeatures, OutcomeSettings, PriorSpread, failure_covariance,
+                                          failure_probability, with_failure)
 from dbicp_ros.cpu_affinity import worker_pool
 from dbicp_ros.errors import ConfigError, CovarianceInvalid, InputError, RegistrationFailed
 from dbicp_ros.parameters import check_fields, parameter
 from dbicp_ros.registration import (CroppedScan, ICPConfig, PreparedScan, RegistrationResult, SampledScan, crop_scan,
-                                    register, sample_scan, scan_normals)
+                                    sample_scan, scan_normals)
 from dbicp_ros.registration.deskew import (check_point_times, constant_velocity_twist, deskew_points,
                                            deskew_prepared_scan)
+from dbicp_ros.registration.hypotheses import (HypothesisOutcome, HypothesisSettings, RegistrationHistory,
+                                               register_with_hypotheses)
 
 DROP_INVALID_STAMP = "invalid_stamp"
 DROP_STAMP_NOT_INCREASING = "stamp_not_increasing"
@@ -46,6 +50,10 @@ DROP_REASONS = (DROP_INVALID_STAMP, DROP_STAMP_NOT_INCREASING, DROP_NON_FINITE_P
                 DROP_TOO_FEW_POINTS, DROP_MISSING_POINT_TIMES, DROP_INVALID_POINT_TIMES,
                 DROP_PREPROCESS_FAILED, DROP_REGISTRATION_FAILED,
                 DROP_REGISTRATION_DIVERGED, DROP_COVARIANCE_INVALID)
+# What an update publishes: ICP's registration, or the constant-velocity prior's motion when
+# every hypothesis diverged (with the failure covariance).
+PUBLISHED_REGISTRATION = "registration"
+PUBLISHED_PRIOR = "prior"
 # Drops after which the recovery rule (module docstring) may re-anchor on the newest scan.
 _REGISTRATION_DROPS = (DROP_REGISTRATION_FAILED, DROP_REGISTRATION_DIVERGED)
 
@@ -63,10 +71,13 @@ class OdometryLimits:
         "restarted driver) resets the odometry: new odom origin, fresh motion model; smaller "
         "steps back and duplicates are dropped (stamp_not_increasing).",
         minimum=0.0, minimum_exclusive=True)
+    gap_periods: float = parameter(
+        3.0, "", "Pairs of scans more than this many input periods apart (the median spacing of "
+        "the last pairs) are gaps: registered from the last motion unscaled (no velocity "
+        "extrapolation), re-anchored on the newer scan when that fails.", minimum=1.0)
     max_gap_s: float = parameter(
-        0.5, "s", "Pairs of scans farther apart are gaps: registered from the last motion "
-        "unscaled (no velocity extrapolation), re-anchored on the newer scan when that fails.",
-        minimum=0.0, minimum_exclusive=True)
+        float("inf"), "s", "Pairs of scans farther apart are gaps too, whatever the input period.",
+        minimum=0.0, minimum_exclusive=True, allow_inf=True)
     min_fitness: float = parameter(
         0.2, "", "Registrations that match a smaller fraction of the reading diverged "
         "(registration_diverged); 0 disables the check.", minimum=0.0)
@@ -115,16 +126,23 @@ class OdometryUpdate:
 
     Attributes:
         stamp, dt: stamp of the reading scan and time since the reference scan (s).
-        T_rel_sensor, cov_rel_sensor: T_hat (scan i+1 -> scan i, sensor frame; with mean
-            correction T_hat exp(mean), while result.T_hat stays ICP's) and the covariance
-            of xi (frame of scan i+1).
+        T_rel_sensor, cov_rel_sensor: the published motion (scan i+1 -> scan i, sensor frame):
+            T_hat (with mean correction T_hat exp(mean), while result.T_hat stays ICP's; the
+            prior's motion when `published` is "prior") and the covariance of xi (frame of
+            scan i+1): the estimator's, grown by the failure model (`failure_probability`
+            times `cov_failure`, covariance.outcome.with_failure).
         T_rel_base, cov_rel_base: the same motion of base_link (base i+1 -> base i).
         T_odom_base, cov_odom_base: accumulated pose of base_link in odom, covariance of
             its right perturbation (base frame).
         twist, cov_twist: body velocity in base_link (child frame) and its covariance
             ((m/s)^2, (rad/s)^2).
-        covariance: the estimator's full output for this registration (sensor frame).
-        result: the RegistrationResult (T_init holds the constant-velocity guess).
+        covariance: the estimator's full output for this registration (sensor frame), as
+            the estimator gave it.
+        result: the RegistrationResult kept (T_init holds the initial guess it started from).
+        hypothesis: how it was found (registration.hypotheses.HypothesisOutcome).
+        published, failure_probability, cov_failure: "registration" or "prior", the failure
+            model's probability (1 for the prior) and the failure covariance (None when the
+            outcome model is off).
         timings_ms: wall time per stage, milliseconds: preprocess (crop and sampling),
             reference_wait (waiting for the reference's normals, deferred from the scan
             before: about 0 when a core was free), registration, covariance, integration,
@@ -145,6 +163,10 @@ class OdometryUpdate:
     covariance: CovarianceEstimate
     result: RegistrationResult
     timings_ms: dict[str, float] = field(default_factory=dict)
+    hypothesis: HypothesisOutcome | None = None
+    published: str = PUBLISHED_REGISTRATION
+    failure_probability: float = 0.0
+    cov_failure: np.ndarray | None = None
 
 
 class ScanDropped(Exception):
@@ -202,6 +224,11 @@ class LidarOdometry:
         mean_correction: replace T_hat by `T_hat exp(estimate.mean)` (module docstring);
             needs an estimator with `predicts_mean` True and the same `mean_correction`.
         limits: thresholds of the recovery rules (OdometryLimits; defaults when None).
+        hypotheses: when a suspect registration is tried again from other initial guesses
+            (registration.hypotheses.HypothesisSettings; defaults when None).
+        outcome: the failure model that grows the published covariance, and the prior's
+            motion published when every hypothesis diverged (covariance.outcome.
+            OutcomeSettings; defaults when None; disabled: diverged pairs are dropped).
         deskew: deskew every scan with its per-point times before sampling (module
             docstring); `process` then needs `point_times`.
         defer_normals: compute a scan's normals (the k-d tree of its full cropped cloud,
@@ -216,7 +243,8 @@ class LidarOdometry:
             cores with the reader. The outputs are the same either way
             (test/unit/core/test_deferred_normals.py).
 
-    Counters (lifetime, they survive `reset`): `drop_counts` by reason, `resets` (time
+    Counters (lifetime, they survive `reset`): `hypothesis_counts` (registrations kept, by
+    the hypothesis that won), `suspect_pairs` (registrations tried again), `drop_counts` by reason, `resets` (time
     jumps back), `reanchors` (failed registrations that moved the reference on, and
     scans whose normals failed after their registration, which cannot be a reference: those
     also in `lost_references`, `last_reanchor_detail` saying why).
@@ -227,7 +255,8 @@ class LidarOdometry:
     def __init__(self, icp_config: ICPConfig, covariance_estimator: CovarianceEstimator,
                  T_base_sensor: np.ndarray | None = None, order: int = 4, min_points: int = 100,
                  mean_correction: bool = False, limits: OdometryLimits | None = None,
-                 deskew: bool = False, defer_normals: bool = True):
+                 deskew: bool = False, defer_normals: bool = True, hypotheses: HypothesisSettings | None = None,
+                 outcome: OutcomeSettings | None = None):
         limits = OdometryLimits() if limits is None else limits
         if not isinstance(limits, OdometryLimits):
             raise ConfigError(f"limits must be an OdometryLimits, got {type(limits).__name__}")
@@ -269,6 +298,20 @@ class LidarOdometry:
         self.last_reset_detail: str | None = None
         self.last_reanchor_detail: str | None = None
         self.lost_references = 0
+        self.hypotheses = HypothesisSettings() if hypotheses is None else hypotheses
+        if not isinstance(self.hypotheses, HypothesisSettings):
+            raise ConfigError(f"hypotheses must be a HypothesisSettings, got {type(hypotheses).__name__}")
+        self.hypothesis_counts: Counter[str] = Counter()
+        self.suspect_pairs = 0
+        self._history = RegistrationHistory(self.hypotheses.history)
+        self.outcome = OutcomeSettings() if outcome is None else outcome
+        if not isinstance(self.outcome, OutcomeSettings):
+            raise ConfigError(f"outcome must be an OutcomeSettings, got {type(outcome).__name__}")
+        self._spread = PriorSpread(self.outcome.spread_history)
+        self.prior_published = 0
+        self.last_prior_detail: str | None = None
+        # Spacing (s) of the last pairs: the input period the gap rule measures against.
+        self._recent_dt: deque[float] = deque(maxlen=10)
         self.reset()
 
     def reset(self) -> None:
@@ -342,23 +385,53 @@ class LidarOdometry:
         if reference is None:
             self._set_reference(sampled, times, None, stamp, timer)
             return None
-        T_init = constant_velocity_guess(self._T_rel_prev, self._dt_prev, dt, self.limits.max_gap_s)
+        max_gap_s = self.gap_threshold_s()
+        self._recent_dt.append(dt)
+        T_init = constant_velocity_guess(self._T_rel_prev, self._dt_prev, dt, max_gap_s)
         self._announce_pair(sampled.points, reference.points, T_init)
         try:
-            result = _dropping(RegistrationFailed, DROP_REGISTRATION_FAILED, register, sampled, reference,
-                               T_init, self.config)
-            self._check_divergence(result, dt)
+            hypothesis = _dropping(RegistrationFailed, DROP_REGISTRATION_FAILED, register_with_hypotheses,
+                                   sampled, reference, T_init, self.config, self.hypotheses, self._history,
+                                   lambda candidate: self._divergence(candidate, dt) is None)
+            result = hypothesis.result
+            divergence = self._divergence(result, dt)
+            if divergence is not None and not self.outcome.enabled:
+                raise ScanDropped(DROP_REGISTRATION_DIVERGED, divergence)
         except ScanDropped:
-            self._after_failed_registration(sampled, times, stamp, dt, timer)
+            self._after_failed_registration(sampled, times, stamp, dt, max_gap_s, timer)
             raise
+        self.hypothesis_counts[hypothesis.chosen] += 1
+        self.suspect_pairs += int(hypothesis.suspect)
         timer.lap("registration")
         estimate = _dropping(CovarianceInvalid, DROP_COVARIANCE_INVALID, self.estimate_covariance, result)
         timer.lap("covariance")
+        published, probability, cov_failure = self._assess(hypothesis, divergence)
         update = _dropping(CovarianceInvalid, DROP_COVARIANCE_INVALID, self._integrate, result, estimate,
-                           stamp, dt)
+                           stamp, dt, T_init if published == PUBLISHED_PRIOR else None, probability, cov_failure)
         timer.lap("integration")
         self._commit(sampled, times, update, timer)
-        return dataclasses.replace(update, timings_ms=timer.finish())
+        if published == PUBLISHED_REGISTRATION:
+            self._history.add(result)
+            if probability < 0.5:
+                self._spread.add(T_init, update.T_rel_sensor)
+        return dataclasses.replace(update, timings_ms=timer.finish(), hypothesis=hypothesis, published=published,
+                                   failure_probability=probability, cov_failure=cov_failure)
+
+    def _assess(self, hypothesis: HypothesisOutcome, divergence: str | None) -> tuple[str, float, np.ndarray | None]:
+        """(what is published, the probability that the registration failed, the failure
+        covariance): the registration with the failure model's probability, or, when every
+        hypothesis diverged, the prior's motion with probability 1 (counted in
+        `prior_published`, `last_prior_detail` saying why)."""
+        if not self.outcome.enabled:
+            return PUBLISHED_REGISTRATION, 0.0, None
+        cov_failure = failure_covariance(self._spread, self.outcome)
+        if divergence is not None:
+            self.prior_published += 1
+            self.last_prior_detail = divergence
+            return PUBLISHED_PRIOR, 1.0, cov_failure
+        features = OutcomeFeatures(hypothesis.fitness_ratio, hypothesis.rmse_ratio,
+                                   hypothesis.disagreement_m / self.config.max_correspondence_distance)
+        return PUBLISHED_REGISTRATION, failure_probability(features, self.outcome), cov_failure
 
     def close(self) -> None:
         """Finish the work still running on worker threads and stop them: the last scan's
@@ -415,18 +488,24 @@ class LidarOdometry:
         twist = constant_velocity_twist(self._T_rel_prev, self._dt_prev)
         return (points, times) if twist is None else (deskew_points(points, times, twist), None)
 
-    def _check_divergence(self, result: RegistrationResult, dt: float) -> None:
+    def _divergence(self, result: RegistrationResult, dt: float) -> str | None:
         T_rel_base = self.T_base_sensor @ result.T_hat @ se3.inverse(self.T_base_sensor)
-        reason = self.limits.divergence(result, T_rel_base, dt, self.config.max_iterations)
-        if reason is not None:
-            raise ScanDropped(DROP_REGISTRATION_DIVERGED, reason)
+        return self.limits.divergence(result, T_rel_base, dt, self.config.max_iterations)
+
+    def gap_threshold_s(self) -> float:
+        """Seconds beyond which a pair is a gap: limits.gap_periods times the median spacing
+        of the last pairs (the measured input period), at most limits.max_gap_s; before any
+        pair, limits.max_gap_s."""
+        if not self._recent_dt:
+            return self.limits.max_gap_s
+        return min(self.limits.max_gap_s, self.limits.gap_periods * float(np.median(self._recent_dt)))
 
     def _after_failed_registration(self, sampled: SampledScan, times: np.ndarray | None, stamp: float,
-                                   dt: float, timer: _StageTimer) -> None:
+                                   dt: float, max_gap_s: float, timer: _StageTimer) -> None:
         """The re-anchoring rule (module docstring): keep the reference once, unless the
         pair spans a gap or the previous registration against it failed too."""
         self._failed_since_reference += 1
-        if dt > self.limits.max_gap_s or self._failed_since_reference > 1:
+        if dt > max_gap_s or self._failed_since_reference > 1:
             self._set_reference(sampled, times, None, stamp, timer)
             self.reanchors += 1
 
@@ -454,22 +533,29 @@ class LidarOdometry:
             raise ScanDropped(DROP_TOO_FEW_POINTS, f"{len(points)} points, need at least {self.min_points}")
         return dt
 
-    def _integrate(self, result: RegistrationResult, estimate: CovarianceEstimate,
-                   stamp: float, dt: float) -> OdometryUpdate:
+    def _integrate(self, result: RegistrationResult, estimate: CovarianceEstimate, stamp: float, dt: float,
+                   T_published: np.ndarray | None = None, failure_probability: float = 0.0,
+                   cov_failure: np.ndarray | None = None) -> OdometryUpdate:
+        """The update of a registration: its motion (`T_published` instead when the prior's
+        motion is published) with the estimate's covariance grown by the failure model
+        (covariance.outcome.with_failure), compounded into the pose and the twist."""
         T_bs, Ad_bs = self.T_base_sensor, self._Ad_base_sensor
-        T_rel_sensor = result.T_hat
-        if self.mean_correction:
+        T_rel_sensor = result.T_hat if T_published is None else np.asarray(T_published, dtype=float)
+        if self.mean_correction and T_published is None:
             if estimate.mean is None:
                 raise CovarianceInvalid("mean_correction is on but the covariance estimate has no mean")
             T_rel_sensor = mean_corrected_transform(result.T_hat, estimate.mean)
+        cov_rel_sensor = ensure_spd(estimate.cov, "registration covariance")  # the estimator's own
+        if cov_failure is not None and failure_probability > 0.0:
+            cov_rel_sensor = with_failure(cov_rel_sensor, failure_probability, cov_failure)
         T_rel_base = T_bs @ T_rel_sensor @ se3.inverse(T_bs)
-        cov_rel_base = ensure_spd(Ad_bs @ estimate.cov @ Ad_bs.T, "base-frame registration covariance")
+        cov_rel_base = ensure_spd(Ad_bs @ cov_rel_sensor @ Ad_bs.T, "base-frame registration covariance")
         T_odom_base, cov_odom_base = se3.compose_uncertain(self.T_odom_base, self.cov_odom_base,
                                                            T_rel_base, cov_rel_base, order=self.order)
         twist, cov_twist = twist_from_motion(T_rel_base, cov_rel_base, dt)
         return OdometryUpdate(
             stamp=stamp, dt=dt,
-            T_rel_sensor=T_rel_sensor, cov_rel_sensor=estimate.cov,
+            T_rel_sensor=T_rel_sensor, cov_rel_sensor=cov_rel_sensor,
             T_rel_base=T_rel_base, cov_rel_base=cov_rel_base,
             T_odom_base=T_odom_base, cov_odom_base=ensure_spd(se3.nearest_psd(cov_odom_base), "pose covariance"),
             twist=twist, cov_twist=ensure_spd(cov_twist, "twist covariance"),

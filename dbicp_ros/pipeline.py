@@ -22,10 +22,12 @@ from dbicp_ros.cpu_affinity import worker_pool
 from dbicp_ros.covariance.estimate import CovarianceEstimate
 from dbicp_ros.covariance.estimators import CovarianceEstimator, make_covariance_estimator
 from dbicp_ros.errors import ConfigError, CovarianceInvalid, InputError, RegistrationFailed
-from dbicp_ros.odometry import LidarOdometry, reference_normals
+from dbicp_ros.covariance.outcome import with_failure
+from dbicp_ros.odometry import PUBLISHED_PRIOR, PUBLISHED_REGISTRATION, LidarOdometry, reference_normals
 from dbicp_ros.readers.scan import ScanSequence
 from dbicp_ros.registration import PreparedScan, SampledScan, crop_and_sample, register
 from dbicp_ros.registration.deskew import DeskewSettings, deskewed_scan, scan_times_from_extra
+from dbicp_ros.registration.hypotheses import HypothesisOutcome
 from dbicp_ros.settings import NodeSettings, load_settings
 
 METHODS = ("model", "model-aleatoric", "hessian", "censi", "constant")
@@ -104,6 +106,7 @@ def make_odometry(settings: NodeSettings, estimator: CovarianceEstimator) -> Lid
     return LidarOdometry(settings.icp_config, estimator, settings.T_base_sensor,
                          order=settings.odometry.compounding_order, min_points=settings.odometry.min_points,
                          mean_correction=settings.model_mean_correction, limits=settings.limits,
+                         hypotheses=settings.hypotheses, outcome=settings.outcome,
                          deskew=settings.deskew.enabled)
 
 
@@ -158,6 +161,12 @@ class PairRecord:
         perturbation, base frame); twist, cov_twist: the published twist (base_link).
     guess: which initial guess (0 in constant-velocity mode), fitness, inlier_rmse (m),
         iterations, converged: ICP diagnostics; timings_ms: the odometry's stage times.
+    hypothesis: how the registration was found (registration.hypotheses.HypothesisOutcome:
+        the hypothesis kept, the runs tried, the statistics against the recent pairs), None
+        outside the odometry's chain. published: "registration" (ICP's T_hat) or "prior"
+        (every hypothesis diverged: T_hat is the constant-velocity prior's motion);
+        failure_probability: the failure model's probability, by which every method's
+        covariance in `covs` was grown (covariance.outcome.with_failure).
     """
 
     index: int
@@ -182,6 +191,9 @@ class PairRecord:
     iterations: int
     converged: bool
     timings_ms: dict[str, float] = field(default_factory=dict)
+    hypothesis: HypothesisOutcome | None = None
+    published: str = PUBLISHED_REGISTRATION
+    failure_probability: float = 0.0
 
 
 def scan_indices(length: int, start: int = 0, end: int | None = None, stride: int = 1) -> range:
@@ -300,10 +312,14 @@ def replay(seq: ScanSequence, odometry: LidarOdometry, estimators: Estimators,
             reference_index = i
             yield None
             continue
+        if update.cov_failure is not None and update.failure_probability > 0.0:
+            # Every method's covariance grows with the failure model, as the published one does.
+            covs = {m: with_failure(c, update.failure_probability, update.cov_failure) for m, c in covs.items()}
+        T_hat = update.T_rel_sensor if update.published == PUBLISHED_PRIOR else result.T_hat
         T_gt = ground_truth_motion(seq, reference_index, i)
         yield PairRecord(
             index=i, reference_index=reference_index, stamp=update.stamp, dt=update.dt,
-            T_hat=result.T_hat, T_gt=T_gt, xi=None if T_gt is None else se3.xi_error(result.T_hat, T_gt),
+            T_hat=T_hat, T_gt=T_gt, xi=None if T_gt is None else se3.xi_error(T_hat, T_gt),
             covs=covs,
             cov_aleatoric=None if model_estimate is None else model_estimate.cov_aleatoric,
             cov_epistemic=None if model_estimate is None else model_estimate.cov_epistemic,
@@ -312,7 +328,8 @@ def replay(seq: ScanSequence, odometry: LidarOdometry, estimators: Estimators,
             cov_odom_base=update.cov_odom_base, twist=update.twist, cov_twist=update.cov_twist,
             guess=0, fitness=float(result.fitness), inlier_rmse=float(result.inlier_rmse),
             iterations=int(result.num_iterations), converged=bool(result.converged),
-            timings_ms=dict(update.timings_ms))
+            timings_ms=dict(update.timings_ms), hypothesis=update.hypothesis, published=update.published,
+            failure_probability=update.failure_probability)
         reference_index = i
 
 

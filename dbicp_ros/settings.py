@@ -27,9 +27,11 @@ from dbicp_ros.model_paths import SOURCE_CHOICES
 from dbicp_ros.errors import ConfigError
 from dbicp_ros.parameters import (ParameterInfo, check_fields, info_of, kind_of, parameter,
                                   parameter_name, ros_value)
+from dbicp_ros.covariance.outcome import OutcomeSettings
 from dbicp_ros.odometry import OdometryLimits
 from dbicp_ros.registration.config import ICPConfig
 from dbicp_ros.registration.deskew import DeskewSettings
+from dbicp_ros.registration.hypotheses import HypothesisSettings
 
 NODE_NAME = "covariance_node"
 ROS_PARAMETERS_KEY = "ros__parameters"
@@ -237,6 +239,8 @@ SECTIONS: tuple[tuple[str, type], ...] = (
     ("monitoring", MonitoringSettings),
     ("icp", ICPConfig),
     ("limits", OdometryLimits),
+    ("hypotheses", HypothesisSettings),
+    ("outcome", OutcomeSettings),
     ("deskew", DeskewSettings),
     ("cpu_affinity", CpuAffinitySettings),
 )
@@ -257,6 +261,8 @@ class NodeSettings:
     monitoring: MonitoringSettings = dataclasses.field(default_factory=MonitoringSettings)
     icp: ICPConfig = dataclasses.field(default_factory=ICPConfig)
     limits: OdometryLimits = dataclasses.field(default_factory=OdometryLimits)
+    hypotheses: HypothesisSettings = dataclasses.field(default_factory=HypothesisSettings)
+    outcome: OutcomeSettings = dataclasses.field(default_factory=OutcomeSettings)
     deskew: DeskewSettings = dataclasses.field(default_factory=DeskewSettings)
     cpu_affinity: CpuAffinitySettings = dataclasses.field(default_factory=CpuAffinitySettings)
 

@@ -71,6 +71,8 @@ def per_pair_csv(records: Sequence[PairRecord], methods: Sequence[str]) -> str:
     for method in methods:
         header += [f"{method}_std_{c}" for c in COMPONENTS] + [f"{method}_dm"]
     header += ["icp_fitness", "icp_inlier_rmse_m", "icp_iterations", "icp_converged"]
+    header += ["hypothesis", "hypotheses_tried", "suspect", "fitness_ratio", "rmse_ratio", "disagreement_m",
+               "disagreement_rad", "published", "failure_probability"]
     if shares is not None:
         header += ["model_epistemic_share_t", "model_epistemic_share_r"]
     writer.writerow(header)
@@ -85,6 +87,11 @@ def per_pair_csv(records: Sequence[PairRecord], methods: Sequence[str]) -> str:
             else:
                 row.append(f"{np.sqrt(mahalanobis_squared(record.xi[None], cov[None])[0] / 6.0):.6g}")
         row += [f"{record.fitness:.6f}", f"{record.inlier_rmse:.6g}", record.iterations, int(record.converged)]
+        h = record.hypothesis
+        row += (["", "", "", "", "", "", ""] if h is None else
+                [h.chosen, h.tried, int(h.suspect), f"{h.fitness_ratio:.6g}", f"{h.rmse_ratio:.6g}",
+                 f"{h.disagreement_m:.6g}", f"{h.disagreement_rad:.6g}"])
+        row += [record.published, f"{record.failure_probability:.6g}"]
         if shares is not None:
             row += [f"{v:.6g}" for v in shares[k]]
         writer.writerow(row)

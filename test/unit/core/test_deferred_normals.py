@@ -17,6 +17,7 @@ import pytest
 
 from dbicp_ros import se3
 from dbicp_ros.covariance.estimators import make_covariance_estimator
+from dbicp_ros.covariance.outcome import with_failure
 from dbicp_ros.odometry import LidarOdometry
 from dbicp_ros.pipeline import build_estimators, make_odometry, replay
 from dbicp_ros.readers.scan import ScanSequence
@@ -182,7 +183,11 @@ def test_the_pipelined_replay_gives_the_records_of_the_sequential_loop(drive, mo
             continue
         np.testing.assert_array_equal(record.T_hat, update.result.T_hat)
         np.testing.assert_array_equal(record.covs["hessian"], update.cov_rel_sensor)
-        np.testing.assert_array_equal(record.covs["censi"], estimators.extra["censi"](update.result).cov)
+        # Every method's covariance grows with the failure model as the published one does.
+        censi = estimators.extra["censi"](update.result).cov
+        if update.failure_probability > 0.0:
+            censi = with_failure(censi, update.failure_probability, update.cov_failure)
+        np.testing.assert_array_equal(record.covs["censi"], censi)
         for name in ("T_rel_base", "T_odom_base", "cov_odom_base", "twist", "cov_twist"):
             np.testing.assert_array_equal(getattr(record, name), getattr(update, name), err_msg=name)
 

@@ -390,26 +390,37 @@ def test_two_failures_in_a_row_reanchor_and_the_next_pair_works(drive):
     assert odometry.drop_counts[DROP_REGISTRATION_FAILED] == 4
 
 
-def test_a_diverged_registration_is_dropped_and_counted(drive):
-    from dbicp_ros.odometry import DROP_REGISTRATION_DIVERGED, OdometryLimits
+def test_a_diverged_registration_publishes_the_prior_or_is_dropped_without_the_outcome_model(drive):
+    """Every hypothesis diverged: the prior's motion is published with the failure
+    covariance (counted, the reason kept); with the outcome model off the scan is dropped."""
+    from dbicp_ros.covariance.outcome import OutcomeSettings
+    from dbicp_ros.odometry import DROP_REGISTRATION_DIVERGED, PUBLISHED_PRIOR, OdometryLimits
 
     stamps, scans, _ = drive
     # The drive moves at 3-6 m/s: a 1 m/s speed limit makes every registration diverged.
-    odometry = make_odometry(limits=OdometryLimits(max_speed=1.0))
+    odometry = make_odometry(limits=OdometryLimits(max_speed=1.0), outcome=OutcomeSettings(enabled=False))
     odometry.process(scans[0], stamps[0])
     assert odometry.process(scans[1], stamps[1]) is None
     assert odometry.last_drop_reason == DROP_REGISTRATION_DIVERGED
     assert "max_speed" in odometry.last_drop_detail
     np.testing.assert_array_equal(odometry.T_odom_base, np.eye(4))
-    for limits, word in ((OdometryLimits(min_fitness=0.999), "fitness"),
+    for limits, word in ((OdometryLimits(max_speed=1.0), "max_speed"),
+                         (OdometryLimits(min_fitness=0.999), "fitness"),
                          (OdometryLimits(max_inlier_rmse=1e-4), "RMSE"),
                          (OdometryLimits(max_angular_speed=1e-4), "angular")):
         odometry = make_odometry(limits=limits)
         odometry.process(scans[0], stamps[0])
-        assert odometry.process(scans[1], stamps[1]) is None
-        assert odometry.last_drop_reason == DROP_REGISTRATION_DIVERGED and word in odometry.last_drop_detail
+        update = odometry.process(scans[1], stamps[1])
+        assert update is not None and update.published == PUBLISHED_PRIOR and update.failure_probability == 1.0
+        np.testing.assert_array_equal(update.T_rel_sensor, np.eye(4))  # the prior before any motion is known
+        assert odometry.prior_published == 1 and word in odometry.last_prior_detail
+        assert odometry.dropped_total == 0
+        # The covariance says so: at least the failure covariance's floor on every axis.
+        floor = np.asarray(odometry.outcome.failure_floor_std) ** 2
+        assert np.all(np.diag(update.cov_rel_sensor) >= floor) and np.all(np.diag(update.cov_failure) >= floor)
+        assert_spd(update.cov_odom_base)
     unconverged = LidarOdometry(ICPConfig(max_iterations=1), make_covariance_estimator("hessian"),
-                                T_BASE_SENSOR)
+                                T_BASE_SENSOR, outcome=OutcomeSettings(enabled=False))
     unconverged.process(scans[0], stamps[0])
     assert unconverged.process(scans[1], stamps[1]) is None
     assert "not converged" in unconverged.last_drop_detail
@@ -431,3 +442,28 @@ def test_limits_validate_their_values():
     assert OdometryLimits(max_speed=float("inf")).max_speed == float("inf")  # no limit
     with pytest.raises(ValueError, match="limits"):
         LidarOdometry(ICPConfig(), make_covariance_estimator("hessian"), limits={"max_gap_s": 1.0})
+
+
+def test_the_gap_rule_follows_the_measured_input_period(drive):
+    """A gap is limits.gap_periods times the measured input period: at 2 Hz a 0.5 s pair is
+    no gap (the prior is the velocity scaled), at 10 Hz the same 0.5 s is one (unscaled)."""
+    from dbicp_ros.odometry import OdometryLimits
+    from dbicp_ros.registration.hypotheses import HypothesisSettings
+
+    stamps, scans, _ = drive
+    first_only = HypothesisSettings(enabled=False)  # T_init is then always the prior
+    slow = make_odometry(hypotheses=first_only)
+    assert slow.gap_threshold_s() == np.inf  # nothing measured yet, and max_gap_s is off
+    updates = [slow.process(scans[k], 100.0 + 0.5 * k) for k in range(3)]
+    assert slow.gap_threshold_s() == pytest.approx(3.0 * 0.5)
+    longer = slow.process(scans[3], 100.0 + 0.5 * 2 + 1.0)  # twice the period: no gap, scaled by 2
+    np.testing.assert_allclose(longer.result.T_init, se3.exp(2.0 * se3.log(updates[2].T_rel_sensor)), atol=1e-9)
+    fast = make_odometry(hypotheses=first_only)
+    updates = [fast.process(scans[k], stamps[k]) for k in range(4)]
+    assert fast.gap_threshold_s() == pytest.approx(3.0 * (stamps[1] - stamps[0]))
+    across = fast.process(scans[4], stamps[3] + 0.5)  # five periods: a gap, the motion unscaled
+    np.testing.assert_allclose(across.result.T_init, updates[3].T_rel_sensor, atol=1e-12)
+    bounded = make_odometry(limits=OdometryLimits(max_gap_s=0.2))
+    for k in range(3):
+        bounded.process(scans[k], 100.0 + 0.5 * k)
+    assert bounded.gap_threshold_s() == 0.2

@@ -45,8 +45,11 @@ def test_parameter_names_and_defaults_stay_as_the_node_always_had_them():
     assert (defaults["covariance_source"], defaults["model_path"], defaults["mc_samples"]) == ("auto", "v2_3.pt", 20)
     assert defaults["icp.normal_max_radius"] == np.inf and defaults["icp.num_samples"] == 2048
     assert defaults["model_runtime"] == "auto" and defaults["model_worker"] == "process"
-    # + library_threads, the limits, monitoring, deskew and cpu_affinity sections, model_worker
-    assert set(defaults) == parameter_names() and len(defaults) == 31 + 1 + 7 + 3 + 7 + 2 + 1
+    # + library_threads, the limits (with gap_periods), hypotheses, outcome, monitoring, deskew and
+    # cpu_affinity sections, model_worker
+    assert set(defaults) == parameter_names() and len(defaults) == 31 + 1 + 8 + 7 + 6 + 3 + 7 + 2 + 1
+    assert defaults["limits.gap_periods"] == 3.0 and defaults["limits.max_gap_s"] == np.inf
+    assert defaults["hypotheses.enabled"] is True
     assert defaults["library_threads"] == 1  # one thread per OpenMP and BLAS pool
     assert (defaults["cpu_affinity.processing"], defaults["cpu_affinity.workers"]) == (-1, -1)  # not pinned
     assert defaults["epistemic_share_warn"] == 0.45
