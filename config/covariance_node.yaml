@@ -122,8 +122,8 @@ covariance_node:
     # when every hypothesis diverged the prior's motion is published with the failure covariance.
     outcome:
       enabled: true
-      bias: -6.0
-      weights: [-12.0, 6.0, 4.0]  # log fitness ratio, log RMSE ratio, hypothesis disagreement
+      bias: -4.2287
+      weights: [-23.7759, -1.4025, 0.3836]  # log fitness ratio, log RMSE ratio, hypothesis disagreement
       prior_spread_factor: 2.0
       failure_floor_std: [0.1, 0.1, 0.05, 0.01, 0.01, 0.02]  # [m, m, m, rad, rad, rad]
       spread_history: 20          # recent registrations whose prior errors make the spread

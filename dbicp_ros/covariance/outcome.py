@@ -35,9 +35,9 @@ class OutcomeSettings:
         True, "", "Grow each published covariance with the probability that its registration "
         "failed, judged from ICP's statistics.")
     bias: float = parameter(
-        -6.0, "", "Logistic failure model: the log-odds of a registration as good as the recent ones.")
+        -4.2287, "", "Logistic failure model: the log-odds of a registration as good as the recent ones.")
     weights: tuple[float, ...] = parameter(
-        (-12.0, 6.0, 4.0), "", "Logistic failure model: the weights of log(fitness / recent median), "
+        (-23.7759, -1.4025, 0.3836), "", "Logistic failure model: the weights of log(fitness / recent median), "
         "log(inlier RMSE / recent median) and the kept hypothesis' distance from the first run's "
         "result (translation over icp.max_correspondence_distance).", length=3)
     prior_spread_factor: float = parameter(
