@@ -122,3 +122,21 @@ covariance_node:
     cpu_affinity:
       processing: -1
       workers: -1
+
+    # Topics to look at the odometry live (rviz2: config/covariance_node.rviz; Foxglove:
+    # config/foxglove_layout.json), each off by default and free while off: the path
+    # (the newest path_max_poses poses), the registered scan in odom, the 95% position
+    # ellipsoid as a visualization_msgs/Marker, and odom -> base_link on /tf (needs
+    # tf2_msgs, from a ROS installation; leave it off when an EKF publishes that transform).
+    publish_path: false
+    path_topic: ~/path
+    path_max_poses: 1000
+    publish_registered_scan: false
+    registered_scan_topic: ~/registered_scan
+    publish_covariance_marker: false
+    covariance_marker_topic: ~/pose_covariance
+    publish_tf: false
+
+    # A name that is not a parameter (a typo) or a parameter file without this node's
+    # section: false warns and ignores it, true stops the node and `dbicp replay` (exit 2).
+    strict_parameters: false

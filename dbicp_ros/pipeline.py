@@ -33,15 +33,16 @@ MODEL_METHODS = ("model", "model-aleatoric")
 INIT_MODES = ("constant-velocity", "paper")
 
 
-def settings_from_parameter_file(path: str | Path | None,
-                                 overrides: Mapping[str, Any] | None = None) -> NodeSettings:
+def settings_from_parameter_file(path: str | Path | None, overrides: Mapping[str, Any] | None = None,
+                                 strict: bool | None = None,
+                                 on_warning: Callable[[str], None] | None = None) -> NodeSettings:
     """The node's settings from its parameter YAML (the node's own file format,
-    dbicp_ros.settings.read_parameter_file) over the declared defaults, with `overrides`
+    dbicp_ros.settings.parameter_file_values) over the declared defaults, with `overrides`
     (dotted name -> value) on top; None reads only the defaults. Raises ConfigError naming
-    the file and the parameter for an invalid value, and for names that are not parameters
-    (with the closest known name): offline, a typo must not silently change the run (the
-    node, which ROS hands every name, warns instead)."""
-    return load_settings(path, overrides, strict=True)
+    the file and the parameter for an invalid value. Names that are not parameters and a
+    file without the node's section get the node's verdict (settings.load_settings:
+    warnings to `on_warning`, or a ConfigError with `strict` / strict_parameters)."""
+    return load_settings(path, overrides, strict=strict, on_warning=on_warning)
 
 
 @dataclass(frozen=True)
@@ -52,6 +53,7 @@ class ResolvedCovariance:
     source: str
     reason: str
     estimator: CovarianceEstimator
+    fallback: bool = False  # auto fell back to hessian: the caller warns
 
 
 def estimator_parameters(settings: NodeSettings, source: str) -> dict[str, Any]:
@@ -70,33 +72,40 @@ def estimator_parameters(settings: NodeSettings, source: str) -> dict[str, Any]:
             "constant": {"std": settings.constant_covariance_std}}[source]
 
 
-def resolve_covariance(settings: NodeSettings) -> ResolvedCovariance:
+def resolve_covariance(settings: NodeSettings, model_named: bool | None = None) -> ResolvedCovariance:
     """Resolve covariance_source and build its estimator, as the node does at start:
 
-    - auto: the model when the file named by model_path exists and can serve the configured
-      ICP chain (verified, trained with these icp.* settings); otherwise hessian, with the
-      reason (`auto: ... falling back to hessian`) for the log and /diagnostics;
+    - auto: the model of model_path when it exists and can serve the configured ICP chain
+      (verified, trained with these icp.* settings); hessian (`fallback`, with the reason
+      for the log and /diagnostics) only for the default model_path, when that model is
+      missing or cannot serve the chain; a model the user named (`model_named`, None:
+      model_paths.model_is_named) raises ConfigError / ModelError instead;
     - model: the model, or ModelError / ConfigError (the node exits 2);
     - hessian, censi, constant: that source.
 
     model_mean_correction without the model is a ConfigError."""
     from dbicp_ros.errors import ModelError
-    from dbicp_ros.model_paths import AUTO, AUTO_FALLBACK, resolve_covariance_source
+    from dbicp_ros.model_paths import AUTO, AUTO_FALLBACK, model_is_named, resolve_covariance_source
 
-    source, reason = resolve_covariance_source(settings.covariance_source, settings.model_path)
+    named = model_is_named(settings.model_path) if model_named is None else model_named
+    source, reason = resolve_covariance_source(settings.covariance_source, settings.model_path, named)
+    fallback = source == AUTO_FALLBACK and settings.covariance_source == AUTO
     if source == "model" and settings.covariance_source == AUTO:
         try:
             estimator = make_covariance_estimator("model", **estimator_parameters(settings, "model"))
         except ModelError as error:
-            source, reason = AUTO_FALLBACK, f"auto: the model cannot serve this configuration ({error}); " \
-                                            f"falling back to {AUTO_FALLBACK}"
+            if named:
+                raise
+            source, reason = AUTO_FALLBACK, (f"auto: the default model cannot serve this configuration "
+                                             f"({error}); falling back to {AUTO_FALLBACK}")
+            fallback = True
         else:
             return ResolvedCovariance(source, reason, estimator)
     if settings.model_mean_correction and source != "model":
         raise ConfigError(f"parameter model_mean_correction needs the learned model, but the covariance "
                           f"source is {source} ({reason})")
     return ResolvedCovariance(source, reason,
-                              make_covariance_estimator(source, **estimator_parameters(settings, source)))
+                              make_covariance_estimator(source, **estimator_parameters(settings, source)), fallback)
 
 
 def make_odometry(settings: NodeSettings, estimator: CovarianceEstimator) -> LidarOdometry:
@@ -120,18 +129,27 @@ class Estimators:
     extra: dict[str, CovarianceEstimator]
     methods: tuple[str, ...]
     model_info: dict | None = None
+    odometry_fallback: bool = False  # covariance_source auto fell back to hessian
+
+    def close(self) -> None:
+        """Stop the estimators' workers (the learned model's process), the odometry's too."""
+        for estimator in (self.odometry, *self.extra.values()):
+            close = getattr(estimator, "close", None)
+            if close is not None:
+                close()
 
 
-def build_estimators(settings: NodeSettings, methods: tuple[str, ...] = METHODS) -> Estimators:
-    """The odometry's estimator (resolve_covariance: the node's choice) and one estimator
-    per extra method. Raises ModelError for a model that cannot be loaded, ConfigError for
-    unknown methods or settings."""
+def build_estimators(settings: NodeSettings, methods: tuple[str, ...] = METHODS,
+                     model_named: bool | None = None) -> Estimators:
+    """The odometry's estimator (resolve_covariance: the node's choice, `model_named` as
+    there) and one estimator per extra method. Raises ModelError for a model that cannot be
+    loaded, ConfigError for unknown methods or settings."""
     unknown = sorted(set(methods) - set(METHODS))
     if unknown:
         raise ConfigError(f"unknown method(s) {unknown}; choose from {', '.join(METHODS)}")
     if not methods:
         raise ConfigError("no covariance method selected")
-    resolved = resolve_covariance(settings)
+    resolved = resolve_covariance(settings, model_named)
     extra: dict[str, CovarianceEstimator] = {}
     if any(m in MODEL_METHODS for m in methods) and resolved.source != "model":
         extra["model"] = make_covariance_estimator("model", **estimator_parameters(settings, "model"))
@@ -140,7 +158,7 @@ def build_estimators(settings: NodeSettings, methods: tuple[str, ...] = METHODS)
             extra[method] = make_covariance_estimator(method, **estimator_parameters(settings, method))
     learned = resolved.estimator if resolved.source == "model" else extra.get("model")
     return Estimators(resolved.estimator, resolved.source, resolved.reason, extra, tuple(methods),
-                      None if learned is None else learned.describe())
+                      None if learned is None else learned.describe(), resolved.fallback)
 
 
 @dataclass(frozen=True)
@@ -157,7 +175,9 @@ class PairRecord:
         applied); T_odom_base, cov_odom_base: the published pose and its covariance (right
         perturbation, base frame); twist, cov_twist: the published twist (base_link).
     guess: which initial guess (0 in constant-velocity mode), fitness, inlier_rmse (m),
-        iterations, converged: ICP diagnostics; timings_ms: the odometry's stage times.
+        iterations, converged: ICP diagnostics; timings_ms: the odometry's stage times;
+        odometry_resets: the odometry's reset count at this pair (a new odom origin when
+        it changes).
     """
 
     index: int
@@ -182,6 +202,7 @@ class PairRecord:
     iterations: int
     converged: bool
     timings_ms: dict[str, float] = field(default_factory=dict)
+    odometry_resets: int = 0
 
 
 def scan_indices(length: int, start: int = 0, end: int | None = None, stride: int = 1) -> range:
@@ -312,7 +333,7 @@ def replay(seq: ScanSequence, odometry: LidarOdometry, estimators: Estimators,
             cov_odom_base=update.cov_odom_base, twist=update.twist, cov_twist=update.cov_twist,
             guess=0, fitness=float(result.fitness), inlier_rmse=float(result.inlier_rmse),
             iterations=int(result.num_iterations), converged=bool(result.converged),
-            timings_ms=dict(update.timings_ms))
+            timings_ms=dict(update.timings_ms), odometry_resets=int(odometry.resets))
         reference_index = i
 
 

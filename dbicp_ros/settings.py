@@ -14,16 +14,17 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar, Mapping
+from typing import Any, Callable, ClassVar, Mapping
 
 import numpy as np
 import yaml
 
 from dbicp_ros import se3
-from dbicp_ros.model_paths import SOURCE_CHOICES
+from dbicp_ros.model_paths import DEFAULT_MODEL, SOURCE_CHOICES
 from dbicp_ros.errors import ConfigError
 from dbicp_ros.parameters import (ParameterInfo, check_fields, info_of, kind_of, parameter,
                                   parameter_name, ros_value)
@@ -40,6 +41,7 @@ RELIABILITY_CHOICES = ("best_effort", "reliable")
 # Parameters every rclpy node has or that rclpy applies itself (QoS overrides): never unknown.
 ROS_OWN_PARAMETERS = ("use_sim_time", "start_type_description_service")
 ROS_OWN_PARAMETER_PREFIXES = ("qos_overrides.",)
+LOGGER = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -127,8 +129,9 @@ class CovarianceSettings:
     PARAMETER_PREFIX: ClassVar[str] = ""
 
     covariance_source: str = parameter(
-        "auto", "", "Covariance of each registration: auto (model when the file named by "
-        "model_path exists, else hessian; resolved at start, logged and reported in "
+        "auto", "", "Covariance of each registration: auto (the model of model_path; hessian, "
+        "with a warning, only when model_path is the default and that model is missing or was "
+        "trained for other icp.* settings; resolved at start, logged and reported in "
         "diagnostics), model (the learned network with MC dropout; a missing or unverifiable "
         "file stops the node, exit 2), hessian (residual variance x inverse Gauss-Newton "
         "information), censi (Censi 2007 closed form, point noise icp.sensor_noise_std), "
@@ -138,9 +141,11 @@ class CovarianceSettings:
         "Standard deviations of xi = [rho; phi] for covariance_source constant.", length=6,
         minimum=0.0, minimum_exclusive=True)
     model_path: str = parameter(
-        "v2_3.pt", "", "Exported covariance model (NAME.pt with NAME.json and manifest.json "
+        DEFAULT_MODEL, "", "Exported covariance model (NAME.pt with NAME.json and manifest.json "
         "beside it) for covariance_source model or auto; a relative path is looked up in the "
-        "installed share/dbicp_ros/models (ament index), else the source tree's models/.")
+        "installed share/dbicp_ros/models (ament index), else the source tree's models/. Any "
+        "other file than the default that is missing or unusable stops the node (exit 2), auto "
+        "included.")
     mc_samples: int = parameter(
         20, "samples", "Monte-Carlo dropout passes N of the learned model per scan; the "
         "covariance combines them as in docs/architecture.md (MC dropout).", minimum=1)
@@ -201,6 +206,59 @@ class MonitoringSettings:
 
 
 @dataclass(frozen=True)
+class LiveTopicSettings:
+    """Optional topics to look at the odometry live (rviz2, Foxglove): each off by default,
+    and nothing is built for it while it is off."""
+
+    PARAMETER_PREFIX: ClassVar[str] = ""
+
+    publish_path: bool = parameter(
+        False, "", "Publish the trajectory of base_frame in odom_frame as nav_msgs/Path on "
+        "path_topic, one message per published scan (cleared when the odometry resets).")
+    path_topic: str = parameter("~/path", "", "Output nav_msgs/Path topic (publish_path).", non_empty=True)
+    path_max_poses: int = parameter(
+        1000, "poses", "Longest path published: the newest poses are kept (publish_path; the "
+        "cost of a message grows with its length).", minimum=1)
+    publish_registered_scan: bool = parameter(
+        False, "", "Publish each registered scan as sensor_msgs/PointCloud2 in odom_frame "
+        "(x, y, z of the points as received, moved by the published pose and "
+        "base_to_sensor) on registered_scan_topic.")
+    registered_scan_topic: str = parameter(
+        "~/registered_scan", "", "Output PointCloud2 topic of the registered scans "
+        "(publish_registered_scan).", non_empty=True)
+    publish_covariance_marker: bool = parameter(
+        False, "", "Publish the position covariance of the pose as a visualization_msgs/Marker "
+        "ellipsoid (the 95% ellipsoid, about the odom_frame axes) on covariance_marker_topic.")
+    covariance_marker_topic: str = parameter(
+        "~/pose_covariance", "", "Output visualization_msgs/Marker topic of the covariance "
+        "ellipsoid (publish_covariance_marker).", non_empty=True)
+    publish_tf: bool = parameter(
+        False, "", "Broadcast odom_frame -> base_frame on /tf (tf2_msgs/TFMessage, needs a ROS "
+        "installation's tf2_msgs; without it the node says so once and broadcasts nothing). "
+        "Leave it off when an EKF publishes the same transform.")
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+
+@dataclass(frozen=True)
+class ParameterCheckSettings:
+    """How a parameter file with names that are not parameters is judged, the same in the
+    node and in the offline tools."""
+
+    PARAMETER_PREFIX: ClassVar[str] = ""
+
+    strict_parameters: bool = parameter(
+        False, "", "false: a name that is not a parameter (a typo such as mc_sample) and a "
+        "parameter file with no section for this node are warnings, their values ignored; "
+        "true: they stop the node and `dbicp replay` / `calibrate` (exit 2). The same "
+        "messages in both.")
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+
+@dataclass(frozen=True)
 class CpuAffinitySettings:
     """CPUs of the odometry's threads (dbicp_ros.cpu_affinity); -1 leaves a thread to the
     operating system."""
@@ -239,6 +297,8 @@ SECTIONS: tuple[tuple[str, type], ...] = (
     ("limits", OdometryLimits),
     ("deskew", DeskewSettings),
     ("cpu_affinity", CpuAffinitySettings),
+    ("live", LiveTopicSettings),
+    ("checks", ParameterCheckSettings),
 )
 
 
@@ -259,6 +319,8 @@ class NodeSettings:
     limits: OdometryLimits = dataclasses.field(default_factory=OdometryLimits)
     deskew: DeskewSettings = dataclasses.field(default_factory=DeskewSettings)
     cpu_affinity: CpuAffinitySettings = dataclasses.field(default_factory=CpuAffinitySettings)
+    live: LiveTopicSettings = dataclasses.field(default_factory=LiveTopicSettings)
+    checks: ParameterCheckSettings = dataclasses.field(default_factory=ParameterCheckSettings)
 
     @property
     def icp_config(self) -> ICPConfig:
@@ -352,21 +414,32 @@ def parameter_names() -> frozenset[str]:
     return frozenset(spec.name for spec in parameter_specs())
 
 
-def unknown_parameter_warnings(names) -> list[str]:
-    """One message per name in `names` that is not a parameter, naming the closest known
+def unknown_parameter_problems(names) -> list[str]:
+    """One problem per name in `names` that is not a parameter, naming the closest known
     one (a typo such as `mc_sample` for `mc_samples`); the parameters rclpy handles itself
-    (ROS_OWN_PARAMETERS, ROS_OWN_PARAMETER_PREFIXES) are not unknown."""
+    (ROS_OWN_PARAMETERS, ROS_OWN_PARAMETER_PREFIXES) are not unknown. The verdict on them
+    is `judge_parameter_problems`'s."""
     import difflib
 
     known = sorted(parameter_names())
-    messages = []
+    problems = []
     for name in sorted(set(names) - set(known)):
         if name in ROS_OWN_PARAMETERS or name.startswith(ROS_OWN_PARAMETER_PREFIXES):
             continue
         close = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
-        hint = f"; did you mean {close[0]}?" if close else ""
-        messages.append(f"unknown parameter {name} is ignored{hint}")
-    return messages
+        problems.append(f"unknown parameter {name}" + (f" (did you mean {close[0]}?)" if close else ""))
+    return problems
+
+
+def judge_parameter_problems(problems, strict: bool) -> list[str]:
+    """The one verdict on parameter-file problems (unknown names, a file without this
+    node's section), in the node and the offline tools alike: with `strict`
+    (strict_parameters) a ConfigError naming them all; otherwise one warning each, returned
+    for the caller to log."""
+    problems = list(problems)
+    if problems and strict:
+        raise ConfigError("; ".join(problems) + " (strict_parameters: true)")
+    return [f"{problem}: ignored (strict_parameters: true makes this an error)" for problem in problems]
 
 
 def default_parameters() -> dict[str, Any]:
@@ -420,24 +493,55 @@ def merge_parameters(*layers: Mapping[str, Any]) -> dict[str, Any]:
     return merged
 
 
-def read_parameter_file(path: str | Path, node_name: str = NODE_NAME) -> dict[str, Any]:
-    """The node's parameters in a ROS 2 parameter YAML (`covariance_node: {ros__parameters:
-    {...}}`, nested or dotted names; a `/**` section applies to every node and is read first)
-    as flat dotted values. Raises ConfigError when the file cannot be read or has neither
-    section."""
+def read_parameter_document(path: str | Path) -> Mapping:
+    """The YAML document of a ROS 2 parameter file (node names to {ros__parameters: ...});
+    ConfigError, one line, when it cannot be read or parsed or is not such a mapping."""
     path = Path(path)
     try:
         document = yaml.safe_load(path.read_text())
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as error:
-        raise ConfigError(f"cannot read parameter file {path}: {error}") from error
+        detail = error.strerror if isinstance(error, OSError) and error.strerror else error
+        mark = getattr(error, "problem_mark", None)
+        if isinstance(error, yaml.MarkedYAMLError) and mark is not None:
+            detail = f"not valid YAML: {error.problem} at line {mark.line + 1}, column {mark.column + 1}"
+        raise ConfigError(f"cannot read parameter file {path}: {' '.join(str(detail).split())}") from None
     if not isinstance(document, Mapping):
         raise ConfigError(f"parameter file {path} must map node names to "
                           f"{{{ROS_PARAMETERS_KEY}: ...}}, got {type(document).__name__}")
+    return document
+
+
+def node_sections(document: Mapping, node_name: str = NODE_NAME) -> list[str]:
+    """The keys of a parameter document that apply to the node `node_name` (a name or a
+    fully qualified /namespace/name), as ROS 2 matches them: a key without a leading slash
+    is under the root namespace, `*` stands for one name token, `**` for any number of
+    namespace tokens (`/**` applies to every node). Wildcard keys first, then exact ones,
+    each in the document's order (later ones win)."""
+    import re
+
+    fqn = node_name if node_name.startswith("/") else f"/{node_name}"
+
+    def matches(key: str) -> bool:
+        tokens = key.strip("/").split("/")
+        pattern = "".join("(/[^/]+)*" if token == "**" else "/" + re.escape(token).replace(r"\*", "[^/]*")
+                          for token in tokens)
+        return re.fullmatch(pattern, fqn) is not None
+
+    keys = [key for key in document if isinstance(key, str) and matches(key)]
+    return sorted(keys, key=lambda key: "*" not in key)
+
+
+def parameter_file_values(path: str | Path, node_name: str = NODE_NAME) -> tuple[dict[str, Any], list[str]]:
+    """(flat dotted values, problems) of the node's parameters in a ROS 2 parameter YAML
+    (`covariance_node: {ros__parameters: {...}}`, nested or dotted names; `/**` and the
+    other sections that apply to the node, `node_sections`). A file without such a section
+    gives no values and one problem (for `judge_parameter_problems`); ConfigError when the
+    file cannot be read or a section is malformed."""
+    path = Path(path)
+    document = read_parameter_document(path)
     layers = []
-    for key in (WILDCARD_NODE, node_name, f"/{node_name}"):
-        body = document.get(key)
-        if body is None:
-            continue
+    for key in node_sections(document, node_name):
+        body = document[key]
         if not isinstance(body, Mapping) or not isinstance(body.get(ROS_PARAMETERS_KEY), Mapping):
             raise ConfigError(f"{path}: {key} must hold a {ROS_PARAMETERS_KEY} mapping")
         try:
@@ -445,28 +549,41 @@ def read_parameter_file(path: str | Path, node_name: str = NODE_NAME) -> dict[st
         except ConfigError as error:
             raise ConfigError(f"{path}: {key}: {error}") from error
     if not layers:
-        raise ConfigError(f"{path} has no parameters for {node_name} (sections: "
-                          f"{sorted(map(str, document))}; expected {node_name} or {WILDCARD_NODE})")
-    return merge_parameters(*layers)
+        return {}, [f"{path} has no parameters for {node_name} (sections: {sorted(map(str, document))}; "
+                    f"expected {node_name} or {WILDCARD_NODE})"]
+    return merge_parameters(*layers), []
+
+
+def read_parameter_file(path: str | Path, node_name: str = NODE_NAME) -> dict[str, Any]:
+    """The node's parameters in a ROS 2 parameter YAML as flat dotted values
+    (`parameter_file_values`); ConfigError also when the file has no section for the node."""
+    values, problems = parameter_file_values(path, node_name)
+    if problems:
+        raise ConfigError(problems[0])
+    return values
 
 
 def load_settings(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None,
-                  node_name: str = NODE_NAME, strict: bool = False) -> NodeSettings:
+                  node_name: str = NODE_NAME, strict: bool | None = None,
+                  on_warning: Callable[[str], None] | None = None) -> NodeSettings:
     """Validated settings from the node's parameter YAML (None: the defaults) with
     `overrides` (nested or dotted names) on top: the one call behind an offline tool's
-    `--params FILE`. Raises ConfigError (unreadable file, invalid value, named); with
-    `strict`, also for names that are not parameters (unknown_parameter_warnings: the
-    closest known name), where the node only warns."""
-    layers = [read_parameter_file(path, node_name)] if path is not None else []
-    where = str(path) if path is not None else "overrides"
-    values = merge_parameters(*layers, overrides or {})
-    unknown = unknown_parameter_warnings(values) if strict else []
-    if unknown:
-        raise ConfigError(f"{where}: {'; '.join(unknown)}")
+    `--params FILE`. Raises ConfigError (unreadable file, invalid value, named). Names that
+    are not parameters and a file without the node's section are judged as the node judges
+    them (`judge_parameter_problems`): `strict` (None: the strict_parameters the file and
+    overrides set) makes them a ConfigError, else each is passed to `on_warning` (None: the
+    module's logger)."""
+    values, problems = parameter_file_values(path, node_name) if path is not None else ({}, [])
+    values = merge_parameters(values, overrides or {})
     try:
-        return settings_from_parameters(values)
+        settings = settings_from_parameters(values)
     except ConfigError as error:
         raise ConfigError(f"{path}: {error}" if path is not None else str(error)) from error
+    strict = settings.checks.strict_parameters if strict is None else strict
+    problems += unknown_parameter_problems(values)
+    for message in judge_parameter_problems(problems, strict):
+        (on_warning or LOGGER.warning)(message)
+    return settings
 
 
 def parameter_table() -> str:

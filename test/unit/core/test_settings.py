@@ -46,7 +46,10 @@ def test_parameter_names_and_defaults_stay_as_the_node_always_had_them():
     assert defaults["icp.normal_max_radius"] == np.inf and defaults["icp.num_samples"] == 2048
     assert defaults["model_runtime"] == "auto" and defaults["model_worker"] == "process"
     # + library_threads, the limits, monitoring, deskew and cpu_affinity sections, model_worker
-    assert set(defaults) == parameter_names() and len(defaults) == 31 + 1 + 7 + 3 + 7 + 2 + 1
+    # + the live topics (8) and strict_parameters
+    assert set(defaults) == parameter_names() and len(defaults) == 31 + 1 + 7 + 3 + 7 + 2 + 1 + 8 + 1
+    assert not any(defaults[f"publish_{name}"] for name in ("path", "registered_scan", "covariance_marker", "tf"))
+    assert defaults["strict_parameters"] is False
     assert defaults["library_threads"] == 1  # one thread per OpenMP and BLAS pool
     assert (defaults["cpu_affinity.processing"], defaults["cpu_affinity.workers"]) == (-1, -1)  # not pinned
     assert defaults["epistemic_share_warn"] == 0.45
@@ -154,8 +157,14 @@ def test_load_settings_names_the_file_and_the_problem(tmp_path):
         load_settings(broken)
     other = tmp_path / "other.yaml"
     other.write_text(yaml.safe_dump({"ekf_node": {"ros__parameters": {"frequency": 30.0}}}))
+    warnings = []
+    assert load_settings(other, on_warning=warnings.append) == NodeSettings()  # as the node: a warning
+    assert warnings == [f"{other} has no parameters for covariance_node (sections: ['ekf_node']; expected "
+                        "covariance_node or /**): ignored (strict_parameters: true makes this an error)"]
     with pytest.raises(ConfigError, match="no parameters for covariance_node"):
-        load_settings(other)
+        load_settings(other, strict=True)
+    with pytest.raises(ConfigError, match="no parameters for covariance_node"):
+        read_parameter_file(other)
     bad = tmp_path / "bad.yaml"
     bad.write_text(yaml.safe_dump({"covariance_node": {"ros__parameters": {"mc_samples": 0}}}))
     with pytest.raises(ConfigError, match=f"{bad}: parameter mc_samples must be >= 1"):
@@ -167,26 +176,59 @@ def test_load_settings_names_the_file_and_the_problem(tmp_path):
 
 
 def test_unknown_parameters_are_named_with_the_closest_known_one():
-    from dbicp_ros.settings import unknown_parameter_warnings
+    from dbicp_ros.settings import unknown_parameter_problems
 
-    messages = unknown_parameter_warnings(["mc_sample", "icp.num_sample", "zzz_qqq", "mc_samples"])
-    assert messages == ["unknown parameter icp.num_sample is ignored; did you mean icp.num_samples?",
-                        "unknown parameter mc_sample is ignored; did you mean mc_samples?",
-                        "unknown parameter zzz_qqq is ignored"]
-    assert unknown_parameter_warnings(default_parameters()) == []
+    problems = unknown_parameter_problems(["mc_sample", "icp.num_sample", "zzz_qqq", "mc_samples", "use_sim_time"])
+    assert problems == ["unknown parameter icp.num_sample (did you mean icp.num_samples?)",
+                        "unknown parameter mc_sample (did you mean mc_samples?)",
+                        "unknown parameter zzz_qqq"]
+    assert unknown_parameter_problems(default_parameters()) == []
 
 
-def test_strict_loading_refuses_unknown_names_where_the_node_only_warns(tmp_path):
+def test_one_verdict_on_parameter_problems_warning_or_strict_error():
+    from dbicp_ros.settings import judge_parameter_problems
+
+    problems = ["unknown parameter mc_sample (did you mean mc_samples?)"]
+    assert judge_parameter_problems(problems, strict=False) == [
+        "unknown parameter mc_sample (did you mean mc_samples?): ignored (strict_parameters: true makes this an "
+        "error)"]
+    with pytest.raises(ConfigError, match=r"^unknown parameter mc_sample \(did you mean mc_samples\?\) "
+                                          r"\(strict_parameters: true\)$"):
+        judge_parameter_problems(problems, strict=True)
+    assert judge_parameter_problems([], strict=True) == []
+
+
+def test_strict_parameters_decides_as_the_node_does(tmp_path):
     from dbicp_ros.errors import ConfigError
     from dbicp_ros.settings import load_settings
 
     params = tmp_path / "params.yaml"
     params.write_text("covariance_node:\n  ros__parameters:\n    mc_sample: 5\n    use_sim_time: false\n")
-    assert load_settings(params).mc_samples == 20  # as the node: ignored (and warned about there)
-    with pytest.raises(ConfigError, match="mc_sample is ignored; did you mean mc_samples"):
+    warnings = []
+    assert load_settings(params, on_warning=warnings.append).mc_samples == 20  # ignored, with a warning
+    assert warnings == ["unknown parameter mc_sample (did you mean mc_samples?): ignored (strict_parameters: "
+                        "true makes this an error)"]
+    with pytest.raises(ConfigError, match="unknown parameter mc_sample"):
         load_settings(params, strict=True)
-    with pytest.raises(ConfigError, match="overrides: unknown parameter icp.num_sample"):
+    with pytest.raises(ConfigError, match="unknown parameter mc_sample"):  # the file's own switch
+        load_settings(params, {"strict_parameters": True})
+    with pytest.raises(ConfigError, match="unknown parameter icp.num_sample"):
         load_settings(None, {"icp.num_sample": 5}, strict=True)
+
+
+def test_parameter_file_sections_match_as_ros_matches_node_names(tmp_path):
+    from dbicp_ros.settings import node_sections, parameter_file_values
+
+    document = {"/**": {}, "covariance_node": {}, "/ns/covariance_node": {}, "/**/covariance_node": {},
+                "/*/covariance_node": {}, "other": {}, "/covariance_*": {}}
+    assert node_sections(document, "covariance_node") == ["/**", "/**/covariance_node", "/covariance_*",
+                                                          "covariance_node"]
+    assert node_sections(document, "/ns/covariance_node") == ["/**", "/**/covariance_node", "/*/covariance_node",
+                                                              "/ns/covariance_node"]
+    path = tmp_path / "ns.yaml"
+    path.write_text("/robot/lidar_odom:\n  ros__parameters:\n    mc_samples: 7\n")
+    assert parameter_file_values(path, "/robot/lidar_odom") == ({"mc_samples": 7}, [])
+    assert parameter_file_values(path, "covariance_node")[1][0].startswith(f"{path} has no parameters")
 
 
 def test_epistemic_share_warn_is_a_fraction():
