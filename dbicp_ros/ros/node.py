@@ -3,17 +3,17 @@
 A thin adapter over dbicp_ros.odometry.LidarOdometry: decode the scan, call the core,
 convert and publish. Subscribes `points` (sensor_msgs/PointCloud2, sensor frame);
 publishes `~/odom` (nav_msgs/Odometry, odom_frame -> base_frame, stamped with the scan's
-stamp), `~/pose` (PoseWithCovarianceStamped) and `/diagnostics`. Every parameter is
-declared from dbicp_ros.settings; `covariance_source` auto resolves at start to the
-learned model when its file exists and fits the icp.* settings, else to hessian. A
-processing thread takes the newest scan from a one-slot mailbox, so latency stays bounded
-by one scan's processing. Topics, covariance source and threads: docs/node.md and
-docs/architecture.md.
+stamp), `~/pose` (PoseWithCovarianceStamped), `/diagnostics` and the live topics switched
+on (ros/live_topics.py). Every parameter is declared from dbicp_ros.settings; the command
+line is checked first (ros/arguments.py). A processing thread takes the newest scan from a
+one-slot mailbox, so latency stays bounded by one scan's processing. Topics, covariance
+source and threads: docs/node.md and docs/architecture.md.
 """
 from __future__ import annotations
 
 import faulthandler
 import os
+import re
 import sys
 import threading
 import time
@@ -40,10 +40,12 @@ from dbicp_ros.odometry import DROP_MISSING_POINT_TIMES, DROP_REASONS, OdometryU
 from dbicp_ros.pipeline import make_odometry, resolve_covariance
 from dbicp_ros.pointcloud2 import MissingField, read_xyz, read_xyz_and_field
 from dbicp_ros.registration.deskew import MODE_AZIMUTH, MODE_FIELD, scan_point_times
+from dbicp_ros.ros.arguments import help_text, parse_node_arguments, ros_error_text
 from dbicp_ros.ros.conversions import (make_header, make_odometry_msg, make_pose_with_covariance_stamped,
                                        stamp_to_seconds)
-from dbicp_ros.settings import (NODE_NAME, ParameterSpec, parameter_specs, settings_from_parameters,
-                                unknown_parameter_warnings)
+from dbicp_ros.ros.live_topics import LiveTopics
+from dbicp_ros.settings import (NODE_NAME, ParameterSpec, judge_parameter_problems, parameter_file_values,
+                                parameter_specs, settings_from_parameters, unknown_parameter_problems)
 from dbicp_ros.stamp_monitor import StampMonitor
 
 DROP_DECODE_FAILED = "decode_failed"
@@ -53,22 +55,51 @@ NODE_DROP_REASONS = (DROP_DECODE_FAILED, DROP_STALE, *DROP_REASONS, DROP_INTERNA
 DROP_WARNING_PERIOD_S = 1.0  # a drop reason is logged at most once in this period
 LATENCY_HISTORY = 500  # scans whose latency the status line and the summary summarise
 WORKER_POLL_S = 0.2    # the processing thread checks for shutdown this often
-SUMMARY_LOGGER = "dbicp_ros"  # a logger of the process, not of the node (no /rosout at shutdown)
 RELIABILITY = {"best_effort": ReliabilityPolicy.BEST_EFFORT, "reliable": ReliabilityPolicy.RELIABLE}
 
 
 class CovarianceNode(Node):
     """The covariance_node: see the module docstring."""
 
-    def __init__(self, **node_kwargs):
+    def __init__(self, parameter_files=(), **node_kwargs):
+        """`parameter_files`: the --params-file paths of the command line, checked for a
+        section of this node (rclpy ignores a file keyed under another name silently).
+        A start that fails (invalid parameters, an unusable model, a stop signal) destroys
+        what it built, the node's DDS participant and its shared-memory segments included,
+        before the error leaves."""
         super().__init__(NODE_NAME, **node_kwargs)
+        self.covariance = None
+        self.odometry = None
+        try:
+            self._start(tuple(parameter_files))
+        except BaseException:
+            self._release()
+            raise
+
+    def _release(self) -> None:
+        """Undo a failed start: the odometry's and the estimator's workers (the learned
+        model's child process), then the node itself (rcl destroys the DDS participant
+        with the context's last node)."""
+        try:
+            if self.odometry is not None:
+                self.odometry.close()
+            elif self.covariance is not None and hasattr(self.covariance.estimator, "close"):
+                self.covariance.estimator.close()
+        finally:
+            self.destroy_node()
+
+    def _start(self, parameter_files: tuple) -> None:
         for spec in parameter_specs():
             self.declare_parameter(spec.name, spec.default, _descriptor(spec))
-        for message in unknown_parameter_warnings(self._unknown_override_names()):
-            self.get_logger().warning(message)
         self.settings = settings_from_parameters(
             {spec.name: self.get_parameter(spec.name).value for spec in parameter_specs()})
         s = self.settings
+        problems = []
+        for path in parameter_files:
+            problems += parameter_file_values(path, self.get_fully_qualified_name())[1]
+        problems += unknown_parameter_problems(self._unknown_override_names())
+        for message in judge_parameter_problems(problems, s.checks.strict_parameters):
+            self.get_logger().warning(message)
         cpu_affinity.configure(s.cpu_affinity.processing_cpu, s.cpu_affinity.worker_cpu)  # before any pool
         native_threads.configure(s.odometry.library_threads)  # before torch sets model_threads
         self.get_logger().info("loading the covariance source (a learned model takes seconds)")
@@ -89,35 +120,52 @@ class CovarianceNode(Node):
         self._status_since = (time.monotonic(), 0, 0)  # (time, scans received, published) at the last status line
         self.mailbox: LatestMailbox = LatestMailbox()
         self.input_monitor = StampMonitor(rate_window_s=s.monitoring.input_window_s)
-        topics, frames = s.topics, s.frames
+        topics = s.topics
         points_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=topics.points_depth,
                                 reliability=RELIABILITY[topics.points_reliability],
                                 durability=DurabilityPolicy.VOLATILE)
         self.odom_publisher = self.create_publisher(Odometry, topics.odom_topic, 10)
         self.pose_publisher = self.create_publisher(PoseWithCovarianceStamped, topics.pose_topic, 10)
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, topics.diagnostics_topic, 10)
+        self.live = LiveTopics(self, s)
         self.points_subscription = self.create_subscription(PointCloud2, topics.points_topic, self.on_points,
                                                             points_qos)
         self.status_timer = self.create_timer(s.monitoring.status_period_s, self.log_status)
         self._worker = threading.Thread(target=self._process_loop, name="dbicp_processing", daemon=True)
         self._worker.start()
-        if "falling back" in self.covariance.reason:  # auto could not use the model
-            self.get_logger().warning(f"covariance source {self.covariance.source} ({self.covariance.reason})")
-        else:
-            self.get_logger().info(f"covariance source {self.covariance.source} ({self.covariance.reason})")
+        self._log_start()
+
+    def _log_start(self) -> None:
+        """The start-up lines: the covariance source, one line per topic, details at DEBUG."""
+        s, logger = self.settings, self.get_logger()
+        covariance = f"covariance source {self.covariance.source} ({self.covariance.reason})"
+        (logger.warning if self.covariance.fallback else logger.info)(covariance)
         if self.covariance.source == "model":
             learned = self.covariance.estimator
-            self.get_logger().info(
-                f"learned covariance model {learned.path} (config {learned.config_name}, sha256 "
-                f"{learned.sha256}, verified against its manifest), {learned.mc_samples} MC-dropout "
-                f"samples, {s.model_threads} torch thread(s), mean correction "
-                f"{'on' if s.model_mean_correction else 'off'}, runtime {learned.runtime}, "
-                f"input alignment {learned.input_alignment}, {learned.worker_text()}")
-        self.get_logger().info(
-            f"registering {self.points_subscription.topic_name} ({topics.points_reliability}, depth "
-            f"{topics.points_depth}), covariance {self.covariance.source}, publishing "
-            f"{self.odom_publisher.topic_name} in {frames.odom_frame} -> {frames.base_frame}"
-            + _deskew_text(s.deskew) + f", threads {self._affinity_text}, {self._library_threads_text}")
+            runtime = learned.runtime.split(" ", 1)[0]
+            where = re.sub(r" \(runtime .*\)$", "", learned.worker_text())
+            logger.info(f"model {learned.name} (config {learned.config_name}, sha256 {learned.sha256[:12]}, "
+                        f"verified): {learned.mc_samples} MC-dropout samples, runtime {runtime}, {where}")
+            if s.model_runtime == "auto" and runtime == "compiled":
+                logger.info(f"optional speed-up: `dbicp compile-model --model {learned.path.name} --mc-samples "
+                            f"{learned.mc_samples}` builds this CPU's AOTInductor form (details at DEBUG)")
+            logger.debug(f"model file {learned.path}, sha256 {learned.sha256}, runtime {learned.runtime}, "
+                         f"{s.model_threads} torch thread(s), mean correction "
+                         f"{'on' if s.model_mean_correction else 'off'}, input alignment {learned.input_alignment}")
+        topics, frames = s.topics, s.frames
+        logger.info(f"subscribed to {self.points_subscription.topic_name} (sensor_msgs/PointCloud2, "
+                    f"{topics.points_reliability}, depth {topics.points_depth})")
+        logger.info(f"publishing {self.odom_publisher.topic_name} (nav_msgs/Odometry, {frames.odom_frame} -> "
+                    f"{frames.base_frame}), {self.pose_publisher.topic_name}, {self.diagnostics_publisher.topic_name}")
+        for publisher in self.live.publishers():
+            logger.info(f"publishing {publisher.topic_name} ({_message_type_name(publisher.msg_type)})")
+        if self.live.tf_unavailable:
+            logger.warning("publish_tf is on, but tf2_msgs is not installed (it comes with a ROS installation): "
+                           f"no {frames.odom_frame} -> {frames.base_frame} transform is broadcast")
+        deskew = _deskew_text(s.deskew)
+        if deskew:
+            logger.info(deskew.removeprefix(", "))
+        logger.debug(f"threads {self._affinity_text}, {self._library_threads_text}")
 
     @property
     def scans_received(self) -> int:
@@ -241,6 +289,8 @@ class CovarianceNode(Node):
         latency_ms.update(update.covariance.timings_ms)  # e.g. model_inference, inside covariance
         start = time.perf_counter()
         self._publish(update)
+        if self.live.enabled:
+            self.live.publish(update, points, self.odometry.resets)
         latency_ms["publish"] = 1e3 * (time.perf_counter() - start)
         return latency_ms, update, None
 
@@ -285,9 +335,10 @@ class CovarianceNode(Node):
         self.get_logger().info(self.status_line())
 
     def log_summary(self) -> None:
-        """The shutdown summary: everything the node did since start (logged on the process
-        logger, not the node's: by now the context may be shut down, and /rosout with it)."""
-        rclpy.logging.get_logger(SUMMARY_LOGGER).info(
+        """The shutdown summary: everything the node did since start (logged under the
+        node's name on a process logger: by now the context may be shut down, and /rosout
+        with it)."""
+        rclpy.logging.get_logger(self.get_name()).info(
             f"shutting down: {self.scans_received} scans received, {self.scans_processed} processed, "
             f"{self._totals_text()}")
 
@@ -396,6 +447,11 @@ class CovarianceNode(Node):
         return array
 
 
+def _message_type_name(msg_type) -> str:
+    """"nav_msgs/Path" of a message class."""
+    return f"{msg_type.__module__.split('.')[0]}/{msg_type.__name__}"
+
+
 def _affinity_text(affinity) -> str:
     """"processing on CPU 0, workers on CPU 1", "not pinned" or a mix (cpu_affinity.*)."""
     def where(cpu):
@@ -490,28 +546,43 @@ def _unless_stopped(function, *args, context):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Entry point of the `covariance_node` executable; returns the exit code (0 after
-    SIGINT or SIGTERM, 2 when the parameters are invalid).
+    """Entry point of the `covariance_node` executable; `args` the command line without the
+    program name (None: sys.argv). Returns the exit code: 0 after --help and after SIGINT
+    or SIGTERM, 2 for bad arguments, parameters or model (one line on stderr, or the
+    node's FATAL log line once it exists).
 
     rclpy's signal handlers shut the context down on SIGINT/SIGTERM. A signal can arrive at
     any point of the start-up (while the node is being built, before the executor exists),
     so the executor is made first and any error raised once the context has been shut down
     counts as the requested stop, not as a failure."""
+    argv = list(sys.argv[1:] if args is None else args)
+    try:
+        arguments = parse_node_arguments(argv)
+    except ConfigError as error:
+        print(f"{NODE_NAME}: error: {error}", file=sys.stderr)
+        return 2
+    if arguments.help:
+        print(help_text())
+        return 0
     faulthandler.enable()  # a native crash prints every thread's Python stack to stderr
-    rclpy.init(args=args)
+    try:
+        rclpy.init(args=[NODE_NAME, *arguments.ros_argv])
+    except Exception as error:  # rcl's RCLError, rclpy's UnknownROSArgsError: a bad command line
+        print(f"{NODE_NAME}: error: {ros_error_text(error)}", file=sys.stderr)
+        return 2
     executor = SingleThreadedExecutor()
     node = None
     try:
-        node = CovarianceNode()
+        node = CovarianceNode(arguments.parameter_files)
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException) as stop:
-        if node is None and str(stop):  # a logger of its own: the node's /rosout is gone with the context
-            rclpy.logging.get_logger(f"{NODE_NAME}.start_up").info(str(stop))
+        if node is None and str(stop):  # a process logger: the node's /rosout is gone with the context
+            rclpy.logging.get_logger(NODE_NAME).info(str(stop))
     except ConfigError as error:
         if not rclpy.ok():
             return 0
-        rclpy.logging.get_logger(NODE_NAME).fatal(f"invalid configuration: {error}")
+        rclpy.logging.get_logger(NODE_NAME).fatal(f"invalid configuration: {' '.join(str(error).split())}")
         return 2
     except Exception:
         if rclpy.ok():
