@@ -5,8 +5,8 @@
 ground truth with 2-sigma position ellipses, the paper's Fig. 4), `plot_nees` (NEES per
 pair with the 95% chi-square(6) bounds) and `plot_calibration` (expected against observed
 coverage of the chi-square(6) ellipsoids). Each writes one file atomically and returns its
-path; colours are fixed per method so figures of different runs compare. Units and
-details: docs/architecture.md.
+path; `title` names the recording under each figure's subject; legends sit beside the
+data; colours are fixed per method. Units and details: docs/architecture.md.
 """
 from __future__ import annotations
 
@@ -70,13 +70,28 @@ def plot_errors(path: Path, index: np.ndarray, xi: np.ndarray, covs: Mapping[str
         axis.plot(index, np.asarray(xi)[:, d] * DOF_SCALE[d], "k.", ms=3, label="error xi" if d == 0 else None)
         axis.set_ylabel(DOF_LABELS[d])
         axis.grid(alpha=0.3)
-        finite = np.abs(np.asarray(xi)[:, d] * DOF_SCALE[d])
-        if finite.size:
-            axis.set_ylim(-4 * max(np.percentile(finite, 95), 1e-6), 4 * max(np.percentile(finite, 95), 1e-6))
-    axes[0].legend(loc="upper right", fontsize=7, ncol=2)
+        limit = _error_axis_limit(np.asarray(xi)[:, d] * DOF_SCALE[d],
+                                  [3.0 * np.sqrt(np.asarray(c)[:, d, d]) * DOF_SCALE[d] for c in covs.values()])
+        axis.set_ylim(-limit, limit)
+    handles, labels = axes[0].get_legend_handles_labels()
+    figure.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.0), fontsize=8, ncol=3)
     axes[-1].set_xlabel("scan index")
-    axes[0].set_title(title or "registration error xi and +-3 sigma of each method")
+    axes[0].set_title(_title("registration error xi and +-3 sigma of each method", title))
     return _save(figure, path)
+
+
+def _error_axis_limit(errors: np.ndarray, bands: list[np.ndarray]) -> float:
+    """Half-height of an error panel: room for the larger of the errors and of every band
+    (their 98th percentiles), so that each band's edges, and so its width, are in view."""
+    extents = [np.percentile(np.abs(errors), 98)] if errors.size else []
+    extents += [np.percentile(band, 98) for band in bands if band.size]
+    finite = [e for e in extents if np.isfinite(e)]
+    return 1.15 * max(max(finite, default=0.0), 1e-6)
+
+
+def _title(subject: str, recording: str) -> str:
+    """A figure's title: what it shows, then the recording (name and pairs)."""
+    return f"{subject}\n{recording}" if recording else subject
 
 
 def _ellipse_xy(mean_xy: np.ndarray, cov_xy: np.ndarray, sigmas: float = 2.0, points: int = 40) -> np.ndarray:
@@ -87,14 +102,16 @@ def _ellipse_xy(mean_xy: np.ndarray, cov_xy: np.ndarray, sigmas: float = 2.0, po
     return (mean_xy[:, None] + vectors @ (sigmas * np.sqrt(values)[:, None] * circle)).T
 
 
-def plot_trajectory(path: Path, estimate: np.ndarray, ground_truth: np.ndarray,
+def plot_trajectory(path: Path, estimate: np.ndarray, ground_truth: np.ndarray | None,
                     cov_pose: np.ndarray | None, method: str = "", ellipses: int = 15, title: str = "") -> Path:
     """Top view with 2-sigma ellipses (module docstring). estimate, ground_truth (N, 4, 4)
-    base_link poses in odom; cov_pose (N, 6, 6) right-perturbation covariances of the
-    estimate (base frame; the position block is rotated into odom by R) or None."""
+    base_link poses in odom (ground_truth None: the estimate alone); cov_pose (N, 6, 6)
+    right-perturbation covariances of the estimate (base frame; the position block is
+    rotated into odom by R) or None."""
     plt = _pyplot()
     figure, axis = plt.subplots(figsize=(8, 8))
-    axis.plot(ground_truth[:, 0, 3], ground_truth[:, 1, 3], "k-", lw=1.5, label="ground truth")
+    if ground_truth is not None:
+        axis.plot(ground_truth[:, 0, 3], ground_truth[:, 1, 3], "k-", lw=1.5, label="ground truth")
     axis.plot(estimate[:, 0, 3], estimate[:, 1, 3], "-", color=COLOURS.get(method, "tab:blue"), lw=1.2,
               label=f"estimate ({method})" if method else "estimate")
     if cov_pose is not None and len(cov_pose) > 1:
@@ -109,8 +126,8 @@ def plot_trajectory(path: Path, estimate: np.ndarray, ground_truth: np.ndarray,
     axis.set_xlabel("x [m] (odom)")
     axis.set_ylabel("y [m] (odom)")
     axis.grid(alpha=0.3)
-    axis.legend(loc="best", fontsize=8)
-    axis.set_title(title or "trajectory, top view, with 2-sigma position ellipses")
+    axis.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8)
+    axis.set_title(_title("trajectory, top view, with 2-sigma position ellipses", title))
     return _save(figure, path)
 
 
@@ -129,8 +146,8 @@ def plot_nees(path: Path, index: np.ndarray, nees: Mapping[str, np.ndarray], tit
     axis.set_xlabel("scan index")
     axis.set_ylabel("NEES (6 dof)")
     axis.grid(alpha=0.3, which="both")
-    axis.legend(loc="upper right", fontsize=7, ncol=3)
-    axis.set_title(title or "NEES of each registration")
+    axis.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8)
+    axis.set_title(_title("NEES of each registration (6 dof)", title))
     return _save(figure, path)
 
 
@@ -147,6 +164,6 @@ def plot_calibration(path: Path, curves: Mapping[str, Mapping[str, list]], title
     axis.set_xlabel("expected coverage (confidence level)")
     axis.set_ylabel("observed coverage")
     axis.grid(alpha=0.3)
-    axis.legend(loc="upper left", fontsize=8)
-    axis.set_title(title or "calibration: chi-square(6) ellipsoid coverage")
+    axis.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8)
+    axis.set_title(_title("calibration: chi-square(6) ellipsoid coverage", title))
     return _save(figure, path)

@@ -10,6 +10,8 @@ degree of freedom with its two-sided 95% band for the number of pairs (inside: c
 """
 from __future__ import annotations
 
+import re
+from pathlib import Path
 from typing import Mapping
 
 PAIR_COLUMNS = (("dm_t", "D_M t"), ("dm_r", "D_M r"), ("dm_6", "D_M full"), ("cover95_t", "cover95 t"),
@@ -68,10 +70,52 @@ def trajectory_table(document: Mapping) -> str | None:
     return "\n".join(lines)
 
 
+CALIBRATED_DM = (0.8, 1.25)  # D_M inside this range: the covariance is about right
+
+
+def _confidence(dm) -> str:
+    """A part's verdict from its D_M: "calibrated", "2.3 x under-confident" (D_M < 0.8: the
+    standard deviations 1/D_M too large), "1.8 x over-confident" (D_M > 1.25)."""
+    if dm is None:
+        return "not scored"
+    if dm <= 0.0:
+        return "under-confident (every error 0)"
+    if CALIBRATED_DM[0] <= dm <= CALIBRATED_DM[1]:
+        return "calibrated"
+    return f"{1.0 / dm:.1f} x under-confident" if dm < 1.0 else f"{dm:.1f} x over-confident"
+
+
+def verdict_lines(document: Mapping) -> list[str]:
+    """One line per method saying how honest its covariance is on these pairs, computed
+    from its D_M in translation and rotation and its 95% coverage; a document without
+    ground truth gives one line saying so."""
+    meta = document.get("meta", {})
+    methods = method_names(document)
+    if meta.get("ground_truth") is False or not methods:
+        return [f"No ground truth: the odometry ran on {meta.get('scans', '?')} scans ({meta.get('pairs', '?')} "
+                f"pairs, {_number(meta.get('path_m'))} m), written as estimate.tum and odometry.mcap; scoring the "
+                "covariances needs ground truth (--gt-file, or a pose topic with --gt-topic)."]
+    lines = []
+    for method in methods:
+        row = document[method]
+        t, r = _confidence(row.get("dm_t")), _confidence(row.get("dm_r"))
+        verdict = f"{t} in translation and rotation" if t == r else f"{t} in translation, {r} in rotation"
+        cover = row.get("cover95")
+        fitted = " (fitted on these pairs: the reference to beat)" if method == "constant-fit" else ""
+        inside = f", {100 * cover:.0f} % of the errors inside the 95 % ellipsoid" if cover is not None else ""
+        lines.append(f"- **{method}**{fitted}: {verdict} "
+                     f"(D_M {_number(row.get('dm_t'))} / {_number(row.get('dm_r'))}{inside})")
+    return lines
+
+
 def summary_text(document: Mapping) -> str:
     """Both tables with one line on what the columns mean, for the terminal and report.md."""
     meta = document.get("meta", {})
-    parts = [f"Replay of {meta.get('input', '?')}: {meta.get('pairs', '?')} pairs, init "
+    name = Path(str(meta.get("input", "?"))).name
+    if meta.get("ground_truth") is False:
+        return "\n".join([f"Replay of {name}: {meta.get('pairs', '?')} pairs, odometry covariance "
+                          f"{meta.get('odometry_covariance_source', '?')}.", "", *verdict_lines(document)])
+    parts = [f"Replay of {name}: {meta.get('pairs', '?')} pairs, init "
              f"{meta.get('init', '?')}, odometry covariance {meta.get('odometry_covariance_source', '?')}.",
              "",
              "Per registration (D_M 1 = calibrated, > 1 over-confident; cover95 ideal 0.95; constant-fit is "
@@ -93,17 +137,48 @@ def summary_text(document: Mapping) -> str:
     return "\n".join(parts)
 
 
-def report_markdown(document: Mapping, images: Mapping[str, str]) -> str:
-    """report.md: the tables and the images (names relative to the report's folder)."""
+def report_markdown(document: Mapping, images: Mapping[str, str], recording: str | None = None) -> str:
+    """report.md: the verdict per method, the tables and the images (names relative to the
+    report's folder), and the run's settings; no absolute path (files by their names)."""
     meta = document.get("meta", {})
-    lines = [f"# Replay report: {meta.get('input', '')}", "", summary_text(document), ""]
+    recording = recording or Path(str(meta.get("input", ""))).name
+    lines = [f"# Replay report: {recording}", "", *verdict_lines(document), "", summary_text(document), ""]
     captions = {"errors": "Registration error per degree of freedom with the +-3 sigma band of each method "
                           "(model: aleatoric and total shaded apart).",
-                "trajectory": "Top view of the trajectory against the ground truth, 2-sigma position ellipses.",
+                "trajectory": "Top view of the trajectory (against the ground truth, where there is one), 2-sigma "
+                              "position ellipses.",
                 "nees": "NEES of each registration with the 95% chi-square(6) band.",
                 "calibration": "Expected against observed coverage (calibrated: the diagonal)."}
     for key, name in images.items():
         lines += [f"## {key}", "", captions.get(key, ""), "", f"![{key}]({name})", ""]
-    lines += ["## Run", "", "```", *(f"{key}: {value}" for key, value in meta.items()
-                                     if key not in ("parameters",)), "```", ""]
+    lines += ["## Run", "", *_run_lines(meta), ""]
     return "\n".join(lines)
+
+
+def _without_paths(text) -> str:
+    """`text` with every absolute path replaced by its last component."""
+    return re.sub(r"(?<![\w.])/(?:[^\s/,;()'\"]+/)*([^\s/,;()'\"]+)", r"\1", str(text))
+
+
+def _run_lines(meta: Mapping) -> list[str]:
+    """The Run section: what was replayed and how, one item per line."""
+    model = meta.get("model") or {}
+    identity = meta.get("input_identity") or {}
+    scan_range = meta.get("scan_range") or {}
+    items = [("input", f"{Path(str(meta.get('input', ''))).name} (sha256 {identity.get('sha256') or '-'}, "
+                       f"{identity.get('size_bytes', '-')} bytes)"),
+             ("scans", f"{meta.get('scans', '-')} (start {scan_range.get('start', 0)}, end "
+                       f"{scan_range.get('end') if scan_range.get('end') is not None else 'last'}, stride "
+                       f"{scan_range.get('stride', 1)}), {meta.get('pairs', '-')} pairs"),
+             ("dropped", ", ".join(f"{k} {v}" for k, v in (meta.get("dropped") or {}).items() if v) or "none"),
+             ("init", meta.get("init")),
+             ("odometry covariance", f"{meta.get('odometry_covariance_source')} "
+                                     f"({_without_paths(meta.get('odometry_covariance_reason', ''))})"),
+             ("methods", ", ".join(meta.get("methods") or [])),
+             ("model", "none" if not model else
+              f"{Path(str(model.get('path', ''))).name} (config {model.get('config')}, sha256 {model.get('sha256')}, "
+              f"{model.get('mc_samples')} MC-dropout samples, calibration {model.get('calibration_std_scale')})"),
+             ("parameter file", Path(str(meta["params_file"])).name if meta.get("params_file") else "none (defaults)"),
+             ("interrupted", "yes: the scans replayed so far" if meta.get("interrupted") else "no"),
+             ("dbicp_ros", f"{meta.get('package_version')}, {meta.get('run_time_s')} s, {meta.get('created_utc')}")]
+    return [f"- {key}: {value}" for key, value in items]

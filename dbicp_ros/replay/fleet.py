@@ -6,7 +6,8 @@ inputs whose position in the sorted input list is i modulo n (as the data set bu
 shards its sources). The pooled `DIR/metrics.json` has the schema of a single replay (rows
 per method over every pair of every input, trajectory null since trajectories do not
 pool) plus `inputs`: one row per input with its folder, pairs and every method's dm_6,
-cover95 and nll.
+cover95 and nll. Only inputs with ground truth pool; the others are replayed for their
+trajectories alone.
 """
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from typing import Sequence
 import numpy as np
 
 from dbicp_ros.errors import ConfigError
-from dbicp_ros.replay.run import ReplayOptions, run_replay, write_replay_outputs
+from dbicp_ros.replay.run import ReplayOptions, has_ground_truth, run_replay, write_replay_outputs
 
 
 def parse_shard(text: str | None) -> tuple[int, int]:
@@ -50,10 +51,11 @@ def _replay_one(job: tuple[Path, Path, ReplayOptions]) -> dict:
     path, out, options = job
     run = run_replay(path, options)
     _, document = write_replay_outputs(run, out)
-    xi = np.stack([r.xi for r in run.records])
-    covs = {m: np.stack([r.covs[m] for r in run.records]) for m in run.estimators.methods}
+    scored = has_ground_truth(run)
+    xi = np.stack([r.xi for r in run.records]) if scored else None
+    covs = {m: np.stack([r.covs[m] for r in run.records]) for m in run.estimators.methods} if scored else {}
     return {"input": str(path), "folder": out.name, "xi": xi, "covs": covs, "document": document,
-            "interrupted": run.interrupted}
+            "interrupted": run.interrupted, "pairs": len(run.records)}
 
 
 def replay_fleet(inputs: Sequence[Path], out: Path, options: ReplayOptions, workers: int = 1) -> dict:
@@ -73,20 +75,25 @@ def replay_fleet(inputs: Sequence[Path], out: Path, options: ReplayOptions, work
         quiet = [(p, o, _without_progress(opts)) for p, o, opts in jobs]
         with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             results = list(pool.map(_replay_one, quiet))
-    xi = np.concatenate([r["xi"] for r in results])
-    methods = list(results[0]["covs"])
-    covs = {m: np.concatenate([r["covs"][m] for r in results]) for m in methods}
-    rows, fitted = method_rows(xi, covs)
-    for row in rows.values():
-        row["trajectory"] = None
-    document = dict(rows)
+    scored = [r for r in results if r["xi"] is not None]  # the inputs with ground truth pool
+    document: dict = {}
+    fitted = None
+    if scored:
+        xi = np.concatenate([r["xi"] for r in scored])
+        methods = list(scored[0]["covs"])
+        covs = {m: np.concatenate([r["covs"][m] for r in scored]) for m in methods}
+        rows, fitted = method_rows(xi, covs)
+        for row in rows.values():
+            row["trajectory"] = None
+        document = dict(rows)
     document["inputs"] = [
-        {"input": r["input"], "folder": r["folder"], "pairs": int(len(r["xi"])), "interrupted": r["interrupted"],
+        {"input": r["input"], "folder": r["folder"], "pairs": int(r["pairs"]), "interrupted": r["interrupted"],
          **{m: {k: r["document"][m][k] for k in ("dm_6", "cover95", "nll")}
             for m in r["document"] if m not in ("meta",)}}
         for r in results]
-    document["meta"] = {**results[0]["document"]["meta"], "input": [r["input"] for r in results],
-                        "pairs": int(len(xi)), "pooled_inputs": len(results),
+    document["meta"] = {**(scored or results)[0]["document"]["meta"], "input": [r["input"] for r in results],
+                        "pairs": int(sum(len(r["xi"]) for r in scored)), "pooled_inputs": len(scored),
+                        "ground_truth": bool(scored),
                         "constant_fit_std": None if fitted is None else np.sqrt(np.diag(fitted)).tolist()}
     write_json(out / "metrics.json", document)
     return document

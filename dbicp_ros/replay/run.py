@@ -1,12 +1,13 @@
 """Replay one recording: open it (readers), run the pipeline (dbicp_ros/pipeline.py), score
 every covariance method (evaluation.replay_metrics) and write the report folder.
 
-`run_replay(input, options)` returns the records in memory (what `dbicp calibrate` fits
-on); `write_replay_outputs(run, out)` writes metrics.json, per_pair.csv, the TUM
-trajectories, odometry.mcap, pairs.npz, the plots and report.md under `out` only. Ctrl-C
-stops after the current scan: the pairs so far are a valid, smaller replay, written like a
-complete one. Errors: InputError for the data, ConfigError for settings and arguments,
-ModelError for a model that cannot be loaded or verified.
+`run_replay(input, options)` checks the input and the scan range, then loads the model and
+returns the records in memory (what `dbicp calibrate` fits on); `write_replay_outputs(run,
+out)` writes the report folder under `out` only (without ground truth: the trajectory,
+odometry.mcap and report.md). Ctrl-C (and SIGTERM through the command line) stops after
+the current scan: the pairs so far are a valid, smaller replay, written like a complete
+one. Errors: InputError for the data, ConfigError for settings and arguments, ModelError
+for a model that cannot be loaded or verified.
 """
 from __future__ import annotations
 
@@ -52,7 +53,10 @@ class ReplayOptions:
     overrides (node parameter name -> value, e.g. model_path, mc_samples), methods, the scan
     range start / end (exclusive; None: all) / stride, init ("constant-velocity" or "paper"),
     inits (K guesses per pair for paper), seed (of the paper guesses), progress (a tqdm bar
-    on stderr) and plots."""
+    on stderr), plots, strict (None: the strict_parameters of the file and overrides),
+    model_named (the command named the model: --model; None: any model_path but the
+    default) and require_ground_truth (an input without it is an InputError; --init paper
+    always needs it)."""
 
     source: SourceOptions = SourceOptions()
     params_file: Path | None = None
@@ -66,6 +70,9 @@ class ReplayOptions:
     seed: int = 0
     progress: bool = True
     plots: bool = True
+    strict: bool | None = None
+    model_named: bool | None = None
+    require_ground_truth: bool = False
 
 
 @dataclass
@@ -110,10 +117,10 @@ def input_identity(path: Path) -> dict:
     return identity
 
 
-def open_input(path: Path, source: SourceOptions) -> ScanSequence:
-    """The ScanSequence of `path` with its ground truth (readers.open_sequence); InputError
-    for a missing input, topic or ground truth, a corrupt bag, ground truth that does not
-    cover the scans."""
+def open_input(path: Path, source: SourceOptions, require_ground_truth: bool = True) -> ScanSequence:
+    """The ScanSequence of `path` with its ground truth when it has one
+    (readers.open_sequence); InputError for a missing input or topic, a corrupt bag, ground
+    truth that does not cover the scans, and no ground truth with `require_ground_truth`."""
     from dbicp_ros.readers import detect_layout, open_sequence
     from dbicp_ros.readers.rosbag import GROUND_TRUTH_TYPES, GT_TOPIC_AUTO, bag_topics
 
@@ -134,8 +141,10 @@ def open_input(path: Path, source: SourceOptions) -> ScanSequence:
         if gt_topic is None and source.gt_file is None:
             gt_topic = GT_TOPIC_AUTO  # the reader takes the bag's only pose topic (error if several)
             if not any(msgtype in GROUND_TRUTH_TYPES for msgtype in topics.values()):
-                raise InputError(f"{path}: no ground truth: the bag has no Odometry, PoseStamped or "
-                                 f"PoseWithCovarianceStamped topic (topics: {listing}); pass --gt-file")
+                if require_ground_truth:
+                    raise InputError(f"{path}: no ground truth: the bag has no Odometry, PoseStamped or "
+                                     f"PoseWithCovarianceStamped topic (topics: {listing}); pass --gt-file")
+                gt_topic = None
         options = {"cloud_topic": source.points_topic, "gt_topic": gt_topic}
     elif source.points_topic is not None or source.gt_topic is not None:
         raise ConfigError(f"{path} is a {layout} folder: --points-topic and --gt-topic apply to bags only")
@@ -151,7 +160,8 @@ def open_input(path: Path, source: SourceOptions) -> ScanSequence:
         raise InputError(message) from None
     except Exception as error:  # rosbags / storage errors of a corrupt file
         raise InputError(f"{path}: cannot read the input: {type(error).__name__}: {error}") from None
-    if seq.gt_poses is None:
+    if seq.gt_poses is None and require_ground_truth:
+        seq.close()
         raise InputError(f"{path}: no ground truth for the {layout} input; pass --gt-file (TUM or KITTI)"
                          + (" or --gt-topic" if layout == "rosbag" else ""))
     return seq
@@ -167,30 +177,56 @@ def _bag_topics(path: Path, bag_topics) -> dict[str, str]:
                          f"{type(error).__name__}: {error}") from None
 
 
-def prepare(options: ReplayOptions) -> tuple[NodeSettings, Estimators]:
-    """The settings and estimators of a replay (ConfigError / ModelError)."""
+def replay_settings(options: ReplayOptions, on_warning=None) -> NodeSettings:
+    """The node's settings of a replay (its parameter file and overrides), judged as the
+    node judges them (settings.load_settings; warnings to `on_warning`, None: dropped, for
+    a caller that has already shown them)."""
     if options.init not in INIT_MODES:
         raise ConfigError(f"--init must be one of {INIT_MODES}, got {options.init!r}")
-    settings = settings_from_parameter_file(options.params_file, options.overrides)
+    return settings_from_parameter_file(options.params_file, options.overrides, strict=options.strict,
+                                        on_warning=on_warning or (lambda message: None))
+
+
+def prepare(options: ReplayOptions, settings: NodeSettings | None = None) -> tuple[NodeSettings, Estimators]:
+    """The settings (`replay_settings` unless given) and estimators of a replay: the model
+    loads here (ConfigError / ModelError)."""
+    settings = settings or replay_settings(options)
     native_threads.configure(settings.odometry.library_threads)  # as the node: before the model
-    return settings, build_estimators(settings, tuple(options.methods))
+    return settings, build_estimators(settings, tuple(options.methods), options.model_named)
 
 
-def run_replay(path: Path, options: ReplayOptions, prepared: tuple[NodeSettings, Estimators] | None = None
-               ) -> ReplayRun:
-    """Replay one input (see the module docstring); KeyboardInterrupt ends it early with
-    `interrupted` set."""
+def check_input(path: Path, options: ReplayOptions) -> None:
+    """The cheap checks of one input before anything loads: it exists and has a known
+    layout (InputError)."""
+    from dbicp_ros.readers import detect_layout
+
+    try:
+        detect_layout(Path(path), options.source.sequence)
+    except ValueError as error:
+        raise InputError(str(error)) from None
+
+
+def run_replay(path: Path, options: ReplayOptions, prepared: tuple[NodeSettings, Estimators] | None = None,
+               settings: NodeSettings | None = None, announce=None) -> ReplayRun:
+    """Replay one input (see the module docstring): the input is opened and the scan range
+    checked first, the model loaded after (`prepare`, unless `prepared`; then
+    `announce(estimators)`, if given); KeyboardInterrupt ends it early with `interrupted`
+    set."""
     started = time.perf_counter()
     from dbicp_ros.registration.deskew import check_azimuth_applies
     from dbicp_ros.sim.recording import recorded_scan_pattern
 
-    settings, estimators = prepared or prepare(options)
+    settings = prepared[0] if prepared is not None else settings or replay_settings(options)
     path = Path(path)
     check_azimuth_applies(settings.deskew, recorded_scan_pattern(path), str(path))
-    seq = open_input(path, options.source)
+    seq = open_input(path, options.source, options.require_ground_truth or options.init == "paper")
     odometry = None
+    estimators = None
     try:
         indices = scan_indices(len(seq), options.start, options.end, options.stride)
+        settings, estimators = prepared or prepare(options, settings)
+        if announce is not None:
+            announce(estimators)
         if options.init == "paper":
             stream = replay_paper(seq, settings, estimators, indices, options.inits, options.seed)
             total = len(indices)
@@ -214,6 +250,8 @@ def run_replay(path: Path, options: ReplayOptions, prepared: tuple[NodeSettings,
     finally:
         if odometry is not None:
             odometry.close()  # the last scan's deferred normals, and the estimator's workers
+        elif estimators is not None and prepared is None:
+            estimators.close()
         seq.close()
     return ReplayRun(input=path, records=records, settings=settings, estimators=estimators, options=options,
                      identity=input_identity(path), scans=len(indices), first_stamp=first_stamp,
@@ -271,6 +309,8 @@ def score(run: ReplayRun) -> tuple[dict, dict | None]:
     if not records:
         raise InputError(f"{run.input}: no pair was registered"
                          + (" (interrupted)" if run.interrupted else f" (drops: {run.drop_counts})"))
+    if not has_ground_truth(run):
+        return _odometry_only(run)
     methods = run.estimators.methods
     xi, covs = stacked(records, methods)
     rows, fitted = method_rows(xi, covs)
@@ -290,7 +330,32 @@ def score(run: ReplayRun) -> tuple[dict, dict | None]:
         for row in rows.values():
             row["trajectory"] = None
     document = dict(rows)
-    document["meta"] = meta(run, fitted)
+    document["meta"] = {**meta(run, fitted), "ground_truth": True}
+    return document, trajectory
+
+
+def has_ground_truth(run: ReplayRun) -> bool:
+    """Whether the run's records carry the ground truth of their pairs (an error xi)."""
+    return bool(run.records) and all(r.xi is not None for r in run.records)
+
+
+def estimated_trajectory(run: ReplayRun) -> dict:
+    """{"stamps" (N + 1,) s, "estimate" (N + 1, 4, 4)}: base_link in odom from the first
+    scan, chaining the motions the odometry compounded (constant-velocity mode)."""
+    from dbicp_ros.evaluation.replay_metrics import chain
+
+    stamps = np.array([run.first_stamp] + [r.stamp for r in run.records])
+    return {"stamps": stamps, "estimate": chain([r.T_rel_base for r in run.records])}
+
+
+def _odometry_only(run: ReplayRun) -> tuple[dict, dict]:
+    """The metrics.json document of a replay without ground truth: meta with the
+    trajectory's length and duration, no method rows (their errors need the ground truth)."""
+    trajectory = estimated_trajectory(run)
+    steps = np.diff(trajectory["estimate"][:, :3, 3], axis=0)
+    document = {"meta": {**meta(run, None), "ground_truth": False,
+                         "path_m": round(float(np.linalg.norm(steps, axis=1).sum()), 3),
+                         "duration_s": round(float(trajectory["stamps"][-1] - trajectory["stamps"][0]), 3)}}
     return document, trajectory
 
 
@@ -335,14 +400,29 @@ IMAGES = {"errors": "errors.png", "trajectory": "trajectory.png", "nees": "nees.
           "calibration": "calibration.png"}
 
 
+GENERIC_FOLDER_NAMES = ("rosbag2", "kitti", "clouds", "velodyne")
+
+
+def recording_label(path: Path) -> str:
+    """How the report and its plots name a recording: its file or folder name, with the
+    parent's name for a folder named only by a number or by its layout (KITTI's
+    sequences/07, `dbicp sim`'s DIR/rosbag2)."""
+    path = Path(path)
+    name = path.name or str(path)
+    if name.isdigit() or name in GENERIC_FOLDER_NAMES:
+        parent = path.resolve().parent.name
+        return f"{parent}/{name}" if parent else name
+    return name
+
+
 def write_replay_outputs(run: ReplayRun, out: Path) -> tuple[dict[str, Path], dict]:
     """Write the report folder `out` (created); returns (name -> path of what was written,
-    the metrics.json document)."""
+    the metrics.json document). Without ground truth: metrics.json (meta), per_pair.csv,
+    estimate.tum, odometry.mcap, trajectory.png and report.md."""
     from dbicp_ros.evaluation import plots
     from dbicp_ros.evaluation.metrics import calibration_curve, mahalanobis_squared
     from dbicp_ros.evaluation.replay_report import report_markdown
     from dbicp_ros.replay.outputs import pairs_arrays, per_pair_csv, write_json, write_npz, write_text, write_tum
-    from dbicp_ros.ros.odometry_bag import write_odometry_mcap
 
     out = Path(out)
     try:
@@ -350,6 +430,7 @@ def write_replay_outputs(run: ReplayRun, out: Path) -> tuple[dict[str, Path], di
     except OSError as error:
         raise InputError(f"--out {out}: cannot create the folder: {error}") from None
     document, trajectory = score(run)
+    ground_truth = has_ground_truth(run)
     methods = run.estimators.methods
     written: dict[str, Path] = {}
     write_json(out / "metrics.json", document)
@@ -358,42 +439,59 @@ def write_replay_outputs(run: ReplayRun, out: Path) -> tuple[dict[str, Path], di
     written["per_pair.csv"] = out / "per_pair.csv"
     if trajectory is not None:
         write_tum(out / "estimate.tum", trajectory["stamps"], trajectory["estimate"])
-        write_tum(out / "ground_truth.tum", trajectory["stamps"], trajectory["ground_truth"])
-        written["estimate.tum"], written["ground_truth.tum"] = out / "estimate.tum", out / "ground_truth.tum"
-        params = run.settings.to_parameters()
-        frames = run.settings.frames
-        write_odometry_mcap(out / "odometry.mcap", run.records, frames.odom_frame, frames.base_frame,
-                            params.get("odom_topic", "~/odom"), params.get("pose_topic", "~/pose"))
-        written["odometry.mcap"] = out / "odometry.mcap"
+        written["estimate.tum"] = out / "estimate.tum"
+        if "ground_truth" in trajectory:
+            write_tum(out / "ground_truth.tum", trajectory["stamps"], trajectory["ground_truth"])
+            written["ground_truth.tum"] = out / "ground_truth.tum"
+        written["odometry.mcap"] = _write_mcap(run, out / "odometry.mcap")
         if run.scan_truth is not None:
             write_npz(out / "pairs.npz", pairs_arrays(run.records, methods, run.scan_truth, run.settings.T_base_sensor))
             written["pairs.npz"] = out / "pairs.npz"
     images: dict[str, str] = {}
     if run.options.plots:
-        xi, covs = stacked(run.records, methods)
-        index = np.array([r.index for r in run.records], dtype=float)
-        if run.options.init == "paper":  # K records per pair: spread them over the pair's index
-            index = index + np.array([r.guess for r in run.records]) / max(run.options.inits, 1)
-        has_model = "model" in methods and run.records[0].cov_aleatoric is not None
-        cov_aleatoric = np.stack([r.cov_aleatoric for r in run.records]) if has_model else None
-        title = f"{run.input.name}: {len(run.records)} pairs"
-        plots.plot_errors(out / IMAGES["errors"], index, xi, covs, cov_aleatoric, title=title)
-        images["errors"] = IMAGES["errors"]
+        title = f"{recording_label(run.input)}, {len(run.records)} pairs"
         if trajectory is not None:
             cov_pose = np.concatenate([np.zeros((1, 6, 6)), np.stack([r.cov_odom_base for r in run.records])])
-            plots.plot_trajectory(out / IMAGES["trajectory"], trajectory["estimate"], trajectory["ground_truth"],
+            plots.plot_trajectory(out / IMAGES["trajectory"], trajectory["estimate"], trajectory.get("ground_truth"),
                                   cov_pose, run.estimators.odometry_source, title=title)
             images["trajectory"] = IMAGES["trajectory"]
-        nees = {m: mahalanobis_squared(xi, c) for m, c in covs.items()}
-        plots.plot_nees(out / IMAGES["nees"], index, nees, title=title)
-        images["nees"] = IMAGES["nees"]
-        curves = {m: calibration_curve(xi, c) for m, c in covs.items()}
-        plots.plot_calibration(out / IMAGES["calibration"], curves, title=title)
-        images["calibration"] = IMAGES["calibration"]
+        if ground_truth:
+            xi, covs = stacked(run.records, methods)
+            index = np.array([r.index for r in run.records], dtype=float)
+            if run.options.init == "paper":  # K records per pair: spread them over the pair's index
+                index = index + np.array([r.guess for r in run.records]) / max(run.options.inits, 1)
+            has_model = "model" in methods and run.records[0].cov_aleatoric is not None
+            cov_aleatoric = np.stack([r.cov_aleatoric for r in run.records]) if has_model else None
+            plots.plot_errors(out / IMAGES["errors"], index, xi, covs, cov_aleatoric, title=title)
+            images["errors"] = IMAGES["errors"]
+            nees = {m: mahalanobis_squared(xi, c) for m, c in covs.items()}
+            plots.plot_nees(out / IMAGES["nees"], index, nees, title=title)
+            images["nees"] = IMAGES["nees"]
+            curves = {m: calibration_curve(xi, c) for m, c in covs.items()}
+            plots.plot_calibration(out / IMAGES["calibration"], curves, title=title)
+            images["calibration"] = IMAGES["calibration"]
+        images = {key: images[key] for key in IMAGES if key in images}
         written.update({name: out / name for name in images.values()})
-    write_text(out / "report.md", report_markdown(document, images))
+    write_text(out / "report.md", report_markdown(document, images, recording_label(run.input)))
     written["report.md"] = out / "report.md"
     return written, document
+
+
+def _write_mcap(run: ReplayRun, path: Path) -> Path:
+    """odometry.mcap of a constant-velocity run (ros/odometry_bag.py): the node's messages,
+    the live topics, and the registered scans when publish_registered_scan is on (the input
+    read again, one scan at a time)."""
+    from dbicp_ros.ros.odometry_bag import write_odometry_mcap
+
+    if not run.settings.live.publish_registered_scan:
+        write_odometry_mcap(path, run.records, run.settings)
+        return path
+    seq = open_input(run.input, run.options.source, require_ground_truth=False)
+    try:
+        write_odometry_mcap(path, run.records, run.settings, scan_points=lambda index: seq[index].points)
+    finally:
+        seq.close()
+    return path
 
 
 def model_methods_available(methods: tuple[str, ...]) -> bool:

@@ -183,10 +183,26 @@ def test_metrics_schema_plots_and_odometry_mcap_match_the_records(inputs, tiny_m
     with AnyReader([out / "odometry.mcap"]) as reader:
         topics = {c.topic: c.msgtype for c in reader.connections}
         assert topics == {"/covariance_node/odom": "nav_msgs/msg/Odometry",
-                          "/covariance_node/pose": "geometry_msgs/msg/PoseWithCovarianceStamped"}
-        odometry = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages()
-                    if c.topic == "/covariance_node/odom"]
+                          "/covariance_node/pose": "geometry_msgs/msg/PoseWithCovarianceStamped",
+                          "/covariance_node/path": "nav_msgs/msg/Path",
+                          "/covariance_node/pose_covariance": "visualization_msgs/msg/Marker",
+                          "/tf": "tf2_msgs/msg/TFMessage"}
+        messages: dict[str, list] = {}
+        for c, _, raw in reader.messages():
+            messages.setdefault(c.topic, []).append(reader.deserialize(raw, c.msgtype))
+    odometry = messages["/covariance_node/odom"]
     assert len(odometry) == NUM_SCANS - 1
+    # the live topics, as the node publishes them: /tf and the ellipsoid per scan, the path at 1 Hz
+    transforms = [m.transforms[0] for m in messages["/tf"]]
+    assert len(transforms) == len(messages["/covariance_node/pose_covariance"]) == NUM_SCANS - 1
+    for transform, record in zip(transforms, run.records):
+        assert (transform.header.frame_id, transform.child_frame_id) == ("odom", "base_link")
+        t = transform.transform.translation
+        np.testing.assert_allclose([t.x, t.y, t.z], record.T_odom_base[:3, 3], atol=1e-12)
+    paths = messages["/covariance_node/path"]
+    assert 1 <= len(paths) < NUM_SCANS - 1 and len(paths[-1].poses) == NUM_SCANS - 1
+    last = paths[-1].poses[-1].pose.position
+    np.testing.assert_allclose([last.x, last.y, last.z], run.records[-1].T_odom_base[:3, 3], atol=1e-12)
     for msg, record in zip(odometry, run.records):
         assert msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9 == pytest.approx(record.stamp, abs=1e-9)
         assert msg.header.frame_id == "odom" and msg.child_frame_id == "base_link"
@@ -314,10 +330,11 @@ def test_missing_topic_lists_the_topics(inputs, tmp_path, replay_cli):
     assert not (tmp_path / "o").exists()
 
 
-def test_no_ground_truth_and_uncovered_ground_truth(scans, tmp_path, replay_cli):
+def test_no_ground_truth_for_calibrate_and_uncovered_ground_truth(scans, tmp_path, replay_cli, capsys):
     bare = replay_inputs.write_bag(tmp_path / "bare", scans, "mcap", gt_topic=None)
-    code, err = replay_cli([str(bare), "--out", str(tmp_path / "o1"), "--methods", "hessian"])
-    assert code == EXIT_FAILURE and "no ground truth" in err and "--gt-file" in err
+    assert dbicp(["calibrate", str(bare), "--out", str(tmp_path / "m.pt"), "--model", "realtime.pt"]) == EXIT_FAILURE
+    err = capsys.readouterr().err
+    assert "no ground truth" in err and "--gt-file" in err and err.count("\n") == 1
     late = replay_inputs.write_bag(tmp_path / "late", scans, "mcap", gt_stamps_from=3)
     code, err = replay_cli([str(late), "--out", str(tmp_path / "o2"), "--methods", "hessian"])
     assert code == EXIT_FAILURE and "outside the ground-truth time range" in err and "--drop-uncovered" in err
@@ -394,10 +411,25 @@ def test_bad_arguments_and_parameter_files(inputs, tmp_path, replay_cli):
     code, err = replay_cli([bag, "--out", str(tmp_path / "o"), "--methods", "magic"])
     assert code == EXIT_USAGE and "magic" in err
     params = tmp_path / "params.yaml"
-    params.write_text("covariance_node:\n  ros__parameters:\n    icp:\n      max_rnge: 5.0\n")
-    code, err = replay_cli([bag, "--out", str(tmp_path / "o"), "--methods", "hessian", "--params", str(params)],
-                            )
-    assert code == EXIT_USAGE and "icp.max_rnge" in err
+    params.write_text("covariance_node:\n  ros__parameters:\n    covariance_source: hessian\n    icp:\n"
+                      "      max_rnge: 5.0\n")
+    # the node's verdict: a warning, the run goes on (strict_parameters false, the default) ...
+    code, err = replay_cli([bag, "--out", str(tmp_path / "w"), "--methods", "hessian", "--params", str(params),
+                            "--end", "3"])
+    assert code == EXIT_OK and err == ("dbicp replay: warning: unknown parameter icp.max_rnge (did you mean "
+                                       "icp.max_range?): ignored (strict_parameters: true makes this an error)\n")
+    # ... or exit 2 with --strict or the file's own strict_parameters, before anything loads
+    code, err = replay_cli([bag, "--out", str(tmp_path / "o"), "--methods", "hessian", "--params", str(params),
+                            "--strict"])
+    assert code == EXIT_USAGE and "icp.max_rnge (did you mean icp.max_range?) (strict_parameters: true)" in err
+    params.write_text(params.read_text() + "    strict_parameters: true\n")
+    code, err = replay_cli([bag, "--out", str(tmp_path / "o"), "--methods", "hessian", "--params", str(params)])
+    assert code == EXIT_USAGE and "icp.max_rnge" in err and err.count("\n") == 1
+    other = tmp_path / "other.yaml"
+    other.write_text("ekf_node:\n  ros__parameters:\n    frequency: 30.0\n")
+    code, err = replay_cli([bag, "--out", str(tmp_path / "o"), "--methods", "hessian", "--params", str(other),
+                            "--strict"])
+    assert code == EXIT_USAGE and "has no parameters for covariance_node" in err
     code, err = replay_cli([str(tmp_path / "absent.mcap"), "--out", str(tmp_path / "o")])
     assert code == EXIT_FAILURE and "does not exist" in err
 
@@ -480,16 +512,20 @@ def test_pipeline_and_evaluation_modules_do_not_import_rclpy():
 def test_default_methods_include_the_model_named_from_the_working_directory(tmp_path, monkeypatch):
     """--model models/NAME.pt (a path from the working directory, as the model card's
     commands give it) scores the model rows by default, as the replay runs that file; a
-    --model that names no file leaves them out."""
+    --model that names no file is an error (exit 2), never a silent Hessian run."""
     import argparse
 
-    from dbicp_ros.commands.replay import default_methods, model_argument
+    from dbicp_ros.commands.replay import model_argument, resolve_methods
+    from dbicp_ros.errors import ConfigError
     from dbicp_ros.pipeline import MODEL_METHODS
+    from dbicp_ros.settings import load_settings
 
     monkeypatch.chdir(REPO_ROOT)
     args = argparse.Namespace(methods=None, model="models/realtime.pt", params=None)
     assert model_argument(args.model) == str(REPO_ROOT / "models" / "realtime.pt")
-    assert set(MODEL_METHODS) <= set(default_methods(args))
+    settings = load_settings(None, {"model_path": model_argument(args.model)})
+    assert set(MODEL_METHODS) <= set(resolve_methods(args, settings))
     monkeypatch.chdir(tmp_path)
-    assert not set(MODEL_METHODS) & set(default_methods(argparse.Namespace(methods=None, model="models/realtime.pt",
-                                                                           params=None)))
+    settings = load_settings(None, {"model_path": model_argument(args.model)})
+    with pytest.raises(ConfigError, match="--model models/realtime.pt: .* does not exist"):
+        resolve_methods(args, settings)
