@@ -7,8 +7,8 @@ core libraries never import this.
 
 Exit codes, the same for every command (dbicp_ros.commands.exit_codes.run_command): 0 done
 (`dbicp train` also 3: stopped at its time budget); 2 an argparse error, a ConfigError or
-a ModelError, nothing was run; 1 an InputError or OSError; 130 Ctrl-C, what was written so
-far is valid. Any other exception is a bug and surfaces with its traceback.
+a ModelError, nothing was run; 1 an InputError or OSError; 130 Ctrl-C and 143 SIGTERM, what
+was written so far is valid. Any other exception is a bug and surfaces with its traceback.
 """
 from __future__ import annotations
 
@@ -16,7 +16,8 @@ import argparse
 import importlib
 import sys
 
-from dbicp_ros.commands.exit_codes import EXIT_OK, EXIT_USAGE, run_command
+from dbicp_ros.commands.common import HelpFormatter
+from dbicp_ros.commands.exit_codes import EXIT_OK, EXIT_USAGE, run_command, sigterm_as_interrupt
 
 # Subcommand modules, in the order `dbicp --help` lists them.
 COMMANDS = (
@@ -30,19 +31,21 @@ COMMANDS = (
     "replay",
     "calibrate",
     "fuse",
+    "play",
 )
 
 EPILOG = ("exit codes: 0 done; 1 unusable input data or a file that cannot be read or written; "
-          "2 bad arguments, configuration or model; 130 interrupted (outputs written so far "
-          "are valid); dbicp train also 3 (stopped at --max-minutes, resume it).")
+          "2 bad arguments, configuration or model; 130 interrupted by Ctrl-C, 143 by SIGTERM (outputs "
+          "written so far are valid); dbicp train also 3 (stopped at --max-minutes, resume it); dbicp "
+          "play 0 when stopped by Ctrl-C or SIGTERM.")
 
 
 def build_parser() -> argparse.ArgumentParser:
     """Return the top-level parser with every subcommand registered."""
     parser = argparse.ArgumentParser(
         prog="dbicp",
-        description="dbicp_ros tools: simulate, build data sets, train, replay, evaluate, fuse, bench.",
-        epilog=EPILOG)
+        description="dbicp_ros tools: simulate, build data sets, train, replay, evaluate, fuse, play.",
+        epilog=EPILOG, formatter_class=HelpFormatter)
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
         importlib.import_module(f"dbicp_ros.commands.{name}").add_parser(subparsers)
@@ -65,7 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_OK
-    return run_command(args.func, args, f"dbicp {args.command}")
+    with sigterm_as_interrupt():
+        return run_command(args.func, args, f"dbicp {args.command}")
 
 
 if __name__ == "__main__":

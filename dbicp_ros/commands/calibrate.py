@@ -6,7 +6,8 @@ rotation standard-deviation factors on it and write the calibrated copy
     dbicp calibrate my_robot.mcap --out my_models/realtime_mine.pt --end 200
     covariance_node --ros-args -p model_path:=$PWD/my_models/realtime_mine.pt
 
-Exit codes as `dbicp replay` (0, 1 input, 2 arguments / model, 130 Ctrl-C: nothing written).
+Exit codes as `dbicp replay` (0, 1 input, 2 arguments / model, 130 Ctrl-C and 143 SIGTERM:
+nothing written).
 """
 from __future__ import annotations
 
@@ -15,8 +16,9 @@ import json
 import sys
 from pathlib import Path
 
-from dbicp_ros.commands.exit_codes import EXIT_INTERRUPTED, EXIT_OK
-from dbicp_ros.commands.replay import add_source_arguments, options_from_args
+from dbicp_ros.commands.common import HelpFormatter
+from dbicp_ros.commands.exit_codes import EXIT_OK, interrupted_code
+from dbicp_ros.commands.replay import add_source_arguments, options_from_args, resolve_methods, warner
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -25,7 +27,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         description="Replay INPUT with the model (the node's pipeline), fit one standard-deviation factor for "
                     "translation and one for rotation by maximum likelihood, and write NEW.pt, NEW.json and "
                     "manifest.json beside it (loadable by covariance_node -p model_path:=NEW.pt).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     parser.add_argument("input", type=Path, metavar="INPUT",
                         help="rosbag2 folder, .mcap / .db3 / ROS 1 .bag, KITTI sequence folder, PCD folder")
     parser.add_argument("--out", type=Path, required=True, metavar="NEW.pt", help="calibrated model to write")
@@ -40,13 +42,16 @@ def run(args: argparse.Namespace) -> int:
     """The command; errors become exit codes in dbicp_ros.commands.exit_codes.run_command (ConfigError 2,
     InputError 1, Ctrl-C 130)."""
     from dbicp_ros.replay.calibrate import calibrate_from_replay
-    from dbicp_ros.replay.run import prepare, run_replay
+    from dbicp_ros.replay.run import check_input, replay_settings, run_replay
 
-    options = options_from_args(args, methods=("model",))
-    run = run_replay(args.input, options, prepare(options))
+    options = options_from_args(args, methods=("model",), require_ground_truth=True)
+    check_input(args.input, options)
+    settings = replay_settings(options, on_warning=warner("dbicp calibrate"))
+    resolve_methods(args, settings)  # a --model that names no file: exit 2 before anything loads
+    run = run_replay(args.input, options, settings=settings)
     if run.interrupted:
         print("dbicp calibrate: interrupted; nothing written", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return interrupted_code()
     summary = calibrate_from_replay(run, args.out, args.max_error_m)
     print(json.dumps(summary, indent=2))
     print(f"\ncalibrated model: {summary['model']} (manifest {summary['manifest']}); use it with\n"

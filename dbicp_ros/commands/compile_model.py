@@ -16,6 +16,7 @@ import argparse
 import json
 from pathlib import Path
 
+from dbicp_ros.commands.common import HelpFormatter
 from dbicp_ros.commands.exit_codes import EXIT_OK
 
 
@@ -26,7 +27,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                     "torch.export, compile it with AOTInductor (needs a C++ compiler) for this CPU and "
                     "torch, check it against the compiled TorchScript form and write it with a JSON "
                     "sidecar (model sha256, N, torch version, CPU capability).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     parser.add_argument("--model", required=True, metavar="PT",
                         help="model file (NAME.pt with NAME.json and manifest.json beside it; relative names "
                              "resolve as the node's model_path)")

@@ -16,6 +16,7 @@ import argparse
 import json
 from pathlib import Path
 
+from dbicp_ros.commands.common import HelpFormatter
 from dbicp_ros.commands.exit_codes import EXIT_OK
 from dbicp_ros.dataset.presets import PRESETS, get_preset
 from dbicp_ros.errors import ConfigError
@@ -30,8 +31,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         description="Register consecutive scans from drawn initial guesses and store the "
                     "filtered pairs, T_hat, T_gt, T_init, xi, ICP diagnostics and analytic "
                     "covariances in shards with a manifest. Deterministic for a seed, resumable.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--output", "-o", required=True, help="data set folder")
+        formatter_class=HelpFormatter)
+    parser.add_argument("--out", "--output", "-o", dest="output", required=True,
+                        help="data set folder (--out as in the other commands; --output is the same)")
     sources = parser.add_argument_group("sources")
     sources.add_argument("--source", action="append", default=[], metavar="PATH",
                          help="a recorded sequence with ground truth (KITTI folder, PCD folder, "

@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from dbicp_ros.commands.common import set_torch_threads
+from dbicp_ros.commands.common import HelpFormatter, set_torch_threads
 from dbicp_ros.files import atomic_write_json
 from dbicp_ros.commands.exit_codes import EXIT_OK
 
@@ -30,7 +30,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                     "covariance fitted on the evaluated registrations themselves (per table), "
                     "a reference rather than a predictor. Exit codes: 0 done, 1 unreadable "
                     "data, 2 bad arguments or model, 130 interrupted.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     parser.add_argument("--data", required=True, metavar="DIR", help="ICP-error data set folder")
     parser.add_argument("--model", default=None, metavar="PT",
                         help="exported model (models/NAME.pt) or training checkpoint (RUN_DIR/best.pt)")
@@ -68,7 +68,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         help="what runs an exported model: the file's TorchScript module as it is, or a "
                              "form the node runs (compiled; aot: the artefact `dbicp compile-model` built "
                              "for this N; auto: that artefact when usable, else compiled)")
-    parser.add_argument("--threads", type=int, default=None, help="torch threads")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own, one per core)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from dbicp_ros.commands.common import set_torch_threads
+from dbicp_ros.commands.common import HelpFormatter, set_torch_threads
 from dbicp_ros.commands.exit_codes import EXIT_OK
 
 
@@ -24,7 +24,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "export", help="export a training checkpoint as a TorchScript model with metadata",
         description="Script the network of a training checkpoint, write NAME.pt and NAME.json "
                     "(metadata) and record both sha256 in the models manifest.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     parser.add_argument("--checkpoint", required=True, metavar="PT",
                         help="training checkpoint (RUN_DIR/best.pt or RUN_DIR/last.pt)")
     parser.add_argument("--out", required=True, metavar="NAME.pt", help="model file to write")
@@ -46,7 +46,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         help="stage from which the exported network's MC dropout acts (sa1 ... regression, head; "
                              "None: the training's); the weights stay the checkpoint's, a later start makes the "
                              "N passes cheaper and changes the covariance: calibrate and evaluate the export")
-    parser.add_argument("--threads", type=int, default=None, help="torch threads")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own, one per core)")
     parser.set_defaults(func=run)
 
 

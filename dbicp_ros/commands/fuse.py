@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 
+from dbicp_ros.commands.common import HelpFormatter
 from dbicp_ros.commands.exit_codes import EXIT_OK
 from dbicp_ros.fusion.fixes import DEFAULT_OUTAGE
 from dbicp_ros.fusion.inputs import KISS_ICP_VARIANCE
@@ -29,7 +30,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                     "outages, the first pose anchored at its ground truth; solve it in batch "
                     "(Levenberg-Marquardt, Marginals) and with iSAM2; write fusion.json, fixes.csv, "
                     "report.md and fusion.png under --out.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     parser.add_argument("replay", metavar="REPLAY_DIR", help="output folder of `dbicp replay` (its pairs.npz)")
     parser.add_argument("--out", required=True, metavar="DIR", help="report folder")
     parser.add_argument("--methods", default=None,

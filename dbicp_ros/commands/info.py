@@ -7,8 +7,8 @@ default model (the node's model_path) was found and verified.
 The model is resolved as the node resolves model_path and loaded as the node loads it
 (dbicp_ros.model.loader: the sha256 in its metadata and in the manifest.json beside it);
 printed as JSON under "model" with its calibration factors, or the error. Exit codes: 0 the
-model verified, or there is none (the node's auto source then uses the Hessian
-covariance); 2 a model file that fails its verification or cannot be loaded.
+model verified, or the default one is not there (the node's auto source then uses the
+Hessian covariance); 2 a model file that fails its verification, or a --model that is missing.
 """
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ import argparse
 import json
 import sys
 
+from dbicp_ros.commands.common import HelpFormatter
 from dbicp_ros.commands.exit_codes import EXIT_OK, EXIT_USAGE
 from dbicp_ros.settings import CovarianceSettings
 
@@ -30,11 +31,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         description="Print the versions of dbicp_ros and its libraries, and whether the default "
                     "model (the node's model_path) was found and verified against its sha256 "
                     "(metadata and manifest.json), with its calibration factors. Exit codes: 0 "
-                    "verified or no model, 2 a model that fails verification.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--model", default=DEFAULT_MODEL, metavar="PT",
+                    "verified or no default model, 2 a model that fails verification or a --model "
+                    "that is missing.",
+        formatter_class=HelpFormatter)
+    parser.add_argument("--model", default=None, metavar="PT",
                         help="model file to check; relative: the package's models folder, as the "
-                             "node resolves model_path")
+                             f"node resolves model_path (default: the node's, {DEFAULT_MODEL}); a model "
+                             "named here that is missing is an error (exit 2)")
     parser.set_defaults(func=run)
 
 
@@ -57,9 +60,6 @@ def model_status(model_path: str) -> dict:
     """Where `model_path` resolves, whether the file is there and whether it verifies
     (see the module docstring); never raises for a missing or bad model, it reports it."""
     from dbicp_ros.model_paths import resolve_model_path
-    from dbicp_ros.errors import ModelError
-    from dbicp_ros.model.loader import load_network
-    from dbicp_ros.model.model_file import DEFAULT_MANIFEST_NAME
 
     path = resolve_model_path(model_path)
     status = {"name": str(model_path), "path": None if path is None else str(path),
@@ -69,6 +69,10 @@ def model_status(model_path: str) -> dict:
     if not status["found"]:
         status["error"] = "no such file (the node's auto covariance source falls back to hessian)"
         return status
+    from dbicp_ros.errors import ModelError
+    from dbicp_ros.model.loader import load_network  # torch: only for a file that is there
+    from dbicp_ros.model.model_file import DEFAULT_MANIFEST_NAME
+
     manifest = path.parent / DEFAULT_MANIFEST_NAME
     status["manifest"] = str(manifest) if manifest.is_file() else None
     try:
@@ -86,9 +90,12 @@ def model_status(model_path: str) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    model = model_status(args.model)
+    named = args.model is not None
+    model = model_status(args.model if named else DEFAULT_MODEL)
+    if named and not model["found"]:
+        model["error"] = "no such file"
     print(json.dumps({**library_versions(), "model": model}, indent=2))
-    if model["found"] and not model["verified"]:
+    if (model["found"] or named) and not model["verified"]:
         print(f"dbicp info: error: model {model['path']}: {model['error']}", file=sys.stderr)
         return EXIT_USAGE
     return EXIT_OK

@@ -14,6 +14,7 @@ import argparse
 import json
 from pathlib import Path
 
+from dbicp_ros.commands.common import HelpFormatter, add_progress_argument
 from dbicp_ros.commands.exit_codes import EXIT_OK
 from dbicp_ros.sim.platforms import PLATFORMS
 from dbicp_ros.sim.recording import FORMATS
@@ -27,7 +28,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         description="Ray-cast a spinning or Livox-class LiDAR along a random vehicle trajectory through a "
                     "procedurally generated, seeded world, and write the sweeps with exact "
                     "ground-truth poses.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     parser.add_argument("--world", choices=WORLD_KINDS, default="street",
                         help="world kind: corridor (tunnel, featureless along its axis), plain "
                              "(wide, nearly flat, few objects), street (city blocks, cars, poles, "
@@ -112,6 +113,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         help="draw the spinning sensor's beam layout for this sequence: vertical "
                              "field of view stretched and shifted, every second beam dropped or not, "
                              "another column count (dbicp_ros.sim.sensors.LayoutRanges)")
+    add_progress_argument(parser)
     parser.set_defaults(func=run)
 
 
@@ -132,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
         moving_objects=args.moving_objects, vegetation=args.vegetation,
         motion_distortion=not args.no_motion_distortion, world_length=args.world_length,
         output_format=args.format, storage=args.storage, preview=args.preview,
-        preview_scan=args.preview_scan, progress=True, randomise_noise=args.randomise_noise,
+        preview_scan=args.preview_scan, progress=not args.no_progress, randomise_noise=args.randomise_noise,
         randomise_layout=args.randomise_layout)
     print(json.dumps(recording.summary()))
     return EXIT_OK

@@ -16,6 +16,7 @@ import argparse
 import json
 import sys
 
+from dbicp_ros.commands.common import HelpFormatter
 from dbicp_ros.commands.exit_codes import EXIT_OK, EXIT_STOPPED, run_command
 
 
@@ -99,7 +100,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                     "Gaussian NLL with the LDL covariance, MC-dropout validation each epoch, "
                     "best and resumable checkpoints, loss curve, time budget, fine-tuning, "
                     "multi-process torch.distributed.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     add_arguments(parser)
     parser.set_defaults(func=run)
 
@@ -134,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     """`python -m dbicp_ros.commands.train` (what torchrun runs on every rank)."""
     parser = argparse.ArgumentParser(prog="dbicp train", description=__doc__.splitlines()[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                     formatter_class=HelpFormatter)
     add_arguments(parser)
     return run_command(run, parser.parse_args(argv), "dbicp train")
 

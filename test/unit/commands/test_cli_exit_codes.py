@@ -144,6 +144,9 @@ def test_info_reports_a_tampered_or_missing_model(tmp_path, capsys):
     model = json.loads(captured.out)["model"]
     assert model["found"] and not model["verified"] and "sha256" in model["error"]
     assert captured.err.startswith("dbicp info: error: model ") and captured.err.count("\n") == 1
-    assert cli.main(["info", "--model", str(tmp_path / "absent.pt")]) == EXIT_OK
-    model = json.loads(capsys.readouterr().out)["model"]
-    assert not model["found"] and not model["verified"] and "falls back to hessian" in model["error"]
+    # a model named on the command line that is not there: an error, not a fallback
+    assert cli.main(["info", "--model", str(tmp_path / "absent.pt")]) == EXIT_USAGE
+    captured = capsys.readouterr()
+    model = json.loads(captured.out)["model"]
+    assert not model["found"] and not model["verified"] and model["error"] == "no such file"
+    assert captured.err == f"dbicp info: error: model {tmp_path / 'absent.pt'}: no such file\n"
