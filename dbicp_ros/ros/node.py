@@ -95,8 +95,10 @@ class CovarianceNode(Node):
             {spec.name: self.get_parameter(spec.name).value for spec in parameter_specs()})
         s = self.settings
         problems = []
+        name = self.get_fully_qualified_name()
+        name = name[1:] if name.count("/") == 1 else name  # as `dbicp replay` names it, in the root namespace
         for path in parameter_files:
-            problems += parameter_file_values(path, self.get_fully_qualified_name())[1]
+            problems += parameter_file_values(path, name)[1]
         problems += unknown_parameter_problems(self._unknown_override_names())
         for message in judge_parameter_problems(problems, s.checks.strict_parameters):
             self.get_logger().warning(message)

@@ -361,7 +361,7 @@ def test_a_stop_during_the_model_load_ends_the_start_up_at_once(ros_env, tmp_pat
         stop(process)
     log = clean_log(tmp_path / "node.log")
     assert "stopped during start-up, while running resolve_covariance" in log, log
-    assert "registering" not in log  # the start-up did not go on to subscribe
+    assert "subscribed to" not in log  # the start-up did not go on to subscribe
 
 
 # ----------------------------------------------------------------------------- learned covariance
@@ -443,7 +443,10 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
     assert 0.0 < float(last["epistemic_share_rotation"]) < 1.0
     assert all(d["_level"] == 0 and d["epistemic_warnings"] == "0" for d in probe.diagnostics)
     log = (tmp_path / "node.log").read_text()
-    assert "Traceback" not in log and "verified against its manifest" in log
+    assert "Traceback" not in log and "model tiny (config " in log and ", verified): 4 MC-dropout samples" in log
+    startup = [line for line in log.splitlines() if "]: " in line and "shutting down" not in line
+               and "scans in" not in line]
+    assert max(len(line.split("]: ", 1)[1]) for line in startup) < 200, startup  # one line per topic
     assert "(0 epistemic warnings)" in log  # the shutdown summary
 
 
@@ -561,13 +564,12 @@ def test_node_refuses_a_model_it_cannot_use(ros_env, tmp_path, tiny_model, overr
 
 
 @pytest.mark.ros
-def test_auto_falls_back_to_hessian_when_the_model_cannot_serve_the_icp_chain(ros_env, tmp_path, drive,
-                                                                              tiny_model):
-    """covariance_source auto (the default) with a model trained for other icp.* settings:
-    the node runs with the Hessian, warns, and says why on /diagnostics."""
+def test_auto_falls_back_to_hessian_only_for_the_default_model(ros_env, tmp_path, drive):
+    """covariance_source auto (the default) with the default model, which was trained for
+    other icp.* settings: the node runs with the Hessian, warns, and says why on
+    /diagnostics. (A model the user named is an error instead: test_node_bad_input.)"""
     stamps, scans, _ = drive
-    process = start_node(ros_env, tmp_path / "node.log", f"model_path:={tiny_model}", "icp.num_samples:=1024",
-                         "points_qos.reliability:=reliable")
+    process = start_node(ros_env, tmp_path / "node.log", "icp.num_samples:=1024", "points_qos.reliability:=reliable")
     probe = Probe("fallback_probe")
     try:
         probe.spin_until(probe.discovered, DISCOVERY_TIMEOUT_S, process, "discovery")
@@ -582,6 +584,7 @@ def test_auto_falls_back_to_hessian_when_the_model_cannot_serve_the_icp_chain(ro
     assert "icp.num_samples: node 1024, model 2048" in last["covariance_source_reason"]
     log = (tmp_path / "node.log").read_text()
     assert "[WARN]" in log and "falling back to hessian" in log and "Traceback" not in log
+    assert "[covariance_node]: shutting down:" in log  # the summary under the node's one logger name
 
 
 # ----------------------------------------------------------------------------- deskewing
