@@ -34,6 +34,8 @@ COMMANDS = (
     "play",
 )
 
+ROS_ARGS = "--ros-args"
+ROS_COMMANDS = ("play",)  # the commands that are ROS nodes and take --ros-args last
 EPILOG = ("exit codes: 0 done; 1 unusable input data or a file that cannot be read or written; "
           "2 bad arguments, configuration or model; 130 interrupted by Ctrl-C, 143 by SIGTERM (outputs "
           "written so far are valid); dbicp train also 3 (stopped at --max-minutes, resume it); dbicp "
@@ -58,8 +60,15 @@ def main(argv: list[str] | None = None) -> int:
     error prints the usage and `dbicp <cmd>: error: ...` and returns EXIT_USAGE; --help
     prints the help and returns EXIT_OK."""
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ros_args = []
+    if ROS_ARGS in argv:  # dbicp play ... --ros-args ...: ROS arguments for the player's node
+        argv, ros_args = argv[:argv.index(ROS_ARGS)], argv[argv.index(ROS_ARGS) + 1:]
     try:
         args, unknown = parser.parse_known_args(argv)
+        if ros_args and args.command not in ROS_COMMANDS:
+            unknown.append(ROS_ARGS)
+        args.ros_args = ros_args
         if unknown:  # reported by the subcommand's parser: "dbicp <cmd>: error: ..."
             subcommand = args.subcommand_parsers.get(args.command) if args.command else None
             (subcommand or parser).error(f"unrecognized arguments: {' '.join(unknown)}")

@@ -4,6 +4,7 @@ feed covariance_node without a ROS installation.
     dbicp play my_robot.mcap                          # its only PointCloud2 topic, onto /points
     dbicp play kitti/sequences/07 --rate 0.5 --loop   # a KITTI or PCD folder
     dbicp play run.bag --points-topic /velodyne_points --start 100 --reliability reliable
+    dbicp play run.mcap --ros-args -r __node:=player      # ROS arguments last, as a node takes them
 
 Exit codes: 0 played to the end or stopped by Ctrl-C / SIGTERM; 1 an unusable recording;
 2 bad arguments.
@@ -33,7 +34,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--sequence", default=None, help="KITTI root with sequences/: which sequence")
     parser.add_argument("--rate", type=float, default=1.0, metavar="FACTOR",
                         help="speed: 1 as recorded, 2 twice as fast, 0.5 half")
-    parser.add_argument("--loop", action="store_true", help="start again at the end (the stamps jump back)")
+    parser.add_argument("--loop", action=argparse.BooleanOptionalAction, default=False,
+                        help="start again at the end (the stamps jump back; the node resets)")
     parser.add_argument("--start", type=int, default=0, metavar="I", help="first scan index")
     parser.add_argument("--end", type=int, default=None, metavar="J",
                         help="scan index to stop before (exclusive; default: after the last scan)")
@@ -58,6 +60,7 @@ def run(args: argparse.Namespace) -> int:
     def event(message: str) -> None:
         print(f"dbicp play: {message}", file=sys.stderr)
 
-    published = play(args.recording, options, on_event=event, progress=not args.no_progress)
+    published = play(args.recording, options, ros_args=getattr(args, "ros_args", []), on_event=event,
+                     progress=not args.no_progress)
     event(f"{published} scans published")
     return EXIT_OK

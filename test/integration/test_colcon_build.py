@@ -61,6 +61,8 @@ def test_installed_tree_has_ros2_run_layout(colcon_install: Path):
     assert (share / "package.xml").is_file()
     assert (share / "config" / "covariance_node.yaml").is_file()
     assert (share / "config" / "fastdds_shm.xml").is_file()
+    for name in ("covariance_node.rviz", "foxglove_layout.json", "presets/ouster_64.yaml", "presets/README.md"):
+        assert (share / "config" / name).is_file(), name  # the viewers' layouts and the sensor presets
     assert (share / "launch" / "covariance_node.launch.py").is_file()
     shipped_models = sorted(p.name for p in (REPO_ROOT / "models").glob("*.*"))
     assert shipped_models, "models/ ships nothing"

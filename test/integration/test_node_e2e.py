@@ -52,6 +52,21 @@ def test_launch_file_compiles():
     py_compile.compile(str(LAUNCH_FILE), doraise=True)
     source = LAUNCH_FILE.read_text()
     assert "generate_launch_description" in source and 'executable="covariance_node"' in source
+    # bag:=PATH starts `dbicp play` beside the node, on the node's input topic, with the same profile
+    import ast
+
+    tree = ast.parse(source)
+    declared = [node.args[0].value for node in ast.walk(tree) if isinstance(node, ast.Call)
+                and getattr(node.func, "id", "") == "DeclareLaunchArgument"]
+    assert declared == ["params_file", "points_topic", "fastdds_profile", "bag", "bag_rate", "bag_loop"]
+    assert 'executable="dbicp"' in source and '"play", bag, "--topic", points_topic' in source
+    assert "condition=IfCondition" in source and source.count("additional_env=profile_env") == 2
+    from dbicp_ros import cli
+
+    parser = cli.build_parser()  # the player's arguments as the launch file passes them
+    for loop in ("--loop", "--no-loop"):
+        args = parser.parse_args(["play", "x.mcap", "--topic", "points", "--rate", "1.0", "--no-progress", loop])
+        assert args.loop is (loop == "--loop")
 
 
 # ----------------------------------------------------------------------------- helpers
