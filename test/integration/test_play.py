@@ -130,3 +130,20 @@ def test_dbicp_play_refuses_what_it_cannot_play(tmp_path):
                                 env={"PYTHONPATH": str(REPO_ROOT), "PATH": "/usr/bin:/bin"})
         assert result.returncode == code, (args, result.stderr)
         assert message in result.stderr and result.stderr.count("\n") == 1, (args, result.stderr)
+
+
+@pytest.mark.ros
+def test_the_live_topics_cost_nothing_while_off(ros_env, capsys):
+    """benchmarks/bench_live_topics.py on a real rclpy node: under 1 ms per scan when off."""
+    import json
+    import sys
+
+    sys.path.insert(0, str(REPO_ROOT / "benchmarks"))
+    try:
+        import bench_live_topics
+    finally:
+        sys.path.pop(0)
+    assert bench_live_topics.main(["--scans", "30", "--warmup", "5", "--points", "2000", "--path-poses", "50"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["off_under_target"] and result["per_scan"]["off"]["p95_ms"] < 1.0
+    assert result["per_scan"]["all"]["median_ms"] > result["per_scan"]["off"]["median_ms"]
