@@ -336,13 +336,12 @@ class CovarianceNode(Node):
     def log_status(self) -> None:
         self.get_logger().info(self.status_line())
 
-    def log_summary(self) -> None:
-        """The shutdown summary: everything the node did since start (logged under the
-        node's name on a process logger: by now the context may be shut down, and /rosout
-        with it)."""
-        rclpy.logging.get_logger(self.get_name()).info(
-            f"shutting down: {self.scans_received} scans received, {self.scans_processed} processed, "
-            f"{self._totals_text()}")
+    def summary_text(self) -> str:
+        """The shutdown summary: everything the node did since start. `main` logs it under
+        the node's name once the node is destroyed (by then the context may be shut down,
+        and /rosout with it: a live node's logger would try to publish there)."""
+        return (f"shutting down: {self.scans_received} scans received, {self.scans_processed} processed, "
+                f"{self._totals_text()}")
 
     def _totals_text(self) -> str:
         """Odometry published, drops by reason, missing upstream, resets, re-anchors,
@@ -590,12 +589,15 @@ def main(args: list[str] | None = None) -> int:
         if rclpy.ok():
             raise
     finally:
+        summary = None
         if node is not None:
             node.close()
-            node.log_summary()
+            summary = (node.get_name(), node.summary_text())
         executor.shutdown()
         if node is not None:
             node.destroy_node()
+        if summary is not None:
+            rclpy.logging.get_logger(summary[0]).info(summary[1])
         rclpy.try_shutdown()
     return 0
 

@@ -600,6 +600,7 @@ def test_auto_falls_back_to_hessian_only_for_the_default_model(ros_env, tmp_path
     log = (tmp_path / "node.log").read_text()
     assert "[WARN]" in log and "falling back to hessian" in log and "Traceback" not in log
     assert "[covariance_node]: shutting down:" in log  # the summary under the node's one logger name
+    assert "Failed to publish log message" not in log and "[dbicp_ros]" not in log
 
 
 # ----------------------------------------------------------------------------- deskewing
