@@ -197,7 +197,7 @@ def play(path: Path, options: PlayOptions, ros_args: list[str] | None = None,
     from sensor_msgs.msg import PointCloud2
 
     context = rclpy.Context()
-    published = 0
+    published = [0]  # counted as they go: a Ctrl-C or SIGTERM keeps the count
     try:
         rclpy.init(args=["dbicp_play", "--ros-args", *(ros_args or [])], context=context)
         node = rclpy.create_node("dbicp_play", context=context)
@@ -210,12 +210,13 @@ def play(path: Path, options: PlayOptions, ros_args: list[str] | None = None,
             if profile is not None:
                 on_event(f"Fast DDS profile {profile} (large scans; set FASTRTPS_DEFAULT_PROFILES_FILE to use another)")
             if options.wait:
-                on_event(f"waiting for a subscriber on {publisher.topic_name} (--no-wait to publish at once)")
+                on_event(f"waiting for a subscriber on {publisher.topic_name} (--no-wait to publish at once; a "
+                         f"node subscribing reliable matches only --reliability reliable)")
                 while publisher.get_subscription_count() == 0 and context.ok():
                     time.sleep(WAIT_POLL_S)
             on_event(f"publishing {recording.count} scans of {recording.name} on {publisher.topic_name} "
                      f"({options.reliability}, x{options.rate:g}{', looping' if options.loop else ''})")
-            published = _publish_loop(recording, publisher, options, context, on_event, progress)
+            _publish_loop(recording, publisher, options, context, on_event, progress, published)
         except KeyboardInterrupt:  # Ctrl-C or SIGTERM: a player's normal end
             pass
         finally:
@@ -223,23 +224,26 @@ def play(path: Path, options: PlayOptions, ros_args: list[str] | None = None,
     finally:
         recording.close()
         context.try_shutdown()
-    return published
+    return published[0]
 
 
-def _publish_loop(recording: Recording, publisher, options: PlayOptions, context, on_event, progress: bool) -> int:
+def _publish_loop(recording: Recording, publisher, options: PlayOptions, context, on_event, progress: bool,
+                  published: list[int]) -> None:
+    """Publish until the end (every loop with `loop`) or the context's shutdown; `published[0]`
+    counts the messages sent."""
     from tqdm import tqdm
 
-    published, loops = 0, 0
+    loops = 0
     bar = tqdm(total=recording.count, unit="scan", desc="play", disable=not progress, dynamic_ncols=True)
     try:
         while context.ok():
             for k, delay in _schedule(recording.times, options.rate):
                 if not context.ok():
-                    return published
+                    return
                 if delay > 0.0:
                     time.sleep(delay)
                 publisher.publish(recording.message(k))
-                published += 1
+                published[0] += 1
                 bar.update(1)
             loops += 1
             if not options.loop:
@@ -248,7 +252,6 @@ def _publish_loop(recording: Recording, publisher, options: PlayOptions, context
             bar.reset()
     finally:
         bar.close()
-    return published
 
 
 def _schedule(times: list[float], rate: float) -> Iterator[tuple[int, float]]:

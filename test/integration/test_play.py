@@ -147,3 +147,28 @@ def test_the_live_topics_cost_nothing_while_off(ros_env, capsys):
     result = json.loads(capsys.readouterr().out)
     assert result["off_under_target"] and result["per_scan"]["off"]["p95_ms"] < 1.0
     assert result["per_scan"]["all"]["median_ms"] > result["per_scan"]["off"]["median_ms"]
+
+
+@pytest.mark.ros
+def test_a_looping_player_stops_cleanly_on_sigterm(ros_env, tmp_path):
+    """--loop plays until stopped; SIGTERM (what launch and systemd send) ends it with exit 0
+    and the count of what it published."""
+    import re
+    import signal
+
+    bag = replay_inputs.write_bag(tmp_path / "drive", replay_inputs.simulate(3), "mcap")
+    player = play(ros_env, bag, "--loop", "--no-wait", "--rate", "4")
+    try:
+        deadline = time.monotonic() + PLAY_TIMEOUT_S
+        seen = ""
+        while "loop 2 done" not in seen:
+            assert player.poll() is None and time.monotonic() < deadline, seen
+            seen += player.stderr.readline()
+        player.send_signal(signal.SIGTERM)
+        stdout, stderr = player.communicate(timeout=30)
+    finally:
+        if player.poll() is None:
+            player.kill()
+    assert player.returncode == 0, seen + stderr
+    published = int(re.search(r"(\d+) scans published", stderr).group(1))
+    assert published >= 6 and "Traceback" not in seen + stderr
