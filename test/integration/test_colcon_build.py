@@ -19,7 +19,7 @@ from conftest import REPO_ROOT
 
 PACKAGE = "dbicp_ros"
 # What the package tree consists of; the build sees only these (no .venv, no .git).
-PACKAGE_ENTRIES = ("package.xml", "setup.py", "setup.cfg", "resource", PACKAGE, "config",
+PACKAGE_ENTRIES = ("package.xml", "setup.py", "setup.cfg", "resource", "requirements", PACKAGE, "config",
                    "launch", "models")
 
 
