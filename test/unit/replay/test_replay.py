@@ -85,7 +85,8 @@ def test_replay_reads_every_format_and_ground_truth_type(inputs, hessian_params,
     printed = capsys.readouterr()
     assert code == EXIT_OK, printed.err
     document = json.loads((out / "metrics.json").read_text())
-    assert set(document) == {"hessian", "censi", "constant", "constant-fit", "meta"}
+    assert set(document) == {"hessian", "censi", "constant", "constant-fit", "failures", "meta"}
+    assert document["failures"]["count"] == 0 and document["failures"]["pairs"] == NUM_SCANS - 1
     assert document["hessian"]["n"] == NUM_SCANS - 1
     assert "| hessian |" in printed.out and str(out / "report.md") in printed.out
     # the odometry follows the ground truth: the trajectories of the report agree to decimetres
