@@ -84,9 +84,22 @@ def street_trajectory(street):
     return make_trajectory(street, 30, np.random.default_rng(5), speed_range=(8.0, 12.0))
 
 
+# Unit modules whose tests train, export, compile or replay networks and take seconds each:
+# every test in them is `slow` (the fast lane, `make test-fast`, leaves them out).
+SLOW_MODULES = frozenset({
+    "unit/model/test_model.py", "unit/model/test_model_aot.py", "unit/model/test_model_runtime.py",
+    "unit/covariance/test_learned_covariance.py", "unit/covariance/test_model_process.py",
+    "unit/training/test_training.py", "unit/replay/test_replay.py", "unit/commands/test_evaluate_cli.py",
+    "unit/dataset/test_dataset_builder.py", "unit/sim/test_sim.py", "unit/sim/test_sim_platforms_worlds.py",
+})
+
+
 def pytest_collection_modifyitems(config, items):
-    """Mark every test under test/integration/ `integration`."""
+    """Mark every test under test/integration/ `integration`, and those of SLOW_MODULES `slow`."""
     integration = TEST_ROOT / "integration"
     for item in items:
-        if integration in Path(str(item.fspath)).parents:
+        path = Path(str(item.fspath))
+        if integration in path.parents:
             item.add_marker(pytest.mark.integration)
+        elif path.is_relative_to(TEST_ROOT) and path.relative_to(TEST_ROOT).as_posix() in SLOW_MODULES:
+            item.add_marker(pytest.mark.slow)

@@ -60,7 +60,9 @@ def calibrate_from_replay(run: ReplayRun, out: Path, max_error_m: float | None =
     used = np.asarray(config.calibration_std_scale_mean_corrected if mean_correction
                       else config.calibration_std_scale, dtype=float)
     xi = np.stack([r.xi for r in records])
-    cov = np.stack([r.covs["model"] for r in records])
+    # The model's own covariance, before the chain's failure model grew it: the calibration
+    # belongs to the model, the growth is added to it at run time.
+    cov = np.stack([r.cov_aleatoric + r.cov_epistemic for r in records])
     mean = np.stack([r.mean_xi for r in records])
     cov_raw = apply_std_scale(cov, 1.0 / used)
     try:

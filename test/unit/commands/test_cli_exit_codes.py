@@ -114,6 +114,7 @@ def test_train_and_export_codes(tmp_path, capsys):
                      "--threads", "0"]) == EXIT_USAGE
 
 
+@pytest.mark.shipped_model
 def test_info_reports_the_shipped_model_verified(capsys):
     assert cli.main(["info"]) == EXIT_OK
     printed = json.loads(capsys.readouterr().out)
@@ -133,6 +134,7 @@ def test_info_default_is_the_nodes_model_path():
     assert info.DEFAULT_MODEL == parameters["covariance_node"]["ros__parameters"]["model_path"]
 
 
+@pytest.mark.shipped_model
 def test_info_reports_a_tampered_or_missing_model(tmp_path, capsys):
     for name in ("realtime.pt", "realtime.json", "manifest.json"):
         shutil.copy(REPO / "models" / name, tmp_path / name)

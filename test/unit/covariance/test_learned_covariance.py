@@ -17,6 +17,7 @@ import pytest
 import torch
 
 from dbicp_ros import se3
+from dbicp_ros.covariance.outcome import with_failure
 from dbicp_ros.covariance.estimators import make_covariance_estimator
 from dbicp_ros.model_paths import models_directory, resolve_covariance_source, resolve_model_path
 from dbicp_ros.files import file_sha256
@@ -238,8 +239,11 @@ def test_missing_file_and_unknown_parameters(models, tmp_path):
 
 def test_auto_resolves_to_the_model_when_its_file_is_present(models, tmp_path):
     assert resolve_covariance_source("auto", str(models["tiny"]))[0] == "model"
-    source, reason = resolve_covariance_source("auto", str(tmp_path / "absent.pt"))
-    assert source == "hessian" and "not found" in reason
+    # A model the user named that is missing is an error; only the default model falls back.
+    with pytest.raises(ValueError, match="falls back to hessian only for the default model"):
+        resolve_covariance_source("auto", str(tmp_path / "absent.pt"))
+    source, reason = resolve_covariance_source("auto", str(tmp_path / "absent.pt"), model_named=False)
+    assert source == "hessian" and "not there" in reason
     assert resolve_covariance_source("auto", "")[0] == "hessian"
     assert resolve_covariance_source("censi", str(models["tiny"]))[0] == "censi"
     with pytest.raises(ValueError, match="unknown covariance source"):
@@ -279,19 +283,18 @@ def test_node_resolution_of_the_covariance_source(models, tmp_path):
     assert resolved.source == "model" and resolved.estimator.mc_samples == 3
     assert torch.get_num_threads() == 1  # model_threads default
 
-    resolved = resolve_node_estimator(node_settings(model_path=str(tmp_path / "absent.pt")))
-    assert resolved.source == "hessian" and resolved.estimator.source == "hessian"
+    with pytest.raises(ValueError, match="does not exist"):  # named and missing: no fallback
+        resolve_node_estimator(node_settings(model_path=str(tmp_path / "absent.pt")))
     with pytest.raises(ValueError, match="does not exist"):
         resolve_node_estimator(node_settings(covariance_source="model", model_path=str(tmp_path / "absent.pt")))
     with pytest.raises(ValueError, match="icp.num_samples: node 2048, model 1024"):
         resolve_node_estimator(node_settings(covariance_source="model", model_path=str(models["other_icp"])))
     with pytest.raises(ValueError, match="model_mean_correction needs the learned model"):
-        resolve_node_estimator(node_settings(model_path=str(tmp_path / "absent.pt"), model_mean_correction=True))
-    # auto promises a fallback: a model that cannot serve the icp.* settings gives hessian,
-    # with the reason; covariance_source model keeps refusing it.
-    resolved = resolve_node_estimator(node_settings(model_path=str(models["other_icp"])))
-    assert resolved.source == "hessian" and resolved.estimator.source == "hessian"
-    assert "falling back to hessian" in resolved.reason and "icp.num_samples" in resolved.reason
+        resolve_node_estimator(node_settings(covariance_source="hessian", model_mean_correction=True))
+    # A named model that cannot serve the icp.* settings is refused under auto too (the
+    # fallback is only for the default model); covariance_source model refuses it as well.
+    with pytest.raises(ModelError, match="icp.num_samples"):
+        resolve_node_estimator(node_settings(model_path=str(models["other_icp"])))
     with pytest.raises(ModelError):
         resolve_node_estimator(node_settings(covariance_source="model", model_path=str(models["other_icp"])))
     for name, bad in [("model_threads", 0), ("model_mean_correction", "yes")]:
@@ -318,8 +321,11 @@ def test_mean_correction_moves_the_relative_motion_by_exp_of_the_mean(models, sc
                                rtol=0, atol=1e-14)
     np.testing.assert_allclose(on.T_odom_base, on.T_rel_base, rtol=0, atol=1e-14)
     # The covariance about the corrected estimate is the same combined covariance (this
-    # model is uncalibrated: its mean-corrected calibration is ones).
-    np.testing.assert_array_equal(on.cov_rel_sensor, on.covariance.cov)
+    # model is uncalibrated: its mean-corrected calibration is ones), grown alike by the
+    # failure model (the same registration, the same probability).
+    assert on.failure_probability == off.failure_probability
+    np.testing.assert_array_equal(on.cov_rel_sensor,
+                                  with_failure(on.covariance.cov, on.failure_probability, on.cov_failure))
     np.testing.assert_array_equal(on.cov_rel_sensor, off.cov_rel_sensor)
 
     with pytest.raises(ValueError, match="mean_correction needs"):

@@ -278,6 +278,9 @@ def test_prepared_reading_levels_are_used_and_give_the_same_output(tmp_path):
 def test_odometry_announces_the_reading_before_registration(tmp_path):
     from dbicp_ros.odometry import LidarOdometry
 
+    import threading
+
+    before = set(threading.enumerate())  # other tests' workers are not this odometry's
     path = _export(tmp_path, _trained_like())
     config = ICPConfig(num_samples=300)
     estimator = LearnedCovariance(path, config, mc_samples=4, warmup=False)
@@ -292,11 +295,9 @@ def test_odometry_announces_the_reading_before_registration(tmp_path):
     assert odometry.dropped_total == 0
     assert estimator.module.levels_prepared == 2 and estimator.module.levels_reused == 1
     # close() stops the levels worker with the normals worker; the next scan starts it again.
-    import threading
-
     odometry.close()
     assert not any(t.name.startswith(("dbicp-levels", "dbicp-normals")) and t.is_alive()
-                   for t in threading.enumerate())
+                   for t in set(threading.enumerate()) - before)
     assert odometry.process(scene - [0.9, 0.0, 0.0] + rng.normal(0, 0.01, scene.shape), 0.3) is not None
     assert estimator.module.levels_prepared == 3
     odometry.close()

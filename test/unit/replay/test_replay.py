@@ -140,7 +140,8 @@ def test_metrics_schema_plots_and_odometry_mcap_match_the_records(inputs, tiny_m
     assert loaded["model"] == json.loads(json.dumps(document["model"]))
     assert loaded["meta"]["parameters"]["icp.normal_max_radius"] is None  # .inf: JSON has no infinity
     methods = ["model", "model-aleatoric", "hessian", "censi", "constant", "constant-fit"]
-    assert [key for key in document if key != "meta"] == methods
+    assert [key for key in document if key not in ("meta", "failures")] == methods
+    assert set(document["failures"]["methods"]) == set(methods)
     for method in methods:
         row = document[method]
         assert ROW_KEYS <= set(row) and row["n"] == NUM_SCANS - 1
@@ -155,11 +156,15 @@ def test_metrics_schema_plots_and_odometry_mcap_match_the_records(inputs, tiny_m
     assert meta["model_sha256"] == run.estimators.model_info["sha256"]
     assert meta["input_identity"]["sha256"] and meta["parameters"]["icp.num_samples"] == 2048
     assert not meta["interrupted"]
-    # the model's parts come from one estimate: total = aleatoric + epistemic
+    # the model's parts come from one estimate: total = aleatoric + epistemic, both grown
+    # alike by the chain's failure model (p times the failure covariance)
     for record in run.records:
-        np.testing.assert_allclose(record.covs["model"], record.cov_aleatoric + record.cov_epistemic, rtol=1e-9,
-                                   atol=1e-18)
-        np.testing.assert_array_equal(record.covs["model-aleatoric"], record.cov_aleatoric)
+        grown = record.covs["model-aleatoric"] - record.cov_aleatoric
+        np.testing.assert_allclose(record.covs["model"] - record.covs["model-aleatoric"], record.cov_epistemic,
+                                   rtol=1e-6, atol=1e-15)
+        assert np.linalg.eigvalsh(grown).min() >= -1e-15 and 0.0 <= record.failure_probability < 1.0
+        if record.failure_probability == 0.0:
+            np.testing.assert_array_equal(grown, np.zeros((6, 6)))
 
     for name in ("errors.png", "trajectory.png", "nees.png", "calibration.png"):
         image = out / name
@@ -174,7 +179,8 @@ def test_metrics_schema_plots_and_odometry_mcap_match_the_records(inputs, tiny_m
     # the model's epistemic share per pair and its summary (covariance.estimate.epistemic_shares)
     header = csv_lines[0].split(",")
     share_t = [float(line.split(",")[header.index("model_epistemic_share_t")]) for line in csv_lines[1:]]
-    expected = [np.trace(r.cov_epistemic[:3, :3]) / np.trace(r.covs["model"][:3, :3]) for r in run.records]
+    expected = [np.trace(r.cov_epistemic[:3, :3]) / np.trace((r.cov_aleatoric + r.cov_epistemic)[:3, :3])
+                for r in run.records]  # the model's own parts, before the failure model grew them
     np.testing.assert_allclose(share_t, expected, rtol=1e-5)
     share = meta["epistemic_share"]
     assert share["translation"]["max"] == pytest.approx(max(expected), rel=1e-9)
@@ -468,7 +474,10 @@ def test_calibrate_then_replay_brings_dm_towards_one(over_confident_model, tmp_p
     bag = replay_inputs.write_bag(tmp_path / "drive", drive, "mcap")
     # realtime.pt's chain: the node's parameters with normals from 10 neighbours
     params = tmp_path / "params_nn10.yaml"
-    params.write_text(re.sub(r"normal_neighbours: \d+", "normal_neighbours: 10", CONFIG.read_text()))
+    # and the failure model off: the D_M compared below is the model's own
+    text = re.sub(r"normal_neighbours: \d+", "normal_neighbours: 10", CONFIG.read_text())
+    params.write_text(re.sub(r"(    outcome:\n      enabled: )true", r"\1false", text))
+    assert "enabled: false" in params.read_text()
     new_model = tmp_path / "models" / "mine.pt"
     code = dbicp(["calibrate", str(bag), "--out", str(new_model), "--end", "10", "--mc-samples", "4",
                   "--model", str(over_confident_model), "--params", str(params), "--no-progress"])
