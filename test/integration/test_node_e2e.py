@@ -447,8 +447,11 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
     aleatoric = float(last["aleatoric_cov_trace_translation_m2"]), float(last["aleatoric_cov_trace_rotation_rad2"])
     epistemic = float(last["epistemic_cov_trace_translation_m2"]), float(last["epistemic_cov_trace_rotation_rad2"])
     assert min(aleatoric) > 0.0 and min(epistemic) > 0.0  # dropout on: the samples differ
-    np.testing.assert_allclose(aleatoric[0] + epistemic[0], float(last["registration_cov_trace_translation_m2"]),
-                               rtol=1e-4)
+    # the published covariance is the model's own, grown by the chain's failure model
+    published = float(last["registration_cov_trace_translation_m2"])
+    assert published >= (aleatoric[0] + epistemic[0]) * (1 - 1e-4) and 0.0 <= float(last["failure_probability"]) < 1
+    if float(last["failure_probability"]) == 0.0:
+        np.testing.assert_allclose(aleatoric[0] + epistemic[0], published, rtol=1e-4)
     assert len(last["model_mean_xi"].split()) == 6
     assert 0.0 < float(last["latency_ms.model_inference"]) <= float(last["latency_ms.covariance"])
     # epistemic share = epistemic trace / total trace, far below the default epistemic_share_warn
