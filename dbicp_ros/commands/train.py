@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from dbicp_ros.commands.common import HelpFormatter
@@ -141,4 +142,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    # Every torchrun rank ends here: skip the interpreter's teardown, which can race gloo's
+    # threads and abort the process after a finished training (SIGABRT, "terminate called
+    # without an active exception"), as the spawned workers do (training.distributed).
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
