@@ -14,8 +14,7 @@ import numpy as np
 from dbicp_ros.covariance.outcome import FEATURE_NAMES, OutcomeFeatures, fit_failure_model
 from dbicp_ros.errors import InputError
 from dbicp_ros.evaluation.replay_metrics import FAILURE_THRESHOLD, failed_pairs
-
-COMPONENTS = ("x", "y", "z", "roll", "pitch", "yaw")
+from dbicp_ros.replay.outputs import COMPONENTS
 
 
 def replay_features(folder: Path) -> tuple[np.ndarray, np.ndarray]:
