@@ -97,7 +97,7 @@ def test_installed_covariance_node_starts_and_stops_cleanly(colcon_install: Path
             rclpy.spin_once(observer, timeout_sec=0.1)
         assert seen, "installed covariance_node did not join the ROS graph"
         deadline = time.monotonic() + 120.0  # the model's load and warm-up, here and in its process
-        while "registering" not in log_path.read_text() and process.poll() is None and time.monotonic() < deadline:
+        while "subscribed to" not in log_path.read_text() and process.poll() is None and time.monotonic() < deadline:
             time.sleep(0.1)
         process.send_signal(signal.SIGINT)
         process.wait(timeout=20)

@@ -18,6 +18,7 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 DBICP = REPO_ROOT / ".venv" / "bin" / "dbicp"
 NUM_SCANS = 8
 PLAY_TIMEOUT_S = 60.0
+MESSAGE_DEPTH = 50  # the probe spins only after each player ends: it keeps everything until then
 
 
 class LiveProbe:
@@ -28,6 +29,7 @@ class LiveProbe:
         from nav_msgs.msg import Odometry, Path as PathMsg
         from rclpy.executors import SingleThreadedExecutor
         from sensor_msgs.msg import PointCloud2
+        from diagnostic_msgs.msg import DiagnosticArray
         from visualization_msgs.msg import Marker
 
         self.context = rclpy.Context()
@@ -40,13 +42,44 @@ class LiveProbe:
                                      ("path", PathMsg, "/covariance_node/path"),
                                      ("scan", PointCloud2, "/covariance_node/registered_scan"),
                                      ("marker", Marker, "/covariance_node/pose_covariance")):
-            self.node.create_subscription(msg_type, topic, self.received[key].append, 10)
+            self.node.create_subscription(msg_type, topic, self.received[key].append, MESSAGE_DEPTH)
+        self.counts: dict[str, int] = {}
+        self.last_diagnostics = -float("inf")
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._record_counts, MESSAGE_DEPTH)
+
+    def wait_for_publishers(self, timeout: float, process) -> None:
+        """Spin until the node publishes every topic this probe records: what it publishes
+        before this probe is matched would not reach it (volatile durability)."""
+        topics = ("/covariance_node/odom", "/covariance_node/path", "/covariance_node/registered_scan",
+                  "/covariance_node/pose_covariance", "/diagnostics")
+        self.spin_until(lambda: all(self.node.count_publishers(topic) for topic in topics), timeout, process,
+                        "the node's publishers")
+
+    def _record_counts(self, msg) -> None:
+        """The node's own counters, from its latest /diagnostics message."""
+        for status in msg.status:
+            for item in status.values:
+                if item.key in ("scans_received", "scans_processed", "odometry_published", "dropped_scans.stale"):
+                    self.counts[item.key] = int(item.value)
+        self.last_diagnostics = time.monotonic()
+
+    def all_scans_accounted(self, since: float, quiet_s: float = 2.0) -> bool:
+        """True once the node has taken every scan it received (processed it, or replaced it in
+        its mailbox by a newer one: the real-time rule on a loaded machine), its odometry has
+        all arrived here, and nothing new came for `quiet_s` after a diagnostics message
+        received after `since` (time.monotonic() once the player ended: a scan lost on the
+        way, best effort, never comes)."""
+        counts = self.counts
+        return (bool(counts) and self.last_diagnostics > since and time.monotonic() - self.last_diagnostics >= quiet_s
+                and counts["scans_processed"] + counts["dropped_scans.stale"] == counts["scans_received"]
+                and counts["odometry_published"] == len(self.received["odom"]))
 
     def spin_until(self, predicate, timeout: float, process, what: str) -> None:
         deadline = time.monotonic() + timeout
         while not predicate():
             assert process.poll() is None, f"covariance_node exited ({process.returncode}) while waiting for {what}"
-            assert time.monotonic() < deadline, f"timed out after {timeout} s waiting for {what}"
+            assert time.monotonic() < deadline, (f"timed out after {timeout} s waiting for {what} (the node's "
+                                                 f"counts {self.counts}, {len(self.received['odom'])} odometry here)")
             self.executor.spin_once(timeout_sec=0.02)
 
     def close(self) -> None:
@@ -71,19 +104,23 @@ def test_dbicp_play_feeds_the_node_and_the_live_topics_appear(ros_env, tmp_path)
                          "publish_registered_scan:=true", "publish_covariance_marker:=true", "publish_tf:=true")
     probe = LiveProbe()
     try:
-        # the player waits for the node's subscription, then plays at half speed (best effort)
-        player = play(ros_env, bag, "--rate", "0.5")
+        probe.wait_for_publishers(DISCOVERY_TIMEOUT_S, process)
+        # the player waits for the node's subscription, then plays at a quarter speed (best effort)
+        player = play(ros_env, bag, "--rate", "0.25")
         stdout, stderr = player.communicate(timeout=DISCOVERY_TIMEOUT_S + PLAY_TIMEOUT_S)
         assert player.returncode == 0, stderr
         assert f"{NUM_SCANS} scans published" in stderr and "Traceback" not in stderr
-        probe.spin_until(lambda: len(probe.received["odom"]) >= NUM_SCANS - 2, 20.0, process, "odometry of the bag")
+        ended = time.monotonic()
+        probe.spin_until(lambda: probe.all_scans_accounted(ended), 30.0, process, "odometry of the bag")
         from_bag = len(probe.received["odom"])
+        assert from_bag >= NUM_SCANS // 2, probe.counts  # a few lost or replaced at most, on a loaded machine
         # a KITTI folder of the same drive: the stamps start again, the node resets and goes on
-        player = play(ros_env, kitti, "--rate", "0.5", "--start", "1")
+        player = play(ros_env, kitti, "--rate", "0.25", "--start", "1")
         stdout, stderr = player.communicate(timeout=PLAY_TIMEOUT_S)
         assert player.returncode == 0 and f"{NUM_SCANS - 1} scans published" in stderr, stderr
-        probe.spin_until(lambda: len(probe.received["odom"]) >= from_bag + NUM_SCANS - 3, 20.0, process,
-                         "odometry of the KITTI folder")
+        ended = time.monotonic()
+        probe.spin_until(lambda: probe.all_scans_accounted(ended), 30.0, process, "odometry of the KITTI folder")
+        assert len(probe.received["odom"]) >= from_bag + (NUM_SCANS - 1) // 2, probe.counts
         probe.spin_until(lambda: all(len(v) >= len(probe.received["odom"]) for v in probe.received.values()),
                          10.0, process, "every live topic")
         stop_cleanly(process)
