@@ -14,7 +14,7 @@ Scans (generated before timing):
 The initial guess is the true motion perturbed by 10 cm and 0.5 degree.
 
     .venv/bin/python benchmarks/bench_registration.py [--source scene|sim] [--pairs 50]
-        [--points 120000] [--seed 0]
+        [--points 120000] [--seed 0] [--fine-correspondence-distance M]
 """
 from __future__ import annotations
 
@@ -68,9 +68,13 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=50, help="timed registrations")
     parser.add_argument("--points", type=int, default=120_000, help="points per scan (scene source)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--fine-correspondence-distance", type=float, default=None, metavar="M",
+                        help="icp.fine_correspondence_distance (default: ICPConfig's; 0: one pass)")
     args = parser.parse_args()
 
     config = ICPConfig(seed=args.seed)
+    if args.fine_correspondence_distance is not None:
+        config = ICPConfig(seed=args.seed, fine_correspondence_distance=args.fine_correspondence_distance)
     if args.source == "scene":
         scans, poses = scene_scans(args.pairs + 1, args.points, args.seed)
     else:

@@ -48,12 +48,12 @@ covariance_node:
     # package, else the source tree's models/), Monte-Carlo dropout passes per scan
     # (combined as in docs/architecture.md, "MC-dropout covariance"), torch CPU threads, and the optional
     # correction T_hat exp(predicted mean of xi) (beyond the paper; off by default).
-    # v2_3.pt: the default model, trained for normals from 30 neighbours (models/v2_3.md);
-    # it reads the pair through the initial guess, so it predicts beside ICP. realtime.pt:
-    # the paper-faithful baseline (models/realtime.md), trained with icp.normal_neighbours
-    # 10 and run only with it (the node refuses a model under other icp.* settings than its
-    # training data's).
-    model_path: v2_3.pt
+    # v2_4.pt: the default model, trained for this icp section (normals from 30 neighbours,
+    # the fine pass; models/v2_4.md); it reads the pair through the initial guess, so it
+    # predicts beside ICP. realtime.pt: the paper-faithful baseline (models/realtime.md),
+    # trained with icp.normal_neighbours 10 and one pass and run only with them (the node
+    # refuses a model under other icp.* settings than its training data's).
+    model_path: v2_4.pt
     mc_samples: 20
     model_threads: 1
     model_mean_correction: false
@@ -83,6 +83,7 @@ covariance_node:
       normal_neighbours: 30       # the paper used 10; with 30 the chain drifts less (docs/results.md)
       normal_max_radius: .inf     # [m] neighbours farther away are not used for a normal
       max_correspondence_distance: 1.0
+      fine_correspondence_distance: 0.5  # [m] a second pass refines within this distance (0: off)
       max_iterations: 50
       relative_fitness: 1.0e-6
       relative_rmse: 1.0e-6

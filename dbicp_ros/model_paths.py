@@ -18,7 +18,7 @@ from dbicp_ros.errors import ConfigError
 AUTO = "auto"
 SOURCE_CHOICES = (AUTO,) + SOURCES  # what the node's covariance_source parameter accepts
 AUTO_FALLBACK = "hessian"            # what "auto" resolves to without the default model file
-DEFAULT_MODEL = "v2_3.pt"            # the default model_path (the shipped model)
+DEFAULT_MODEL = "v2_4.pt"            # the default model_path (the shipped model)
 PACKAGE_NAME = "dbicp_ros"
 SOURCE_TREE_MODELS = Path(__file__).resolve().parents[1] / "models"
 

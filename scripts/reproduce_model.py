@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Reproduce a model from its recipe (scripts/recipes/NAME.yaml) with the current code.
 
-    python scripts/reproduce_model.py scripts/recipes/v2_3.yaml --work DIR [--out PATH] [--dry-run]
+    python scripts/reproduce_model.py scripts/recipes/v2_4.yaml --work DIR [--out PATH] [--dry-run]
 
 The recipe is data; this script turns it into `dbicp` commands and runs them from the
 repository root, in order: the data sets each step needs (`dbicp dataset`), the training

@@ -34,7 +34,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--note", default=None, help="free text stored in the metadata notes")
     parser.add_argument("--recipe", default=None, metavar="YAML",
                         help="the recipe that rebuilds the training data and this model (e.g. "
-                             "scripts/recipes/v2_3.yaml), recorded beside the training data's sha256")
+                             "scripts/recipes/v2_4.yaml), recorded beside the training data's sha256")
     parser.add_argument("--calibrate-on", default=None, nargs="+", metavar="DIR",
                         help="ICP-error data set(s) (validation, not test) to fit the covariance "
                              "calibration on, several fitted together (None: export uncalibrated)")

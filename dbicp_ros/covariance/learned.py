@@ -39,12 +39,12 @@ WORKERS = ("process", "thread")
 
 def icp_mismatches(model_icp: Mapping[str, Any], icp_config: ICPConfig) -> list[str]:
     """Human-readable differences `icp.<field>: node X, model Y` between the ICP settings a
-    model was trained with (a flat mapping as ICPConfig.to_dict writes; missing fields take
-    ICPConfig's defaults) and `icp_config`, ignoring FIELDS_NOT_LEARNED. Raises
-    ValueError when the model's settings are not a valid ICPConfig."""
+    model was trained with (a flat mapping as ICPConfig.to_dict writes, read by
+    ICPConfig.from_record) and `icp_config`, ignoring FIELDS_NOT_LEARNED. Raises ValueError
+    when the model's settings are not a valid ICPConfig."""
     if not isinstance(model_icp, Mapping):
         raise ValueError(f"the model's ICP settings must be a mapping, got {type(model_icp).__name__}")
-    differences = icp_config.differences(ICPConfig.from_dict(model_icp), ignore=FIELDS_NOT_LEARNED)
+    differences = icp_config.differences(ICPConfig.from_record(model_icp), ignore=FIELDS_NOT_LEARNED)
     return [f"icp.{name}: node {node_value}, model {model_value}"
             for name, (node_value, model_value) in differences.items()]
 

@@ -102,7 +102,7 @@ class BuildSettings:
 
     @classmethod
     def from_dict(cls, spec: dict) -> "BuildSettings":
-        return cls(icp_config=ICPConfig.from_dict(spec["icp_config"]),
+        return cls(icp_config=ICPConfig.from_record(spec["icp_config"]),
                    strategy=strategy_from_dict(spec["strategy"]),
                    sources=tuple(source_from_dict(s) for s in spec["sources"]),
                    guesses=spec["guesses"], pairs_per_shard=spec["pairs_per_shard"],

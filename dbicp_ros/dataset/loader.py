@@ -43,7 +43,7 @@ class IcpErrorDataset:
 
     @property
     def icp_config(self) -> ICPConfig:
-        return ICPConfig.from_dict(self.settings["icp_config"])
+        return ICPConfig.from_record(self.settings["icp_config"])
 
     @property
     def pair_stride(self) -> int:

@@ -2,12 +2,12 @@
 ICP settings a data set is built with, so that they live in one place.
 
 - DEFAULT (no --preset): the node's constant-velocity prior, 2 guesses per pair, the node's
-  ICP settings (ICPConfig(): normals from 30 neighbours).
-- "realtime": the data of models/realtime.pt (scripts/recipes/realtime.yaml): a mixture of
-  the paper strategy (0.3) and the constant-velocity prior, 4 guesses, 10-neighbour normals.
+  ICP settings (ICPConfig(): normals from 30 neighbours, the fine pass).
+- "realtime": models/realtime.pt's data (scripts/recipes/realtime.yaml): the paper strategy
+  (0.3) and the constant-velocity prior, 4 guesses, 10-neighbour normals, one pass.
 - "v2": the mixture with a heavy tail (paper 0.25, wide 0.1, else constant velocity), 4
-  guesses, 10-neighbour normals; models/v2_3.pt's lineage (scripts/recipes/v2_3.yaml), its
-  last stages with `--config config/covariance_node.yaml`.
+  guesses, 10-neighbour normals, one pass; models/v2_4.pt's lineage (scripts/recipes/v2_4.yaml),
+  its later stages with `--config` naming their chain.
 Explicit options override a preset's values (--config replaces its ICP settings); the
 strategies are in docs/architecture.md's module notes.
 """
@@ -31,14 +31,16 @@ class BuildPreset:
     icp_config: dict = field(default_factory=dict)
 
 
-PAPER_NORMALS = {"normal_neighbours": 10}  # the paper's ICP normals (presets realtime and v2)
+# The paper's ICP as the presets realtime and v2 built their data: normals from 10 neighbours,
+# one pass (no fine pass: icp.fine_correspondence_distance 0).
+PAPER_CHAIN = {"normal_neighbours": 10, "fine_correspondence_distance": 0.0}
 DEFAULT = BuildPreset(name="default", strategy="constant-velocity", guesses=2)
 PRESETS = {
     "realtime": BuildPreset(name="realtime", strategy="mixture", guesses=4,
-                            strategy_params={"paper_fraction": 0.3}, icp_config=dict(PAPER_NORMALS)),
+                            strategy_params={"paper_fraction": 0.3}, icp_config=dict(PAPER_CHAIN)),
     "v2": BuildPreset(name="v2", strategy="mixture", guesses=4,
                       strategy_params={"paper_fraction": 0.25, "wide_fraction": 0.1},
-                      icp_config=dict(PAPER_NORMALS)),
+                      icp_config=dict(PAPER_CHAIN)),
 }
 
 

@@ -3,9 +3,10 @@
 One dataclass read by the node (ROS parameters `icp.*`), the replay tool, training and the
 benchmarks, so that all of them register scans the same way. Defaults follow the paper's
 setup (after Landry et al. 2019): 2048 random points, normals from the nearest points of the
-full cloud, point-to-plane ICP; but normals from 30 neighbours instead of the paper's 10:
-the chain drifts far less on street scans. `ICPConfig.from_yaml` (and `from_mapping`)
-accepts a flat mapping, an `icp:` section or the node's ROS 2 parameter file; invalid
+full cloud, point-to-plane ICP; but normals from 30 neighbours instead of the paper's 10
+(the chain drifts far less on street scans) and a fine pass within 0.5 m after the pass
+within 1 m (what only one scan sees no longer pulls the estimate). `ICPConfig.from_yaml`
+(and `from_mapping`) accepts a flat mapping, an `icp:` section or the node's ROS 2 parameter file; invalid
 values and unknown keys raise ConfigError naming the key; `to_dict` gives the flat mapping.
 """
 from __future__ import annotations
@@ -28,6 +29,9 @@ SECTION_KEY = "icp"
 # draw their own) and `sensor_noise_std` (read only by the Censi covariance). A model, its
 # training data and its calibration data are compatible when they differ in these alone.
 FIELDS_NOT_LEARNED = ("seed", "sensor_noise_std")
+# Fields added after models and data sets were recorded, with the value that reproduces the
+# chain of the code that recorded them (a record without the field ran that chain).
+FIELDS_ADDED = {"fine_correspondence_distance": 0.0}
 
 
 @dataclass(frozen=True)
@@ -59,6 +63,11 @@ class ICPConfig:
     max_correspondence_distance: float = parameter(
         1.0, "m", "A reading point is matched to its nearest reference sample only when closer "
         "than this.", minimum=0.0, minimum_exclusive=True)
+    fine_correspondence_distance: float = parameter(
+        0.5, "m", "When > 0 and below max_correspondence_distance, ICP refines its result in a "
+        "second pass matching only within this distance (correspondences out to the main "
+        "distance pull the alignment where the scans overlap in part); 0 turns it off.",
+        minimum=0.0)
     max_iterations: int = parameter(
         50, "iterations", "Maximum number of point-to-plane Gauss-Newton iterations.", minimum=1)
     relative_fitness: float = parameter(
@@ -97,6 +106,15 @@ class ICPConfig:
         if unknown:
             raise ConfigError(f"unknown ICP setting(s) {unknown}; known: {sorted(names)}")
         return cls(**dict(values))
+
+    @classmethod
+    def from_record(cls, values: Mapping[str, Any]) -> "ICPConfig":
+        """The ICPConfig of recorded settings (a model's metadata, a data set's manifest):
+        as `from_dict`, but a field of FIELDS_ADDED that the record lacks takes the value
+        of the chain that wrote it, not today's default."""
+        if not isinstance(values, Mapping):
+            raise ConfigError(f"ICP settings must be a mapping, got {type(values).__name__}")
+        return cls.from_dict({**FIELDS_ADDED, **dict(values)})
 
     @classmethod
     def from_mapping(cls, document: Mapping[str, Any]) -> "ICPConfig":

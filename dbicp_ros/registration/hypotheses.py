@@ -128,7 +128,7 @@ def register_with_hypotheses(reading: PreparedScan | SampledScan, reference: Pre
     candidates = {} if first is None else {PRIOR: first}
     if settings.enabled and suspect:
         coarse = dataclasses.replace(config, max_correspondence_distance=config.max_correspondence_distance
-                                     * settings.coarse_factor)
+                                     * settings.coarse_factor, fine_correspondence_distance=0.0)
         starts = {IDENTITY: (np.eye(4), None), PRIOR_COARSE: (T_prior, coarse), IDENTITY_COARSE: (np.eye(4), coarse)}
         if np.allclose(T_prior, np.eye(4)):
             del starts[IDENTITY], starts[PRIOR_COARSE]

@@ -11,6 +11,7 @@ limit cycle. Derivation and stopping rules: docs/architecture.md.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -78,8 +79,9 @@ class RegistrationResult:
     Attributes:
         T_hat: (4, 4) maps reading points into the reference frame.
         T_init: (4, 4) the initial guess ICP started from.
-        fitness: fraction of the reading points matched at T_hat [-].
-        inlier_rmse: sqrt(mean r^2) of the point-to-plane residuals at T_hat [m].
+        fitness: fraction of the reading points matched within max_correspondence_distance
+            at T_hat [-] (after a fine pass too: what ranking, gates and the failure model read).
+        inlier_rmse: sqrt(mean r^2) of those matches' point-to-plane residuals at T_hat [m].
         num_iterations: Gauss-Newton iterations done [-].
         converged: the tolerances were met before max_iterations.
         reading_points: (M, 3) the reading's samples (reading frame), exactly as the
@@ -229,7 +231,12 @@ def register(reading: PreparedScan | SampledScan, reference: PreparedScan, T_ini
 
     Of the reading only its points are read (the residuals use the reference's normals), so
     a SampledScan, whose normals are still being computed, registers exactly as the
-    PreparedScan of the same points.
+    PreparedScan of the same points. With `fine_correspondence_distance` set (> 0 and below
+    max_correspondence_distance) a second pass refines T_hat matching only within it: the
+    result's correspondences, information and residual variance are the fine pass's, its
+    fitness and inlier RMSE those at max_correspondence_distance at the refined T_hat (so
+    that every registration is judged alike), its num_iterations those of both passes; a
+    fine pass with too few correspondences leaves the first pass's result.
 
     Returns the RegistrationResult at T_hat (final correspondences, information, residual
     variance). Raises ValueError when a scan is not a PreparedScan or T_init is not a finite
@@ -245,7 +252,30 @@ def register(reading: PreparedScan | SampledScan, reference: PreparedScan, T_ini
             raise RegistrationFailed(f"{name} has {len(scan)} points, fewer than "
                              f"min_correspondences={config.min_correspondences}")
     T_init = _rigid(T_init)
-    nearest = _NearestReference(reference.points, config.max_correspondence_distance)
+    tree = cKDTree(reference.points)  # one k-d tree of the reference for every pass
+    result = _register_pass(reading, reference, T_init, config, tree)
+    fine = config.fine_correspondence_distance
+    if 0.0 < fine < config.max_correspondence_distance:
+        fine_config = dataclasses.replace(config, max_correspondence_distance=fine, fine_correspondence_distance=0.0)
+        try:
+            refined = _register_pass(reading, reference, result.T_hat, fine_config, tree)
+        except RegistrationFailed:
+            # Too few correspondences within the fine distance: the main pass's result stands.
+            return result
+        # The statistics at the main distance, where every registration is judged alike.
+        main_distance = _NearestReference(reference.points, config.max_correspondence_distance, tree)
+        judged = _match(reading, reference, main_distance, refined.T_hat, config,
+                        result.num_iterations + refined.num_iterations)
+        result = dataclasses.replace(refined, T_init=T_init, fitness=judged.fitness, inlier_rmse=judged.rmse,
+                                     num_iterations=result.num_iterations + refined.num_iterations)
+    return result
+
+
+def _register_pass(reading: PreparedScan | SampledScan, reference: PreparedScan, T_init: np.ndarray,
+                   config: ICPConfig, tree: cKDTree) -> RegistrationResult:
+    """One run of Gauss-Newton point-to-plane ICP from T_init (a rigid (4, 4)) at
+    config.max_correspondence_distance (see `register`); `tree` holds reference.points."""
+    nearest = _NearestReference(reference.points, config.max_correspondence_distance, tree)
     T_hat = T_init.copy()
     match = _match(reading, reference, nearest, T_hat, config, 0)
     history = [(T_hat, match)]
@@ -322,8 +352,8 @@ class _NearestReference:
     within max_correspondence_distance while R - s >= max_correspondence_distance. Near
     convergence the points move by microns and almost no query is repeated."""
 
-    def __init__(self, reference_points: np.ndarray, max_distance: float) -> None:
-        self.tree = cKDTree(reference_points)
+    def __init__(self, reference_points: np.ndarray, max_distance: float, tree: cKDTree | None = None) -> None:
+        self.tree = cKDTree(reference_points) if tree is None else tree
         self.reference_points = reference_points
         self.max_distance = max_distance
         self.search_radius = SEARCH_SLACK * max_distance

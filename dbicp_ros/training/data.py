@@ -46,7 +46,7 @@ def icp_mismatch(a: dict, b: dict) -> list[str]:
     """Names of the ICPConfig fields (flat dicts, ICPConfig.to_dict(); missing fields take
     the defaults) whose values differ, sorted, ignoring FIELDS_NOT_LEARNED: the rule the
     node applies to a model (ICPConfig.differences). ValueError for an invalid mapping."""
-    return sorted(ICPConfig.from_dict(a).differences(ICPConfig.from_dict(b), ignore=FIELDS_NOT_LEARNED))
+    return sorted(ICPConfig.from_record(a).differences(ICPConfig.from_record(b), ignore=FIELDS_NOT_LEARNED))
 
 
 def check_same_icp_config(datasets: Sequence[IcpErrorDataset]) -> dict:

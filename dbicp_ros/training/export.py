@@ -50,7 +50,7 @@ def training_notes(state: dict, checkpoint: Path) -> dict:
         "sessions": state["sessions"],
         "world_size": state["world_size"],
         "settings": state["settings"],
-        "parent_model": state["parent_model"],
+        "parent_model": _parent_reference(state["parent_model"]),
         "package_version": state["package_version"],
         "torch_version": state["torch_version"],
     }
@@ -60,6 +60,19 @@ def training_notes(state: dict, checkpoint: Path) -> dict:
         notes["run_total"] = {"epochs": final["epoch"], "global_step": final["global_step"],
                               "training_seconds": final["elapsed_seconds"]}
     return notes
+
+
+def _parent_reference(parent: dict | None) -> dict | None:
+    """The parent model as notes.training names it: its description without the split
+    list of its training data (the sha256 and recipe stay; the parent's own metadata lists
+    the splits), so that a chain of fine-tunings keeps the metadata small."""
+    if not parent:
+        return parent
+    reference = dict(parent)
+    data = reference.get("training_data")
+    if isinstance(data, dict):
+        reference["training_data"] = {k: v for k, v in data.items() if k != "splits"}
+    return reference
 
 
 def compact_training_data(training_data: dict | None, recipe: str | None = None) -> dict | None:

@@ -290,9 +290,9 @@ def check_diagnostics(diagnostics) -> None:
 
     assert len(diagnostics) == NUM_SCANS + 2
     last = diagnostics[-1]
-    # The default `auto`: the shipped model when models/v2_3.pt is present, else hessian.
+    # The default `auto`: the shipped model when models/v2_4.pt is present, else hessian.
     assert last["covariance_source_requested"] == "auto"
-    assert last["covariance_source"] == resolve_covariance_source("auto", "v2_3.pt")[0]
+    assert last["covariance_source"] == resolve_covariance_source("auto", "v2_4.pt")[0]
     assert last["dropped_scans.decode_failed"] == "1"
     assert last["dropped_scans.too_few_points"] == "1"
     assert last["dropped_scans_total"] == "2"

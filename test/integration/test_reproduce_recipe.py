@@ -22,9 +22,9 @@ TINY = REPO / "test" / "fixtures" / "recipes" / "tiny.yaml"
 V2_SENSORS = ("hdl64", "hdl32", "vlp32c", "os1_64", "os1_128", "os2_64", "hesai_xt32", "hesai_p64")
 V2_TRAIN2 = ("hesai_legged", "livox_car", "livox_handheld", "os1_indoor")
 
-# The lineage of models/v2_3.pt: stage, parent, training set groups, validation set, epochs,
+# The lineage of models/v2_4.pt: stage, parent, training set groups, validation set, epochs,
 # lr, lr decay, processes, the stage's own flags.
-V2_3_STAGES = [
+V2_4_STAGES = [
     ("v2_stage1", None, ("nn10/train",), "nn10/val", 7, 1e-3, 0.9, None, {"--config": ["fast"]}),
     ("v2_stage2", "v2_stage1", ("nn10/train", "nn10/train2"), "nn10/val", 5, 5e-4, 0.85, None, {}),
     ("v2_1", "v2_stage2", ("nn10/train", "nn10/train2"), "nn10/val", 1, 5e-5, 0.85, "2",
@@ -36,6 +36,8 @@ V2_3_STAGES = [
     ("v2_3_stage1", "v2_2_stage2", ("nn30/train", "nn30/train2", "nn30/layouts"), "nn30/val", 4, 5e-5, 0.85,
      "2", {}),
     ("v2_3_stage2", "v2_3_stage1", ("nn30/train", "nn30/train2", "nn30/layouts"), "nn30/val", 3, 3e-5, 0.85,
+     "2", {}),
+    ("v2_4", "v2_3_stage2", ("nn30f/train", "nn30f/train2", "nn30f/layouts"), "nn30f/val", 3, 5e-5, 0.85,
      "2", {}),
 ]
 REALTIME_STAGES = [
@@ -112,26 +114,27 @@ def check_stages(cmds, work: Path, stages, names_of) -> None:
     assert len(built) == len(set(built))
 
 
-def test_v2_3_recipe_expands_into_its_lineage(tmp_path):
+def test_v2_4_recipe_expands_into_its_lineage(tmp_path):
     work = tmp_path / "work"
-    result = run_script(RECIPES / "v2_3.yaml", "--work", work, "--dry-run")
+    result = run_script(RECIPES / "v2_4.yaml", "--work", work, "--dry-run")
     assert result.returncode == 0, result.stderr
     assert not work.exists()  # a dry run writes nothing
     cmds = commands(result.stdout)
-    check_stages(cmds, work, V2_3_STAGES, v2_names)
+    check_stages(cmds, work, V2_4_STAGES, v2_names)
     kinds = [c[0] for c in cmds]
     export_at = kinds.index("export")
     assert kinds.count("export") == 1 and max(i for i, k in enumerate(kinds) if k == "train") < export_at
     assert set(kinds[export_at + 1:]) == {"dataset", "evaluate"}
     export = flags(cmds[export_at])
-    assert export["--checkpoint"] == [str(work / "runs" / "v2_3_stage2" / "best.pt")]
-    assert export["--calibrate-on"] == [str(work / "data" / "nn30" / "val")]
+    assert export["--checkpoint"] == [str(work / "runs" / "v2_4" / "best.pt")]
+    assert export["--calibrate-on"] == [str(work / "data" / "nn30f" / "val")]
     assert export["--dropout-start"] == ["regression"]
-    assert export["--out"] == [str(work / "v2_3.pt")]
-    assert export["--note"][0].startswith("recipe v2_3 (scripts/recipes/v2_3.yaml, sha256 ")
+    assert export["--out"] == [str(work / "v2_4.pt")]
+    assert export["--note"][0].startswith("recipe v2_4 (scripts/recipes/v2_4.yaml, sha256 ")
 
     datasets = {flags(c)["--output"][0]: flags(c) for c in cmds if c[0] == "dataset"}
-    for chain, config in (("nn10", None), ("nn30", ["config/covariance_node.yaml"])):
+    for chain, config in (("nn10", None), ("nn30", ["scripts/recipes/chains/v2_3.yaml"]),
+                          ("nn30f", ["config/covariance_node.yaml"])):
         for k, sensor in enumerate(V2_SENSORS):  # the seeds of v2's and the layout record's sets
             train = datasets[str(work / "data" / chain / "train" / sensor)]
             assert (train["--sim-sensor"], train["--sim-seed"], train["--seed"]) == \
@@ -150,7 +153,7 @@ def test_v2_3_recipe_expands_into_its_lineage(tmp_path):
     evaluations = [Path(flags(c)["--json"][0]).stem for c in cmds if c[0] == "evaluate"]
     assert evaluations[:2] == ["test", "heldout"]
     for argv in (c for c in cmds if c[0] == "evaluate"):
-        assert flags(argv)["--model"] == [str(work / "v2_3.pt")]
+        assert flags(argv)["--model"] == [str(work / "v2_4.pt")]
 
 
 def test_realtime_recipe_expands_into_its_lineage(tmp_path):

@@ -120,10 +120,10 @@ def test_info_reports_the_shipped_model_verified(capsys):
     printed = json.loads(capsys.readouterr().out)
     model = printed["model"]
     manifest = json.loads((REPO / "models" / "manifest.json").read_text())
-    metadata = json.loads((REPO / "models" / "v2_3.json").read_text())
+    metadata = json.loads((REPO / "models" / "v2_4.json").read_text())
     assert model["found"] and model["verified"] and model["error"] is None
-    assert Path(model["path"]).name == "v2_3.pt" and model["config"] == "fast"
-    assert model["sha256"] == manifest["models"]["v2_3.pt"]["sha256"]
+    assert Path(model["path"]).name == "v2_4.pt" and model["config"] == "fast"
+    assert model["sha256"] == manifest["models"]["v2_4.pt"]["sha256"]
     assert model["calibration_std_scale"] == metadata["network_config"]["calibration_std_scale"]
     assert len(model["calibration_std_scale_mean_corrected"]) == 6
     assert printed["dbicp_ros"] and "torch" in printed

@@ -32,8 +32,8 @@ def test_every_expected_sensor_has_a_preset():
 def test_a_preset_passes_the_metadata_and_keeps_the_models_icp_settings(preset):
     settings = load_settings(preset, strict=True)  # unknown names and bad values raise
     assert settings != NodeSettings()
-    model_icp = json.loads((REPO_ROOT / "models" / "v2_3.json").read_text(), parse_constant=float)["icp_config"]
-    assert settings.icp.differences(ICPConfig.from_dict(model_icp), ignore=FIELDS_NOT_LEARNED) == {}
+    model_icp = json.loads((REPO_ROOT / "models" / "v2_4.json").read_text(), parse_constant=float)["icp_config"]
+    assert settings.icp.differences(ICPConfig.from_record(model_icp), ignore=FIELDS_NOT_LEARNED) == {}
     values = read_parameter_file(preset)
     assert {"base_to_sensor.xyz", "base_to_sensor.rpy", "points_topic", "covariance_source"}.isdisjoint(values)
 

@@ -42,12 +42,13 @@ def test_parameter_names_and_defaults_stay_as_the_node_always_had_them():
     assert defaults["points_qos.reliability"] == "best_effort" and defaults["points_qos.depth"] == 5
     assert defaults["base_to_sensor.xyz"] == [0.0, 0.0, 0.0]
     assert defaults["constant_covariance_std"] == [0.02, 0.02, 0.02, 0.002, 0.002, 0.002]
-    assert (defaults["covariance_source"], defaults["model_path"], defaults["mc_samples"]) == ("auto", "v2_3.pt", 20)
+    assert (defaults["covariance_source"], defaults["model_path"], defaults["mc_samples"]) == ("auto", "v2_4.pt", 20)
     assert defaults["icp.normal_max_radius"] == np.inf and defaults["icp.num_samples"] == 2048
     assert defaults["model_runtime"] == "auto" and defaults["model_worker"] == "process"
     # + library_threads, the limits (with gap_periods), hypotheses, outcome, monitoring, deskew and
     # cpu_affinity sections, model_worker, the live topics (8) and strict_parameters
-    assert set(defaults) == parameter_names() and len(defaults) == 31 + 1 + 8 + 7 + 6 + 3 + 7 + 2 + 1 + 8 + 1
+    assert set(defaults) == parameter_names() and len(defaults) == 32 + 1 + 8 + 7 + 6 + 3 + 7 + 2 + 1 + 8 + 1
+    assert defaults["icp.fine_correspondence_distance"] == 0.5
     assert defaults["limits.gap_periods"] == 3.0 and defaults["limits.max_gap_s"] == np.inf
     assert defaults["hypotheses.enabled"] is True
     assert not any(defaults[f"publish_{name}"] for name in ("path", "registered_scan", "covariance_marker", "tf"))

@@ -462,9 +462,9 @@ def test_a_bag_written_by_dbicp_sim_needs_no_source_options(tmp_path, capsys):
 
 
 def test_v2_preset_keeps_the_10_neighbour_chain_and_config_gives_the_nodes():
-    """--preset v2 builds on the 10-neighbour chain of the paper (the one realtime.pt
-    records); --config config/covariance_node.yaml replaces it with the node's chain, the
-    one v2_3.pt records."""
+    """--preset v2 builds on the 10-neighbour, one-pass chain of the paper (the one
+    realtime.pt records); --config config/covariance_node.yaml replaces it with the node's
+    chain, the one v2_4.pt records."""
     import argparse
 
     from dbicp_ros.commands.dataset import add_parser, settings_from_args
@@ -474,11 +474,13 @@ def test_v2_preset_keeps_the_10_neighbour_chain_and_config_gives_the_nodes():
     add_parser(parser.add_subparsers())
     base = ["dataset", "--output", "unused", "--sim-world", "street", "--preset", "v2"]
     ten = json.loads((repo / "models" / "realtime.json").read_text())
-    assert settings_from_args(parser.parse_args(base)).icp_config.to_dict() == ten["icp_config"]
+    assert settings_from_args(parser.parse_args(base)).icp_config == ICPConfig.from_record(ten["icp_config"])
     node = settings_from_args(parser.parse_args([*base, "--config", str(repo / "config" / "covariance_node.yaml")]))
-    v2_3 = json.loads((repo / "models" / "v2_3.json").read_text())
-    assert node.icp_config.to_dict() == v2_3["icp_config"] == ICPConfig().to_dict()
-    assert (ten["icp_config"]["normal_neighbours"], v2_3["icp_config"]["normal_neighbours"]) == (10, 30)
+    v2_4 = json.loads((repo / "models" / "v2_4.json").read_text())
+    assert node.icp_config.to_dict() == v2_4["icp_config"] == ICPConfig().to_dict()
+    assert (ten["icp_config"]["normal_neighbours"], v2_4["icp_config"]["normal_neighbours"]) == (10, 30)
+    assert ICPConfig.from_record(ten["icp_config"]).fine_correspondence_distance == 0.0
+    assert v2_4["icp_config"]["fine_correspondence_distance"] == 0.5
 
 
 def test_realtime_preset_is_the_shipped_models_recipe():
@@ -495,7 +497,8 @@ def test_realtime_preset_is_the_shipped_models_recipe():
     args = parser.parse_args(["dataset", "--output", "unused", "--sim-world", "street", "--preset", "realtime"])
     settings = settings_from_args(args)
     assert settings.strategy.to_dict() == metadata["initial_guess_strategy"]
-    assert settings.icp_config.to_dict() == metadata["icp_config"]
+    assert settings.icp_config == ICPConfig.from_record(metadata["icp_config"])
+    assert settings.icp_config.fine_correspondence_distance == 0.0  # one pass, as realtime.pt's data
     assert settings.guesses == 4
     # Explicit options override the preset; without it the documented defaults apply.
     args = parser.parse_args(["dataset", "--output", "unused", "--sim-world", "street", "--preset", "realtime",

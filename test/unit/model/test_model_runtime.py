@@ -243,7 +243,7 @@ def test_the_shipped_model_compiles_and_keeps_its_covariance_in_distribution():
     from dbicp_ros.model_paths import existing_model_file
 
     path = existing_model_file("realtime.pt")
-    config = ICPConfig(normal_neighbours=10)  # realtime.pt's chain (the node's before v2.3)
+    config = ICPConfig(normal_neighbours=10, fine_correspondence_distance=0.0)  # realtime.pt's chain: one pass
     compiled = LearnedCovariance(path, config, mc_samples=100, warmup=False)
     as_file = LearnedCovariance(path, config, mc_samples=100, warmup=False, model_runtime="file")
     assert compiled.runtime == "compiled"

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from pathlib import Path
 
@@ -11,10 +12,11 @@ import pytest
 from scipy.spatial.distance import cdist
 
 from dbicp_ros import se3
+from dbicp_ros.errors import ConfigError
 from dbicp_ros.registration import (ICPConfig, PreparedScan, point_to_plane_residuals, prepare_scan,
                                     register)
 from dbicp_ros.registration import preprocess
-from structured_scene import corridor_scene, pose, room_scene, scan_pair, structured_scene
+from structured_scene import Rectangle, corridor_scene, pose, room_scene, scan_pair, structured_scene
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
 
@@ -206,18 +208,25 @@ def test_icp_with_the_paper_settings(room_registration):
 
 
 def test_result_correspondences_are_the_nearest_matches_at_T_hat(room_registration):
+    """The estimate rests on the nearest matches within the fine pass's distance (the
+    default chain's); fitness and inlier RMSE are those within max_correspondence_distance."""
     reading, reference, result, _, config = room_registration
+    assert 0.0 < config.fine_correspondence_distance < config.max_correspondence_distance
     moved = reading.points @ result.T_hat[:3, :3].T + result.T_hat[:3, 3]
     distances = cdist(moved, reference.points)
     nearest = distances.argmin(axis=1)
-    matched = distances.min(axis=1) < config.max_correspondence_distance
-    np.testing.assert_array_equal(result.reading_inliers, reading.points[matched])
-    np.testing.assert_array_equal(result.reference_inliers, reference.points[nearest[matched]])
-    np.testing.assert_array_equal(result.reference_inlier_normals, reference.normals[nearest[matched]])
-    assert result.fitness == pytest.approx(matched.mean())
+    used = distances.min(axis=1) < config.fine_correspondence_distance
+    np.testing.assert_array_equal(result.reading_inliers, reading.points[used])
+    np.testing.assert_array_equal(result.reference_inliers, reference.points[nearest[used]])
+    np.testing.assert_array_equal(result.reference_inlier_normals, reference.normals[nearest[used]])
+    judged = distances.min(axis=1) < config.max_correspondence_distance
+    assert result.fitness == pytest.approx(judged.mean())
+    judged_residuals = point_to_plane_residuals(result.T_hat, reading.points[judged],
+                                                reference.points[nearest[judged]],
+                                                reference.normals[nearest[judged]])
+    assert result.inlier_rmse == pytest.approx(np.sqrt(np.mean(judged_residuals ** 2)))
     residuals = point_to_plane_residuals(result.T_hat, result.reading_inliers, result.reference_inliers,
                                          result.reference_inlier_normals)
-    assert result.inlier_rmse == pytest.approx(np.sqrt(np.mean(residuals ** 2)))
     assert result.residual_variance == pytest.approx(residuals @ residuals / (len(residuals) - 6))
 
 
@@ -238,7 +247,10 @@ def test_information_matches_finite_differences(room_registration):
 
 
 def test_icp_matches_open3d_point_to_plane(room_registration):
-    reading, reference, result, _, config = room_registration
+    """One pass (Open3D has no fine pass) reaches Open3D's point-to-plane T_hat."""
+    reading, reference, fine_result, _, fine_config = room_registration
+    config = dataclasses.replace(fine_config, fine_correspondence_distance=0.0)
+    result = register(reading, reference, fine_result.T_init, config)
     registration = o3d.pipelines.registration
     source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(reading.points))
     target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(reference.points))
@@ -253,17 +265,21 @@ def test_icp_matches_open3d_point_to_plane(room_registration):
 
 def test_iteration_limit_reports_not_converged(room_registration):
     reading, reference, result, _, config = room_registration
-    limited = register(reading, reference, result.T_init, dataclasses.replace(config, max_iterations=1))
+    limited = register(reading, reference, result.T_init, dataclasses.replace(
+        config, max_iterations=1, fine_correspondence_distance=0.0))
     assert limited.num_iterations == 1 and not limited.converged
+    # With the fine pass, each pass runs to the limit: two iterations in all.
+    limited = register(reading, reference, result.T_init, dataclasses.replace(config, max_iterations=1))
+    assert limited.num_iterations == 2 and not limited.converged
 
 
 def test_limit_cycle_stops_early_at_its_best_state():
     """A case (found by search) where the correspondences circle through four sets from
     iteration 4 on: register stops when a set recurs (iteration 8) instead of running to
     max_iterations, and returns the cycle's state with the lowest inlier RMSE (the 7th). The
-    search used normals from 10 neighbours (the default before v2.3)."""
+    search used normals from 10 neighbours and one pass (the chain before v2.3)."""
     points_i, points_j, T = scan_pair(room_scene(), T_WORLD_I, T_WORLD_J, 40_000, 0.01, seed=15)
-    config = ICPConfig(normal_neighbours=10)
+    config = ICPConfig(normal_neighbours=10, fine_correspondence_distance=0.0)
     reference, reading = prepare_scan(points_i, config, 1), prepare_scan(points_j, config, 2)
     T_init = T @ se3.exp(GUESS_ERROR)
     result = register(reading, reference, T_init, config)
@@ -274,6 +290,42 @@ def test_limit_cycle_stops_early_at_its_best_state():
     np.testing.assert_array_equal(result.T_hat, cycle[7].T_hat)
     np.testing.assert_array_equal(result.reading_inliers, cycle[7].reading_inliers)
     assert result.inlier_rmse == min(state.inlier_rmse for state in cycle.values())
+
+
+def test_fine_pass_removes_the_pull_of_what_only_one_scan_sees():
+    """A 10 m x 2.5 m panel 0.7 m in front of a wall is in the reading only (a parked van
+    that appeared). Matched out to 1 m, its points pull the alignment towards the wall
+    (measured: 0.31 m along x); a fine pass within 0.5 m leaves them out (measured: 3 cm,
+    most of it along z). Without the fine pass register is the single pass it was."""
+    points_i, points_j, T = scan_pair(room_scene(), T_WORLD_I, T_WORLD_J, 40_000, 0.005, seed=3)
+    panel_world = Rectangle((7.3, -5.0, 0.0), (0.0, 10.0, 0.0), (0.0, 0.0, 2.5)).sample(
+        8000, np.random.default_rng(5))
+    T_sensor_world = se3.inverse(T_WORLD_J)
+    reading_points = np.vstack([points_j, panel_world @ T_sensor_world[:3, :3].T + T_sensor_world[:3, 3]])
+    single = ICPConfig(fine_correspondence_distance=0.0)
+    fine = ICPConfig(fine_correspondence_distance=0.5)
+    reference, reading = prepare_scan(points_i, single, 1), prepare_scan(reading_points, single, 2)
+    T_init = T @ se3.exp(GUESS_ERROR)
+    first = register(reading, reference, T_init, single)
+    refined = register(reading, reference, T_init, fine)
+    assert np.linalg.norm(se3.xi_error(first.T_hat, T)[:3]) > 0.2
+    assert np.linalg.norm(se3.xi_error(refined.T_hat, T)[:3]) < 0.05
+    # The estimate rests on the matches within 0.5 m; it is judged (fitness, inlier RMSE) at
+    # the main distance, as a single pass ending at the refined T_hat would be.
+    assert refined.num_iterations > first.num_iterations
+    np.testing.assert_array_equal(refined.T_init, T_init)
+    moved = refined.reading_inliers @ refined.T_hat[:3, :3].T + refined.T_hat[:3, 3]
+    assert np.linalg.norm(moved - refined.reference_inliers, axis=1).max() < 0.5
+    assert len(refined.reading_inliers) < refined.fitness * len(reading)
+    moved_all = reading.points @ refined.T_hat[:3, :3].T + refined.T_hat[:3, 3]
+    within = np.linalg.norm(moved_all[:, None, :] - reference.points[None, :, :], axis=2).min(axis=1) < 1.0
+    assert refined.fitness == pytest.approx(within.mean())
+    assert 0.0 < refined.inlier_rmse < first.inlier_rmse + 0.1
+    # A fine distance at or above the main one is no second pass.
+    same = register(reading, reference, T_init, ICPConfig(fine_correspondence_distance=1.0))
+    assert ICPConfig().fine_correspondence_distance == 0.5  # the node's chain
+    np.testing.assert_array_equal(same.T_hat, first.T_hat)
+    assert same.num_iterations == first.num_iterations
 
 
 def test_same_inputs_give_the_same_result(room_pair):
@@ -391,3 +443,25 @@ def test_icp_config_differences_and_the_one_rule_of_what_a_model_learns():
     noise_only = ICPConfig(seed=3, sensor_noise_std=0.1).to_dict()
     assert icp_mismatch(base.to_dict(), noise_only) == []
     assert icp_mismatch(base.to_dict(), other.to_dict()) == ["num_samples"]
+
+
+def test_a_record_without_a_later_field_ran_the_chain_before_it():
+    """Models and data sets recorded before `fine_correspondence_distance` existed ran the
+    single pass: their settings read as 0 there, whatever today's default, so a node with
+    the fine pass on refuses them (and a record that names the field keeps it)."""
+    from dbicp_ros.covariance.learned import icp_mismatches
+    from dbicp_ros.training.data import icp_mismatch
+
+    shipped = json.loads((REPO_ROOT / "models" / "realtime.json").read_text())["icp_config"]
+    assert "fine_correspondence_distance" not in shipped
+    assert ICPConfig.from_record(shipped).fine_correspondence_distance == 0.0
+    assert ICPConfig.from_record({"fine_correspondence_distance": 0.4}).fine_correspondence_distance == 0.4
+    old_record = {k: v for k, v in ICPConfig(fine_correspondence_distance=0.0).to_dict().items()
+                  if k != "fine_correspondence_distance"}
+    assert icp_mismatches(old_record, ICPConfig(fine_correspondence_distance=0.0)) == []
+    assert icp_mismatches(old_record, ICPConfig(fine_correspondence_distance=0.5)) == [
+        "icp.fine_correspondence_distance: node 0.5, model 0.0"]
+    assert icp_mismatch(old_record, ICPConfig(fine_correspondence_distance=0.5).to_dict()) == [
+        "fine_correspondence_distance"]
+    with pytest.raises(ConfigError, match="must be a mapping"):
+        ICPConfig.from_record([1, 2])

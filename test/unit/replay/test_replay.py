@@ -472,10 +472,11 @@ def test_calibrate_then_replay_brings_dm_towards_one(over_confident_model, tmp_p
 
     drive = replay_inputs.simulate(16, seed=5)
     bag = replay_inputs.write_bag(tmp_path / "drive", drive, "mcap")
-    # realtime.pt's chain: the node's parameters with normals from 10 neighbours
+    # realtime.pt's chain: the node's parameters with normals from 10 neighbours and one pass
     params = tmp_path / "params_nn10.yaml"
     # and the failure model off: the D_M compared below is the model's own
     text = re.sub(r"normal_neighbours: \d+", "normal_neighbours: 10", CONFIG.read_text())
+    text = re.sub(r"fine_correspondence_distance: [0-9.]+", "fine_correspondence_distance: 0.0", text)
     params.write_text(re.sub(r"(    outcome:\n      enabled: )true", r"\1false", text))
     assert "enabled: false" in params.read_text()
     new_model = tmp_path / "models" / "mine.pt"

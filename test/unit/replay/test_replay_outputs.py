@@ -148,8 +148,8 @@ def test_the_report_opens_with_a_verdict_per_method_and_holds_no_absolute_path(t
                 "constant-fit": row(1.0, 1.0, 0.95),
                 "meta": {"input": str(tmp_path / "drive.mcap"), "pairs": 99, "ground_truth": True,
                          "odometry_covariance_source": "model",
-                         "odometry_covariance_reason": f"auto: model file {tmp_path}/models/v2_3.pt is present",
-                         "model": {"path": str(tmp_path / "models" / "v2_3.pt"), "sha256": "ab", "config": "fast",
+                         "odometry_covariance_reason": f"auto: model file {tmp_path}/models/v2_4.pt is present",
+                         "model": {"path": str(tmp_path / "models" / "v2_4.pt"), "sha256": "ab", "config": "fast",
                                    "mc_samples": 20, "calibration_std_scale": [1.0] * 6},
                          "params_file": str(tmp_path / "robot.yaml"), "input_identity": {"sha256": "cd"}}}
     assert verdict_lines(document) == [
@@ -165,8 +165,8 @@ def test_the_report_opens_with_a_verdict_per_method_and_holds_no_absolute_path(t
     lines = report.splitlines()
     assert lines[0] == "# Replay report: drive.mcap" and lines[2:6] == verdict_lines(document)
     assert str(tmp_path) not in report and not ABSOLUTE_PATH.search(report)
-    assert "- model: v2_3.pt (config fast" in report and "- parameter file: robot.yaml" in report
-    assert "(auto: model file v2_3.pt is present)" in report
+    assert "- model: v2_4.pt (config fast" in report and "- parameter file: robot.yaml" in report
+    assert "(auto: model file v2_4.pt is present)" in report
 
 
 def test_error_panels_show_the_width_of_every_band():

@@ -1,20 +1,21 @@
-# Recipe of models/v2_3.pt, the default model, from scratch:
-#   python scripts/reproduce_model.py scripts/recipes/v2_3.yaml --work DIR [--out models/v2_3.pt]
-# Its lineage, stage by stage: v2 (two stages from scratch, network `fast`), v2.1 (one epoch
-# reading each pair through ICP's initial guess), v2.2 (two stages with the pair's motion as
-# an input of the head, plus the randomised-layout sets), v2.3 (two stages on the same sets
-# rebuilt through the node's ICP chain, normals from 30 neighbours). Every set is built by
+# Recipe of models/v2_4.pt, the default model, from scratch:
+#   python scripts/reproduce_model.py scripts/recipes/v2_4.yaml --work DIR [--out models/v2_4.pt]
+# Its lineage: v2_3.yaml's stages (v2, v2.1, v2.2, v2.3), then v2.4: the same sets rebuilt
+# through the node's chain with the fine pass (config/covariance_node.yaml: normals from 30
+# neighbours, a second pass within 0.5 m), one fine-tuning stage. Every set is built by
 # `dbicp dataset` (options below); every stage by `dbicp train` from the previous stage's
-# best.pt; the export calibrates on v2's validation set of the 30-neighbour chain.
-name: v2_3
+# best.pt; the export calibrates on v2's validation set of the fine-pass chain.
+name: v2_4
 description: >
   Covariance network `fast` (dropout from the regression layer on), reading the pair through
-  ICP's initial guess and the pair's motion, for the node's ICP chain (config/covariance_node.yaml,
-  normals from 30 neighbours); simulated data only: eight spinning sensors at 10 and 20 Hz,
-  randomised noise and beam layouts, the Livox-class pattern, handheld, legged and indoor
-  platforms, heavy-tailed initial guesses.
+  ICP's initial guess and the pair's motion, for the node's ICP chain (config/covariance_node.yaml:
+  normals from 30 neighbours, a fine pass within 0.5 m); simulated data only: eight spinning
+  sensors at 10 and 20 Hz, randomised noise and beam layouts, the Livox-class pattern,
+  handheld, legged and indoor platforms, heavy-tailed initial guesses.
 notes: >
-  Every data set is built with the current simulator and builder. The shipped weights were
+  The record fine-tuned v2.4 from the exported models/v2_3.pt (the weights of v2_3_stage2's
+  best.pt; fine-tuning starts uncalibrated either way); this recipe starts it from that
+  best.pt. Every data set is built with the current simulator and builder. The shipped weights were
   trained on v2's sets (nn10/* and nn30/* without the layouts) built at an older commit,
   before the simulated car rode on wheels and a suspension: the plain and forest car drives
   differ now (street and corridor are the same), so the weights and calibration will differ
@@ -74,9 +75,14 @@ datasets:
                            sim-seed: 560, seed: 5006}
       layouts/hesai_p64: {sim-sensor: hesai_p64, sim-randomise-layout: true, sim-scans: 30, sim-sequences: 2,
                           sim-seed: 570, seed: 5007}
-  # The same sets through the node's ICP chain (config/covariance_node.yaml: normals from 30
-  # neighbours), which v2.3 was trained and calibrated on.
+  # The same sets through the node's ICP chain of the time (scripts/recipes/chains/v2_3.yaml:
+  # normals from 30 neighbours, one pass), which v2.3 was trained and calibrated on.
   nn30:
+    options: {<<: *v2_options, config: scripts/recipes/chains/v2_3.yaml}
+    sets: *v2_sets
+  # The same sets through the node's chain with the fine pass (config/covariance_node.yaml),
+  # which v2.4 was trained and calibrated on.
+  nn30f:
     options: {<<: *v2_options, config: config/covariance_node.yaml}
     sets: *v2_sets
   # Evaluation only, the node's chain: in distribution (sensors trained on, unseen seeds)
@@ -156,7 +162,7 @@ stages:
     epochs: 4
     lr: 5.0e-5
     nproc: 2
-  - name: v2_3_stage2                      # v2_3.pt
+  - name: v2_3_stage2                      # v2_3.pt (not exported here)
     parent: v2_3_stage1
     data: [nn30/train/*, nn30/train2/*, nn30/layouts/*]
     val: nn30/val
@@ -164,9 +170,17 @@ stages:
     epochs: 3
     lr: 3.0e-5
     nproc: 2
+  - name: v2_4                             # v2_4.pt: the node's chain with the fine pass
+    parent: v2_3_stage2
+    data: [nn30f/train/*, nn30f/train2/*, nn30f/layouts/*]
+    val: nn30f/val
+    icp: {normal_neighbours: 30, fine_correspondence_distance: 0.5}
+    epochs: 3
+    lr: 5.0e-5
+    nproc: 2
 
 export:
-  calibrate-on: [nn30/val]
+  calibrate-on: [nn30f/val]
   dropout-start: regression
 
 evaluate:
