@@ -114,7 +114,7 @@ class OdometryLimits:
         if angular_speed > self.max_angular_speed:
             return (f"angular speed {angular_speed:.3f} rad/s > max_angular_speed "
                     f"{self.max_angular_speed} rad/s")
-        if self.reject_unconverged and not result.converged and result.num_iterations >= max_iterations:
+        if self.reject_unconverged and result.iteration_limit_reached:
             return f"not converged after icp.max_iterations = {max_iterations} iterations"
         return None
 

@@ -82,8 +82,10 @@ class RegistrationResult:
         fitness: fraction of the reading points matched within max_correspondence_distance
             at T_hat [-] (after a fine pass too: what ranking, gates and the failure model read).
         inlier_rmse: sqrt(mean r^2) of those matches' point-to-plane residuals at T_hat [m].
-        num_iterations: Gauss-Newton iterations done [-].
-        converged: the tolerances were met before max_iterations.
+        num_iterations: Gauss-Newton iterations done, of both passes with a fine pass [-].
+        converged: the tolerances were met before max_iterations (in the pass that gave T_hat).
+        iteration_limit_reached: the pass that gave T_hat ran to max_iterations without
+            meeting the tolerances (what limits.reject_unconverged rejects).
         reading_points: (M, 3) the reading's samples (reading frame), exactly as the
             network reads them.
         reference_points: (K, 3) the reference's samples (reference frame).
@@ -101,6 +103,7 @@ class RegistrationResult:
     inlier_rmse: float
     num_iterations: int
     converged: bool
+    iteration_limit_reached: bool
     reading_points: np.ndarray
     reference_points: np.ndarray
     reading_inliers: np.ndarray
@@ -306,6 +309,7 @@ def _register_pass(reading: PreparedScan | SampledScan, reference: PreparedScan,
     return RegistrationResult(
         T_hat=T_hat, T_init=T_init, fitness=match.fitness, inlier_rmse=match.rmse,
         num_iterations=iteration, converged=converged,
+        iteration_limit_reached=not converged and iteration >= config.max_iterations,
         reading_points=reading.points, reference_points=reference.points,
         reading_inliers=reading.points[match.reading_index],
         reference_inliers=reference.points[match.reference_index],

@@ -1,10 +1,11 @@
 # Recipe of models/v2_4.pt, the default model, from scratch:
 #   python scripts/reproduce_model.py scripts/recipes/v2_4.yaml --work DIR [--out models/v2_4.pt]
-# Its lineage: v2_3.yaml's stages (v2, v2.1, v2.2, v2.3), then v2.4: the same sets rebuilt
+# Its lineage: the stages of v2, v2.1, v2.2 and v2.3, then v2.4: the same sets rebuilt
 # through the node's chain with the fine pass (config/covariance_node.yaml: normals from 30
 # neighbours, a second pass within 0.5 m), one fine-tuning stage. Every set is built by
 # `dbicp dataset` (options below); every stage by `dbicp train` from the previous stage's
-# best.pt; the export calibrates on v2's validation set of the fine-pass chain.
+# best.pt; the export calibrates on v2's validation set of the fine-pass chain and a second
+# one of the other four car sensors.
 name: v2_4
 description: >
   Covariance network `fast` (dropout from the regression layer on), reading the pair through
@@ -84,7 +85,10 @@ datasets:
   # which v2.4 was trained and calibrated on.
   nn30f:
     options: {<<: *v2_options, config: config/covariance_node.yaml}
-    sets: *v2_sets
+    sets:
+      <<: *v2_sets
+      # v2.4's calibration also reads the other four car sensors (validation seeds)
+      val2: {sim-sensor: [os1_64, vlp32c, hesai_xt32, os2_64], sim-scans: 24, sim-seed: 920, seed: 1020}
   # Evaluation only, the node's chain: in distribution (sensors trained on, unseen seeds)
   # and sensors never trained on (wide field-of-view OS0 layouts, the 16-beam VLP-16).
   eval:
@@ -180,7 +184,7 @@ stages:
     nproc: 2
 
 export:
-  calibrate-on: [nn30f/val]
+  calibrate-on: [nn30f/val, nn30f/val2]
   dropout-start: regression
 
 evaluate:

@@ -127,7 +127,7 @@ def test_v2_4_recipe_expands_into_its_lineage(tmp_path):
     assert set(kinds[export_at + 1:]) == {"dataset", "evaluate"}
     export = flags(cmds[export_at])
     assert export["--checkpoint"] == [str(work / "runs" / "v2_4" / "best.pt")]
-    assert export["--calibrate-on"] == [str(work / "data" / "nn30f" / "val")]
+    assert export["--calibrate-on"] == [str(work / "data" / "nn30f" / "val"), str(work / "data" / "nn30f" / "val2")]
     assert export["--dropout-start"] == ["regression"]
     assert export["--out"] == [str(work / "v2_4.pt")]
     assert export["--note"][0].startswith("recipe v2_4 (scripts/recipes/v2_4.yaml, sha256 ")

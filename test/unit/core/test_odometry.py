@@ -430,6 +430,28 @@ def test_a_diverged_registration_publishes_the_prior_or_is_dropped_without_the_o
     assert lenient.process(scans[1], stamps[1]) is not None
 
 
+def test_only_a_pass_that_ran_out_of_iterations_is_unconverged():
+    """With the fine pass, num_iterations counts both passes: a total above
+    icp.max_iterations is no divergence unless the pass that gave T_hat ran out."""
+    import dataclasses
+
+    from dbicp_ros.odometry import OdometryLimits
+    from dbicp_ros.registration import prepare_scan, register
+
+    rng = np.random.default_rng(3)
+    points = rng.uniform(-20.0, 20.0, (20_000, 3)) * np.array([1.0, 1.0, 0.1])
+    config = ICPConfig()
+    scan = prepare_scan(points, config, 0)
+    result = register(scan, scan, np.eye(4), config)
+    limits, motion = OdometryLimits(), np.eye(4)
+    long_but_converged = dataclasses.replace(result, num_iterations=70, converged=False,
+                                             iteration_limit_reached=False)
+    assert limits.divergence(long_but_converged, motion, 0.1, config.max_iterations) is None
+    ran_out = dataclasses.replace(result, converged=False, iteration_limit_reached=True)
+    assert "not converged" in limits.divergence(ran_out, motion, 0.1, config.max_iterations)
+    assert OdometryLimits(reject_unconverged=False).divergence(ran_out, motion, 0.1, 50) is None
+
+
 def test_limits_validate_their_values():
     from dbicp_ros.odometry import OdometryLimits
 

@@ -189,7 +189,7 @@ def _result(T_hat: np.ndarray, p: np.ndarray, q: np.ndarray, n: np.ndarray) -> R
     jacobian = point_to_plane_jacobian(T_hat, p, n)
     residuals = point_to_plane_residuals(T_hat, p, q, n)
     fields = dict(T_hat=T_hat, T_init=T_hat, fitness=1.0, inlier_rmse=float(np.sqrt(np.mean(residuals ** 2))),
-                  num_iterations=1, converged=True, reading_points=p, reference_points=q,
+                  num_iterations=1, converged=True, iteration_limit_reached=False, reading_points=p, reference_points=q,
                   reading_inliers=p, reference_inliers=q, reference_inlier_normals=n,
                   information=jacobian.T @ jacobian,
                   residual_variance=float(residuals @ residuals) / (len(p) - 6))

@@ -267,10 +267,11 @@ def test_iteration_limit_reports_not_converged(room_registration):
     reading, reference, result, _, config = room_registration
     limited = register(reading, reference, result.T_init, dataclasses.replace(
         config, max_iterations=1, fine_correspondence_distance=0.0))
-    assert limited.num_iterations == 1 and not limited.converged
+    assert limited.num_iterations == 1 and not limited.converged and limited.iteration_limit_reached
     # With the fine pass, each pass runs to the limit: two iterations in all.
     limited = register(reading, reference, result.T_init, dataclasses.replace(config, max_iterations=1))
-    assert limited.num_iterations == 2 and not limited.converged
+    assert limited.num_iterations == 2 and not limited.converged and limited.iteration_limit_reached
+    assert result.converged and not result.iteration_limit_reached
 
 
 def test_limit_cycle_stops_early_at_its_best_state():
