@@ -8,7 +8,7 @@ ICP + hessian), ICP iteration counts, the registration errors against the ground
 machine and the ICPConfig.
 
 Scans (generated before timing):
-    scene: test/structured_scene.py's walled yard, uniform surface samples with 1 cm noise,
+    scene: test/fixtures/structured_scene.py's walled yard, uniform surface samples with 1 cm noise,
            the sensor moving 0.5 m and turning 1 degree per scan;
     sim:   dbicp_ros.sim ray-cast sweeps (HDL-64 in the street world) along its trajectory.
 The initial guess is the true motion perturbed by 10 cm and 0.5 degree.
@@ -38,7 +38,7 @@ PREPARE_STAGES = ("crop", "sample", "normals")
 
 def scene_scans(count: int, num_points: int, seed: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """`count` scans of the structured yard and their sensor poses T_world_sensor."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test" / "fixtures"))
     from structured_scene import pose, scan_from_pose, structured_scene
 
     scene, rng = structured_scene(), np.random.default_rng(seed)
@@ -72,9 +72,9 @@ def main() -> None:
                         help="icp.fine_correspondence_distance (default: ICPConfig's; 0: one pass)")
     args = parser.parse_args()
 
-    config = ICPConfig(seed=args.seed)
-    if args.fine_correspondence_distance is not None:
-        config = ICPConfig(seed=args.seed, fine_correspondence_distance=args.fine_correspondence_distance)
+    fine = {} if args.fine_correspondence_distance is None else {
+        "fine_correspondence_distance": args.fine_correspondence_distance}
+    config = ICPConfig(seed=args.seed, **fine)
     if args.source == "scene":
         scans, poses = scene_scans(args.pairs + 1, args.points, args.seed)
     else:

@@ -2,7 +2,7 @@
 Fast DDS defaults and with config/fastdds_shm.xml (32 MB shared-memory segment).
 
 For every profile and rate, a subscriber process and a publisher process
-(test/large_cloud_peer.py) run on this machine; the publisher sends ``--count`` clouds of
+(test/fixtures/large_cloud_peer.py) run on this machine; the publisher sends ``--count`` clouds of
 ``--points`` points (x, y, z, intensity float32, point_step 20: 100k points = 2.0 MB) with
 sensor-data QoS (best effort by default) and the subscriber counts those that arrive and decode exactly. Prints JSON.
 
@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-PEER = REPO_ROOT / "test" / "large_cloud_peer.py"
+PEER = REPO_ROOT / "test" / "fixtures" / "large_cloud_peer.py"
 PROFILE = REPO_ROOT / "config" / "fastdds_shm.xml"
 PROFILE_VARIABLES = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
 

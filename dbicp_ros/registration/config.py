@@ -6,8 +6,9 @@ setup (after Landry et al. 2019): 2048 random points, normals from the nearest p
 full cloud, point-to-plane ICP; but normals from 30 neighbours instead of the paper's 10
 (the chain drifts far less on street scans) and a fine pass within 0.5 m after the pass
 within 1 m (what only one scan sees no longer pulls the estimate). `ICPConfig.from_yaml`
-(and `from_mapping`) accepts a flat mapping, an `icp:` section or the node's ROS 2 parameter file; invalid
-values and unknown keys raise ConfigError naming the key; `to_dict` gives the flat mapping.
+(and `from_mapping`) accepts a flat mapping, an `icp:` section or the node's ROS 2
+parameter file; invalid values and unknown keys raise ConfigError naming the key; `to_dict`
+gives the flat mapping, `from_record` reads one recorded before a field existed.
 """
 from __future__ import annotations
 

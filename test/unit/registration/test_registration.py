@@ -325,6 +325,12 @@ def test_fine_pass_removes_the_pull_of_what_only_one_scan_sees():
     # A fine distance at or above the main one is no second pass.
     same = register(reading, reference, T_init, ICPConfig(fine_correspondence_distance=1.0))
     assert ICPConfig().fine_correspondence_distance == 0.5  # the node's chain
+    # Fewer correspondences within 0.5 m than min_correspondences: the first pass stands.
+    strict = dataclasses.replace(fine, min_correspondences=len(refined.reading_inliers) + 1)
+    kept = register(reading, reference, T_init, strict)
+    assert first.fitness * len(reading) >= strict.min_correspondences
+    np.testing.assert_array_equal(kept.T_hat, first.T_hat)
+    assert kept.num_iterations == first.num_iterations
     np.testing.assert_array_equal(same.T_hat, first.T_hat)
     assert same.num_iterations == first.num_iterations
 

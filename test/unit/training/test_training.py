@@ -500,3 +500,21 @@ def test_a_network_trained_through_the_initial_guess_is_validated_calibrated_and
     through_guess = mc_predictions(module, val["reading_points"], val["reference_points"], val["T_init"], VAL_MC)
     scored = evaluate(val["xi"], through_guess["cov_aleatoric"] + through_guess["cov_epistemic"])
     assert report["methods"]["model"]["nll"] == pytest.approx(scored["nll"], rel=1e-9)
+
+
+def test_an_export_names_its_parent_without_the_parents_split_list():
+    """Fine-tuning from an exported model: notes.training keeps the parent's name, sha256,
+    training-data sha256 and recipe, not its per-set list (the parent's own metadata has it),
+    so that a chain of fine-tunings stays within the metadata limit."""
+    from dbicp_ros.training.export import _parent_reference
+
+    splits = {"train": [{"name": f"set{k}", "manifest_sha256": "ab" * 32, "num_registrations": 928}
+                        for k in range(20)]}
+    parent = {"kind": "exported", "path": "models/v2_3.pt", "sha256": "cd" * 32, "config_name": "fast",
+              "training_data": {"sha256": "ef" * 32, "recipe": "scripts/recipes/v2_3.yaml", "splits": splits}}
+    named = _parent_reference(parent)
+    assert named == {**parent, "training_data": {"sha256": "ef" * 32, "recipe": "scripts/recipes/v2_3.yaml"}}
+    assert "splits" in parent["training_data"]  # the checkpoint's own record is left as it was
+    checkpoint_parent = {"kind": "checkpoint", "sha256": "12" * 32, "training_data": {"train": [{"path": "d"}]}}
+    assert _parent_reference(checkpoint_parent) == checkpoint_parent
+    assert _parent_reference(None) is None
