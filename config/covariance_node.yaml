@@ -125,7 +125,7 @@ covariance_node:
       enabled: true
       bias: -4.2287
       weights: [-23.7759, -1.4025, 0.3836]  # log fitness ratio, log RMSE ratio, hypothesis disagreement
-      prior_spread_factor: 2.0
+      prior_spread_factor: [1.4879, 0.8988]  # [translation, rotation], dbicp fit-outcome on simulated drives
       failure_floor_std: [0.1, 0.1, 0.05, 0.01, 0.01, 0.02]  # [m, m, m, rad, rad, rad]
       spread_history: 20          # recent registrations whose prior errors make the spread
 

@@ -143,6 +143,10 @@ class OdometryUpdate:
         published, failure_probability, cov_failure: "registration" or "prior", the failure
             model's probability (1 for the prior) and the failure covariance (None when the
             outcome model is off).
+        prior_spread: the variances (6,) of the constant-velocity prior's recent errors, m^2
+            and rad^2, that the failure covariance grew from, before its factors and floor:
+            zeros before any registration was accepted, None with the outcome model off.
+            `dbicp fit-outcome` fits the factors on them.
         timings_ms: wall time per stage, milliseconds: preprocess (crop and sampling),
             reference_wait (waiting for the reference's normals, deferred from the scan
             before: about 0 when a core was free), registration, covariance, integration,
@@ -167,6 +171,7 @@ class OdometryUpdate:
     published: str = PUBLISHED_REGISTRATION
     failure_probability: float = 0.0
     cov_failure: np.ndarray | None = None
+    prior_spread: np.ndarray | None = None
 
 
 class ScanDropped(Exception):
@@ -405,7 +410,8 @@ class LidarOdometry:
         timer.lap("registration")
         estimate = _dropping(CovarianceInvalid, DROP_COVARIANCE_INVALID, self.estimate_covariance, result)
         timer.lap("covariance")
-        published, probability, cov_failure = self._assess(hypothesis, divergence)
+        spread = self._spread.variances()
+        published, probability, cov_failure = self._assess(hypothesis, divergence, spread)
         update = _dropping(CovarianceInvalid, DROP_COVARIANCE_INVALID, self._integrate, result, estimate,
                            stamp, dt, T_init if published == PUBLISHED_PRIOR else None, probability, cov_failure)
         timer.lap("integration")
@@ -415,16 +421,18 @@ class LidarOdometry:
             if probability < 0.5:
                 self._spread.add(T_init, update.T_rel_sensor)
         return dataclasses.replace(update, timings_ms=timer.finish(), hypothesis=hypothesis, published=published,
-                                   failure_probability=probability, cov_failure=cov_failure)
+                                   failure_probability=probability, cov_failure=cov_failure,
+                                   prior_spread=None if cov_failure is None else spread)
 
-    def _assess(self, hypothesis: HypothesisOutcome, divergence: str | None) -> tuple[str, float, np.ndarray | None]:
+    def _assess(self, hypothesis: HypothesisOutcome, divergence: str | None,
+                spread_variances: np.ndarray) -> tuple[str, float, np.ndarray | None]:
         """(what is published, the probability that the registration failed, the failure
-        covariance): the registration with the failure model's probability, or, when every
-        hypothesis diverged, the prior's motion with probability 1 (counted in
-        `prior_published`, `last_prior_detail` saying why)."""
+        covariance grown from `spread_variances`): the registration with the failure model's
+        probability, or, when every hypothesis diverged, the prior's motion with probability 1
+        (counted in `prior_published`, `last_prior_detail` saying why)."""
         if not self.outcome.enabled:
             return PUBLISHED_REGISTRATION, 0.0, None
-        cov_failure = failure_covariance(self._spread, self.outcome)
+        cov_failure = failure_covariance(spread_variances, self.outcome)
         if divergence is not None:
             self.prior_published += 1
             self.last_prior_detail = divergence

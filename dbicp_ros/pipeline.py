@@ -186,7 +186,9 @@ class PairRecord:
         outside the odometry's chain. published: "registration" (ICP's T_hat) or "prior"
         (every hypothesis diverged: T_hat is the constant-velocity prior's motion);
         failure_probability: the failure model's probability, by which every method's
-        covariance in `covs` was grown (covariance.outcome.with_failure).
+        covariance in `covs` was grown (covariance.outcome.with_failure); prior_spread: the
+        variances (6,) of the prior's recent errors that the failure covariance grew from
+        (None with the outcome model off or outside the odometry's chain).
     """
 
     index: int
@@ -215,6 +217,7 @@ class PairRecord:
     hypothesis: HypothesisOutcome | None = None
     published: str = PUBLISHED_REGISTRATION
     failure_probability: float = 0.0
+    prior_spread: np.ndarray | None = None
 
 
 def scan_indices(length: int, start: int = 0, end: int | None = None, stride: int = 1) -> range:
@@ -350,7 +353,8 @@ def replay(seq: ScanSequence, odometry: LidarOdometry, estimators: Estimators,
             guess=0, fitness=float(result.fitness), inlier_rmse=float(result.inlier_rmse),
             iterations=int(result.num_iterations), converged=bool(result.converged),
             timings_ms=dict(update.timings_ms), odometry_resets=int(odometry.resets), hypothesis=update.hypothesis,
-            published=update.published, failure_probability=update.failure_probability)
+            published=update.published, failure_probability=update.failure_probability,
+            prior_spread=update.prior_spread)
         reference_index = i
 
 

@@ -1,5 +1,6 @@
 """`dbicp fit-outcome REPLAY_DIR [REPLAY_DIR ...]`: fit the failure model of the published
-covariance (`outcome.bias`, `outcome.weights`) on replays of simulated drives, and print
+covariance (`outcome.bias`, `outcome.weights`, and the failure covariance's
+`outcome.prior_spread_factor` from the failed pairs) on replays of simulated drives, and print
 the parameters as node parameter YAML with the fit's quality (JSON on stderr).
 
     dbicp replay sim/handheld/kitti --out replays/handheld --no-plots
@@ -41,5 +42,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"# {fit['failed']} of {fit['pairs']} pairs failed; AUROC {fit['auroc']}")
     print("/**:\n  ros__parameters:\n    outcome:")
     print(f"      bias: {fit['parameters']['outcome.bias']:g}\n      weights: [{weights}]")
+    factors = fit["parameters"].get("outcome.prior_spread_factor")
+    if factors is not None:
+        print(f"      prior_spread_factor: [{factors[0]:g}, {factors[1]:g}]  # [translation, rotation], "
+              f"fitted on {fit['failure_spread_fit']['pairs']} failed pairs")
     print(json.dumps(fit, indent=2), file=sys.stderr)
     return EXIT_OK

@@ -4,10 +4,11 @@ ICP's own statistics, and the covariance that carries it.
 `failure_probability(features, settings)` is a logistic model of `OutcomeFeatures` (the
 fitness and inlier RMSE against the recent registrations', and how far the kept hypothesis
 moved from the first), fitted on simulated chain drives (`fit_failure_model`). A failed
-registration's error is of the size of the prior's: `PriorSpread` keeps the covariance of
+registration's error is of the size of the prior's: `PriorSpread` keeps the variances of
 the recent innovations log(T_prior^-1 T_hat)^vee. The published covariance is the mixture's
-moment, `cov + p * cov_failure` with `cov_failure = prior_spread_factor^2 * spread +
-diag(failure_floor_std^2)` ([rho; phi], m and rad, right perturbation, reading frame).
+moment `cov + p * diag(k^2 spread + failure_floor_std^2)`, k the `prior_spread_factor` of
+translation and of rotation, fitted on simulated failures (`fit_spread_factors`). [rho; phi],
+m and rad, right perturbation, reading frame.
 """
 from __future__ import annotations
 
@@ -40,9 +41,10 @@ class OutcomeSettings:
         (-23.7759, -1.4025, 0.3836), "", "Logistic failure model: the weights of log(fitness / recent median), "
         "log(inlier RMSE / recent median) and the kept hypothesis' distance from the first run's "
         "result (translation over icp.max_correspondence_distance).", length=3)
-    prior_spread_factor: float = parameter(
-        2.0, "", "A failed registration's error is taken as this many times the spread of the "
-        "constant-velocity prior's recent errors.", minimum=0.0)
+    prior_spread_factor: tuple[float, ...] = parameter(
+        (1.4879, 0.8988), "", "A failed registration's error is taken as these many times the spread of "
+        "the constant-velocity prior's recent errors: [translation, rotation] (fitted in simulation, "
+        "dbicp fit-outcome).", length=2, minimum=0.0)
     failure_floor_std: tuple[float, ...] = parameter(
         (0.1, 0.1, 0.05, 0.01, 0.01, 0.02), "m, m, m, rad, rad, rad", "Smallest standard "
         "deviations of a failed registration's error, [rho; phi].", length=6, minimum=0.0)
@@ -77,7 +79,7 @@ def failure_probability(features: OutcomeFeatures, settings: OutcomeSettings) ->
 
 
 class PriorSpread:
-    """The covariance (6, 6) of the constant-velocity prior's recent errors: the innovations
+    """The spread of the constant-velocity prior's recent errors: the innovations
     log(T_prior^-1 T_hat)^vee ([rho; phi], m and rad) of the last accepted registrations."""
 
     def __init__(self, size: int):
@@ -89,19 +91,56 @@ class PriorSpread:
     def add(self, T_prior: np.ndarray, T_hat: np.ndarray) -> None:
         self._innovations.append(se3.log(se3.inverse(np.asarray(T_prior, float)) @ np.asarray(T_hat, float)))
 
-    def covariance(self) -> np.ndarray:
-        """The second moment about zero of the innovations (zeros while there are none)."""
+    def variances(self) -> np.ndarray:
+        """(6,) the second moment about zero of each innovation component, m^2 and rad^2
+        (zeros while there are none). Only the diagonal: twenty innovations do not pin a
+        6 x 6 covariance, and its cross terms made the fitted factors unstable."""
         if not self._innovations:
-            return np.zeros((6, 6))
-        values = np.stack(self._innovations)
-        return values.T @ values / len(values)
+            return np.zeros(6)
+        return np.mean(np.square(np.stack(self._innovations)), axis=0)
 
 
-def failure_covariance(spread: PriorSpread, settings: OutcomeSettings) -> np.ndarray:
-    """The covariance (6, 6) of a failed registration's error: the prior's spread grown by
-    prior_spread_factor, plus the floor."""
-    floor = np.asarray(settings.failure_floor_std, dtype=float)
-    return settings.prior_spread_factor ** 2 * spread.covariance() + np.diag(floor ** 2)
+def failure_covariance(spread_variances: np.ndarray, settings: OutcomeSettings) -> np.ndarray:
+    """The covariance (6, 6) of a failed registration's error: the prior's spread (its
+    variances (6,), PriorSpread.variances) grown by prior_spread_factor (translation by k_t,
+    rotation by k_r), plus the floor."""
+    return spread_failure_covariance(spread_variances, settings.prior_spread_factor, settings.failure_floor_std)
+
+
+def spread_failure_covariance(spread_variances: np.ndarray, factors, floor_std) -> np.ndarray:
+    """diag(k^2 spread_variances + floor_std^2) (..., 6, 6), k = (k_t, k_t, k_t, k_r, k_r, k_r)
+    for factors (k_t, k_r); spread_variances (..., 6) in m^2 and rad^2."""
+    k_t, k_r = (float(v) for v in factors)
+    k = np.array([k_t] * 3 + [k_r] * 3)
+    variances = np.asarray(spread_variances, dtype=float) * k ** 2 + np.asarray(floor_std, dtype=float) ** 2
+    return variances[..., :, None] * np.eye(6)
+
+
+def fit_spread_factors(xi: np.ndarray, spread_variances: np.ndarray, floor_std) -> tuple[float, float]:
+    """(k_t, k_r) that maximise the Gaussian likelihood of the failed registrations' errors
+    `xi` (N, 6) under `spread_failure_covariance(spread_variances, (k_t, k_r), floor_std)`,
+    with the prior's spread `spread_variances` (N, 6) at those registrations; the blocks are
+    independent, so each factor is a one-dimensional fit. ValueError with fewer than two pairs
+    or non-finite input."""
+    from scipy.optimize import minimize_scalar  # only when fitting: the node applies factors, never fits
+    xi = np.asarray(xi, dtype=float)
+    spread_variances = np.asarray(spread_variances, dtype=float)
+    if xi.ndim != 2 or xi.shape[1] != 6 or len(xi) < 2 or spread_variances.shape != xi.shape:
+        raise ValueError("fit_spread_factors needs xi (N, 6) and spread variances (N, 6) of N >= 2 failed pairs")
+    if not (np.all(np.isfinite(xi)) and np.all(np.isfinite(spread_variances))):
+        raise ValueError("fit_spread_factors needs finite errors and spreads")
+    floor = np.asarray(floor_std, dtype=float) ** 2
+
+    def nll(log_k: float, e2: np.ndarray, v: np.ndarray, f: np.ndarray) -> float:
+        variance = np.exp(2.0 * log_k) * v + f
+        return float(0.5 * np.sum(e2 / variance + np.log(variance)))
+
+    factors = []
+    for block in (slice(0, 3), slice(3, 6)):
+        fit = minimize_scalar(nll, bounds=(np.log(1e-3), np.log(1e3)), method="bounded", options={"xatol": 1e-8},
+                              args=(np.square(xi[:, block]), spread_variances[:, block], floor[block]))
+        factors.append(float(np.exp(fit.x)))
+    return factors[0], factors[1]
 
 
 def with_failure(cov: np.ndarray, probability: float, cov_failure: np.ndarray) -> np.ndarray:

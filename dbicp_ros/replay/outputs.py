@@ -4,7 +4,8 @@ per_pair.csv (one line per registered pair: indices, stamp, xi, per method the s
 deviations of xi and D_M, ICP diagnostics, the model's epistemic shares), estimate.tum and
 ground_truth.tum (base_link trajectories, TUM), and pairs.npz (what `dbicp fuse` reads:
 per scan the ground-truth sensor pose, per pair T_hat, T_gt, xi = log(T_hat^-1 T_gt)^vee
-[rho; phi] and every method's covariance of xi, m and rad). The schema of each is in
+[rho; phi] and every method's covariance of xi, m and rad; with the outcome model on, the
+prior's spread that each failure covariance grew from). The schema of each is in
 docs/replay.md ("Outputs").
 """
 from __future__ import annotations
@@ -125,6 +126,8 @@ def pairs_arrays(records: Sequence[PairRecord], methods: Sequence[str], scan_tru
         "T_base_sensor": np.asarray(T_base_sensor, dtype=float),
     }
     arrays.update({f"cov_{m}": c for m, c in covs.items()})
+    if all(r.prior_spread is not None for r in records):
+        arrays["prior_spread"] = np.stack([r.prior_spread for r in records]).astype(float)
     return arrays
 
 

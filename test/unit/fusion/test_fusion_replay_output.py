@@ -68,6 +68,11 @@ def test_a_replay_writes_pairs_npz_that_fuse_reads(tmp_path, capsys):
             T_gt = se3.inverse(data["scan_T_world_sensor"][i]) @ data["scan_T_world_sensor"][j]
             np.testing.assert_allclose(T_gt, record.T_gt, atol=1e-12)
             assert data["stamp"][k] == record.stamp == data["scan_stamp"][j]
+            # the prior's spread the failure covariance grew from (outcome model on by default)
+            np.testing.assert_array_equal(data["prior_spread"][k], record.prior_spread)
+        assert data["prior_spread"].shape == (len(run.records), 6) and np.all(data["prior_spread"] >= 0)
+        assert np.any(data["prior_spread"][-1] > 0)  # the later pairs have innovations behind them
+        np.testing.assert_array_equal(data["prior_spread"][0], np.zeros(6))  # the first pair has none
     code = dbicp(["fuse", str(tmp_path / "replay"), "--out", str(tmp_path / "fusion"), "--fix-rate", "5",
                   "--no-plots", "--no-progress"])
     assert code == 0, capsys.readouterr().err
