@@ -3,9 +3,10 @@ one for the rotation block, fitted on validation data by maximum likelihood.
 
     cov' = D cov D,   D = diag(s_t, s_t, s_t, s_r, s_r, s_r)
 
-`fit_block_std_scale(xi, cov, mean=None)` chooses the standard-deviation factors s_t, s_r
-that minimise the mean Gaussian NLL of the residuals xi - mean (mean = 0 for the covariance
-about T_hat); `apply_std_scale(cov, s)` applies them (cov * s s^T). Covariances of
+`fit_block_std_scale(xi, cov, mean=None, offset=None)` chooses the standard-deviation factors
+s_t, s_r that minimise the mean Gaussian NLL of the residuals xi - mean (mean = 0 for the
+covariance about T_hat) under D cov D, or D cov D + offset where a fixed part is added after
+the scaling (the node's failure-model growth); `apply_std_scale(cov, s)` applies them. Covariances of
 xi = [rho; phi] in metres and radians; the factors have no unit. numpy and scipy only; the
 derivation is in docs/architecture.md.
 """
@@ -18,6 +19,7 @@ import numpy as np
 # the truth (wrong data set, broken model): refuse rather than ship them.
 MIN_STD_SCALE = 1e-2
 MAX_STD_SCALE = 1e2
+_LOG_BOUNDS = (2.0 * np.log(MIN_STD_SCALE), 2.0 * np.log(MAX_STD_SCALE))  # of the variance factors
 
 
 def apply_std_scale(cov: np.ndarray, std_scale) -> np.ndarray:
@@ -52,9 +54,32 @@ def _residual_quadratic_blocks(xi: np.ndarray, cov: np.ndarray, mean: np.ndarray
     return q_tt.mean(), q_tr.mean(), q_rr.mean()
 
 
-def fit_block_std_scale(xi: np.ndarray, cov: np.ndarray, mean: np.ndarray | None = None) -> np.ndarray:
+def _offset_nll(xi: np.ndarray, cov: np.ndarray, mean: np.ndarray | None, offset: np.ndarray):
+    """The mean NLL (up to a constant) of the residuals under D cov D + offset, as a function
+    of (log s_t^2, log s_r^2)."""
+    residual = np.asarray(xi, dtype=np.float64) - (0.0 if mean is None else np.asarray(mean, dtype=np.float64))
+    cov = np.asarray(cov, dtype=np.float64)
+    offset = np.asarray(offset, dtype=np.float64)
+    if offset.shape != cov.shape or not np.all(np.isfinite(offset)):
+        raise ValueError(f"offset must be finite with shape {cov.shape}, got {offset.shape}")
+
+    def nll(log_ab: np.ndarray) -> float:
+        s = np.exp(0.5 * np.array([log_ab[0]] * 3 + [log_ab[1]] * 3))
+        total = apply_std_scale(cov, s) + offset
+        sign, logdet = np.linalg.slogdet(total)
+        if np.any(sign <= 0):
+            return np.inf
+        quadratic = np.einsum("ni,ni->n", residual, np.linalg.solve(total, residual[..., None])[..., 0])
+        return float(0.5 * np.mean(quadratic + logdet))
+
+    return nll
+
+
+def fit_block_std_scale(xi: np.ndarray, cov: np.ndarray, mean: np.ndarray | None = None,
+                        offset: np.ndarray | None = None) -> np.ndarray:
     """The (6,) standard-deviation factors [s_t]*3 + [s_r]*3 that minimise the mean Gaussian
-    NLL of `xi - mean` (n, 6) under `cov` (n, 6, 6) scaled as in the module docstring.
+    NLL of `xi - mean` (n, 6) under `cov` (n, 6, 6) scaled as in the module docstring, plus
+    `offset` (n, 6, 6, positive semi-definite, not scaled) when given.
 
     Raises ValueError on bad shapes, non-finite or singular input, or factors outside
     [MIN_STD_SCALE, MAX_STD_SCALE]."""
@@ -67,7 +92,16 @@ def fit_block_std_scale(xi: np.ndarray, cov: np.ndarray, mean: np.ndarray | None
                             + np.exp(-log_b) * q_rr) + 1.5 * (log_a + log_b))
 
     start = np.log([max(q_tt / 3.0, 1e-12), max(q_rr / 3.0, 1e-12)])
-    fit = minimize(nll, start, method="Nelder-Mead", options={"xatol": 1e-8, "fatol": 1e-12, "maxiter": 2000})
+    options = {"xatol": 1e-8, "fatol": 1e-12, "maxiter": 2000}
+    fit = minimize(nll, start, method="Nelder-Mead", options=options)
+    if offset is not None:
+        fit = minimize(_offset_nll(xi, cov, mean, offset), np.clip(fit.x, *_LOG_BOUNDS), method="L-BFGS-B",
+                       bounds=[_LOG_BOUNDS] * 2)
+        low = fit.x <= _LOG_BOUNDS[0] + 1e-6
+        if np.any(low):
+            block = "translation" if low[0] else "rotation"
+            raise ValueError(f"the fixed part added to the covariance alone exceeds the {block} errors, so no "
+                             f"factor of the scaled part calibrates it (it would go below {MIN_STD_SCALE})")
     s_t, s_r = np.exp(0.5 * fit.x)
     for name, value in (("translation", s_t), ("rotation", s_r)):
         if not (np.isfinite(value) and MIN_STD_SCALE <= value <= MAX_STD_SCALE):

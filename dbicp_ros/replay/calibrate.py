@@ -5,10 +5,11 @@ The replay (dbicp_ros/replay/run.py) gives the errors xi of the recording's regi
 and the model's covariances of them; with the base model's calibration divided out, one
 standard-deviation factor for translation and one for rotation are fitted by maximum
 likelihood (dbicp_ros.covariance.calibration), for the covariance about T_hat and for the
-mean-corrected residual. The network is rebuilt with the new factors and the base weights
-and exported (dbicp_ros.model.model_file): NEW.pt, NEW.json and its entry in manifest.json
-beside it, so that `covariance_node -p model_path:=/abs/NEW.pt` loads it verified. Details:
-docs/architecture.md.
+mean-corrected residual, so that what the node publishes (the calibrated covariance plus
+the failure model's growth, held fixed) is calibrated. The network is rebuilt with the new
+factors and the base weights and exported (dbicp_ros.model.model_file): NEW.pt, NEW.json and
+its entry in manifest.json beside it, so that `covariance_node -p model_path:=/abs/NEW.pt`
+loads it verified. Details: docs/architecture.md.
 """
 from __future__ import annotations
 
@@ -18,6 +19,16 @@ import numpy as np
 
 from dbicp_ros.errors import ConfigError, InputError
 from dbicp_ros.replay.run import ReplayRun
+
+
+def failure_growth(record, outcome) -> np.ndarray:
+    """p times the failure covariance that the failure model added to this record's
+    covariance (covariance.outcome.with_failure; zeros with the outcome model off)."""
+    from dbicp_ros.covariance.outcome import failure_covariance
+
+    if record.prior_spread is None or record.failure_probability <= 0.0:
+        return np.zeros((6, 6))
+    return record.failure_probability * failure_covariance(record.prior_spread, outcome)
 
 
 def calibrate_from_replay(run: ReplayRun, out: Path, max_error_m: float | None = None) -> dict:
@@ -60,16 +71,19 @@ def calibrate_from_replay(run: ReplayRun, out: Path, max_error_m: float | None =
     used = np.asarray(config.calibration_std_scale_mean_corrected if mean_correction
                       else config.calibration_std_scale, dtype=float)
     xi = np.stack([r.xi for r in records])
-    # The model's own covariance, before the chain's failure model grew it: the calibration
-    # belongs to the model, the growth is added to it at run time.
+    # The model's own covariance, before the chain's failure model grew it (the calibration
+    # scales it), and the growth the node adds to it at run time (fixed in the fit).
     cov = np.stack([r.cov_aleatoric + r.cov_epistemic for r in records])
+    growth = np.stack([failure_growth(r, run.settings.outcome) for r in records])
     mean = np.stack([r.mean_xi for r in records])
     cov_raw = apply_std_scale(cov, 1.0 / used)
     try:
-        scale = fit_block_std_scale(xi, cov_raw)
-        scale_mean_corrected = fit_block_std_scale(xi, cov_raw, mean)
+        scale = fit_block_std_scale(xi, cov_raw, offset=growth)
+        scale_mean_corrected = fit_block_std_scale(xi, cov_raw, mean, offset=growth)
     except ValueError as error:
-        raise InputError(f"{run.input}: cannot fit the calibration: {error}") from None
+        hint = ("; the fixed part is the failure model's growth: calibrate the model's own covariance with "
+                "outcome.enabled false" if np.any(growth) and "fixed part" in str(error) else "")
+        raise InputError(f"{run.input}: cannot fit the calibration: {error}{hint}") from None
     new_used = scale_mean_corrected if mean_correction else scale
     reference = mean if mean_correction else None
     fit = {
@@ -89,8 +103,9 @@ def calibrate_from_replay(run: ReplayRun, out: Path, max_error_m: float | None =
                        "calibration_std_scale_mean_corrected": list(config.calibration_std_scale_mean_corrected)},
         "std_scale": scale.tolist(),
         "std_scale_mean_corrected": scale_mean_corrected.tolist(),
-        "metrics_before": evaluate(xi, cov, mean=reference),
-        "metrics_after": evaluate(xi, apply_std_scale(cov_raw, new_used), mean=reference),
+        "failure_growth_included": bool(np.any(growth)),
+        "metrics_before": evaluate(xi, cov + growth, mean=reference),
+        "metrics_after": evaluate(xi, apply_std_scale(cov_raw, new_used) + growth, mean=reference),
     }
     calibrated = build_model(config.replace(calibration_std_scale=tuple(float(v) for v in scale),
                                             calibration_std_scale_mean_corrected=tuple(

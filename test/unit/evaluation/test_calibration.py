@@ -39,6 +39,25 @@ def test_fit_recovers_a_known_block_scaling(with_mean):
     assert after["dm_full"] == pytest.approx(1.0, abs=1e-4)
 
 
+def test_the_fit_with_an_offset_calibrates_the_sum():
+    """A fixed part added after the scaling (the failure model's growth): the factors make
+    D cov D + offset calibrated, not D cov D alone."""
+    rng = np.random.default_rng(5)
+    true_cov = random_covariances(rng, 20000)
+    offset = 0.5 * random_covariances(rng, 20000)
+    xi = draw(rng, true_cov + offset)
+    true_scale = np.array([1.5] * 3 + [0.8] * 3)
+    predicted = apply_std_scale(true_cov, 1.0 / true_scale)
+    fitted = fit_block_std_scale(xi, predicted, offset=offset)
+    np.testing.assert_allclose(fitted, true_scale, rtol=0.03)
+    after = evaluate(xi, apply_std_scale(predicted, fitted) + offset)
+    assert abs(after["dm_t"] - 1.0) < 0.03 and abs(after["dm_r"] - 1.0) < 0.03
+    without = fit_block_std_scale(xi, predicted)  # ignoring the offset over-states the factors
+    assert np.all(without > fitted)
+    with pytest.raises(ValueError, match="offset"):
+        fit_block_std_scale(xi, predicted, offset=offset[:10])
+
+
 def test_a_calibrated_covariance_is_left_alone():
     rng = np.random.default_rng(4)
     cov = random_covariances(rng, 20000)

@@ -491,7 +491,18 @@ def test_calibrate_then_replay_brings_dm_towards_one(over_confident_model, tmp_p
         sha256_file(new_model)
     load_model(new_model)  # verified against the manifest beside it
     LearnedCovariance(new_model, ICPConfig.from_yaml(params), mc_samples=2)
-    assert fit["excluded_pairs"]["reading_indices"] == []
+    assert fit["excluded_pairs"]["reading_indices"] == [] and not fit["failure_growth_included"]
+    # with the failure model on, the fit holds its growth fixed and scales the model's part
+    grown_params = tmp_path / "params_nn10_outcome.yaml"
+    grown_params.write_text(params.read_text().replace("enabled: false", "enabled: true", 1))
+    code = dbicp(["calibrate", str(bag), "--out", str(tmp_path / "grown.pt"), "--end", "10", "--mc-samples", "4",
+                  "--model", str(over_confident_model), "--params", str(grown_params), "--no-progress"])
+    assert code == EXIT_OK, capsys.readouterr().err
+    grown = json.loads((tmp_path / "grown.json").read_text())["metrics"]["calibration"]
+    assert grown["failure_growth_included"]
+    assert grown["metrics_after"]["nll"] < grown["metrics_before"]["nll"]
+    # the growth covers part of the errors, so the model's part needs smaller factors
+    assert np.all(np.array(grown["std_scale"]) < np.array(fit["std_scale"]))
     # failed registrations can be left out of the fit; leaving out all but a few is refused
     code = dbicp(["calibrate", str(bag), "--out", str(tmp_path / "none.pt"), "--end", "10", "--mc-samples", "1",
                   "--model", str(over_confident_model), "--params", str(params), "--max-error-m", "1e-6",
