@@ -22,6 +22,11 @@ MAX_STD_SCALE = 1e2
 _LOG_BOUNDS = (2.0 * np.log(MIN_STD_SCALE), 2.0 * np.log(MAX_STD_SCALE))  # of the variance factors
 
 
+class OffsetExceedsErrors(ValueError):
+    """The fixed part of the covariance alone is larger than the errors: no factor of the
+    scaled part calibrates the sum."""
+
+
 def apply_std_scale(cov: np.ndarray, std_scale) -> np.ndarray:
     """cov (.., 6, 6) multiplied by s s^T (s: (6,) standard-deviation factors, finite > 0;
     ValueError otherwise)."""
@@ -95,12 +100,14 @@ def fit_block_std_scale(xi: np.ndarray, cov: np.ndarray, mean: np.ndarray | None
     options = {"xatol": 1e-8, "fatol": 1e-12, "maxiter": 2000}
     fit = minimize(nll, start, method="Nelder-Mead", options=options)
     if offset is not None:
-        fit = minimize(_offset_nll(xi, cov, mean, offset), np.clip(fit.x, *_LOG_BOUNDS), method="L-BFGS-B",
-                       bounds=[_LOG_BOUNDS] * 2)
-        low = fit.x <= _LOG_BOUNDS[0] + 1e-6
-        if np.any(low):
+        offset_nll = _offset_nll(xi, cov, mean, offset)
+        fit = minimize(offset_nll, np.clip(fit.x, *_LOG_BOUNDS), method="L-BFGS-B", bounds=[_LOG_BOUNDS] * 2)
+        # A block whose scaled part could shrink to the bound at no cost (1e-6 nats) is
+        # covered by the fixed part alone: no factor describes it.
+        low = [offset_nll(np.where(np.arange(2) == k, _LOG_BOUNDS[0], fit.x)) - fit.fun < 1e-6 for k in range(2)]
+        if any(low):
             block = "translation" if low[0] else "rotation"
-            raise ValueError(f"the fixed part added to the covariance alone exceeds the {block} errors, so no "
+            raise OffsetExceedsErrors(f"the fixed part added to the covariance alone exceeds the {block} errors, so no "
                              f"factor of the scaled part calibrates it (it would go below {MIN_STD_SCALE})")
     s_t, s_r = np.exp(0.5 * fit.x)
     for name, value in (("translation", s_t), ("rotation", s_r)):

@@ -40,7 +40,7 @@ def calibrate_from_replay(run: ReplayRun, out: Path, max_error_m: float | None =
     of a fast recording where the constant-velocity prior still starts from rest): a
     variance factor describes noise, and a few metre-sized failures would inflate it for
     every other pair. They are counted and listed in the fit; None keeps every pair."""
-    from dbicp_ros.covariance.calibration import apply_std_scale, fit_block_std_scale
+    from dbicp_ros.covariance.calibration import OffsetExceedsErrors, apply_std_scale, fit_block_std_scale
     from dbicp_ros.evaluation.metrics import evaluate
     from dbicp_ros.model import build_model, export_model
     from dbicp_ros.model.loader import load_network
@@ -77,13 +77,28 @@ def calibrate_from_replay(run: ReplayRun, out: Path, max_error_m: float | None =
     growth = np.stack([failure_growth(r, run.settings.outcome) for r in records])
     mean = np.stack([r.mean_xi for r in records])
     cov_raw = apply_std_scale(cov, 1.0 / used)
+    unfitted = {}
+
+    def fit_variant(name: str, residual_mean, base_scale, in_use: bool) -> np.ndarray:
+        """The factors of one variant (about T_hat, or mean-corrected); a variant the node does
+        not use keeps the base model's factors where the growth alone covers its errors."""
+        try:
+            return fit_block_std_scale(xi, cov_raw, residual_mean, offset=growth)
+        except OffsetExceedsErrors as error:
+            if in_use:
+                raise
+            unfitted[name] = f"kept the base model's factors: {error}"
+            return np.asarray(base_scale, dtype=float)
+
     try:
-        scale = fit_block_std_scale(xi, cov_raw, offset=growth)
-        scale_mean_corrected = fit_block_std_scale(xi, cov_raw, mean, offset=growth)
+        scale = fit_variant("std_scale", None, config.calibration_std_scale, not mean_correction)
+        scale_mean_corrected = fit_variant("std_scale_mean_corrected", mean,
+                                           config.calibration_std_scale_mean_corrected, mean_correction)
+    except OffsetExceedsErrors as error:
+        raise InputError(f"{run.input}: cannot fit the calibration: {error}; the fixed part is the failure model's "
+                         "growth: calibrate the model's own covariance with outcome.enabled false") from None
     except ValueError as error:
-        hint = ("; the fixed part is the failure model's growth: calibrate the model's own covariance with "
-                "outcome.enabled false" if np.any(growth) and "fixed part" in str(error) else "")
-        raise InputError(f"{run.input}: cannot fit the calibration: {error}{hint}") from None
+        raise InputError(f"{run.input}: cannot fit the calibration: {error}") from None
     new_used = scale_mean_corrected if mean_correction else scale
     reference = mean if mean_correction else None
     fit = {
@@ -104,6 +119,7 @@ def calibrate_from_replay(run: ReplayRun, out: Path, max_error_m: float | None =
         "std_scale": scale.tolist(),
         "std_scale_mean_corrected": scale_mean_corrected.tolist(),
         "failure_growth_included": bool(np.any(growth)),
+        "unfitted": unfitted,
         "metrics_before": evaluate(xi, cov + growth, mean=reference),
         "metrics_after": evaluate(xi, apply_std_scale(cov_raw, new_used) + growth, mean=reference),
     }

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dbicp_ros.covariance.calibration import apply_std_scale, fit_block_std_scale
+from dbicp_ros.covariance.calibration import OffsetExceedsErrors, apply_std_scale, fit_block_std_scale
 from dbicp_ros.evaluation.metrics import evaluate
 
 
@@ -56,6 +56,8 @@ def test_the_fit_with_an_offset_calibrates_the_sum():
     assert np.all(without > fitted)
     with pytest.raises(ValueError, match="offset"):
         fit_block_std_scale(xi, predicted, offset=offset[:10])
+    with pytest.raises(OffsetExceedsErrors, match="translation errors"):  # the offset alone is 100 x the errors
+        fit_block_std_scale(xi, predicted, offset=100.0 * (true_cov + offset))
 
 
 def test_a_calibrated_covariance_is_left_alone():

@@ -500,6 +500,10 @@ def test_calibrate_then_replay_brings_dm_towards_one(over_confident_model, tmp_p
     assert code == EXIT_OK, capsys.readouterr().err
     grown = json.loads((tmp_path / "grown.json").read_text())["metrics"]["calibration"]
     assert grown["failure_growth_included"]
+    # on these nine pairs the growth alone covers the mean-corrected residual's translation: that
+    # variant, which the node does not use here, keeps the base model's factors, and says so
+    assert list(grown["unfitted"]) == ["std_scale_mean_corrected"]
+    assert grown["std_scale_mean_corrected"] == grown["base_model"]["calibration_std_scale_mean_corrected"]
     assert grown["metrics_after"]["nll"] < grown["metrics_before"]["nll"]
     # the growth covers part of the errors, so the model's part needs smaller factors
     assert np.all(np.array(grown["std_scale"]) < np.array(fit["std_scale"]))
