@@ -106,7 +106,8 @@ covariance_node:
 
     # A second hypothesis (dbicp_ros.registration.hypotheses): a registration that fits worse
     # than the recent ones is registered again from the identity and coarse-to-fine, and the
-    # best is kept (ranked by fitness - rmse_weight * inlier RMSE).
+    # best is kept (ranked by fitness - rmse_weight * inlier RMSE); when the best still fits
+    # worse, the yaw sweep tries the prior turned about base_link's z axis.
     hypotheses:
       enabled: true
       history: 20                 # recent registrations judged against
@@ -115,6 +116,9 @@ covariance_node:
       suspect_rmse_ratio: 1.3     # inlier RMSE above this times the recent median: suspect
       coarse_factor: 3.0          # the coarse pass matches within this times the correspondence distance
       rmse_weight: 2.0            # [1/m]
+      yaw_steps: 2                # yaw sweep: +-1 and +-2 steps (0: no sweep)
+      yaw_step_deg: 15.0          # [deg] between the sweep's starts
+      yaw_spread_factor: 3.0      # turns up to this times the prior's recent RMS rotation error
 
     # The covariance that knows how ICP ended (dbicp_ros.covariance.outcome): the probability
     # that a registration failed, from its statistics against the recent ones (a logistic
@@ -125,7 +129,7 @@ covariance_node:
       enabled: true
       bias: -4.2287
       weights: [-23.7759, -1.4025, 0.3836]  # log fitness ratio, log RMSE ratio, hypothesis disagreement
-      prior_spread_factor: [1.4879, 0.8988]  # [translation, rotation], dbicp fit-outcome on simulated drives
+      prior_spread_factor: [1.4786, 0.8366]  # [translation, rotation], dbicp fit-outcome on simulated drives
       failure_floor_std: [0.1, 0.1, 0.05, 0.01, 0.01, 0.02]  # [m, m, m, rad, rad, rad]
       spread_history: 20          # recent registrations whose prior errors make the spread
 

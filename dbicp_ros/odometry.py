@@ -34,7 +34,7 @@ from dbicp_ros.registration import (CroppedScan, ICPConfig, PreparedScan, Regist
 from dbicp_ros.registration.deskew import (check_point_times, constant_velocity_twist, deskew_points,
                                            deskew_prepared_scan)
 from dbicp_ros.registration.hypotheses import (HypothesisOutcome, HypothesisSettings, RegistrationHistory,
-                                               register_with_hypotheses)
+                                               register_with_hypotheses, yaw_turn_bound)
 
 DROP_INVALID_STAMP = "invalid_stamp"
 DROP_STAMP_NOT_INCREASING = "stamp_not_increasing"
@@ -397,7 +397,9 @@ class LidarOdometry:
         try:
             hypothesis = _dropping(RegistrationFailed, DROP_REGISTRATION_FAILED, register_with_hypotheses,
                                    sampled, reference, T_init, self.config, self.hypotheses, self._history,
-                                   lambda candidate: self._divergence(candidate, dt) is None)
+                                   lambda candidate: self._divergence(candidate, dt) is None,
+                                   self.T_base_sensor[:3, :3].T @ np.array([0.0, 0.0, 1.0]),
+                                   yaw_turn_bound(self._spread.variances()[3:], len(self._spread), self.hypotheses))
             result = hypothesis.result
             divergence = self._divergence(result, dt)
             if divergence is not None and not self.outcome.enabled:

@@ -42,7 +42,7 @@ class OutcomeSettings:
         "log(inlier RMSE / recent median) and the kept hypothesis' distance from the first run's "
         "result (translation over icp.max_correspondence_distance).", length=3)
     prior_spread_factor: tuple[float, ...] = parameter(
-        (1.4879, 0.8988), "", "A failed registration's error is taken as these many times the spread of "
+        (1.4786, 0.8366), "", "A failed registration's error is taken as these many times the spread of "
         "the constant-velocity prior's recent errors: [translation, rotation] (fitted in simulation, "
         "dbicp fit-outcome).", length=2, minimum=0.0)
     failure_floor_std: tuple[float, ...] = parameter(

@@ -1,12 +1,12 @@
 """A second hypothesis when a registration ends badly: ICP again from other initial guesses
-(the identity, and coarse-to-fine with a wider correspondence distance), the best kept.
+(the identity, coarse-to-fine with a wider correspondence distance, and the yaw sweep: the
+prior turned about the vertical), the best kept.
 
 A registration is suspect when its fitness falls below, or its inlier RMSE rises above, the
 recent accepted registrations' medians by the configured ratios (`RegistrationHistory`),
 when it failed or diverged, or while too few registrations are known to judge. Only then
-are the other hypotheses run; the one with the highest `fitness - rmse_weight * inlier_rmse`
-wins (fitness alone prefers a wrong alignment that matches more far points; RMSE alone
-prefers a wrong alignment that matches few). Units: metres; fitness is a fraction.
+do the other hypotheses run, the sweep only when their best is suspect still; the highest
+`fitness - rmse_weight * inlier_rmse` wins. Units: metres, degrees in the settings.
 """
 from __future__ import annotations
 
@@ -27,7 +27,8 @@ PRIOR = "prior"            # from the odometry's constant-velocity guess (the fi
 IDENTITY = "identity"      # from no motion
 PRIOR_COARSE = "prior_coarse"        # coarse-to-fine from the prior
 IDENTITY_COARSE = "identity_coarse"  # coarse-to-fine from no motion
-HYPOTHESES = (PRIOR, IDENTITY, PRIOR_COARSE, IDENTITY_COARSE)
+YAW_SWEEP = "yaw_sweep"    # coarse-to-fine from the prior turned about the vertical
+HYPOTHESES = (PRIOR, IDENTITY, PRIOR_COARSE, IDENTITY_COARSE, YAW_SWEEP)
 # Another hypothesis replaces an acceptable first registration only when its ranking score
 # is higher by this much: alternatives that converge to the same alignment keep the prior's.
 MIN_IMPROVEMENT = 0.01
@@ -60,6 +61,16 @@ class HypothesisSettings:
         "icp.max_correspondence_distance, then ICP refines at the normal distance.", minimum=1.0)
     rmse_weight: float = parameter(
         2.0, "1/m", "Hypotheses are ranked by fitness - rmse_weight * inlier RMSE.", minimum=0.0)
+    yaw_steps: int = parameter(
+        2, "", "Yaw sweep: when the best hypothesis is still suspect, try coarse-to-fine from the "
+        "prior turned about base_link's z axis by +-1 ... +-yaw_steps times yaw_step_deg "
+        "(0: no sweep).", minimum=0)
+    yaw_step_deg: float = parameter(
+        15.0, "deg", "Yaw sweep: the turn between two of its starts.", minimum=0.0, minimum_exclusive=True)
+    yaw_spread_factor: float = parameter(
+        3.0, "", "Yaw sweep: turn at most this many times the RMS rotation error of the constant-"
+        "velocity prior over the recent registrations (every step while fewer than min_history "
+        "are known).", minimum=0.0)
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -116,16 +127,40 @@ def ranking_score(result: RegistrationResult, rmse_weight: float) -> float:
     return float(result.fitness) - float(rmse_weight) * float(result.inlier_rmse)
 
 
+def yaw_sweep_starts(T_prior: np.ndarray, up_sensor: np.ndarray, settings: HypothesisSettings,
+                     max_turn_rad: float = np.inf) -> list[np.ndarray]:
+    """The yaw sweep's initial guesses: `T_prior` (reading sensor -> reference sensor) with
+    the reading turned about its own origin by k * yaw_step_deg, k = +-1 ... +-yaw_steps,
+    about `up_sensor` (base_link's z axis in the sensor frame, a 3-vector), the turns of at
+    most `max_turn_rad` only; nearest turns first."""
+    up = np.asarray(up_sensor, dtype=float)
+    up = up / np.linalg.norm(up)
+    step = np.radians(settings.yaw_step_deg)
+    starts = []
+    for k in range(1, settings.yaw_steps + 1):
+        if k * step > max_turn_rad:
+            break
+        for sign in (1.0, -1.0):
+            turn = se3.exp(np.concatenate([np.zeros(3), sign * k * step * up]))
+            starts.append(np.asarray(T_prior, dtype=float) @ turn)
+    return starts
+
+
 def register_with_hypotheses(reading: PreparedScan | SampledScan, reference: PreparedScan, T_prior: np.ndarray,
                              config: ICPConfig, settings: HypothesisSettings, history: RegistrationHistory,
-                             acceptable: Callable[[RegistrationResult], bool] = lambda result: True
-                             ) -> HypothesisOutcome:
+                             acceptable: Callable[[RegistrationResult], bool] = lambda result: True,
+                             up_sensor: np.ndarray | None = None, max_turn_rad: float = np.inf) -> HypothesisOutcome:
     """ICP from `T_prior`; when that is suspect (see the module docstring; `acceptable` is the
-    caller's divergence check), also from the identity and coarse-to-fine from both, the best
-    kept. Raises RegistrationFailed when every hypothesis failed."""
+    caller's divergence check), also from the identity and coarse-to-fine from both, and when
+    the best of those is still suspect, the yaw sweep about `up_sensor` (base_link's z axis
+    in the sensor frame; the sensor's z axis when None) up to `max_turn_rad`
+    (`yaw_turn_bound`); the best kept. Raises RegistrationFailed when every hypothesis
+    failed."""
+    up_sensor = np.array([0.0, 0.0, 1.0]) if up_sensor is None else up_sensor
     first, error = _attempt(reading, reference, T_prior, config, None)
     suspect = first is None or not acceptable(first) or _suspect(first, settings, history)
     candidates = {} if first is None else {PRIOR: first}
+    tried = 1
     if settings.enabled and suspect:
         coarse = dataclasses.replace(config, max_correspondence_distance=config.max_correspondence_distance
                                      * settings.coarse_factor, fine_correspondence_distance=0.0)
@@ -134,23 +169,46 @@ def register_with_hypotheses(reading: PreparedScan | SampledScan, reference: Pre
             del starts[IDENTITY], starts[PRIOR_COARSE]
         for name, (T_start, coarse_config) in starts.items():
             result, _ = _attempt(reading, reference, T_start, config, coarse_config)
+            tried += 1
             if result is not None:
                 candidates[name] = result
-    if not candidates:
-        raise error
+
     def rank(name: str) -> tuple[bool, float]:
         bonus = MIN_IMPROVEMENT if name == PRIOR else 0.0
         return acceptable(candidates[name]), ranking_score(candidates[name], settings.rmse_weight) + bonus
 
+    if settings.enabled and suspect and settings.yaw_steps > 0:
+        best = candidates[max(candidates, key=rank)] if candidates else None
+        if best is None or not acceptable(best) or _suspect(best, settings, history):
+            swept = []
+            for T_start in yaw_sweep_starts(T_prior, up_sensor, settings, max_turn_rad):
+                result, _ = _attempt(reading, reference, T_start, config, coarse)
+                tried += 1
+                if result is not None:
+                    swept.append(result)
+            if swept:  # the sweep's best stands for it, the first of equals
+                candidates[YAW_SWEEP] = max(swept, key=lambda result: (acceptable(result),
+                                                                       ranking_score(result, settings.rmse_weight)))
+    if not candidates:
+        raise error
     chosen = max(candidates, key=rank)
     result = candidates[chosen]
     moved = np.zeros(6) if first is None else se3.log(se3.inverse(first.T_hat) @ result.T_hat)
     fitness_ratio, rmse_ratio = history.ratios(result)
-    tried = 1 + (len(starts) if settings.enabled and suspect else 0)
     return HypothesisOutcome(result=result, chosen=chosen, tried=tried, suspect=bool(suspect),
                              disagreement_m=float(np.linalg.norm(moved[:3])),
                              disagreement_rad=float(np.linalg.norm(moved[3:])),
                              fitness_ratio=fitness_ratio, rmse_ratio=rmse_ratio)
+
+
+def yaw_turn_bound(rotation_variances: np.ndarray, known: int, settings: HypothesisSettings) -> float:
+    """The largest turn (rad) the yaw sweep tries: yaw_spread_factor times the RMS rotation
+    error of the prior, sqrt of the sum of `rotation_variances` (3,) (rad^2, the prior's
+    recent errors, covariance.outcome.PriorSpread), from `known` registrations; no bound
+    while fewer than min_history are known."""
+    if known < settings.min_history:
+        return float("inf")
+    return float(settings.yaw_spread_factor * np.sqrt(np.sum(rotation_variances)))
 
 
 def _suspect(result: RegistrationResult, settings: HypothesisSettings, history: RegistrationHistory) -> bool:

@@ -4,11 +4,13 @@
 #   bash scripts/recipes/outcome_fit.sh WORK
 # Five simulated drives (seeds 41-45, none of them a test drive of docs/results.md), each
 # replayed with the node's defaults at 10 Hz and as 2 Hz key frames (--stride 5); then
-# `dbicp fit-outcome` fits the factors on the failed pairs (34 of 1790 in the record, 33 of
-# them on the Livox-class drive) and prints them. The record took about 20 minutes on 2 cores.
+# `dbicp fit-outcome` fits the factors on the failed pairs (31 of 1790 in the record, all of
+# them on the Livox-class drive: 6 at 10 Hz, 25 as key frames) and prints them: [1.4786,
+# 0.8366] with the yaw sweep (hypotheses.yaw_steps 2), [1.4879, 0.8988] on 34 failed pairs
+# without it. The record took about 12 minutes on 2 cores.
 # The logistic model it prints beside them (outcome.bias, outcome.weights) was not adopted:
-# on these pairs it separates the failures hardly better than the shipped weights (AUROC 0.81
-# against 0.80), and 34 failures are too few to move weights fitted on 64.
+# on these pairs it separates the failures no better than the shipped weights (AUROC 0.80
+# and 0.80), and 31 failures are too few to move weights fitted on 64.
 set -euo pipefail
 work=${1:?usage: outcome_fit.sh WORK}
 dbicp=${DBICP:-dbicp}

@@ -489,3 +489,30 @@ def test_the_gap_rule_follows_the_measured_input_period(drive):
     for k in range(3):
         bounded.process(scans[k], 100.0 + 0.5 * k)
     assert bounded.gap_threshold_s() == 0.2
+
+
+def test_the_yaw_sweep_turns_about_base_links_vertical_axis():
+    # A sensor on its side (rolled 90 deg: base_link's z axis is the sensor's y axis) on a
+    # base that turned 1 rad between two scans; the first pair's prior is no motion. Only a
+    # sweep about base_link's vertical, not about the sensor's z axis, finds the turn.
+    from structured_scene import pose, scan_pair, structured_scene
+
+    from dbicp_ros.registration.hypotheses import YAW_SWEEP, HypothesisSettings
+
+    T_base_sensor = se3.transform_from_xyz_rpy((0.1, 0.0, 1.5), (np.pi / 2, 0.0, 0.0))
+    T_base_motion = pose(0.4, 0.1, 0.0, yaw=1.0)
+    points_i, points_j, _ = scan_pair(structured_scene(), T_base_sensor, T_base_motion @ T_base_sensor,
+                                      num_points=20000, noise_std=0.01, seed=4)
+
+    def second_pair(settings):
+        odometry = LidarOdometry(ICPConfig(num_samples=1024), make_covariance_estimator("hessian"), T_base_sensor,
+                                 hypotheses=settings)
+        assert odometry.process(points_i, 0.0) is None
+        return odometry.process(points_j, 0.5)
+
+    swept = second_pair(HypothesisSettings(yaw_steps=2, yaw_step_deg=30.0))
+    assert swept.hypothesis.chosen == YAW_SWEEP
+    error = se3.xi_error(swept.T_rel_base, T_base_motion)
+    assert np.linalg.norm(error[:3]) < 0.05 and np.linalg.norm(error[3:]) < np.radians(0.5)
+    unswept = second_pair(HypothesisSettings(yaw_steps=0))
+    assert unswept is None or np.linalg.norm(se3.xi_error(unswept.T_rel_base, T_base_motion)[3:]) > np.radians(10)
