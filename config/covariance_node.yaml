@@ -118,7 +118,7 @@ covariance_node:
       rmse_weight: 2.0            # [1/m]
       yaw_steps: 2                # yaw sweep: +-1 and +-2 steps (0: no sweep)
       yaw_step_deg: 15.0          # [deg] between the sweep's starts
-      yaw_spread_factor: 3.0      # turns up to this times the prior's recent RMS rotation error
+      yaw_spread_factor: 3.0      # turns up to this times the prior's recent RMS rotation error (and limits.max_angular_speed x dt)
 
     # The covariance that knows how ICP ended (dbicp_ros.covariance.outcome): the probability
     # that a registration failed, from its statistics against the recent ones (a logistic

@@ -399,7 +399,8 @@ class LidarOdometry:
                                    sampled, reference, T_init, self.config, self.hypotheses, self._history,
                                    lambda candidate: self._divergence(candidate, dt) is None,
                                    self.T_base_sensor[:3, :3].T @ np.array([0.0, 0.0, 1.0]),
-                                   yaw_turn_bound(self._spread.variances()[3:], len(self._spread), self.hypotheses))
+                                   yaw_turn_bound(self._spread.variances()[3:], len(self._spread), self.hypotheses,
+                                                  self.limits.max_angular_speed * dt))
             result = hypothesis.result
             divergence = self._divergence(result, dt)
             if divergence is not None and not self.outcome.enabled:

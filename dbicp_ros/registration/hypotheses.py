@@ -32,6 +32,8 @@ HYPOTHESES = (PRIOR, IDENTITY, PRIOR_COARSE, IDENTITY_COARSE, YAW_SWEEP)
 # Another hypothesis replaces an acceptable first registration only when its ranking score
 # is higher by this much: alternatives that converge to the same alignment keep the prior's.
 MIN_IMPROVEMENT = 0.01
+# The prior's spread bounds the yaw sweep's turns once this many registrations' errors are known.
+MIN_SPREAD_REGISTRATIONS = 2
 
 
 @dataclass(frozen=True)
@@ -69,8 +71,8 @@ class HypothesisSettings:
         15.0, "deg", "Yaw sweep: the turn between two of its starts.", minimum=0.0, minimum_exclusive=True)
     yaw_spread_factor: float = parameter(
         3.0, "", "Yaw sweep: turn at most this many times the RMS rotation error of the constant-"
-        "velocity prior over the recent registrations (every step while fewer than min_history "
-        "are known).", minimum=0.0)
+        "velocity prior over the recent registrations, and never further than "
+        "limits.max_angular_speed allows over the pair.", minimum=0.0)
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -201,14 +203,16 @@ def register_with_hypotheses(reading: PreparedScan | SampledScan, reference: Pre
                              fitness_ratio=fitness_ratio, rmse_ratio=rmse_ratio)
 
 
-def yaw_turn_bound(rotation_variances: np.ndarray, known: int, settings: HypothesisSettings) -> float:
-    """The largest turn (rad) the yaw sweep tries: yaw_spread_factor times the RMS rotation
-    error of the prior, sqrt of the sum of `rotation_variances` (3,) (rad^2, the prior's
-    recent errors, covariance.outcome.PriorSpread), from `known` registrations; no bound
-    while fewer than min_history are known."""
-    if known < settings.min_history:
-        return float("inf")
-    return float(settings.yaw_spread_factor * np.sqrt(np.sum(rotation_variances)))
+def yaw_turn_bound(rotation_variances: np.ndarray, known: int, settings: HypothesisSettings,
+                   max_turn_rad: float = np.inf) -> float:
+    """The largest turn (rad) the yaw sweep tries: `max_turn_rad` (the caller's limit: the
+    turn limits.max_angular_speed allows over the pair), and once the prior's errors of at
+    least MIN_SPREAD_REGISTRATIONS registrations are known (`known`), at most
+    yaw_spread_factor times their RMS rotation, sqrt of the sum of `rotation_variances` (3,)
+    (rad^2, covariance.outcome.PriorSpread)."""
+    if known < MIN_SPREAD_REGISTRATIONS:
+        return float(max_turn_rad)
+    return float(min(max_turn_rad, settings.yaw_spread_factor * np.sqrt(np.sum(rotation_variances))))
 
 
 def _suspect(result: RegistrationResult, settings: HypothesisSettings, history: RegistrationHistory) -> bool:

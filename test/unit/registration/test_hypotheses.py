@@ -102,8 +102,10 @@ def test_yaw_sweep_starts_turn_the_reading_about_the_vertical():
 def test_the_yaw_turn_bound_follows_the_prior_spread():
     settings = HypothesisSettings(yaw_steps=2, yaw_spread_factor=3.0)
     rotation_variances = np.array([0.01, 0.02, 0.06])  # rad^2
-    assert yaw_turn_bound(rotation_variances, settings.min_history, settings) == pytest.approx(3.0 * np.sqrt(0.09))
-    assert yaw_turn_bound(rotation_variances, settings.min_history - 1, settings) == np.inf  # too few known
+    assert yaw_turn_bound(rotation_variances, 2, settings) == pytest.approx(3.0 * np.sqrt(0.09))
+    assert yaw_turn_bound(rotation_variances, 2, settings, max_turn_rad=0.5) == 0.5  # the angular speed limit
+    assert yaw_turn_bound(rotation_variances, 1, settings) == np.inf  # one error is no spread
+    assert yaw_turn_bound(rotation_variances, 1, settings, max_turn_rad=0.5) == 0.5
 
 
 def test_the_yaw_sweep_does_not_run_when_a_hypothesis_is_good(pair):
