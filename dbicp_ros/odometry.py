@@ -295,6 +295,8 @@ class LidarOdometry:
         self.defer_normals = bool(defer_normals)
         self._normals_worker: ThreadPoolExecutor | None = None
         self._Ad_base_sensor = se3.adjoint(T_base_sensor)
+        # base_link's z axis in the sensor frame: what the yaw sweep turns about.
+        self._up_sensor = T_base_sensor[:3, :3].T @ np.array([0.0, 0.0, 1.0])
         self.drop_counts: Counter[str] = Counter()
         self.last_drop_reason: str | None = None
         self.last_drop_detail: str | None = None
@@ -394,12 +396,13 @@ class LidarOdometry:
         self._recent_dt.append(dt)
         T_init = constant_velocity_guess(self._T_rel_prev, self._dt_prev, dt, max_gap_s)
         self._announce_pair(sampled.points, reference.points, T_init)
+        spread = self._spread.variances()  # the prior's recent errors, before this pair
         try:
             hypothesis = _dropping(RegistrationFailed, DROP_REGISTRATION_FAILED, register_with_hypotheses,
                                    sampled, reference, T_init, self.config, self.hypotheses, self._history,
                                    lambda candidate: self._divergence(candidate, dt) is None,
-                                   self.T_base_sensor[:3, :3].T @ np.array([0.0, 0.0, 1.0]),
-                                   yaw_turn_bound(self._spread.variances()[3:], len(self._spread), self.hypotheses,
+                                   self._up_sensor,
+                                   yaw_turn_bound(spread[3:], len(self._spread), self.hypotheses,
                                                   self.limits.max_angular_speed * dt))
             result = hypothesis.result
             divergence = self._divergence(result, dt)
@@ -413,7 +416,6 @@ class LidarOdometry:
         timer.lap("registration")
         estimate = _dropping(CovarianceInvalid, DROP_COVARIANCE_INVALID, self.estimate_covariance, result)
         timer.lap("covariance")
-        spread = self._spread.variances()
         published, probability, cov_failure = self._assess(hypothesis, divergence, spread)
         update = _dropping(CovarianceInvalid, DROP_COVARIANCE_INVALID, self._integrate, result, estimate,
                            stamp, dt, T_init if published == PUBLISHED_PRIOR else None, probability, cov_failure)
