@@ -52,7 +52,8 @@ covariance_node:
     # the fine pass; models/v2_4.md); it reads the pair through the initial guess, so it
     # predicts beside ICP. realtime.pt: the paper-faithful baseline (models/realtime.md),
     # trained with icp.normal_neighbours 10 and one pass and run only with them (the node
-    # refuses a model under other icp.* settings than its training data's).
+    # refuses a model under other icp.* settings than its training data's). v2_4.pt carries a
+    # second calibration, for deskewed sweeps, used with deskew.mode field, azimuth or upstream.
     model_path: v2_4.pt
     mc_samples: 20
     model_threads: 1
@@ -134,11 +135,14 @@ covariance_node:
       spread_history: 20          # recent registrations whose prior errors make the spread
 
     # Constant-velocity deskewing before sampling (dbicp_ros.registration.deskew, docs/node.md
-    # "Deskewing"). Off by default: the shipped model was trained on scans not deskewed.
+    # "Deskewing"). Off by default: the default model was trained on scans not deskewed.
+    # upstream: the sweeps arrive motion-compensated (LIO key frames, a deskewing
+    # driver), nothing to do here. With field, azimuth or upstream the model uses its
+    # calibration for deskewed sweeps (docs/node.md "Deskewing").
     # Drivers: Ouster t/ns/stamp, Velodyne time/s/stamp, Hesai timestamp/s/absolute,
     # Livox offset_time/ns/stamp; the simulator writes time/s/stamp.
     deskew:
-      mode: none                  # none (off) | field (per-point time field) | azimuth
+      mode: none                  # none (off) | field (per-point time field) | azimuth | upstream
       time_field: time            # PointCloud2 field of the per-point times (mode field)
       time_unit: s                # s | ms | us | ns
       time_reference: stamp       # stamp (offsets from header.stamp) | absolute

@@ -67,7 +67,8 @@ def estimator_parameters(settings: NodeSettings, source: str) -> dict[str, Any]:
         return {"model_path": existing_model_file(settings.model_path), "icp_config": settings.icp_config,
                 "mc_samples": settings.mc_samples, "seed": settings.icp_config.seed,
                 "num_threads": settings.model_threads, "mean_correction": settings.model_mean_correction,
-                "model_runtime": settings.model_runtime, "worker": settings.model_worker}
+                "model_runtime": settings.model_runtime, "worker": settings.model_worker,
+                "deskewed_sweeps": settings.deskew.sweeps_deskewed}
 
     return {"hessian": {},
             "censi": {"sensor_noise_std": settings.icp_config.sensor_noise_std},
@@ -108,6 +109,20 @@ def resolve_covariance(settings: NodeSettings, model_named: bool | None = None) 
                           f"source is {source} ({reason})")
     return ResolvedCovariance(source, reason,
                               make_covariance_estimator(source, **estimator_parameters(settings, source)), fallback)
+
+
+def calibration_note(model: Mapping[str, Any], deskew: DeskewSettings) -> str | None:
+    """A note when the sweeps are deskewed (deskew.mode field, azimuth or upstream) but the
+    model (its `describe()`) has no calibration for deskewed sweeps, so that it serves them
+    with the one for raw sweeps: conservative on handheld and legged robots
+    (docs/node.md, "Deskewing"). None otherwise. The node logs it at start, the replay prints it."""
+    from dbicp_ros.model.model_file import CALIBRATION_RAW
+
+    if not deskew.sweeps_deskewed or model["calibration"] != CALIBRATION_RAW:
+        return None
+    return (f"model {model['name']} has no calibration for deskewed sweeps (deskew.mode {deskew.mode}) and uses "
+            "its raw one: its covariance is conservative on handheld and legged robots; `dbicp calibrate` on "
+            "deskewed replays adds one")
 
 
 def make_odometry(settings: NodeSettings, estimator: CovarianceEstimator) -> LidarOdometry:

@@ -20,7 +20,7 @@ from dbicp_ros.commands.common import HelpFormatter
 from dbicp_ros.commands.exit_codes import EXIT_OK
 from dbicp_ros.dataset.presets import PRESETS, get_preset
 from dbicp_ros.errors import ConfigError
-from dbicp_ros.registration.deskew import DESKEW_MODES, TIME_REFERENCES, TIME_UNITS, DeskewSettings
+from dbicp_ros.registration.deskew import DESKEWING_MODES, MODE_OFF, TIME_REFERENCES, TIME_UNITS, DeskewSettings
 
 DEFAULT_PAPER_FRACTION = 0.5
 
@@ -114,7 +114,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     build.add_argument("--resample", choices=("guess", "pair"), default="guess",
                        help="re-sample the clouds for every guess, or once per pair")
     build.add_argument("--seed", type=int, default=0, help="base seed of the data set")
-    build.add_argument("--deskew", choices=DESKEW_MODES, default=DESKEW_MODES[0],
+    build.add_argument("--deskew", choices=(MODE_OFF, *DESKEWING_MODES), default=MODE_OFF,
                        help="deskew every scan before sampling (the node's deskew.mode), under the "
                             "ground-truth motion of the two scans before it")
     build.add_argument("--deskew-time-field", default="time", metavar="FIELD",

@@ -65,7 +65,7 @@ def model_status(model_path: str) -> dict:
     status = {"name": str(model_path), "path": None if path is None else str(path),
               "found": bool(path is not None and path.is_file()), "verified": False, "sha256": None,
               "manifest": None, "config": None, "calibration_std_scale": None,
-              "calibration_std_scale_mean_corrected": None, "error": None}
+              "calibration_std_scale_mean_corrected": None, "calibration_deskewed": None, "error": None}
     if not status["found"]:
         status["error"] = "no such file (the node's auto covariance source falls back to hessian)"
         return status
@@ -83,7 +83,8 @@ def model_status(model_path: str) -> dict:
     config = metadata.get("network_config", {})
     status.update(verified=True, sha256=metadata.get("model_sha256"), config=metadata.get("config_name"),
                   calibration_std_scale=config.get("calibration_std_scale"),
-                  calibration_std_scale_mean_corrected=config.get("calibration_std_scale_mean_corrected"))
+                  calibration_std_scale_mean_corrected=config.get("calibration_std_scale_mean_corrected"),
+                  calibration_deskewed=(metadata.get("output") or {}).get("calibration_deskewed"))
     if status["manifest"] is None:
         status["error"] = "verified against its metadata only: no manifest.json beside it"
     return status

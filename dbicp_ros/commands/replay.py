@@ -169,11 +169,18 @@ def warner(prog: str):
     return warn
 
 
-def announce_covariance(prog: str):
-    """What run_replay calls once the estimators are built: the auto fallback as a warning."""
+def announce_covariance(prog: str, settings):
+    """What run_replay calls once the estimators are built: the auto fallback as a warning,
+    and a model without a calibration for the deskewed sweeps of `settings.deskew` as a note
+    (pipeline.calibration_note)."""
+    from dbicp_ros.pipeline import calibration_note
+
     def announce(estimators) -> None:
         if estimators.odometry_fallback:
             warner(prog)(f"odometry covariance {estimators.odometry_source}: {estimators.odometry_source_reason}")
+        note = None if estimators.model_info is None else calibration_note(estimators.model_info, settings.deskew)
+        if note is not None:
+            print(f"{prog}: note: {note}", file=sys.stderr)
     return announce
 
 
@@ -201,7 +208,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"\npooled metrics: {args.out / 'metrics.json'}; per input: "
               + ", ".join(str(args.out / row["folder"]) for row in document["inputs"]))
         return interrupted_code() if any(row["interrupted"] for row in document["inputs"]) else EXIT_OK
-    run = run_replay(inputs[0], options, settings=settings, announce=announce_covariance("dbicp replay"))
+    run = run_replay(inputs[0], options, settings=settings, announce=announce_covariance("dbicp replay", settings))
     if run.interrupted and not run.records:
         print("dbicp replay: interrupted before the first pair; nothing written", file=sys.stderr)
         return interrupted_code()

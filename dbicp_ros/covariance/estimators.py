@@ -22,7 +22,7 @@ from dbicp_ros.errors import ConfigError
 SOURCES = ("hessian", "censi", "constant", "model")
 
 _LEARNED_OPTIONS = ("mc_samples", "seed", "num_threads", "warmup", "mean_correction", "model_runtime",
-                    "worker")  # optional params of "model"
+                    "worker", "deskewed_sweeps")  # optional params of "model"
 
 
 @runtime_checkable
@@ -112,7 +112,9 @@ def make_covariance_estimator(source: str, **params) -> CovarianceEstimator:
             `num_threads` (None: torch's setting), `warmup` (True), `mean_correction`
             (False), `model_runtime` ("compiled"; auto | aot | compiled | file, see
             LearnedCovariance), `worker` ("thread"; process | thread: where a model read
-            through the initial guess predicts beside ICP). The model file is verified (sha256,
+            through the initial guess predicts beside ICP), `deskewed_sweeps` (False: the sweeps
+            are raw; True: the model's calibration for deskewed sweeps, when it has one). The
+            model file is verified (sha256,
             manifest) and checked here.
     Unknown sources or parameters raise ConfigError; a model that cannot be loaded,
     verified or used with icp_config raises ModelError.

@@ -26,6 +26,7 @@ from dbicp_ros.covariance.model_process import ModelProcess, ModelProcessFailed
 from dbicp_ros.model import INPUT_ALIGNMENTS, input_alignment, mc_dropout_predict
 from dbicp_ros.covariance.calibration import apply_std_scale
 from dbicp_ros.model.loader import MODEL_RUNTIMES, load_network, select_runtime
+from dbicp_ros.model.model_file import CALIBRATION_RAW, calibration_factors
 from dbicp_ros.registration import ICPConfig
 from dbicp_ros.registration.config import FIELDS_NOT_LEARNED
 # TorchScript's profiling executor optimises a module during its first two calls, which are
@@ -73,12 +74,16 @@ class LearnedCovariance:
         worker: where an "initial_guess" model predicts beside ICP (WORKERS, docs/architecture.md):
             "process" (a child process, started now and ready when this returns) or
             "thread". Without effect for a model read through T_hat.
+        deskewed_sweeps: the sweeps are deskewed (by the node or upstream): use the model's
+            calibration for deskewed sweeps when it has one (`calibration`).
 
     Attributes: source ("model"), predicts_mean (True), mean_correction, path, name (file
     stem), sha256, config_name, num_parameters, input_alignment ("estimate" or
-    "initial_guess", docs/architecture.md), pairs_prepared (calls answered by a `prepare_pair`
-    prediction made beside ICP), worker ("process" or "thread"; "thread" once the process
-    failed or was closed; "none" for a model read through T_hat), worker_failures (child
+    "initial_guess", docs/architecture.md), calibration (the one in use: "raw", or "deskewed"
+    when the sweeps are and the model has a calibration for them, model_file.calibration_factors),
+    pairs_prepared (calls answered by a `prepare_pair` prediction made beside ICP), worker
+    ("process" or "thread"; "thread" once the process failed or was closed; "none" for a
+    model read through T_hat), worker_failures (child
     processes that failed while running), last_worker_failure (why the last one failed, or
     None), metadata, mc_samples, last_seed, file_module (the file's TorchScript module),
     module (what runs: the AOTInductor form, the compiled form or file_module), runtime
@@ -96,7 +101,7 @@ class LearnedCovariance:
 
     def __init__(self, model_path, icp_config: ICPConfig, mc_samples: int = 20, seed: int | None = 0,
                  num_threads: int | None = None, warmup: bool = True, mean_correction: bool = False,
-                 model_runtime: str = "compiled", worker: str = "thread"):
+                 model_runtime: str = "compiled", worker: str = "thread", deskewed_sweeps: bool = False):
         if worker not in WORKERS:
             raise ConfigError(f"worker must be one of {', '.join(WORKERS)}, got {worker!r}")
         if model_runtime not in MODEL_RUNTIMES:
@@ -118,7 +123,9 @@ class LearnedCovariance:
         self.num_parameters = self.metadata.get("num_parameters")
         try:
             self.input_alignment = input_alignment(self.metadata.get("network_config") or {})
-        except ValueError as error:
+            self.calibration, self._std_scale, self._std_scale_mean_corrected = calibration_factors(
+                self.metadata, bool(deskewed_sweeps))
+        except (ValueError, ModelError) as error:
             raise ModelError(f"model {self.path}: {error}") from None
         self._aligning_field = INPUT_ALIGNMENTS[self.input_alignment]  # T_hat or T_init
         self.pairs_prepared = 0
@@ -134,7 +141,8 @@ class LearnedCovariance:
                 self.path, icp_config, {"mc_samples": int(mc_samples),  # the threads this process uses
                                         "num_threads": num_threads or torch.get_num_threads(),
                                         "warmup": warmup, "mean_correction": bool(mean_correction),
-                                        "model_runtime": model_runtime},
+                                        "model_runtime": model_runtime,
+                                        "deskewed_sweeps": bool(deskewed_sweeps)},
                 cpus=cpu_affinity.worker_cpus())
         try:
             self._load_runtime(icp_config, model_runtime, mc_samples, seed, num_threads, warmup, mean_correction)
@@ -152,8 +160,13 @@ class LearnedCovariance:
         """What runs here, its mean-corrected rescale, threads, seeds and warm-up."""
         self.module, self.runtime = self._runtime_module(model_runtime, int(mc_samples))
         self.mean_correction = bool(mean_correction)
-        self._rescale = (self.module.mean_corrected_rescale().double().numpy()
-                         if self.mean_correction else np.ones(6))
+        # the calibration in use over the one inside the module (ones for the raw calibration)
+        if self.calibration == CALIBRATION_RAW:
+            self._rescale = (self.module.mean_corrected_rescale().double().numpy()
+                             if self.mean_correction else np.ones(6))
+        else:
+            inside = np.asarray(self.metadata["output"]["calibration_std_scale"], dtype=np.float64)
+            self._rescale = (self._std_scale_mean_corrected if self.mean_correction else self._std_scale) / inside
         if num_threads is not None:
             torch.set_num_threads(int(num_threads))
         self.mc_samples = int(mc_samples)
@@ -303,13 +316,12 @@ class LearnedCovariance:
 
     def describe(self) -> dict[str, Any]:
         """What identifies this model and its use (for logs and diagnostics)."""
-        output = self.metadata.get("output") or {}
         return {"name": self.name, "path": str(self.path), "sha256": self.sha256,
                 "config": self.config_name, "num_parameters": self.num_parameters,
                 "mc_samples": self.mc_samples, "mean_correction": self.mean_correction,
                 "runtime": self.runtime, "input_alignment": self.input_alignment,
-                "worker": self.worker,
-                "calibration_std_scale": output.get("calibration_std_scale")}
+                "worker": self.worker, "calibration": self.calibration,
+                "calibration_std_scale": [float(v) for v in self._std_scale]}
 
     def _runtime_module(self, model_runtime: str, mc_samples: int):
         """(what runs, `runtime`) for `model_runtime` (class docstring)."""

@@ -206,7 +206,8 @@ def _run_lines(meta: Mapping) -> list[str]:
              ("methods", ", ".join(meta.get("methods") or [])),
              ("model", "none" if not model else
               f"{Path(str(model.get('path', ''))).name} (config {model.get('config')}, sha256 {model.get('sha256')}, "
-              f"{model.get('mc_samples')} MC-dropout samples, calibration {model.get('calibration_std_scale')})"),
+              f"{model.get('mc_samples')} MC-dropout samples, calibration for {model.get('calibration', 'raw')} sweeps "
+              f"{model.get('calibration_std_scale')})"),
              ("parameter file", Path(str(meta["params_file"])).name if meta.get("params_file") else "none (defaults)"),
              ("interrupted", "yes: the scans replayed so far" if meta.get("interrupted") else "no"),
              ("dbicp_ros", f"{meta.get('package_version')}, {meta.get('run_time_s')} s, {meta.get('created_utc')}")]

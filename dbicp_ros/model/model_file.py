@@ -32,6 +32,37 @@ MANIFEST_FORMAT_VERSION = 1
 DEFAULT_MANIFEST_NAME = "manifest.json"
 
 
+# The calibrations a model carries (metadata output): the one for raw sweeps (not deskewed,
+# as its training data) is inside the module (calibration_std_scale and its mean-corrected
+# twin); one for deskewed sweeps (deskewed by the node or upstream), when fitted
+# (`dbicp calibrate` on deskewed replays), is output.calibration_deskewed, and the caller
+# applies it on top (covariance.learned). `calibration_factors` reads either.
+CALIBRATION_RAW = "raw"
+CALIBRATION_DESKEWED = "deskewed"
+
+
+def calibration_factors(metadata: dict, deskewed: bool) -> tuple[str, np.ndarray, np.ndarray]:
+    """(which, std_scale (6,), std_scale_mean_corrected (6,)) of a model's metadata: its
+    calibration for deskewed sweeps when `deskewed` and it has one (CALIBRATION_DESKEWED),
+    else the one inside its module (CALIBRATION_RAW). ModelError for factors that are not 6
+    positive finite numbers."""
+    output = metadata.get("output") or {}
+    block = output.get("calibration_deskewed") if deskewed else None
+    which, source = (CALIBRATION_DESKEWED, block) if block else (CALIBRATION_RAW, output)
+    factors = []
+    for key in ("std_scale", "std_scale_mean_corrected"):
+        name = key if which == CALIBRATION_DESKEWED else f"calibration_{key}"
+        try:
+            values = np.asarray(source[name], dtype=np.float64)
+        except (KeyError, TypeError, ValueError):
+            raise ModelError(f"metadata output has no usable {name} ({which} sweeps)") from None
+        if values.shape != (6,) or not np.all(np.isfinite(values)) or np.any(values <= 0.0):
+            raise ModelError(f"metadata {name} ({which} sweeps) must be 6 positive finite numbers, got "
+                             f"{source[name]!r}")
+        factors.append(values)
+    return which, factors[0], factors[1]
+
+
 class ModelIntegrityError(ModelError):
     """A model file does not match the sha256 its metadata or the manifest records."""
 
@@ -53,10 +84,15 @@ def metadata_path_for(model_path) -> Path:
 
 def export_model(model: CovarianceNet, model_path, *, icp_config: Any = None,
                  initial_guess_strategy: Any = None, training_manifest: Any = None,
-                 metrics: Any = None, manifest_path=None, notes: Any = None) -> ExportedModel:
+                 metrics: Any = None, manifest_path=None, notes: Any = None,
+                 deskewed_calibration: Any = None) -> ExportedModel:
     """Script `model`, save it to `model_path` (`.pt`) with `<name>.json` metadata beside it,
     and record both sha256 in the manifest at `manifest_path` (created or updated; None
     skips the manifest).
+
+    deskewed_calibration: {"std_scale": 6 factors, "std_scale_mean_corrected": 6 factors},
+    the model's calibration for deskewed sweeps (output.calibration_deskewed, see
+    calibration_factors), or None: it has none.
 
     icp_config (a dict or anything with `to_dict()`, e.g. ICPConfig), initial_guess_strategy,
     training_manifest, metrics and notes are stored as given (JSON-serialisable; numpy
@@ -64,6 +100,11 @@ def export_model(model: CovarianceNet, model_path, *, icp_config: Any = None,
     """
     if not isinstance(model, CovarianceNet):
         raise ValueError(f"export_model takes a CovarianceNet, got {type(model).__name__}")
+    if deskewed_calibration is not None:
+        try:
+            calibration_factors({"output": {"calibration_deskewed": dict(deskewed_calibration)}}, deskewed=True)
+        except (ModelError, TypeError, ValueError) as error:
+            raise ValueError(f"deskewed_calibration: {error}") from None
     model_path = Path(model_path)
     if model_path.suffix != ".pt":
         raise ValueError(f"model_path must end in .pt, got {model_path}")
@@ -115,6 +156,8 @@ def export_model(model: CovarianceNet, model_path, *, icp_config: Any = None,
             "calibration_std_scale": list(config.calibration_std_scale),
             "calibration_std_scale_mean_corrected": list(config.calibration_std_scale_mean_corrected),
             "mean_corrected": "cov of xi - mean_xi = forward's cov * r r^T, r = mean_corrected_rescale()",
+            "calibration_deskewed": _to_jsonable(deskewed_calibration),
+            "deskewed": "deskewed sweeps: forward's covs * r r^T, r = calibration_deskewed / calibration_std_scale",
         },
         "dropout": {"p": config.dropout_p, "start": config.dropout_start,
                     "stochastic_stages": list(STAGES[STAGES.index(config.dropout_start):])},
@@ -131,6 +174,38 @@ def export_model(model: CovarianceNet, model_path, *, icp_config: Any = None,
     atomic_write_text(metadata_path, json.dumps(metadata, indent=2) + "\n")
     if manifest_path is not None:
         update_manifest(manifest_path, model_path, metadata_path, config.name,
+                        metadata["exported_utc"])
+    return ExportedModel(model_path, metadata_path, digest, metadata)
+
+
+def export_metadata_copy(base_path, base_metadata: dict, model_path, *, metrics: Any, notes: Any,
+                         deskewed_calibration: Any, manifest_path=None) -> ExportedModel:
+    """The model file at `base_path` (its metadata `base_metadata`) as `model_path`: the same
+    bytes, so the same module and sha256, with new metrics, notes and calibration for deskewed
+    sweeps (see export_model) in `<name>.json` and the manifest at `manifest_path` (None skips
+    it). For a change that leaves the module as it is (`dbicp calibrate` on deskewed sweeps)."""
+    base_path, model_path = Path(base_path), Path(model_path)
+    if model_path.suffix != ".pt":
+        raise ValueError(f"model_path must end in .pt, got {model_path}")
+    if deskewed_calibration is not None:
+        calibration_factors({"output": {"calibration_deskewed": dict(deskewed_calibration)}}, deskewed=True)
+    model_path.parent.mkdir(parents=True, exist_ok=True)
+    if model_path.resolve() != base_path.resolve():
+        data = base_path.read_bytes()
+        atomic_write(model_path, lambda tmp: Path(tmp).write_bytes(data))
+    digest = file_sha256(model_path)
+    if digest != base_metadata.get("model_sha256"):
+        raise ModelIntegrityError(f"{base_path}: its sha256 {digest} is not the one its metadata records")
+    metadata = dict(base_metadata)
+    metadata.update({"model_file": model_path.name,
+                     "output": {**(base_metadata.get("output") or {}),
+                                "calibration_deskewed": _to_jsonable(deskewed_calibration)},
+                     "metrics": _to_jsonable(metrics), "notes": _to_jsonable(notes),
+                     "dbicp_ros_version": DBICP_VERSION, "exported_utc": utc_now()})
+    metadata_path = metadata_path_for(model_path)
+    atomic_write_text(metadata_path, json.dumps(metadata, indent=2) + "\n")
+    if manifest_path is not None:
+        update_manifest(manifest_path, model_path, metadata_path, str(metadata.get("config_name")),
                         metadata["exported_utc"])
     return ExportedModel(model_path, metadata_path, digest, metadata)
 

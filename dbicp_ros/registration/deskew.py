@@ -25,7 +25,9 @@ from dbicp_ros.registration.icp import PreparedScan
 MODE_OFF = "none"
 MODE_FIELD = "field"
 MODE_AZIMUTH = "azimuth"
-DESKEW_MODES = (MODE_OFF, MODE_FIELD, MODE_AZIMUTH)
+MODE_UPSTREAM = "upstream"  # the sweeps arrive motion-compensated (LIO key frames, a deskewing driver)
+DESKEWING_MODES = (MODE_FIELD, MODE_AZIMUTH)  # the modes in which this package deskews
+DESKEW_MODES = (MODE_OFF, *DESKEWING_MODES, MODE_UPSTREAM)
 # Seconds per unit of a time field.
 TIME_UNITS: dict[str, float] = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 REFERENCE_STAMP = "stamp"      # the field holds offsets from header.stamp (scan start or middle)
@@ -52,11 +54,13 @@ class DeskewSettings:
     PARAMETER_PREFIX: ClassVar[str] = "deskew."
 
     mode: str = parameter(
-        MODE_OFF, "", "Constant-velocity deskewing of each scan before sampling: none (off); field "
-        "(per-point times from the PointCloud2 field deskew.time_field); azimuth (times from "
-        "each point's azimuth, spinning sensors without a time field; never for non-repetitive "
-        "Livox patterns, whose azimuths say nothing of the time). The shipped model was "
-        "trained without deskewing.", choices=DESKEW_MODES)
+        MODE_OFF, "", "Constant-velocity deskewing of each scan before sampling: none (off, raw "
+        "sweeps); field (per-point times from the PointCloud2 field deskew.time_field); azimuth "
+        "(times from each point's azimuth, spinning sensors without a time field; never for "
+        "non-repetitive Livox patterns, whose azimuths say nothing of the time); upstream (not "
+        "deskewed here: the sweeps arrive motion-compensated, as LIO key frames or from a "
+        "deskewing driver). With field, azimuth or upstream the model's covariance uses its "
+        "calibration for deskewed sweeps, when it has one.", choices=DESKEW_MODES)
     time_field: str = parameter(
         "time", "", "PointCloud2 field of the per-point times for mode field: t (Ouster, ns), "
         "time (Velodyne and the simulator, s), timestamp (Hesai, absolute s), offset_time "
@@ -86,6 +90,12 @@ class DeskewSettings:
 
     @property
     def enabled(self) -> bool:
+        """This package deskews the scans (mode field or azimuth)."""
+        return self.mode in DESKEWING_MODES
+
+    @property
+    def sweeps_deskewed(self) -> bool:
+        """The sweeps ICP reads are deskewed: here (`enabled`) or upstream."""
         return self.mode != MODE_OFF
 
 
@@ -127,11 +137,12 @@ def azimuth_point_times(points: np.ndarray, scan_period: float, stamp_azimuth: f
 
 def scan_point_times(settings: DeskewSettings, points: np.ndarray, stamp: float,
                      field_values: np.ndarray | None) -> np.ndarray | None:
-    """The per-point times (s from `stamp`) of a scan under `settings`: None when deskewing
-    is off; from `field_values` (the raw values of settings.time_field, None when the scan
-    has no such field: InputError) in mode field; from the azimuths of `points` in mode
-    azimuth. The times are not checked here (check_point_times)."""
-    if settings.mode == MODE_OFF:
+    """The per-point times (s from `stamp`) of a scan under `settings`: None when this
+    package does not deskew (mode none or upstream); from `field_values` (the raw values of
+    settings.time_field, None when the scan has no such field: InputError) in mode field;
+    from the azimuths of `points` in mode azimuth. The times are not checked here
+    (check_point_times)."""
+    if not settings.enabled:
         return None
     if settings.mode == MODE_AZIMUTH:
         return azimuth_point_times(points, settings.scan_period, settings.stamp_azimuth,

@@ -377,6 +377,7 @@ def meta(run: ReplayRun, fitted: np.ndarray | None) -> dict:
         "input_identity": run.identity,
         "model": None if model is None else {"path": model["path"], "sha256": model["sha256"],
                                              "config": model["config"], "mc_samples": model["mc_samples"],
+                                             "calibration": model["calibration"],
                                              "calibration_std_scale": model["calibration_std_scale"]},
         "model_sha256": None if model is None else model["sha256"],
         "odometry_covariance_source": run.estimators.odometry_source,

@@ -37,7 +37,7 @@ from dbicp_ros.covariance.estimate import estimate_epistemic_shares
 from dbicp_ros.errors import ConfigError
 from dbicp_ros.latest_mailbox import LatestMailbox
 from dbicp_ros.odometry import DROP_MISSING_POINT_TIMES, DROP_REASONS, OdometryUpdate
-from dbicp_ros.pipeline import make_odometry, resolve_covariance
+from dbicp_ros.pipeline import calibration_note, make_odometry, resolve_covariance
 from dbicp_ros.pointcloud2 import MissingField, read_xyz, read_xyz_and_field
 from dbicp_ros.registration.deskew import MODE_AZIMUTH, MODE_FIELD, scan_point_times
 from dbicp_ros.ros.arguments import help_text, parse_node_arguments, ros_error_text
@@ -147,7 +147,11 @@ class CovarianceNode(Node):
             runtime = learned.runtime.split(" ", 1)[0]
             where = re.sub(r" \(runtime .*\)$", "", learned.worker_text())
             logger.info(f"model {learned.name} (config {learned.config_name}, sha256 {learned.sha256[:12]}, "
-                        f"verified): {learned.mc_samples} MC-dropout samples, runtime {runtime}, {where}")
+                        f"verified): {learned.mc_samples} MC-dropout samples, runtime {runtime}, {where}, "
+                        f"calibration for {learned.calibration} sweeps")
+            note = calibration_note(learned.describe(), s.deskew)
+            if note is not None:
+                logger.info(note)
             if s.model_runtime == "auto" and runtime == "compiled":
                 logger.info(f"optional speed-up: `dbicp compile-model --model {learned.path.name} --mc-samples "
                             f"{learned.mc_samples}` builds this CPU's AOTInductor form (details at DEBUG)")
@@ -368,7 +372,7 @@ class CovarianceNode(Node):
                            "model.mc_samples": learned.mc_samples,
                            "model.threads": self.settings.model_threads,
                            "model.mean_correction": self.settings.model_mean_correction,
-                           "model.runtime": learned.runtime,
+                           "model.runtime": learned.runtime, "model.calibration": learned.calibration,
                            "model.calibration_std_scale": " ".join(
                                f"{v:.4g}" for v in learned.describe()["calibration_std_scale"] or [])})
         return values

@@ -387,7 +387,8 @@ MODEL_MC_SAMPLES = 4
 
 @pytest.fixture(scope="module")
 def tiny_model(tmp_path_factory) -> Path:
-    """A tiny network (random weights) exported with the node's ICP settings and a manifest."""
+    """A tiny network (random weights) exported with the node's ICP settings and a manifest,
+    uncalibrated for raw sweeps and with factors of 2 for deskewed ones."""
     import torch
 
     from dbicp_ros.model import build_model, export_model
@@ -397,7 +398,9 @@ def tiny_model(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("models")
     torch.manual_seed(0)
     return export_model(build_model(config), folder / "tiny.pt", icp_config=ICPConfig.from_yaml(CONFIG),
-                        manifest_path=folder / "manifest.json").model_path
+                        manifest_path=folder / "manifest.json",
+                        deskewed_calibration={"std_scale": [2.0] * 6, "std_scale_mean_corrected": [2.0] * 6}
+                        ).model_path
 
 
 @pytest.mark.ros
@@ -410,7 +413,8 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
     process = start_node(ros_env, tmp_path / "node.log", "points_qos.reliability:=reliable",
                          "points_qos.depth:=50", "covariance_source:=model", f"model_path:={tiny_model}",
                          f"mc_samples:={MODEL_MC_SAMPLES}", "model_mean_correction:=true", "model_runtime:=auto",
-                         f"cpu_affinity.processing:={processing_cpu}", f"cpu_affinity.workers:={worker_cpu}")
+                         f"cpu_affinity.processing:={processing_cpu}", f"cpu_affinity.workers:={worker_cpu}",
+                         "deskew.mode:=upstream")  # the sweeps arrive deskewed: the calibration for them
     probe = Probe("model_probe")
     try:
         probe.spin_until(probe.discovered, DISCOVERY_TIMEOUT_S, process, "discovery")
@@ -434,7 +438,8 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
         assert values["model.sha256"] == file_sha256(tiny_model) and values["model.name"] == "tiny"
         assert values["model.mc_samples"] == str(MODEL_MC_SAMPLES) and values["model.threads"] == "1"
         assert values["model.mean_correction"] == "True"
-        assert values["model.calibration_std_scale"] == " ".join(["1"] * 6)  # exported uncalibrated
+        assert values["model.calibration"] == "deskewed"  # deskew.mode upstream
+        assert values["model.calibration_std_scale"] == " ".join(["2"] * 6)  # not the raw one (uncalibrated)
         # auto without an artefact built for this model: the compiled form, and why
         assert values["model.runtime"].startswith("compiled (AOTInductor artefact not used: no AOTInductor artefact")
         assert values["cpu_affinity"] == f"processing on CPU {processing_cpu}, workers on CPU {worker_cpu}"
@@ -462,6 +467,7 @@ def test_node_publishes_the_learned_covariance(ros_env, tmp_path, drive, tiny_mo
     assert all(d["_level"] == 0 and d["epistemic_warnings"] == "0" for d in probe.diagnostics)
     log = (tmp_path / "node.log").read_text()
     assert "Traceback" not in log and "model tiny (config " in log and ", verified): 4 MC-dropout samples" in log
+    assert ", calibration for deskewed sweeps" in log
     startup = [line for line in log.splitlines() if "]: " in line and "shutting down" not in line
                and "scans in" not in line]
     assert max(len(line.split("]: ", 1)[1]) for line in startup) < 200, startup  # one line per topic

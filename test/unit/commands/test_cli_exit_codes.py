@@ -126,6 +126,7 @@ def test_info_reports_the_shipped_model_verified(capsys):
     assert model["sha256"] == manifest["models"]["v2_4.pt"]["sha256"]
     assert model["calibration_std_scale"] == metadata["network_config"]["calibration_std_scale"]
     assert len(model["calibration_std_scale_mean_corrected"]) == 6
+    assert model["calibration_deskewed"] == metadata["output"]["calibration_deskewed"] is not None
     assert printed["dbicp_ros"] and "torch" in printed
 
 

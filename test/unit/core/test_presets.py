@@ -15,9 +15,9 @@ REPO_ROOT = Path(__file__).resolve().parents[3]
 PRESETS = REPO_ROOT / "config" / "presets"
 README = PRESETS / "README.md"
 # The sensors a preset must exist for (a 16-beam spinning sensor, Ouster 64 and 128, Hesai 64,
-# Livox Avia and Mid-360, a 2 Hz key-frame source).
+# Livox Avia and Mid-360, a 2 Hz key-frame source, sweeps compensated upstream).
 EXPECTED = ("velodyne_vlp16", "ouster_64", "ouster_128", "hesai_pandar64", "livox_avia", "livox_mid360",
-            "keyframes_2hz")
+            "keyframes_2hz", "motion_compensated")
 
 
 def preset_files() -> list[Path]:
@@ -36,6 +36,19 @@ def test_a_preset_passes_the_metadata_and_keeps_the_models_icp_settings(preset):
     assert settings.icp.differences(ICPConfig.from_record(model_icp), ignore=FIELDS_NOT_LEARNED) == {}
     values = read_parameter_file(preset)
     assert {"base_to_sensor.xyz", "base_to_sensor.rpy", "points_topic", "covariance_source"}.isdisjoint(values)
+
+
+@pytest.mark.parametrize("preset", preset_files(), ids=lambda p: p.stem)
+def test_a_preset_that_deskews_gets_the_models_calibration_for_deskewed_sweeps(preset):
+    """Deskewed sweeps (deskew.mode field, azimuth, upstream) are served by the shipped model's
+    calibration for them, raw ones by its raw calibration."""
+    from dbicp_ros.model.model_file import calibration_factors
+
+    settings = load_settings(preset, strict=True)
+    metadata = json.loads((REPO_ROOT / "models" / settings.model_path).with_suffix(".json").read_text(),
+                          parse_constant=float)
+    which = calibration_factors(metadata, settings.deskew.sweeps_deskewed)[0]
+    assert which == ("deskewed" if settings.deskew.mode != "none" else "raw"), preset.name
 
 
 @pytest.mark.parametrize("preset", preset_files(), ids=lambda p: p.stem)

@@ -108,6 +108,10 @@ def test_deskew_settings_and_parameters():
                                          "deskew.time_unit": "ns"}).deskew
     assert settings.enabled and (settings.time_field, settings.time_unit) == ("t", "ns")
     assert load_settings().deskew == DeskewSettings()  # config/covariance_node.yaml: off
+    assert not DeskewSettings().sweeps_deskewed and settings.sweeps_deskewed
+    # upstream: the sweeps arrive deskewed, nothing is done to them here
+    upstream = settings_from_parameters({"deskew.mode": "upstream"}).deskew
+    assert upstream.sweeps_deskewed and not upstream.enabled
     for values, message in (({"deskew.mode": "on"}, "deskew.mode"), ({"deskew.time_unit": "sec"}, "time_unit"),
                             ({"deskew.stamp_fraction": 1.5}, "stamp_fraction"),
                             ({"deskew.scan_period": 0.0}, "scan_period"), ({"deskew.time_field": ""}, "time_field"),
@@ -119,6 +123,8 @@ def test_deskew_settings_and_parameters():
 def test_scan_point_times_of_each_mode():
     points = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
     assert scan_point_times(DeskewSettings(), points, 5.0, None) is None
+    assert scan_point_times(DeskewSettings(mode="upstream"), points, 5.0, None) is None
+    assert scan_times_from_extra(DeskewSettings(mode="upstream"), points, 5.0, {}) is None
     azimuth = scan_point_times(DeskewSettings(mode="azimuth"), points, 5.0, None)
     np.testing.assert_allclose(azimuth, [0.0, -0.025])  # +y fires a quarter sweep before +x
     field = DeskewSettings(mode="field", time_field="t", time_unit="ms")

@@ -485,13 +485,61 @@ def test_calibrate_then_replay_brings_dm_towards_one(over_confident_model, tmp_p
     assert code == EXIT_OK, capsys.readouterr().err
     metadata = json.loads(new_model.with_suffix(".json").read_text())
     fit = metadata["metrics"]["calibration"]
-    assert fit["recording"]["sha256"] and fit["num_pairs"] == 9 and fit["scan_range"]["end"] == 10
+    assert fit["recordings"][0]["sha256"] and fit["num_pairs"] == 9 and fit["scan_range"]["end"] == 10
     assert fit["base_model"]["sha256"] == sha256_file(over_confident_model)
     assert json.loads((new_model.parent / "manifest.json").read_text())["models"]["mine.pt"]["sha256"] == \
         sha256_file(new_model)
     load_model(new_model)  # verified against the manifest beside it
     LearnedCovariance(new_model, ICPConfig.from_yaml(params), mc_samples=2)
     assert fit["excluded_pairs"]["reading_indices"] == [] and not fit["failure_growth_included"]
+    # several recordings are replayed one after the other and fitted together, pair by pair
+    other_bag = replay_inputs.write_bag(tmp_path / "other_drive", replay_inputs.simulate(12, seed=6), "mcap")
+    code = dbicp(["calibrate", str(bag), str(other_bag), "--out", str(tmp_path / "both.pt"), "--end", "10",
+                  "--mc-samples", "4", "--model", str(over_confident_model), "--params", str(params), "--no-progress"])
+    assert code == EXIT_OK, capsys.readouterr().err
+    both = json.loads((tmp_path / "both.json").read_text())["metrics"]["calibration"]
+    assert [r["pairs"] for r in both["recordings"]] == [9, 9] and both["num_pairs"] == 18
+    assert [r["path"] for r in both["recordings"]] == [str(bag), str(other_bag)]
+    assert both["std_scale"] != fit["std_scale"]  # the second drive's pairs are in the fit
+    assert fit["calibration"] == "raw" and metadata["output"]["calibration_deskewed"] is None  # deskew.mode none
+    # replays of sweeps compensated upstream fit the calibration for deskewed sweeps: the module keeps
+    # its raw one, and the estimator applies the new one to deskewed sweeps only
+    upstream_params = tmp_path / "params_upstream.yaml"
+    upstream_params.write_text(params.read_text().replace("      mode: none", "      mode: upstream", 1))
+    capsys.readouterr()
+    code = dbicp(["calibrate", str(bag), "--out", str(tmp_path / "deskewed.pt"), "--end", "10", "--mc-samples", "4",
+                  "--model", str(over_confident_model), "--params", str(upstream_params), "--no-progress"])
+    assert code == EXIT_OK, capsys.readouterr().err
+    deskewed = json.loads((tmp_path / "deskewed.json").read_text())
+    assert sha256_file(tmp_path / "deskewed.pt") == sha256_file(over_confident_model) == deskewed["model_sha256"]
+    base_output = json.loads(over_confident_model.with_suffix(".json").read_text())["output"]
+    assert deskewed["output"]["calibration_std_scale"] == base_output["calibration_std_scale"]
+    assert deskewed["output"]["calibration_deskewed"]["std_scale"] == deskewed["metrics"]["calibration_deskewed"][
+        "std_scale"] == fit["std_scale"]  # the same pairs, so the same factors as the raw fit above
+    icp_config = ICPConfig.from_yaml(params)
+    raw = LearnedCovariance(tmp_path / "deskewed.pt", icp_config, mc_samples=2, deskewed_sweeps=False)
+    compensated = LearnedCovariance(tmp_path / "deskewed.pt", icp_config, mc_samples=2, deskewed_sweeps=True)
+    assert (raw.calibration, compensated.calibration) == ("raw", "deskewed")
+    points = np.random.default_rng(3).uniform(-20.0, 20.0, size=(2, 2048, 3))
+    cov_raw = raw.predict(points[0], points[1], np.eye(4), seed=1).cov
+    cov_compensated = compensated.predict(points[0], points[1], np.eye(4), seed=1).cov
+    rescale = np.array(fit["std_scale"]) / np.array(base_output["calibration_std_scale"])
+    np.testing.assert_allclose(cov_compensated, cov_raw * np.outer(rescale, rescale), rtol=1e-9)
+    raw.close()
+    compensated.close()
+    # a replay of deskewed sweeps notes a model without a calibration for them, and only that one
+    for model, noted in ((over_confident_model, True), (tmp_path / "deskewed.pt", False)):
+        capsys.readouterr()
+        code = dbicp(["replay", str(bag), "--out", str(tmp_path / f"note_{noted}"), "--end", "3", "--mc-samples", "1",
+                      "--model", str(model), "--params", str(upstream_params), "--methods", "model", "--no-progress",
+                      "--no-plots"])
+        err = capsys.readouterr().err
+        assert code == EXIT_OK and ("has no calibration for deskewed sweeps (deskew.mode upstream)" in err) == noted
+    # one ground-truth file cannot be the truth of two recordings
+    code = dbicp(["calibrate", str(bag), str(other_bag), "--out", str(tmp_path / "gt.pt"),
+                  "--gt-file", str(tmp_path / "poses.txt"), "--model", str(over_confident_model)])
+    assert code == EXIT_USAGE and "ground truth of one recording" in capsys.readouterr().err
+    assert not (tmp_path / "gt.pt").exists()
     # with the failure model on, the fit holds its growth fixed and scales the model's part
     grown_params = tmp_path / "params_nn10_outcome.yaml"
     grown_params.write_text(params.read_text().replace("enabled: false", "enabled: true", 1))
@@ -503,7 +551,8 @@ def test_calibrate_then_replay_brings_dm_towards_one(over_confident_model, tmp_p
     # on these nine pairs the growth alone covers the mean-corrected residual's translation: that
     # variant, which the node does not use here, keeps the base model's factors, and says so
     assert list(grown["unfitted"]) == ["std_scale_mean_corrected"]
-    assert grown["std_scale_mean_corrected"] == grown["base_model"]["calibration_std_scale_mean_corrected"]
+    assert grown["std_scale_mean_corrected"] == json.loads(over_confident_model.with_suffix(".json").read_text())[
+        "output"]["calibration_std_scale_mean_corrected"]
     assert grown["metrics_after"]["nll"] < grown["metrics_before"]["nll"]
     # the growth covers part of the errors, so the model's part needs smaller factors
     assert np.all(np.array(grown["std_scale"]) < np.array(fit["std_scale"]))
