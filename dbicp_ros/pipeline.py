@@ -35,11 +35,13 @@ MODEL_METHODS = ("model", "model-aleatoric")
 INIT_MODES = ("constant-velocity", "paper")
 
 
-def settings_from_parameter_file(path: str | Path | None, overrides: Mapping[str, Any] | None = None,
+def settings_from_parameter_file(path: str | Path | tuple[str | Path, ...] | None,
+                                 overrides: Mapping[str, Any] | None = None,
                                  strict: bool | None = None,
                                  on_warning: Callable[[str], None] | None = None) -> NodeSettings:
     """The node's settings from its parameter YAML (the node's own file format,
-    dbicp_ros.settings.parameter_file_values) over the declared defaults, with `overrides`
+    dbicp_ros.settings.parameter_file_values; several: later ones win) over the declared
+    defaults, with `overrides`
     (dotted name -> value) on top; None reads only the defaults. Raises ConfigError naming
     the file and the parameter for an invalid value. Names that are not parameters and a
     file without the node's section get the node's verdict (settings.load_settings:

@@ -18,7 +18,7 @@ import logging
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, ClassVar, Mapping
+from typing import Any, Callable, ClassVar, Mapping, Sequence
 
 import numpy as np
 import yaml
@@ -569,22 +569,27 @@ def read_parameter_file(path: str | Path, node_name: str = NODE_NAME) -> dict[st
     return values
 
 
-def load_settings(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None,
-                  node_name: str = NODE_NAME, strict: bool | None = None,
-                  on_warning: Callable[[str], None] | None = None) -> NodeSettings:
-    """Validated settings from the node's parameter YAML (None: the defaults) with
-    `overrides` (nested or dotted names) on top: the one call behind an offline tool's
-    `--params FILE`. Raises ConfigError (unreadable file, invalid value, named). Names that
+def load_settings(path: str | Path | Sequence[str | Path] | None = None,
+                  overrides: Mapping[str, Any] | None = None, node_name: str = NODE_NAME,
+                  strict: bool | None = None, on_warning: Callable[[str], None] | None = None) -> NodeSettings:
+    """Validated settings from the node's parameter YAML (None: the defaults; several files:
+    later ones win, as the node's repeated --params-file) with `overrides` (nested or dotted
+    names) on top: the one call behind an offline tool's `--params FILE`. Raises ConfigError (unreadable file, invalid value, named). Names that
     are not parameters and a file without the node's section are judged as the node judges
     them (`judge_parameter_problems`): `strict` (None: the strict_parameters the file and
     overrides set) makes them a ConfigError, else each is passed to `on_warning` (None: the
     module's logger)."""
-    values, problems = parameter_file_values(path, node_name) if path is not None else ({}, [])
-    values = merge_parameters(values, overrides or {})
+    paths = [] if path is None else [path] if isinstance(path, (str, Path)) else list(path)
+    layers, problems = [], []
+    for one in paths:
+        file_values, file_problems = parameter_file_values(one, node_name)
+        layers.append(file_values)
+        problems += file_problems
+    values = merge_parameters(*layers, overrides or {})
     try:
         settings = settings_from_parameters(values)
     except ConfigError as error:
-        raise ConfigError(f"{path}: {error}" if path is not None else str(error)) from error
+        raise ConfigError(f"{', '.join(str(one) for one in paths)}: {error}" if paths else str(error)) from error
     strict = settings.checks.strict_parameters if strict is None else strict
     problems += unknown_parameter_problems(values)
     for message in judge_parameter_problems(problems, strict):

@@ -40,10 +40,11 @@ def add_source_arguments(parser: argparse.ArgumentParser) -> None:
     source.add_argument("--drop-uncovered", action="store_true",
                         help="drop scans outside the ground-truth time range instead of failing")
     config = parser.add_argument_group("pipeline (the node's settings)")
-    config.add_argument("--params", type=Path, default=None, metavar="YAML",
+    config.add_argument("--params", type=Path, action="append", default=None, metavar="YAML",
                         help="the node's parameter file (covariance_node: ros__parameters: ...; same names: "
                              "icp.*, base_to_sensor.*, covariance_source, mc_samples, model_path, ...; "
-                             "default: the node's defaults)")
+                             "default: the node's defaults); given again, later files win, as the node's "
+                             "repeated --params-file (a preset after your robot's file)")
     config.add_argument("--model", default=None, metavar="PT",
                         help="model file (sets model_path; relative names resolve as the node's; default: the "
                              f"--params file's model_path, else {NODE_DEFAULTS.model_path}); a model named here "
@@ -110,7 +111,7 @@ def options_from_args(args: argparse.Namespace, methods: tuple[str, ...] | None 
         overrides["model_runtime"] = args.model_runtime
     source = SourceOptions(points_topic=args.points_topic, gt_topic=args.gt_topic, gt_file=args.gt_file,
                            gt_format=args.gt_format, sequence=args.sequence, drop_uncovered=args.drop_uncovered)
-    return ReplayOptions(source=source, params_file=args.params, overrides=overrides,
+    return ReplayOptions(source=source, params_files=tuple(args.params or ()), overrides=overrides,
                          methods=methods or METHODS, start=args.start, end=args.end,
                          stride=args.stride, init=args.init, inits=args.inits, seed=args.seed,
                          progress=not args.no_progress, plots=not getattr(args, "no_plots", False),

@@ -208,7 +208,8 @@ def _run_lines(meta: Mapping) -> list[str]:
               f"{Path(str(model.get('path', ''))).name} (config {model.get('config')}, sha256 {model.get('sha256')}, "
               f"{model.get('mc_samples')} MC-dropout samples, calibration for {model.get('calibration', 'raw')} sweeps "
               f"{model.get('calibration_std_scale')})"),
-             ("parameter file", Path(str(meta["params_file"])).name if meta.get("params_file") else "none (defaults)"),
+             ("parameter files", ", ".join(Path(str(path)).name for path in meta.get("params_files") or [])
+              or "none (defaults)"),
              ("interrupted", "yes: the scans replayed so far" if meta.get("interrupted") else "no"),
              ("dbicp_ros", f"{meta.get('package_version')}, {meta.get('run_time_s')} s, {meta.get('created_utc')}")]
     return [f"- {key}: {value}" for key, value in items]

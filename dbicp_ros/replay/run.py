@@ -50,7 +50,8 @@ class SourceOptions:
 
 @dataclass(frozen=True)
 class ReplayOptions:
-    """What to replay: params_file (the node's parameter YAML or None: the defaults),
+    """What to replay: params_files (the node's parameter YAMLs, later ones winning; none:
+    the defaults),
     overrides (node parameter name -> value, e.g. model_path, mc_samples), methods, the scan
     range start / end (exclusive; None: all) / stride, init ("constant-velocity" or "paper"),
     inits (K guesses per pair for paper), seed (of the paper guesses), progress (a tqdm bar
@@ -61,7 +62,7 @@ class ReplayOptions:
     either failed; metrics.json's `failures`)."""
 
     source: SourceOptions = SourceOptions()
-    params_file: Path | None = None
+    params_files: tuple[Path, ...] = ()
     overrides: dict = field(default_factory=dict)
     methods: tuple[str, ...] = METHODS
     start: int = 0
@@ -186,7 +187,7 @@ def replay_settings(options: ReplayOptions, on_warning=None) -> NodeSettings:
     a caller that has already shown them)."""
     if options.init not in INIT_MODES:
         raise ConfigError(f"--init must be one of {INIT_MODES}, got {options.init!r}")
-    return settings_from_parameter_file(options.params_file, options.overrides, strict=options.strict,
+    return settings_from_parameter_file(options.params_files or None, options.overrides, strict=options.strict,
                                         on_warning=on_warning or (lambda message: None))
 
 
@@ -393,7 +394,7 @@ def meta(run: ReplayRun, fitted: np.ndarray | None) -> dict:
         "constant_fit_std": None if fitted is None else np.sqrt(np.diag(fitted)).tolist(),
         "epistemic_share": epistemic_share_summary(run.records, run.settings.monitoring.epistemic_share_warn),
         "parameters": run.settings.to_parameters(),
-        "params_file": None if run.options.params_file is None else str(run.options.params_file),
+        "params_files": [str(path) for path in run.options.params_files],
         "package_version": PACKAGE_VERSION,
         "run_time_s": round(run.run_time_s, 3),
         "scans_per_second": round(run.scans / run.run_time_s, 3) if run.run_time_s > 0 else None,

@@ -130,7 +130,7 @@ def test_metrics_schema_plots_and_odometry_mcap_match_the_records(inputs, tiny_m
 
     before = files_under(tmp_path)
     out = tmp_path / "out"
-    options = ReplayOptions(params_file=CONFIG, overrides={"model_path": str(tiny_model), "mc_samples": 3},
+    options = ReplayOptions(params_files=(CONFIG,), overrides={"model_path": str(tiny_model), "mc_samples": 3},
                             progress=False)
     run = run_replay(inputs["mcap-odometry"], options)
     written, document = write_replay_outputs(run, out)
@@ -527,14 +527,19 @@ def test_calibrate_then_replay_brings_dm_towards_one(over_confident_model, tmp_p
     np.testing.assert_allclose(cov_compensated, cov_raw * np.outer(rescale, rescale), rtol=1e-9)
     raw.close()
     compensated.close()
-    # a replay of deskewed sweeps notes a model without a calibration for them, and only that one
+    # a replay of deskewed sweeps (the preset given after the chain's file: later files win) notes a
+    # model without a calibration for them, and only that one
+    preset = REPO_ROOT / "config" / "presets" / "motion_compensated.yaml"
     for model, noted in ((over_confident_model, True), (tmp_path / "deskewed.pt", False)):
         capsys.readouterr()
         code = dbicp(["replay", str(bag), "--out", str(tmp_path / f"note_{noted}"), "--end", "3", "--mc-samples", "1",
-                      "--model", str(model), "--params", str(upstream_params), "--methods", "model", "--no-progress",
-                      "--no-plots"])
+                      "--model", str(model), "--params", str(params), "--params", str(preset), "--methods", "model",
+                      "--no-progress", "--no-plots"])
         err = capsys.readouterr().err
         assert code == EXIT_OK and ("has no calibration for deskewed sweeps (deskew.mode upstream)" in err) == noted
+        meta = json.loads((tmp_path / f"note_{noted}" / "metrics.json").read_text())["meta"]
+        assert meta["params_files"] == [str(params), str(preset)]
+        assert meta["model"]["calibration"] == ("raw" if noted else "deskewed")
     # one ground-truth file cannot be the truth of two recordings
     code = dbicp(["calibrate", str(bag), str(other_bag), "--out", str(tmp_path / "gt.pt"),
                   "--gt-file", str(tmp_path / "poses.txt"), "--model", str(over_confident_model)])

@@ -151,7 +151,8 @@ def test_the_report_opens_with_a_verdict_per_method_and_holds_no_absolute_path(t
                          "odometry_covariance_reason": f"auto: model file {tmp_path}/models/v2_4.pt is present",
                          "model": {"path": str(tmp_path / "models" / "v2_4.pt"), "sha256": "ab", "config": "fast",
                                    "mc_samples": 20, "calibration_std_scale": [1.0] * 6},
-                         "params_file": str(tmp_path / "robot.yaml"), "input_identity": {"sha256": "cd"}}}
+                         "params_files": [str(tmp_path / "robot.yaml"), str(tmp_path / "ouster_64.yaml")],
+                         "input_identity": {"sha256": "cd"}}}
     assert verdict_lines(document) == [
         "- **model**: 2.5 x under-confident in translation, 2.0 x under-confident in rotation (D_M 0.400 / 0.500, "
         "100 % of the errors inside the 95 % ellipsoid)",
@@ -165,7 +166,7 @@ def test_the_report_opens_with_a_verdict_per_method_and_holds_no_absolute_path(t
     lines = report.splitlines()
     assert lines[0] == "# Replay report: drive.mcap" and lines[2:6] == verdict_lines(document)
     assert str(tmp_path) not in report and not ABSOLUTE_PATH.search(report)
-    assert "- model: v2_4.pt (config fast" in report and "- parameter file: robot.yaml" in report
+    assert "- model: v2_4.pt (config fast" in report and "- parameter files: robot.yaml, ouster_64.yaml" in report
     assert "(auto: model file v2_4.pt is present)" in report
 
 
