@@ -574,9 +574,10 @@ def load_settings(path: str | Path | Sequence[str | Path] | None = None,
                   strict: bool | None = None, on_warning: Callable[[str], None] | None = None) -> NodeSettings:
     """Validated settings from the node's parameter YAML (None: the defaults; several files:
     later ones win, as the node's repeated --params-file) with `overrides` (nested or dotted
-    names) on top: the one call behind an offline tool's `--params FILE`. Raises ConfigError (unreadable file, invalid value, named). Names that
-    are not parameters and a file without the node's section are judged as the node judges
-    them (`judge_parameter_problems`): `strict` (None: the strict_parameters the file and
+    names) on top: the one call behind an offline tool's `--params FILE`. Raises ConfigError
+    (unreadable file, invalid value, named). Names that are not parameters and a file
+    without the node's section are judged as the node judges them
+    (`judge_parameter_problems`): `strict` (None: the strict_parameters the files and
     overrides set) makes them a ConfigError, else each is passed to `on_warning` (None: the
     module's logger)."""
     paths = [] if path is None else [path] if isinstance(path, (str, Path)) else list(path)
