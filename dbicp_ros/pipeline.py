@@ -41,8 +41,7 @@ def settings_from_parameter_file(path: str | Path | tuple[str | Path, ...] | Non
                                  on_warning: Callable[[str], None] | None = None) -> NodeSettings:
     """The node's settings from its parameter YAML (the node's own file format,
     dbicp_ros.settings.parameter_file_values; several: later ones win) over the declared
-    defaults, with `overrides`
-    (dotted name -> value) on top; None reads only the defaults. Raises ConfigError naming
+    defaults, with `overrides` (dotted name -> value) on top; None reads only the defaults. Raises ConfigError naming
     the file and the parameter for an invalid value. Names that are not parameters and a
     file without the node's section get the node's verdict (settings.load_settings:
     warnings to `on_warning`, or a ConfigError with `strict` / strict_parameters)."""

@@ -25,7 +25,7 @@ from dbicp_ros.commands.replay import add_source_arguments, options_from_args, r
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        "calibrate", help="fit a model's covariance calibration on a recording, write the calibrated copy",
+        "calibrate", help="fit a model's covariance calibration on recordings, write the calibrated copy",
         description="Replay each INPUT with the model (the node's pipeline, the same settings and scan range "
                     "for every INPUT), fit one standard-deviation factor for translation and one for rotation "
                     "by maximum likelihood on all their pairs together, and write NEW.pt, NEW.json and "

@@ -39,6 +39,7 @@ DEFAULT_MANIFEST_NAME = "manifest.json"
 # applies it on top (covariance.learned). `calibration_factors` reads either.
 CALIBRATION_RAW = "raw"
 CALIBRATION_DESKEWED = "deskewed"
+DESKEWED_CALIBRATION_TEXT = "deskewed sweeps: forward's covs * r r^T, r = calibration_deskewed / calibration_std_scale"
 
 
 def calibration_factors(metadata: dict, deskewed: bool) -> tuple[str, np.ndarray, np.ndarray]:
@@ -157,7 +158,7 @@ def export_model(model: CovarianceNet, model_path, *, icp_config: Any = None,
             "calibration_std_scale_mean_corrected": list(config.calibration_std_scale_mean_corrected),
             "mean_corrected": "cov of xi - mean_xi = forward's cov * r r^T, r = mean_corrected_rescale()",
             "calibration_deskewed": _to_jsonable(deskewed_calibration),
-            "deskewed": "deskewed sweeps: forward's covs * r r^T, r = calibration_deskewed / calibration_std_scale",
+            "deskewed": DESKEWED_CALIBRATION_TEXT,
         },
         "dropout": {"p": config.dropout_p, "start": config.dropout_start,
                     "stochastic_stages": list(STAGES[STAGES.index(config.dropout_start):])},
@@ -199,7 +200,8 @@ def export_metadata_copy(base_path, base_metadata: dict, model_path, *, metrics:
     metadata = dict(base_metadata)
     metadata.update({"model_file": model_path.name,
                      "output": {**(base_metadata.get("output") or {}),
-                                "calibration_deskewed": _to_jsonable(deskewed_calibration)},
+                                "calibration_deskewed": _to_jsonable(deskewed_calibration),
+                                "deskewed": DESKEWED_CALIBRATION_TEXT},
                      "metrics": _to_jsonable(metrics), "notes": _to_jsonable(notes),
                      "dbicp_ros_version": DBICP_VERSION, "exported_utc": utc_now()})
     metadata_path = metadata_path_for(model_path)

@@ -1,17 +1,19 @@
 #!/usr/bin/env bash
 # Recipe of v2_4.pt's calibration for deskewed sweeps (output.calibration_deskewed of
 # models/v2_4.json; models/v2_4.md, "Inputs and ICP settings"):
-#   bash scripts/recipes/v2_4_deskewed_calibration.sh WORK
+#   bash scripts/recipes/v2_4_deskewed_calibration.sh WORK [BASE.pt]
 # It writes WORK/model/v2_4.pt, v2_4.json and manifest.json: the same weights and raw calibration,
 # with the new block; the record copied the two files into models/ and their sha256 into
-# models/manifest.json.
+# models/manifest.json. BASE.pt (default: the installed v2_4.pt) is the model whose calibration
+# the replays divide out; the record started from v2_4.pt without the block (commit 0f08b90).
 # Six simulated 10 Hz drives (seeds 41-46, none of them a test drive of docs/results.md), written
 # as MCAP bags with the simulator's per-point time field, replayed through the node's chain with
 # deskew.mode field (time, s, stamp) and fitted together by `dbicp calibrate` (894 pairs, failure
 # growth held fixed). The record took under 2 minutes on 2 cores; the factors it printed were
 # 0.9758 (translation) and 0.9138 (rotation), against the raw calibration's 1.2638 and 0.9562.
 set -euo pipefail
-work=${1:?usage: v2_4_deskewed_calibration.sh WORK}
+work=${1:?usage: v2_4_deskewed_calibration.sh WORK [BASE.pt]}
+base=${2:-v2_4.pt}
 out=$work/model/v2_4.pt
 dbicp=${DBICP:-dbicp}
 mkdir -p "$work/sims"
@@ -40,4 +42,4 @@ bags=()
 for name in livox_handheld mid360_handheld os1_handheld legged indoor car; do
     bags+=("$work/sims/$name/rosbag2")
 done
-"$dbicp" calibrate "${bags[@]}" --params "$params" --model v2_4.pt --out "$out" --no-progress
+"$dbicp" calibrate "${bags[@]}" --params "$params" --model "$base" --out "$out" --no-progress
