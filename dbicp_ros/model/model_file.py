@@ -101,11 +101,7 @@ def export_model(model: CovarianceNet, model_path, *, icp_config: Any = None,
     """
     if not isinstance(model, CovarianceNet):
         raise ValueError(f"export_model takes a CovarianceNet, got {type(model).__name__}")
-    if deskewed_calibration is not None:
-        try:
-            calibration_factors({"output": {"calibration_deskewed": dict(deskewed_calibration)}}, deskewed=True)
-        except (ModelError, TypeError, ValueError) as error:
-            raise ValueError(f"deskewed_calibration: {error}") from None
+    _check_deskewed_calibration(deskewed_calibration)
     model_path = Path(model_path)
     if model_path.suffix != ".pt":
         raise ValueError(f"model_path must end in .pt, got {model_path}")
@@ -188,8 +184,7 @@ def export_metadata_copy(base_path, base_metadata: dict, model_path, *, metrics:
     base_path, model_path = Path(base_path), Path(model_path)
     if model_path.suffix != ".pt":
         raise ValueError(f"model_path must end in .pt, got {model_path}")
-    if deskewed_calibration is not None:
-        calibration_factors({"output": {"calibration_deskewed": dict(deskewed_calibration)}}, deskewed=True)
+    _check_deskewed_calibration(deskewed_calibration)
     model_path.parent.mkdir(parents=True, exist_ok=True)
     if model_path.resolve() != base_path.resolve():
         data = base_path.read_bytes()
@@ -210,6 +205,17 @@ def export_metadata_copy(base_path, base_metadata: dict, model_path, *, metrics:
         update_manifest(manifest_path, model_path, metadata_path, str(metadata.get("config_name")),
                         metadata["exported_utc"])
     return ExportedModel(model_path, metadata_path, digest, metadata)
+
+
+def _check_deskewed_calibration(deskewed_calibration: Any) -> None:
+    """ValueError unless `deskewed_calibration` is None or a valid output.calibration_deskewed
+    (calibration_factors)."""
+    if deskewed_calibration is None:
+        return
+    try:
+        calibration_factors({"output": {"calibration_deskewed": dict(deskewed_calibration)}}, deskewed=True)
+    except (ModelError, TypeError, ValueError) as error:
+        raise ValueError(f"deskewed_calibration: {error}") from None
 
 
 def update_manifest(manifest_path, model_path, metadata_path, config_name: str,

@@ -137,18 +137,6 @@ def calibrate_from_replays(runs: Sequence[ReplayRun], out: Path, max_error_m: fl
         "metrics_after": _key_metrics(evaluate(xi, apply_std_scale(cov_raw, new_used) + growth, mean=reference)),
     }
     metrics = dict(metadata.get("metrics") or {})
-    factors = {"std_scale": fit["std_scale"], "std_scale_mean_corrected": fit["std_scale_mean_corrected"]}
-    if sweeps == CALIBRATION_DESKEWED:  # the module keeps its raw calibration; this one goes beside it
-        calibrated_config, deskewed_calibration = None, factors
-        metrics["calibration_deskewed"] = fit
-    else:
-        calibrated_config = config.replace(calibration_std_scale=tuple(float(v) for v in scale),
-                                           calibration_std_scale_mean_corrected=tuple(
-                                               float(v) for v in scale_mean_corrected))
-        deskewed_calibration = (metadata.get("output") or {}).get("calibration_deskewed")
-        if "calibration" in metrics:
-            metrics["base_calibration"] = metrics.pop("calibration")
-        metrics["calibration"] = fit
     notes = dict(metadata.get("notes") or {})
     notes["recalibrated_from"] = {"model": str(base_path), "sha256": info["sha256"], "calibration": sweeps}
     try:
@@ -156,18 +144,26 @@ def calibrate_from_replays(runs: Sequence[ReplayRun], out: Path, max_error_m: fl
     except OSError as error:
         raise InputError(f"--out {out}: cannot create the folder: {error}") from None
     manifest_path = out.parent / DEFAULT_MANIFEST_NAME
-    if sweeps == CALIBRATION_DESKEWED:  # the module as it was: the same bytes, new metadata
+    if sweeps == CALIBRATION_DESKEWED:  # the module as it was (the same bytes), this calibration beside it
+        metrics["calibration_deskewed"] = fit
+        factors = {"std_scale": fit["std_scale"], "std_scale_mean_corrected": fit["std_scale_mean_corrected"]}
         exported = export_metadata_copy(base_path, metadata, out, metrics=metrics, notes=notes,
-                                        deskewed_calibration=deskewed_calibration, manifest_path=manifest_path)
-    else:
-        calibrated = build_model(calibrated_config)
+                                        deskewed_calibration=factors, manifest_path=manifest_path)
+    else:  # the module rebuilt with the new raw factors; a calibration for deskewed sweeps carried over
+        if "calibration" in metrics:
+            metrics["base_calibration"] = metrics.pop("calibration")
+        metrics["calibration"] = fit
+        calibrated = build_model(config.replace(
+            calibration_std_scale=tuple(float(v) for v in scale),
+            calibration_std_scale_mean_corrected=tuple(float(v) for v in scale_mean_corrected)))
         calibrated.load_state_dict(base_model.state_dict())
         exported = export_model(calibrated, out, icp_config=metadata.get("icp_config"),
                                 initial_guess_strategy=metadata.get("initial_guess_strategy"),
                                 training_manifest=metadata.get("training_data_manifest"), metrics=metrics,
-                                manifest_path=manifest_path, notes=notes, deskewed_calibration=deskewed_calibration)
+                                manifest_path=manifest_path, notes=notes,
+                                deskewed_calibration=(metadata.get("output") or {}).get("calibration_deskewed"))
     return {"model": str(exported.model_path), "metadata": str(exported.metadata_path),
-            "manifest": str(out.parent / DEFAULT_MANIFEST_NAME), "sha256": exported.sha256,
+            "manifest": str(manifest_path), "sha256": exported.sha256,
             "base_model": str(base_path), "recording_sha256": [other.identity.get("sha256") for other in runs],
             "num_pairs": len(records), "calibration": sweeps, "excluded_pairs": fit["excluded_pairs"],
             "std_scale": fit["std_scale"], "std_scale_mean_corrected": fit["std_scale_mean_corrected"],
