@@ -32,7 +32,7 @@ SECTION_KEY = "icp"
 FIELDS_NOT_LEARNED = ("seed", "sensor_noise_std")
 # Fields added after models and data sets were recorded, with the value that reproduces the
 # chain of the code that recorded them (a record without the field ran that chain).
-FIELDS_ADDED = {"fine_correspondence_distance": 0.0}
+FIELDS_ADDED = {"fine_correspondence_distance": 0.0, "fine_kernel_scale": 0.0}
 
 
 @dataclass(frozen=True)
@@ -69,6 +69,11 @@ class ICPConfig:
         "second pass matching only within this distance (correspondences out to the main "
         "distance pull the alignment where the scans overlap in part); 0 turns it off.",
         minimum=0.0)
+    fine_kernel_scale: float = parameter(
+        0.0, "m", "When > 0, each Gauss-Newton step of the fine pass weighs a point-to-plane residual "
+        "r by the Geman-McClure kernel (k^2 / (k^2 + r^2))^2 of this scale k (iteratively reweighted "
+        "least squares), so that moving objects and outliers pull less; 0 gives least squares. The "
+        "main pass stays least squares, which keeps its basin of convergence.", minimum=0.0)
     max_iterations: int = parameter(
         50, "iterations", "Maximum number of point-to-plane Gauss-Newton iterations.", minimum=1)
     relative_fitness: float = parameter(

@@ -261,7 +261,7 @@ def register(reading: PreparedScan | SampledScan, reference: PreparedScan, T_ini
     if 0.0 < fine < config.max_correspondence_distance:
         fine_config = dataclasses.replace(config, max_correspondence_distance=fine, fine_correspondence_distance=0.0)
         try:
-            refined = _register_pass(reading, reference, result.T_hat, fine_config, tree)
+            refined = _register_pass(reading, reference, result.T_hat, fine_config, tree, config.fine_kernel_scale)
         except RegistrationFailed:
             # Too few correspondences within the fine distance: the main pass's result stands.
             return result
@@ -275,9 +275,10 @@ def register(reading: PreparedScan | SampledScan, reference: PreparedScan, T_ini
 
 
 def _register_pass(reading: PreparedScan | SampledScan, reference: PreparedScan, T_init: np.ndarray,
-                   config: ICPConfig, tree: cKDTree) -> RegistrationResult:
+                   config: ICPConfig, tree: cKDTree, kernel_scale: float = 0.0) -> RegistrationResult:
     """One run of Gauss-Newton point-to-plane ICP from T_init (a rigid (4, 4)) at
-    config.max_correspondence_distance (see `register`); `tree` holds reference.points."""
+    config.max_correspondence_distance (see `register`); `tree` holds reference.points;
+    kernel_scale > 0 (m) weighs each step's residuals (`robust_weights`)."""
     nearest = _NearestReference(reference.points, config.max_correspondence_distance, tree)
     T_hat = T_init.copy()
     match = _match(reading, reference, nearest, T_hat, config, 0)
@@ -287,7 +288,7 @@ def _register_pass(reading: PreparedScan | SampledScan, reference: PreparedScan,
     iteration = 0
     while iteration < config.max_iterations and not converged:
         iteration += 1
-        T_hat = T_hat @ se3.exp(_gauss_newton_step(match))
+        T_hat = T_hat @ se3.exp(_gauss_newton_step(match, kernel_scale))
         if not np.isfinite(T_hat).all():
             raise RegistrationFailed(f"ICP diverged: T_hat is not finite after iteration {iteration}")
         previous, match = match, _match(reading, reference, nearest, T_hat, config, iteration)
@@ -408,13 +409,31 @@ def _match(reading: PreparedScan, reference: PreparedScan, nearest: _NearestRefe
                   rmse=float(np.sqrt(residuals @ residuals / len(residuals))))
 
 
-def _gauss_newton_step(match: _Match) -> np.ndarray:
-    """delta minimising |r + J delta|^2, by the pseudo-inverse of J^T J (STEP_RCOND)."""
+def _gauss_newton_step(match: _Match, kernel_scale: float = 0.0) -> np.ndarray:
+    """delta minimising sum w_k (r_k + J_k delta)^2, by the pseudo-inverse of J^T W J
+    (STEP_RCOND); w_k = 1 (least squares) or, with kernel_scale k > 0 (m), the Geman-McClure
+    weights `robust_weights(r, k)`."""
     J, r = match.jacobian, match.residuals
-    eigenvalues, eigenvectors = np.linalg.eigh(J.T @ J)
+    if kernel_scale > 0.0:
+        weights = robust_weights(r, kernel_scale)
+        information, gradient = (J * weights[:, None]).T @ J, J.T @ (weights * r)
+    else:
+        information, gradient = J.T @ J, J.T @ r
+    eigenvalues, eigenvectors = np.linalg.eigh(information)
     keep = eigenvalues > STEP_RCOND * eigenvalues[-1]
-    projected = eigenvectors[:, keep].T @ (J.T @ r)
+    projected = eigenvectors[:, keep].T @ gradient
     return -(eigenvectors[:, keep] @ (projected / eigenvalues[keep]))
+
+
+def robust_weights(residuals: np.ndarray, kernel_scale: float) -> np.ndarray:
+    """IRLS weights (C,) of point-to-plane residuals (m): (k^2 / (k^2 + r^2))^2 of the
+    Geman-McClure kernel rho(r) = r^2 / 2 / (1 + r^2 / k^2) with scale k = kernel_scale (m);
+    ones when kernel_scale is 0 (least squares)."""
+    residuals = np.asarray(residuals, dtype=float)
+    if kernel_scale <= 0.0:
+        return np.ones_like(residuals)
+    k2 = float(kernel_scale) ** 2
+    return np.square(k2 / (k2 + np.square(residuals)))
 
 
 def _pairs_key(match: _Match) -> int:

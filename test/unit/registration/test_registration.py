@@ -16,6 +16,7 @@ from dbicp_ros.errors import ConfigError
 from dbicp_ros.registration import (ICPConfig, PreparedScan, point_to_plane_residuals, prepare_scan,
                                     register)
 from dbicp_ros.registration import preprocess
+from dbicp_ros.registration.icp import robust_weights
 from structured_scene import Rectangle, corridor_scene, pose, room_scene, scan_pair, structured_scene
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
@@ -335,6 +336,41 @@ def test_fine_pass_removes_the_pull_of_what_only_one_scan_sees():
     assert same.num_iterations == first.num_iterations
 
 
+def test_robust_weights_are_geman_mcclure():
+    r = np.array([0.0, 0.05, -0.1, 0.3, 3.0])
+    np.testing.assert_array_equal(robust_weights(r, 0.0), np.ones(5))  # least squares
+    w = robust_weights(r, 0.1)
+    np.testing.assert_allclose(w, (0.01 / (0.01 + r ** 2)) ** 2)
+    assert w[0] == 1.0 and w[2] == pytest.approx(0.25) and w[4] < 1e-5
+    assert np.all(np.diff(robust_weights(np.abs(r), 0.1)) <= 0.0)  # farther pulls less
+
+
+def test_fine_pass_kernel_ignores_what_only_the_reading_sees_near_a_wall():
+    """A 10 m x 2.5 m panel 0.3 m in front of a wall, in the reading only (a van that drove
+    up), lies inside the fine pass's 0.5 m: matched by least squares it pulls the estimate
+    towards the wall (measured: 13.7 cm along x). The Geman-McClure kernel of the fine pass
+    (0.1 m) leaves it out (measured: 0.3 cm). The main pass stays least squares."""
+    points_i, points_j, T = scan_pair(room_scene(), T_WORLD_I, T_WORLD_J, 40_000, 0.005, seed=3)
+    panel_world = Rectangle((7.7, -5.0, 0.0), (0.0, 10.0, 0.0), (0.0, 0.0, 2.5)).sample(
+        8000, np.random.default_rng(5))
+    T_sensor_world = se3.inverse(T_WORLD_J)
+    reading_points = np.vstack([points_j, panel_world @ T_sensor_world[:3, :3].T + T_sensor_world[:3, 3]])
+    least_squares = ICPConfig()
+    robust = ICPConfig(fine_kernel_scale=0.1)
+    assert least_squares.fine_kernel_scale == 0.0  # the default: least squares
+    reference, reading = prepare_scan(points_i, least_squares, 1), prepare_scan(reading_points, least_squares, 2)
+    T_init = T @ se3.exp(GUESS_ERROR)
+    pulled = register(reading, reference, T_init, least_squares)
+    kept_out = register(reading, reference, T_init, robust)
+    assert np.linalg.norm(se3.xi_error(pulled.T_hat, T)[:3]) > 0.1
+    assert np.linalg.norm(se3.xi_error(kept_out.T_hat, T)[:3]) < 0.01
+    # Without a fine pass there is no kernel: the single least-squares pass.
+    single = register(reading, reference, T_init, ICPConfig(fine_correspondence_distance=0.0))
+    single_robust = register(reading, reference, T_init, ICPConfig(fine_correspondence_distance=0.0,
+                                                                   fine_kernel_scale=0.1))
+    np.testing.assert_array_equal(single.T_hat, single_robust.T_hat)
+
+
 def test_same_inputs_give_the_same_result(room_pair):
     points_i, points_j, T = room_pair
     config = ICPConfig()
@@ -470,5 +506,11 @@ def test_a_record_without_a_later_field_ran_the_chain_before_it():
         "icp.fine_correspondence_distance: node 0.5, model 0.0"]
     assert icp_mismatch(old_record, ICPConfig(fine_correspondence_distance=0.5).to_dict()) == [
         "fine_correspondence_distance"]
+    # The shipped model recorded no kernel: least squares, and a node with one refuses it.
+    default_model = json.loads((REPO_ROOT / "models" / "v2_4.json").read_text())["icp_config"]
+    assert "fine_kernel_scale" not in default_model
+    assert icp_mismatches(default_model, ICPConfig()) == []
+    assert icp_mismatches(default_model, ICPConfig(fine_kernel_scale=0.2)) == [
+        "icp.fine_kernel_scale: node 0.2, model 0.0"]
     with pytest.raises(ConfigError, match="must be a mapping"):
         ICPConfig.from_record([1, 2])
