@@ -477,7 +477,7 @@ def test_v2_preset_keeps_the_10_neighbour_chain_and_config_gives_the_nodes():
     assert settings_from_args(parser.parse_args(base)).icp_config == ICPConfig.from_record(ten["icp_config"])
     node = settings_from_args(parser.parse_args([*base, "--config", str(repo / "config" / "covariance_node.yaml")]))
     v2_4 = json.loads((repo / "models" / "v2_4.json").read_text())
-    assert node.icp_config.to_dict() == v2_4["icp_config"] == ICPConfig().to_dict()
+    assert node.icp_config == ICPConfig.from_record(v2_4["icp_config"]) == ICPConfig()
     assert (ten["icp_config"]["normal_neighbours"], v2_4["icp_config"]["normal_neighbours"]) == (10, 30)
     assert ICPConfig.from_record(ten["icp_config"]).fine_correspondence_distance == 0.0
     assert v2_4["icp_config"]["fine_correspondence_distance"] == 0.5
