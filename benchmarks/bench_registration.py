@@ -14,7 +14,7 @@ Scans (generated before timing):
 The initial guess is the true motion perturbed by 10 cm and 0.5 degree.
 
     .venv/bin/python benchmarks/bench_registration.py [--source scene|sim] [--pairs 50]
-        [--points 120000] [--seed 0] [--fine-correspondence-distance M]
+        [--points 120000] [--seed 0] [--fine-correspondence-distance M] [--fine-kernel-scale M]
 """
 from __future__ import annotations
 
@@ -70,10 +70,14 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--fine-correspondence-distance", type=float, default=None, metavar="M",
                         help="icp.fine_correspondence_distance (default: ICPConfig's; 0: one pass)")
+    parser.add_argument("--fine-kernel-scale", type=float, default=None, metavar="M",
+                        help="icp.fine_kernel_scale (default: ICPConfig's, 0: least squares)")
     args = parser.parse_args()
 
     fine = {} if args.fine_correspondence_distance is None else {
         "fine_correspondence_distance": args.fine_correspondence_distance}
+    if args.fine_kernel_scale is not None:
+        fine["fine_kernel_scale"] = args.fine_kernel_scale
     config = ICPConfig(seed=args.seed, **fine)
     if args.source == "scene":
         scans, poses = scene_scans(args.pairs + 1, args.points, args.seed)
