@@ -85,7 +85,8 @@ covariance_node:
       normal_max_radius: .inf     # [m] neighbours farther away are not used for a normal
       max_correspondence_distance: 1.0
       fine_correspondence_distance: 0.5  # [m] a second pass refines within this distance (0: off)
-      fine_kernel_scale: 0.0   # [m] Geman-McClure scale of the fine pass's steps (0: least squares)
+      fine_kernel_scale: 0.0   # [m] Geman-McClure scale of a robust pass after the fine pass (0: off)
+      fine_kernel_max_change: [0.05, 0.0087]  # [m, rad] the robust pass may move the result this far
       max_iterations: 50
       relative_fitness: 1.0e-6
       relative_rmse: 1.0e-6

@@ -32,7 +32,8 @@ SECTION_KEY = "icp"
 FIELDS_NOT_LEARNED = ("seed", "sensor_noise_std")
 # Fields added after models and data sets were recorded, with the value that reproduces the
 # chain of the code that recorded them (a record without the field ran that chain).
-FIELDS_ADDED = {"fine_correspondence_distance": 0.0, "fine_kernel_scale": 0.0}
+FIELDS_ADDED = {"fine_correspondence_distance": 0.0, "fine_kernel_scale": 0.0,
+                "fine_kernel_max_change": (0.05, 0.0087)}
 
 
 @dataclass(frozen=True)
@@ -70,10 +71,15 @@ class ICPConfig:
         "distance pull the alignment where the scans overlap in part); 0 turns it off.",
         minimum=0.0)
     fine_kernel_scale: float = parameter(
-        0.0, "m", "When > 0, each Gauss-Newton step of the fine pass weighs a point-to-plane residual "
-        "r by the Geman-McClure kernel (k^2 / (k^2 + r^2))^2 of this scale k (iteratively reweighted "
-        "least squares), so that moving objects and outliers pull less; 0 gives least squares. The "
-        "main pass stays least squares, which keeps its basin of convergence.", minimum=0.0)
+        0.0, "m", "When > 0 (and the fine pass is on), a robust pass refines the fine pass's result "
+        "within the fine distance, each Gauss-Newton step weighing a point-to-plane residual r by the "
+        "Geman-McClure kernel (k^2 / (k^2 + r^2))^2 of this scale k, so that moving objects and "
+        "outliers pull less; 0 turns it off (least squares only).", minimum=0.0)
+    fine_kernel_max_change: tuple[float, ...] = parameter(
+        (0.05, 0.0087), "m, rad", "The robust pass's result is kept only when it is within this "
+        "translation and rotation of the fine pass's result; farther, the kernel found another "
+        "alignment instead of refining this one, and the fine pass's result stands.", length=2,
+        minimum=0.0)
     max_iterations: int = parameter(
         50, "iterations", "Maximum number of point-to-plane Gauss-Newton iterations.", minimum=1)
     relative_fitness: float = parameter(

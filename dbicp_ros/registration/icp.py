@@ -239,7 +239,8 @@ def register(reading: PreparedScan | SampledScan, reference: PreparedScan, T_ini
     result's correspondences, information and residual variance are the fine pass's, its
     fitness and inlier RMSE those at max_correspondence_distance at the refined T_hat (so
     that every registration is judged alike), its num_iterations those of both passes; a
-    fine pass with too few correspondences leaves the first pass's result.
+    fine pass with too few correspondences leaves the first pass's result. With
+    fine_kernel_scale > 0 a robust pass refines the fine pass's result (`_robust_refinement`).
 
     Returns the RegistrationResult at T_hat (final correspondences, information, residual
     variance). Raises ValueError when a scan is not a PreparedScan or T_init is not a finite
@@ -261,10 +262,12 @@ def register(reading: PreparedScan | SampledScan, reference: PreparedScan, T_ini
     if 0.0 < fine < config.max_correspondence_distance:
         fine_config = dataclasses.replace(config, max_correspondence_distance=fine, fine_correspondence_distance=0.0)
         try:
-            refined = _register_pass(reading, reference, result.T_hat, fine_config, tree, config.fine_kernel_scale)
+            refined = _register_pass(reading, reference, result.T_hat, fine_config, tree)
         except RegistrationFailed:
             # Too few correspondences within the fine distance: the main pass's result stands.
             return result
+        if config.fine_kernel_scale > 0.0:
+            refined = _robust_refinement(reading, reference, refined, fine_config, tree, config)
         # The statistics at the main distance, where every registration is judged alike.
         main_distance = _NearestReference(reference.points, config.max_correspondence_distance, tree)
         judged = _match(reading, reference, main_distance, refined.T_hat, config,
@@ -272,6 +275,24 @@ def register(reading: PreparedScan | SampledScan, reference: PreparedScan, T_ini
         result = dataclasses.replace(refined, T_init=T_init, fitness=judged.fitness, inlier_rmse=judged.rmse,
                                      num_iterations=result.num_iterations + refined.num_iterations)
     return result
+
+
+def _robust_refinement(reading: PreparedScan | SampledScan, reference: PreparedScan, refined: RegistrationResult,
+                       fine_config: ICPConfig, tree: cKDTree, config: ICPConfig) -> RegistrationResult:
+    """The fine pass's result `refined`, refined again with the Geman-McClure kernel of
+    config.fine_kernel_scale; kept only within config.fine_kernel_max_change of `refined`
+    (m, rad), else `refined` stands, as it does when the robust pass fails. Its iterations
+    are added to the fine pass's."""
+    try:
+        robust = _register_pass(reading, reference, refined.T_hat, fine_config, tree, config.fine_kernel_scale)
+    except RegistrationFailed:
+        return refined
+    change = se3.log(se3.inverse(refined.T_hat) @ robust.T_hat)
+    max_translation, max_rotation = config.fine_kernel_max_change
+    if np.linalg.norm(change[:3]) > max_translation or np.linalg.norm(change[3:]) > max_rotation:
+        return dataclasses.replace(refined, num_iterations=refined.num_iterations + robust.num_iterations)
+    return dataclasses.replace(robust, T_init=refined.T_init,
+                               num_iterations=refined.num_iterations + robust.num_iterations)
 
 
 def _register_pass(reading: PreparedScan | SampledScan, reference: PreparedScan, T_init: np.ndarray,

@@ -47,8 +47,9 @@ def test_parameter_names_and_defaults_stay_as_the_node_always_had_them():
     assert defaults["model_runtime"] == "auto" and defaults["model_worker"] == "process"
     # + library_threads, the limits (with gap_periods), hypotheses, outcome, monitoring, deskew and
     # cpu_affinity sections, model_worker, the live topics (8) and strict_parameters
-    assert set(defaults) == parameter_names() and len(defaults) == 33 + 1 + 8 + 10 + 6 + 3 + 7 + 2 + 1 + 8 + 1
+    assert set(defaults) == parameter_names() and len(defaults) == 34 + 1 + 8 + 10 + 6 + 3 + 7 + 2 + 1 + 8 + 1
     assert defaults["icp.fine_correspondence_distance"] == 0.5 and defaults["icp.fine_kernel_scale"] == 0.0
+    assert defaults["icp.fine_kernel_max_change"] == [0.05, 0.0087]
     assert defaults["limits.gap_periods"] == 3.0 and defaults["limits.max_gap_s"] == np.inf
     assert defaults["hypotheses.enabled"] is True
     assert not any(defaults[f"publish_{name}"] for name in ("path", "registered_scan", "covariance_marker", "tf"))

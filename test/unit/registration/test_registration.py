@@ -345,26 +345,34 @@ def test_robust_weights_are_geman_mcclure():
     assert np.all(np.diff(robust_weights(np.abs(r), 0.1)) <= 0.0)  # farther pulls less
 
 
-def test_fine_pass_kernel_ignores_what_only_the_reading_sees_near_a_wall():
+def test_robust_pass_refines_what_least_squares_lets_pull_and_never_moves_it_far():
     """A 10 m x 2.5 m panel 0.3 m in front of a wall, in the reading only (a van that drove
-    up), lies inside the fine pass's 0.5 m: matched by least squares it pulls the estimate
-    towards the wall (measured: 13.7 cm along x). The Geman-McClure kernel of the fine pass
-    (0.1 m) leaves it out (measured: 0.3 cm). The main pass stays least squares."""
+    up), lies inside the fine pass's 0.5 m and pulls the least-squares estimate towards the
+    wall. With 1,000 points on it the pull is 2.7 cm (measured); the robust pass (kernel
+    0.1 m) removes it (0.1 cm). With 8,000 the pull is 13.7 cm: farther than the robust pass
+    may move the fine pass's result (fine_kernel_max_change, 5 cm), so least squares stands."""
     points_i, points_j, T = scan_pair(room_scene(), T_WORLD_I, T_WORLD_J, 40_000, 0.005, seed=3)
-    panel_world = Rectangle((7.7, -5.0, 0.0), (0.0, 10.0, 0.0), (0.0, 0.0, 2.5)).sample(
-        8000, np.random.default_rng(5))
     T_sensor_world = se3.inverse(T_WORLD_J)
-    reading_points = np.vstack([points_j, panel_world @ T_sensor_world[:3, :3].T + T_sensor_world[:3, 3]])
     least_squares = ICPConfig()
     robust = ICPConfig(fine_kernel_scale=0.1)
-    assert least_squares.fine_kernel_scale == 0.0  # the default: least squares
-    reference, reading = prepare_scan(points_i, least_squares, 1), prepare_scan(reading_points, least_squares, 2)
+    assert least_squares.fine_kernel_scale == 0.0 and least_squares.fine_kernel_max_change == (0.05, 0.0087)
+    reference = prepare_scan(points_i, least_squares, 1)
     T_init = T @ se3.exp(GUESS_ERROR)
-    pulled = register(reading, reference, T_init, least_squares)
-    kept_out = register(reading, reference, T_init, robust)
-    assert np.linalg.norm(se3.xi_error(pulled.T_hat, T)[:3]) > 0.1
-    assert np.linalg.norm(se3.xi_error(kept_out.T_hat, T)[:3]) < 0.01
-    # Without a fine pass there is no kernel: the single least-squares pass.
+    results = {}
+    for panel_points in (1000, 8000):
+        panel_world = Rectangle((7.7, -5.0, 0.0), (0.0, 10.0, 0.0), (0.0, 0.0, 2.5)).sample(
+            panel_points, np.random.default_rng(5))
+        reading_points = np.vstack([points_j, panel_world @ T_sensor_world[:3, :3].T + T_sensor_world[:3, 3]])
+        reading = prepare_scan(reading_points, least_squares, 2)
+        results[panel_points] = [register(reading, reference, T_init, config) for config in (least_squares, robust)]
+    pulled, refined = (np.linalg.norm(se3.xi_error(r.T_hat, T)[:3]) for r in results[1000])
+    assert 0.02 < pulled < 0.05 and refined < 0.005
+    assert results[1000][1].num_iterations > results[1000][0].num_iterations  # the robust pass ran
+    far_pull, kept = results[8000]
+    assert np.linalg.norm(se3.xi_error(far_pull.T_hat, T)[:3]) > 0.1
+    np.testing.assert_array_equal(kept.T_hat, far_pull.T_hat)
+    # Without a fine pass there is no robust pass: the single least-squares pass.
+    reading = prepare_scan(points_j, least_squares, 2)
     single = register(reading, reference, T_init, ICPConfig(fine_correspondence_distance=0.0))
     single_robust = register(reading, reference, T_init, ICPConfig(fine_correspondence_distance=0.0,
                                                                    fine_kernel_scale=0.1))
