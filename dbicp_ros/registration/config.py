@@ -163,8 +163,10 @@ class ICPConfig:
                 if name not in ignore and getattr(self, name) != getattr(other, name)}
 
     def to_dict(self) -> dict[str, Any]:
-        """Flat mapping of every field (YAML/JSON-writable; `from_dict` reads it back)."""
-        return dataclasses.asdict(self)
+        """Flat mapping of every field (YAML/JSON-writable, tuples as lists, so that a record
+        read back from JSON or YAML equals it; `from_dict` reads it back)."""
+        return {name: list(value) if isinstance(value, tuple) else value
+                for name, value in dataclasses.asdict(self).items()}
 
 
 def _icp_section(document: Mapping[str, Any]) -> Mapping[str, Any]:
