@@ -94,12 +94,22 @@ SLOW_MODULES = frozenset({
 })
 
 
+@pytest.hookimpl(tryfirst=True)  # before pytest-xdist reads the groups
 def pytest_collection_modifyitems(config, items):
-    """Mark every test under test/integration/ `integration`, and those of SLOW_MODULES `slow`."""
+    """Mark every test under test/integration/ `integration`, and those of SLOW_MODULES `slow`.
+
+    The groups of a parallel run (scripts/test.sh: pytest-xdist, --dist loadgroup): every
+    integration test in one group, so that the tests over DDS run one at a time (they count
+    the shared-memory segments of /dev/shm), and each unit module in a group of its own, so
+    that its module fixtures are built once."""
     integration = TEST_ROOT / "integration"
     for item in items:
         path = Path(str(item.fspath))
         if integration in path.parents:
             item.add_marker(pytest.mark.integration)
-        elif path.is_relative_to(TEST_ROOT) and path.relative_to(TEST_ROOT).as_posix() in SLOW_MODULES:
+            item.add_marker(pytest.mark.xdist_group("integration"))
+            continue
+        module = path.relative_to(TEST_ROOT).as_posix() if path.is_relative_to(TEST_ROOT) else str(path)
+        item.add_marker(pytest.mark.xdist_group(module))
+        if module in SLOW_MODULES:
             item.add_marker(pytest.mark.slow)
