@@ -70,6 +70,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                          help="seed of the first simulated sequence of each world and sensor")
     sources.add_argument("--sim-sequences", type=int, default=1, metavar="R",
                          help="sequences per world and sensor, seeds sim-seed .. sim-seed+R-1")
+    sources.add_argument("--sim-rotation-scale", type=float, default=1.0, metavar="F",
+                         help="multiply the simulated platform's rotation rates (turns, the handheld "
+                              "look-around and hand shake) by F")
     sources.add_argument("--sim-max-speed", type=float, default=None, metavar="M_S",
                          help="top target speed of the simulated platform, m/s (default: the "
                               "platform's: car 15, handheld 1.8, legged 1.5, indoor 1.2)")
@@ -198,7 +201,8 @@ def settings_from_args(args: argparse.Namespace):
                             moving_objects=args.sim_moving_objects if world in MOVING_OBJECT_WORLDS else 0,
                             vegetation=args.sim_vegetation if world in VEGETATION_WORLDS else 0,
                             rate_hz=rate, randomise_noise=args.sim_randomise_noise,
-                            randomise_layout=args.sim_randomise_layout))
+                            randomise_layout=args.sim_randomise_layout,
+                            rotation_scale=args.sim_rotation_scale))
     if not sources:
         raise ConfigError("no sources: give --source PATH and/or --sim-world KIND")
     strategy_name = args.strategy or preset.strategy

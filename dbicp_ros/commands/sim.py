@@ -75,6 +75,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         help="lowest target speed, m/s (default: the platform's; car 0)")
     parser.add_argument("--max-speed", type=float, default=None,
                         help="highest target speed, m/s (default: the platform's; car 15)")
+    parser.add_argument("--rotation-scale", type=float, default=1.0, metavar="F",
+                        help="multiply the platform's rotation rates (turns, the handheld look-around "
+                             "and hand shake) by F: below 1 a calmer operator, above 1 a hurried one")
     parser.add_argument("--mount-height", type=float, default=None,
                         help="sensor height above the ground, m (default: the platform's; car 1.73 "
                              "as KITTI)")
@@ -125,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
         elevation_bias_deg=args.elevation_bias, beam_elevation_error_std_deg=args.beam_elevation_error,
         beam_range_offset_std=args.beam_range_offset, calibration_seed=args.calibration_seed,
         dropout_prob=args.dropout, range_dropout_prob=args.range_dropout, azimuth_steps=args.azimuth_steps)
-    platform = PLATFORMS[args.platform]
+    platform = PLATFORMS[args.platform].with_rotation_scale(args.rotation_scale)
     speed_range = (platform.speed_range[0] if args.min_speed is None else args.min_speed,
                    platform.speed_range[1] if args.max_speed is None else args.max_speed)
     recording = record_simulation(
@@ -135,6 +138,6 @@ def run(args: argparse.Namespace) -> int:
         motion_distortion=not args.no_motion_distortion, world_length=args.world_length,
         output_format=args.format, storage=args.storage, preview=args.preview,
         preview_scan=args.preview_scan, progress=not args.no_progress, randomise_noise=args.randomise_noise,
-        randomise_layout=args.randomise_layout)
+        randomise_layout=args.randomise_layout, rotation_scale=args.rotation_scale)
     print(json.dumps(recording.summary()))
     return EXIT_OK

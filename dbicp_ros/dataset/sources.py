@@ -99,6 +99,8 @@ class SimulatedSource:
                  noise std is then the drawn range noise.
     randomise_layout: a spinning sensor's beam layout drawn for this sequence
                  (sequence_sensor, sensors.LayoutRanges).
+    rotation_scale: the platform's rotation rates times this (> 0;
+                 dbicp_ros.sim.platforms.Platform.with_rotation_scale).
     """
 
     world: str
@@ -115,6 +117,7 @@ class SimulatedSource:
     rate_hz: float = SIM_RATE_HZ
     randomise_noise: bool = False
     randomise_layout: bool = False
+    rotation_scale: float = 1.0
     kind: str = field(default="sim", init=False)
 
     def __post_init__(self) -> None:
@@ -128,6 +131,8 @@ class SimulatedSource:
         object.__setattr__(self, "num_scans", int(self.num_scans))
         object.__setattr__(self, "seed", int(self.seed))
         platform = get_platform(self.platform)
+        platform.with_rotation_scale(self.rotation_scale)
+        object.__setattr__(self, "rotation_scale", float(self.rotation_scale))
         for name, worlds in (("moving_objects", MOVING_OBJECT_WORLDS), ("vegetation", VEGETATION_WORLDS)):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value < 0:
@@ -159,7 +164,8 @@ class SimulatedSource:
         rate = "" if self.rate_hz == SIM_RATE_HZ else f"-{self.rate_hz:g}hz"
         noise = "-randomised" if self.randomise_noise else ""
         layout = "-layout" if self.randomise_layout else ""
-        return f"sim-{self.world}-{self.sensor}{platform}{rate}{noise}{layout}-seed{self.seed}"
+        turns = "" if self.rotation_scale == 1.0 else f"-turns{self.rotation_scale:g}"
+        return f"sim-{self.world}-{self.sensor}{platform}{turns}{rate}{noise}{layout}-seed{self.seed}"
 
     def sensor_model(self) -> LidarSensor:
         """The sensor model of this sequence (rate and, if on, the drawn effects applied)."""
@@ -175,8 +181,8 @@ class SimulatedSource:
         return get_sensor(self.sensor).scan_pattern
 
     def to_dict(self) -> dict:
-        """The JSON description (manifest). Platform, moving objects, vegetation, rate and
-        randomised noise only when not the defaults, and a non-spinning sensor's
+        """The JSON description (manifest). Platform, moving objects, vegetation, rate,
+        randomised noise and layout and the rotation scale only when not the defaults, and a non-spinning sensor's
         `scan_pattern` (informative: source_from_dict ignores it), so that older manifests
         (car, none, none, 10 Hz, fixed noise, spinning) stay valid and their data sets resume."""
         spec = {"kind": self.kind, "world": self.world, "sensor": self.sensor,
@@ -185,7 +191,7 @@ class SimulatedSource:
                 "environment": self.environment, "censi_noise_std": self.censi_noise_std}
         for name, default in (("platform", "car"), ("moving_objects", 0), ("vegetation", 0),
                               ("rate_hz", SIM_RATE_HZ), ("randomise_noise", False),
-                              ("randomise_layout", False)):
+                              ("randomise_layout", False), ("rotation_scale", 1.0)):
             if getattr(self, name) != default:
                 spec[name] = getattr(self, name)
         if self.scan_pattern != "spinning":
@@ -209,7 +215,8 @@ def open_simulated(source: SimulatedSource) -> SimulatedSequence:
                                    motion_distortion=source.motion_distortion, platform=source.platform,
                                    moving_objects=source.moving_objects, vegetation=source.vegetation,
                                    randomise_noise=source.randomise_noise,
-                                   randomise_layout=source.randomise_layout)
+                                   randomise_layout=source.randomise_layout,
+                                   rotation_scale=source.rotation_scale)
 
 
 def source_from_dict(spec: dict) -> SequenceSource | SimulatedSource:

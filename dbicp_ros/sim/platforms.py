@@ -10,7 +10,7 @@ robot). Their figures: docs/architecture.md.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -86,6 +86,30 @@ class Platform:
     suspension_frequency_hz: float | None = None
     suspension_damping: float | None = None
     max_tilt_rate_deg: float | None = None
+
+    def with_rotation_scale(self, scale: float) -> "Platform":
+        """This platform with every rotation rate of its own motion times `scale` (> 0): the
+        path-following yaw-rate limit, turns on the spot, the look-around yaw and tilt and the
+        hand shake (a calmer or a more hurried operator; 1 returns self). The gait's and the
+        sway's angles, the speeds and the translations are unchanged. ConfigError otherwise."""
+        try:
+            value = float(scale)
+        except (TypeError, ValueError):
+            value = float("nan")
+        if isinstance(scale, bool) or not (np.isfinite(value) and value > 0):
+            raise ConfigError(f"rotation scale must be a positive number, got {scale!r}")
+        scale = value
+        if scale == 1.0:
+            return self
+
+        def scaled(value):
+            return None if value is None else value * scale
+
+        return replace(self, path_yaw_rate_deg=scaled(self.path_yaw_rate_deg),
+                       turn_rate_deg=scaled(self.turn_rate_deg),
+                       look_yaw_rate_deg=self.look_yaw_rate_deg * scale,
+                       look_tilt_rate_deg=(self.look_tilt_rate_deg[0] * scale, self.look_tilt_rate_deg[1] * scale),
+                       shake_rate_deg=self.shake_rate_deg * scale)
 
     def peak_yaw_rate_deg(self) -> float:
         """Bound on |d yaw / dt|, deg/s, from the platform's own motion on a path whose

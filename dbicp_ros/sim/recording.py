@@ -68,7 +68,8 @@ def record_simulation(out: str | os.PathLike, world: str, sensor: LidarSensor, s
                       storage: str = "sqlite3", preview: str | os.PathLike | None = None,
                       preview_scan: int = 0, progress: bool = False, platform: str = "car",
                       moving_objects: int = 0, vegetation: int = 0,
-                      randomise_noise: bool = False, randomise_layout: bool = False) -> SimulationRecording:
+                      randomise_noise: bool = False, randomise_layout: bool = False,
+                      rotation_scale: float = 1.0) -> SimulationRecording:
     """Simulate `scans` sweeps of `sensor` in the world kind `world` (seed `seed`) and write
     them under `out` (see the module docstring) as output_format "kitti", "rosbag2" or
     "both" (rosbag2 storage "sqlite3" or "mcap"); with `preview` also a bird's-eye PNG of
@@ -76,9 +77,9 @@ def record_simulation(out: str | os.PathLike, world: str, sensor: LidarSensor, s
     for the trajectory at the top speed, at least 300). platform, moving_objects,
     vegetation, speed_range (None: the platform's) and mount_height (None: the platform's):
     see make_simulated_sequence. randomise_noise: draw the sensor's measurement effects for
-    this sequence, randomise_layout its beam layout (make_simulated_sequence). ConfigError for bad
-    settings or an output folder
-    that already holds a recording."""
+    this sequence, randomise_layout its beam layout, rotation_scale the platform's rotation
+    rates (make_simulated_sequence). ConfigError for bad settings or an output folder that
+    already holds a recording."""
     from dbicp_ros.sim.platforms import get_platform
 
     from tqdm import tqdm
@@ -94,7 +95,7 @@ def record_simulation(out: str | os.PathLike, world: str, sensor: LidarSensor, s
     if preview is not None and not 0 <= preview_scan < scans:
         raise ConfigError(f"--preview-scan must lie in [0, {scans - 1}], got {preview_scan}")
     out = Path(out)
-    spec = get_platform(platform)
+    spec = get_platform(platform).with_rotation_scale(rotation_scale)
     speed_range = tuple(spec.speed_range if speed_range is None else speed_range)
     mount_height = spec.mount_height if mount_height is None else mount_height
     length = world_length or world_length_for(scans, speed_range[1], rate)
@@ -102,7 +103,8 @@ def record_simulation(out: str | os.PathLike, world: str, sensor: LidarSensor, s
                                        mount_height=mount_height, motion_distortion=motion_distortion,
                                        world_length=length, platform=spec.name,
                                        moving_objects=moving_objects, vegetation=vegetation,
-                                       randomise_noise=randomise_noise, randomise_layout=randomise_layout)
+                                       randomise_noise=randomise_noise, randomise_layout=randomise_layout,
+                                       rotation_scale=rotation_scale)
     sensor = sequence.sensor
     trajectory = sequence.trajectory
     twists = trajectory.twist_at(trajectory.stamps)
@@ -137,6 +139,7 @@ def record_simulation(out: str | os.PathLike, world: str, sensor: LidarSensor, s
                   "length_m": length, "triangles": sequence.world.num_triangles,
                   "moving_objects": int(moving_objects), "vegetation_per_100m2": int(vegetation)},
         "platform": spec.name,
+        "platform_rotation_scale": float(rotation_scale),
         "environment": sequence.world.kind,
         "sensor": dataclasses.asdict(sensor),
         "scan_pattern": sensor.scan_pattern,

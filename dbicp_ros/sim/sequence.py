@@ -79,7 +79,8 @@ def make_simulated_sequence(world_kind: str, sensor: LidarSensor, num_scans: int
                             mount_height: float | None = None, motion_distortion: bool = True,
                             world_length: float | None = None, platform: str = "car",
                             moving_objects: int = 0, vegetation: int = 0,
-                            randomise_noise: bool = False, randomise_layout: bool = False) -> SimulatedSequence:
+                            randomise_noise: bool = False, randomise_layout: bool = False,
+                            rotation_scale: float = 1.0) -> SimulatedSequence:
     """The one construction of a simulated sequence, shared by `dbicp sim` and the data set
     builder so that both give the same scans for the same settings.
 
@@ -91,12 +92,13 @@ def make_simulated_sequence(world_kind: str, sensor: LidarSensor, num_scans: int
     car's 1.73); the sensor runs at `rate` (`LidarSensor.at_rate`). With `randomise_noise`
     every measurement effect of the sensor is drawn for this sequence by
     `sensors.randomised_sensor(sensor, default_rng([seed, 2]))` (domain randomisation), and
-    with `randomise_layout` its beam layout (`sequence_sensor`)."""
+    with `randomise_layout` its beam layout (`sequence_sensor`). `rotation_scale` multiplies
+    the platform's rotation rates (`Platform.with_rotation_scale`; 1: as the platform is)."""
     from dbicp_ros.sim.platforms import get_platform
     from dbicp_ros.sim.trajectory import make_trajectory
     from dbicp_ros.sim.worlds import make_world
 
-    spec = get_platform(platform)
+    spec = get_platform(platform).with_rotation_scale(rotation_scale)
     speed_range = spec.speed_range if speed_range is None else speed_range
     length = world_length or world_length_for(num_scans, speed_range[1], rate)
     world = make_world(world_kind, seed, length=length, moving_objects=moving_objects, vegetation=vegetation)

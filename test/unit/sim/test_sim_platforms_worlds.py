@@ -126,6 +126,34 @@ def test_platform_speed_and_rate_bounds(platform, world_kind, scans):
         assert tilt.max() < 0.3
 
 
+def _rotation_rates_deg(trajectory) -> np.ndarray:
+    """Rotation angle between consecutive scan poses over the scan period, deg/s."""
+    relative = np.einsum("kji,kjl->kil", trajectory.poses[:-1, :3, :3], trajectory.poses[1:, :3, :3])
+    angles = np.linalg.norm(Rotation.from_matrix(relative).as_rotvec(), axis=1)
+    return np.degrees(angles) / np.diff(trajectory.stamps)
+
+
+def test_rotation_scale_slows_the_handheld_turns_and_keeps_its_speeds():
+    handheld = PLATFORMS["handheld"]
+    calm = handheld.with_rotation_scale(0.4)
+    assert handheld.with_rotation_scale(1.0) is handheld
+    assert (calm.look_yaw_rate_deg, calm.look_tilt_rate_deg, calm.path_yaw_rate_deg, calm.shake_rate_deg) == (
+        pytest.approx(20.0), pytest.approx((8.8, 20.8)), pytest.approx(12.0), pytest.approx(3.2))
+    assert (calm.speed_range, calm.gait_height, calm.sway_deg) == (
+        handheld.speed_range, handheld.gait_height, handheld.sway_deg)
+    assert PLATFORMS["legged"].with_rotation_scale(0.5).turn_rate_deg == pytest.approx(30.0)
+    world = make_world("campus", 2, length=300.0)
+    usual = make_trajectory(world, 300, np.random.default_rng(2), platform=handheld)
+    slow = make_trajectory(world, 300, np.random.default_rng(2), platform=calm)
+    assert np.median(_rotation_rates_deg(slow)) < 0.6 * np.median(_rotation_rates_deg(usual))
+    assert _euler_rates_deg(slow)[0] <= calm.peak_yaw_rate_deg() + 0.5
+    assert _euler_rates_deg(slow)[1:].max() <= calm.peak_tilt_rate_deg() + 0.5
+    assert np.all(slow.speeds <= handheld.speed_range[1] + 1e-9) and np.mean(slow.speeds) > handheld.speed_range[0]
+    for bad in (0.0, -1.0, float("nan"), float("inf"), True, "fast"):
+        with pytest.raises(ConfigError, match="rotation scale"):
+            handheld.with_rotation_scale(bad)
+
+
 @pytest.mark.parametrize("platform", sorted(PLATFORMS))
 def test_platform_trajectory_is_determined_by_seed(platform):
     world = make_world("garage", 1, length=200.0)
@@ -336,6 +364,29 @@ def test_dbicp_sim_platform_world_options(tmp_path, capsys):
     assert "vegetation is made for" in capsys.readouterr().err
 
 
+def test_dbicp_sim_rotation_scale(tmp_path, capsys):
+    from dbicp_ros.cli import main
+
+    out = tmp_path / "calm"
+    assert main(["sim", "--world", "campus", "--sim-platform", "handheld", "--rotation-scale", "0.4",
+                 "--sensor", "vlp16", "--azimuth-steps", "180", "--scans", "3", "--seed", "1",
+                 "--out", str(out), "--format", "kitti"]) == 0
+    metadata = json.loads((out / "sim.json").read_text())
+    assert metadata["platform"] == "handheld" and metadata["platform_rotation_scale"] == 0.4
+    expected = make_simulated_sequence("campus", SENSORS["vlp16"].replace(azimuth_steps=180), 3, 1,
+                                       platform="handheld", rotation_scale=0.4,
+                                       world_length=metadata["world"]["length_m"])
+    usual = make_simulated_sequence("campus", SENSORS["vlp16"].replace(azimuth_steps=180), 3, 1,
+                                    platform="handheld", world_length=metadata["world"]["length_m"])
+    assert not np.allclose(expected.gt_poses, usual.gt_poses)
+    written = np.fromfile(out / "kitti" / "velodyne" / "000002.bin", dtype="<f4").reshape(-1, 4)
+    np.testing.assert_allclose(written[:, :3], expected[2].points, atol=1e-5)
+    capsys.readouterr()
+    assert main(["sim", "--sim-platform", "handheld", "--rotation-scale", "0", "--scans", "2",
+                 "--out", str(tmp_path / "none")]) == 2
+    assert "rotation scale must be a positive number" in capsys.readouterr().err
+
+
 def test_dataset_sources_record_the_platform_and_options():
     import argparse
 
@@ -374,3 +425,15 @@ def test_dataset_sources_record_the_platform_and_options():
         "dataset", "--output", "unused", "--sim-world", "campus", "--sim-platform", "handheld",
         "--sim-max-speed", "1.2"]))
     assert settings.sources[0].speed_range == (0.5, 1.2)
+    calm = SimulatedSource(world="campus", sensor="vlp16", num_scans=3, seed=2, platform="handheld",
+                           rotation_scale=0.4)
+    assert calm.to_dict()["rotation_scale"] == 0.4 and "rotation_scale" not in walker.to_dict()
+    assert source_from_dict(calm.to_dict()) == calm and calm.name == "sim-campus-vlp16-handheld-turns0.4-seed2"
+    np.testing.assert_array_equal(calm.open().gt_poses, make_simulated_sequence(
+        "campus", SENSORS["vlp16"], 3, 2, platform="handheld", rotation_scale=0.4).gt_poses)
+    with pytest.raises(ConfigError, match="rotation scale"):
+        SimulatedSource(world="campus", platform="handheld", rotation_scale=-0.5)
+    settings = settings_from_args(parser.parse_args([
+        "dataset", "--output", "unused", "--sim-world", "campus", "--sim-platform", "handheld",
+        "--sim-rotation-scale", "0.5"]))
+    assert settings.sources[0].rotation_scale == 0.5
