@@ -337,6 +337,12 @@ def test_icp_converges_close_to_the_truth(kind):
 
 # --- the command lines and the data set's simulated sources ----------------------------------
 
+def _assert_kitti_scan_is(out, index: int, expected: SimulatedSequence) -> None:
+    """Scan `index` that `dbicp sim` wrote under out/kitti holds the points of `expected`'s."""
+    written = np.fromfile(out / "kitti" / "velodyne" / f"{index:06d}.bin", dtype="<f4").reshape(-1, 4)
+    np.testing.assert_allclose(written[:, :3], expected[index].points, atol=1e-5)
+
+
 def test_dbicp_sim_platform_world_options(tmp_path, capsys):
     from dbicp_ros.cli import main
 
@@ -353,8 +359,7 @@ def test_dbicp_sim_platform_world_options(tmp_path, capsys):
     expected = make_simulated_sequence("campus", SENSORS["vlp16"].replace(azimuth_steps=180), 2, 1,
                                        platform="handheld", moving_objects=4, vegetation=1,
                                        world_length=metadata["world"]["length_m"])
-    written = np.fromfile(out / "kitti" / "velodyne" / "000001.bin", dtype="<f4").reshape(-1, 4)
-    np.testing.assert_allclose(written[:, :3], expected[1].points, atol=1e-5)
+    _assert_kitti_scan_is(out, 1, expected)
     capsys.readouterr()
     assert main(["sim", "--sim-platform", "handheld", "--max-speed", "3", "--scans", "2",
                  "--out", str(tmp_path / "fast")]) == 2
@@ -379,8 +384,7 @@ def test_dbicp_sim_rotation_scale(tmp_path, capsys):
     usual = make_simulated_sequence("campus", SENSORS["vlp16"].replace(azimuth_steps=180), 3, 1,
                                     platform="handheld", world_length=metadata["world"]["length_m"])
     assert not np.allclose(expected.gt_poses, usual.gt_poses)
-    written = np.fromfile(out / "kitti" / "velodyne" / "000002.bin", dtype="<f4").reshape(-1, 4)
-    np.testing.assert_allclose(written[:, :3], expected[2].points, atol=1e-5)
+    _assert_kitti_scan_is(out, 2, expected)
     capsys.readouterr()
     assert main(["sim", "--sim-platform", "handheld", "--rotation-scale", "0", "--scans", "2",
                  "--out", str(tmp_path / "none")]) == 2
