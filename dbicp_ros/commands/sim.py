@@ -128,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
         elevation_bias_deg=args.elevation_bias, beam_elevation_error_std_deg=args.beam_elevation_error,
         beam_range_offset_std=args.beam_range_offset, calibration_seed=args.calibration_seed,
         dropout_prob=args.dropout, range_dropout_prob=args.range_dropout, azimuth_steps=args.azimuth_steps)
-    platform = PLATFORMS[args.platform].with_rotation_scale(args.rotation_scale)
+    platform = PLATFORMS[args.platform]
     speed_range = (platform.speed_range[0] if args.min_speed is None else args.min_speed,
                    platform.speed_range[1] if args.max_speed is None else args.max_speed)
     recording = record_simulation(

@@ -182,9 +182,10 @@ class SimulatedSource:
 
     def to_dict(self) -> dict:
         """The JSON description (manifest). Platform, moving objects, vegetation, rate,
-        randomised noise and layout and the rotation scale only when not the defaults, and a non-spinning sensor's
-        `scan_pattern` (informative: source_from_dict ignores it), so that older manifests
-        (car, none, none, 10 Hz, fixed noise, spinning) stay valid and their data sets resume."""
+        randomised noise and layout and the rotation scale only when not the defaults, and a
+        non-spinning sensor's `scan_pattern` (informative: source_from_dict ignores it), so
+        that older manifests (car, none, none, 10 Hz, fixed noise and layout, spinning, scale
+        1) stay valid and their data sets resume."""
         spec = {"kind": self.kind, "world": self.world, "sensor": self.sensor,
                 "num_scans": self.num_scans, "seed": self.seed,
                 "speed_range": list(self.speed_range), "motion_distortion": self.motion_distortion,

@@ -102,8 +102,8 @@ class Platform:
         if scale == 1.0:
             return self
 
-        def scaled(value):
-            return None if value is None else value * scale
+        def scaled(rate_deg):
+            return None if rate_deg is None else rate_deg * scale
 
         return replace(self, path_yaw_rate_deg=scaled(self.path_yaw_rate_deg),
                        turn_rate_deg=scaled(self.turn_rate_deg),
