@@ -136,15 +136,15 @@ class LearnedCovariance:
         self._check_compatible(icp_config)
         self.worker = worker if self.input_alignment == "initial_guess" else "none"
         self._model_process = None
-        if self.worker == "process":  # it loads while this process does
-            self._model_process = ModelProcess(
-                self.path, icp_config, {"mc_samples": int(mc_samples),  # the threads this process uses
-                                        "num_threads": num_threads or torch.get_num_threads(),
-                                        "warmup": warmup, "mean_correction": bool(mean_correction),
-                                        "model_runtime": model_runtime,
-                                        "deskewed_sweeps": bool(deskewed_sweeps)},
-                cpus=cpu_affinity.worker_cpus())
         try:
+            if self.worker == "process":  # it loads while this process does
+                self._model_process = ModelProcess(
+                    self.path, icp_config, {"mc_samples": int(mc_samples),  # the threads this process uses
+                                            "num_threads": num_threads or torch.get_num_threads(),
+                                            "warmup": warmup, "mean_correction": bool(mean_correction),
+                                            "model_runtime": model_runtime,
+                                            "deskewed_sweeps": bool(deskewed_sweeps)},
+                    cpus=cpu_affinity.worker_cpus())
             self._load_runtime(icp_config, model_runtime, mc_samples, seed, num_threads, warmup, mean_correction)
             if self._model_process is not None:
                 self._model_process.wait_ready()

@@ -66,8 +66,10 @@ class ModelProcess:
         try:
             self._connection.send((str(model_path), icp_config, dict(options),
                                    None if cpus is None else sorted(cpus)))
-        except (OSError, ValueError) as error:
-            self._fail(f"sending the model's settings failed: {error}")
+        except (OSError, ValueError) as error:  # the child ended before it read them
+            code = self._wait_exit_code()
+            self._fail_to_start(f"it exited (exit code {code})" if code is not None
+                                else f"sending the model's settings failed: {error}")
 
     def wait_ready(self, timeout_s: float = START_TIMEOUT_S) -> str:
         """Wait until the child has loaded its model; returns its runtime. ModelProcessFailed
@@ -156,6 +158,10 @@ class ModelProcess:
     def _fail(self, reason: str):
         self.close(force=True)
         raise ModelProcessFailed(f"model process {self.pid}: {reason}")
+
+    def _fail_to_start(self, reason: str):
+        self.close(force=True)
+        raise ModelProcessFailed(f"the model's process did not start: model process {self.pid}: {reason}")
 
 
 def _child_environment() -> dict[str, str]:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
 import sys
 import time
 
@@ -127,6 +128,21 @@ def test_a_process_that_cannot_start_says_why(guess_model, tmp_path):
 
 def test_a_model_whose_process_cannot_start_is_a_model_error(guess_model, monkeypatch):
     monkeypatch.setattr(sys, "executable", "/bin/false")  # the child's interpreter exits at once, code 1
+    with pytest.raises(ModelError, match=r"did not start: model process \d+: it exited \(exit code 1\)"):
+        model_estimator(guess_model, worker="process")
+
+
+def test_a_model_process_that_ends_before_its_settings_arrive_is_a_model_error(guess_model, monkeypatch):
+    """The child can end before the parent has sent it the model's settings: the same error."""
+    start = subprocess.Popen
+
+    def start_and_wait_for_the_end(*args, **kwargs):
+        process = start(*args, **kwargs)
+        process.wait()
+        return process
+
+    monkeypatch.setattr(sys, "executable", "/bin/false")
+    monkeypatch.setattr(subprocess, "Popen", start_and_wait_for_the_end)
     with pytest.raises(ModelError, match=r"did not start: model process \d+: it exited \(exit code 1\)"):
         model_estimator(guess_model, worker="process")
 
