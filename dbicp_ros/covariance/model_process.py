@@ -27,6 +27,7 @@ START_TIMEOUT_S = 180.0  # import torch, load and compile the model, warm-up pas
 REPLY_TIMEOUT_S = 10.0   # one prediction takes milliseconds; this is a stuck or dead child
 STOP_TIMEOUT_S = 5.0
 SERVER_MODULE = "dbicp_ros.covariance.model_server"  # the child's entry point
+NOT_STARTED = "the model's process did not start"  # how every failure to start begins
 
 
 class ModelProcessFailed(RuntimeError):
@@ -77,10 +78,10 @@ class ModelProcess:
         try:
             kind, detail = self._receive(timeout_s, "start")
         except ModelProcessFailed as failure:  # it exited or never answered
-            raise ModelProcessFailed(f"the model's process did not start: {failure}") from None
+            raise ModelProcessFailed(f"{NOT_STARTED}: {failure}") from None
         if kind != "ready":
             self.close(force=True)
-            raise ModelProcessFailed(f"the model's process did not start: {detail}")
+            raise ModelProcessFailed(f"{NOT_STARTED}: {detail}")
         self.runtime = str(detail)
         return self.runtime
 
@@ -161,7 +162,7 @@ class ModelProcess:
 
     def _fail_to_start(self, reason: str):
         self.close(force=True)
-        raise ModelProcessFailed(f"the model's process did not start: model process {self.pid}: {reason}")
+        raise ModelProcessFailed(f"{NOT_STARTED}: model process {self.pid}: {reason}")
 
 
 def _child_environment() -> dict[str, str]:

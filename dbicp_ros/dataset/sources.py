@@ -131,7 +131,7 @@ class SimulatedSource:
         object.__setattr__(self, "num_scans", int(self.num_scans))
         object.__setattr__(self, "seed", int(self.seed))
         platform = get_platform(self.platform)
-        platform.with_rotation_scale(self.rotation_scale)
+        platform.with_rotation_scale(self.rotation_scale)  # ConfigError for a bad scale
         object.__setattr__(self, "rotation_scale", float(self.rotation_scale))
         for name, worlds in (("moving_objects", MOVING_OBJECT_WORLDS), ("vegetation", VEGETATION_WORLDS)):
             value = getattr(self, name)
